@@ -1,0 +1,1 @@
+"""The geongrasp command line, benchmark runners and speed benchmarks."""

@@ -1,0 +1,54 @@
+"""geongrasp's planner: perception (§3), learning and inference (§4–§5), grasp synthesis.
+
+Pure numpy / scipy / scikit-learn / trimesh; knows nothing of the simulator.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from planner.errors import (
+    FileFormatError,
+    FitError,
+    GeonGraspError,
+    InputError,
+    KnowledgeBaseError,
+    PerceptionError,
+    PointCloudError,
+    UnitsError,
+)
+from planner.perception.model import ObjectModel, Part, PartDescriptor
+
+__all__ = [
+    "GeonGraspError",
+    "InputError",
+    "PointCloudError",
+    "UnitsError",
+    "FileFormatError",
+    "PerceptionError",
+    "FitError",
+    "KnowledgeBaseError",
+    "ObjectModel",
+    "Part",
+    "PartDescriptor",
+    "Superquadric",
+    "fit_superquadric",
+    "perceive",
+    "OccupancyGrid",
+    "segment",
+]
+
+# Heavier modules load on first use so that `import planner` stays cheap.
+_LAZY = {
+    "Superquadric": "planner.perception.superquadric",
+    "fit_superquadric": "planner.perception.fitting",
+    "perceive": "planner.perception.perceive",
+    "OccupancyGrid": "planner.perception.occupancy",
+    "segment": "planner.perception.segmentation",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'planner' has no attribute {name!r}")

@@ -1,0 +1,1 @@
+"""Contact synthesis and grasp quality on the chosen part."""

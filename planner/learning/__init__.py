@@ -1,0 +1,1 @@
+"""Learning from demonstrations (§4) and Bayesian inference of the graspable part (§5)."""

@@ -1,0 +1,1 @@
+"""Perception (§3): occupancy grid, segmentation into parts, superquadric fits, primitive classes."""

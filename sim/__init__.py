@@ -1,0 +1,1 @@
+"""Simulation side of geongrasp: objects, sensors, CoACD decomposition, MuJoCo scenes, hands, trials."""
