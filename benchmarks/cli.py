@@ -1,0 +1,196 @@
+"""The ``geongrasp`` command line.
+
+Every subcommand takes ``--json`` (one JSON document on stdout); those that draw random numbers take
+``--seed`` (default 0). Progress goes to stderr. Exit 0 on success, 2 on bad input with a one-line
+message (never a traceback), 1 on an internal error (one line; ``GEONGRASP_DEBUG=1`` shows the traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from planner.errors import GeonGraspError, InputError
+
+__all__ = ["main", "build_parser"]
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors that exit 2 (argparse's own prints the whole usage)."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        raise _UsageError(f"{self.prog}: {message}")
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _to_jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _to_jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def emit(doc: dict, as_json: bool, text: str | None = None) -> None:
+    """Print a result: the JSON document with ``--json``, else the human summary ``text``."""
+    if as_json:
+        print(json.dumps(_to_jsonable(doc), indent=None, separators=(",", ":")))
+    else:
+        print(text if text is not None else json.dumps(_to_jsonable(doc), indent=2))
+
+
+def progress(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+# --------------------------------------------------------------------------------------- sources
+
+
+def _add_source_args(p: argparse.ArgumentParser, *, required: bool = True) -> None:
+    src = p.add_mutually_exclusive_group(required=required)
+    src.add_argument("--mesh", type=Path, help="mesh file (OBJ/STL/PLY/GLB, metres)")
+    src.add_argument("--points", type=Path, help="point cloud (.npy, .npz 'points', .xyz/.txt/.csv, .ply)")
+    src.add_argument(
+        "--object", help="built-in object: a daily category, e.g. mug, or a variant, e.g. mug_v3"
+    )
+    p.add_argument("--sensor", default="laser", help="sensor for --mesh/--object: laser, inhand or depth")
+    p.add_argument(
+        "--n-points", type=int, default=5000, help="points to sample with the sensor (default 5000)"
+    )
+
+
+def parse_object_name(name: str):
+    """``mug`` -> (``mug``, 0); ``mug_v3`` -> (``mug``, 3)."""
+    from sim.objects import make_object
+
+    category, variant = name, 0
+    if "_v" in name:
+        head, _, tail = name.rpartition("_v")
+        if tail.isdigit():
+            category, variant = head, int(tail)
+    return make_object(category, variant)
+
+
+def load_source(args) -> tuple[object | None, np.ndarray | None]:
+    """Resolve --mesh / --object / --points to (mesh-like source or None, points or None)."""
+    if args.points is not None:
+        from planner.perception.points import read_points
+
+        return None, read_points(args.points)
+    if args.object is not None:
+        return parse_object_name(args.object), None
+    from sim.meshes import load_mesh
+
+    return load_mesh(args.mesh), None
+
+
+def sense(source, sensor: str, n_points: int, seed: int) -> np.ndarray:
+    """Sample a point cloud of ``source`` (a DailyObject or a trimesh) with the named sensor."""
+    if n_points < 1:
+        raise InputError(f"--n-points must be positive; got {n_points}")
+    if sensor == "depth":
+        from sim.camera import depth_camera
+
+        return depth_camera(source, rng=seed).points
+    from sim.sensors import SENSORS
+
+    if sensor not in SENSORS:
+        raise InputError(f"unknown sensor {sensor!r}; choose from {', '.join(sorted(SENSORS) + ['depth'])}")
+    return SENSORS[sensor](source, n_points, rng=seed).points
+
+
+def source_points(args) -> np.ndarray:
+    source, points = load_source(args)
+    if points is None:
+        points = sense(source, args.sensor, args.n_points, args.seed)
+    return points
+
+
+# --------------------------------------------------------------------------------------- commands
+
+
+def cmd_perceive(args) -> dict:
+    from planner.perception.perceive import perceive
+
+    points = source_points(args)
+    model = perceive(points, rng=args.seed, segmentation=args.segmentation)
+    doc = model.to_dict()
+    lines = [f"{model.k} part(s), segmentation {model.segmentation}, {model.timings_ms['total']:.0f} ms"]
+    for part in model.parts:
+        sq = part.superquadric
+        lines.append(
+            f"  part {part.index}: {part.primitive:<16} {len(part.points):5d} pts  "
+            f"semi-axes {np.round(1000 * np.asarray(sq.scale), 1).tolist()} mm  "
+            f"eps {np.round(np.asarray(sq.shape), 2).tolist()}  fit {1000 * part.fit_error:.2f} mm"
+        )
+    return doc, "\n".join(lines)
+
+
+def _add_perceive(sub) -> None:
+    p = sub.add_parser("perceive", help="segment an object into parts and fit a superquadric to each")
+    _add_source_args(p)
+    p.add_argument(
+        "--segmentation", default=None, help="segmentation mode (default: the best; 'gmm': the paper's)"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_perceive)
+
+
+COMMANDS = [_add_perceive]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="geongrasp", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for add in COMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except _UsageError as exc:
+        print(f"{exc}", file=sys.stderr)
+        return 2
+    try:
+        doc, text = args.func(args)
+    except GeonGraspError as exc:
+        print(f"geongrasp {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"geongrasp {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a bug: one line, the traceback on request
+        if os.environ.get("GEONGRASP_DEBUG"):
+            raise
+        print(
+            f"geongrasp {args.command}: internal error: {type(exc).__name__}: {exc} "
+            "(set GEONGRASP_DEBUG=1 for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
+    emit(doc, getattr(args, "json", False), text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

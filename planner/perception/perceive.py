@@ -1,0 +1,115 @@
+"""``perceive``: from a noisy point cloud to an object model of parts, superquadrics and primitives."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from planner.perception.fitting import fit_superquadric
+from planner.perception.model import ObjectModel, Part
+from planner.perception.occupancy import OccupancyGrid
+from planner.perception.points import as_points
+from planner.perception.primitives import classify_primitive, describe_parts
+from planner.perception.segmentation import segment
+
+__all__ = ["perceive", "MIN_POINTS", "MIN_PART_POINTS"]
+
+#: Fewest distinct points ``perceive`` accepts.
+MIN_POINTS = 30
+#: A segment with fewer points than this is folded into its nearest neighbour before fitting.
+MIN_PART_POINTS = 12
+
+
+def perceive(
+    points,
+    *,
+    rng: np.random.Generator | int | None = None,
+    k_max: int = 3,
+    segmentation: str | None = None,
+    sigma: float = 0.003,
+    resolution: float = 0.005,
+) -> ObjectModel:
+    """Perceive an object: occupancy grid (§3.1), parts (§3.2), a superquadric and primitive per part (§3.3).
+
+    Args:
+        points: (N, 3) float, metres, any frame with z up (the part descriptors read heights along z).
+        rng: seed or generator for the segmentation restarts and the fits.
+        k_max: most parts to look for (the paper: 3).
+        segmentation: segmentation mode (``None`` for the default best mode, ``"gmm"`` for the paper's).
+        sigma: sensor noise, metres, for the grid's Gaussian sensor model.
+        resolution: grid cell size, metres.
+
+    Returns:
+        The :class:`ObjectModel`, parts ordered by point count, largest first.
+
+    Raises:
+        PointCloudError, UnitsError: the cloud is not usable (see ``as_points``).
+    """
+    pts = as_points(points, min_points=MIN_POINTS)
+    gen = np.random.default_rng(rng)
+    seg_rng, fit_rng = gen.spawn(2)
+    timings = {}
+
+    t0 = time.perf_counter()
+    grid = OccupancyGrid.from_points(pts, resolution=resolution, sigma=sigma)
+    t1 = time.perf_counter()
+    seg_kwargs = {} if segmentation is None else {"mode": segmentation}
+    seg = segment(pts, k_max=k_max, rng=seg_rng, **seg_kwargs)
+    t2 = time.perf_counter()
+    timings["grid"] = 1000 * (t1 - t0)
+    timings["segmentation"] = 1000 * (t2 - t1)
+
+    labels = _fold_small_segments(pts, np.asarray(seg.labels).copy())
+    ids = [i for i in np.unique(labels) if i >= 0]
+    ids.sort(key=lambda i: -int(np.sum(labels == i)))
+    relabel = np.full(labels.shape, -1, dtype=np.int64)
+    for new, old in enumerate(ids):
+        relabel[labels == old] = new
+
+    fits, fit_errors, part_points, part_indices = [], [], [], []
+    for new in range(len(ids)):
+        idx = np.flatnonzero(relabel == new)
+        p = pts[idx]
+        sq = fit_superquadric(p, rng=fit_rng)
+        fits.append(sq)
+        fit_errors.append(float(np.median(np.abs(sq.radial_distance(p)))))
+        part_points.append(p)
+        part_indices.append(idx)
+    timings["fit"] = 1000 * (time.perf_counter() - t2)
+
+    primitives = [classify_primitive(sq) for sq in fits]
+    descriptors = describe_parts(fits, primitives, part_points)
+    parts = [
+        Part(
+            index=i,
+            points=part_points[i],
+            point_indices=part_indices[i],
+            superquadric=fits[i],
+            primitive=primitives[i],
+            descriptor=descriptors[i],
+            fit_error=fit_errors[i],
+        )
+        for i in range(len(ids))
+    ]
+    timings["total"] = 1000 * (time.perf_counter() - t0)
+    return ObjectModel(
+        parts=parts, labels=relabel, points=pts, grid=grid, segmentation=seg.mode, timings_ms=timings
+    )
+
+
+def _fold_small_segments(points: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Give the points of segments too small to fit to the segment of their nearest kept point."""
+    ids, counts = np.unique(labels[labels >= 0], return_counts=True)
+    small = ids[counts < MIN_PART_POINTS]
+    kept = ids[counts >= MIN_PART_POINTS]
+    if len(small) == 0 or len(kept) == 0:
+        return labels
+    from scipy.spatial import cKDTree
+
+    keep_mask = np.isin(labels, kept)
+    tree = cKDTree(points[keep_mask])
+    move = np.isin(labels, small)
+    _, nearest = tree.query(points[move])
+    labels[move] = labels[keep_mask][nearest]
+    return labels
