@@ -85,7 +85,9 @@ def read_points(path: str | Path) -> np.ndarray:
             geom = trimesh.load(p, process=False)
             arr = np.asarray(geom.vertices)
         else:
-            raise FileFormatError(f"{p}: unsupported point file type {suffix!r}; use .npy, .npz, .xyz, .txt, .csv or .ply")
+            raise FileFormatError(
+                f"{p}: unsupported point file type {suffix!r}; use .npy, .npz, .xyz, .txt, .csv or .ply"
+            )
     except FileFormatError:
         raise
     except Exception as exc:  # numpy/trimesh raise many types on corrupt files

@@ -1,0 +1,79 @@
+"""Speed of whole perception (grid + segmentation + fits) on 5,000-point clouds of the daily set.
+
+    python -m benchmarks.bench_perception [--repeats 5] [--n-points 5000] [--sensor laser] [--json]
+
+Prints per object the median wall time of ``planner.perceive`` over repeats and its stages, and the
+median over all objects. Target (issue 2, item 3): median <= 100 ms on one core. Run it with
+``OMP_NUM_THREADS=1`` to measure one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from planner.perception.perceive import perceive
+from sim.objects import object_set
+from sim.sensors import SENSORS
+
+
+def run(repeats: int, n_points: int, sensor: str, seed: int) -> dict:
+    rows = []
+    for obj in object_set("daily"):
+        cloud = SENSORS[sensor](obj, n_points, rng=seed)
+        perceive(cloud.points, rng=seed)  # warm-up: imports, caches
+        times, stages = [], []
+        for r in range(repeats):
+            t0 = time.perf_counter()
+            model = perceive(cloud.points, rng=seed + r)
+            times.append(1000 * (time.perf_counter() - t0))
+            stages.append(model.timings_ms)
+        rows.append(
+            {
+                "object": obj.name,
+                "k": model.k,
+                "true_k": len(obj.parts),
+                "ms": float(np.median(times)),
+                **{
+                    f"{s}_ms": float(np.median([st[s] for st in stages]))
+                    for s in ("grid", "segmentation", "fit")
+                },
+            }
+        )
+    return {
+        "n_points": n_points,
+        "sensor": sensor,
+        "repeats": repeats,
+        "rows": rows,
+        "median_ms": float(np.median([r["ms"] for r in rows])),
+        "max_ms": float(np.max([r["ms"] for r in rows])),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--n-points", type=int, default=5000)
+    ap.add_argument("--sensor", default="laser", choices=sorted(SENSORS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    res = run(args.repeats, args.n_points, args.sensor, args.seed)
+    if args.json:
+        print(json.dumps(res))
+        return
+    print(f"perceive on {res['n_points']} {res['sensor']} points, median of {res['repeats']} runs")
+    print(f"{'object':<16}{'k':>3}{'true':>5}{'total ms':>10}{'grid':>8}{'seg':>8}{'fit':>8}")
+    for r in res["rows"]:
+        print(
+            f"{r['object']:<16}{r['k']:>3}{r['true_k']:>5}{r['ms']:>10.1f}{r['grid_ms']:>8.1f}"
+            f"{r['segmentation_ms']:>8.1f}{r['fit_ms']:>8.1f}"
+        )
+    print(f"median over objects: {res['median_ms']:.1f} ms (max {res['max_ms']:.1f} ms); target <= 100 ms")
+
+
+if __name__ == "__main__":
+    main()
