@@ -19,7 +19,8 @@ class PartDescriptor:
         height: height of the part's centre above the object's lowest point, as a fraction of the
             object's height (0 bottom, 1 top); the world z axis is taken as up.
         radial: horizontal distance of the part's centre from the object's vertical axis (through
-            the centroid of all points), as a fraction of the object's largest horizontal extent.
+            the centroid of all points), as a fraction of the object's horizontal diameter about that
+            axis (twice the largest horizontal distance of a point from it).
         volume_fraction: the part's superquadric volume over the sum over all parts, in [0, 1].
     """
 

@@ -36,7 +36,7 @@ class PrimitiveThresholds:
     Attributes:
         square_max: ε1 at or below this gives flat ends along the local z axis.
         round_min: ε2 at or above this gives a round cross-section.
-        flat_ratio: smallest / largest semi-axis at or below this makes a "flat" part (the paper's plane).
+        flat_ratio: smallest / middle semi-axis at or below this makes a "flat" part (the paper's plane).
         equal_ratio: smallest / largest semi-axis at or above this makes an ellipsoid a sphere.
         taper: |taper| at or above this counts as tapered.
         bend_angle: bending angle over the half-length, k·a3 in radians, at or above this counts as bent.
@@ -44,7 +44,7 @@ class PrimitiveThresholds:
 
     square_max: float = 0.55
     round_min: float = 0.55
-    flat_ratio: float = 0.2
+    flat_ratio: float = 0.25
     equal_ratio: float = 0.8
     taper: float = 0.3
     bend_angle: float = 0.35
@@ -58,8 +58,9 @@ def classify_primitive(sq, thresholds: PrimitiveThresholds = DEFAULT_THRESHOLDS)
 
     ε2 >= ``round_min`` gives a round cross-section (local xy), ε1 <= ``square_max`` flat ends along
     the local z axis: round and flat-ended is a cylinder, round all over an ellipsoid (a sphere when
-    its axes are near equal), flat-sided a box. Any part whose smallest semi-axis is under
-    ``flat_ratio`` of its largest is a flat box (the paper's plane). Bending and tapering qualify the
+    its axes are near equal), flat-sided a box. A part whose smallest semi-axis is under
+    ``flat_ratio`` of its middle one is a flat box (the paper's plane); a stick, thin in two
+    directions, is not flat. Bending and tapering qualify the
     class.
 
     Args:
@@ -78,11 +79,13 @@ def classify_primitive(sq, thresholds: PrimitiveThresholds = DEFAULT_THRESHOLDS)
     tapered = bool(np.max(np.abs(taper)) >= t.taper)
     round_cross = e2 >= t.round_min
     flat_ends = e1 <= t.square_max
-    ratio = a.min() / a.max()
+    a_sorted = np.sort(a)
+    flatness = a_sorted[0] / a_sorted[1]
+    ratio = a_sorted[0] / a_sorted[2]
 
     if bent:
         return "bent_cylinder" if round_cross else "bent_box"
-    if ratio <= t.flat_ratio:
+    if flatness <= t.flat_ratio:
         return "flat_box"
     if round_cross and flat_ends:
         return "tapered_cylinder" if tapered else "cylinder"
@@ -106,7 +109,9 @@ def describe_parts(superquadrics, primitives, points_per_part) -> list[PartDescr
     z_lo, z_hi = all_points[:, 2].min(), all_points[:, 2].max()
     height = max(z_hi - z_lo, 1e-9)
     axis_xy = all_points[:, :2].mean(axis=0)
-    span_xy = max(float(np.max(all_points[:, :2].max(axis=0) - all_points[:, :2].min(axis=0))), 1e-9)
+    # The horizontal span is read as a diameter about the vertical axis, so that turning the object
+    # about z changes no descriptor.
+    span_xy = max(2.0 * float(np.max(np.linalg.norm(all_points[:, :2] - axis_xy, axis=1))), 1e-9)
     volumes = np.array([sq.volume() for sq in superquadrics], dtype=float)
     total = max(volumes.sum(), 1e-18)
     out = []
