@@ -1,0 +1,421 @@
+"""Convex decomposition of meshes with CoACD, cached on disk by mesh content hash.
+
+MuJoCo collides convex geoms only, so an object enters a scene as a set of convex hulls.
+:func:`decompose` returns them, looking first in the hulls shipped with the package
+(``assets/hulls/``), then in the user cache, and only then running CoACD (seconds per object with
+:data:`DEFAULT_SETTINGS`). An object made of parts (anything with ``.mesh`` and ``.parts[i].mesh``,
+such as the built-in ``sim.objects`` objects) is decomposed part by part: a convex part is its own
+hull and costs nothing, and the others share the remaining hull budget.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+import warnings
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from planner.errors import InputError, MeshError, UnitsError
+from planner.perception.points import MAX_EXTENT_M
+
+__all__ = [
+    "DecomposeSettings",
+    "DEFAULT_SETTINGS",
+    "ASSETS_HULLS_DIR",
+    "default_cache_dir",
+    "mesh_key",
+    "decompose",
+    "compute_hulls",
+    "run_coacd",
+    "hull_stats",
+    "write_hulls",
+    "read_hulls",
+    "read_meta",
+    "winding_number",
+]
+
+#: Hulls shipped with the package (one ``<key>.npz`` per mesh and settings).
+ASSETS_HULLS_DIR = Path(__file__).resolve().parents[1] / "assets" / "hulls"
+
+#: Bumped when the cache file layout or the hashing changes (old files are then simply not found).
+CACHE_FORMAT = 1
+
+#: A mesh whose volume is within this fraction of its convex hull's is taken as convex (no CoACD).
+CONVEX_VOLUME_TOLERANCE = 2e-3
+
+
+@dataclass(frozen=True)
+class DecomposeSettings:
+    """CoACD parameters (see ``coacd.run_coacd``); defaults tuned for seconds per object.
+
+    Attributes:
+        threshold: concavity threshold, a fraction of the mesh's bounding-box diagonal; smaller gives
+            more, tighter hulls and takes longer. Range [0.01, 1].
+        max_convex_hull: most hulls for the whole mesh (or object); CoACD merges down to it.
+        preprocess_mode: ``"auto"`` (remesh only non-manifold input), ``"on"`` or ``"off"``.
+        preprocess_resolution: voxel resolution of the manifold preprocessing.
+        resolution: surface samples per concavity evaluation.
+        mcts_nodes: children per tree-search node.
+        mcts_iterations: tree-search iterations per cut.
+        mcts_max_depth: tree-search depth.
+        pca: align cuts with the principal axes first.
+        merge: merge hulls down to ``max_convex_hull``.
+        decimate: reduce each hull to at most ``max_ch_vertex`` vertices.
+        max_ch_vertex: vertex limit per hull when ``decimate`` is on.
+        seed: CoACD's random seed (same seed, same hulls).
+        per_part: decompose objects that have parts part by part.
+        part_threshold: concavity threshold for the parts of a per-part decomposition (a part is
+            small, so a tighter threshold costs little).
+    """
+
+    threshold: float = 0.1
+    max_convex_hull: int = 16
+    preprocess_mode: str = "auto"
+    preprocess_resolution: int = 50
+    resolution: int = 500
+    mcts_nodes: int = 20
+    mcts_iterations: int = 30
+    mcts_max_depth: int = 2
+    pca: bool = False
+    merge: bool = True
+    decimate: bool = False
+    max_ch_vertex: int = 256
+    seed: int = 0
+    per_part: bool = True
+    part_threshold: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("threshold", "part_threshold"):
+            if not 0.01 <= getattr(self, name) <= 1.0:
+                raise InputError(f"{name} must be in [0.01, 1]; got {getattr(self, name)}")
+        if self.max_convex_hull < 1:
+            raise InputError(f"max_convex_hull must be >= 1; got {self.max_convex_hull}")
+        if self.preprocess_mode not in ("auto", "on", "off"):
+            raise InputError(f"preprocess_mode must be 'auto', 'on' or 'off'; got {self.preprocess_mode!r}")
+        for name in (
+            "preprocess_resolution",
+            "resolution",
+            "mcts_nodes",
+            "mcts_iterations",
+            "mcts_max_depth",
+        ):
+            if getattr(self, name) < 1:
+                raise InputError(f"{name} must be >= 1; got {getattr(self, name)}")
+        if self.max_ch_vertex < 4:
+            raise InputError(f"max_ch_vertex must be >= 4; got {self.max_ch_vertex}")
+
+    def coacd_kwargs(self) -> dict:
+        """Keyword arguments for ``coacd.run_coacd``."""
+        d = asdict(self)
+        del d["per_part"], d["part_threshold"]
+        return d
+
+
+DEFAULT_SETTINGS = DecomposeSettings()
+
+
+def default_cache_dir() -> Path:
+    """The user hull cache: ``$GEONGRASP_CACHE/hulls``, else ``~/.cache/geongrasp/hulls``."""
+    root = os.environ.get("GEONGRASP_CACHE")
+    return (Path(root) if root else Path.home() / ".cache" / "geongrasp") / "hulls"
+
+
+def mesh_key(
+    mesh: trimesh.Trimesh, settings: DecomposeSettings = DEFAULT_SETTINGS, method: str | None = None
+) -> str:
+    """Content hash of a mesh's vertices and faces, the settings and optionally the method.
+
+    Shipped hulls are named by the key without a method (they are found from the mesh alone); the
+    user cache adds the method (``"whole"`` or ``"per_part"``), so that a mesh and an object with
+    that mesh never share an entry.
+
+    Returns:
+        24 hex characters (sha256 prefix).
+    """
+    h = hashlib.sha256()
+    h.update(f"geongrasp.hulls/{CACHE_FORMAT}".encode())
+    h.update(np.ascontiguousarray(mesh.vertices, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, dtype="<i8").tobytes())
+    h.update(json.dumps(asdict(settings), sort_keys=True).encode())
+    if method is not None:
+        h.update(method.encode())
+    return h.hexdigest()[:24]
+
+
+def decompose(
+    mesh, settings: DecomposeSettings = DEFAULT_SETTINGS, *, cache_dir: str | Path | None = None
+) -> list[trimesh.Trimesh]:
+    """Convex hulls of a mesh (or of an object made of parts), in the mesh frame, cached.
+
+    Looks for ``<mesh_key(mesh, settings)>.npz`` in :data:`ASSETS_HULLS_DIR` (the built-in objects),
+    then for ``<mesh_key(mesh, settings, method)>.npz`` in ``cache_dir`` (default
+    :func:`default_cache_dir`); on a miss runs CoACD and stores the result there.
+
+    Args:
+        mesh: ``trimesh.Trimesh`` in metres, or an object with ``.mesh`` and ``.parts[i].mesh``
+            (decomposed per part when ``settings.per_part``).
+        settings: CoACD parameters.
+        cache_dir: user cache folder.
+
+    Returns:
+        List of convex, watertight ``trimesh.Trimesh`` hulls (at most ``settings.max_convex_hull``).
+
+    Raises:
+        MeshError: the mesh is empty or CoACD returns nothing.
+        UnitsError: the mesh spans more than ``MAX_EXTENT_M`` (looks like millimetres).
+    """
+    obj = None
+    if not isinstance(mesh, trimesh.Trimesh) and hasattr(mesh, "mesh") and hasattr(mesh, "parts"):
+        obj, mesh = mesh, mesh.mesh
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise MeshError(f"decompose needs a non-empty trimesh.Trimesh; got {type(mesh).__name__}")
+    extent = float(np.max(mesh.extents))
+    if not np.isfinite(extent) or extent > MAX_EXTENT_M:
+        raise UnitsError(
+            f"mesh spans {extent:.4g} units; geongrasp works in metres and accepts objects up to "
+            f"{MAX_EXTENT_M} m (millimetres? scale by 0.001, or load it with sim.meshes.load_mesh)"
+        )
+    method = "per_part" if obj is not None and settings.per_part else "whole"
+    user_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    user_path = user_dir / f"{mesh_key(mesh, settings, method)}.npz"
+    for path in (ASSETS_HULLS_DIR / f"{mesh_key(mesh, settings)}.npz", user_path):
+        if path.is_file():
+            try:
+                return read_hulls(path)
+            except (OSError, ValueError, KeyError) as exc:
+                warnings.warn(f"ignoring unreadable hull cache {path}: {exc}", stacklevel=2)
+    t0 = time.perf_counter()
+    hulls = compute_hulls(obj if obj is not None else mesh, settings)
+    meta = {"settings": asdict(settings), "method": method, "seconds": time.perf_counter() - t0}
+    try:
+        write_hulls(user_path, hulls, meta)
+    except OSError as exc:
+        warnings.warn(f"could not write hull cache in {user_dir}: {exc}", stacklevel=2)
+    return hulls
+
+
+def compute_hulls(source, settings: DecomposeSettings = DEFAULT_SETTINGS) -> list[trimesh.Trimesh]:
+    """What :func:`decompose` computes on a cache miss, without touching any cache.
+
+    Args:
+        source: ``trimesh.Trimesh``, or an object with ``.mesh`` and ``.parts[i].mesh`` (decomposed
+            per part when ``settings.per_part``, else as one mesh).
+        settings: CoACD parameters.
+    """
+    if isinstance(source, trimesh.Trimesh):
+        return run_coacd(source, settings)
+    if settings.per_part:
+        return _decompose_parts([p.mesh for p in source.parts], settings)
+    return run_coacd(source.mesh, settings)
+
+
+def run_coacd(mesh: trimesh.Trimesh, settings: DecomposeSettings = DEFAULT_SETTINGS) -> list[trimesh.Trimesh]:
+    """Run CoACD on one mesh, no cache. A convex mesh is returned as its own hull without CoACD.
+
+    Args:
+        mesh: triangle mesh, metres.
+        settings: CoACD parameters.
+
+    Returns:
+        Convex hulls in the mesh frame (each the convex hull of CoACD's vertices).
+
+    Raises:
+        MeshError: CoACD returned no hull.
+    """
+    if _is_convex(mesh):
+        return [mesh.convex_hull]
+    import coacd
+
+    coacd.set_log_level("error")
+    cmesh = coacd.Mesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64))
+    parts = coacd.run_coacd(cmesh, **settings.coacd_kwargs())
+    hulls = [trimesh.convex.convex_hull(np.asarray(v, dtype=np.float64)) for v, _ in parts if len(v) >= 4]
+    if not hulls:
+        raise MeshError("CoACD returned no convex hull for the mesh")
+    return hulls
+
+
+def _decompose_parts(
+    part_meshes: list[trimesh.Trimesh], settings: DecomposeSettings
+) -> list[trimesh.Trimesh]:
+    """Hulls of each part: convex parts are one hull each; the others share the remaining budget."""
+    convex = [_is_convex(m) for m in part_meshes]
+    n_concave = len(part_meshes) - sum(convex)
+    budget = max(1, (settings.max_convex_hull - sum(convex)) // max(n_concave, 1))
+    part_settings = replace(settings, max_convex_hull=budget, threshold=settings.part_threshold)
+    hulls: list[trimesh.Trimesh] = []
+    for m, is_convex in zip(part_meshes, convex, strict=True):
+        hulls.extend([m.convex_hull] if is_convex else run_coacd(m, part_settings))
+    return hulls
+
+
+def _is_convex(mesh: trimesh.Trimesh) -> bool:
+    """A closed mesh whose volume is that of its convex hull (within ``CONVEX_VOLUME_TOLERANCE``)."""
+    if not mesh.is_watertight:
+        return False
+    hull_volume = mesh.convex_hull.volume
+    return bool(hull_volume > 0 and mesh.volume >= (1 - CONVEX_VOLUME_TOLERANCE) * hull_volume)
+
+
+def write_hulls(path: str | Path, hulls: list[trimesh.Trimesh], meta: dict | None = None) -> Path:
+    """Store hulls as one compressed ``.npz`` (vertex and face arrays plus counts), atomically.
+
+    Returns:
+        The path written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {
+        "vertices": np.concatenate([np.asarray(h.vertices, dtype=np.float64) for h in hulls]),
+        "faces": np.concatenate([np.asarray(h.faces, dtype=np.int32) for h in hulls]),
+        "vertex_counts": np.array([len(h.vertices) for h in hulls], dtype=np.int32),
+        "face_counts": np.array([len(h.faces) for h in hulls], dtype=np.int32),
+        "meta": np.array(json.dumps(meta or {}, sort_keys=True)),
+    }
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+    os.close(fd)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private; a cache is shared data
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def read_hulls(path: str | Path) -> list[trimesh.Trimesh]:
+    """Read hulls written by :func:`write_hulls`.
+
+    Raises:
+        ValueError, KeyError, OSError: the file is not a hull file.
+    """
+    with np.load(path, allow_pickle=False) as z:
+        vertices, faces = z["vertices"], z["faces"].astype(np.int64)
+        v_split = np.cumsum(z["vertex_counts"])[:-1]
+        f_split = np.cumsum(z["face_counts"])[:-1]
+    return [
+        trimesh.Trimesh(v, f, process=False)
+        for v, f in zip(np.split(vertices, v_split), np.split(faces, f_split), strict=True)
+    ]
+
+
+def read_meta(path: str | Path) -> dict:
+    """The metadata dict stored with a hull file (settings, method, seconds)."""
+    with np.load(path, allow_pickle=False) as z:
+        return json.loads(str(z["meta"]))
+
+
+def hull_stats(
+    mesh: trimesh.Trimesh, hulls: list[trimesh.Trimesh], *, n_samples: int = 20000, seed: int = 0
+) -> dict:
+    """How well hulls approximate a mesh.
+
+    The union is computed exactly with manifold3d when the mesh is a closed manifold, else by
+    Monte Carlo with ``n_samples`` points in the bounding box (inside the mesh by winding number).
+
+    Returns:
+        Dict with ``n_hulls``, ``max_hull_vertices``, ``mesh_volume_m3``, ``hull_volume_sum_m3``,
+        ``sum_ratio`` (sum of hull volumes / mesh volume; > 1 from overlaps and filled concavities),
+        ``union_volume_m3``, ``coverage`` (|mesh ∩ union| / |mesh|), ``excess`` (|union \\ mesh| /
+        |mesh|), ``iou`` and ``method`` (``"exact"`` or ``"sampled"``).
+    """
+    if not hulls:
+        raise MeshError("hull_stats needs at least one hull")
+    stats = {
+        "n_hulls": len(hulls),
+        "max_hull_vertices": max(len(h.vertices) for h in hulls),
+        "hull_volume_sum_m3": float(sum(h.volume for h in hulls)),
+    }
+    exact = _exact_overlap(mesh, hulls)
+    if exact is not None:
+        mesh_vol, union_vol, inter_vol = exact
+        method = "exact"
+    else:
+        mesh_vol, union_vol, inter_vol = _sampled_overlap(mesh, hulls, n_samples, seed)
+        method = "sampled"
+    mesh_vol = max(mesh_vol, 1e-15)
+    stats.update(
+        mesh_volume_m3=mesh_vol,
+        sum_ratio=stats["hull_volume_sum_m3"] / mesh_vol,
+        union_volume_m3=union_vol,
+        coverage=inter_vol / mesh_vol,
+        excess=(union_vol - inter_vol) / mesh_vol,
+        iou=inter_vol / max(mesh_vol + union_vol - inter_vol, 1e-15),
+        method=method,
+    )
+    return stats
+
+
+def _exact_overlap(mesh: trimesh.Trimesh, hulls: list[trimesh.Trimesh]) -> tuple[float, float, float] | None:
+    """(mesh, union, intersection) volumes in m^3 by manifold3d booleans, or None if not a manifold."""
+    import manifold3d as mf
+
+    solid = mf.Manifold(
+        mf.Mesh(
+            vert_properties=np.asarray(mesh.vertices, dtype=np.float32),
+            tri_verts=np.asarray(mesh.faces, dtype=np.uint32),
+        )
+    )
+    if solid.status() != mf.Error.NoError or solid.volume() <= 0:
+        return None
+    union = mf.Manifold.batch_boolean(
+        [mf.Manifold.hull_points(np.asarray(h.vertices, dtype=np.float32)) for h in hulls], mf.OpType.Add
+    )
+    return solid.volume(), union.volume(), (union ^ solid).volume()
+
+
+def _sampled_overlap(
+    mesh: trimesh.Trimesh, hulls: list[trimesh.Trimesh], n_samples: int, seed: int
+) -> tuple[float, float, float]:
+    """(mesh, union, intersection) volumes in m^3 by uniform samples in the joint bounding box."""
+    rng = np.random.default_rng(seed)
+    lo = np.minimum(mesh.bounds[0], np.min([h.bounds[0] for h in hulls], axis=0))
+    hi = np.maximum(mesh.bounds[1], np.max([h.bounds[1] for h in hulls], axis=0))
+    points = rng.uniform(lo, hi, size=(n_samples, 3))
+    box_volume = float(np.prod(hi - lo))
+    in_mesh = winding_number(mesh, points) > 0.5
+    in_union = np.zeros(n_samples, dtype=bool)
+    for h in hulls:
+        in_union |= _inside_convex(h, points)
+    scale = box_volume / n_samples
+    return in_mesh.sum() * scale, in_union.sum() * scale, (in_mesh & in_union).sum() * scale
+
+
+def _inside_convex(hull: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """(N,) bool: points inside a convex, outward-wound hull."""
+    normals = hull.face_normals
+    offsets = np.einsum("ij,ij->i", normals, hull.triangles[:, 0])
+    return np.all(points @ normals.T <= offsets + 1e-12, axis=1)
+
+
+def winding_number(mesh: trimesh.Trimesh, points: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """Generalised winding number of each point (1 inside, 0 outside; robust to small holes).
+
+    Args:
+        mesh: triangle mesh with outward winding.
+        points: (N, 3) metres.
+
+    Returns:
+        (N,) float64.
+    """
+    tri = np.asarray(mesh.triangles, dtype=np.float64)
+    out = np.empty(len(points))
+    for start in range(0, len(points), chunk):
+        p = points[start : start + chunk, None, None, :]
+        abc = tri[None] - p  # (C, F, 3, 3)
+        a, b, c = abc[:, :, 0], abc[:, :, 1], abc[:, :, 2]
+        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+        det = np.einsum("cfi,cfi->cf", a, np.cross(b, c))
+        dot = lambda x, y: np.einsum("cfi,cfi->cf", x, y)  # noqa: E731
+        denom = la * lb * lc + dot(a, b) * lc + dot(b, c) * la + dot(c, a) * lb
+        out[start : start + chunk] = np.arctan2(det, denom).sum(axis=1) / (2 * np.pi)
+    return out

@@ -1,0 +1,227 @@
+"""Tests of the built-in ``daily`` objects: geometry, parts, labels, determinism, shipped assets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from planner.errors import InputError, PointCloudError
+from sim.objects import (
+    ASSET_DIR,
+    CATEGORIES,
+    DailyObject,
+    _load_shipped,
+    _union_with_labels,
+    make_object,
+    object_set,
+    variant_parameters,
+)
+
+VARIANTS = (0, 1, 2)
+
+
+def winding_number(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """(N,) generalised winding number (Van Oosterom-Strackee solid angles): ~1 inside, ~0 outside."""
+    a, b, c = (mesh.triangles[:, i][None] - points[:, None] for i in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+    det = np.einsum("nfi,nfi->nf", a, np.cross(b, c))
+    den = (
+        la * lb * lc
+        + np.einsum("nfi,nfi->nf", a, b) * lc
+        + np.einsum("nfi,nfi->nf", a, c) * lb
+        + np.einsum("nfi,nfi->nf", b, c) * la
+    )
+    return 2.0 * np.arctan2(det, den).sum(axis=1) / (4.0 * np.pi)
+
+
+def brute_surface_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """(N,) exact distance from each point to the mesh surface, over every triangle."""
+    tri = np.repeat(mesh.triangles[None], len(points), axis=0).reshape(-1, 3, 3)
+    pts = np.repeat(points, len(mesh.faces), axis=0)
+    d = np.linalg.norm(trimesh.triangles.closest_point(tri, pts) - pts, axis=1)
+    return d.reshape(len(points), -1).min(axis=1)
+
+
+def smallest_width(vertices: np.ndarray, n_dirs: int = 400) -> float:
+    """Smallest extent of a vertex set over a Fibonacci sphere of directions, metres."""
+    i = np.arange(n_dirs) + 0.5
+    phi = np.arccos(1.0 - i / n_dirs)  # upper hemisphere is enough: width(d) = width(-d)
+    theta = np.pi * (1.0 + 5.0**0.5) * i
+    dirs = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+    proj = vertices @ dirs.T
+    return float((proj.max(axis=0) - proj.min(axis=0)).min())
+
+
+@pytest.fixture(scope="module")
+def objects() -> dict[tuple[str, int], DailyObject]:
+    return {(c, v): make_object(c, v) for c in CATEGORIES for v in VARIANTS}
+
+
+def test_daily_set_has_the_papers_objects_and_more():
+    for name in ("mug", "bottle", "sponge", "remote", "nunchuck", "ladle"):
+        assert name in CATEGORIES
+    assert len(CATEGORIES) >= 10
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_every_category_builds_sound_solids(category, objects):
+    for v in VARIANTS:
+        obj = objects[(category, v)]
+        assert 1 <= len(obj.parts) <= 3
+        assert len(set(obj.part_names)) == len(obj.parts)
+        for part in obj.parts:
+            assert part.mesh.is_watertight and part.mesh.is_volume, (obj.name, part.name)
+        mesh = obj.mesh
+        assert mesh.is_watertight and mesh.is_volume, obj.name
+        assert len(mesh.split(only_watertight=False)) == 1, f"{obj.name}: union is not one body"
+        assert len(mesh.faces) <= 5000, f"{obj.name}: {len(mesh.faces)} faces"
+        assert obj.face_labels.shape == (len(mesh.faces),)
+        assert set(np.unique(obj.face_labels)) == set(range(len(obj.parts))), obj.name
+        # frame: metres, origin at the bounding-box centre, object 5-30 cm
+        np.testing.assert_allclose(mesh.bounds.mean(axis=0), 0.0, atol=1e-6)
+        assert 0.05 <= mesh.extents.max() <= 0.30, (obj.name, mesh.extents)
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_union_is_the_parts_without_internal_faces(category, objects):
+    obj = objects[(category, 1)]
+    vols = [p.mesh.volume for p in obj.parts]
+    assert max(vols) - 1e-12 <= obj.mesh.volume <= sum(vols) + 1e-12
+    if len(obj.parts) > 1:
+        assert obj.mesh.volume < sum(vols), "parts must overlap"
+    # no face of the union lies inside another part (an internal face would)
+    rng = np.random.default_rng(0)
+    sel = rng.choice(len(obj.mesh.faces), size=min(150, len(obj.mesh.faces)), replace=False)
+    centres = obj.mesh.triangles_center[sel]
+    for j, part in enumerate(obj.parts):
+        others = obj.face_labels[sel] != j
+        if others.any():
+            w = winding_number(part.mesh, centres[others])
+            assert np.all(w < 0.6), f"{obj.name}: union face inside part {part.name}"
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_every_object_has_a_part_a_parallel_gripper_can_span(category, objects):
+    for v in VARIANTS:
+        obj = objects[(category, v)]
+        widths = [smallest_width(p.mesh.vertices) for p in obj.parts]
+        assert min(widths) <= 0.085, (obj.name, widths)
+        # and no part is a sliver the simulator cannot hold on to
+        assert min(widths) >= 0.007, (obj.name, widths)
+
+
+def test_small_parts_stay_realistic(objects):
+    for v in VARIANTS:
+        mug = objects[("mug", v)]
+        v_handle = mug.parts[mug.part_names.index("handle")].mesh.vertices
+        # cross-section of the handle: 8-12 mm radially (where the C is vertical), 8-16 mm along y
+        mid = np.abs(v_handle[:, 2] - v_handle[:, 2].min() / 2.0 - v_handle[:, 2].max() / 2.0) < 0.003
+        assert 0.008 <= np.ptp(v_handle[mid, 0]) <= 0.0125
+        assert 0.008 <= np.ptp(v_handle[:, 1]) <= 0.016
+        bottle = objects[("bottle", v)]
+        neck = bottle.parts[bottle.part_names.index("neck")].mesh.extents[0]
+        cap = bottle.parts[bottle.part_names.index("cap")].mesh.extents[0]
+        assert 1.0 < cap / neck <= 1.35, "cap similar in radius to the neck"
+
+
+def test_part_labels_agree_with_brute_force_nearest_part(objects):
+    rng = np.random.default_rng(3)
+    for category in ("mug", "bottle", "jug", "spray_bottle"):
+        obj = objects[(category, 2)]
+        lo, hi = obj.mesh.bounds
+        near_surface = obj.mesh.sample(300, seed=1) + rng.normal(0.0, 0.003, (300, 3))
+        anywhere = rng.uniform(lo - 0.01, hi + 0.01, (100, 3))
+        pts = np.vstack([near_surface, anywhere])
+        dist = np.stack([brute_surface_distance(p.mesh, pts) for p in obj.parts], axis=1)
+        expected = np.argmin(dist, axis=1)
+        got = obj.part_labels(pts)
+        assert got.dtype.kind == "i" and got.shape == (len(pts),)
+        gap = np.sort(dist, axis=1)[:, 1] - dist.min(axis=1)
+        clear = gap > 1e-4  # ties between parts may go either way
+        assert np.array_equal(got[clear], expected[clear]), category
+
+
+def test_single_part_objects_label_everything_zero(objects):
+    obj = objects[("sponge", 0)]
+    assert obj.part_labels(np.zeros((4, 3))).tolist() == [0, 0, 0, 0]
+
+
+def test_part_labels_reject_bad_points(objects):
+    obj = objects[("mug", 0)]
+    with pytest.raises(PointCloudError):
+        obj.part_labels(np.zeros((5, 2)))
+    with pytest.raises(PointCloudError):
+        obj.part_labels([[0.0, np.nan, 0.0]])
+    with pytest.raises(PointCloudError):
+        obj.part_labels("abc")
+
+
+def test_variant_zero_is_deterministic_and_variants_differ():
+    a, b = make_object("mug", 0), make_object("mug", 0)
+    for pa, pb in zip(a.parts, b.parts, strict=True):
+        assert np.array_equal(pa.mesh.vertices, pb.mesh.vertices)
+        assert np.array_equal(pa.mesh.faces, pb.mesh.faces)
+    vols = [make_object("mug", v).mesh.volume for v in range(6)]
+    assert len({round(x, 9) for x in vols}) == 6
+    rel = (max(vols) - min(vols)) / np.median(vols)
+    assert rel > 0.15, "variants should be varied"
+
+
+def test_variant_parameters_are_seeded_stably():
+    # golden values: a CRC-32 seed of (category, variant) through PCG64, stable across runs and machines
+    assert variant_parameters("mug", 3)["radius"] == pytest.approx(0.0333086173, abs=1e-9)
+    assert make_object("mug", 3).mesh.volume == pytest.approx(3.83811e-4, abs=2e-9)
+    assert variant_parameters("mug", 3) == variant_parameters("mug", 3)
+    assert variant_parameters("mug", 3) != variant_parameters("mug", 4)
+    assert variant_parameters("mug", 3) != variant_parameters("cup", 3)
+
+
+def test_names():
+    assert make_object("mug").name == "mug"
+    assert make_object("mug", 3).name == "mug_v3"
+    assert make_object("bottle").part_names == ("body", "neck", "cap")
+
+
+def test_shipped_canonical_meshes_match_generation():
+    for category in CATEGORIES:
+        path = ASSET_DIR / f"{category}.npz"
+        assert path.is_file(), f"{path} missing: run python -m sim.objects"
+        obj = make_object(category, 0)
+        shipped_data = _load_shipped(obj)
+        assert shipped_data is not None, f"{path} is stale: run python -m sim.objects"
+        shipped = obj.mesh
+        assert np.array_equal(shipped.vertices, shipped_data[0].vertices), (
+            "variant 0 must use the shipped mesh"
+        )
+        fresh, labels = _union_with_labels([p.mesh for p in obj.parts])
+        assert shipped.volume == pytest.approx(fresh.volume, rel=1e-6)
+        np.testing.assert_allclose(shipped.bounds, fresh.bounds, atol=1e-6)
+        for j in range(len(obj.parts)):
+            area_shipped = shipped.area_faces[obj.face_labels == j].sum()
+            assert area_shipped == pytest.approx(fresh.area_faces[labels == j].sum(), rel=1e-4)
+
+
+def test_object_set():
+    objs = object_set("daily", variants=2)
+    assert [o.name for o in objs[:2]] == [CATEGORIES[0], f"{CATEGORIES[0]}_v1"]
+    assert len(objs) == 2 * len(CATEGORIES)
+    assert len({o.name for o in objs}) == len(objs)
+    assert [o.name for o in object_set(variants=[4])][:1] == [f"{CATEGORIES[0]}_v4"]
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: make_object("teapot"), "mug"),
+        (lambda: make_object("mug", -1), "variant"),
+        (lambda: make_object("mug", 1.5), "variant"),
+        (lambda: make_object("mug", True), "variant"),
+        (lambda: object_set("kitchen"), "daily"),
+        (lambda: object_set("daily", 0), "variants"),
+        (lambda: object_set("daily", None), "variants"),
+    ],
+)
+def test_bad_input_raises_typed_errors(call, match):
+    with pytest.raises(InputError, match=match):
+        call()
