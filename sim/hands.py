@@ -1,0 +1,322 @@
+"""Robot hands from MuJoCo Menagerie behind one interface.
+
+A :class:`Hand` knows its Menagerie model, its grasp frame, how to open and close (as actuator
+targets) and which of its bodies are pads or fingertips for touch sensing. Constants were measured on
+the Menagerie models (``sim.hands`` is the one place they live): see each class.
+
+The *hand base* frame is the world frame of the hand's model file; :mod:`sim.scene` attaches the file
+to a floating body, so a pose of the hand base is what the executor drives. The grasp frame is given
+in the hand base frame: origin at the grasp centre, +z the approach direction (palm -> object), +x
+the closing direction.
+"""
+
+from __future__ import annotations
+
+import os
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from planner.errors import HandModelError
+
+__all__ = ["Hand", "Robotiq2F85", "WonikAllegro", "HandBinding", "HANDS", "load_hand", "hand_model_path"]
+
+
+def hand_model_path(robot: str, entry: str) -> str:
+    """Path of a Menagerie model file, through ``mujoco_menagerie``.
+
+    Raises:
+        HandModelError: the model is unknown or cannot be found (offline, ``MENAGERIE_ROOT`` unset or
+            without the model).
+    """
+    try:
+        import mujoco_menagerie
+    except ImportError as err:  # pragma: no cover - a dependency of the package
+        raise HandModelError("the mujoco-menagerie package is not installed") from err
+    root = os.environ.get("MENAGERIE_ROOT")
+    try:
+        path = mujoco_menagerie.get(robot).xml(entry)
+    except Exception as err:  # MenagerieError, DownloadError, UnknownRobotError, ...
+        where = f"MENAGERIE_ROOT={root}" if root else "MENAGERIE_ROOT is not set"
+        raise HandModelError(
+            f"hand model {robot!r} ({entry}) could not be loaded ({where}): {err}. Offline, set "
+            "MENAGERIE_ROOT to a folder holding the Menagerie models (e.g. ../shared/menagerie)."
+        ) from err
+    if not os.path.isfile(str(path)):
+        raise HandModelError(f"hand model file {path} is missing; check MENAGERIE_ROOT={root}")
+    return str(path)
+
+
+@dataclass(frozen=True)
+class HandBinding:
+    """A hand resolved to ids in one compiled model (names turned into ids once).
+
+    Attributes:
+        hand: the :class:`Hand`.
+        model: the compiled model the ids refer to.
+        body_ids: (B,) int, every body of the hand, floating base included.
+        geom_ids: (G,) int, the hand's collision geoms.
+        pad_of_geom: (ngeom,) int, for each geom of the model the pad (finger) whose touch surface it
+            belongs to (see ``Hand.touch_roots``), -1 for every other geom.
+        actuator_ids: (nu_hand,) int, the hand's actuators in the order of ``Hand.open()``.
+        site_ids: (P,) int, one site per pad/fingertip (their centres).
+    """
+
+    hand: Hand
+    model: mujoco.MjModel
+    body_ids: np.ndarray
+    geom_ids: np.ndarray
+    pad_of_geom: np.ndarray
+    actuator_ids: np.ndarray
+    site_ids: np.ndarray
+
+    @property
+    def n_pads(self) -> int:
+        return len(self.site_ids)
+
+    def set_ctrl(self, data: mujoco.MjData, ctrl: np.ndarray) -> None:
+        """Write hand actuator targets (from ``open()``/``close()``) into ``data.ctrl``."""
+        data.ctrl[self.actuator_ids] = ctrl
+
+    def pad_forces(self, data: mujoco.MjData, other_geoms: np.ndarray | None = None) -> np.ndarray:
+        """Touch sensing, decoded from ``data.contact``: normal force on each finger's touch surface, N.
+
+        The scene's contact sensors (``Scene.touch_forces``) report the same contacts' net force
+        faster; this works on any model and with any set of other geoms.
+
+        Args:
+            data: the simulation state of ``model`` (after a step or ``mj_forward``).
+            other_geoms: (ngeom,) bool mask; count only contacts with these geoms (e.g. the object's).
+
+        Returns:
+            (P,) float64, summed normal force per pad, newtons.
+        """
+        out = np.zeros(self.n_pads)
+        n = data.ncon
+        if n == 0:
+            return out
+        con = data.contact
+        g1, g2, adr = con.geom1[:n], con.geom2[:n], con.efc_address[:n]
+        p1 = self.pad_of_geom[g1]
+        pad = np.where(p1 >= 0, p1, self.pad_of_geom[g2])
+        other = np.where(p1 >= 0, g2, g1)
+        keep = (pad >= 0) & (adr >= 0)
+        if other_geoms is not None:
+            keep &= other_geoms[other]
+        if not keep.any():
+            return out
+        idx = np.flatnonzero(keep)
+        if self.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC:
+            force = data.efc_force[adr[idx]]  # the first row of an elliptic contact is its normal force
+        else:
+            buf = np.zeros(6)
+            force = np.empty(idx.size)
+            for k, i in enumerate(idx):  # pyramidal cones: decode with mj_contactForce
+                mujoco.mj_contactForce(self.model, data, int(i), buf)
+                force[k] = buf[0]
+        return np.bincount(pad[idx], weights=force, minlength=len(out))
+
+
+class Hand(ABC):
+    """One Menagerie hand: model file, grasp frame, open/close targets, pads.
+
+    Attributes:
+        name: the Menagerie name (a member of :data:`HANDS`).
+        entry: the Menagerie entry point of the hand model.
+        max_aperture: widest object the hand can take between its pads, metres.
+        pose_grasp_in_base: (7,) x y z qw qx qy qz, the grasp frame in the hand base frame, metres.
+        pad_bodies: body names (in the model file) whose geoms are pads or fingertips, one per pad.
+        touch_roots: per pad, the finger body whose subtree (the pad included) counts as that pad's
+            touch surface (an object wedged against a finger link is held by that finger too).
+        min_pads: pads that must touch the object for it to count as held.
+        closing_s: time the fingers take to close fully in free air, seconds (a phase timeout).
+    """
+
+    name: str
+    entry: str
+    max_aperture: float
+    pose_grasp_in_base: np.ndarray
+    pad_bodies: tuple[str, ...]
+    touch_roots: tuple[str, ...]
+    min_pads: int
+    closing_s: float
+
+    def spec(self) -> mujoco.MjSpec:
+        """A fresh MjSpec of the hand, with a site at every pad centre and gravity compensation."""
+        spec = mujoco.MjSpec.from_file(hand_model_path(self.name, self.entry))
+        for body in spec.bodies:
+            body.gravcomp = 1.0
+        for name, pos in zip(self.pad_bodies, self._pad_site_offsets(), strict=True):
+            spec.body(name).add_site(name=f"{name}_touch", pos=pos, size=[0.004, 0, 0], group=5)
+        return spec
+
+    @abstractmethod
+    def _pad_site_offsets(self) -> list[list[float]]:
+        """Pad centres in their bodies, metres, one per ``pad_bodies``."""
+
+    @abstractmethod
+    def open(self) -> np.ndarray:
+        """(nu,) actuator targets that open the hand fully."""
+
+    @abstractmethod
+    def close(self) -> np.ndarray:
+        """(nu,) actuator targets that close the hand (on an object, they squeeze it)."""
+
+    def bind(self, model: mujoco.MjModel, prefix: str, base_body: str) -> HandBinding:
+        """Resolve the hand's names in a compiled scene whose hand was attached with ``prefix``.
+
+        Raises:
+            HandModelError: a name of the hand is missing from the model.
+        """
+        try:
+            pad_body_ids = [model.body(prefix + b).id for b in self.pad_bodies]
+            root_ids = [model.body(prefix + b).id for b in self.touch_roots]
+            site_ids = [model.site(prefix + name).id for name in self.touch_sites]
+            base_id = model.body(base_body).id
+        except KeyError as err:
+            raise HandModelError(f"{self.name}: {err} is not in the scene model") from err
+        body_ids = [base_id] + [
+            i for i in range(model.nbody) if model.body(i).name.startswith(prefix) and i != base_id
+        ]
+        subtree = np.zeros(model.nbody, dtype=bool)
+        subtree[body_ids] = True
+        geom_mask = subtree[model.geom_bodyid] & ((model.geom_contype != 0) | (model.geom_conaffinity != 0))
+        pad_of_body = np.full(model.nbody, -1)
+        for pad, root in enumerate(root_ids):
+            for body in range(model.nbody):  # bodies in the subtree of the finger root
+                b = body
+                while b > 0 and b != root:
+                    b = model.body_parentid[b]
+                if b == root:
+                    pad_of_body[body] = pad
+        if (pad_of_body[pad_body_ids] != np.arange(len(pad_body_ids))).any():
+            raise HandModelError(f"{self.name}: each pad body must lie in its touch root's subtree")
+        pad_of_geom = np.where(geom_mask, pad_of_body[model.geom_bodyid], -1)
+        act = [i for i in range(model.nu) if model.actuator(i).name.startswith(prefix)]
+        if len(act) != len(self.open()):
+            raise HandModelError(f"{self.name}: found {len(act)} actuators, expected {len(self.open())}")
+        return HandBinding(
+            hand=self,
+            model=model,
+            body_ids=np.asarray(body_ids),
+            geom_ids=np.flatnonzero(geom_mask),
+            pad_of_geom=pad_of_geom,
+            actuator_ids=np.asarray(act),
+            site_ids=np.asarray(site_ids),
+        )
+
+    @property
+    def touch_sites(self) -> tuple[str, ...]:
+        """Names (without the scene's prefix) of the sites at the pad/fingertip centres."""
+        return tuple(f"{b}_touch" for b in self.pad_bodies)
+
+    @property
+    def approach_axis(self) -> np.ndarray:
+        """(3,) unit approach direction (palm -> object) in the hand base frame."""
+        return _quat_to_mat(self.pose_grasp_in_base[3:])[:, 2]
+
+    @property
+    def closing_axis(self) -> np.ndarray:
+        """(3,) unit closing direction in the hand base frame."""
+        return _quat_to_mat(self.pose_grasp_in_base[3:])[:, 0]
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r})"
+
+
+class Robotiq2F85(Hand):
+    """Robotiq 2F-85 parallel gripper.
+
+    Measured on the Menagerie model (gravity off, ctrl held 2 s): the pads move along base +-x; their
+    box centres are 93.2 mm apart at ctrl 0 (85 mm between the pad faces) and meet near ctrl 255; the
+    pads' centre rises from z = 141.6 mm (open) to 155 mm (closed) above the file origin, 150 mm at a
+    60 mm aperture, which is taken as the grasp centre. Closing fully takes ~0.45 s.
+    """
+
+    name = "robotiq_2f85"
+    entry = "2f85"
+    max_aperture = 0.085
+    pose_grasp_in_base = np.array([0.0, 0.0, 0.150, 1.0, 0.0, 0.0, 0.0])
+    pad_bodies = ("left_pad", "right_pad")
+    touch_roots = ("left_follower", "right_follower")
+    min_pads = 2
+    closing_s = 0.6
+
+    def _pad_site_offsets(self) -> list[list[float]]:
+        # Centre of the two pad boxes (pad_box1/pad_box2 defaults of the model).
+        return [[0.0, -0.0026, 0.01875]] * 2
+
+    def open(self) -> np.ndarray:
+        return np.array([0.0])
+
+    def close(self) -> np.ndarray:
+        return np.array([255.0])
+
+
+class WonikAllegro(Hand):
+    """Wonik Allegro right hand (16 position actuators), closed by a one-parameter synergy.
+
+    The palm faces +z of the file frame and the fingers point along +x. Open: fingers straight, thumb
+    abducted beside the palm (out of the way of the approach). Closed: every finger joint flexes by
+    ``_FLEX`` while the thumb swings into opposition and flexes as much. Measured without gravity: at
+    70 % closure the fingertips stand at x = 55 mm and the thumb tip at x = -10 mm, both ~88 mm in front
+    of the palm, so the grasp centre is (25, 0, 85) mm with the closing direction from the thumb
+    towards the fingers (+x).
+    """
+
+    name = "wonik_allegro"
+    entry = "right_hand"
+    max_aperture = 0.10
+    pose_grasp_in_base = np.array([0.025, 0.0, 0.085, 1.0, 0.0, 0.0, 0.0])
+    pad_bodies = ("ff_tip", "mf_tip", "rf_tip", "th_tip")
+    touch_roots = ("ff_distal", "mf_distal", "rf_distal", "th_distal")
+    min_pads = 2
+    closing_s = 1.0
+    _FLEX = 0.9  # rad, flexion of each finger joint when closed
+    _THUMB_ABDUCTED, _THUMB_OPPOSED, _THUMB_ROLL = 0.263, 1.396, 0.4  # rad, thumb joints 0 and 1
+
+    def _pad_site_offsets(self) -> list[list[float]]:
+        return [[0.0, 0.0, 0.019]] * 3 + [[0.0, 0.0, 0.035]]
+
+    def _targets(self, closure: float) -> np.ndarray:
+        ctrl = np.zeros(16)
+        for finger in range(3):
+            ctrl[4 * finger + 1 : 4 * finger + 4] = closure * self._FLEX
+        ctrl[12] = self._THUMB_ABDUCTED + closure * (self._THUMB_OPPOSED - self._THUMB_ABDUCTED)
+        ctrl[13] = self._THUMB_ROLL
+        ctrl[14:16] = closure * self._FLEX
+        return ctrl
+
+    def open(self) -> np.ndarray:
+        return self._targets(0.0)
+
+    def close(self) -> np.ndarray:
+        return self._targets(1.0)
+
+
+_HAND_CLASSES: dict[str, type[Hand]] = {"robotiq_2f85": Robotiq2F85, "wonik_allegro": WonikAllegro}
+HANDS: tuple[str, ...] = tuple(_HAND_CLASSES)
+
+
+def load_hand(name: str | Hand) -> Hand:
+    """The hand called ``name`` (one of :data:`HANDS`); a :class:`Hand` passes through.
+
+    Raises:
+        HandModelError: unknown name, or the model file cannot be found (see ``MENAGERIE_ROOT``).
+    """
+    if isinstance(name, Hand):
+        return name
+    if name not in _HAND_CLASSES:
+        raise HandModelError(f"unknown hand {name!r}; accepted: {', '.join(HANDS)}")
+    hand = _HAND_CLASSES[name]()
+    hand_model_path(hand.name, hand.entry)  # fail early and clearly when the model is absent
+    return hand
+
+
+def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix of a unit quaternion (w, x, y, z)."""
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=float))
+    return mat.reshape(3, 3)

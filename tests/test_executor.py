@@ -1,0 +1,216 @@
+"""Tests of sim.executor (and sim.render): scripted grasps that must lift and grasps that must fail."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported, for the render test
+
+import mujoco
+import numpy as np
+import pytest
+
+from benchmarks.bench_trial import OBJECT_SIM, REAL_GRASPS, SCRIPTED, scene_for
+from planner.errors import InputError
+from sim.executor import TASKS, TrialSettings, _relative_poses, grasp_pose, run_trial
+from sim.scene import build_scene
+
+MENAGERIE = Path(__file__).resolve().parents[2] / "shared" / "menagerie"
+if not os.environ.get("MENAGERIE_ROOT"):
+    if not MENAGERIE.is_dir():
+        pytest.skip("no Menagerie models (set MENAGERIE_ROOT)", allow_module_level=True)
+    os.environ["MENAGERIE_ROOT"] = str(MENAGERIE)
+
+GRASP = {g.name: g for g in SCRIPTED + REAL_GRASPS}
+
+
+@pytest.fixture(scope="module")
+def box_scene():
+    return scene_for("box")
+
+
+@pytest.fixture(scope="module")
+def cylinder_scene():
+    return scene_for("cylinder")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_box_top_grasp_lifts_in_every_seed(box_scene, seed):
+    r = run_trial(None, None, GRASP["box_top"].pose, "lift", seed, scene=box_scene)
+    assert r.error is None
+    assert r.lifted and r.task_success
+    assert r.object_pos[-1, 2] - box_scene.pose_object_rest[2] > 0.10
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cylinder_side_grasp_lifts_in_every_seed(cylinder_scene, seed):
+    r = run_trial(None, None, GRASP["cylinder_side"].pose, "lift", seed, scene=cylinder_scene)
+    assert r.lifted and r.task_success
+
+
+def test_grasp_in_empty_air_fails_early(box_scene):
+    ok = run_trial(None, None, GRASP["box_top"].pose, "lift", 0, scene=box_scene)
+    r = run_trial(None, None, GRASP["empty_air"].pose, "lift", 0, scene=box_scene)
+    assert not r.lifted and not r.task_success and r.error is None
+    assert r.max_pad_force_n == 0.0
+    assert r.sim_steps < 0.6 * ok.sim_steps  # no hold for a grasp that lifted nothing
+
+
+def test_grasp_that_misses_the_object_fails(cylinder_scene):
+    r = run_trial(None, None, GRASP["miss_beside"].pose, "lift", 0, scene=cylinder_scene)
+    assert not r.lifted and not r.task_success
+    assert abs(r.object_pos[-1, 2] - cylinder_scene.pose_object_rest[2]) < 0.01
+
+
+@pytest.mark.parametrize("task", ["pour", "place"])
+def test_box_pour_and_place_succeed(box_scene, task):
+    r = run_trial(None, None, GRASP["box_top"].pose, task, 0, scene=box_scene)
+    assert r.lifted and r.task_success, r.phases
+
+
+def test_place_off_the_table_fails(box_scene):
+    # Carried 60 cm, past the table's edge (40 cm): the object is released in the air and falls.
+    off_table = TrialSettings(place_offset=0.6)
+    r = run_trial(None, None, GRASP["box_top"].pose, "place", 0, scene=box_scene, settings=off_table)
+    assert r.lifted and not r.task_success
+
+
+def test_slip_of_a_firm_100g_grasp_stays_under_2mm(box_scene):
+    r = run_trial(None, None, GRASP["box_top"].pose, "lift", 3, scene=box_scene)
+    assert r.task_success
+    assert r.slip_mm < 2.0
+
+
+def test_same_seed_same_result_other_seed_other_result(box_scene):
+    a = run_trial(None, None, GRASP["box_top"].pose, "lift", 7, scene=box_scene)
+    b = run_trial(None, None, GRASP["box_top"].pose, "lift", 7, scene=box_scene)
+    c = run_trial(None, None, GRASP["box_top"].pose, "lift", 8, scene=box_scene)
+    da, db = a.to_dict(), b.to_dict()
+    da.pop("wall_ms"), db.pop("wall_ms")
+    assert da == db
+    np.testing.assert_array_equal(a.object_pos, b.object_pos)
+    np.testing.assert_array_equal(a.pad_forces, b.pad_forces)
+    assert not np.array_equal(a.object_pos, c.object_pos)
+
+
+def test_to_dict_has_the_design_names_and_is_json(box_scene):
+    r = run_trial(None, None, GRASP["box_top"].pose, "lift", 0, scene=box_scene)
+    d = json.loads(json.dumps(r.to_dict(series=True)))
+    for key in ("lifted", "task_success", "slip_mm", "penetration_mm", "sim_steps", "wall_ms", "error"):
+        assert key in d
+    assert [p["name"] for p in d["phases"]] == ["pregrasp", "approach", "close", "lift", "hold_shake"]
+    assert len(d["series"]["t_s"]) == len(d["series"]["pad_forces"]) == len(r.times_s)
+    assert r.sim_steps == r.phases[-1].end_step
+
+
+def test_penetration_of_a_pose_inside_the_object(box_scene):
+    # A 120 mm wide box is wider than the 85 mm aperture: the open pads start inside it.
+    import trimesh
+
+    mesh = trimesh.creation.box([0.12, 0.05, 0.08])
+    wide = build_scene(mesh, "robotiq_2f85", hulls=[mesh], mass=0.1)
+    r = run_trial(None, None, GRASP["box_top"].pose, "lift", 0, scene=wide)
+    assert r.penetration_mm > 5.0
+    assert not r.lifted
+    clean = run_trial(None, None, GRASP["box_top"].pose, "lift", 0, scene=box_scene)
+    assert clean.penetration_mm == 0.0
+
+
+def test_unstable_simulation_is_recorded_not_raised(box_scene):
+    def poison(name, scene):
+        if name == "start":
+            scene.data.qvel[scene.object_dof] = np.nan
+
+    r = run_trial(None, None, GRASP["box_top"].pose, "lift", 0, scene=box_scene, on_phase=poison)
+    assert r.error is not None and "unstable" in r.error
+    assert not r.lifted and not r.task_success
+
+
+def test_bad_inputs_are_refused(box_scene):
+    with pytest.raises(InputError, match="accepted"):
+        run_trial(None, None, GRASP["box_top"].pose, "throw", scene=box_scene)
+    with pytest.raises(InputError, match="7 finite"):
+        run_trial(None, None, [0, 0, 0], "lift", scene=box_scene)
+    with pytest.raises(InputError, match="unit length"):
+        run_trial(None, None, [0, 0, 0, 0, 0, 0, 0], "lift", scene=box_scene)
+    with pytest.raises(InputError, match="metres"):
+        run_trial(None, None, [0, 0, 50.0, 1, 0, 0, 0], "lift", scene=box_scene)
+    with pytest.raises(InputError, match="parallel"):
+        grasp_pose([0, 0, 0], [0, 0, 1], [0, 0, 2])
+
+
+def test_grasp_pose_axes():
+    p = grasp_pose([0.1, 0.2, 0.3], [0, 0, -1], [0, 1, 0.5])
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, p[3:])
+    mat = mat.reshape(3, 3)
+    np.testing.assert_allclose(mat[:, 2], [0, 0, -1], atol=1e-12)
+    np.testing.assert_allclose(mat[:, 0], [0, 1, 0], atol=1e-12)  # made orthogonal to the approach
+    np.testing.assert_allclose(p[:3], [0.1, 0.2, 0.3])
+
+
+def test_relative_poses_match_mujoco():
+    rng = np.random.default_rng(0)
+
+    def rand_pose():
+        q = rng.normal(size=4)
+        return np.concatenate([rng.normal(size=3), q / np.linalg.norm(q)])
+
+    frames = np.array([rand_pose() for _ in range(5)])
+    bodies = np.array([rand_pose() for _ in range(5)])
+    pos, quat = _relative_poses(frames, bodies)
+    for f, b, p, q in zip(frames, bodies, pos, quat, strict=True):
+        fp, fq = np.zeros(3), np.zeros(4)
+        mujoco.mju_negPose(fp, fq, f[:3], f[3:])
+        rp, rq = np.zeros(3), np.zeros(4)
+        mujoco.mju_mulPose(rp, rq, fp, fq, b[:3], b[3:])
+        np.testing.assert_allclose(p, rp, atol=1e-12)
+        assert abs(abs(q @ rq) - 1.0) < 1e-12
+
+
+def test_render_trial_writes_three_frames(box_scene, tmp_path):
+    from sim.render import render_trial
+
+    try:
+        r, path = render_trial(
+            None, None, GRASP["box_top"].pose, "lift", tmp_path / "t.png", scene=box_scene, size=(160, 120)
+        )
+    except Exception as err:  # no OpenGL on this machine
+        pytest.skip(f"offscreen rendering unavailable: {err}")
+    from PIL import Image
+
+    img = np.asarray(Image.open(path))
+    assert img.shape == (120, 3 * 160 + 8, 3)
+    start, grasp, end = img[:, :160], img[:, 164:324], img[:, 328:]
+    assert np.abs(start.astype(int) - end.astype(int)).mean() > 1.0  # the object moved
+    assert np.abs(start.astype(int) - grasp.astype(int)).mean() > 0.1
+    assert r.task_success
+
+
+@pytest.mark.skipif(not OBJECT_SIM.is_dir(), reason="real meshes (../shared/objects/object_sim) absent")
+def test_hammer_by_its_handle_lifts():
+    sc = scene_for("hammer")
+    r = run_trial(None, None, GRASP["hammer_handle"].pose, "lift", 0, scene=sc)
+    assert r.lifted and r.task_success and r.slip_mm < 5.0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not OBJECT_SIM.is_dir(), reason="real meshes (../shared/objects/object_sim) absent")
+@pytest.mark.parametrize("grasp", REAL_GRASPS, ids=lambda g: g.name)
+def test_hand_picked_real_grasps(grasp):
+    sc = scene_for(grasp.obj)
+    for task in TASKS:
+        r = run_trial(None, None, grasp.pose, task, 0, scene=sc)
+        assert r.error is None
+        if grasp.expect[task] is not None:
+            assert r.task_success == grasp.expect[task], (task, r.phases)
+
+
+def test_allegro_top_grasp_of_the_box_lifts_with_fingertip_contacts():
+    sc = scene_for("box", hand="wonik_allegro")
+    r = run_trial(None, None, grasp_pose([0, 0, 0.0], [0, 0, -1], [1, 0, 0]), "lift", 0, scene=sc)
+    assert r.lifted and r.task_success
+    held = r.pad_forces[-1] > 0.2
+    assert held.sum() >= 2 and held[3]  # the thumb and at least one finger
