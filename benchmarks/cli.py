@@ -125,7 +125,7 @@ def source_points(args) -> np.ndarray:
 # --------------------------------------------------------------------------------------- commands
 
 
-def cmd_perceive(args) -> dict:
+def cmd_perceive(args) -> tuple[dict, str]:
     from planner.perception.perceive import perceive
 
     points = source_points(args)
@@ -153,7 +153,69 @@ def _add_perceive(sub) -> None:
     p.set_defaults(func=cmd_perceive)
 
 
-COMMANDS = [_add_perceive]
+def parse_pose(text: str) -> np.ndarray:
+    """``"x y z qw qx qy qz"`` (spaces or commas) -> (7,) float; InputError otherwise."""
+    fields = text.replace(",", " ").split()
+    try:
+        values = np.array([float(f) for f in fields])
+    except ValueError:
+        raise InputError(f"--grasp must be 7 numbers 'x y z qw qx qy qz'; got {text!r}") from None
+    if values.shape != (7,):
+        raise InputError(f"--grasp must be 7 numbers 'x y z qw qx qy qz'; got {len(fields)}")
+    from sim.executor import validate_pose
+
+    return validate_pose(values)
+
+
+def cmd_trial(args) -> tuple[dict, str]:
+    from sim.executor import run_trial
+    from sim.hands import load_hand
+    from sim.scene import build_scene
+
+    pose = parse_pose(args.grasp)
+    hand = load_hand(args.hand)
+    source, points = load_source(args)
+    if source is None:
+        raise InputError("a trial needs an object: give --mesh PATH or --object NAME")
+    progress(f"building the scene ({hand.name})")
+    scene = build_scene(source, hand)
+    if args.png is not None:
+        from sim.render import render_trial
+
+        result, path = render_trial(None, None, pose, args.task, args.png, seed=args.seed, scene=scene)
+        progress(f"wrote {path}")
+    else:
+        result = run_trial(None, None, pose, args.task, args.seed, scene=scene)
+    doc = result.to_dict()
+    text = (
+        f"{args.task} with {hand.name}: lifted={result.lifted} task_success={result.task_success} "
+        f"slip={result.slip_mm:.2f} mm penetration={result.penetration_mm:.2f} mm "
+        f"{result.sim_steps} steps {result.wall_ms:.0f} ms"
+        + (f" error={result.error}" if result.error else "")
+    )
+    return doc, text
+
+
+def _add_trial(sub) -> None:
+    p = sub.add_parser("trial", help="execute one given grasp in MuJoCo and judge it")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--mesh", type=Path, help="object mesh (OBJ/STL/PLY/GLB, metres)")
+    src.add_argument("--object", help="built-in object, e.g. mug or mug_v3")
+    p.set_defaults(points=None)
+    p.add_argument("--hand", default="robotiq_2f85", help="Menagerie hand: robotiq_2f85 or wonik_allegro")
+    p.add_argument(
+        "--grasp",
+        required=True,
+        help="grasp frame in the object frame: 'x y z qw qx qy qz' (+z approach, +x closing)",
+    )
+    p.add_argument("--task", required=True, choices=["lift", "pour", "place"])
+    p.add_argument("--png", type=Path, default=None, help="write start / grasp / end frames to this PNG")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_trial)
+
+
+COMMANDS = [_add_perceive, _add_trial]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -270,7 +270,12 @@ def grasp_to_base_pose(scene: Scene, pose_grasp_in_object: np.ndarray) -> np.nda
     return _mul(world_grasp, _inv(scene.hand.pose_grasp_in_base))
 
 
-def _validate_pose(pose) -> np.ndarray:
+def validate_pose(pose) -> np.ndarray:
+    """Check a grasp pose (7,) x y z qw qx qy qz and return it with a unit quaternion.
+
+    Raises:
+        InputError: wrong shape, non-finite, zero quaternion, or a position that is not in metres.
+    """
     p = np.asarray(pose, dtype=float)
     if p.shape != (7,) or not np.isfinite(p).all():
         raise InputError(f"a grasp pose is 7 finite numbers x y z qw qx qy qz (metres), got {np.shape(pose)}")
@@ -629,7 +634,7 @@ def run_trial(
         raise InputError(f"unknown task {task!r}; accepted: {', '.join(TASKS)}")
     if pose_grasp_in_object is None:
         raise InputError("a grasp pose (7,) x y z qw qx qy qz is required")
-    pose = _validate_pose(pose_grasp_in_object)
+    pose = validate_pose(pose_grasp_in_object)
     s = settings or TrialSettings()
     if scene is None:
         scene = build_scene(obj, hand)

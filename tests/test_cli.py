@@ -1,0 +1,97 @@
+"""The command line: bad input is one line on stderr and exit code 2, never a traceback."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from benchmarks.cli import main
+
+
+def run(argv, capsys):
+    code = main(argv)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_unknown_subcommand_is_one_line_exit_2(capsys):
+    code, out, err = run(["nope"], capsys)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+
+
+def test_missing_points_file(tmp_path, capsys):
+    code, out, err = run(["perceive", "--points", str(tmp_path / "none.npy"), "--json"], capsys)
+    assert code == 2 and out == ""
+    assert err.strip().splitlines() == [err.strip()] and "no such file" in err
+
+
+@pytest.mark.parametrize(
+    "cloud, needle",
+    [
+        (np.full((50, 3), np.nan), "NaN"),
+        (np.random.default_rng(0).normal(scale=30.0, size=(100, 3)), "millimetres"),
+        (np.zeros((1, 3)), "distinct"),
+        (np.outer(np.linspace(0, 0.1, 60), [1.0, 0.0, 0.0]), "collinear"),
+    ],
+)
+def test_bad_clouds(tmp_path, capsys, cloud, needle):
+    path = tmp_path / "c.npy"
+    np.save(path, cloud)
+    code, out, err = run(["perceive", "--points", str(path)], capsys)
+    assert code == 2 and out == "" and needle in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_console_script_exits_2_without_traceback(tmp_path):
+    path = tmp_path / "c.npy"
+    np.save(path, np.zeros((0, 3)))
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks.cli", "perceive", "--points", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "empty" in proc.stderr
+
+
+def test_perceive_json_on_a_point_file(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(3000, 3))
+    pts = 0.03 * v / np.linalg.norm(v, axis=1, keepdims=True) + rng.normal(scale=0.0005, size=(3000, 3))
+    path = tmp_path / "sphere.npy"
+    np.save(path, pts)
+    code, out, err = run(["perceive", "--points", str(path), "--json"], capsys)
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["k"] == len(doc["parts"]) >= 1
+    part = max(doc["parts"], key=lambda p: p["n_points"])
+    np.testing.assert_allclose(part["superquadric"]["scale"], [0.03] * 3, atol=0.003)
+
+
+def test_trial_command_judges_a_top_grasp_and_an_empty_one(capsys):
+    # Top grasp of the sponge (72 mm across y), closing along y; then the same grasp 20 cm to the side.
+    top = "0 0 0.005 0 0.707107 0.707107 0"
+    code, out, err = run(["trial", "--object", "sponge", "--grasp", top, "--task", "lift", "--json"], capsys)
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["lifted"] is True and doc["task_success"] is True and doc["error"] is None
+    air = "0.2 0 0.005 0 0.707107 0.707107 0"
+    code, out, err = run(["trial", "--object", "sponge", "--grasp", air, "--task", "lift", "--json"], capsys)
+    assert code == 0, err
+    assert json.loads(out)["lifted"] is False
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--grasp", "0 0 0 1 0"], "7 numbers"),
+        (["--grasp", "0 0 0 1 0 0 x"], "7 numbers"),
+        (["--grasp", "0 0 0 0 0 0 0"], "unit length"),
+        (["--grasp", "0 0 0 1 0 0 0", "--hand", "no_such_hand"], "no_such_hand"),
+    ],
+)
+def test_trial_bad_input(capsys, argv, needle):
+    code, out, err = run(["trial", "--object", "sponge", "--task", "lift", *argv], capsys)
+    assert code == 2 and out == "" and needle in err and len(err.strip().splitlines()) == 1
