@@ -66,7 +66,7 @@ class Part:
         superquadric: the fitted ``planner.Superquadric``.
         primitive: primitive class name.
         descriptor: the part's :class:`PartDescriptor`.
-        fit_error: median absolute radial distance of the part's points to its superquadric, metres.
+        fit_error: median Euclidean distance of the part's inlier points to its superquadric surface, metres.
     """
 
     index: int

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from planner.perception.fitting import fit_superquadric
+from planner.perception.fitting import fit_superquadric_result
 from planner.perception.model import ObjectModel, Part
 from planner.perception.occupancy import OccupancyGrid
 from planner.perception.points import as_points
@@ -29,6 +29,7 @@ def perceive(
     segmentation: str | None = None,
     sigma: float = 0.003,
     resolution: float = 0.005,
+    deform: str = "none",
 ) -> ObjectModel:
     """Perceive an object: occupancy grid (§3.1), parts (§3.2), a superquadric and primitive per part (§3.3).
 
@@ -39,6 +40,8 @@ def perceive(
         segmentation: segmentation mode (``None`` for the default best mode, ``"gmm"`` for the paper's).
         sigma: sensor noise, metres, for the grid's Gaussian sensor model.
         resolution: grid cell size, metres.
+        deform: superquadric deformations to fit per part ("none", "taper", "bend" or "auto"; see
+            ``fit_superquadric_result``). Deformed fits cost 0.1–0.5 s a part.
 
     Returns:
         The :class:`ObjectModel`, parts ordered by point count, largest first.
@@ -71,9 +74,9 @@ def perceive(
     for new in range(len(ids)):
         idx = np.flatnonzero(relabel == new)
         p = pts[idx]
-        sq = fit_superquadric(p, rng=fit_rng)
-        fits.append(sq)
-        fit_errors.append(float(np.median(np.abs(sq.radial_distance(p)))))
+        fit = fit_superquadric_result(p, rng=fit_rng, deform=deform)
+        fits.append(fit.superquadric)
+        fit_errors.append(fit.median_abs_distance)
         part_points.append(p)
         part_indices.append(idx)
     timings["fit"] = 1000 * (time.perf_counter() - t2)

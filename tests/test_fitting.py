@@ -1,0 +1,227 @@
+"""Fitting superquadrics: recovery of known shapes (clean, noisy, outliers, half views, deformed),
+flat clouds, quality figures, determinism and bad input."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from planner.errors import InputError, PointCloudError, UnitsError
+from planner.perception.fitting import (
+    fit_error,
+    fit_superquadric,
+    fit_superquadric_result,
+    pack_params,
+    unpack_params,
+)
+from planner.perception.superquadric import Superquadric, surface_distance
+
+
+def random_superquadric(rng):
+    return Superquadric(
+        scale=rng.uniform(0.02, 0.08, 3),
+        shape=rng.uniform(0.1, 1.9, 2),
+        rotation=Rotation.random(random_state=rng).as_matrix(),
+        translation=rng.uniform(-0.05, 0.05, 3),
+    )
+
+
+def surface_error(a, b, rng, n=1000):
+    """Symmetric mean surface-to-surface distance, metres."""
+    return 0.5 * (
+        np.abs(surface_distance(a.sample_surface(n, rng), b)).mean()
+        + np.abs(surface_distance(b.sample_surface(n, rng), a)).mean()
+    )
+
+
+def test_recovers_random_superquadrics_from_clean_points():
+    rng = np.random.default_rng(100)
+    errors = []
+    for _ in range(6):
+        truth = random_superquadric(rng)
+        fit = fit_superquadric(truth.sample_surface(1000, rng))
+        errors.append(surface_error(truth, fit, rng))
+    assert max(errors) < 2e-5  # 0.02 mm on 2-8 cm shapes
+
+
+def test_recovers_random_superquadrics_from_noisy_points_with_outliers():
+    rng = np.random.default_rng(101)
+    errors = []
+    for _ in range(6):
+        truth = random_superquadric(rng)
+        pts = truth.sample_surface(1000, rng) + rng.normal(scale=1e-3, size=(1000, 3))
+        half = 1.5 * truth.scale.max()
+        pts = np.concatenate([pts, truth.translation + rng.uniform(-half, half, (250, 3))])
+        res = fit_superquadric_result(pts)
+        errors.append(surface_error(truth, res.superquadric, rng))
+        assert 0.7 < res.inlier_fraction < 0.85  # 1000 of 1250 are inliers, a few outliers touch the surface
+        assert res.noise_sigma == pytest.approx(1e-3, rel=0.25)
+    assert np.median(errors) < 1.5e-4
+
+
+def test_half_view_is_completed_plausibly():
+    rng = np.random.default_rng(102)
+    errors = []
+    for _ in range(6):
+        truth = random_superquadric(rng)
+        pts = truth.sample_surface(1000, rng)
+        pts = pts[(pts - truth.translation) @ rng.normal(size=3) > 0]
+        fit = fit_superquadric(pts + rng.normal(scale=1e-3, size=pts.shape))
+        errors.append(surface_error(truth, fit, rng))
+    assert np.median(errors) < 1e-3
+
+
+def test_outlier_model_is_what_handles_outliers():
+    rng = np.random.default_rng(103)
+    truth = Superquadric([0.03, 0.04, 0.05], [0.5, 0.8], Rotation.random(random_state=3).as_matrix())
+    pts = truth.sample_surface(1000, rng) + rng.normal(scale=1e-3, size=(1000, 3))
+    pts = np.concatenate([pts, rng.uniform(-0.075, 0.075, (250, 3))])
+    robust = surface_error(truth, fit_superquadric(pts), rng)
+    plain = surface_error(truth, fit_superquadric(pts, outliers=False), rng)
+    assert robust < 2e-4
+    assert plain > 5 * robust
+
+
+def bent_cylinder():
+    rot = Rotation.random(random_state=0).as_matrix()
+    return Superquadric([0.008, 0.008, 0.04], [0.2, 1.0], rot, [0.01, 0.0, 0.02], bend=[15.0, 0.5])
+
+
+def test_bent_cylinder_needs_and_gets_bending():
+    truth = bent_cylinder()
+    rng = np.random.default_rng(104)
+    pts = truth.sample_surface(800, rng) + rng.normal(scale=5e-4, size=(800, 3))
+    straight = fit_superquadric(pts)
+    bent = fit_superquadric_result(pts, deform="bend")
+    auto = fit_superquadric_result(pts, deform="auto")
+    assert bent.deform == "bend" and auto.deform == "bend"
+    assert surface_error(truth, straight, rng) > 1e-3
+    assert surface_error(truth, bent.superquadric, rng) < 2e-4
+    assert abs(bent.superquadric.bend[0]) == pytest.approx(15.0, rel=0.1)
+    assert bent.median_abs_distance == pytest.approx(0.6745 * 5e-4, rel=0.2)
+
+
+def test_taper_is_recovered_and_auto_leaves_plain_shapes_plain():
+    rng = np.random.default_rng(105)
+    rot = Rotation.random(random_state=1).as_matrix()
+    tapered = Superquadric([0.03, 0.03, 0.06], [0.2, 1.0], rot, [0.0, 0.0, 0.02], taper=[0.4, 0.3])
+    pts = tapered.sample_surface(800, rng) + rng.normal(scale=5e-4, size=(800, 3))
+    res = fit_superquadric_result(pts, deform="auto")
+    assert res.deform == "taper"
+    assert surface_error(tapered, res.superquadric, rng) < 2e-4
+    assert np.sort(np.abs(res.superquadric.taper)) == pytest.approx([0.3, 0.4], abs=0.05)
+
+    plain = Superquadric([0.03, 0.02, 0.05], [0.5, 0.5], rot)
+    pts = plain.sample_surface(800, rng) + rng.normal(scale=5e-4, size=(800, 3))
+    assert fit_superquadric_result(pts, deform="auto").deform == "none"
+
+
+@pytest.mark.parametrize("noise", [0.0, 3e-4])
+def test_flat_cloud_fits_a_flat_box(noise):
+    rng = np.random.default_rng(106)
+    rot = Rotation.random(random_state=2).as_matrix()
+    local = np.column_stack([rng.uniform(-0.05, 0.05, 500), rng.uniform(-0.03, 0.03, 500), np.zeros(500)])
+    pts = (local + rng.normal(scale=noise, size=local.shape)) @ rot.T + [0.1, 0.0, 0.2]
+    res = fit_superquadric_result(pts)
+    sq = res.superquadric
+    order = np.argsort(sq.scale)[::-1]
+    assert sq.scale[order] == pytest.approx([0.05, 0.03, 1e-3], abs=2e-3)
+    assert abs(sq.rotation[:, order[2]] @ rot[:, 2]) > 0.999  # thin along the plane's normal
+    assert sq.shape[0] <= 0.2  # flat faces
+    assert np.quantile(sq.inside_outside(pts), 0.98) <= 1.0  # the box holds the points
+    assert np.max(np.abs(surface_distance(pts, sq, resolution=64))) < 2e-3
+
+
+def test_fit_quality_figures():
+    rng = np.random.default_rng(107)
+    truth = Superquadric([0.04, 0.03, 0.05], [0.7, 0.6])
+    pts = truth.sample_surface(1000, rng) + rng.normal(scale=1e-3, size=(1000, 3))
+    res = fit_superquadric_result(pts)
+    assert res.median_abs_distance == pytest.approx(0.6745e-3, rel=0.1)
+    assert res.inlier_fraction > 0.98
+    assert fit_error(pts, res.superquadric) == pytest.approx(res.median_abs_distance, rel=0.05)
+
+
+def test_same_seed_same_fit():
+    rng = np.random.default_rng(108)
+    truth = random_superquadric(rng)
+    pts = truth.sample_surface(1000, rng) + rng.normal(scale=1e-3, size=(1000, 3))
+    a = fit_superquadric(pts, rng=5).to_dict()
+    b = fit_superquadric(pts, rng=np.random.default_rng(5)).to_dict()
+    assert a == b
+    assert fit_superquadric(pts).to_dict() == fit_superquadric(pts).to_dict()
+
+
+@pytest.mark.parametrize("deform", ["none", "taper", "bend"])
+def test_pack_unpack_round_trip(deform):
+    sq = Superquadric(
+        [0.01, 0.02, 0.03],
+        [0.4, 1.2],
+        Rotation.random(random_state=4).as_matrix(),
+        [0.1, 0.2, 0.3],
+        taper=[0.2, -0.1] if deform == "taper" else [0, 0],
+        bend=[5.0, 1.0] if deform == "bend" else [0, 0],
+    )
+    base = Rotation.random(random_state=5).as_matrix()
+    x = pack_params(sq, deform, base)
+    assert x.shape == ((11,) if deform == "none" else (13,))
+    back = unpack_params(x, deform, base)
+    np.testing.assert_allclose(back.rotation, sq.rotation, atol=1e-12)
+    np.testing.assert_allclose(
+        np.r_[back.scale, back.shape, back.taper, back.bend], np.r_[sq.scale, sq.shape, sq.taper, sq.bend]
+    )
+
+
+@pytest.mark.parametrize(
+    "points, error",
+    [
+        (np.zeros((0, 3)), PointCloudError),
+        (np.full((50, 3), np.nan), PointCloudError),
+        (np.ones((50, 2)), PointCloudError),
+        (np.ones((50, 3)), PointCloudError),  # all duplicates
+        (np.outer(np.linspace(0, 0.1, 50), [1.0, 2.0, 3.0]), PointCloudError),  # collinear
+        (np.random.default_rng(0).normal(size=(5, 3)) * 0.01, PointCloudError),  # too few
+        (np.random.default_rng(0).normal(size=(200, 3)) * 30.0, UnitsError),  # millimetres
+    ],
+)
+def test_bad_points_raise_typed_errors(points, error):
+    with pytest.raises(error):
+        fit_superquadric(points)
+
+
+def test_unknown_deformation_is_refused():
+    pts = Superquadric([0.02, 0.03, 0.04], [1.0, 1.0]).sample_surface(200, np.random.default_rng(0))
+    with pytest.raises(InputError, match="deform"):
+        fit_superquadric(pts, deform="twist")
+
+
+@pytest.mark.parametrize("which", ["radial", "euclidean"])
+@pytest.mark.parametrize("shape", [(0.5, 1.4), (0.2, 0.9), (1.0, 1.0)])
+def test_residual_jacobians_match_finite_differences(which, shape):
+    from planner.perception import fitting as F
+
+    rng = np.random.default_rng(109)
+    batch = F._Batch(
+        np.array([[0.8, 1.2, 1.5]]),
+        np.array([shape]),
+        Rotation.random(1, random_state=6).as_matrix(),
+        np.array([[0.1, -0.2, 0.05]]),
+        np.full(1, 0.01),
+        np.full(1, 0.1),
+    )
+    sq = Superquadric(batch.scale[0], batch.shape[0], batch.rotation[0], batch.centre[0])
+    # Points near the surface, as where the fit uses the residuals (about 3 mm on a 5 cm part).
+    p = sq.sample_surface(60, rng) + rng.normal(scale=0.06, size=(60, 3))
+
+    def fn(b, jacobian):  # closest points converged, so that the residual is smooth in the parameters
+        if which == "radial":
+            return F._residual(p, b, jacobian=jacobian)
+        return F._euclidean_residual(p, b, jacobian=jacobian, iterations=10)
+
+    _, jac = fn(batch, True)
+    h = 1e-6
+    for k in range(11):
+        step = np.zeros((1, 11))
+        step[:, k] = h
+        plus, _ = fn(F._step(batch, step, (1e-9, 1e9)), False)
+        minus, _ = fn(F._step(batch, -step, (1e-9, 1e9)), False)
+        np.testing.assert_allclose(jac[..., k], (plus - minus) / (2 * h), rtol=1e-4, atol=1e-6)
