@@ -1,0 +1,169 @@
+"""Segmentation against the ground-truth parts of the ``daily`` set, both modes, both sensors.
+
+    python -m benchmarks.bench_segmentation [--variants 5] [--seed 0] [--n-points 5000] [--json]
+
+For every object variant and sensor, one cloud is drawn and segmented by each mode (``convex``, the
+default, and ``gmm``, the paper's). Parts are matched to segments by the Hungarian method on the
+IoU matrix (points of a true part vs points of a segment; outliers belong to no segment); a part left
+unmatched scores 0. Printed per mode and sensor: median part IoU over all parts and over the small
+parts (handle, neck, head, cap), how often the chosen K equals the true part count, how often an
+object of several parts collapsed into one segment, and the segmentation time (median wall and
+process CPU milliseconds). Then per object (both sensors pooled), and the occupancy-grid build time.
+Run with ``OMP_NUM_THREADS=1`` to measure one core. Targets (issue 2, item 2), best mode: median IoU
+>= 0.9 over all parts, >= 0.85 over small parts, collapsed in <= 5 % of runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from planner.perception.occupancy import OccupancyGrid
+from planner.perception.segmentation import MODES, segment
+from sim.objects import object_set
+from sim.sensors import SENSORS
+
+#: Semantic parts reported separately: the small, grasp-relevant ones.
+SMALL_PARTS = ("handle", "neck", "head", "cap")
+
+
+def part_ious(true_labels: np.ndarray, labels: np.ndarray, n_parts: int) -> np.ndarray:
+    """(n_parts,) IoU of every true part with its Hungarian-matched segment (0 if unmatched)."""
+    segs = np.unique(labels[labels >= 0])
+    if len(segs) == 0:
+        return np.zeros(n_parts)
+    t = (true_labels[:, None] == np.arange(n_parts)[None, :]).astype(np.int64)
+    s = (labels[:, None] == segs[None, :]).astype(np.int64)
+    inter = t.T @ s
+    union = t.sum(axis=0)[:, None] + s.sum(axis=0)[None, :] - inter
+    iou = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+    rows, cols = linear_sum_assignment(-iou)
+    out = np.zeros(n_parts)
+    out[rows] = iou[rows, cols]
+    return out
+
+
+def run(variants: int, seed: int, n_points: int) -> dict:
+    runs = []
+    grid_ms = []
+    for obj in object_set("daily", variants=variants):
+        for sensor in ("laser", "inhand"):
+            cloud = SENSORS[sensor](obj, n_points, rng=seed * 100_003 + obj.variant)
+            t0 = time.perf_counter()
+            OccupancyGrid.from_points(cloud.points)
+            grid_ms.append(1000 * (time.perf_counter() - t0))
+            for mode in MODES:
+                w0, c0 = time.perf_counter(), time.process_time()
+                seg = segment(cloud.points, mode=mode, rng=seed)
+                wall, cpu = 1000 * (time.perf_counter() - w0), 1000 * (time.process_time() - c0)
+                ious = part_ious(cloud.labels, seg.labels, len(obj.parts))
+                runs.append(
+                    {
+                        "object": obj.category,
+                        "variant": obj.variant,
+                        "sensor": sensor,
+                        "mode": mode,
+                        "k": seg.k,
+                        "true_k": len(obj.parts),
+                        "parts": list(obj.part_names),
+                        "iou": [round(float(v), 4) for v in ious],
+                        "wall_ms": wall,
+                        "cpu_ms": cpu,
+                    }
+                )
+            print(f"{obj.name} {sensor}", file=sys.stderr)
+    return {
+        "variants": variants,
+        "seed": seed,
+        "n_points": n_points,
+        "summary": [_summary(runs, mode, sensor) for mode in MODES for sensor in ("laser", "inhand", "both")],
+        "objects": [
+            _per_object(runs, mode, name) for mode in MODES for name in sorted({r["object"] for r in runs})
+        ],
+        "grid_ms_median": float(np.median(grid_ms)),
+        "runs": runs,
+    }
+
+
+def _summary(runs: list[dict], mode: str, sensor: str) -> dict:
+    sel = [r for r in runs if r["mode"] == mode and (sensor == "both" or r["sensor"] == sensor)]
+    all_iou = [v for r in sel for v in r["iou"]]
+    small = [v for r in sel for v, n in zip(r["iou"], r["parts"], strict=True) if n in SMALL_PARTS]
+    multi = [r for r in sel if r["true_k"] > 1]
+    return {
+        "mode": mode,
+        "sensor": sensor,
+        "runs": len(sel),
+        "iou_median": float(np.median(all_iou)),
+        "iou_mean": float(np.mean(all_iou)),
+        "small_iou_median": float(np.median(small)),
+        "small_iou_mean": float(np.mean(small)),
+        "k_correct": float(np.mean([r["k"] == r["true_k"] for r in sel])),
+        "collapsed": float(np.mean([r["k"] == 1 for r in multi])) if multi else 0.0,
+        "wall_ms_median": float(np.median([r["wall_ms"] for r in sel])),
+        "cpu_ms_median": float(np.median([r["cpu_ms"] for r in sel])),
+    }
+
+
+def _per_object(runs: list[dict], mode: str, name: str) -> dict:
+    sel = [r for r in runs if r["mode"] == mode and r["object"] == name]
+    per_part = defaultdict(list)
+    for r in sel:
+        for v, n in zip(r["iou"], r["parts"], strict=True):
+            per_part[n].append(v)
+    ks = defaultdict(int)
+    for r in sel:
+        ks[r["k"]] += 1
+    return {
+        "mode": mode,
+        "object": name,
+        "true_k": sel[0]["true_k"],
+        "k_counts": dict(sorted(ks.items())),
+        "part_iou_median": {n: float(np.median(v)) for n, v in per_part.items()},
+    }
+
+
+def _print(res: dict) -> None:
+    print(
+        f"segmentation on the daily set: {res['variants']} variants x 2 sensors, {res['n_points']} points, "
+        f"seed {res['seed']}; IoU by Hungarian matching of parts to segments"
+    )
+    head = f"{'mode':7s} {'sensor':7s} {'runs':>4s} {'IoU med':>7s} {'small med':>9s} {'small mean':>10s} "
+    print(head + f"{'K ok':>5s} {'collapsed':>9s} {'wall ms':>7s} {'cpu ms':>6s}")
+    for s in res["summary"]:
+        cells = [
+            f"{s['mode']:7s} {s['sensor']:7s} {s['runs']:4d}",
+            f"{s['iou_median']:7.3f} {s['small_iou_median']:9.3f} {s['small_iou_mean']:10.3f}",
+            f"{s['k_correct']:5.2f} {s['collapsed']:9.3f}",
+            f"{s['wall_ms_median']:7.1f} {s['cpu_ms_median']:6.1f}",
+        ]
+        print(" ".join(cells))
+    print("\nper object (both sensors): K chosen (count) and median IoU per part")
+    for o in res["objects"]:
+        parts = " ".join(f"{n}={v:.2f}" for n, v in o["part_iou_median"].items())
+        print(f"{o['mode']:7s} {o['object']:13s} true K={o['true_k']} K={o['k_counts']}  {parts}")
+    print(f"\noccupancy grid from {res['n_points']} points: median {res['grid_ms_median']:.1f} ms")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", type=int, default=5, help="variants per category (0 .. N-1)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--n-points", type=int, default=5000)
+    ap.add_argument("--json", action="store_true", help="print one JSON document instead of the table")
+    args = ap.parse_args(argv)
+    res = run(args.variants, args.seed, args.n_points)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        _print(res)
+
+
+if __name__ == "__main__":
+    main()

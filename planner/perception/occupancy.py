@@ -1,0 +1,280 @@
+"""Probabilistic occupancy grid (§3.1): sparse cells, Gaussian sensor model, Bayesian log-odds update.
+
+Sensor model. A measured point ``z`` is the true surface point ``x`` plus isotropic Gaussian noise,
+``z ~ N(x, sigma^2 I)``. Given ``z`` (and a flat prior over ``x``), the probability that the surface
+point that produced it lies in cell ``c`` is the Gaussian mass over the cell,
+
+    m_c(z) = prod_{a in x,y,z} [Phi((hi_a - z_a) / sigma) - Phi((lo_a - z_a) / sigma)],
+
+which is separable per axis and so costs three 1-D integrals. The inverse sensor model turns that
+mass into an occupancy probability against the prior ``p0``,
+
+    p(occ_c | z) = p0 + (p_hit - p0) * m_c(z),
+
+(``p_hit``: the occupancy probability of a cell that would hold the whole likelihood mass), and
+cells being independent the Bayesian update is a sum of log-odds increments,
+
+    l_c <- l_c + logit(p(occ_c | z)) - logit(p0),      P(occ_c) = sigmoid(l_c).
+
+Each increment is > 0 wherever ``m_c > 0`` (so repeated measurements drive P up monotonically) and 0
+where ``m_c = 0`` (so cells far from every measurement stay at the prior). The mass is evaluated on the
+block of ``(2r+1)^3`` cells around the measurement's cell, ``r = ceil(1.5 sigma / resolution)``; the
+neglected tail is < 7 % of the mass per axis in the worst case (a point on a cell face). No free-space
+(miss) term is applied: clouds arrive without sensor origins. A cell is *occupied* when
+``P > p_occupied``.
+
+Storage is sparse: sorted int64 cell keys with parallel arrays (log-odds, contact counts, force sums),
+so memory grows with the number of touched cells, never with the extent of the cloud.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.special import expit, logit, ndtr
+
+from planner.errors import DemonstrationError, InputError, PointCloudError, UnitsError
+from planner.perception.points import MAX_EXTENT_M
+
+__all__ = ["OccupancyGrid"]
+
+_BITS = 21  # bits per axis in a cell key
+_OFFSET = 1 << (_BITS - 1)  # cell indices are stored shifted to be non-negative
+_MASK = (1 << _BITS) - 1
+_STRIDE = np.array([1 << (2 * _BITS), 1 << _BITS, 1], dtype=np.int64)
+_MIN_MASS = 1e-9  # masses below this are treated as zero (cells untouched)
+
+
+def _as_measurements(points, name: str = "points") -> np.ndarray:
+    """Validate (N, 3) finite metres (N >= 1); return float64."""
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise PointCloudError(f"{name} must be numeric (N, 3) coordinates in metres: {exc}") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise PointCloudError(f"{name} must have shape (N, 3); got {arr.shape}")
+    if arr.shape[0] == 0:
+        raise PointCloudError(f"{name} is empty; at least one point is needed")
+    if not np.isfinite(arr).all():
+        raise PointCloudError(f"{name} has NaN or inf coordinates")
+    extent = float(np.max(arr.max(axis=0) - arr.min(axis=0)))
+    if extent > MAX_EXTENT_M:
+        raise UnitsError(
+            f"{name} spans {extent:.3g} units; geongrasp works in metres and accepts objects up to "
+            f"{MAX_EXTENT_M} m (millimetres? divide by 1000)"
+        )
+    return arr
+
+
+class OccupancyGrid:
+    """Sparse Bayesian occupancy grid with a per-cell Gaussian sensor model (see module docstring).
+
+    Args:
+        resolution: cell edge length, metres.
+        sigma: sensor noise standard deviation, metres.
+        p_occupied: a cell with P(occupied) above this is occupied.
+        p_prior: prior occupancy probability of every cell.
+        p_hit: inverse-sensor occupancy probability of a cell holding a measurement's whole likelihood.
+
+    Raises:
+        InputError: a parameter out of range.
+    """
+
+    def __init__(
+        self,
+        resolution: float = 0.005,
+        *,
+        sigma: float = 0.003,
+        p_occupied: float = 0.7,
+        p_prior: float = 0.5,
+        p_hit: float = 0.95,
+    ) -> None:
+        if not (np.isfinite(resolution) and 1e-5 <= resolution <= 1.0):
+            raise InputError(f"resolution must be in [1e-5, 1] m; got {resolution!r}")
+        if not (np.isfinite(sigma) and sigma > 0.0 and sigma / resolution < 20.0):
+            raise InputError(f"sigma must be > 0 m and < 20 x resolution; got {sigma!r}")
+        if not 0.0 < p_prior < p_hit < 1.0:
+            raise InputError(f"need 0 < p_prior < p_hit < 1; got p_prior={p_prior!r}, p_hit={p_hit!r}")
+        if not 0.0 < p_occupied < 1.0:
+            raise InputError(f"p_occupied must be in (0, 1); got {p_occupied!r}")
+        self.resolution = float(resolution)
+        self.sigma = float(sigma)
+        self.p_occupied = float(p_occupied)
+        self.p_prior = float(p_prior)
+        self.p_hit = float(p_hit)
+        self._l0 = float(logit(p_prior))
+        self._radius = max(1, math.ceil(1.5 * sigma / resolution))
+        w = 2 * self._radius + 1
+        o = np.arange(-self._radius, self._radius + 1, dtype=np.int64)
+        self._block = (
+            o[:, None, None] * _STRIDE[0] + o[None, :, None] * _STRIDE[1] + o[None, None, :] * _STRIDE[2]
+        ).reshape(w**3)
+        self._keys = np.zeros(0, dtype=np.int64)  # sorted
+        self._dlogodds = np.zeros(0)  # log-odds minus the prior's
+        self._contact_count = np.zeros(0, dtype=np.int64)
+        self._force_sum = np.zeros(0)
+
+    @classmethod
+    def from_points(cls, points, **kw) -> OccupancyGrid:
+        """Grid built from one batch of measurements: (N, 3) metres; ``kw`` go to the constructor."""
+        grid = cls(**kw)
+        grid.update(points)
+        return grid
+
+    # ---------------------------------------------------------------- cells and keys
+    def cell_index(self, points) -> np.ndarray:
+        """(N, 3) int64 indices of the cells holding ``points`` ((N, 3) metres)."""
+        pts = _as_measurements(points)
+        return np.floor(pts / self.resolution).astype(np.int64)
+
+    def cell_centers(self, cells) -> np.ndarray:
+        """(N, 3) metres, centres of integer ``cells`` (N, 3)."""
+        return (np.asarray(cells, dtype=np.float64) + 0.5) * self.resolution
+
+    def _keys_of(self, cells: np.ndarray) -> np.ndarray:
+        if np.abs(cells).max(initial=0) >= _OFFSET - self._radius - 1:
+            raise InputError(f"coordinates beyond the grid's range (+-{_OFFSET * self.resolution:.3g} m)")
+        return (cells + _OFFSET) @ _STRIDE
+
+    def _cells_of(self, keys: np.ndarray) -> np.ndarray:
+        cols = [(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK]
+        return np.stack(cols, axis=1) - _OFFSET
+
+    def _lookup(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions of ``keys`` in storage and whether each is stored."""
+        pos = np.searchsorted(self._keys, keys)
+        pos_c = np.minimum(pos, max(len(self._keys) - 1, 0))
+        found = (pos < len(self._keys)) & (self._keys[pos_c] == keys) if len(self._keys) else pos < 0
+        return pos_c, found
+
+    def _ensure(self, keys: np.ndarray) -> np.ndarray:
+        """Insert unique sorted ``keys`` not yet stored (at the prior); return their positions."""
+        pos, found = self._lookup(keys)
+        if not found.all():
+            new = keys[~found]
+            at = np.searchsorted(self._keys, new)
+            self._keys = np.insert(self._keys, at, new)
+            self._dlogodds = np.insert(self._dlogodds, at, 0.0)
+            self._contact_count = np.insert(self._contact_count, at, 0)
+            self._force_sum = np.insert(self._force_sum, at, 0.0)
+            pos = np.searchsorted(self._keys, keys)
+        return pos
+
+    # ---------------------------------------------------------------- measurements
+    def _axis_mass(self, frac: np.ndarray) -> np.ndarray:
+        """(N, 3, W) Gaussian mass per axis over the W cells of the block, ``frac`` (N, 3) in [0, 1)."""
+        o = np.arange(-self._radius, self._radius + 2, dtype=np.float64)  # W + 1 cell faces
+        cdf = ndtr((o[None, None, :] - frac[:, :, None]) * (self.resolution / self.sigma))
+        return np.diff(cdf, axis=2)
+
+    def update(self, points) -> None:
+        """Fuse one batch of measurements, (N, 3) metres: a log-odds increment per nearby cell.
+
+        Raises:
+            PointCloudError: wrong shape, empty, NaN/inf.
+            UnitsError: batch extent over 2 m (millimetres?).
+        """
+        pts = _as_measurements(points)
+        u = pts / self.resolution
+        cells = np.floor(u).astype(np.int64)
+        m_axis = self._axis_mass(u - cells)
+        mass = (
+            m_axis[:, 0, :, None, None] * m_axis[:, 1, None, :, None] * m_axis[:, 2, None, None, :]
+        ).reshape(len(pts), -1)
+        # Measurements sharing a cell share the block's keys: aggregate per home cell first.
+        home, inv = np.unique(self._keys_of(cells), return_inverse=True)
+        # logit(p0 + (p_hit - p0) m) - logit(p0) = log1p(a m) - log1p(-b m)
+        gain = self.p_hit - self.p_prior
+        dl = np.log1p((gain / self.p_prior) * mass) - np.log1p((-gain / (1.0 - self.p_prior)) * mass)
+        dl[mass < _MIN_MASS] = 0.0
+        nb = self._block.size
+        flat = np.bincount(
+            (inv[:, None] * nb + np.arange(nb)).ravel(), weights=dl.ravel(), minlength=len(home) * nb
+        )
+        keys = (home[:, None] + self._block[None, :]).ravel()
+        touched = flat > 0.0
+        keys, flat = keys[touched], flat[touched]
+        ukeys, kinv = np.unique(keys, return_inverse=True)
+        pos = self._ensure(ukeys)
+        self._dlogodds[pos] += np.bincount(kinv, weights=flat, minlength=len(ukeys))
+
+    def add_contacts(self, points, forces) -> None:
+        """Record demonstration contacts: (N, 3) metres and their force magnitudes (N,) newtons, >= 0.
+
+        Contacts in cells never measured create those cells (at the prior occupancy).
+
+        Raises:
+            PointCloudError: bad contact points.
+            DemonstrationError: forces not (N,) finite and >= 0.
+        """
+        pts = _as_measurements(points, name="contact points")
+        f = np.asarray(forces, dtype=np.float64)
+        if f.shape != (len(pts),) or not np.isfinite(f).all() or (f < 0).any():
+            raise DemonstrationError(
+                f"forces must be ({len(pts)},) finite magnitudes >= 0 N, one per contact; got shape {f.shape}"
+            )
+        ukeys, inv = np.unique(
+            self._keys_of(np.floor(pts / self.resolution).astype(np.int64)), return_inverse=True
+        )
+        pos = self._ensure(ukeys)
+        self._contact_count[pos] += np.bincount(inv, minlength=len(ukeys))
+        self._force_sum[pos] += np.bincount(inv, weights=f, minlength=len(ukeys))
+
+    # ---------------------------------------------------------------- queries
+    def probability(self, points_or_cells) -> np.ndarray:
+        """(N,) P(occupied) of the cells holding float ``points`` (N, 3) metres, or of integer ``cells``."""
+        arr = np.asarray(points_or_cells)
+        if np.issubdtype(arr.dtype, np.integer):
+            if arr.ndim != 2 or arr.shape[1] != 3:
+                raise InputError(f"cells must have shape (N, 3); got {arr.shape}")
+            cells = arr.astype(np.int64)
+        else:
+            cells = self.cell_index(arr)
+        pos, found = self._lookup(self._keys_of(cells))
+        dl = np.where(found, self._dlogodds[pos] if len(self._keys) else 0.0, 0.0)
+        return expit(self._l0 + dl)
+
+    def is_occupied(self, points_or_cells) -> np.ndarray:
+        """(N,) bool, P(occupied) > ``p_occupied`` for the given points or cells."""
+        return self.probability(points_or_cells) > self.p_occupied
+
+    def _occupied_mask(self) -> np.ndarray:
+        return self._dlogodds > logit(self.p_occupied) - self._l0
+
+    def occupied_cells(self) -> np.ndarray:
+        """(M, 3) int64 indices of occupied cells, in key order."""
+        return self._cells_of(self._keys[self._occupied_mask()])
+
+    def occupied_centers(self) -> np.ndarray:
+        """(M, 3) metres, centres of occupied cells."""
+        return self.cell_centers(self.occupied_cells())
+
+    def contact_stats(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cells that hold contacts: centres (M, 3) metres, counts (M,) int, mean force (M,) newtons."""
+        has = self._contact_count > 0
+        counts = self._contact_count[has]
+        return self.cell_centers(self._cells_of(self._keys[has])), counts, self._force_sum[has] / counts
+
+    @property
+    def n_cells(self) -> int:
+        """Number of stored (touched) cells."""
+        return int(len(self._keys))
+
+    @property
+    def n_occupied(self) -> int:
+        """Number of occupied cells."""
+        return int(self._occupied_mask().sum())
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the cell arrays."""
+        return int(
+            self._keys.nbytes + self._dlogodds.nbytes + self._contact_count.nbytes + self._force_sum.nbytes
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"OccupancyGrid(resolution={self.resolution}, sigma={self.sigma}, n_cells={self.n_cells}, "
+            f"n_occupied={self.n_occupied})"
+        )

@@ -1,0 +1,768 @@
+"""Segmentation of a point cloud into at most ``k_max`` parts (§3.2).
+
+Two modes:
+
+* ``"gmm"`` — the paper's: a full-covariance Gaussian mixture fitted by EM on the xyz coordinates for
+  K = 1..k_max (seeded restarts), K chosen by the MDL code length of :func:`mdl_score`; isolated points
+  (k-th neighbour far beyond the typical spacing) and points that no component explains (Mahalanobis
+  distance beyond the 99.9 % chi-square quantile) are outliers (-1). A Gaussian models a volume, so
+  this mode halves big bodies rather than isolating a handle.
+* ``"convex"`` (default) — parts as near-convex pieces meeting at concavities (the minima rule) or at
+  steps of the cross-section:
+
+  1. surface: about 800 voxel centroids, each projected on the plane of its nearest centroids (its
+     normal), isolated ones dropped as outliers; the noise is estimated from the input points' spread
+     about those planes, and every threshold below is in units of it (or scale-free);
+  2. over-segmentation of the centroids by k-means (``k0`` pieces);
+  3. greedy merging of adjacent pieces, cheapest first, while the union stays as convex as its pieces:
+     the cost is the share of the pieces' surface that the union's convex hull buries deeper (along
+     the surface normal) than their own hulls do, by more than ``_DEEP`` noise sigmas — the wall
+     behind a handle is buried, two patches of one convex part are not. Hulls are k-DOPs (support
+     functions over a fixed direction set plus the object's normal clusters), so a union's hull is an
+     element-wise maximum. Merging continues past the threshold while there are more than ``k_max``;
+  4. re-cutting of every segment but the largest into finer pieces and merging again (pieces that
+     straddled a junction), then absorption into a larger segment of the representatives of a smaller
+     one that lie on the larger one's hull (the wall under a handle's roots);
+  5. while fewer than ``k_max`` segments: a cut across a segment's main axis where a cross-section
+     profile (radius, or either half-width) steps, against the linear trend of either side (a bottle's
+     cap, a knife's handle); a steady taper is no step.
+
+  Labels are given to the centroids and passed to their points.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.stats import chi2
+
+from planner.errors import InputError
+from planner.perception.points import as_points
+
+__all__ = ["Segmentation", "segment", "mdl_score", "MODES", "DEFAULT_MODE"]
+
+MODES = ("convex", "gmm")
+DEFAULT_MODE = "convex"
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Result of :func:`segment`.
+
+    Attributes:
+        labels: (N,) int64, segment of every input point in [0, k), -1 for outliers.
+        k: number of segments (labels 0..k-1 all occur).
+        mode: segmentation mode used.
+        scores: diagnostics. ``"gmm"``: ``{"mdl": {K: code length in nats}}``. ``"convex"``: the cost
+            of every merge (``merge_costs``, then ``refine_costs`` per re-cutting round), the score of
+            every step cut made (``steps``), the noise used (``noise_m``, metres) and ``k0``.
+    """
+
+    labels: np.ndarray
+    k: int
+    mode: str
+    scores: dict = field(default_factory=dict)
+
+
+def mdl_score(log_likelihood: float, weights, n: int, dim: int = 3) -> float:
+    """MDL code length (nats) of ``n`` points under a fitted full-covariance Gaussian mixture.
+
+    The two-part code of Figueiredo & Jain (2002, "Unsupervised learning of finite mixture models"),
+    with every component's parameters quantised to the precision its own points support:
+
+        L = -log p(X | theta) + (T / 2) sum_k log(n w_k / 12) + (K / 2) log(n / 12) + K (T + 1) / 2,
+
+    where ``T = dim + dim (dim + 1) / 2`` are the parameters of one component (mean and full
+    covariance; 9 in 3-D), ``w_k`` the mixing weights and ``K`` their number. The first term codes the
+    data given the model, the others code the model: the mean and covariance of component k are
+    estimated from ``n w_k`` points, so they need ``(T/2) log(n w_k)`` nats, and the weights from all
+    ``n``. BIC / 2 = ``-log p + ((K T + K - 1) / 2) log n`` charges every component
+    ``(1/2) log n`` per parameter however few points it explains; this MDL charges a small
+    component less, and so does not reject a small part (a handle) only for being small. A component
+    with fewer than ``T + 1`` points cannot be coded (its parameters are not determined): +inf.
+
+    Args:
+        log_likelihood: total log-likelihood of the points, nats.
+        weights: (K,) mixing weights, summing to 1.
+        n: number of points.
+        dim: dimension of the points.
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    k = len(w)
+    t = dim + dim * (dim + 1) / 2
+    n_k = n * w
+    if np.any(n_k < t + 1):  # fewer points than parameters: the component cannot be coded
+        return float("inf")
+    return float(
+        -log_likelihood
+        + 0.5 * t * np.sum(np.log(n_k / 12.0))
+        + 0.5 * k * np.log(n / 12.0)
+        + 0.5 * k * (t + 1)
+    )
+
+
+def segment(
+    points,
+    *,
+    k_max: int = 3,
+    mode: str = DEFAULT_MODE,
+    rng: np.random.Generator | int | None = None,
+    sigma: float | None = None,
+    **options,
+) -> Segmentation:
+    """Split a point cloud into at most ``k_max`` parts.
+
+    Args:
+        points: (N, 3) float, metres.
+        k_max: most segments returned (>= 1).
+        mode: ``"convex"`` (default, see module docstring) or ``"gmm"`` (the paper's).
+        rng: seed or generator (EM restarts, k-means seeding). Same seed, same labels.
+        sigma: sensor noise standard deviation, metres, for the convex mode's thresholds (and its
+            smallest voxel); ``None`` (default) estimates it from the cloud (robust spread of the points
+            about local planes), which keeps the mode scale-free.
+        **options: mode options: ``n_init`` (gmm EM restarts per K, 3), ``max_fit_points`` (gmm: EM on
+            a seeded subsample of this many points, 2000), ``k0`` (convex: over-segments, 18),
+            ``steps`` (convex: apply the cross-section step cue, True).
+
+    Raises:
+        PointCloudError, UnitsError: unusable cloud.
+        InputError: bad ``k_max``, ``mode``, ``sigma`` or an unknown option.
+    """
+    pts = as_points(points)
+    if not isinstance(k_max, (int, np.integer)) or k_max < 1:
+        raise InputError(f"k_max must be an integer >= 1; got {k_max!r}")
+    if mode not in MODES:
+        raise InputError(f"unknown segmentation mode {mode!r}; accepted: {', '.join(MODES)}")
+    if sigma is not None and not (np.isfinite(sigma) and sigma > 0):
+        raise InputError(f"sigma must be a positive noise level in metres; got {sigma!r}")
+    gen = np.random.default_rng(rng)
+    allowed = {"gmm": {"n_init", "max_fit_points"}, "convex": {"k0", "steps"}}[mode]
+    unknown = set(options) - allowed
+    if unknown:
+        raise InputError(
+            f"unknown option(s) {sorted(unknown)} for mode {mode!r}; accepted: {sorted(allowed)}"
+        )
+    for name, low in (("n_init", 1), ("max_fit_points", 10), ("k0", 1)):
+        value = options.get(name, low)
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise InputError(f"option {name} must be an integer >= {low}; got {value!r}")
+    if mode == "gmm":
+        return _segment_gmm(pts, int(k_max), gen, **options)
+    return _segment_convex(pts, int(k_max), gen, None if sigma is None else float(sigma), **options)
+
+
+# ---------------------------------------------------------------------------------------------- gmm
+def _segment_gmm(
+    pts: np.ndarray, k_max: int, gen: np.random.Generator, n_init: int = 3, max_fit_points: int = 2000
+) -> Segmentation:
+    from sklearn.mixture import GaussianMixture
+
+    labels = np.full(len(pts), -1, dtype=np.int64)
+    inl = np.flatnonzero(~_isolated(pts))
+    pts = pts[inl]
+    n = len(pts)
+    fit_idx = gen.choice(n, max_fit_points, replace=False) if n > max_fit_points else np.arange(n)
+    fit_pts = pts[fit_idx]
+    scale = float(np.sqrt(np.mean(np.var(pts, axis=0))))
+    best = None
+    scores = {}
+    for k in range(1, min(k_max, len(fit_pts) // 10) + 1 if len(fit_pts) >= 10 else 2):
+        gm = GaussianMixture(
+            n_components=k,
+            covariance_type="full",
+            n_init=n_init,
+            reg_covar=(1e-3 * scale) ** 2,
+            random_state=int(gen.integers(2**31 - 1)),
+        ).fit(fit_pts)
+        loglik = float(gm.score_samples(pts).sum())
+        resp = gm.predict_proba(pts)
+        score = mdl_score(loglik, resp.mean(axis=0), n)
+        scores[k] = score
+        if best is None or score < best[0]:
+            best = (score, k, gm, resp)
+    _, k, gm, resp = best
+    assigned = np.argmax(resp, axis=1).astype(np.int64)
+    # Outliers: farther from their component than 99.9 % of its own points would be.
+    diff = pts - gm.means_[assigned]
+    d2 = np.einsum("ni,nij,nj->n", diff, gm.precisions_[assigned], diff)
+    assigned[d2 > chi2.ppf(0.999, 3)] = -1
+    labels[inl] = assigned
+    labels, k = _compact(labels)
+    return Segmentation(labels=labels, k=k, mode="gmm", scores={"mdl": scores})
+
+
+def _compact(labels: np.ndarray) -> tuple[np.ndarray, int]:
+    """Renumber labels >= 0 to 0..k-1 in order of first appearance by size (largest first)."""
+    ids, counts = np.unique(labels[labels >= 0], return_counts=True)
+    order = ids[np.argsort(-counts, kind="stable")]
+    lut = np.full(int(labels.max(initial=0)) + 2, -1, dtype=np.int64)
+    lut[order] = np.arange(len(order))
+    out = np.where(labels >= 0, lut[np.maximum(labels, 0)], -1).astype(np.int64)
+    return out, len(order)
+
+
+# ------------------------------------------------------------------------------------------- convex
+#: Neighbours for density and adjacency (k-nearest-neighbour graphs).
+_KNN = 8
+#: A representative whose k-th neighbour is farther than this many times the median is isolated.
+_SPARSE_FACTOR = 5.0
+#: A representative buried this many sigma deeper in a union's hull than in its piece's counts as concave.
+_DEEP = 2.5
+#: Pieces merge while the buried fraction of either stays below this.
+_MERGE_FRACTION = 0.3
+#: Representatives a piece is probed with for convexity.
+_PROBES = 48
+#: Pieces with fewer than this fraction of the representatives are fragments: they always merge.
+_MIN_PIECE = 0.01
+#: Representatives of a smaller segment within this many sigma of a larger one's k-DOP join it.
+_ABSORB = 1.0
+#: Representatives per finer piece when a segment is re-cut, and rounds of re-cutting (see ``_refine``).
+_REFINE_SIZE = 20
+_REFINE_ROUNDS = 1
+#: Shortest side of a step cut, as a fraction of the segment's length.
+_STEP_MIN_SIDE = 0.1
+#: Normals this much more spread across than along a direction make it a segment's axis (see _main_axis).
+_SIDE_SURFACE = 0.2
+#: Length of the profile window fitted either side of a candidate cut, as a fraction of the segment.
+_STEP_WINDOW = 0.25
+#: A step must exceed this fraction of the cross-section (and sigma) ...
+_STEP_MIN_RELATIVE = 0.05
+#: ... and this many times the scatter of the profile about its two side lines.
+_STEP_Z = 3.0
+#: Representatives a representative's tangent plane is fitted to.
+_SURFACE_K = 10
+#: About this many voxel representatives are segmented (then labels go back to every point).
+_TARGET_REPS = 800
+
+
+def _isolated(pts: np.ndarray) -> np.ndarray:
+    """(N,) bool: points whose k-th neighbour is over ``_SPARSE_FACTOR`` x the median distance away."""
+    d, _ = cKDTree(pts).query(pts, k=min(_KNN + 1, len(pts)))
+    return d[:, -1] > _SPARSE_FACTOR * float(np.median(d[:, -1]))
+
+
+def _voxel_reps(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel centroids (R, 3) and the representative of every point (N,)."""
+    cells = np.floor((pts - pts.min(axis=0)) / voxel).astype(np.int64)
+    key = (cells[:, 0] * (cells[:, 1].max() + 1) + cells[:, 1]) * (cells[:, 2].max() + 1) + cells[:, 2]
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    reps = np.stack([np.bincount(inv, weights=pts[:, a]) for a in range(3)], axis=1) / counts[:, None]
+    return reps, inv
+
+
+def _kmeans(x: np.ndarray, k: int, gen: np.random.Generator, iters: int = 25) -> np.ndarray:
+    """Lloyd's k-means with k-means++ seeding; returns (R,) labels in [0, k)."""
+    k = min(k, len(x))
+    centres = np.empty((k, x.shape[1]))
+    centres[0] = x[gen.integers(len(x))]
+    d2 = np.sum((x - centres[0]) ** 2, axis=1)
+    for j in range(1, k):
+        centres[j] = x[gen.choice(len(x), p=d2 / d2.sum())] if d2.sum() > 0 else x[gen.integers(len(x))]
+        d2 = np.minimum(d2, np.sum((x - centres[j]) ** 2, axis=1))
+    labels = np.zeros(len(x), dtype=np.int64)
+    for it in range(iters):
+        dist = (
+            np.sum(x * x, axis=1)[:, None] - 2.0 * x @ centres.T + np.sum(centres * centres, axis=1)[None, :]
+        )
+        new = np.argmin(dist, axis=1)
+        if it and np.array_equal(new, labels):
+            break
+        labels = new
+        counts = np.bincount(labels, minlength=k)
+        for a in range(x.shape[1]):
+            s = np.bincount(labels, weights=x[:, a], minlength=k)
+            centres[:, a] = np.where(counts > 0, s / np.maximum(counts, 1), centres[:, a])
+    return _compact(labels)[0]
+
+
+def _sphere_directions(n: int) -> np.ndarray:
+    """(n, 3) near-uniform unit vectors (Fibonacci sphere)."""
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    phi = np.pi * (1.0 + 5.0**0.5) * k
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+#: Uniform facet normals of the discrete-orientation polytopes ("k-DOPs") that stand in for convex
+#: hulls: the hull of a point set is approximated from outside by {x : u . x <= h(u)} over a set of
+#: directions u, with h the support function; the union of two sets is then max(h_p, h_q), without
+#: any hull computation. See ``_kdop_directions`` for the object's own directions added to these.
+_UNIFORM_DIRECTIONS = _sphere_directions(256)
+#: Directions taken from the object's own normals (clusters of them, both signs).
+_NORMAL_DIRECTIONS = 16
+
+
+#: Stands in for an infinite ray length (metres) where a direction is not crossed.
+_FAR = 1e9
+
+
+def _kdop_directions(normals: np.ndarray, gen: np.random.Generator) -> np.ndarray:
+    """(D, 3) k-DOP facet normals: a uniform set plus the main directions of the object's normals.
+
+    A uniform set leaves gaps of several degrees, and over a flat face 10 cm across a facet tilted by
+    such a gap stands millimetres proud of the face; facets along the object's own normal clusters
+    (a box's faces, a cylinder's caps) fit them exactly.
+    """
+    if _NORMAL_DIRECTIONS == 0:
+        return _UNIFORM_DIRECTIONS
+    both = np.vstack([normals, -normals])
+    labels = _kmeans(both, _NORMAL_DIRECTIONS, gen)
+    centres = np.stack([both[labels == j].mean(axis=0) for j in range(labels.max() + 1)])
+    centres /= np.maximum(np.linalg.norm(centres, axis=1, keepdims=True), 1e-12)
+    return np.vstack([_UNIFORM_DIRECTIONS, centres])
+
+
+def _buried(excess: np.ndarray, deep: float) -> float:
+    """Fraction of probes buried deeper than ``deep`` (metres), plus a small tie-breaker for shallower ones.
+
+    The tie-breaker (at most 0.05) orders otherwise free merges so that a wall patch joins the wall it
+    continues rather than the root of a handle it touches.
+    """
+    n = len(excess)
+    if n == 0:
+        return 0.0
+    return float(np.count_nonzero(excess > deep) / n + 0.05 * np.clip(excess / deep, 0.0, 1.0).sum() / n)
+
+
+@dataclass(frozen=True)
+class _Surface:
+    """Denoised surface representatives and everything about them that merging reuses.
+
+    Attributes:
+        reps: (R, 3) positions, metres.
+        normals: (R, 3) unit normals, unoriented.
+        inv: (N,) representative of every input point kept.
+        noise: noise estimated from the data, metres.
+        neighbours: (R, k) indices of each representative's nearest representatives (itself first).
+        proj: (R, D) projections on the k-DOP directions, metres.
+        inv_up, inv_down: (R, D) 1 / |cos| between each normal and each direction where the direction
+            is crossed going along +n (resp. -n), else ``_FAR``.
+    """
+
+    reps: np.ndarray
+    normals: np.ndarray
+    inv: np.ndarray
+    noise: float
+    neighbours: np.ndarray
+    proj: np.ndarray
+    inv_up: np.ndarray
+    inv_down: np.ndarray
+
+    @classmethod
+    def build(
+        cls, reps: np.ndarray, normals: np.ndarray, inv: np.ndarray, noise: float, gen: np.random.Generator
+    ) -> _Surface:
+        """Neighbours, k-DOP projections and ray factors of the given representatives."""
+        _, nb = cKDTree(reps).query(reps, k=min(_KNN + 1, len(reps)))
+        directions = _kdop_directions(normals, gen)
+        cos = normals @ directions.T
+        with np.errstate(divide="ignore"):
+            up = np.where(cos > 1e-6, 1.0 / cos, _FAR)
+            down = np.where(cos < -1e-6, -1.0 / cos, _FAR)
+        f4 = np.float32  # depths need ~0.1 mm on ~0.1 m: single precision halves the cost of merging
+        proj = (reps @ directions.T).astype(f4)
+        return cls(reps, normals, inv, noise, nb, proj, up.astype(f4), down.astype(f4))
+
+    def probe(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rows of ``proj``, ``inv_up`` and ``inv_down`` of representatives ``idx`` (see ``_depth``)."""
+        return self.proj[idx], self.inv_up[idx], self.inv_down[idx]
+
+
+def _depth(probe: tuple[np.ndarray, np.ndarray, np.ndarray], h: np.ndarray) -> np.ndarray:
+    """(M,) depth of probed representatives inside the k-DOP ``h`` along their normal line, metres.
+
+    The distance to the boundary along +n or -n, whichever is shorter (normals are unoriented): on a
+    convex surface it is the noise; on the wall behind a handle, the gap to the handle. ``probe`` is
+    :meth:`_Surface.probe` of the representatives.
+    """
+    proj, up, down = probe
+    slack = np.maximum(h[None, :] - proj, 0.0)
+    return np.minimum((slack * up).min(axis=1), (slack * down).min(axis=1))
+
+
+class _Pieces:
+    """A partition of the representatives into pieces, and their convexity bookkeeping.
+
+    Every piece keeps its support function (its k-DOP) and a fixed random subset of its
+    representatives as probes, with the probes' depth inside the piece's own k-DOP. Merging p and q
+    costs the probes that the union's k-DOP buries ``deep`` deeper than their own (see
+    :meth:`merge_cost`).
+    """
+
+    def __init__(self, surface: _Surface, labels: np.ndarray, deep: float, gen: np.random.Generator) -> None:
+        self.surface = surface
+        self.deep = deep
+        self.gen = gen
+        self.members = {int(c): np.flatnonzero(labels == c) for c in np.unique(labels)}
+        self.version = dict.fromkeys(self.members, 0)
+        self.probes, self.support, self.own = {}, {}, {}
+        for c in self.members:
+            self._describe(c)
+        nb = surface.neighbours
+        a = np.repeat(labels, nb.shape[1])
+        b = labels[nb.ravel()]
+        cross = a != b
+        pairs, counts = np.unique(
+            np.sort(np.stack([a[cross], b[cross]], axis=1), axis=1), axis=0, return_counts=True
+        )
+        self.adjacent = {(int(p), int(q)) for (p, q), c in zip(pairs, counts, strict=True) if c >= 2}
+
+    def _describe(self, c: int) -> None:
+        m = self.members[c]
+        idx = m[self.gen.choice(len(m), _PROBES, replace=False)] if len(m) > _PROBES else m
+        self.probes[c] = self.surface.probe(idx)
+        self.support[c] = self.surface.proj[m].max(axis=0)
+        self.own[c] = _depth(self.probes[c], self.support[c])
+
+    def merge_cost(self, p: int, q: int) -> float:
+        """Surface the union buries ``deep`` deeper than the pieces' own k-DOPs, over the smaller piece's.
+
+        Counted in representatives (estimated from each piece's probes): about 0 for two pieces of one
+        convex part, about 1 or more for a handle and the body wall behind it.
+        """
+        h = np.maximum(self.support[p], self.support[q])
+        buried = sum(
+            _buried(_depth(self.probes[c], h) - self.own[c], self.deep) * len(self.members[c]) for c in (p, q)
+        )
+        return buried / min(len(self.members[p]), len(self.members[q]))
+
+    def merge(self, p: int, q: int) -> None:
+        """Merge piece q into piece p."""
+        self.members[p] = np.concatenate([self.members[p], self.members.pop(q)])
+        del self.probes[q], self.own[q], self.support[q], self.version[q]
+        self.version[p] += 1
+        self._describe(p)
+        adj = set()
+        for a, b in self.adjacent:
+            a, b = (p if a == q else a), (p if b == q else b)
+            if a != b:
+                adj.add((min(a, b), max(a, b)))
+        self.adjacent = adj
+
+    def neighbours_of(self, c: int) -> list[tuple[int, int]]:
+        return [pq for pq in self.adjacent if c in pq]
+
+    def nearest_pair(self) -> tuple[int, int]:
+        """The two pieces with the closest centroids (to force a merge between unconnected pieces)."""
+        ids = sorted(self.members)
+        c = np.array([self.surface.reps[self.members[i]].mean(axis=0) for i in ids])
+        d = np.sum((c[:, None] - c[None]) ** 2, axis=2) + np.diag(np.full(len(ids), np.inf))
+        i, j = np.unravel_index(np.argmin(d), d.shape)
+        return min(ids[i], ids[j]), max(ids[i], ids[j])
+
+    def labels(self) -> np.ndarray:
+        """(R,) piece of every representative."""
+        out = np.empty(len(self.surface.reps), dtype=np.int64)
+        for c, m in self.members.items():
+            out[m] = c
+        return out
+
+
+def _merge_convex(pieces: _Pieces, k_max: int, min_size: int) -> list[float]:
+    """Greedy merging, cheapest adjacent pair first, while near-convex or more than k_max; returns the costs.
+
+    Lazy: a pair whose pieces changed since its cost was computed is re-costed when it reaches the top
+    of the heap (merging rarely makes a union more convex, so its old cost is a fair priority).
+    Fragments (fewer than ``min_size`` representatives) always join their cheapest neighbour.
+    """
+    heap = [(pieces.merge_cost(p, q), p, q, 0, 0) for p, q in sorted(pieces.adjacent)]
+    heapq.heapify(heap)
+    costs = []
+    while len(pieces.members) > 1:
+        small = sorted(c for c, m in pieces.members.items() if len(m) < min_size)
+        if small:
+            pairs = pieces.neighbours_of(small[0])
+            if pairs:
+                cost, pq = min((pieces.merge_cost(*pq), pq) for pq in sorted(pairs))
+            else:
+                cost, pq = np.inf, pieces.nearest_pair()
+        else:
+            cost, pq = _pop_fresh(pieces, heap)
+            if pq is None:  # no adjacent pieces left: the closest two, if convex together or too many
+                pq = pieces.nearest_pair()
+                cost = pieces.merge_cost(*pq)
+            if cost > _MERGE_FRACTION and len(pieces.members) <= k_max:
+                break
+        costs.append(round(float(cost), 3))
+        p, q = pq
+        pieces.merge(p, q)
+        for a, b in pieces.neighbours_of(p):
+            heapq.heappush(heap, (cost, a, b, -1, -1))  # stale: re-costed when popped
+    return costs
+
+
+def _pop_fresh(pieces: _Pieces, heap: list) -> tuple[float, tuple[int, int] | None]:
+    """Cheapest adjacent pair with an up-to-date cost (re-costing stale entries on the way)."""
+    while heap:
+        cost, p, q, vp, vq = heapq.heappop(heap)
+        if (p, q) not in pieces.adjacent:
+            continue
+        if vp == pieces.version[p] and vq == pieces.version[q]:
+            return cost, (p, q)
+        heapq.heappush(heap, (pieces.merge_cost(p, q), p, q, pieces.version[p], pieces.version[q]))
+    return np.inf, None
+
+
+def _surface(pts: np.ndarray, sigma: float | None, gen: np.random.Generator) -> _Surface:
+    """Denoised surface representatives of a cloud (N, 3), with outliers marked (``inv`` = -1).
+
+    Voxel centroids (about ``_TARGET_REPS``; voxel never below ``sigma``) average the noise of their
+    points; a plane through each centroid's ``_SURFACE_K`` nearest centroids gives its normal, and
+    the centroid is projected onto it (one moving-least-squares step). The spread of the input points
+    about their centroid's plane (1.4826 x median absolute distance) estimates the noise. Centroids
+    whose k-th neighbour is over ``_SPARSE_FACTOR`` times the median distance away are isolated: their
+    points are outliers.
+    """
+    extent = float(np.max(np.ptp(pts, axis=0)))
+    voxel = max(sigma or 0.0, extent / 30.0)
+    reps, inv = _voxel_reps(pts, voxel)
+    if len(reps) > 1.5 * _TARGET_REPS:
+        reps, inv = _voxel_reps(pts, voxel * np.sqrt(len(reps) / _TARGET_REPS))
+    _, nb = cKDTree(reps).query(reps, k=min(_SURFACE_K, len(reps)))
+    local = reps[nb]
+    centre = local.mean(axis=1)
+    q = local - centre[:, None]
+    normals = np.linalg.eigh(np.einsum("rki,rkj->rij", q, q))[1][:, :, 0]
+    reps = reps - np.sum((reps - centre) * normals, axis=1, keepdims=True) * normals
+    off_plane = np.sum((pts - reps[inv]) * normals[inv], axis=1)
+    # (floored at a thousandth of the extent, so that noiseless synthetic clouds keep finite thresholds)
+    noise = max(1.4826 * float(np.median(np.abs(off_plane))), 1e-3 * extent)
+    isolated = _isolated(reps)
+    if isolated.any():
+        keep = np.flatnonzero(~isolated)
+        lut = np.full(len(reps), -1, dtype=np.int64)
+        lut[keep] = np.arange(len(keep))
+        reps, normals, inv = reps[keep], normals[keep], lut[inv]
+    return _Surface.build(reps, normals, inv, noise, gen)
+
+
+def _absorb(surface: _Surface, labels: np.ndarray, margin: float) -> np.ndarray:
+    """Give the representatives of a smaller segment that lie within ``margin`` of a larger one's k-DOP to it.
+
+    Over-segments straddle part boundaries (a patch of body wall under a handle's roots goes with
+    the roots); the body's hull, built without that patch, still covers it, while the rest of the
+    handle stands clear of it.
+    """
+    labels = labels.copy()
+    ids, counts = np.unique(labels, return_counts=True)
+    ids = ids[np.argsort(-counts, kind="stable")]
+    for i, a in enumerate(ids):
+        h = surface.proj[labels == a].max(axis=0)
+        for b in ids[i + 1 :]:
+            idx = np.flatnonzero(labels == b)
+            move = (surface.proj[idx] - h).max(axis=1) <= margin
+            if 0 < move.sum() < 0.5 * len(idx):  # never swallow a whole segment this way
+                labels[idx[move]] = a
+    return labels
+
+
+def _best_step(x: np.ndarray, normals: np.ndarray, sigma: float) -> tuple[float, tuple | None]:
+    """The strongest cross-section step along a segment's main axis.
+
+    The segment's points are projected on its main axis (t, see ``_main_axis``); the side surface
+    (normals within 45 degrees of perpendicular to the axis: end faces and the risers of steps would
+    blur it) gives three cross-section profiles along t, per-bin medians of the distance from the
+    axis and of the two half-widths across it (a knife's blade and handle differ in thickness, a
+    bottle's neck and cap in radius). At a candidate cut, each side's profile over a window is fitted
+    by a line and extrapolated across the cut; the step is the smaller of the two mismatches with the
+    other side, so a steady taper is no step. Both sides must be at least ``_STEP_MIN_SIDE`` of the
+    segment long, and the step at least ``_STEP_MIN_RELATIVE`` of the cross-section and sigma.
+
+    Args:
+        x: (M, 3) points of the segment, metres.
+        normals: (M, 3) their unit normals (unoriented).
+        sigma: noise, metres.
+
+    Returns:
+        (step over ``_STEP_Z`` times the profiles' scatter about the side lines, so > 1 is a cut;
+        the cut plane as (point, unit axis, offset along the axis)) — or (0, None) if there is none.
+    """
+    if len(x) < 40:
+        return 0.0, None
+    c = x.mean(axis=0)
+    axis = _main_axis(x - c, normals)
+    t_all = (x - c) @ axis
+    side = np.abs(normals @ axis) < np.sqrt(0.5)
+    if side.sum() < 30:
+        return 0.0, None
+    t = t_all[side]
+    across = (x[side] - c) - t[:, None] * axis
+    uv = across @ np.linalg.eigh(across.T @ across)[1][:, 1:]  # the two directions across the axis
+    lo, hi = float(t_all.min()), float(t_all.max())
+    width = max(sigma, (hi - lo) / 60.0)
+    n_bins = int(np.ceil((hi - lo) / width))
+    side_bins = max(3, int(np.ceil(_STEP_MIN_SIDE * n_bins)))
+    win_bins = max(side_bins, int(np.ceil(_STEP_WINDOW * n_bins)))
+    if n_bins < 2 * side_bins:
+        return 0.0, None
+    b = np.minimum(((t - lo) / width).astype(np.int64), n_bins - 1)
+    count = np.bincount(b, minlength=n_bins)
+    centres = lo + (np.arange(n_bins) + 0.5) * width
+    cuts = np.arange(side_bins, n_bins - side_bins + 1)  # cut c lies between bins c-1 and c
+    lo_b, hi_b = np.maximum(0, cuts - win_bins), np.minimum(n_bins, cuts + win_bins)
+    best, best_cut = 0.0, None
+    for values in (np.linalg.norm(across, axis=1), np.abs(uv[:, 0]), np.abs(uv[:, 1])):
+        prof = _bin_medians(values, b, count)
+        left = _window_lines(centres, prof, count, lo_b, cuts)
+        right = _window_lines(centres, prof, count, cuts, hi_b)
+        t_cut = lo + cuts * width
+        t_l, t_r = 0.5 * (centres[lo_b] + t_cut), 0.5 * (t_cut + centres[hi_b - 1])
+        (sl, il, el, okl), (sr, ir, er, okr) = left, right
+        jump_lr = (sr * t_r + ir) - (sl * t_r + il)  # right line vs left line, at the right window
+        jump_rl = (sr * t_l + ir) - (sl * t_l + il)  # ... and at the left window
+        jump = np.minimum(np.abs(jump_lr), np.abs(jump_rl))
+        size = np.maximum(sl * t_cut + il, sr * t_cut + ir)
+        valid = (
+            okl
+            & okr
+            & (np.sign(jump_lr) == np.sign(jump_rl))
+            & (jump >= np.maximum(sigma, _STEP_MIN_RELATIVE * size))
+        )
+        if not valid.any():
+            continue
+        step = np.where(valid, jump / (_STEP_Z * np.hypot(el, er) + 1e-12), 0.0)
+        j = int(np.argmax(step))
+        if step[j] > best:
+            best, best_cut = float(step[j]), float(t_cut[j])
+    if best_cut is None:
+        return 0.0, None
+    return best, (c, axis, best_cut)
+
+
+def _bin_medians(values: np.ndarray, bins: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """(B,) median of ``values`` per bin (0 for an empty bin, which the line fits skip)."""
+    order = np.lexsort((values, bins))
+    starts = np.concatenate([[0], np.cumsum(count)])
+    last = len(values) - 1
+    lower = values[order[np.clip(starts[:-1] + (count - 1) // 2, 0, last)]]
+    upper = values[order[np.clip(starts[:-1] + count // 2, 0, last)]]
+    return np.where(count > 0, 0.5 * (lower + upper), 0.0)
+
+
+def _window_lines(t: np.ndarray, r: np.ndarray, count: np.ndarray, a: np.ndarray, b: np.ndarray):
+    """Least-squares lines r = s t + i through the occupied bins of windows [a, b), all at once.
+
+    Returns (slope, intercept, RMS residual of the bins about the line, valid) per window; a window
+    is valid with at least 3 occupied bins and 10 points.
+    """
+    ok = (count > 0).astype(np.float64)
+    sums = [
+        np.concatenate([[0.0], np.cumsum(v)])
+        for v in (ok, ok * t, ok * t * t, ok * r, ok * t * r, ok * r * r)
+    ]
+    n, st, stt, sr, str_, srr = (s[b] - s[a] for s in sums)
+    points = np.concatenate([[0], np.cumsum(count)])
+    valid = (n >= 3) & (points[b] - points[a] >= 10)
+    n_ = np.maximum(n, 1.0)
+    den = n_ * stt - st * st
+    slope = np.where(np.abs(den) > 1e-30, (n_ * str_ - st * sr) / np.where(den == 0, 1.0, den), 0.0)
+    icpt = (sr - slope * st) / n_
+    sse = srr - 2 * slope * str_ - 2 * icpt * sr + slope**2 * stt + 2 * slope * icpt * st + n_ * icpt**2
+    rms = np.sqrt(np.maximum(sse, 0.0) / np.maximum(n_ - 2, 1.0))
+    return slope, icpt, rms, valid
+
+
+def _main_axis(centred: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(3,) unit axis of a segment: the direction most perpendicular to its normals when the segment is
+    mostly a side surface (a surface of revolution or an extrusion, however short), else its longest
+    principal direction."""
+    axis = np.linalg.eigh(normals.T @ normals)[1][:, 0]
+    for _ in range(2):  # end faces (normals along the axis) would tilt it: fit to the side only
+        side = normals[np.abs(normals @ axis) < np.sqrt(0.5)]
+        if len(side) < 10:
+            break
+        evals, evecs = np.linalg.eigh(side.T @ side)
+        axis = evecs[:, 0]
+    else:
+        if evals[0] < _SIDE_SURFACE * evals[1]:
+            return axis
+    return np.linalg.eigh(np.cov(centred.T))[1][:, -1]
+
+
+def _split_steps(
+    pts: np.ndarray, surface: _Surface, labels: np.ndarray, k_max: int, sigma: float
+) -> tuple[np.ndarray, list]:
+    """Cut segments at cross-section steps (strongest first) while fewer than k_max segments.
+
+    The profile is read from the input points (N, 3) of each segment (with their representative's
+    normal), which are several times denser than the representatives; the cut is applied to the
+    representatives (R,) ``labels``.
+    """
+    labels = labels.copy()
+    kept = surface.inv >= 0
+    p_pts, p_rep = pts[kept], surface.inv[kept]
+    found = []
+    while len(np.unique(labels)) < k_max:
+        best = (1.0, None, None)
+        point_labels = labels[p_rep]
+        for seg in np.unique(labels):
+            sel = point_labels == seg
+            step, plane = _best_step(p_pts[sel], surface.normals[p_rep[sel]], sigma)
+            if step > best[0]:
+                best = (step, seg, plane)
+        step, seg, plane = best
+        if seg is None:
+            break
+        c, axis, t_cut = plane
+        idx = np.flatnonzero(labels == seg)
+        labels[idx[(surface.reps[idx] - c) @ axis >= t_cut]] = labels.max() + 1
+        found.append(round(float(step), 2))
+    return labels, found
+
+
+def _refine(pieces: _Pieces, k_max: int, min_size: int) -> tuple[_Pieces, list[float]]:
+    """Split every segment but the largest into a few finer pieces and merge again.
+
+    An over-segment that straddles a junction (the wall under a handle's roots with the roots) can
+    join neither side convexly and so survives the first merging as a segment of its own; cut finer,
+    its wall pieces join the wall and its root pieces the handle.
+    """
+    labels = pieces.labels()
+    ids, counts = np.unique(labels, return_counts=True)
+    if len(ids) < 2:
+        return pieces, []
+    nxt = int(labels.max()) + 1
+    for seg in ids[np.argsort(-counts, kind="stable")][1:]:
+        idx = np.flatnonzero(labels == seg)
+        m = int(np.clip(len(idx) // _REFINE_SIZE, 2, 6))
+        if len(idx) < 4 * m:
+            continue
+        labels[idx] = nxt + _kmeans(pieces.surface.reps[idx], m, pieces.gen)
+        nxt += m
+    finer = _Pieces(pieces.surface, labels, pieces.deep, pieces.gen)
+    return finer, _merge_convex(finer, k_max, min_size)
+
+
+def _segment_convex(
+    pts: np.ndarray,
+    k_max: int,
+    gen: np.random.Generator,
+    sigma: float | None,
+    k0: int = 18,
+    steps: bool = True,
+) -> Segmentation:
+    surface = _surface(pts, sigma, gen)
+    sigma = surface.noise if sigma is None else sigma
+    pieces = _Pieces(surface, _kmeans(surface.reps, k0, gen), _DEEP * sigma, gen)
+    min_size = max(5, int(_MIN_PIECE * len(surface.reps)))
+    merges = _merge_convex(pieces, k_max, min_size)
+    refined = []
+    for _ in range(_REFINE_ROUNDS):
+        pieces, costs = _refine(pieces, k_max, min_size)
+        refined.append(costs)
+    rep_labels = _absorb(surface, pieces.labels(), _ABSORB * sigma)
+    found = []
+    if steps:
+        rep_labels, found = _split_steps(pts, surface, rep_labels, k_max, sigma)
+    labels = np.where(surface.inv >= 0, rep_labels[np.maximum(surface.inv, 0)], -1)
+    labels, k = _compact(labels)
+    return Segmentation(
+        labels=labels,
+        k=k,
+        mode="convex",
+        scores={"merge_costs": merges, "refine_costs": refined, "steps": found, "noise_m": sigma, "k0": k0},
+    )

@@ -1,0 +1,229 @@
+"""Tests of segmentation: the paper's GMM/MDL mode and the convexity mode, on synthetic labelled clouds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planner.errors import InputError, PointCloudError, UnitsError
+from planner.perception.segmentation import DEFAULT_MODE, MODES, Segmentation, mdl_score, segment
+
+SIGMA = 0.002
+
+
+# ----------------------------------------------------------------------------- synthetic labelled clouds
+def _cylinder(rng, n, r, z0, z1):
+    """Closed cylinder surface along z, area-uniform."""
+    side, cap = 2 * np.pi * r * (z1 - z0), np.pi * r * r
+    k = rng.multinomial(n, np.array([side, cap, cap]) / (side + 2 * cap))
+    th = rng.uniform(0, 2 * np.pi, k[0])
+    out = [np.c_[r * np.cos(th), r * np.sin(th), rng.uniform(z0, z1, k[0])]]
+    for m, z in ((k[1], z0), (k[2], z1)):
+        rr, th = r * np.sqrt(rng.uniform(0, 1, m)), rng.uniform(0, 2 * np.pi, m)
+        out.append(np.c_[rr * np.cos(th), rr * np.sin(th), np.full(m, z)])
+    return np.vstack(out)
+
+
+def _box(rng, n, half):
+    half = np.asarray(half, float)
+    areas = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]] * 2)
+    out = []
+    for f, m in enumerate(rng.multinomial(n, areas / areas.sum())):
+        p = rng.uniform(-1, 1, (m, 3)) * half
+        p[:, f % 3] = half[f % 3] * (1 if f < 3 else -1)
+        out.append(p)
+    return np.vstack(out)
+
+
+def _handle_arc(rng, n, centre, radius, tube):
+    """Half torus in the xz plane, bulging towards +x, outside a body whose wall is at x = centre[0]."""
+    phi, th = rng.uniform(-np.pi / 2, np.pi / 2, n), rng.uniform(0, 2 * np.pi, n)
+    ring = radius + tube * np.cos(th)
+    return np.c_[ring * np.cos(phi), tube * np.sin(th), ring * np.sin(phi)] + centre
+
+
+def _labelled(rng, parts, n):
+    """Concatenate part samplers with counts proportional to their area weights; add noise."""
+    weights = np.array([w for w, _ in parts], float)
+    pts, labels = [], []
+    for i, ((_, sample), m) in enumerate(
+        zip(parts, rng.multinomial(n, weights / weights.sum()), strict=True)
+    ):
+        p = sample(m)
+        pts.append(p)
+        labels.append(np.full(len(p), i))
+    p = np.vstack(pts)
+    return p + rng.normal(0.0, SIGMA, p.shape), np.concatenate(labels)
+
+
+def mug(rng, n=4000):
+    """Solid cylinder body (r 4 cm, h 10 cm) and a C handle (reach 3 cm, tube 6 mm); as for a mesh union,
+    the handle's surface inside the body is not sampled."""
+
+    def arc(m):
+        p = _handle_arc(rng, m, [0.036, 0, 0.05], 0.03, 0.006)
+        return p[np.hypot(p[:, 0], p[:, 1]) > 0.04]
+
+    body = (2 * np.pi * 0.04 * 0.1 + 2 * np.pi * 0.04**2, lambda m: _cylinder(rng, m, 0.04, 0.0, 0.1))
+    return _labelled(rng, [body, (2 * np.pi * 0.006 * np.pi * 0.03, arc)], n)
+
+
+def hammer(rng, n=4000):
+    """Cylinder handle along z and a box head across its top end."""
+    handle = (2 * np.pi * 0.012 * 0.22, lambda m: _cylinder(rng, m, 0.012, 0.0, 0.22))
+    head = (
+        2 * (0.1 * 0.03 * 2 + 0.03 * 0.03),
+        lambda m: _box(rng, m, [0.05, 0.015, 0.015]) + [0.01, 0, 0.235],
+    )
+    return _labelled(rng, [handle, head], n)
+
+
+def sponge(rng, n=4000):
+    return _labelled(rng, [(1.0, lambda m: _box(rng, m, [0.055, 0.036, 0.015]))], n)
+
+
+def blobs(rng, centres, n=900, scale=0.01):
+    pts = np.vstack([rng.normal(c, scale, (n, 3)) for c in centres])
+    return pts, np.repeat(np.arange(len(centres)), n)
+
+
+def best_ious(true: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """For every true part, the best IoU over the segments."""
+    out = []
+    for t in np.unique(true):
+        ious = [
+            np.sum((true == t) & (labels == s)) / np.sum((true == t) | (labels == s))
+            for s in np.unique(labels)
+        ]
+        out.append(max(ious))
+    return np.array(out)
+
+
+# ----------------------------------------------------------------------------- MDL and the paper's mode
+def test_mdl_formula_written_in_the_docstring():
+    n, ll = 1000, -1234.5
+    one = -ll + 4.5 * np.log(n / 12) + 0.5 * np.log(n / 12) + 5.0
+    assert mdl_score(ll, [1.0], n) == pytest.approx(one)
+    two = -ll + 4.5 * (np.log(n * 0.9 / 12) + np.log(n * 0.1 / 12)) + np.log(n / 12) + 10.0
+    assert mdl_score(ll, [0.9, 0.1], n) == pytest.approx(two)
+    # a small component costs less to code than a big one, unlike BIC
+    assert mdl_score(ll, [0.99, 0.01], n) < mdl_score(ll, [0.5, 0.5], n)
+
+
+def test_mdl_picks_one_component_for_one_blob():
+    rng = np.random.default_rng(0)
+    pts = rng.multivariate_normal([0, 0, 0], np.diag([0.03, 0.02, 0.01]) ** 2, 3000)
+    seg = segment(pts, mode="gmm", rng=1)
+    assert seg.k == 1
+    assert seg.scores["mdl"][1] < min(seg.scores["mdl"][2], seg.scores["mdl"][3])
+
+
+def test_mdl_picks_three_components_for_three_separated_blobs():
+    rng = np.random.default_rng(1)
+    pts, true = blobs(rng, [[0, 0, 0], [0.08, 0, 0], [0, 0.08, 0.02]])
+    seg = segment(pts, mode="gmm", rng=2)
+    assert seg.k == 3
+    assert np.all(best_ious(true, seg.labels) > 0.95)
+
+
+def test_gmm_marks_far_points_as_outliers():
+    rng = np.random.default_rng(2)
+    pts, _ = blobs(rng, [[0, 0, 0], [0.08, 0, 0]])
+    far = np.array([[0.5, 0.5, 0.5], [-0.4, 0.3, -0.5], [0.5, -0.5, 0.2]])
+    seg = segment(np.vstack([pts, far]), mode="gmm", rng=0)
+    assert np.all(seg.labels[-3:] == -1)
+    assert np.mean(seg.labels[:-3] >= 0) > 0.99
+
+
+# ----------------------------------------------------------------------------- the default (convex) mode
+def test_default_mode_is_the_convex_mode():
+    assert DEFAULT_MODE == "convex" and set(MODES) == {"convex", "gmm"}
+
+
+def test_convex_mode_separates_a_cylinder_and_its_handle():
+    handle = []
+    for seed in range(4):
+        pts, true = mug(np.random.default_rng(seed))
+        seg = segment(pts, rng=seed)
+        assert seg.k in (2, 3)
+        body_iou, handle_iou = best_ious(true, seg.labels)
+        assert body_iou > 0.9
+        handle.append(handle_iou)
+    # the border at the handle's roots varies from cloud to cloud; most clouds give a clean handle
+    assert sum(h > 0.7 for h in handle) >= 3, handle
+    assert np.median(handle) > 0.75, handle
+
+
+def test_convex_mode_separates_handle_and_head_of_a_hammer():
+    rng = np.random.default_rng(3)
+    pts, true = hammer(rng)
+    seg = segment(pts, rng=0)
+    assert 2 <= seg.k <= 3
+    assert np.all(best_ious(true, seg.labels) > 0.8)
+
+
+def test_convex_mode_keeps_a_box_whole():
+    ks = [segment(sponge(np.random.default_rng(seed))[0], rng=seed).k for seed in range(5)]
+    assert sum(k == 1 for k in ks) >= 4, ks
+
+
+def test_convex_mode_is_scale_free():
+    rng = np.random.default_rng(5)
+    pts, _ = mug(rng)
+    a = segment(pts, rng=0)
+    b = segment(2.0 * pts, rng=0)  # x2 is exact in floating point; the noise is estimated from the data
+    np.testing.assert_array_equal(a.labels, b.labels)
+    assert b.scores["noise_m"] == pytest.approx(2.0 * a.scores["noise_m"], rel=1e-6)
+
+
+def test_convex_mode_marks_isolated_points_as_outliers():
+    rng = np.random.default_rng(6)
+    pts, _ = mug(rng)
+    far = np.array([[0.3, 0.3, 0.3], [-0.3, 0.2, 0.5], [0.25, -0.3, -0.2]])
+    seg = segment(np.vstack([pts, far]), rng=0)
+    assert np.all(seg.labels[-3:] == -1)
+    assert np.mean(seg.labels[:-3] >= 0) > 0.99
+
+
+# ----------------------------------------------------------------------------- contract of both modes
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("k_max", [1, 2, 3])
+def test_labels_are_in_range_and_k_never_exceeds_k_max(mode, k_max):
+    rng = np.random.default_rng(7)
+    pts, _ = blobs(rng, [[0, 0, 0], [0.08, 0, 0], [0, 0.08, 0], [0.08, 0.08, 0]], n=300)
+    seg = segment(pts, k_max=k_max, mode=mode, rng=0)
+    assert isinstance(seg, Segmentation) and seg.mode == mode
+    assert 1 <= seg.k <= k_max
+    assert seg.labels.shape == (len(pts),) and seg.labels.dtype == np.int64
+    assert seg.labels.min() >= -1 and seg.labels.max() == seg.k - 1
+    assert set(np.unique(seg.labels[seg.labels >= 0])) == set(range(seg.k))
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_same_seed_same_labels(mode):
+    rng = np.random.default_rng(8)
+    pts, _ = mug(rng, n=2500)
+    a = segment(pts, mode=mode, rng=11)
+    b = segment(pts, mode=mode, rng=np.random.default_rng(11))
+    np.testing.assert_array_equal(a.labels, b.labels)
+
+
+@pytest.mark.parametrize(
+    "points, kwargs, error",
+    [
+        (np.full((50, 3), np.nan), {}, PointCloudError),
+        (np.zeros((5, 3)), {}, PointCloudError),
+        (np.zeros((50, 2)), {}, PointCloudError),
+        (np.c_[np.linspace(0, 1, 50), np.zeros(50), np.zeros(50)], {}, PointCloudError),
+        (np.random.default_rng(0).normal(0, 1000, (50, 3)), {}, UnitsError),
+        (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"mode": "spectral"}, InputError),
+        (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"k_max": 0}, InputError),
+        (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"sigma": -0.001}, InputError),
+        (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"bogus": 1}, InputError),
+        (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"k0": 0}, InputError),
+        (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"mode": "gmm", "n_init": 0}, InputError),
+    ],
+)
+def test_bad_input_raises_typed_errors(points, kwargs, error):
+    with pytest.raises(error):
+        segment(points, **kwargs)
