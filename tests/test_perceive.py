@@ -1,0 +1,82 @@
+"""``planner.perceive``: the whole perception pipeline on built-in objects and on bad input."""
+
+import numpy as np
+import pytest
+
+import planner
+from planner.errors import PointCloudError, UnitsError
+from planner.perception.primitives import PRIMITIVES
+from sim.objects import make_object
+from sim.sensors import laser
+
+
+@pytest.fixture(scope="module")
+def mug_model():
+    obj = make_object("mug")
+    cloud = laser(obj, 5000, rng=3)
+    return obj, cloud, planner.perceive(cloud.points, rng=0)
+
+
+def test_mug_has_a_body_and_a_handle(mug_model):
+    obj, cloud, model = mug_model
+    assert 2 <= model.k <= 3
+    assert model.labels.shape == (len(cloud.points),)
+    assert set(np.unique(model.labels)) <= set(range(-1, model.k))
+    # The largest part is the body: most of its points are body points, and it is a round primitive.
+    body = model.parts[0]
+    body_label = obj.part_names.index("body")
+    assert np.mean(cloud.labels[body.point_indices] == body_label) > 0.9
+    assert body.primitive in ("cylinder", "ellipsoid", "tapered_cylinder")
+    # Some part is made mostly of handle points.
+    handle_label = obj.part_names.index("handle")
+    purity = [np.mean(cloud.labels[p.point_indices] == handle_label) for p in model.parts[1:]]
+    assert max(purity) > 0.8
+    for part in model.parts:
+        assert part.primitive in PRIMITIVES
+        assert part.fit_error < 0.004
+        np.testing.assert_array_equal(part.points, cloud.points[part.point_indices])
+    assert model.parts[0].descriptor.volume_fraction > 0.7
+
+
+def test_to_dict_has_the_stable_json_names(mug_model):
+    doc = mug_model[2].to_dict()
+    assert doc["k"] == len(doc["parts"])
+    for part in doc["parts"]:
+        assert {"primitive", "superquadric", "n_points"} <= set(part)
+        assert planner.Superquadric.from_dict(part["superquadric"]).scale.shape == (3,)
+
+
+def test_same_seed_same_model():
+    cloud = laser(make_object("hammer"), 3000, rng=1)
+    a = planner.perceive(cloud.points, rng=7)
+    b = planner.perceive(cloud.points, rng=7)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    for pa, pb in zip(a.parts, b.parts, strict=True):
+        np.testing.assert_array_equal(pa.superquadric.scale, pb.superquadric.scale)
+
+
+def test_paper_mode_is_available():
+    cloud = laser(make_object("bottle"), 3000, rng=1)
+    model = planner.perceive(cloud.points, rng=0, segmentation="gmm")
+    assert model.segmentation == "gmm" and 1 <= model.k <= 3
+
+
+def test_a_flat_cloud_is_a_flat_box():
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-0.05, 0.05, 2000), rng.uniform(-0.03, 0.03, 2000), np.zeros(2000)])
+    model = planner.perceive(pts, rng=0)
+    assert model.k == 1 and model.parts[0].primitive == "flat_box"
+
+
+@pytest.mark.parametrize(
+    "points, error",
+    [
+        (np.zeros((0, 3)), PointCloudError),
+        (np.full((100, 3), np.nan), PointCloudError),
+        (np.random.default_rng(0).normal(size=(20, 3)) * 0.01, PointCloudError),  # too few
+        (np.random.default_rng(0).normal(size=(500, 3)) * 50.0, UnitsError),
+    ],
+)
+def test_bad_input(points, error):
+    with pytest.raises(error):
+        planner.perceive(points)
