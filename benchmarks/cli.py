@@ -17,7 +17,10 @@ import numpy as np
 
 from planner.errors import GeonGraspError, InputError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "DEFAULT_KB"]
+
+#: Knowledge base shipped with the package, learned from the default protocol's demonstrations.
+DEFAULT_KB = Path(__file__).resolve().parents[1] / "assets" / "kb" / "default.json"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -215,7 +218,114 @@ def _add_trial(sub) -> None:
     p.set_defaults(func=cmd_trial)
 
 
-COMMANDS = [_add_perceive, _add_trial]
+def cmd_demos(args) -> tuple[dict, str]:
+    from benchmarks.learning_pipeline import generate_demos
+
+    variants = range(args.variants) if args.variants is not None else (0,)
+    n = generate_demos(
+        args.protocol, args.objects, args.subjects, args.trials, args.seed, args.out, variants=variants
+    )
+    return {"demonstrations": n, "out": str(args.out)}, f"wrote {n} demonstrations to {args.out}"
+
+
+def _add_demos(sub) -> None:
+    p = sub.add_parser("demos", help="generate human-like grasp demonstrations under a protocol")
+    p.add_argument(
+        "--protocol", type=Path, default=None, help="protocol JSON (default: assets/protocols/default.json)"
+    )
+    p.add_argument("--objects", default="daily", help="'daily' or categories: mug,pan or mug/2")
+    p.add_argument(
+        "--variants", type=int, default=None, help="shape variants 0..N-1 of each category (default 1)"
+    )
+    p.add_argument("--subjects", type=int, default=None, help="subjects (default: the protocol's)")
+    p.add_argument(
+        "--trials", type=int, default=None, help="trials per subject, task and object (default: protocol's)"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True, help="demonstrations file to write (JSON Lines)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demos)
+
+
+def cmd_learn(args) -> tuple[dict, str]:
+    from benchmarks.learning_pipeline import learn
+
+    kb, models = learn(args.demos, args.out, seed=args.seed, sensor=args.sensor)
+    doc = {
+        "out": str(args.out),
+        "objects": [
+            {"object": key, "k": m.k, "primitives": [p.primitive for p in m.parts]}
+            for key, m in models.items()
+        ],
+    }
+    return doc, f"learned {len(models)} object(s) into {args.out}"
+
+
+def _add_learn(sub) -> None:
+    p = sub.add_parser("learn", help="learn a knowledge base from demonstrations")
+    p.add_argument("demos", type=Path, help="demonstrations (JSON Lines, geongrasp.demo/1)")
+    p.add_argument("--out", type=Path, required=True, help="knowledge base JSON to write")
+    p.add_argument(
+        "--sensor", default="laser", choices=["laser", "inhand"], help="how the learner sees objects"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_learn)
+
+
+def cmd_plan(args) -> tuple[dict, str]:
+    from benchmarks.learning_pipeline import posterior_for
+
+    if args.task not in ("place", "lift", "pour"):
+        raise InputError(f"unknown task {args.task!r}; accepted: place, lift, pour")
+    kb = args.kb if args.kb is not None else DEFAULT_KB
+    if not Path(kb).is_file():
+        raise InputError(
+            f"no knowledge base at {kb}; make one with 'geongrasp learn DEMOS --out KB' and pass --kb"
+        )
+    doc = posterior_for(source_points(args), args.task, kb, seed=args.seed)
+    lines = [f"task {doc['task']}: MAP part {doc['map_part']}"]
+    for e in doc["posterior"]:
+        lines.append(f"  part {e['part']}: {e['primitive']:<16} P = {e['probability']:.3f}")
+    return doc, "\n".join(lines)
+
+
+def _add_plan(sub) -> None:
+    p = sub.add_parser(
+        "plan", help="the most probable part to grasp for a task (Bayes over a knowledge base)"
+    )
+    _add_source_args(p)
+    p.add_argument("--task", required=True, help="place, lift or pour")
+    p.add_argument("--kb", type=Path, default=None, help="knowledge base JSON (default: the shipped one)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_plan)
+
+
+def cmd_demo(args) -> tuple[dict, str]:
+    from benchmarks.demo import run_demo
+
+    res = run_demo(args.out, seed=args.seed, progress=progress)
+    text = (
+        f"region accuracy {res['region_accuracy']:.3f} over {len(res['rows'])} object x task "
+        f"(held-out categories {res['held_out_accuracy']:.3f}); per task "
+        + ", ".join(f"{t} {v:.2f}" for t, v in res["per_task"].items())
+        + f"; {res['wall_s']:.0f} s; files in {args.out}"
+    )
+    return res, text
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="the main job on the built-in objects: demonstrate, learn, plan, report")
+    p.add_argument(
+        "--out", type=Path, default=Path("out/demo"), help="folder for demos, knowledge base, report"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo)
+
+
+COMMANDS = [_add_demo, _add_perceive, _add_demos, _add_learn, _add_plan, _add_trial]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,157 @@
+"""Glue of the learning commands: demonstrations from a protocol, a knowledge base from demonstrations,
+and the part posterior of a point cloud (what ``geongrasp demos``, ``learn`` and ``plan`` call).
+
+Object references in demonstrations are resolved here (``planner`` cannot import ``sim``): a built-in
+object is scanned with a simulated sensor (seeded from the run's seed and the object's name, so a run
+is reproducible), a mesh file is loaded and scanned, a points file is read; the cloud goes through
+``planner.perceive`` and the learner sees only the perceived parts.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from planner.errors import DemonstrationError, InputError
+from planner.learning.demonstrations import ObjectRef, read_demonstrations, write_demonstrations
+from planner.learning.inference import part_posterior
+from planner.learning.knowledge import KnowledgeBase, learn_knowledge
+from planner.perception.model import ObjectModel
+from planner.perception.points import as_points, read_points
+from sim.demonstrator import DEFAULT_PROTOCOL, generate_demonstrations, load_protocol
+from sim.objects import CATEGORIES, DailyObject, make_object, object_set
+
+__all__ = [
+    "LEARN_SENSOR",
+    "LEARN_POINTS",
+    "resolve_objects",
+    "object_cloud",
+    "perceive_ref",
+    "generate_demos",
+    "learn",
+    "posterior_for",
+]
+
+#: Sensor used to see demonstrated objects when learning, and its point count.
+LEARN_SENSOR = "laser"
+LEARN_POINTS = 3000
+
+
+def resolve_objects(objects: str | Sequence, variants: Sequence[int] = (0,)) -> list[DailyObject]:
+    """Objects from a set name (``"daily"``), category names (``"mug"``, ``"mug/2"``) or DailyObjects.
+
+    Raises:
+        InputError: an unknown set or category.
+    """
+    if isinstance(objects, str):
+        if objects == "daily":
+            return object_set("daily", variants=list(variants))
+        objects = [s for s in objects.split(",") if s]
+    out = []
+    for o in objects:
+        if isinstance(o, DailyObject):
+            out.append(o)
+            continue
+        cat, _, var = str(o).partition("/")
+        if cat not in CATEGORIES:
+            raise InputError(
+                f"unknown object {o!r}; built-in categories: {', '.join(CATEGORIES)} (or the set 'daily')"
+            )
+        out.extend(make_object(cat, int(v)) for v in ([var] if var else variants))
+    return out
+
+
+def _seed_for(seed: int, key: str) -> np.random.Generator:
+    return np.random.default_rng([int(seed), zlib.crc32(key.encode())])
+
+
+def object_cloud(ref: ObjectRef, *, seed: int, sensor: str = LEARN_SENSOR, n_points: int = LEARN_POINTS):
+    """A point cloud of a referenced object: (N, 3) points, metres, and (N,) part labels or None."""
+    from sim.sensors import SENSORS
+
+    rng = _seed_for(seed, ref.key)
+    if ref.kind == "daily":
+        if ref.category not in CATEGORIES:
+            raise DemonstrationError(f"object {ref.key}: unknown category; built-in: {', '.join(CATEGORIES)}")
+        pc = SENSORS[sensor](make_object(ref.category, ref.variant), n_points, rng=rng)
+        return pc.points, pc.labels
+    if ref.kind == "mesh":
+        from sim.meshes import load_mesh
+
+        pc = SENSORS[sensor](load_mesh(ref.path), n_points, rng=rng)
+        return pc.points, None
+    return as_points(read_points(ref.path)), None
+
+
+def perceive_ref(ref: ObjectRef, *, seed: int, sensor: str = LEARN_SENSOR) -> ObjectModel:
+    """``perceive`` on a sensor cloud of the referenced object (seeded by ``seed`` and the object)."""
+    from planner.perception.perceive import perceive
+
+    points, _ = object_cloud(ref, seed=seed, sensor=sensor)
+    return perceive(points, rng=_seed_for(seed, "perceive:" + ref.key))
+
+
+def generate_demos(
+    protocol_path: str | Path | None,
+    objects: str | Sequence,
+    subjects: int | None,
+    trials: int | None,
+    seed: int,
+    out_path: str | Path,
+    *,
+    variants: Sequence[int] = (0,),
+    sampling: str = "quota",
+) -> int:
+    """Write demonstrations of ``objects`` under a protocol (default protocol if None); returns the count."""
+    protocol = load_protocol(protocol_path or DEFAULT_PROTOCOL)
+    demos = generate_demonstrations(
+        protocol,
+        resolve_objects(objects, variants),
+        rng=seed,
+        subjects=subjects,
+        trials=trials,
+        sampling=sampling,
+    )
+    return write_demonstrations(out_path, demos)
+
+
+def learn(
+    demos_path: str | Path,
+    out_kb_path: str | Path | None,
+    *,
+    seed: int = 0,
+    alpha: float = 1.0,
+    sensor: str = LEARN_SENSOR,
+):
+    """Learn a knowledge base from a demonstrations file and write it (if ``out_kb_path``).
+
+    Returns:
+        (KnowledgeBase, {object key: ObjectModel}) — the models are what the learner perceived.
+    """
+    demos = read_demonstrations(demos_path)
+    keys = dict.fromkeys(d.object for d in demos)
+    models = {ref.key: perceive_ref(ref, seed=seed, sensor=sensor) for ref in keys}
+    kb = learn_knowledge(demos, models, alpha=alpha)
+    if out_kb_path is not None:
+        kb.save(out_kb_path)
+    return kb, models
+
+
+def posterior_for(
+    points, task: str, kb: KnowledgeBase | str | Path, *, seed: int = 0, model: ObjectModel | None = None
+) -> dict:
+    """Part posterior of a point cloud for a task, as DESIGN's plan JSON (``task``, ``posterior``,
+    ``map_part``) plus ``grasp_types`` and ``evidence``; ``perceive`` runs unless ``model`` is given."""
+    from planner.perception.perceive import perceive
+
+    if not isinstance(kb, KnowledgeBase):
+        kb = KnowledgeBase.load(kb)
+    if model is None:
+        model = perceive(as_points(points), rng=seed)
+    out = part_posterior(model, task, kb).to_dict()
+    for entry in out["posterior"]:
+        entry["n_points"] = int(len(model.parts[entry["part"]].points))
+    return out
