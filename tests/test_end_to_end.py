@@ -1,0 +1,76 @@
+"""End to end through the command line: demonstrate, learn, plan; and the main job."""
+
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks.cli import main
+from benchmarks.demo import segment_semantics
+from sim.objects import make_object
+from sim.sensors import laser
+
+
+def run(argv, capsys):
+    code = main(argv)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def kb_path(tmp_path_factory):
+    d = tmp_path_factory.mktemp("learn")
+    demos, kb = d / "demos.jsonl", d / "kb.json"
+    assert main(["demos", "--objects", "mug,pan,hammer", "--out", str(demos), "--json"]) == 0
+    assert main(["learn", str(demos), "--out", str(kb), "--json"]) == 0
+    return kb
+
+
+def test_plan_picks_the_handle_of_an_unseen_mug_to_pour(kb_path, tmp_path, capsys):
+    obj = make_object("mug", 4)
+    cloud = laser(obj, 4000, rng=11)
+    path = tmp_path / "mug.npy"
+    np.save(path, cloud.points)
+    code, out, err = run(
+        ["plan", "--points", str(path), "--task", "pour", "--kb", str(kb_path), "--json"], capsys
+    )
+    assert code == 0, err
+    doc = json.loads(out)
+    assert {"task", "posterior", "map_part"} <= set(doc)
+    assert pytest.approx(sum(e["probability"] for e in doc["posterior"])) == 1.0
+    from planner.perception.perceive import perceive
+
+    model = perceive(cloud.points, rng=0)  # the plan command's own seed: the same segmentation
+    sem = segment_semantics([p.point_indices for p in model.parts], cloud.labels, obj.part_names)
+    assert sem[doc["map_part"]] == "handle"
+
+
+def test_learning_commands_refuse_bad_files(tmp_path, capsys):
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text("{not json\n")
+    code, out, err = run(["learn", str(bad), "--out", str(tmp_path / "kb.json")], capsys)
+    assert code == 2 and "not JSON" in err and len(err.strip().splitlines()) == 1
+    kb = tmp_path / "kb.json"
+    kb.write_text('{"schema": "something.else/9"}')
+    code, out, err = run(["plan", "--object", "mug", "--task", "pour", "--kb", str(kb)], capsys)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    code, out, err = run(
+        ["demos", "--protocol", str(tmp_path / "none.json"), "--out", str(tmp_path / "d")], capsys
+    )
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    code, out, err = run(["demos", "--objects", "teapot", "--out", str(tmp_path / "d")], capsys)
+    assert code == 2 and "teapot" in err
+    code, out, err = run(["plan", "--object", "mug", "--task", "juggle"], capsys)
+    assert code == 2 and "juggle" in err
+
+
+def test_demo_main_job(tmp_path, capsys):
+    code, out, err = run(["demo", "--out", str(tmp_path), "--json"], capsys)
+    assert code == 0, err
+    doc = json.loads(out)
+    assert (tmp_path / "report.json").is_file() and (tmp_path / "kb.json").is_file()
+    assert len(doc["rows"]) == 39
+    # Chance is about 0.4 (2–3 parts per object); the learned planner does far better.
+    assert doc["region_accuracy"] >= 0.75
+    # Held-out categories (jug, cup) are planned through familiar parts only.
+    assert doc["held_out_accuracy"] >= 0.5
