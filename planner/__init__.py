@@ -36,6 +36,12 @@ __all__ = [
     "perceive",
     "OccupancyGrid",
     "segment",
+    "Demonstration",
+    "read_demonstrations",
+    "KnowledgeBase",
+    "learn_knowledge",
+    "part_posterior",
+    "PartPosterior",
 ]
 
 # Heavier modules load on first use so that `import planner` stays cheap.
@@ -45,6 +51,12 @@ _LAZY = {
     "perceive": "planner.perception.perceive",
     "OccupancyGrid": "planner.perception.occupancy",
     "segment": "planner.perception.segmentation",
+    "Demonstration": "planner.learning",
+    "read_demonstrations": "planner.learning",
+    "KnowledgeBase": "planner.learning",
+    "learn_knowledge": "planner.learning",
+    "part_posterior": "planner.learning",
+    "PartPosterior": "planner.learning",
 }
 
 
