@@ -26,23 +26,27 @@ def kb_path(tmp_path_factory):
     return kb
 
 
-def test_plan_picks_the_handle_of_an_unseen_mug_to_pour(kb_path, tmp_path, capsys):
-    obj = make_object("mug", 4)
-    cloud = laser(obj, 4000, rng=11)
-    path = tmp_path / "mug.npy"
-    np.save(path, cloud.points)
-    code, out, err = run(
-        ["plan", "--points", str(path), "--task", "pour", "--kb", str(kb_path), "--json"], capsys
-    )
-    assert code == 0, err
-    doc = json.loads(out)
-    assert {"task", "posterior", "map_part"} <= set(doc)
-    assert pytest.approx(sum(e["probability"] for e in doc["posterior"])) == 1.0
+def test_plan_picks_the_handle_of_unseen_mugs_to_pour(kb_path, tmp_path, capsys):
     from planner.perception.perceive import perceive
 
-    model = perceive(cloud.points, rng=0)  # the plan command's own seed: the same segmentation
-    sem = segment_semantics([p.point_indices for p in model.parts], cloud.labels, obj.part_names)
-    assert sem[doc["map_part"]] == "handle"
+    hits = []
+    for variant in (3, 4, 5, 6):
+        obj = make_object("mug", variant)
+        cloud = laser(obj, 4000, rng=11)
+        path = tmp_path / f"mug{variant}.npy"
+        np.save(path, cloud.points)
+        argv = ["plan", "--points", str(path), "--task", "pour", "--kb", str(kb_path), "--json"]
+        code, out, err = run(argv, capsys)
+        assert code == 0, err
+        doc = json.loads(out)
+        assert {"task", "posterior", "map_part"} <= set(doc)
+        assert pytest.approx(sum(e["probability"] for e in doc["posterior"])) == 1.0
+        model = perceive(cloud.points, rng=0)  # the plan command's own seed: the same segmentation
+        sem = segment_semantics([p.point_indices for p in model.parts], cloud.labels, obj.part_names)
+        hits.append(sem[doc["map_part"]] == "handle")
+    # People pour from a mug by its handle (the default protocol); one miss in four is allowed for a
+    # segmentation that splits a handle badly.
+    assert sum(hits) >= 3, hits
 
 
 def test_learning_commands_refuse_bad_files(tmp_path, capsys):
