@@ -197,7 +197,7 @@ def test_unknown_deformation_is_refused():
 @pytest.mark.parametrize("which", ["radial", "euclidean"])
 @pytest.mark.parametrize("shape", [(0.5, 1.4), (0.2, 0.9), (1.0, 1.0)])
 def test_residual_jacobians_match_finite_differences(which, shape):
-    from planner.perception import fitting as F
+    from planner.perception import _batch as F
 
     rng = np.random.default_rng(109)
     batch = F._Batch(

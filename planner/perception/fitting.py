@@ -16,8 +16,10 @@ Pipeline of :func:`fit_superquadric_result` (undeformed model, all in normalised
 
 Every LM iteration re-weights the points by the EM step of a Gaussian-uniform mixture (EMS, Liu et
 al., CVPR 2022): an inlier's residual is Gaussian, an outlier is uniform over the cloud's bounding box.
-Tapering and bending (``deform``) are added afterwards with a finite-difference LM on the flat
-parameter vector of :func:`pack_params` / :func:`unpack_params`.
+Tapering and bending (``deform``) are added afterwards by :mod:`planner.perception.deformation`
+(a score test decides whether a mode is worth fitting; a 13-parameter LM with a semi-analytic
+Jacobian fits it). The kernels live beside their concepts: batched residuals and Jacobians in
+``_batch``, the LM over hypotheses in ``_lm``, the outlier model in ``outliers``.
 
 Figures: ``python -m benchmarks.bench_superquadric`` (see its docstring for the protocol).
 """
@@ -31,6 +33,17 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from planner.errors import InputError
+from planner.perception._batch import (
+    EPS_BOUNDS,
+    _Batch,
+    _concat,
+    _euclidean_residual,
+    _exp_rotation,
+    _noise_bias,
+)
+from planner.perception._lm import _lm
+from planner.perception.deformation import fit_deformation
+from planner.perception.outliers import _ellipsoid_area, _inliers, _OutlierModel
 from planner.perception.points import as_points
 from planner.perception.superquadric import Superquadric, surface_distance
 
@@ -46,8 +59,6 @@ __all__ = [
 
 #: Accepted values of ``deform``.
 DEFORM_MODES = ("none", "taper", "bend", "auto")
-#: Bounds of the shape exponents while fitting.
-EPS_BOUNDS = (0.1, 2.0)
 #: Shape exponents the hypotheses start from: round and boxy.
 _EPS_STARTS = ((1.0, 1.0), (0.3, 0.3))
 
@@ -118,352 +129,10 @@ def unpack_params(
     )
 
 
-def _exp_rotation(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices from rotation vectors, (..., 3) -> (..., 3, 3) (Rodrigues)."""
-    w = np.asarray(w, dtype=float)
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    k = np.zeros(w.shape[:-1] + (3, 3))
-    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    k = k - np.swapaxes(k, -1, -2)
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe**2)
-    return np.eye(3) + a * k + b * (k @ k)
-
-
 def _log_rotation(r: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     return Rotation.from_matrix(r).as_rotvec()
-
-
-# --------------------------------------------------------------------------------------------------
-# Batched radial residual and its analytic Jacobian (undeformed model)
-
-
-@dataclass
-class _Batch:
-    """H hypotheses in normalised units: scale (H, 3), shape (H, 2), rotation (H, 3, 3), centre (H, 3),
-    and each one's noise model: inlier residual sigma (H,) and outlier fraction w0 (H,), NaN if unknown."""
-
-    scale: np.ndarray
-    shape: np.ndarray
-    rotation: np.ndarray
-    centre: np.ndarray
-    sigma: np.ndarray
-    w0: np.ndarray
-
-    def take(self, idx) -> _Batch:
-        return _Batch(*(x[idx] for x in _fields(self)))
-
-    def where(self, mask: np.ndarray, other: _Batch) -> _Batch:
-        """Hypotheses of ``other`` where mask (H,) is True, of self elsewhere."""
-        return _Batch(
-            *(
-                np.where(mask.reshape((-1,) + (1,) * (x.ndim - 1)), y, x)
-                for x, y in zip(_fields(self), _fields(other), strict=True)
-            )
-        )
-
-
-@dataclass
-class _LogF:
-    """log F and its parts at canonical points (H, N): lx, ly = log (x/a1)^(2/e2), log (y/a2)^(2/e2);
-    lz = log (z/a3)^(2/e1); la = log(e^lx + e^ly); lg = (e2/e1) la; lf = log F = log(e^lg + e^lz);
-    the shares ux = e^(lx - la), uy = e^(ly - la), wg = e^(lg - lf), wz = e^(lz - lf)."""
-
-    lx: np.ndarray
-    ly: np.ndarray
-    lz: np.ndarray
-    la: np.ndarray
-    lg: np.ndarray
-    lf: np.ndarray
-    ux: np.ndarray
-    uy: np.ndarray
-    wg: np.ndarray
-    wz: np.ndarray
-
-
-def _log_sum(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """log(e^x + e^y) and the shares e^x, e^y of the sum, with one exp and one log1p."""
-    t = np.exp(-np.abs(x - y))
-    inv = 1.0 / (1.0 + t)
-    x_big = x >= y
-    return np.maximum(x, y) + np.log1p(t), np.where(x_big, inv, t * inv), np.where(x_big, t * inv, inv)
-
-
-def _log_f(q: np.ndarray, b: _Batch) -> _LogF:
-    e1, e2 = b.shape[:, 0:1], b.shape[:, 1:2]
-    lsq = 2.0 * (np.log(np.maximum(np.abs(q), 1e-150)) - np.log(b.scale)[:, None, :])
-    lx, ly, lz = lsq[..., 0] / e2, lsq[..., 1] / e2, lsq[..., 2] / e1
-    la, ux, uy = _log_sum(lx, ly)
-    lg = (e2 / e1) * la
-    lf, wg, wz = _log_sum(lg, lz)
-    return _LogF(lx, ly, lz, la, lg, lf, ux, uy, wg, wz)
-
-
-def _dlogf_dq(q: np.ndarray, t: _LogF, b: _Batch) -> np.ndarray:
-    """Gradient of log F with respect to canonical points, (H, N, 3)."""
-    two_e1 = 2.0 / b.shape[:, 0:1]
-    safe = np.where(np.abs(q) < 1e-150, 1e-150, q)
-    share = np.stack([t.wg * t.ux, t.wg * t.uy, t.wz], -1)
-    return two_e1[..., None] * share / safe
-
-
-def _dlogf_dshape(t: _LogF, b: _Batch) -> np.ndarray:
-    """Derivatives of log F with respect to (a1, a2, a3, e1, e2) at fixed canonical points, (H, N, 5)."""
-    a = b.scale[:, None, :]
-    e1 = b.shape[:, 0:1]
-    wg, wz, ux, uy = t.wg, t.wz, t.ux, t.uy
-    two_e1 = 2.0 / e1
-    return np.stack(
-        [
-            -two_e1 * wg * ux / a[..., 0],
-            -two_e1 * wg * uy / a[..., 1],
-            -two_e1 * wz / a[..., 2],
-            -(wg * t.lg + wz * t.lz) / e1,
-            wg * (t.la - ux * t.lx - uy * t.ly) / e1,
-        ],
-        -1,
-    )
-
-
-def _residual(p: np.ndarray, b: _Batch, *, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    """Radial residuals (H, N) of points p (N, 3) and, optionally, the Jacobian (H, N, 11).
-
-    Jacobian columns: d/d scale (3), d/d shape (2), d/d local rotation vector (3), d/d centre (3).
-    """
-    q = (p[None] - b.centre[:, None, :]) @ b.rotation
-    t = _log_f(q, b)
-    e1 = b.shape[:, 0:1]
-    norm_q = np.sqrt((q * q).sum(axis=-1))
-    big_e = np.exp(-0.5 * e1 * t.lf)
-    r = norm_q * (1.0 - big_e)
-    if not jacobian:
-        return r, None
-    c = norm_q * big_e * (0.5 * e1)  # dr / d log F
-    g = (1.0 - big_e)[..., None] * q / np.maximum(norm_q, 1e-300)[..., None] + c[..., None] * _dlogf_dq(
-        q, t, b
-    )
-    jac = np.empty(r.shape + (11,))
-    jac[..., 0:5] = c[..., None] * _dlogf_dshape(t, b)
-    jac[..., 3] += 0.5 * norm_q * big_e * t.lf
-    jac[..., 5:8] = np.cross(g, q)
-    jac[..., 8:11] = -(g @ np.swapaxes(b.rotation, 1, 2))
-    return r, jac
-
-
-def _project(x: np.ndarray, b: _Batch) -> tuple[np.ndarray, _LogF]:
-    """Radial projection (H, N, 3) of canonical points onto the surface, and log F's parts there.
-
-    Scaling a point by lambda shifts lx, ly by (2/e2) log lambda and lz, lg, lf by (2/e1) log lambda
-    and leaves the shares alone, so the parts at the projection come without another evaluation.
-    """
-    t = _log_f(x, b)
-    e1, e2 = b.shape[:, 0:1], b.shape[:, 1:2]
-    s = x * np.exp(-0.5 * e1 * t.lf)[..., None]
-    shift = t.lf * (e1 / e2)
-    return s, _LogF(
-        t.lx - shift,
-        t.ly - shift,
-        t.lz - t.lf,
-        t.la - shift,
-        t.lg - t.lf,
-        np.zeros_like(t.lf),
-        t.ux,
-        t.uy,
-        t.wg,
-        t.wz,
-    )
-
-
-def _unit_normal(s: np.ndarray, t: _LogF, b: _Batch) -> tuple[np.ndarray, np.ndarray]:
-    """Unit outward normals (H, N, 3) at canonical points and |grad log F| (H, N, 1)."""
-    grad = _dlogf_dq(s, t, b)
-    gnorm = np.maximum(np.linalg.norm(grad, axis=-1, keepdims=True), 1e-300)
-    return grad / gnorm, gnorm
-
-
-def _foot_points(q: np.ndarray, b: _Batch, iterations: int) -> tuple[np.ndarray, _LogF]:
-    """Approximate closest surface points (H, N, 3) to canonical points q, and log F's parts there:
-    the radial foot point, refined by steps to the foot on the tangent plane, each re-projected
-    radially onto the surface (a step that does not bring the point closer is not taken)."""
-    s, t = _project(q, b)
-    dist = ((q - s) ** 2).sum(axis=-1)
-    for _ in range(iterations):
-        n, _ = _unit_normal(s, t, b)
-        s_new, t_new = _project(q - ((q - s) * n).sum(axis=-1, keepdims=True) * n, b)
-        d_new = ((q - s_new) ** 2).sum(axis=-1)
-        better = d_new < dist
-        s = np.where(better[..., None], s_new, s)
-        t = _LogF(*(np.where(better, u, v) for u, v in zip(_log_fields(t_new), _log_fields(t), strict=True)))
-        dist = np.where(better, d_new, dist)
-    return s, t
-
-
-def _log_fields(t: _LogF) -> tuple[np.ndarray, ...]:
-    return t.lx, t.ly, t.lz, t.la, t.lg, t.lf, t.ux, t.uy, t.wg, t.wz
-
-
-def _euclidean_residual(
-    p: np.ndarray, b: _Batch, *, jacobian: bool, iterations: int = 2, bias: np.ndarray | float = 0.0
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """Signed distances (H, N) of points to the tangent plane at their approximate closest surface
-    point, less ``bias`` (H, N), and, optionally, the Jacobian (H, N, 11) (the implicit-function
-    derivative d(log F) / |grad log F|)."""
-    q = (p[None] - b.centre[:, None, :]) @ b.rotation
-    s, t = _foot_points(q, b, iterations)
-    n, gnorm = _unit_normal(s, t, b)
-    r = ((q - s) * n).sum(axis=-1) - bias
-    if not jacobian:
-        return r, None
-    jac = np.empty(r.shape + (11,))
-    jac[..., 0:5] = _dlogf_dshape(t, b) / gnorm
-    jac[..., 5:8] = np.cross(n, s)
-    jac[..., 8:11] = -(n @ np.swapaxes(b.rotation, 1, 2))
-    return r, jac
-
-
-def _step(b: _Batch, delta: np.ndarray, scale_bounds: tuple[float, float]) -> _Batch:
-    return _Batch(
-        scale=np.clip(b.scale + delta[:, 0:3], *scale_bounds),
-        shape=np.clip(b.shape + delta[:, 3:5], *EPS_BOUNDS),
-        rotation=b.rotation @ _exp_rotation(delta[:, 5:8]),
-        centre=b.centre + delta[:, 8:11],
-        sigma=b.sigma,
-        w0=b.w0,
-    )
-
-
-def _noise_bias(p: np.ndarray, b: _Batch, step: float = 1e-5) -> np.ndarray:
-    """Expected signed distance (H, N) of noisy points to the true surface: sigma^2 times the mean
-    curvature at their foot points (isotropic noise pushes points out of convex surfaces on average,
-    so plain least squares inflates them). Capped at sigma / 2 where the surface curves on the scale
-    of the noise (sharp edges), which the second-order expansion does not describe."""
-    q = (p[None] - b.centre[:, None, :]) @ b.rotation
-    s, _ = _foot_points(q, b, 2)
-
-    def unit_normal(x):
-        g = _dlogf_dq(x, _log_f(x, b), b)
-        return g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-300)
-
-    n0 = unit_normal(s)
-    div = np.zeros(s.shape[:-1])
-    for k in range(3):
-        dq = np.zeros(3)
-        dq[k] = step
-        div += (unit_normal(s + dq)[..., k] - n0[..., k]) / step
-    sigma = b.sigma[:, None]
-    return np.clip(0.5 * sigma**2 * div, -0.5 * sigma, 0.5 * sigma)
-
-
-# --------------------------------------------------------------------------------------------------
-# The Gaussian-uniform outlier model
-
-
-@dataclass(frozen=True)
-class _OutlierModel:
-    """Mixture of a Gaussian residual (inliers, spread over the surface) and a uniform box (outliers).
-
-    Attributes:
-        box_volume: volume of the cloud's bounding box, normalised units cubed.
-        surface_area: area the inliers spread over, normalised units squared; one value for all
-            hypotheses, so that their likelihoods differ by their residuals only.
-        sigma_min: floor of the inlier residual's standard deviation, normalised units.
-        enabled: if False every point is an inlier.
-    """
-
-    box_volume: float
-    surface_area: float
-    sigma_min: float
-    enabled: bool
-
-    def weights(self, r: np.ndarray, sigma: np.ndarray, w0: np.ndarray):
-        """E-step: inlier probabilities (H, N) and the mixture's negative log-likelihood (H,)."""
-        s = sigma[:, None]
-        p_in = (
-            (1.0 - w0[:, None]) * np.exp(-0.5 * (r / s) ** 2) / (np.sqrt(2 * np.pi) * s * self.surface_area)
-        )
-        if not self.enabled:
-            return np.ones_like(r), -np.log(np.maximum(p_in, 1e-300)).sum(axis=1)
-        p_out = w0[:, None] / self.box_volume
-        total = p_in + p_out
-        return p_in / total, -np.log(total).sum(axis=1)
-
-    def score(self, r: np.ndarray, em_iterations: int = 5) -> np.ndarray:
-        """Mixture NLL (H,) of fixed residuals (H, N), after a few EM updates of sigma and w0."""
-        h = len(r)
-        sigma = np.maximum(np.sqrt(np.mean(r**2, axis=1)), self.sigma_min)
-        w0 = np.full(h, 0.1 if self.enabled else 0.0)
-        for _ in range(em_iterations):
-            w, nll = self.weights(r, sigma, w0)
-            sigma, w0 = self.update(r, w)
-        return self.weights(r, sigma, w0)[1]
-
-    def update(self, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """M-step for the noise: sigma (H,) and outlier fraction w0 (H,)."""
-        sigma = np.sqrt((w * r**2).sum(axis=1) / np.maximum(w.sum(axis=1), 1e-12))
-        w0 = np.clip(1.0 - w.mean(axis=1), 1e-3, 0.5) if self.enabled else np.zeros(len(r))
-        return np.maximum(sigma, self.sigma_min), w0
-
-
-def _ellipsoid_area(scale: np.ndarray) -> np.ndarray:
-    """Surface area of ellipsoids (Knud Thomsen's approximation), (H, 3) -> (H,)."""
-    p = 1.6075
-    ap = scale**p
-    return 4 * np.pi * ((ap[:, 0] * ap[:, 1] + ap[:, 0] * ap[:, 2] + ap[:, 1] * ap[:, 2]) / 3) ** (1 / p)
-
-
-def _lm(
-    p: np.ndarray,
-    b: _Batch,
-    model: _OutlierModel,
-    *,
-    iterations: int,
-    scale_bounds: tuple[float, float],
-    residual=_residual,
-    tol: float = 1e-8,
-) -> tuple[_Batch, np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted LM with EM re-weighting each iteration, all hypotheses at once.
-
-    The noise model (sigma, w0) starts from the batch's where known (so that a later stage does not
-    first take the outliers for inliers), else from the residuals' RMS and w0 = 0.1.
-
-    Returns the batch (with its noise model), the mixture NLL (H,), the weights (H, N) and the
-    residuals (H, N).
-    """
-    h = len(b.scale)
-    r, jac = residual(p, b, jacobian=True)
-    sigma = np.where(np.isnan(b.sigma), np.maximum(np.sqrt(np.mean(r**2, axis=1)), model.sigma_min), b.sigma)
-    w0 = np.where(np.isnan(b.w0), 0.1, b.w0) if model.enabled else np.zeros(h)
-    lam = np.full(h, 1e-3)
-    eye = np.eye(11)
-    for _ in range(iterations):
-        w, _ = model.weights(r, sigma, w0)
-        sigma, w0 = model.update(r, w)
-        cost = (w * r**2).sum(axis=1)
-        jw = jac * w[..., None]
-        jwt = np.swapaxes(jw, 1, 2)
-        jtj = jwt @ jac
-        jtr = (jwt @ r[..., None])[..., 0]
-        diag = np.einsum("hii->hi", jtj)
-        lhs = jtj + (lam[:, None] * np.maximum(diag, 1e-12))[:, :, None] * eye
-        delta = -np.linalg.solve(lhs, jtr[..., None])[..., 0]
-        trial = _step(b, delta, scale_bounds)
-        r_t, jac_t = residual(p, trial, jacobian=True)
-        cost_t = (w * r_t**2).sum(axis=1)
-        ok = cost_t < cost
-        b = b.where(ok, trial)
-        r = np.where(ok[:, None], r_t, r)
-        jac = np.where(ok[:, None, None], jac_t, jac)
-        lam = np.clip(np.where(ok, lam * 0.3, lam * 10.0), 1e-9, 1e9)
-        done = (ok & (cost - cost_t <= tol * cost)) | (cost <= 1e-24 * p.shape[0]) | (lam >= 1e8)
-        if done.all():
-            break
-    w, nll = model.weights(r, sigma, w0)
-    b.sigma, b.w0 = sigma, w0
-    return b, nll, w, r
 
 
 # --------------------------------------------------------------------------------------------------
@@ -555,14 +224,6 @@ def _permuted(b: _Batch, shift: int) -> _Batch:
     )
 
 
-def _concat(*batches: _Batch) -> _Batch:
-    return _Batch(*(np.concatenate(parts) for parts in zip(*(_fields(x) for x in batches), strict=True)))
-
-
-def _fields(b: _Batch) -> tuple[np.ndarray, ...]:
-    return b.scale, b.shape, b.rotation, b.centre, b.sigma, b.w0
-
-
 # --------------------------------------------------------------------------------------------------
 # Public entry points
 
@@ -604,8 +265,9 @@ def fit_superquadric_result(
         points: (N, 3) metres, at least 10 distinct, not collinear. A coplanar cloud fits as a flat
             box whose third semi-axis is ``min_scale``.
         rng: generator or seed for the subsample used to rank hypotheses (default seed 0).
-        deform: "none" (default), "taper", "bend", or "auto" (whichever of the three the
-            Bayesian information criterion prefers).
+        deform: "none" (default), "taper", "bend", or "auto" (the modes a score test at the
+            undeformed fit supports are fitted, and the Bayesian information criterion picks among
+            them and "none").
         outliers: use the Gaussian-uniform outlier model (EM weights); off, plain least squares.
         subsample: dense points used to rank the start hypotheses (1.5 times as many, drawn from
             all points, to rank the best one's switched twins).
@@ -680,7 +342,7 @@ def fit_superquadric_result(
     weights, distances = w[0], r[0] * unit
     fitted = "none"
     if deform != "none":
-        sq, fitted = _fit_deformation(pts, sq, weights, deform, min_scale, outliers, gen)
+        sq, fitted = fit_deformation(pts, sq, weights, deform, min_scale, outliers, gen)
         if fitted != "none":
             distances = surface_distance(pts, sq, resolution=None, iterations=3)
             # Inliers within three robust standard deviations of the deformed surface.
@@ -736,137 +398,6 @@ def _flat_box(pts: np.ndarray, min_scale: float) -> Superquadric | None:
     e2, half = float(eps[best_e, 0]), half * radius[best_e]
     mid = centre + rot @ np.array([mid_local[0], mid_local[1], 0.0])
     return Superquadric([half[0], half[1], max(min_scale, spread)], [EPS_BOUNDS[0], e2], rot, mid)
-
-
-# --------------------------------------------------------------------------------------------------
-# Tapering and bending: a finite-difference LM on the flat parameter vector, started from the
-# undeformed fit (and, for bending, from the cloud's principal axes).
-
-
-def _fit_deformation(
-    pts: np.ndarray,
-    sq0: Superquadric,
-    w0: np.ndarray,
-    deform: str,
-    min_scale: float,
-    outliers: bool,
-    rng: np.random.Generator,
-    max_points: int = 1000,
-) -> tuple[Superquadric, str]:
-    """Add tapering and/or bending to an undeformed fit; "auto" keeps what the BIC prefers.
-
-    The finite-difference LM sees at most ``max_points`` of the points (a random subset)."""
-    if len(pts) > max_points:
-        pick = rng.choice(len(pts), size=max_points, replace=False)
-        pts, w0 = pts[pick], w0[pick]
-    modes = ("taper", "bend") if deform == "auto" else (deform,)
-    fits = {"none": sq0}
-    for mode in modes:
-        starts = [sq0, _bend_start(pts)] if mode == "bend" else [sq0]
-        # Told apart by a robust, weight-free measure: each run has its own outlier weights.
-        fits[mode] = min(
-            (_lm_deformed(pts, s, w0, mode, min_scale, outliers) for s in starts),
-            key=lambda sq: fit_error(pts, sq),
-        )
-    inl = _inliers(w0)
-    n = int(inl.sum())
-
-    def bic(mode: str) -> float:
-        r = surface_distance(pts[inl], fits[mode], resolution=None, iterations=3)
-        n_params = _N_BASE + (0 if mode == "none" else 2)
-        return n * np.log(max(float(np.mean(r**2)), 1e-30)) + n_params * np.log(n)
-
-    choice = min(fits, key=bic) if deform == "auto" else deform
-    return fits[choice], choice
-
-
-def _bend_start(pts: np.ndarray) -> Superquadric:
-    """A bent-tube start from the principal axes: z along the chord (largest spread), x in the plane
-    of the arc; the centre line x(z), y(z) fitted by parabolas gives the curvature and its plane."""
-    centre = pts.mean(axis=0)
-    _, vecs = np.linalg.eigh(np.cov((pts - centre).T))
-    rot = np.column_stack([vecs[:, 1], np.cross(vecs[:, 2], vecs[:, 1]), vecs[:, 2]])
-    local = (pts - centre) @ rot
-    z = local[:, 2]
-    design = np.column_stack([np.ones_like(z), z**2])
-    coef, *_ = np.linalg.lstsq(design, local[:, :2], rcond=None)
-    c2 = coef[1]  # the centre line bends as k z^2 / 2 toward (cos alpha, sin alpha)
-    k = 2.0 * float(np.hypot(*c2))
-    alpha = float(np.arctan2(c2[1], c2[0]))
-    offsets = local[:, :2] - design @ coef
-    radius = max(float(np.median(np.linalg.norm(offsets, axis=1))), 1e-3)
-    half = max(float(np.quantile(np.abs(z), 0.98)), 1e-3)
-    k = min(k, 0.9 / radius)
-    origin = centre + rot @ np.array([coef[0, 0], coef[0, 1], 0.0])
-    return Superquadric([radius, radius, half], [0.3, 1.0], rot, origin, bend=[k, alpha])
-
-
-def _lm_deformed(
-    pts: np.ndarray,
-    start: Superquadric,
-    weights: np.ndarray,
-    mode: str,
-    min_scale: float,
-    outliers: bool,
-    iterations: int = 30,
-) -> Superquadric:
-    """LM with a forward-difference Jacobian on the radial residual; weights re-estimated each
-    iteration from a Gaussian-uniform mixture when ``outliers``."""
-    base = start.rotation
-    x = pack_params(start, mode, base)
-    size = np.maximum(pts.max(axis=0) - pts.min(axis=0), min_scale)
-    limit = 1.0 if mode == "taper" else np.inf  # taper in [-1, 1]; bending unbounded but see below
-    lo = np.r_[[min_scale] * 3, [EPS_BOUNDS[0]] * 2, [-np.inf] * 6, -limit, -limit]
-    hi = np.r_[[2.0 * size.max()] * 3, [EPS_BOUNDS[1]] * 2, [np.inf] * 6, limit, limit]
-    box = float(np.prod(size))
-
-    def feasible(v: np.ndarray) -> np.ndarray:
-        v = np.clip(v, lo, hi)
-        if mode == "bend":  # keep the arc's centre outside the cross-section
-            v[11] = np.clip(v[11], -0.9 / max(v[0], v[1]), 0.9 / max(v[0], v[1]))
-        return v
-
-    def residual(v: np.ndarray) -> np.ndarray:
-        return unpack_params(feasible(v), mode, base).radial_distance(pts)
-
-    r = residual(x)
-    w = weights.copy()
-    lam = 1e-3
-    for _ in range(iterations):
-        if outliers:
-            sigma = max(float(np.sqrt(np.sum(w * r**2) / max(w.sum(), 1e-12))), 1e-5)
-            out = np.clip(1.0 - w.mean(), 1e-3, 0.5)
-            area = float(_ellipsoid_area(np.asarray(x[None, :3]))[0])
-            p_in = (1 - out) * np.exp(-0.5 * (r / sigma) ** 2) / (np.sqrt(2 * np.pi) * sigma * area)
-            w = p_in / (p_in + out / box)
-        steps = 1e-6 * np.maximum(np.abs(x), 1e-2)
-        jac = np.column_stack(
-            [(residual(x + h * e) - r) / h for h, e in zip(steps, np.eye(len(x)), strict=True)]
-        )
-        jw = jac * w[:, None]
-        jtj = jw.T @ jac
-        g = jw.T @ r
-        cost = float(np.sum(w * r**2))
-        improved = False
-        for _ in range(8):
-            delta = -np.linalg.solve(jtj + lam * np.diag(np.maximum(np.diag(jtj), 1e-12)), g)
-            x_t = np.clip(x + delta, lo, hi)
-            r_t = residual(x_t)
-            if np.sum(w * r_t**2) < cost:
-                x, r, lam, improved = x_t, r_t, max(lam * 0.3, 1e-9), True
-                break
-            lam *= 10.0
-        if not improved or cost - np.sum(w * r**2) < 1e-10 * cost:
-            break
-    return unpack_params(feasible(x), mode, base)
-
-
-def _inliers(weights: np.ndarray) -> np.ndarray:
-    """(N,) bool: points more likely inliers than not. If that is under half of them, the outlier
-    model could not tell the surface from the clutter (a thin part filling its bounding box at this
-    noise), and all points count as inliers."""
-    inl = weights > 0.5
-    return inl if inl.mean() >= 0.5 else np.ones(len(weights), dtype=bool)
 
 
 def _report(sq: Superquadric, weights: np.ndarray, r: np.ndarray, deform: str) -> SuperquadricFit:

@@ -1,0 +1,255 @@
+"""Batched residuals of undeformed superquadrics and their analytic Jacobians, in normalised units.
+
+A :class:`_Batch` holds H hypotheses; every kernel here works on all of them at once. Two residuals:
+the signed radial distance (cheap) and the signed distance to the tangent plane at the approximate
+closest surface point (near-Euclidean), each with its (H, N, 11) Jacobian: d/d scale (3), d/d shape
+(2), d/d local rotation vector (3), d/d centre (3). Everything is evaluated in log space so that far
+points and small exponents do not overflow.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Bounds of the shape exponents while fitting.
+EPS_BOUNDS = (0.1, 2.0)
+
+
+def _exp_rotation(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices from rotation vectors, (..., 3) -> (..., 3, 3) (Rodrigues)."""
+    w = np.asarray(w, dtype=float)
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    k = np.zeros(w.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    k = k - np.swapaxes(k, -1, -2)
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe**2)
+    return np.eye(3) + a * k + b * (k @ k)
+
+
+@dataclass
+class _Batch:
+    """H hypotheses in normalised units: scale (H, 3), shape (H, 2), rotation (H, 3, 3), centre (H, 3),
+    and each one's noise model: inlier residual sigma (H,) and outlier fraction w0 (H,), NaN if unknown."""
+
+    scale: np.ndarray
+    shape: np.ndarray
+    rotation: np.ndarray
+    centre: np.ndarray
+    sigma: np.ndarray
+    w0: np.ndarray
+
+    def take(self, idx) -> _Batch:
+        return _Batch(*(x[idx] for x in _fields(self)))
+
+    def where(self, mask: np.ndarray, other: _Batch) -> _Batch:
+        """Hypotheses of ``other`` where mask (H,) is True, of self elsewhere."""
+        return _Batch(
+            *(
+                np.where(mask.reshape((-1,) + (1,) * (x.ndim - 1)), y, x)
+                for x, y in zip(_fields(self), _fields(other), strict=True)
+            )
+        )
+
+
+@dataclass
+class _LogF:
+    """log F and its parts at canonical points (H, N): lx, ly = log (x/a1)^(2/e2), log (y/a2)^(2/e2);
+    lz = log (z/a3)^(2/e1); la = log(e^lx + e^ly); lg = (e2/e1) la; lf = log F = log(e^lg + e^lz);
+    the shares ux = e^(lx - la), uy = e^(ly - la), wg = e^(lg - lf), wz = e^(lz - lf)."""
+
+    lx: np.ndarray
+    ly: np.ndarray
+    lz: np.ndarray
+    la: np.ndarray
+    lg: np.ndarray
+    lf: np.ndarray
+    ux: np.ndarray
+    uy: np.ndarray
+    wg: np.ndarray
+    wz: np.ndarray
+
+
+def _log_sum(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """log(e^x + e^y) and the shares e^x, e^y of the sum, with one exp and one log1p."""
+    t = np.exp(-np.abs(x - y))
+    inv = 1.0 / (1.0 + t)
+    x_big = x >= y
+    return np.maximum(x, y) + np.log1p(t), np.where(x_big, inv, t * inv), np.where(x_big, t * inv, inv)
+
+
+def _log_f(q: np.ndarray, b: _Batch) -> _LogF:
+    e1, e2 = b.shape[:, 0:1], b.shape[:, 1:2]
+    lsq = 2.0 * (np.log(np.maximum(np.abs(q), 1e-150)) - np.log(b.scale)[:, None, :])
+    lx, ly, lz = lsq[..., 0] / e2, lsq[..., 1] / e2, lsq[..., 2] / e1
+    la, ux, uy = _log_sum(lx, ly)
+    lg = (e2 / e1) * la
+    lf, wg, wz = _log_sum(lg, lz)
+    return _LogF(lx, ly, lz, la, lg, lf, ux, uy, wg, wz)
+
+
+def _dlogf_dq(q: np.ndarray, t: _LogF, b: _Batch) -> np.ndarray:
+    """Gradient of log F with respect to canonical points, (H, N, 3)."""
+    two_e1 = 2.0 / b.shape[:, 0:1]
+    safe = np.where(np.abs(q) < 1e-150, 1e-150, q)
+    share = np.stack([t.wg * t.ux, t.wg * t.uy, t.wz], -1)
+    return two_e1[..., None] * share / safe
+
+
+def _dlogf_dshape(t: _LogF, b: _Batch) -> np.ndarray:
+    """Derivatives of log F with respect to (a1, a2, a3, e1, e2) at fixed canonical points, (H, N, 5)."""
+    a = b.scale[:, None, :]
+    e1 = b.shape[:, 0:1]
+    wg, wz, ux, uy = t.wg, t.wz, t.ux, t.uy
+    two_e1 = 2.0 / e1
+    return np.stack(
+        [
+            -two_e1 * wg * ux / a[..., 0],
+            -two_e1 * wg * uy / a[..., 1],
+            -two_e1 * wz / a[..., 2],
+            -(wg * t.lg + wz * t.lz) / e1,
+            wg * (t.la - ux * t.lx - uy * t.ly) / e1,
+        ],
+        -1,
+    )
+
+
+def _residual(p: np.ndarray, b: _Batch, *, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Radial residuals (H, N) of points p (N, 3) and, optionally, the Jacobian (H, N, 11).
+
+    Jacobian columns: d/d scale (3), d/d shape (2), d/d local rotation vector (3), d/d centre (3).
+    """
+    q = (p[None] - b.centre[:, None, :]) @ b.rotation
+    t = _log_f(q, b)
+    e1 = b.shape[:, 0:1]
+    norm_q = np.sqrt((q * q).sum(axis=-1))
+    big_e = np.exp(-0.5 * e1 * t.lf)
+    r = norm_q * (1.0 - big_e)
+    if not jacobian:
+        return r, None
+    c = norm_q * big_e * (0.5 * e1)  # dr / d log F
+    g = (1.0 - big_e)[..., None] * q / np.maximum(norm_q, 1e-300)[..., None] + c[..., None] * _dlogf_dq(
+        q, t, b
+    )
+    jac = np.empty(r.shape + (11,))
+    jac[..., 0:5] = c[..., None] * _dlogf_dshape(t, b)
+    jac[..., 3] += 0.5 * norm_q * big_e * t.lf
+    jac[..., 5:8] = np.cross(g, q)
+    jac[..., 8:11] = -(g @ np.swapaxes(b.rotation, 1, 2))
+    return r, jac
+
+
+def _project(x: np.ndarray, b: _Batch) -> tuple[np.ndarray, _LogF]:
+    """Radial projection (H, N, 3) of canonical points onto the surface, and log F's parts there.
+
+    Scaling a point by lambda shifts lx, ly by (2/e2) log lambda and lz, lg, lf by (2/e1) log lambda
+    and leaves the shares alone, so the parts at the projection come without another evaluation.
+    """
+    t = _log_f(x, b)
+    e1, e2 = b.shape[:, 0:1], b.shape[:, 1:2]
+    s = x * np.exp(-0.5 * e1 * t.lf)[..., None]
+    shift = t.lf * (e1 / e2)
+    return s, _LogF(
+        t.lx - shift,
+        t.ly - shift,
+        t.lz - t.lf,
+        t.la - shift,
+        t.lg - t.lf,
+        np.zeros_like(t.lf),
+        t.ux,
+        t.uy,
+        t.wg,
+        t.wz,
+    )
+
+
+def _unit_normal(s: np.ndarray, t: _LogF, b: _Batch) -> tuple[np.ndarray, np.ndarray]:
+    """Unit outward normals (H, N, 3) at canonical points and |grad log F| (H, N, 1)."""
+    grad = _dlogf_dq(s, t, b)
+    gnorm = np.maximum(np.linalg.norm(grad, axis=-1, keepdims=True), 1e-300)
+    return grad / gnorm, gnorm
+
+
+def _foot_points(q: np.ndarray, b: _Batch, iterations: int) -> tuple[np.ndarray, _LogF]:
+    """Approximate closest surface points (H, N, 3) to canonical points q, and log F's parts there:
+    the radial foot point, refined by steps to the foot on the tangent plane, each re-projected
+    radially onto the surface (a step that does not bring the point closer is not taken)."""
+    s, t = _project(q, b)
+    dist = ((q - s) ** 2).sum(axis=-1)
+    for _ in range(iterations):
+        n, _ = _unit_normal(s, t, b)
+        s_new, t_new = _project(q - ((q - s) * n).sum(axis=-1, keepdims=True) * n, b)
+        d_new = ((q - s_new) ** 2).sum(axis=-1)
+        better = d_new < dist
+        s = np.where(better[..., None], s_new, s)
+        t = _LogF(*(np.where(better, u, v) for u, v in zip(_log_fields(t_new), _log_fields(t), strict=True)))
+        dist = np.where(better, d_new, dist)
+    return s, t
+
+
+def _log_fields(t: _LogF) -> tuple[np.ndarray, ...]:
+    return t.lx, t.ly, t.lz, t.la, t.lg, t.lf, t.ux, t.uy, t.wg, t.wz
+
+
+def _euclidean_residual(
+    p: np.ndarray, b: _Batch, *, jacobian: bool, iterations: int = 2, bias: np.ndarray | float = 0.0
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Signed distances (H, N) of points to the tangent plane at their approximate closest surface
+    point, less ``bias`` (H, N), and, optionally, the Jacobian (H, N, 11) (the implicit-function
+    derivative d(log F) / |grad log F|)."""
+    q = (p[None] - b.centre[:, None, :]) @ b.rotation
+    s, t = _foot_points(q, b, iterations)
+    n, gnorm = _unit_normal(s, t, b)
+    r = ((q - s) * n).sum(axis=-1) - bias
+    if not jacobian:
+        return r, None
+    jac = np.empty(r.shape + (11,))
+    jac[..., 0:5] = _dlogf_dshape(t, b) / gnorm
+    jac[..., 5:8] = np.cross(n, s)
+    jac[..., 8:11] = -(n @ np.swapaxes(b.rotation, 1, 2))
+    return r, jac
+
+
+def _step(b: _Batch, delta: np.ndarray, scale_bounds: tuple[float, float]) -> _Batch:
+    return _Batch(
+        scale=np.clip(b.scale + delta[:, 0:3], *scale_bounds),
+        shape=np.clip(b.shape + delta[:, 3:5], *EPS_BOUNDS),
+        rotation=b.rotation @ _exp_rotation(delta[:, 5:8]),
+        centre=b.centre + delta[:, 8:11],
+        sigma=b.sigma,
+        w0=b.w0,
+    )
+
+
+def _noise_bias(p: np.ndarray, b: _Batch, step: float = 1e-5) -> np.ndarray:
+    """Expected signed distance (H, N) of noisy points to the true surface: sigma^2 times the mean
+    curvature at their foot points (isotropic noise pushes points out of convex surfaces on average,
+    so plain least squares inflates them). Capped at sigma / 2 where the surface curves on the scale
+    of the noise (sharp edges), which the second-order expansion does not describe."""
+    q = (p[None] - b.centre[:, None, :]) @ b.rotation
+    s, _ = _foot_points(q, b, 2)
+
+    def unit_normal(x):
+        g = _dlogf_dq(x, _log_f(x, b), b)
+        return g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-300)
+
+    n0 = unit_normal(s)
+    div = np.zeros(s.shape[:-1])
+    for k in range(3):
+        dq = np.zeros(3)
+        dq[k] = step
+        div += (unit_normal(s + dq)[..., k] - n0[..., k]) / step
+    sigma = b.sigma[:, None]
+    return np.clip(0.5 * sigma**2 * div, -0.5 * sigma, 0.5 * sigma)
+
+
+def _concat(*batches: _Batch) -> _Batch:
+    return _Batch(*(np.concatenate(parts) for parts in zip(*(_fields(x) for x in batches), strict=True)))
+
+
+def _fields(b: _Batch) -> tuple[np.ndarray, ...]:
+    return b.scale, b.shape, b.rotation, b.centre, b.sigma, b.w0

@@ -1,0 +1,59 @@
+"""Weighted Levenberg-Marquardt with EM re-weighting, over a batch of undeformed hypotheses."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planner.perception._batch import _Batch, _residual, _step
+from planner.perception.outliers import _OutlierModel
+
+
+def _lm(
+    p: np.ndarray,
+    b: _Batch,
+    model: _OutlierModel,
+    *,
+    iterations: int,
+    scale_bounds: tuple[float, float],
+    residual=_residual,
+    tol: float = 1e-8,
+) -> tuple[_Batch, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted LM with EM re-weighting each iteration, all hypotheses at once.
+
+    The noise model (sigma, w0) starts from the batch's where known (so that a later stage does not
+    first take the outliers for inliers), else from the residuals' RMS and w0 = 0.1.
+
+    Returns the batch (with its noise model), the mixture NLL (H,), the weights (H, N) and the
+    residuals (H, N).
+    """
+    h = len(b.scale)
+    r, jac = residual(p, b, jacobian=True)
+    sigma = np.where(np.isnan(b.sigma), np.maximum(np.sqrt(np.mean(r**2, axis=1)), model.sigma_min), b.sigma)
+    w0 = np.where(np.isnan(b.w0), 0.1, b.w0) if model.enabled else np.zeros(h)
+    lam = np.full(h, 1e-3)
+    eye = np.eye(11)
+    for _ in range(iterations):
+        w, _ = model.weights(r, sigma, w0)
+        sigma, w0 = model.update(r, w)
+        cost = (w * r**2).sum(axis=1)
+        jw = jac * w[..., None]
+        jwt = np.swapaxes(jw, 1, 2)
+        jtj = jwt @ jac
+        jtr = (jwt @ r[..., None])[..., 0]
+        diag = np.einsum("hii->hi", jtj)
+        lhs = jtj + (lam[:, None] * np.maximum(diag, 1e-12))[:, :, None] * eye
+        delta = -np.linalg.solve(lhs, jtr[..., None])[..., 0]
+        trial = _step(b, delta, scale_bounds)
+        r_t, jac_t = residual(p, trial, jacobian=True)
+        cost_t = (w * r_t**2).sum(axis=1)
+        ok = cost_t < cost
+        b = b.where(ok, trial)
+        r = np.where(ok[:, None], r_t, r)
+        jac = np.where(ok[:, None, None], jac_t, jac)
+        lam = np.clip(np.where(ok, lam * 0.3, lam * 10.0), 1e-9, 1e9)
+        done = (ok & (cost - cost_t <= tol * cost)) | (cost <= 1e-24 * p.shape[0]) | (lam >= 1e8)
+        if done.all():
+            break
+    w, nll = model.weights(r, sigma, w0)
+    b.sigma, b.w0 = sigma, w0
+    return b, nll, w, r

@@ -1,0 +1,376 @@
+"""Tapering and bending fitted onto an undeformed superquadric: a cheap test first, then a fast LM.
+
+The model is that of :mod:`planner.perception.superquadric`: ``p = R bend(taper(q)) + t``, deformed
+about the canonical z axis. Steps of :func:`fit_deformation`, all in normalised units (centred on
+the centroid, unit RMS radius):
+
+1. Score test (for ``deform="auto"``): at the undeformed fit, one Gauss-Newton step of the deformed
+   model (the 11 undeformed parameters plus the 2 of the deformation, linearised at no deformation,
+   about each of the three axes) predicts the fall of the residual sum of squares. A mode is fitted
+   only if that fall pays its price in the Bayesian information criterion (2 ln n) and is at least
+   ``min_rss_fall`` (10 %). Bending is also tried when the cloud curves (the circle start below
+   exists) and a fifth of the undeformed fit's surface has no points near it (a slab spanning a
+   C-shaped handle: its residuals are small, so the score test does not see it). A shape that needs
+   no deformation costs about one Jacobian evaluation and a circle fit.
+2. Starts: for bending, the circle through the cloud's principal plane (curvature, arc length,
+   tube radii, bending plane: a handle is a torus arc) and the linearised step of (1); for tapering,
+   the linearised step along the best axis.
+3. LM on a subsample with 13 parameters: the Jacobian is analytic for size, shape and pose (chain
+   rule through the deformation's inverse map) and for the deformation (central differences of the
+   cheap in-plane unbending map). Each start runs a third of the iterations on first-order Euclidean
+   residuals (radial distances over the norm of their gradient, the divisor frozen within an
+   iteration), which keeps thin tubes in the right basin; the best continues on radial residuals
+   less the noise's curvature bias, which measured more accurate on handles (see the benchmark).
+   Points are weighted by the Gaussian-uniform outlier model.
+4. For "auto", the BIC of the points' distances picks among the fits, but only among those whose
+   surface is about as well supported by points as the best (a slab spanning a C-shaped handle has
+   small residuals and a lot of surface where there are no points).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from planner.perception._batch import _Batch
+from planner.perception._batch import _noise_bias as _batch_noise_bias
+from planner.perception._deformed import (
+    _GRAD_BOUNDS,
+    _MAX_BEND,
+    _N_BASE,
+    _lm,
+    _Noise,
+    _radial,
+    _residual,
+    _State,
+    _unbend,
+    _untaper,
+)
+from planner.perception.outliers import _inliers
+from planner.perception.superquadric import Superquadric, surface_distance
+
+__all__ = ["DeformationEvidence", "deformation_evidence", "fit_deformation", "FITTED_MODES"]
+
+#: Deformation modes that are fitted (``"auto"`` chooses among them and "none").
+FITTED_MODES = ("taper", "bend")
+#: Fraction of an undeformed fit's surface without points near it above which bending is tried.
+_MAX_UNSUPPORTED = 0.2
+#: A mode whose unsupported surface fraction exceeds the best mode's by more than this is not chosen.
+_SUPPORT_MARGIN = 0.1
+
+
+@dataclass(frozen=True)
+class DeformationEvidence:
+    """What the score test predicts for one deformation mode.
+
+    Attributes:
+        mode: "taper" or "bend".
+        axis: the undeformed fit's axis (0, 1, 2) about which the deformation helps most.
+        bic_gain: predicted fall of the BIC (n ln RSS + p ln n) if the mode were fitted; > 0 favours it.
+        rss_ratio: predicted RSS with the deformation over RSS without, in (0, 1].
+        coefficients: (2,) the linearised step: (kx, ky) for taper; (k cos alpha, k sin alpha) for a
+            bend, 1/m.
+    """
+
+    mode: str
+    axis: int
+    bic_gain: float
+    rss_ratio: float
+    coefficients: np.ndarray
+
+
+# --------------------------------------------------------------------------------------------------
+# The score test and the starts
+
+
+def _displacements(q: np.ndarray, scale: np.ndarray, mode: str, axis: int) -> np.ndarray:
+    """First-order displacement fields (N, 3, 2) of a small deformation about canonical ``axis``:
+    bending by (b1, b2) = k (cos alpha, sin alpha), or tapering by (kx, ky)."""
+    perm = [(axis + 1) % 3, (axis + 2) % 3, axis]
+    x, y, z = q[:, perm[0]], q[:, perm[1]], q[:, perm[2]]
+    local = np.zeros((len(q), 3, 2))
+    if mode == "bend":
+        local[:, 0, 0] = local[:, 1, 1] = 0.5 * z**2
+        local[:, 2, 0], local[:, 2, 1] = -x * z, -y * z
+    else:
+        local[:, 0, 0], local[:, 1, 1] = x * z / scale[axis], y * z / scale[axis]
+    out = np.empty_like(local)
+    out[:, perm] = local
+    return out
+
+
+def _evidence(p: np.ndarray, w: np.ndarray, st: _State) -> list[DeformationEvidence]:
+    """Score test of every mode and axis at an undeformed state; the best axis of each mode."""
+    d = (p - st.centre) @ st.rotation
+    r, jac, gnorm = _residual(p, replace(st, deform=np.zeros(2)), "taper")
+    scale = np.sqrt(w) / np.clip(gnorm, *_GRAD_BOUNDS)
+    e, base = r * scale, jac[:, :_N_BASE] * scale[:, None]
+    _, grad_q, _ = _radial(d, st.scale, st.shape)
+    n = float(w.sum())
+
+    def rss(design: np.ndarray) -> tuple[float, np.ndarray]:
+        norm = np.maximum(np.linalg.norm(design, axis=0), 1e-300)
+        coef, *_ = np.linalg.lstsq(design / norm, e, rcond=None)
+        return max(float(np.sum((e - (design / norm) @ coef) ** 2)), 1e-30), coef / norm
+
+    rss0, _ = rss(base)
+    out = []
+    for mode in FITTED_MODES:
+        best = None
+        for axis in range(3):
+            feat = np.einsum("ni,nik->nk", grad_q, _displacements(d, st.scale, mode, axis)) * scale[:, None]
+            rss1, coef = rss(np.column_stack([base, feat]))
+            gain = n * np.log(rss0 / rss1) - 2.0 * np.log(max(n, 2.0))
+            if best is None or gain > best.bic_gain:
+                best = DeformationEvidence(mode, axis, float(gain), rss1 / rss0, coef[-2:])
+        out.append(best)
+    return out
+
+
+def _on_axis(st: _State, axis: int) -> _State:
+    """The state with its axes cyclically relabelled so that ``axis`` is z (and the exponents swapped
+    when that changes which one shapes the z profile): the same shape when eps1 = eps2."""
+    if axis == 2:
+        return st
+    order = [(axis + 1) % 3, (axis + 2) % 3, axis]
+    return replace(st, scale=st.scale[order], shape=st.shape[::-1].copy(), rotation=st.rotation[:, order])
+
+
+def _linear_start(st: _State, ev: DeformationEvidence) -> _State:
+    """The start that the score test's Gauss-Newton step points to."""
+    st = _on_axis(st, ev.axis)
+    if ev.mode == "taper":
+        return replace(st, deform=np.clip(ev.coefficients, -0.9, 0.9))
+    k = float(np.hypot(*ev.coefficients))
+    k = min(k, _MAX_BEND / max(st.scale[0], st.scale[1]))
+    return replace(st, deform=np.array([k, float(np.arctan2(ev.coefficients[1], ev.coefficients[0]))]))
+
+
+def _circle_start(p: np.ndarray) -> _State | None:
+    """A bent tube from the circle through the cloud in its principal plane (a torus arc), or None
+    when the cloud does not curve (the circle leaves more spread than the main axis does)."""
+    centre = p.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((p - centre).T))
+    e1, e2, normal = vecs[:, 2], vecs[:, 1], vecs[:, 0]
+    u, v, h = (p - centre) @ e1, (p - centre) @ e2, (p - centre) @ normal
+    design = np.column_stack([2 * u, 2 * v, np.ones_like(u)])
+    (cu, cv, c0), *_ = np.linalg.lstsq(design, u**2 + v**2, rcond=None)
+    radius = float(np.sqrt(max(c0 + cu**2 + cv**2, 0.0)))
+    rho = np.hypot(u - cu, v - cv) - radius
+    # The circle must explain the cloud better than its main axis does (a rod fits a poor circle).
+    if not np.isfinite(radius) or radius <= 0 or np.std(rho) > 0.7 * np.std(v):
+        return None
+    angle = np.arctan2(v - cv, u - cu)
+    mean_dir = np.angle(np.mean(np.exp(1j * angle)))
+    dev = np.angle(np.exp(1j * (angle - mean_dir)))
+    lo, hi = np.quantile(dev, [0.01, 0.99])
+    mid, half = mean_dir + 0.5 * (lo + hi), min(0.5 * (hi - lo), 0.95 * np.pi)
+    outward = np.cos(mid) * e1 + np.sin(mid) * e2
+    tangent = -np.sin(mid) * e1 + np.cos(mid) * e2
+    a_in = max(float(np.sqrt(2.0) * np.std(rho)), 1e-3)
+    a_out = max(float(np.sqrt(2.0) * np.std(h)), 1e-3)
+    x_axis = -outward  # canonical x points at the arc's centre (alpha = 0)
+    rot = np.column_stack([x_axis, np.cross(tangent, x_axis), tangent])
+    origin = centre + cu * e1 + cv * e2 + radius * outward + float(np.mean(h)) * normal
+    k = min(1.0 / radius, _MAX_BEND / max(a_in, a_out))
+    return _State(
+        scale=np.array([a_in, a_out, max(radius * half, 1e-3)]),
+        shape=np.array([0.3, 1.0]),
+        rotation=rot,
+        centre=origin,
+        deform=np.array([k, 0.0]),
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# Public entry points
+
+
+def deformation_evidence(
+    points, sq: Superquadric, weights: np.ndarray | None = None
+) -> list[DeformationEvidence]:
+    """Score test at an undeformed fit: how much each deformation mode would lower the BIC.
+
+    Args:
+        points: (N, 3) metres, the fitted cloud.
+        sq: the undeformed fit (its taper and bend are ignored).
+        weights: (N,) inlier probabilities (default all 1); points with weight <= 0.5 are left out.
+
+    Returns:
+        One :class:`DeformationEvidence` per mode of :data:`FITTED_MODES` (bend coefficients in 1/m).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    w = np.ones(len(pts)) if weights is None else np.asarray(weights, dtype=np.float64)
+    inl = _inliers(w)
+    origin, unit = _normalisation(pts)
+    evidence = _evidence((pts[inl] - origin) / unit, np.ones(int(inl.sum())), _to_state(sq, origin, unit))
+    return [
+        replace(ev, coefficients=ev.coefficients / unit if ev.mode == "bend" else ev.coefficients)
+        for ev in evidence
+    ]
+
+
+def fit_deformation(
+    pts: np.ndarray,
+    sq0: Superquadric,
+    weights: np.ndarray,
+    deform: str,
+    min_scale: float,
+    outliers: bool,
+    rng: np.random.Generator,
+    *,
+    subsample: int = 500,
+    iterations: int = 15,
+    bic_points: int = 1000,
+    min_rss_fall: float = 0.1,
+) -> tuple[Superquadric, str]:
+    """Add tapering or bending to an undeformed fit; "auto" keeps what the BIC prefers among the fits
+    whose surface the points support about as well as the best one's.
+
+    Args:
+        pts: (N, 3) metres, the cloud of the undeformed fit.
+        sq0: the undeformed fit.
+        weights: (N,) its inlier probabilities.
+        deform: "taper", "bend" or "auto" ("auto" fits only the modes the score test supports).
+        min_scale: smallest semi-axis, metres.
+        outliers: use the Gaussian-uniform outlier model.
+        rng: generator for the subsamples.
+        subsample: points the LM sees.
+        iterations: LM iterations per fit (a third for each start, the rest for the best).
+        bic_points: inliers (a random subset) scored by the score test, the support and the BIC.
+        min_rss_fall: for "auto", the least predicted relative fall of the residual sum of squares
+            (besides a BIC gain) for which a mode is fitted: a statistically real but small gain
+            is not worth a fit's time.
+
+    Returns:
+        The chosen superquadric (metres) and its mode ("none", "taper" or "bend").
+    """
+    origin, unit = _normalisation(pts)
+    p = (pts - origin) / unit
+    inl = _inliers(weights)
+    st0 = _to_state(sq0, origin, unit)
+    size = np.maximum(np.ptp(p, axis=0), min_scale / unit)
+    scale_bounds = (min_scale / unit, 2.0 * float(size.max()))
+    fit_pts = p[rng.permutation(len(p))[:subsample]]  # shuffled: its head seeds the starts
+    noise = _Noise(
+        sigma=np.nan, w0=0.1 if outliers else 0.0, box_volume=float(np.prod(size)), enabled=outliers
+    )
+    n_inl = int(inl.sum())
+    score = p[inl] if n_inl <= bic_points else p[inl][rng.choice(n_inl, size=bic_points, replace=False)]
+    evidence = {ev.mode: ev for ev in _evidence(score, np.ones(len(score)), st0)}
+    support = _Support(score * unit + origin, rng) if deform == "auto" else None
+    modes = [
+        m for m in FITTED_MODES if deform == m or (deform == "auto" and _warranted(evidence[m], min_rss_fall))
+    ]
+    circle = _circle_start(score) if deform in ("bend", "auto") else None
+    if support is not None and "bend" not in modes and circle is not None:
+        if support.unsupported(sq0) > _MAX_UNSUPPORTED:
+            modes.append("bend")  # a curved part the undeformed fit spans with surface where there is none
+    fits = {"none": sq0}
+    for mode in modes:
+        starts = [_linear_start(st0, evidence[mode])]
+        if mode == "bend" and circle is not None:
+            starts.append(circle)
+        st = _best_start(fit_pts, starts, noise, mode, scale_bounds, iterations)
+        fits[mode] = _to_superquadric(st, mode, origin, unit)
+    if deform != "auto":
+        return fits[deform], deform
+    if len(fits) == 1:
+        return sq0, "none"
+    score = score * unit + origin
+    n = len(score)
+
+    def bic(mode: str) -> float:
+        r = surface_distance(score, fits[mode], resolution=None, iterations=3)
+        return n * np.log(max(float(np.mean(r**2)), 1e-30)) + (_N_BASE + (mode != "none") * 2) * np.log(n)
+
+    # The BIC sees the points' distances only; a surface where there are no points (a slab spanning a
+    # C-shaped handle) is ruled out by the support of the fitted surface.
+    unsupported = {mode: support.unsupported(sq) for mode, sq in fits.items()}
+    best = min(unsupported.values())
+    eligible = [mode for mode in fits if unsupported[mode] <= best + _SUPPORT_MARGIN]
+    choice = min(eligible, key=bic)
+    return fits[choice], choice
+
+
+def _warranted(ev: DeformationEvidence, min_rss_fall: float) -> bool:
+    return ev.bic_gain > 0 and ev.rss_ratio < 1.0 - min_rss_fall
+
+
+class _Support:
+    """How much of a fitted surface has data near it: surface samples farther than ``radius`` (three
+    times the points' spacing, the median distance to the nearest neighbour) from every point are
+    unsupported."""
+
+    def __init__(self, pts: np.ndarray, rng: np.random.Generator, n_samples: int = 300):
+        from scipy.spatial import cKDTree
+
+        self.tree = cKDTree(pts)
+        nn, _ = self.tree.query(pts, k=2)
+        self.radius = 3.0 * float(np.median(nn[:, 1]))
+        self.rng = rng
+        self.n_samples = n_samples
+
+    def unsupported(self, sq: Superquadric) -> float:
+        """Fraction (0..1) of the surface (by area) farther than ``radius`` from the points."""
+        d, _ = self.tree.query(sq.sample_surface(self.n_samples, self.rng, resolution=24))
+        return float(np.mean(d > self.radius))
+
+
+def _best_start(p, starts, noise, mode, scale_bounds, iterations, start_points: int = 250) -> _State:
+    """Each start for a third of the iterations on the first ``start_points`` of the (random)
+    subsample, first-order residuals; the best (median |residual|) for the rest on all of it, radial
+    residuals less the noise bias."""
+    first = max(1, iterations // 3)
+    runs = []
+    for st in starts:
+        r0, _, _ = _residual(p[:start_points], st, mode, jacobian=False)
+        sigma = max(float(np.sqrt(np.median(r0**2))) * 1.4826, 1e-3)
+        runs.append(_lm(p[:start_points], st, replace(noise, sigma=sigma), mode, scale_bounds, first))
+    st, nz, _ = min(runs, key=lambda run: float(np.median(np.abs(run[2]))))
+    bias = _noise_bias_of(p, st, mode, nz.sigma)
+    st, _, _ = _lm(p, st, nz, mode, scale_bounds, iterations - first, bias=bias, first_order=False)
+    return st
+
+
+def _noise_bias_of(p: np.ndarray, st: _State, mode: str, sigma: float) -> np.ndarray:
+    """Expected signed distance (N,) of noisy points to the true surface, sigma^2 times the mean
+    curvature of the undeformed cross-section at their foot points (isotropic noise pushes points out
+    of convex surfaces, which plain least squares follows); the bend's own curvature is left out."""
+    d = (p - st.centre) @ st.rotation
+    q = (
+        _unbend(d, *st.deform, jacobian=False)[0]
+        if mode == "bend"
+        else _untaper(d, st.deform, st.scale[2])[0]
+    )
+    b = _Batch(
+        st.scale[None], st.shape[None], np.eye(3)[None], np.zeros((1, 3)), np.full(1, sigma), np.zeros(1)
+    )
+    return _batch_noise_bias(q, b)[0]
+
+
+def _normalisation(pts: np.ndarray) -> tuple[np.ndarray, float]:
+    origin = pts.mean(axis=0)
+    return origin, float(np.sqrt(np.mean(np.sum((pts - origin) ** 2, axis=1))))
+
+
+def _to_state(sq: Superquadric, origin: np.ndarray, unit: float) -> _State:
+    return _State(
+        scale=sq.scale / unit,
+        shape=sq.shape.copy(),
+        rotation=sq.rotation.copy(),
+        centre=(sq.translation - origin) / unit,
+        deform=np.zeros(2),
+    )
+
+
+def _to_superquadric(st: _State, mode: str, origin: np.ndarray, unit: float) -> Superquadric:
+    extra = {"bend": [st.deform[0] / unit, st.deform[1]]} if mode == "bend" else {"taper": st.deform}
+    return Superquadric(
+        scale=st.scale * unit,
+        shape=st.shape,
+        rotation=st.rotation,
+        translation=st.centre * unit + origin,
+        **extra,
+    )

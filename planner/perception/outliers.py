@@ -1,0 +1,73 @@
+"""The Gaussian-uniform outlier model (EMS, Liu et al., CVPR 2022) used to weight points while fitting.
+
+An inlier's residual is Gaussian; an outlier is uniform over the cloud's bounding box. Each LM
+iteration re-weights the points by the E-step (posterior of being an inlier) and re-estimates the
+noise (sigma, outlier fraction) by the M-step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class _OutlierModel:
+    """Mixture of a Gaussian residual (inliers, spread over the surface) and a uniform box (outliers).
+
+    Attributes:
+        box_volume: volume of the cloud's bounding box, normalised units cubed.
+        surface_area: area the inliers spread over, normalised units squared; one value for all
+            hypotheses, so that their likelihoods differ by their residuals only.
+        sigma_min: floor of the inlier residual's standard deviation, normalised units.
+        enabled: if False every point is an inlier.
+    """
+
+    box_volume: float
+    surface_area: float
+    sigma_min: float
+    enabled: bool
+
+    def weights(self, r: np.ndarray, sigma: np.ndarray, w0: np.ndarray):
+        """E-step: inlier probabilities (H, N) and the mixture's negative log-likelihood (H,)."""
+        s = sigma[:, None]
+        p_in = (
+            (1.0 - w0[:, None]) * np.exp(-0.5 * (r / s) ** 2) / (np.sqrt(2 * np.pi) * s * self.surface_area)
+        )
+        if not self.enabled:
+            return np.ones_like(r), -np.log(np.maximum(p_in, 1e-300)).sum(axis=1)
+        p_out = w0[:, None] / self.box_volume
+        total = p_in + p_out
+        return p_in / total, -np.log(total).sum(axis=1)
+
+    def score(self, r: np.ndarray, em_iterations: int = 5) -> np.ndarray:
+        """Mixture NLL (H,) of fixed residuals (H, N), after a few EM updates of sigma and w0."""
+        h = len(r)
+        sigma = np.maximum(np.sqrt(np.mean(r**2, axis=1)), self.sigma_min)
+        w0 = np.full(h, 0.1 if self.enabled else 0.0)
+        for _ in range(em_iterations):
+            w, nll = self.weights(r, sigma, w0)
+            sigma, w0 = self.update(r, w)
+        return self.weights(r, sigma, w0)[1]
+
+    def update(self, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """M-step for the noise: sigma (H,) and outlier fraction w0 (H,)."""
+        sigma = np.sqrt((w * r**2).sum(axis=1) / np.maximum(w.sum(axis=1), 1e-12))
+        w0 = np.clip(1.0 - w.mean(axis=1), 1e-3, 0.5) if self.enabled else np.zeros(len(r))
+        return np.maximum(sigma, self.sigma_min), w0
+
+
+def _ellipsoid_area(scale: np.ndarray) -> np.ndarray:
+    """Surface area of ellipsoids (Knud Thomsen's approximation), (H, 3) -> (H,)."""
+    p = 1.6075
+    ap = scale**p
+    return 4 * np.pi * ((ap[:, 0] * ap[:, 1] + ap[:, 0] * ap[:, 2] + ap[:, 1] * ap[:, 2]) / 3) ** (1 / p)
+
+
+def _inliers(weights: np.ndarray) -> np.ndarray:
+    """(N,) bool: points more likely inliers than not. If that is under half of them, the outlier
+    model could not tell the surface from the clutter (a thin part filling its bounding box at this
+    noise), and all points count as inliers."""
+    inl = weights > 0.5
+    return inl if inl.mean() >= 0.5 else np.ones(len(weights), dtype=bool)

@@ -1,0 +1,169 @@
+"""Deformation fits (``deformation`` and its kernels ``_deformed``): the residual's Jacobian, the
+score test, the starts, recovery of bent and tapered shapes, and the handles of the built-in objects."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from planner.perception import _deformed as M
+from planner.perception import deformation as D
+from planner.perception.fitting import fit_error, fit_superquadric_result
+from planner.perception.superquadric import Superquadric
+
+
+def _state(mode):
+    deform = np.array([0.7, 0.4]) if mode == "bend" else np.array([0.3, -0.2])
+    return M._State(
+        scale=np.array([0.3, 0.25, 1.2]),
+        shape=np.array([0.4, 0.9]),
+        rotation=Rotation.random(random_state=7).as_matrix(),
+        centre=np.array([0.1, -0.05, 0.02]),
+        deform=deform,
+    )
+
+
+@pytest.mark.parametrize("mode", ["bend", "taper"])
+def test_residual_jacobian_matches_finite_differences(mode):
+    st = _state(mode)
+    rng = np.random.default_rng(0)
+    sq = Superquadric(st.scale, st.shape, st.rotation, st.centre, **{mode: st.deform})
+    p = sq.sample_surface(80, rng) + rng.normal(scale=0.05, size=(80, 3))
+    r, jac, gnorm = M._residual(p, st, mode)
+    np.testing.assert_allclose(r, sq.radial_distance(p), atol=1e-10)  # the model is superquadric.py's
+    h = 1e-6
+    for k in range(13):
+        step = np.zeros(13)
+        step[k] = h
+        plus, _, _ = M._residual(p, M._apply(st, step, mode, (1e-9, 1e9)), mode, jacobian=False)
+        minus, _, _ = M._residual(p, M._apply(st, -step, mode, (1e-9, 1e9)), mode, jacobian=False)
+        np.testing.assert_allclose(jac[:, k], (plus - minus) / (2 * h), rtol=1e-4, atol=1e-6)
+    # the gradient norm is that of the residual in space
+    e = np.eye(3) * h
+    grad = np.stack(
+        [(sq.radial_distance(p + e[i]) - sq.radial_distance(p - e[i])) / (2 * h) for i in range(3)], 1
+    )
+    np.testing.assert_allclose(gnorm, np.linalg.norm(grad, axis=1), rtol=1e-4)
+
+
+@pytest.mark.parametrize("mode", ["bend", "taper"])
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_displacement_fields_are_the_first_order_deformation(mode, axis):
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(50, 3)) * 0.3
+    scale = np.array([0.5, 0.6, 0.7])
+    coef = np.array([1e-4, -2e-4])
+    order = [(axis + 1) % 3, (axis + 2) % 3, axis]
+    if mode == "bend":
+        deform = {"bend": [float(np.hypot(*coef)), float(np.arctan2(coef[1], coef[0]))]}
+    else:
+        deform = {"taper": coef}
+    sq = Superquadric(scale[order], [1.0, 1.0], **deform)  # deformed about its z = our ``axis``
+    moved = sq._bend_fwd(sq._taper_fwd(q[:, order]))
+    inverse = np.argsort(order)
+    predicted = q + D._displacements(q, scale, mode, axis) @ coef
+    np.testing.assert_allclose(moved[:, inverse], predicted, atol=1e-7)
+
+
+def handle(k=33.0, noise=1e-3, n=500, seed=0):
+    """A mug-handle-like torus arc: 5 mm tube radius, arc radius 1/k, about 200 degrees."""
+    rot = Rotation.random(random_state=seed).as_matrix()
+    truth = Superquadric([0.005, 0.005, 3.4 / (2 * k)], [0.3, 1.0], rot, [0.02, 0.0, 0.05], bend=[k, 0.3])
+    rng = np.random.default_rng(seed)
+    return truth, truth.sample_surface(n, rng) + rng.normal(scale=noise, size=(n, 3))
+
+
+def test_score_test_wants_bending_for_a_handle_and_nothing_for_plain_shapes():
+    truth, pts = handle()
+    res = fit_superquadric_result(pts)
+    ev = {e.mode: e for e in D.deformation_evidence(pts, res.superquadric)}
+    assert ev["bend"].bic_gain > 0
+    rng = np.random.default_rng(2)
+    for seed in range(3):
+        plain = Superquadric(
+            rng.uniform(0.02, 0.06, 3),
+            rng.uniform(0.3, 1.5, 2),
+            Rotation.random(random_state=seed).as_matrix(),
+        )
+        cloud = plain.sample_surface(800, rng) + rng.normal(scale=1e-3, size=(800, 3))
+        fit = fit_superquadric_result(cloud)
+        gains = [e.bic_gain for e in D.deformation_evidence(cloud, fit.superquadric)]
+        assert max(gains) < 0
+
+
+def test_circle_start_reads_the_arc():
+    truth, pts = handle(k=30.0, noise=5e-4)
+    unit = float(np.sqrt(np.mean(np.sum((pts - pts.mean(0)) ** 2, axis=1))))
+    st = D._circle_start((pts - pts.mean(0)) / unit)
+    assert st.deform[0] / unit == pytest.approx(30.0, rel=0.1)
+    assert st.scale[2] * unit == pytest.approx(truth.scale[2], rel=0.15)
+    rod = Superquadric([0.005, 0.005, 0.06], [0.3, 1.0]).sample_surface(400, np.random.default_rng(1))
+    assert D._circle_start(rod / 0.03) is None  # a straight rod does not curve
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_handle_bend_is_recovered(seed):
+    truth, pts = handle(seed=seed)
+    straight = fit_superquadric_result(pts)
+    bent = fit_superquadric_result(pts, deform="bend", rng=seed)
+    auto = fit_superquadric_result(pts, deform="auto", rng=seed)
+    assert auto.deform == "bend"
+    assert bent.superquadric.bend[0] == pytest.approx(33.0, rel=0.1)
+    assert fit_error(pts, bent.superquadric) < 1e-3  # about the noise's 0.67 mm
+    assert fit_error(pts, bent.superquadric) < 0.7 * fit_error(pts, straight.superquadric)
+
+
+def test_same_seed_same_deformed_fit():
+    _, pts = handle(seed=4)
+    a = fit_superquadric_result(pts, deform="auto", rng=3).superquadric.to_dict()
+    b = fit_superquadric_result(pts, deform="auto", rng=np.random.default_rng(3)).superquadric.to_dict()
+    assert a == b
+
+
+def test_auto_does_not_fit_deformations_a_plain_shape_does_not_need(monkeypatch):
+    def no_fit(*args, **kwargs):
+        raise AssertionError("a deformed LM was run")
+
+    monkeypatch.setattr(D, "_best_start", no_fit)
+    rng = np.random.default_rng(5)
+    for seed in range(3):
+        plain = Superquadric(
+            rng.uniform(0.02, 0.08, 3),
+            rng.uniform(0.1, 1.9, 2),
+            Rotation.random(random_state=seed).as_matrix(),
+        )
+        cloud = plain.sample_surface(1000, rng) + rng.normal(scale=1e-3, size=(1000, 3))
+        assert fit_superquadric_result(cloud, deform="auto").deform == "none"
+
+
+def test_taper_axis_and_coefficients_come_from_the_score_test():
+    rng = np.random.default_rng(6)
+    rot = Rotation.random(random_state=8).as_matrix()
+    truth = Superquadric([0.03, 0.035, 0.06], [0.4, 1.0], rot, taper=[0.3, -0.25])
+    pts = truth.sample_surface(1000, rng) + rng.normal(scale=5e-4, size=(1000, 3))
+    straight = fit_superquadric_result(pts).superquadric
+    ev = {e.mode: e for e in D.deformation_evidence(pts, straight)}["taper"]
+    assert ev.bic_gain > 0
+    assert abs(straight.rotation[:, ev.axis] @ rot[:, 2]) > 0.95  # tapered along the true z
+    res = fit_superquadric_result(pts, deform="auto")
+    assert res.deform == "taper"
+    assert np.sort(np.abs(res.superquadric.taper)) == pytest.approx([0.25, 0.3], abs=0.05)
+
+
+def test_mug_handle_scan_is_fitted_as_a_bent_tube():
+    from sim.objects import make_object
+    from sim.sensors import laser
+
+    obj = make_object("mug")
+    part = obj.part_names.index("handle")
+    cloud = laser(obj, 5000, rng=0)
+    pts = cloud.points[cloud.labels == part]
+    clean = laser(obj, 20000, sigma=1e-9, rng=1)
+    truth = clean.points[clean.labels == part]
+    straight = fit_superquadric_result(pts).superquadric
+    auto = fit_superquadric_result(pts, deform="auto")
+    assert auto.deform == "bend"
+    # the true handle surface lies on the bent fit (within the 1 mm noise), not on the straight one
+    assert fit_error(truth, auto.superquadric) < 0.5e-3
+    assert fit_error(truth, straight) > 2 * fit_error(truth, auto.superquadric)
+    # the handle's arc: radius handle_span / 2 = 30 mm (the tube runs along its centre line)
+    assert 1.0 / auto.superquadric.bend[0] == pytest.approx(0.030, rel=0.15)
