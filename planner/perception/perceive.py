@@ -29,7 +29,7 @@ def perceive(
     segmentation: str | None = None,
     sigma: float = 0.003,
     resolution: float = 0.005,
-    deform: str = "none",
+    deform: str | None = None,
 ) -> ObjectModel:
     """Perceive an object: occupancy grid (§3.1), parts (§3.2), a superquadric and primitive per part (§3.3).
 
@@ -40,8 +40,10 @@ def perceive(
         segmentation: segmentation mode (``None`` for the default best mode, ``"gmm"`` for the paper's).
         sigma: sensor noise, metres, for the grid's Gaussian sensor model.
         resolution: grid cell size, metres.
-        deform: superquadric deformations to fit per part ("none", "taper", "bend" or "auto"; see
-            ``fit_superquadric_result``). Deformed fits cost 0.1–0.5 s a part.
+        deform: superquadric deformations to fit on every part ("none", "taper", "bend" or "auto"; see
+            ``fit_superquadric_result``). ``None`` (default): "auto" on every part but the largest,
+            "none" on the largest, so that handles can come out bent (the paper's bent cylinder)
+            while the body's fit stays cheap; each deformation tried costs ~15 ms a part.
 
     Returns:
         The :class:`ObjectModel`, parts ordered by point count, largest first.
@@ -74,7 +76,8 @@ def perceive(
     for new in range(len(ids)):
         idx = np.flatnonzero(relabel == new)
         p = pts[idx]
-        fit = fit_superquadric_result(p, rng=fit_rng, deform=deform)
+        mode = deform if deform is not None else ("none" if new == 0 else "auto")
+        fit = fit_superquadric_result(p, rng=fit_rng, deform=mode)
         fits.append(fit.superquadric)
         fit_errors.append(fit.median_abs_distance)
         part_points.append(p)
