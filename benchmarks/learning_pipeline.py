@@ -60,11 +60,20 @@ def resolve_objects(objects: str | Sequence, variants: Sequence[int] = (0,)) -> 
             raise InputError(
                 f"unknown object {o!r}; built-in categories: {', '.join(CATEGORIES)} (or the set 'daily')"
             )
+        if var and not var.isdigit():
+            raise InputError(f"object {o!r}: the variant after '/' must be an integer >= 0, e.g. 'mug/2'")
         out.extend(make_object(cat, int(v)) for v in ([var] if var else variants))
     return out
 
 
 def _seed_for(seed: int, key: str) -> np.random.Generator:
+    """A generator seeded by the run's seed and a name (CRC-32), so that each object has its own stream.
+
+    Raises:
+        InputError: ``seed`` is not an integer >= 0.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise InputError(f"seed must be an integer >= 0; got {seed!r}")
     return np.random.default_rng([int(seed), zlib.crc32(key.encode())])
 
 
@@ -72,6 +81,8 @@ def object_cloud(ref: ObjectRef, *, seed: int, sensor: str = LEARN_SENSOR, n_poi
     """A point cloud of a referenced object: (N, 3) points, metres, and (N,) part labels or None."""
     from sim.sensors import SENSORS
 
+    if sensor not in SENSORS:
+        raise InputError(f"unknown sensor {sensor!r}; accepted: {', '.join(SENSORS)}")
     rng = _seed_for(seed, ref.key)
     if ref.kind == "daily":
         if ref.category not in CATEGORIES:

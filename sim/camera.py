@@ -22,11 +22,9 @@ from dataclasses import dataclass  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-import trimesh  # noqa: E402
 
-from planner.errors import InputError, MeshError, SimulationError, UnitsError  # noqa: E402
-from planner.perception.points import MAX_EXTENT_M  # noqa: E402
-from sim.sensors import PointCloud  # noqa: E402
+from planner.errors import InputError, MeshError, SimulationError  # noqa: E402
+from sim.sensors import PointCloud, as_rng, scan_surface  # noqa: E402
 
 __all__ = [
     "DepthNoise",
@@ -164,7 +162,7 @@ def render_depth(
     Raises:
         SimulationError: offscreen rendering is unavailable (set ``MUJOCO_GL=egl``).
     """
-    mesh, face_labels = _surface(source)
+    mesh, face_labels = scan_surface(source)
     poses = _check_poses(poses)
     model = _build_model(mesh, face_labels, poses, width, height, fovy, table)
     data = mujoco.MjData(model)
@@ -239,8 +237,8 @@ def depth_camera(
         InputError: bad views, image size or field of view, or no camera sees the object;
         MeshError / UnitsError: bad mesh; SimulationError: rendering unavailable.
     """
-    rng = _as_rng(rng)
-    mesh, face_labels = _surface(source)
+    rng = as_rng(rng)
+    mesh, face_labels = scan_surface(source)
     if isinstance(views, (int, np.integer)) and not isinstance(views, bool):
         if views < 1:
             raise InputError(f"views must be >= 1 or a (V, 4, 4) array of camera poses; got {views}")
@@ -343,25 +341,6 @@ def _build_model(mesh, face_labels, poses, width, height, fovy, table) -> mujoco
     return model
 
 
-def _surface(source) -> tuple[trimesh.Trimesh, np.ndarray | None]:
-    """The mesh to render and its (F,) face part labels (None for a plain mesh)."""
-    if not isinstance(source, trimesh.Trimesh) and hasattr(source, "mesh") and hasattr(source, "face_labels"):
-        return source.mesh, np.asarray(source.face_labels)
-    if not isinstance(source, trimesh.Trimesh):
-        raise InputError(f"source must be a DailyObject or a trimesh.Trimesh; got {type(source).__name__}")
-    if len(source.faces) == 0:
-        raise MeshError("mesh has no faces: nothing to see")
-    if not np.isfinite(source.vertices).all():
-        raise MeshError("mesh has NaN or inf vertex coordinates")
-    extent = float(np.max(source.extents))
-    if extent > MAX_EXTENT_M:
-        raise UnitsError(
-            f"mesh spans {extent:.3g} units; geongrasp works in metres and accepts objects up to "
-            f"{MAX_EXTENT_M} m (millimetres? scale by 0.001)"
-        )
-    return source, None
-
-
 def _check_poses(poses) -> np.ndarray:
     try:
         arr = np.asarray(poses, dtype=np.float64)
@@ -377,11 +356,3 @@ def _check_poses(poses) -> np.ndarray:
     if not np.allclose(np.linalg.det(rot), 1.0, atol=1e-6):
         raise InputError("camera pose rotations must be right-handed (determinant +1)")
     return arr
-
-
-def _as_rng(rng) -> np.random.Generator:
-    if isinstance(rng, np.random.Generator):
-        return rng
-    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) and rng >= 0:
-        return np.random.default_rng(int(rng))
-    raise InputError(f"rng must be a numpy.random.Generator or a non-negative int seed; got {rng!r}")

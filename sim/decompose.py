@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from planner.errors import InputError, MeshError, UnitsError
-from planner.perception.points import MAX_EXTENT_M
+from planner.errors import InputError, MeshError
+from sim.meshes import check_metres
 
 __all__ = [
     "DecomposeSettings",
@@ -168,7 +168,7 @@ def decompose(
         List of convex, watertight ``trimesh.Trimesh`` hulls (at most ``settings.max_convex_hull``).
 
     Raises:
-        MeshError: the mesh is empty or CoACD returns nothing.
+        MeshError: the mesh is empty, has non-finite vertices, or CoACD returns nothing.
         UnitsError: the mesh spans more than ``MAX_EXTENT_M`` (looks like millimetres).
     """
     obj = None
@@ -176,12 +176,7 @@ def decompose(
         obj, mesh = mesh, mesh.mesh
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise MeshError(f"decompose needs a non-empty trimesh.Trimesh; got {type(mesh).__name__}")
-    extent = float(np.max(mesh.extents))
-    if not np.isfinite(extent) or extent > MAX_EXTENT_M:
-        raise UnitsError(
-            f"mesh spans {extent:.4g} units; geongrasp works in metres and accepts objects up to "
-            f"{MAX_EXTENT_M} m (millimetres? scale by 0.001, or load it with sim.meshes.load_mesh)"
-        )
+    check_metres(mesh.vertices)
     method = "per_part" if obj is not None and settings.per_part else "whole"
     user_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     user_path = user_dir / f"{mesh_key(mesh, settings, method)}.npz"

@@ -87,7 +87,7 @@ class Protocol:
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise DemonstrationError(f"protocol: {key!r} must be an integer >= 1; got {v!r}")
         sigma = d.get("tracker_sigma_m", 0.003)
-        if not isinstance(sigma, (int, float)) or not 0 <= sigma < 0.05:
+        if not _is_number(sigma) or not 0 <= sigma < 0.05:
             raise DemonstrationError(
                 f"protocol: 'tracker_sigma_m' must be metres in [0, 0.05); got {sigma!r}"
             )
@@ -118,14 +118,19 @@ class Protocol:
                 if (
                     not isinstance(weights, dict)
                     or not weights
-                    or any(not isinstance(w, (int, float)) or w < 0 for w in weights.values())
+                    or any(not _is_number(w) or not 0 <= w < np.inf for w in weights.values())
                     or sum(weights.values()) <= 0
                 ):
                     raise DemonstrationError(
                         f"{where}: must map part names to weights >= 0 with a positive sum"
                     )
-        force = tuple(d.get("force_n", (1.5, 4.0)))
-        if len(force) != 2 or not 0.6 < force[0] <= force[1] < 50:
+        force = d.get("force_n", (1.5, 4.0))
+        if (
+            not isinstance(force, (list, tuple))
+            or len(force) != 2
+            or not all(_is_number(f) for f in force)
+            or not 0.6 < force[0] <= force[1] < 50
+        ):
             raise DemonstrationError(
                 "protocol: 'force_n' must be [low, high] newtons with 0.6 < low <= high < 50"
             )
@@ -164,6 +169,11 @@ class Protocol:
         )
 
 
+def _is_number(v) -> bool:
+    """A JSON number (bool is not one)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def load_protocol(path: str | Path = DEFAULT_PROTOCOL) -> Protocol:
     """Read a protocol JSON file. Raises: DemonstrationError (missing file, bad JSON, bad field)."""
     p = Path(path)
@@ -173,6 +183,8 @@ def load_protocol(path: str | Path = DEFAULT_PROTOCOL) -> Protocol:
         d = json.loads(p.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise DemonstrationError(f"{p}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    except UnicodeDecodeError as exc:
+        raise DemonstrationError(f"{p}: not UTF-8 JSON text ({exc.reason})") from None
     return Protocol.from_dict(d)
 
 
@@ -418,12 +430,18 @@ def generate_demonstrations(
 
     Returns:
         Records ordered by object, task, subject, trial.
+
+    Raises:
+        DemonstrationError: bad ``sampling``, ``subjects`` or ``trials``.
     """
     if sampling not in ("quota", "iid"):
         raise DemonstrationError(f"sampling must be 'quota' or 'iid'; got {sampling!r}")
+    for name, v in (("subjects", subjects), ("trials", trials)):
+        if v is not None and (not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1):
+            raise DemonstrationError(f"{name} must be an integer >= 1 (None: the protocol's); got {v!r}")
     gen = np.random.default_rng(rng)
-    n_sub = subjects or protocol.subjects
-    n_trial = trials or protocol.trials_per_task
+    n_sub = protocol.subjects if subjects is None else int(subjects)
+    n_trial = protocol.trials_per_task if trials is None else int(trials)
     demos = []
     for obj in objects:
         names = [p.name for p in obj.parts]

@@ -92,6 +92,22 @@ class TrialSettings:
     friction_jitter: float = 0.1
     max_speed: float = 50.0
 
+    def __post_init__(self) -> None:
+        def finite(v) -> bool:
+            return isinstance(v, int | float | np.number) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+        positive = ("approach_speed", "lift_speed", "carry_speed", "max_speed")
+        bad = [k for k, v in vars(self).items() if not finite(v) or (k in positive and v <= 0)]
+        if not isinstance(self.control_steps, int | np.integer) or self.control_steps < 1:
+            bad.append("control_steps")
+        if finite(self.friction_jitter) and not 0.0 <= self.friction_jitter < 1.0:
+            bad.append("friction_jitter")
+        if bad:
+            raise InputError(
+                f"TrialSettings: bad {', '.join(sorted(set(bad)))} (numbers, finite; speeds > 0, "
+                "control_steps an integer >= 1, friction_jitter in [0, 1))"
+            )
+
 
 @dataclass(frozen=True)
 class PhaseRecord:
@@ -276,7 +292,10 @@ def validate_pose(pose) -> np.ndarray:
     Raises:
         InputError: wrong shape, non-finite, zero quaternion, or a position that is not in metres.
     """
-    p = np.asarray(pose, dtype=float)
+    try:
+        p = np.asarray(pose, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"a grasp pose is 7 numbers x y z qw qx qy qz (metres), got {pose!r}") from None
     if p.shape != (7,) or not np.isfinite(p).all():
         raise InputError(f"a grasp pose is 7 finite numbers x y z qw qx qy qz (metres), got {np.shape(pose)}")
     n = np.linalg.norm(p[3:])
@@ -628,13 +647,15 @@ def run_trial(
         A :class:`TrialResult`; an unstable simulation is reported in ``error``, not raised.
 
     Raises:
-        InputError: bad pose or task.
+        InputError: bad pose, task or seed.
     """
     if task not in TASKS:
         raise InputError(f"unknown task {task!r}; accepted: {', '.join(TASKS)}")
     if pose_grasp_in_object is None:
         raise InputError("a grasp pose (7,) x y z qw qx qy qz is required")
     pose = validate_pose(pose_grasp_in_object)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"seed must be an integer >= 0 (same seed, same trial); got {seed!r}")
     s = settings or TrialSettings()
     if scene is None:
         scene = build_scene(obj, hand)

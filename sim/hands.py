@@ -260,16 +260,21 @@ class WonikAllegro(Hand):
 
     The palm faces +z of the file frame and the fingers point along +x. Open: fingers straight, thumb
     abducted beside the palm (out of the way of the approach). Closed: every finger joint flexes by
-    ``_FLEX`` while the thumb swings into opposition and flexes as much. Measured without gravity: at
-    70 % closure the fingertips stand at x = 55 mm and the thumb tip at x = -10 mm, both ~88 mm in front
-    of the palm, so the grasp centre is (25, 0, 85) mm with the closing direction from the thumb
-    towards the fingers (+x).
+    ``_FLEX`` while the thumb swings into opposition and flexes as much. Measured without gravity (tip
+    sites, 2 s per closure): the thumb tip sits beside the fingers (y = -50 mm at 70 % closure), so
+    the thumb -> fingers direction is not +x but turned about +z, by 28 deg at 80 % closure (gap 70 mm),
+    25 deg at 85 % (58 mm) and 22 deg at 90 % (47 mm). The grasp frame is taken at 85 %: origin
+    midway between the thumb tip and the fingertips' centroid, (17.6, -12.3, 86.6) mm, +x turned
+    25.4 deg about +z (the closing direction), +z the palm normal (the approach).
     """
 
     name = "wonik_allegro"
     entry = "right_hand"
     max_aperture = 0.10
-    pose_grasp_in_base = np.array([0.025, 0.0, 0.085, 1.0, 0.0, 0.0, 0.0])
+    # 85 % closure, see the class docstring: +x turned 25.4 deg about +z (quaternion w, x, y, z).
+    pose_grasp_in_base = np.array(
+        [0.0176, -0.0123, 0.0866, np.cos(np.deg2rad(12.7)), 0.0, 0.0, np.sin(np.deg2rad(12.7))]
+    )
     pad_bodies = ("ff_tip", "mf_tip", "rf_tip", "th_tip")
     touch_roots = ("ff_distal", "mf_distal", "rf_distal", "th_distal")
     min_pads = 2

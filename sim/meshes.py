@@ -17,7 +17,15 @@ import trimesh
 from planner.errors import FileFormatError, MeshError, UnitsError
 from planner.perception.points import MAX_EXTENT_M
 
-__all__ = ["MeshRepairWarning", "MESH_SUFFIXES", "MIN_VOLUME_M3", "load_mesh", "check_mesh", "fill_holes"]
+__all__ = [
+    "MeshRepairWarning",
+    "MESH_SUFFIXES",
+    "MIN_VOLUME_M3",
+    "load_mesh",
+    "check_mesh",
+    "check_metres",
+    "fill_holes",
+]
 
 #: File types :func:`load_mesh` reads (anything trimesh reads as triangles works; these are promised).
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
@@ -94,13 +102,7 @@ def check_mesh(mesh: trimesh.Trimesh, *, name: str = "mesh", soup: bool = False)
         raise MeshError(f"{name}: {int((~np.isfinite(vertices)).any(axis=1).sum())} vertices are NaN or inf")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise MeshError(f"{name}: face indices out of range (0..{len(vertices) - 1})")
-    used = vertices[np.unique(faces)]
-    extent = float(np.max(used.max(axis=0) - used.min(axis=0)))
-    if extent > MAX_EXTENT_M:
-        raise UnitsError(
-            f"{name} spans {extent:.4g} units; geongrasp works in metres and accepts objects up to "
-            f"{MAX_EXTENT_M} m (millimetres? scale by 0.001)"
-        )
+    check_metres(vertices[np.unique(faces)], name)
 
     out = trimesh.Trimesh(vertices.copy(), faces.copy(), process=False)
     repairs: list[str] = []
@@ -146,6 +148,25 @@ def check_mesh(mesh: trimesh.Trimesh, *, name: str = "mesh", soup: bool = False)
     if repairs:
         warnings.warn(f"{name}: repaired mesh: " + "; ".join(repairs), MeshRepairWarning, stacklevel=2)
     return out
+
+
+def check_metres(vertices: np.ndarray, name: str = "mesh") -> float:
+    """The extent of (V, 3) vertices in metres, refusing what is not a mesh in metres.
+
+    Raises:
+        MeshError: NaN or inf coordinates.
+        UnitsError: an extent over ``MAX_EXTENT_M`` (the mesh looks like millimetres).
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if not np.isfinite(v).all():
+        raise MeshError(f"{name}: {int((~np.isfinite(v)).any(axis=1).sum())} vertices are NaN or inf")
+    extent = float(np.max(v.max(axis=0) - v.min(axis=0))) if len(v) else 0.0
+    if extent > MAX_EXTENT_M:
+        raise UnitsError(
+            f"{name} spans {extent:.4g} units; geongrasp works in metres and accepts objects up to "
+            f"{MAX_EXTENT_M} m (millimetres? scale by 0.001)"
+        )
+    return extent
 
 
 def fill_holes(mesh: trimesh.Trimesh) -> int:

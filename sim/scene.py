@@ -105,6 +105,8 @@ def object_hulls(obj, hulls: list[trimesh.Trimesh] | None = None) -> tuple[list,
             f"cannot make a scene object from {type(obj).__name__}; accepted: trimesh.Trimesh, "
             "sim.objects.DailyObject, or a list of convex trimesh.Trimesh hulls"
         )
+    if not isinstance(hulls, list | tuple) or not all(isinstance(h, trimesh.Trimesh) for h in hulls):
+        raise MeshError(f"hulls must be a list of trimesh.Trimesh; got {type(hulls).__name__}")
     if not hulls:
         raise MeshError("the object has no convex hulls")
     for i, h in enumerate(hulls):
@@ -338,7 +340,12 @@ def _add_object(spec, hulls, visual, mass, com, inertia, s: ContactSettings) -> 
             friction=s.object_friction, condim=s.object_condim, rgba=[0.3, 0.6, 0.9, 0.5],
         )  # fmt: skip
     if visual is not None:
-        spec.add_mesh(name="object_visual", uservert=visual.vertices.ravel(), userface=visual.faces.ravel())
+        # Mass comes from the explicit inertial above; a shell keeps MuJoCo from refusing an open or
+        # thin visual mesh for its (unused) volume.
+        spec.add_mesh(
+            name="object_visual", uservert=visual.vertices.ravel(), userface=visual.faces.ravel(),
+            inertia=mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL,
+        )  # fmt: skip
         body.add_geom(
             name="object_visual", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object_visual",
             contype=0, conaffinity=0, group=2, rgba=[0.85, 0.45, 0.2, 1.0],

@@ -16,10 +16,10 @@ import numpy as np
 import trimesh
 
 from planner.errors import InputError, MeshError, UnitsError
-from planner.perception.points import MAX_EXTENT_M
+from sim.meshes import check_metres
 from sim.objects import DailyObject, sample_surface
 
-__all__ = ["PointCloud", "laser", "inhand", "SENSORS"]
+__all__ = ["PointCloud", "laser", "inhand", "SENSORS", "as_rng", "scan_surface"]
 
 # In-hand stroke model (see inhand)
 #: Fraction of each stroke's contour that is followed before the finger lifts off (uniform range).
@@ -57,7 +57,12 @@ class PointCloud:
 # --------------------------------------------------------------------------------------------------
 
 
-def _rng(rng) -> np.random.Generator:
+def as_rng(rng) -> np.random.Generator:
+    """``rng`` itself if a Generator, else a new one seeded by the non-negative int ``rng``.
+
+    Raises:
+        InputError: anything else (None included: every scan is seeded).
+    """
     if isinstance(rng, np.random.Generator):
         return rng
     if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) and rng >= 0:
@@ -85,22 +90,26 @@ def _sigma(sigma) -> float:
     return s
 
 
-def _surface(source) -> tuple[trimesh.Trimesh, np.ndarray | None]:
-    """The mesh to scan and its (F,) face part labels (None for a plain mesh)."""
-    if isinstance(source, DailyObject):
-        return source.mesh, source.face_labels
+def scan_surface(source) -> tuple[trimesh.Trimesh, np.ndarray | None]:
+    """The mesh a sensor sees and its (F,) face part labels (None for a plain mesh).
+
+    Args:
+        source: a :class:`DailyObject` (or anything with ``mesh`` and ``face_labels``) or a
+            ``trimesh.Trimesh`` in metres.
+
+    Raises:
+        InputError: another type. MeshError: no faces, non-finite vertices or no area.
+        UnitsError: extent over ``MAX_EXTENT_M`` (millimetres?).
+    """
+    if isinstance(source, DailyObject) or (
+        not isinstance(source, trimesh.Trimesh) and hasattr(source, "mesh") and hasattr(source, "face_labels")
+    ):
+        return source.mesh, np.asarray(source.face_labels)
     if not isinstance(source, trimesh.Trimesh):
         raise InputError(f"source must be a DailyObject or a trimesh.Trimesh; got {type(source).__name__}")
     if len(source.faces) == 0 or len(source.vertices) < 3:
         raise MeshError("mesh has no faces: nothing to scan")
-    if not np.isfinite(source.vertices).all():
-        raise MeshError("mesh has NaN or inf vertex coordinates")
-    extent = float(np.max(source.extents))
-    if extent > MAX_EXTENT_M:
-        raise UnitsError(
-            f"mesh spans {extent:.3g} units; geongrasp works in metres and accepts objects up to "
-            f"{MAX_EXTENT_M} m (millimetres? scale by 0.001)"
-        )
+    check_metres(source.vertices)
     if not source.area > 0.0:
         raise MeshError("mesh has zero surface area: nothing to scan")
     return source, None
@@ -131,8 +140,8 @@ def laser(source, n_points: int = 5000, *, sigma: float = 0.001, rng) -> PointCl
     Raises:
         InputError: bad count, sigma, rng or source type; MeshError / UnitsError for a bad mesh.
     """
-    n, s, gen = _count(n_points), _sigma(sigma), _rng(rng)
-    mesh, face_labels = _surface(source)
+    n, s, gen = _count(n_points), _sigma(sigma), as_rng(rng)
+    mesh, face_labels = scan_surface(source)
     face, pts = sample_surface(mesh, n, gen)
     labels = None if face_labels is None else face_labels[face]
     return PointCloud(points=_noisy(pts, s, gen), labels=labels, sensor="laser")
@@ -155,8 +164,8 @@ def inhand(source, n_points: int = 5000, *, sigma: float = 0.003, rng) -> PointC
     Returns:
         A :class:`PointCloud` with (n_points, 3) points.
     """
-    n, s, gen = _count(n_points), _sigma(sigma), _rng(rng)
-    mesh, face_labels = _surface(source)
+    n, s, gen = _count(n_points), _sigma(sigma), as_rng(rng)
+    mesh, face_labels = scan_surface(source)
     face, pts = _strokes(mesh, n, gen)
     labels = None if face_labels is None else face_labels[face]
     return PointCloud(points=_noisy(pts, s, gen), labels=labels, sensor="inhand")

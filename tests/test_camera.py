@@ -43,6 +43,23 @@ def test_noise_free_points_lie_on_the_surface(sphere):
     assert np.abs(_radial(cloud.points)).max() < 2e-4
 
 
+def test_off_axis_points_land_on_the_surface_they_show():
+    """A box off the optical axis, seen obliquely: a flipped image row or column would mirror its
+    points about the axis, off the box (the centred sphere cannot tell)."""
+    lo, hi = np.array([-0.02, 0.0, 0.02]), np.array([0.08, 0.04, 0.08])
+    box = trimesh.creation.box(hi - lo)
+    box.apply_translation((lo + hi) / 2)
+    cloud = depth_camera(
+        box, views=look_at([0.5, -0.3, 0.4], [0.0, 0.0, 0.0]), noise=None, table=False, rng=0
+    )
+    q = np.maximum(lo - cloud.points, cloud.points - hi)  # box distance: > 0 outside, < 0 inside
+    dist = np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.abs(np.minimum(q.max(axis=1), 0.0))
+    assert len(cloud) > 500 and dist.max() < 1e-4
+    # three faces face the camera (+x, -y, +z): all three are seen
+    for axis, value in ((0, hi[0]), (1, lo[1]), (2, hi[2])):
+        assert np.mean(np.abs(cloud.points[:, axis] - value) < 1e-4) > 0.05
+
+
 def test_noisy_points_stay_within_the_kinect_noise(sphere):
     cloud = depth_camera(sphere, views=1, noise=DepthNoise(), table=False, rng=1)
     residual = _radial(cloud.points)

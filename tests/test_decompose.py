@@ -135,6 +135,10 @@ def test_millimetres_and_empty_meshes_are_refused(no_coacd, tmp_path):
         decompose(trimesh.Trimesh(), cache_dir=tmp_path)
     with pytest.raises(MeshError):
         decompose("mug.stl", cache_dir=tmp_path)
+    broken = trimesh.creation.box(extents=(0.1, 0.05, 0.02))
+    broken.vertices[0] = np.nan
+    with pytest.raises(MeshError, match="NaN"):  # not a units problem
+        decompose(broken, cache_dir=tmp_path)
 
 
 def test_convex_mesh_is_its_own_hull(no_coacd, tmp_path):

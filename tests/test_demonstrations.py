@@ -90,6 +90,8 @@ def test_round_trip(tmp_path):
         (lambda d: d.update(frame="world"), "frame"),
         (lambda d: d.update(labels={"grasp_type": "pinch"}), "labels.grasp_type"),
         (lambda d: d["fingertips"][0][0].__setitem__(0, 120.0), "fingertips"),  # millimetres
+        (lambda d: d.update(fingers=5), "fingers"),
+        (lambda d: d.update(fingers=list(reversed(FINGERS))), "fingers"),
     ],
 )
 def test_schema_errors_name_line_and_field(tmp_path, edit, field):
@@ -113,6 +115,9 @@ def test_not_json_and_empty(tmp_path):
         read_demonstrations(path)
     with pytest.raises(DemonstrationError, match="no such"):
         read_demonstrations(tmp_path / "missing.jsonl")
+    path.write_bytes(b"\xff\xfe\x00 binary")
+    with pytest.raises(DemonstrationError, match="not UTF-8"):
+        read_demonstrations(path)
 
 
 def test_object_refs():
@@ -170,6 +175,14 @@ def test_rig_csv_errors(tmp_path):
         read_rig_csv(path)
     _write_csv(path, [_demo(rng)], corrupt="index_y")
     with pytest.raises(DemonstrationError, match=r"rig\.csv:3: column 'index_y'"):
+        read_rig_csv(path)
+    # A truncated row (the export cut off mid-line) names the first missing column.
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join([lines[0], lines[1], ",".join(lines[2].split(",")[:12])]) + "\n")
+    with pytest.raises(DemonstrationError, match=r"rig\.csv:3: column 'index_x'.*None"):
+        read_rig_csv(path)
+    path.write_bytes(b"\xff\xfe\x00 not text")
+    with pytest.raises(DemonstrationError, match="not UTF-8"):
         read_rig_csv(path)
 
 

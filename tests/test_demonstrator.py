@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from planner.errors import DemonstrationError
+from planner.errors import DemonstrationError, InputError
 from planner.learning.demonstrations import GRASP_TYPES, TASKS, ObjectRef, extract_contacts
 from planner.learning.inference import part_posterior
 from planner.learning.knowledge import learn_knowledge
@@ -70,6 +70,11 @@ def test_default_protocol_covers_every_category_part_and_task():
         (lambda d: d["preferences"]["mug"].update(throw={"body": 1.0}), "unknown task"),
         (lambda d: d["preferences"]["mug"].update(pour={"body": -1.0}), "weights"),
         (lambda d: d["preferences"]["mug"].update(pour={}), "weights"),
+        (lambda d: d["preferences"]["mug"].update(pour={"body": float("nan"), "handle": 1.0}), "weights"),
+        (lambda d: d["preferences"]["mug"].update(pour={"body": True}), "weights"),
+        (lambda d: d.update(force_n=3.0), "force_n"),
+        (lambda d: d.update(force_n=["1", "2"]), "force_n"),
+        (lambda d: d.update(tracker_sigma_m=True), "tracker_sigma_m"),
     ],
 )
 def test_protocol_errors(protocol_dict, edit, match):
@@ -199,6 +204,9 @@ def test_quota_sampling_gives_the_protocol_frequencies(mug):
     assert len(iid) == 150
     with pytest.raises(DemonstrationError):
         generate_demonstrations(p, [mug], rng=0, sampling="bogus")
+    for bad in ({"subjects": 0}, {"subjects": -2}, {"trials": 0}, {"trials": 2.5}):
+        with pytest.raises(DemonstrationError, match="must be an integer >= 1"):
+            generate_demonstrations(p, [mug], rng=0, **bad)
 
 
 # ------------------------------------------------------------------------- learning follows protocol
@@ -265,5 +273,11 @@ def test_command_line_glue_end_to_end(tmp_path):
     assert sum(e["probability"] for e in out["posterior"]) == pytest.approx(1.0, abs=1e-5)
     assert {"part", "probability", "primitive"} <= set(out["posterior"][0])
     assert out["evidence"]["familiar"] and out["evidence"]["matches"][0]["object"] == "daily/mug/0"
-    with pytest.raises(ValueError, match="unknown object"):
+    with pytest.raises(InputError, match="unknown object"):
         generate_demos(None, "teapot", 1, 1, 0, tmp_path / "x.jsonl")
+    with pytest.raises(InputError, match="variant"):
+        generate_demos(None, "mug/x", 1, 1, 0, tmp_path / "x.jsonl")
+    with pytest.raises(InputError, match="unknown sensor"):
+        object_cloud(ObjectRef.daily("mug", 0), seed=0, sensor="sonar")
+    with pytest.raises(InputError, match="seed"):
+        object_cloud(ObjectRef.daily("mug", 0), seed=-1)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from benchmarks.bench_trial import OBJECT_SIM, REAL_GRASPS, SCRIPTED, scene_for
-from planner.errors import InputError
+from planner.errors import InputError, SimulationError
 from sim.executor import TASKS, TrialSettings, _relative_poses, grasp_pose, run_trial
 from sim.scene import build_scene
 
@@ -139,6 +139,19 @@ def test_bad_inputs_are_refused(box_scene):
         run_trial(None, None, [0, 0, 50.0, 1, 0, 0, 0], "lift", scene=box_scene)
     with pytest.raises(InputError, match="parallel"):
         grasp_pose([0, 0, 0], [0, 0, 1], [0, 0, 2])
+    with pytest.raises(InputError, match="7 numbers"):
+        run_trial(None, None, "0 0 0.1 1 0 0 0", "lift", scene=box_scene)
+    for bad in (
+        {"control_steps": 0},
+        {"lift_speed": 0.0},
+        {"hold_s": float("nan")},
+        {"friction_jitter": 1.0},
+    ):
+        with pytest.raises(InputError, match="TrialSettings: bad " + next(iter(bad))):
+            TrialSettings(**bad)
+    for seed in (-1, None, 1.5):
+        with pytest.raises(InputError, match="seed"):
+            run_trial(None, None, GRASP["box_top"].pose, "lift", seed, scene=box_scene)
 
 
 def test_grasp_pose_axes():
@@ -177,7 +190,7 @@ def test_render_trial_writes_three_frames(box_scene, tmp_path):
         r, path = render_trial(
             None, None, GRASP["box_top"].pose, "lift", tmp_path / "t.png", scene=box_scene, size=(160, 120)
         )
-    except Exception as err:  # no OpenGL on this machine
+    except SimulationError as err:  # no OpenGL on this machine; any other error is a failure
         pytest.skip(f"offscreen rendering unavailable: {err}")
     from PIL import Image
 

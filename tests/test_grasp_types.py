@@ -70,6 +70,9 @@ def test_eq5_unique_none_and_several():
     assert clf.classify([[0.0, 1.0 + 3.0]])[0] == "b"
     # Band is on every feature: close in D_f but far in D_c is rejected by a, accepted by none -> nearest.
     np.testing.assert_allclose(clf.normalised_distance([[0.0, 1.0]]), [[5.0, 2.5 + 0.0]])
+    assert clf.classify([[0.0, 1.0]])[0] == "b"
+    # Several rows at once: each row is decided on its own.
+    np.testing.assert_array_equal(clf.classify([[0.1, 0.0], [0.35, 0.0], [0.0, 4.0]]), ["a", "b", "b"])
 
 
 def test_held_out_accuracy_on_separable_classes():

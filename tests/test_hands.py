@@ -99,6 +99,24 @@ def test_allegro_synergy_closes_fingertips_towards_grasp_centre():
     assert (tips[:, 2] > 0.02).all()
 
 
+def test_allegro_grasp_frame_is_between_thumb_and_fingers():
+    """Where the closing thumb and fingers meet an object 5-7 cm wide: the grasp centre lies midway
+    between the thumb tip and the fingertips' centroid, and +x points from the thumb to the fingers."""
+    hand = load_hand("wonik_allegro")
+    model, data = _free_hand(hand)
+    for closure in (0.8, 0.9):  # thumb-to-fingers gaps of ~70 and ~47 mm
+        mujoco.mj_resetData(model, data)
+        _settle(model, data, hand._targets(closure), 2.0)
+        tips = _pad_sites(model, data, hand)
+        fingers, thumb = tips[:3].mean(axis=0), tips[3]
+        np.testing.assert_allclose((fingers + thumb) / 2, hand.pose_grasp_in_base[:3], atol=0.006)
+        # In the palm plane (the frame's x-y; the thumb also dips toward the palm as it closes).
+        direction = (fingers - thumb) - ((fingers - thumb) @ hand.approach_axis) * hand.approach_axis
+        direction /= np.linalg.norm(direction)
+        assert direction @ hand.closing_axis > np.cos(np.deg2rad(5.0)), (closure, direction)
+    assert abs(hand.approach_axis @ hand.closing_axis) < 1e-12
+
+
 def _squeeze_scene(hand_name, obj_size):
     """The hand fixed in the world with a free box at its grasp centre, no gravity."""
     hand = load_hand(hand_name)

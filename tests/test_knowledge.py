@@ -179,3 +179,28 @@ def test_bad_counts_and_missing_fields(tmp_path):
         KnowledgeBase.from_dict(d)
     with pytest.raises(KnowledgeBaseError, match="no such"):
         KnowledgeBase.load(tmp_path / "nope.json")
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (lambda d: d.update(alpha=float("nan")), "alpha"),
+        (lambda d: d["objects"][0]["counts"][0][0].__setitem__(0, float("nan")), "counts must be"),
+        (lambda d: d["objects"][0]["counts"][0][0].__setitem__(0, 1.5), "counts must be"),
+        (lambda d: d["objects"][0]["counts"][0][0].__setitem__(0, float("inf")), "counts must be"),
+        (lambda d: d["objects"][0]["parts"][0].update(size=[0.05]), r"parts\[0\]\.size"),
+        (lambda d: d["objects"][0]["parts"][1].update(size=[0.05, 0.0, 0.01]), r"parts\[1\]\.size"),
+        (lambda d: d["objects"][0]["parts"][0].update(radial=float("nan")), "finite"),
+        (lambda d: d["grasp_classifier"].update(std=[[0.0, 1.0]] * len(d["grasp_classifier"]["std"])), "std"),
+        (lambda d: d["grasp_classifier"].update(k=-1.0), "k must be"),
+    ],
+)
+def test_values_that_would_give_garbage_are_refused(edit, match):
+    """A file that parses but holds NaN, fractional counts or broken descriptors is a clear error."""
+    rng = np.random.default_rng(5)
+    model = mug_like(rng)
+    d = learn_knowledge(_mug_demos(model, rng, 3, 3), {"daily/mug/0": model}).to_dict()
+    KnowledgeBase.from_dict(json.loads(json.dumps(d)))  # the untouched document loads
+    edit(d)
+    with pytest.raises(KnowledgeBaseError, match=match):
+        KnowledgeBase.from_dict(d)

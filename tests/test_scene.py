@@ -113,8 +113,18 @@ def test_bad_objects_are_refused():
         object_hulls("mug.stl")
     with pytest.raises(MeshError):
         object_hulls([])
+    with pytest.raises(MeshError, match="list of trimesh"):
+        build_scene(trimesh.creation.box(BOX), "robotiq_2f85", hulls=trimesh.creation.box(BOX))
     with pytest.raises(MeshError, match="positive"):
         build_scene(trimesh.creation.box(BOX), "robotiq_2f85", hulls=[trimesh.creation.box(BOX)], mass=0.0)
+
+
+def test_open_or_thin_visual_mesh_does_not_stop_the_scene():
+    """The visual mesh carries no mass (the body's inertia is explicit): a sheet is a valid visual."""
+    sheet = trimesh.Trimesh([[0, 0, 0], [0.05, 0, 0], [0, 0.05, 0], [0.05, 0.05, 0]], [[0, 1, 2], [1, 3, 2]])
+    box = trimesh.creation.box(BOX)
+    sc = build_scene(sheet, "robotiq_2f85", hulls=[box], mass=0.1)
+    assert sc.n_hulls == 1 and sc.model.body_mass[sc.object_body] == pytest.approx(0.1)
 
 
 def test_settings_change_the_compiled_model():

@@ -26,6 +26,7 @@ path to a mesh (``.stl``, ``.obj``, ``.ply``) or points file (``.npy``, ``.npz``
 from __future__ import annotations
 
 import csv
+import io
 import json
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -277,7 +278,7 @@ def demonstration_from_dict(d, *, where: str = "record") -> Demonstration:
         raise _field_error(where, "trial", "must be an integer >= 0")
     if d["frame"] != "object":
         raise _field_error(where, "frame", "must be 'object' (poses in the object's frame)")
-    if "fingers" in d and list(d["fingers"]) != list(FINGERS):
+    if "fingers" in d and (not isinstance(d["fingers"], list) or d["fingers"] != list(FINGERS)):
         raise _field_error(where, "fingers", f"must be {list(FINGERS)}")
     try:
         obj = ObjectRef.from_dict(d["object"])
@@ -322,6 +323,13 @@ def write_demonstrations(path: str | Path, demos: Iterable[Demonstration]) -> in
     return n
 
 
+def _read_text(p: Path, expected: str) -> str:
+    try:
+        return p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise DemonstrationError(f"{p}: not UTF-8 text ({exc.reason}); expected {expected}") from None
+
+
 def read_demonstrations(path: str | Path) -> list[Demonstration]:
     """Read and validate a ``geongrasp.demo/1`` JSON Lines file (blank lines are skipped).
 
@@ -332,17 +340,16 @@ def read_demonstrations(path: str | Path) -> list[Demonstration]:
     if not p.is_file():
         raise DemonstrationError(f"no such demonstrations file: {p}")
     demos = []
-    with open(p, encoding="utf-8") as fh:
-        for i, line in enumerate(fh, start=1):
-            if not line.strip():
-                continue
-            try:
-                d = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise DemonstrationError(
-                    f"{p.name}:{i}: not JSON ({exc.msg}); expected one {SCHEMA} record per line"
-                ) from None
-            demos.append(demonstration_from_dict(d, where=f"{p.name}:{i}"))
+    for i, line in enumerate(_read_text(p, f"{SCHEMA} JSON Lines").split("\n"), start=1):
+        if not line.strip():
+            continue
+        try:
+            d = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise DemonstrationError(
+                f"{p.name}:{i}: not JSON ({exc.msg}); expected one {SCHEMA} record per line"
+            ) from None
+        demos.append(demonstration_from_dict(d, where=f"{p.name}:{i}"))
     if not demos:
         raise DemonstrationError(f"{p}: no demonstrations in file")
     return demos
@@ -370,23 +377,22 @@ def read_rig_csv(path: str | Path) -> list[Demonstration]:
         raise DemonstrationError(f"no such CSV file: {p}")
     cols = rig_csv_columns()
     groups: dict[tuple, list[list[float]]] = {}
-    with open(p, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        absent = [c for c in cols if c not in (reader.fieldnames or [])]
-        if absent:
+    reader = csv.DictReader(io.StringIO(_read_text(p, "the rig's CSV export"), newline=""))
+    absent = [c for c in cols if c not in (reader.fieldnames or [])]
+    if absent:
+        raise DemonstrationError(
+            f"{p.name}: missing column(s) {', '.join(absent[:5])}; expected {', '.join(cols)}"
+        )
+    for row_no, row in enumerate(reader, start=2):
+        key = (row["trial"], row["subject"], row["task"], row["object"])
+        try:
+            values = [float(row[c]) for c in cols[4:]]
+        except (TypeError, ValueError):  # TypeError: a short row leaves its last cells None
+            bad = next(c for c in cols[4:] if not _is_float(row[c]))
             raise DemonstrationError(
-                f"{p.name}: missing column(s) {', '.join(absent[:5])}; expected {', '.join(cols)}"
-            )
-        for row_no, row in enumerate(reader, start=2):
-            key = (row["trial"], row["subject"], row["task"], row["object"])
-            try:
-                values = [float(row[c]) for c in cols[4:]]
-            except ValueError:
-                bad = next(c for c in cols[4:] if not _is_float(row[c]))
-                raise DemonstrationError(
-                    f"{p.name}:{row_no}: column {bad!r} is not a number: {row[bad]!r}"
-                ) from None
-            groups.setdefault(key, []).append(values)
+                f"{p.name}:{row_no}: column {bad!r} is not a number: {row[bad]!r}"
+            ) from None
+        groups.setdefault(key, []).append(values)
     demos = []
     for (trial, subject, task, obj), rows in groups.items():
         arr = np.asarray(rows)
@@ -423,10 +429,10 @@ def write_rig_csv(path: str | Path, demos: Iterable[Demonstration]) -> int:
     return n
 
 
-def _is_float(s: str) -> bool:
+def _is_float(s: str | None) -> bool:
     try:
         float(s)
-    except ValueError:
+    except (TypeError, ValueError):
         return False
     return True
 

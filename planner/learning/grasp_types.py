@@ -131,6 +131,10 @@ class GraspTypeClassifier:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise KnowledgeBaseError(f"grasp-type classifier: bad or missing field ({exc})") from None
-        if c.mean.shape != (len(c.classes), 2) or c.std.shape != c.mean.shape:
-            raise KnowledgeBaseError("grasp-type classifier: mean/std must be (C, 2) for C classes")
+        if c.mean.shape != (len(c.classes), 2) or c.std.shape != c.mean.shape or not c.classes:
+            raise KnowledgeBaseError("grasp-type classifier: mean/std must be (C, 2) for C >= 1 classes")
+        if not (np.isfinite(c.mean).all() and np.isfinite(c.std).all() and (c.std > 0).all()):
+            raise KnowledgeBaseError("grasp-type classifier: mean must be finite and std finite and > 0")
+        if not (np.isfinite(c.k) and c.k > 0):
+            raise KnowledgeBaseError(f"grasp-type classifier: k must be finite and > 0; got {c.k}")
         return c

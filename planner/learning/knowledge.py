@@ -93,8 +93,8 @@ class KnowledgeBase:
     _by_name: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        if self.alpha < 0:
-            raise KnowledgeBaseError(f"alpha must be >= 0; got {self.alpha}")
+        if not (np.isfinite(self.alpha) and self.alpha >= 0):
+            raise KnowledgeBaseError(f"alpha must be a finite number >= 0; got {self.alpha}")
         self._by_name.update({o.name: o for o in self.objects})
 
     def __getitem__(self, name: str) -> KnownObject:
@@ -177,12 +177,14 @@ class KnowledgeBase:
         objects = []
         try:
             for i, od in enumerate(d["objects"]):
-                descs = tuple(PartDescriptor.from_dict(p) for p in od["parts"])
+                descs = tuple(_descriptor(p, f"objects[{i}].parts[{j}]") for j, p in enumerate(od["parts"]))
                 counts = np.asarray(od["counts"], dtype=float)
-                if counts.shape != (len(TASKS), len(descs), len(GRASP_TYPES)) or np.any(counts < 0):
+                shape = (len(TASKS), len(descs), len(GRASP_TYPES))
+                whole = np.isfinite(counts) & (counts >= 0) & (counts == np.round(counts))
+                if counts.shape != shape or not whole.all():
                     raise KnowledgeBaseError(
-                        f"objects[{i}].counts must be non-negative with shape "
-                        f"({len(TASKS)}, {len(descs)}, {len(GRASP_TYPES)}); got {counts.shape}"
+                        f"objects[{i}].counts must be non-negative integers with shape {shape}; "
+                        f"got shape {counts.shape}"
                     )
                 oc = od.get("grasp_classifier")
                 own = GraspTypeClassifier.from_dict(oc) if oc else None
@@ -208,6 +210,17 @@ class KnowledgeBase:
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise KnowledgeBaseError(f"{p}: not a JSON knowledge base ({exc})") from None
         return cls.from_dict(d)
+
+
+def _descriptor(d, where: str) -> PartDescriptor:
+    """A part descriptor read from the file, checked: (3,) positive sizes and finite fractions."""
+    desc = PartDescriptor.from_dict(d)
+    values = np.array([desc.height, desc.radial, desc.volume_fraction])
+    if desc.size.shape != (3,) or not (np.all(np.isfinite(desc.size)) and np.all(desc.size > 0)):
+        raise KnowledgeBaseError(f"{where}.size must be 3 positive semi-axes in metres; got {desc.size}")
+    if not np.all(np.isfinite(values)):
+        raise KnowledgeBaseError(f"{where}: height, radial and volume_fraction must be finite")
+    return desc
 
 
 def _smoothed(n: np.ndarray, alpha: float) -> np.ndarray:
