@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported, for the render test
 
@@ -17,11 +16,7 @@ from planner.errors import InputError, SimulationError
 from sim.executor import TASKS, TrialSettings, _relative_poses, grasp_pose, run_trial
 from sim.scene import build_scene
 
-MENAGERIE = Path(__file__).resolve().parents[2] / "shared" / "menagerie"
-if not os.environ.get("MENAGERIE_ROOT"):
-    if not MENAGERIE.is_dir():
-        pytest.skip("no Menagerie models (set MENAGERIE_ROOT)", allow_module_level=True)
-    os.environ["MENAGERIE_ROOT"] = str(MENAGERIE)
+pytestmark = pytest.mark.menagerie
 
 GRASP = {g.name: g for g in SCRIPTED + REAL_GRASPS}
 

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import mujoco
 import numpy as np
 import pytest
@@ -12,11 +9,7 @@ import pytest
 from planner.errors import HandModelError
 from sim.hands import HANDS, Robotiq2F85, load_hand
 
-MENAGERIE = Path(__file__).resolve().parents[2] / "shared" / "menagerie"
-if not os.environ.get("MENAGERIE_ROOT"):
-    if not MENAGERIE.is_dir():
-        pytest.skip("no Menagerie models (set MENAGERIE_ROOT)", allow_module_level=True)
-    os.environ["MENAGERIE_ROOT"] = str(MENAGERIE)
+pytestmark = pytest.mark.menagerie
 
 
 def _free_hand(hand, gravity=False):

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import mujoco
 import numpy as np
 import pytest
@@ -13,11 +10,7 @@ import trimesh
 from planner.errors import MeshError
 from sim.scene import CONTACT, ContactSettings, build_scene, object_hulls
 
-MENAGERIE = Path(__file__).resolve().parents[2] / "shared" / "menagerie"
-if not os.environ.get("MENAGERIE_ROOT"):
-    if not MENAGERIE.is_dir():
-        pytest.skip("no Menagerie models (set MENAGERIE_ROOT)", allow_module_level=True)
-    os.environ["MENAGERIE_ROOT"] = str(MENAGERIE)
+pytestmark = pytest.mark.menagerie
 
 BOX = (0.05, 0.06, 0.08)
 
