@@ -1,6 +1,7 @@
 """Segmentation against the ground-truth parts of the ``daily`` set, both modes, both sensors.
 
     python -m benchmarks.bench_segmentation [--variants 5] [--seed 0] [--n-points 5000] [--json]
+        [--convex-options '{"geon_merge": true}']
 
 For every object variant and sensor, one cloud is drawn and segmented by each mode (``convex``, the
 default, and ``gmm``, the paper's). Parts are matched to segments by the Hungarian method on the
@@ -11,6 +12,10 @@ object of several parts collapsed into one segment, and the segmentation time (m
 process CPU milliseconds). Then per object (both sensors pooled), and the occupancy-grid build time.
 Run with ``OMP_NUM_THREADS=1`` to measure one core. Targets (issue 2, item 2), best mode: median IoU
 >= 0.9 over all parts, >= 0.85 over small parts, collapsed in <= 5 % of runs.
+
+``--convex-options`` passes options to the convex mode, for ablations: e.g.
+``'{"geon_merge": false, "geon_refine": false, "geon_split": false}'`` is the mode without its
+superquadric tests (convexity and cross-section steps only).
 """
 
 from __future__ import annotations
@@ -49,7 +54,7 @@ def part_ious(true_labels: np.ndarray, labels: np.ndarray, n_parts: int) -> np.n
     return out
 
 
-def run(variants: int, seed: int, n_points: int) -> dict:
+def run(variants: int, seed: int, n_points: int, convex_options: dict | None = None) -> dict:
     runs = []
     grid_ms = []
     for obj in object_set("daily", variants=variants):
@@ -60,7 +65,8 @@ def run(variants: int, seed: int, n_points: int) -> dict:
             grid_ms.append(1000 * (time.perf_counter() - t0))
             for mode in MODES:
                 w0, c0 = time.perf_counter(), time.process_time()
-                seg = segment(cloud.points, mode=mode, rng=seed)
+                extra = (convex_options or {}) if mode == "convex" else {}
+                seg = segment(cloud.points, mode=mode, rng=seed, **extra)
                 wall, cpu = 1000 * (time.perf_counter() - w0), 1000 * (time.process_time() - c0)
                 ious = part_ious(cloud.labels, seg.labels, len(obj.parts))
                 runs.append(
@@ -81,6 +87,7 @@ def run(variants: int, seed: int, n_points: int) -> dict:
     return {
         "variants": variants,
         "seed": seed,
+        "convex_options": convex_options or {},
         "n_points": n_points,
         "summary": [_summary(runs, mode, sensor) for mode in MODES for sensor in ("laser", "inhand", "both")],
         "objects": [
@@ -132,7 +139,8 @@ def _per_object(runs: list[dict], mode: str, name: str) -> dict:
 def _print(res: dict) -> None:
     print(
         f"segmentation on the daily set: {res['variants']} variants x 2 sensors, {res['n_points']} points, "
-        f"seed {res['seed']}; IoU by Hungarian matching of parts to segments"
+        f"seed {res['seed']}; convex options {res['convex_options']}; "
+        "IoU by Hungarian matching of parts to segments"
     )
     head = f"{'mode':7s} {'sensor':7s} {'runs':>4s} {'IoU med':>7s} {'small med':>9s} {'small mean':>10s} "
     print(head + f"{'K ok':>5s} {'collapsed':>9s} {'wall ms':>7s} {'cpu ms':>6s}")
@@ -157,8 +165,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--n-points", type=int, default=5000)
     ap.add_argument("--json", action="store_true", help="print one JSON document instead of the table")
+    ap.add_argument(
+        "--convex-options",
+        type=json.loads,
+        default={},
+        help="JSON options of the convex mode, e.g. geon_merge",
+    )
     args = ap.parse_args(argv)
-    res = run(args.variants, args.seed, args.n_points)
+    res = run(args.variants, args.seed, args.n_points, args.convex_options)
     if args.json:
         print(json.dumps(res))
     else:

@@ -167,6 +167,29 @@ def test_convex_mode_keeps_a_box_whole():
     assert sum(k == 1 for k in ks) >= 4, ks
 
 
+def test_geon_options_keep_a_box_whole():
+    tested = []
+    for seed in range(5):
+        pts, _ = sponge(np.random.default_rng(seed))
+        plain = segment(pts, rng=seed, geon_merge=False)
+        merged = segment(pts, rng=seed)  # geon_merge is on by default
+        assert merged.k <= plain.k  # merging never adds segments
+        assert merged.k == 1, seed
+        tested += plain.scores["geon_splits"]
+    # weak steps tested on a one-segment box are rejected: one superquadric explains both sides
+    assert all(excess <= 0.5 for excess, _ in tested), tested
+
+
+def test_convex_mode_reports_a_superquadric_per_segment():
+    pts, true = hammer(np.random.default_rng(9))
+    seg = segment(pts, rng=0)
+    sqs = seg.scores["superquadrics"]
+    assert len(sqs) == seg.k and all(sq is not None for sq in sqs)
+    for label, sq in enumerate(sqs):  # each one sits on its own segment's points
+        own = pts[seg.labels == label]
+        assert np.median(np.abs(sq.radial_distance(own))) < 5 * SIGMA
+
+
 def test_convex_mode_is_scale_free():
     rng = np.random.default_rng(5)
     pts, _ = mug(rng)
@@ -221,6 +244,8 @@ def test_same_seed_same_labels(mode):
         (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"sigma": -0.001}, InputError),
         (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"bogus": 1}, InputError),
         (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"k0": 0}, InputError),
+        (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"geon_split": 1}, InputError),
+        (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"geon_merge": "yes"}, InputError),
         (np.random.default_rng(0).normal(0, 0.05, (50, 3)), {"mode": "gmm", "n_init": 0}, InputError),
     ],
 )

@@ -23,10 +23,20 @@ Two modes:
   4. re-cutting of every segment but the largest into finer pieces and merging again (pieces that
      straddled a junction), then absorption into a larger segment of the representatives of a smaller
      one that lie on the larger one's hull (the wall under a handle's roots);
-  5. while fewer than ``k_max`` segments: a cut across a segment's main axis where a cross-section
+  5. ``geon_merge``: neighbouring segments that one superquadric explains about as well as two are
+     merged (spurious splits of one part: a sponge's strokes, a body cut in two; see
+     :mod:`planner.perception.geon_selection`);
+  6. while fewer than ``k_max`` segments: a cut across a segment's main axis where a cross-section
      profile (radius, or either half-width) steps, against the linear trend of either side (a bottle's
-     cap, a knife's handle); a steady taper is no step.
+     cap, a knife's handle); a steady taper is no step. While the object is still one segment, a
+     weaker step (down to ``_STEP_PROPOSE``) is a candidate too, and is cut only if one superquadric
+     does not explain both sides while one each does (``geon_split``): a nunchuck's head flows into
+     its body without a concavity or a sharp step, but no single superquadric is both; a box or a
+     remote stays whole;
+  7. ``geon_refine``: border representatives move to the neighbouring segment whose superquadric
+     passes nearer (a handle's roots, a cap's rim).
 
+  Steps 5-7 fit a few quick superquadrics (about 3 per cloud, ~7 ms each on one core).
   Labels are given to the centroids and passed to their points.
 """
 
@@ -40,6 +50,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from planner.errors import InputError
+from planner.perception.geon_selection import TOLERANCE, merge_geons, refine_boundaries, union_excess
 from planner.perception.points import as_points
 
 __all__ = ["Segmentation", "segment", "mdl_score", "MODES", "DEFAULT_MODE"]
@@ -58,7 +69,11 @@ class Segmentation:
         mode: segmentation mode used.
         scores: diagnostics. ``"gmm"``: ``{"mdl": {K: code length in nats}}``. ``"convex"``: the cost
             of every merge (``merge_costs``, then ``refine_costs`` per re-cutting round), the score of
-            every step cut made (``steps``), the noise used (``noise_m``, metres) and ``k0``.
+            every step cut made (``steps``), the noise used (``noise_m``, metres) and ``k0``; the
+            superquadric tests (see :mod:`planner.perception.geon_selection`): ``geon_splits`` (excess,
+            own error) of every weak step tested, ``geon_merges`` (excess) of every merge,
+            ``border_moves`` (representatives moved), and ``superquadrics``, the quick fit (a
+            :class:`Superquadric`, or None) of every segment by label, a start for a final fit.
     """
 
     labels: np.ndarray
@@ -139,12 +154,18 @@ def segment(
     if sigma is not None and not (np.isfinite(sigma) and sigma > 0):
         raise InputError(f"sigma must be a positive noise level in metres; got {sigma!r}")
     gen = np.random.default_rng(rng)
-    allowed = {"gmm": {"n_init", "max_fit_points"}, "convex": {"k0", "steps"}}[mode]
+    allowed = {
+        "gmm": {"n_init", "max_fit_points"},
+        "convex": {"k0", "steps", "geon_merge", "geon_split", "geon_refine"},
+    }[mode]
     unknown = set(options) - allowed
     if unknown:
         raise InputError(
             f"unknown option(s) {sorted(unknown)} for mode {mode!r}; accepted: {sorted(allowed)}"
         )
+    for name in ("steps", "geon_merge", "geon_split", "geon_refine"):
+        if name in options and not isinstance(options[name], (bool, np.bool_)):
+            raise InputError(f"option {name} must be True or False; got {options[name]!r}")
     for name, low in (("n_init", 1), ("max_fit_points", 10), ("k0", 1)):
         value = options.get(name, low)
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -230,6 +251,8 @@ _SIDE_SURFACE = 0.2
 _STEP_WINDOW = 0.25
 #: A step must exceed this fraction of the cross-section (and sigma) ...
 _STEP_MIN_RELATIVE = 0.05
+#: A weaker step (down to this) is cut only if two superquadrics explain its sides and one does not.
+_STEP_PROPOSE = 0.4
 #: ... and this many times the scatter of the profile about its two side lines.
 _STEP_Z = 3.0
 #: Representatives a representative's tangent plane is fitted to.
@@ -264,10 +287,8 @@ def _kmeans(x: np.ndarray, k: int, gen: np.random.Generator, iters: int = 25) ->
         d2 = np.minimum(d2, np.sum((x - centres[j]) ** 2, axis=1))
     labels = np.zeros(len(x), dtype=np.int64)
     for it in range(iters):
-        dist = (
-            np.sum(x * x, axis=1)[:, None] - 2.0 * x @ centres.T + np.sum(centres * centres, axis=1)[None, :]
-        )
-        new = np.argmin(dist, axis=1)
+        # |x - c|^2 without the |x|^2 term, which does not change the nearest centre
+        new = np.argmin(np.sum(centres * centres, axis=1)[None, :] - 2.0 * x @ centres.T, axis=1)
         if it and np.array_equal(new, labels):
             break
         labels = new
@@ -294,6 +315,8 @@ def _sphere_directions(n: int) -> np.ndarray:
 _UNIFORM_DIRECTIONS = _sphere_directions(256)
 #: Directions taken from the object's own normals (clusters of them, both signs).
 _NORMAL_DIRECTIONS = 16
+#: Normals (a random subset) clustered for those directions.
+_DIRECTION_SAMPLE = 300
 
 
 #: Stands in for an infinite ray length (metres) where a direction is not crossed.
@@ -309,6 +332,8 @@ def _kdop_directions(normals: np.ndarray, gen: np.random.Generator) -> np.ndarra
     """
     if _NORMAL_DIRECTIONS == 0:
         return _UNIFORM_DIRECTIONS
+    if len(normals) > _DIRECTION_SAMPLE:  # the clusters' centres, not every normal, matter
+        normals = normals[gen.choice(len(normals), _DIRECTION_SAMPLE, replace=False)]
     both = np.vstack([normals, -normals])
     labels = _kmeans(both, _NORMAL_DIRECTIONS, gen)
     centres = np.stack([both[labels == j].mean(axis=0) for j in range(labels.max() + 1)])
@@ -359,13 +384,15 @@ class _Surface:
         """Neighbours, k-DOP projections and ray factors of the given representatives."""
         _, nb = cKDTree(reps).query(reps, k=min(_KNN + 1, len(reps)))
         directions = _kdop_directions(normals, gen)
-        cos = normals @ directions.T
-        with np.errstate(divide="ignore"):
-            up = np.where(cos > 1e-6, 1.0 / cos, _FAR)
-            down = np.where(cos < -1e-6, -1.0 / cos, _FAR)
         f4 = np.float32  # depths need ~0.1 mm on ~0.1 m: single precision halves the cost of merging
+        cos = (normals @ directions.T).astype(f4)
+        far = f4(_FAR)
+        with np.errstate(divide="ignore"):
+            inv_cos = f4(1.0) / cos
+        up = np.where(cos > 1e-6, inv_cos, far)
+        down = np.where(cos < -1e-6, -inv_cos, far)
         proj = (reps @ directions.T).astype(f4)
-        return cls(reps, normals, inv, noise, nb, proj, up.astype(f4), down.astype(f4))
+        return cls(reps, normals, inv, noise, nb, proj, up, down)
 
     def probe(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The rows of ``proj``, ``inv_up`` and ``inv_down`` of representatives ``idx`` (see ``_depth``)."""
@@ -684,8 +711,13 @@ def _main_axis(centred: np.ndarray, normals: np.ndarray) -> np.ndarray:
 
 
 def _split_steps(
-    pts: np.ndarray, surface: _Surface, labels: np.ndarray, k_max: int, sigma: float
-) -> tuple[np.ndarray, list]:
+    pts: np.ndarray,
+    surface: _Surface,
+    labels: np.ndarray,
+    k_max: int,
+    sigma: float,
+    gen: np.random.Generator | None = None,
+) -> tuple[np.ndarray, list, list]:
     """Cut segments at cross-section steps (strongest first) while fewer than k_max segments.
 
     The profile is read from the input points (N, 3) of each segment (with their representative's
@@ -695,9 +727,11 @@ def _split_steps(
     labels = labels.copy()
     kept = surface.inv >= 0
     p_pts, p_rep = pts[kept], surface.inv[kept]
-    found = []
+    found, tested = [], []
     while len(np.unique(labels)) < k_max:
-        best = (1.0, None, None)
+        # A weak step is a candidate only in a segmentation that is still one segment (see docstring).
+        weak = gen is not None and len(np.unique(labels)) == 1
+        best = (_STEP_PROPOSE if weak else 1.0, None, None)
         point_labels = labels[p_rep]
         for seg in np.unique(labels):
             sel = point_labels == seg
@@ -709,9 +743,47 @@ def _split_steps(
             break
         c, axis, t_cut = plane
         idx = np.flatnonzero(labels == seg)
+        if step <= 1.0:  # a weak step: cut only where two superquadrics explain the sides, one does not
+            sel = point_labels == seg
+            side = ((p_pts[sel] - c) @ axis >= t_cut).astype(np.int64)
+            if min(side.sum(), len(side) - side.sum()) < 20:
+                break
+            excess, own = union_excess(p_pts[sel], side, sigma, gen)
+            tested.append((round(excess, 2), round(own, 2)))
+            if excess <= TOLERANCE:
+                break
         labels[idx[(surface.reps[idx] - c) @ axis >= t_cut]] = labels.max() + 1
         found.append(round(float(step), 2))
-    return labels, found
+    return labels, found, tested
+
+
+def _merge_geons(
+    pts: np.ndarray,
+    surface: _Surface,
+    labels: np.ndarray,
+    sigma: float,
+    gen: np.random.Generator,
+    fits_out: dict | None = None,
+) -> tuple[np.ndarray, list[float]]:
+    """Merge neighbouring segments of the representatives (R,) ``labels`` that one superquadric explains
+    (see :mod:`planner.perception.geon_selection`), testing on the input points (N, 3)."""
+    if len(np.unique(labels)) < 2:
+        return labels, []
+    nb = surface.neighbours
+    a, b = np.repeat(labels, nb.shape[1]), labels[nb.ravel()]
+    cross = a != b
+    pairs, counts = np.unique(
+        np.sort(np.stack([a[cross], b[cross]], axis=1), axis=1), axis=0, return_counts=True
+    )
+    adjacent = {(int(p), int(q)) for (p, q), c in zip(pairs, counts, strict=True) if c >= 2}
+    kept = surface.inv >= 0
+    mapping, excess = merge_geons(
+        pts[kept], labels[surface.inv[kept]], adjacent, sigma, gen, fits_out=fits_out
+    )
+    lut = np.arange(int(labels.max()) + 1)
+    for old, new in mapping.items():
+        lut[old] = new
+    return lut[labels], excess
 
 
 def _refine(pieces: _Pieces, k_max: int, min_size: int) -> tuple[_Pieces, list[float]]:
@@ -744,6 +816,9 @@ def _segment_convex(
     sigma: float | None,
     k0: int = 18,
     steps: bool = True,
+    geon_merge: bool = True,
+    geon_split: bool = True,
+    geon_refine: bool = True,
 ) -> Segmentation:
     surface = _surface(pts, sigma, gen)
     sigma = surface.noise if sigma is None else sigma
@@ -755,14 +830,44 @@ def _segment_convex(
         pieces, costs = _refine(pieces, k_max, min_size)
         refined.append(costs)
     rep_labels = _absorb(surface, pieces.labels(), _ABSORB * sigma)
-    found = []
+    geons, fitted = [], {}
+    if geon_merge:
+        rep_labels, geons = _merge_geons(pts, surface, rep_labels, sigma, gen, fits_out=fitted)
+    found, tested = [], []
     if steps:
-        rep_labels, found = _split_steps(pts, surface, rep_labels, k_max, sigma)
+        before = np.bincount(rep_labels)
+        rep_labels, found, tested = _split_steps(
+            pts, surface, rep_labels, k_max, sigma, gen if geon_split else None
+        )
+        after = np.bincount(rep_labels, minlength=len(before))
+        fitted = {c: sq for c, sq in fitted.items() if after[c] == before[c]}  # cut segments: refit
+    moves = 0
+    if geon_refine:
+        rep_labels, moves = refine_boundaries(
+            surface.reps, rep_labels, surface.neighbours, sigma, gen, superquadrics=fitted, fits_out=fitted
+        )
     labels = np.where(surface.inv >= 0, rep_labels[np.maximum(surface.inv, 0)], -1)
-    labels, k = _compact(labels)
+    compact, k = _compact(labels)
+    # the superquadric fitted to each final segment, where one was (for reuse as a fit's start)
+    superquadrics = [None] * k
+    for c, sq in fitted.items():
+        idx = np.flatnonzero(labels == c)
+        if len(idx) and np.count_nonzero(rep_labels == c) > 0:
+            superquadrics[int(compact[idx[0]])] = sq
+    labels = compact
     return Segmentation(
         labels=labels,
         k=k,
         mode="convex",
-        scores={"merge_costs": merges, "refine_costs": refined, "steps": found, "noise_m": sigma, "k0": k0},
+        scores={
+            "merge_costs": merges,
+            "refine_costs": refined,
+            "steps": found,
+            "border_moves": moves,
+            "superquadrics": superquadrics,
+            "geon_splits": tested,
+            "geon_merges": geons,
+            "noise_m": sigma,
+            "k0": k0,
+        },
     )

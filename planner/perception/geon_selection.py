@@ -1,0 +1,252 @@
+"""Model selection between one and two superquadrics for neighbouring segments (parts = geons, §3.2-3.3).
+
+Two segments are one part when a single superquadric fitted to their union explains the points of
+*each* of them about as well as that segment's own superquadric does. A fit's error on a segment is
+the ``QUANTILE`` (90 %) of its points' distances to the surface, in units of the sensor noise sigma;
+a segment's own error is never credited with less than a perfect fit's (1.645 sigma), since a fit to
+few points follows their noise. The union "explains" a pair when its error exceeds the own error by
+at most ``TOLERANCE`` sigmas on both segments. Testing each side separately matters: a small part (a
+head, a handle) is a minority of the union's points, and the union's overall error would hide it;
+the tail quantile sees a part that the superquadric misses over a fraction of its points.
+
+Used by the "convex" segmentation (see :mod:`planner.perception.segmentation`): to merge
+neighbouring segments (:func:`merge_geons`), to accept a weak cross-section step as a cut
+(:func:`union_excess`), and to move the border between segments to the nearer superquadric
+(:func:`refine_boundaries`). Fits use small random subsamples (``FIT_POINTS``) with a short LM
+schedule; errors are measured on up to ``EVAL_POINTS`` points of each segment. When one segment has
+under ``MINORITY`` of a union's points, the union is modelled by the majority's own fit (no new fit).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import norm
+
+from planner.perception.fitting import fit_superquadric_result
+from planner.perception.superquadric import Superquadric, surface_distance
+
+__all__ = [
+    "merge_geons",
+    "union_excess",
+    "refine_boundaries",
+    "MINORITY",
+    "FIT_POINTS",
+    "EVAL_POINTS",
+    "TOLERANCE",
+]
+
+#: A segment with less than this share of a union's points does not move the union's fit (the
+#: robust fit takes it for outliers): the union is modelled by the other segment's fit, unfitted.
+MINORITY = 0.2
+#: Quantile of a segment's point-to-surface distances that measures a fit: the tail, where a part
+#: that a superquadric misses shows first.
+QUANTILE = 0.9
+#: ... which, for a perfect fit under Gaussian noise, is this many sigmas (1.645 for the 90 % quantile);
+#: a segment's own fit is never credited with less (a fit to few points follows their noise).
+_PERFECT = float(norm.ppf(0.5 + QUANTILE / 2))
+#: Points a superquadric is fitted to (random subsample).
+FIT_POINTS = 150
+#: Points of a segment its fit errors are measured on (random subsample).
+EVAL_POINTS = 300
+#: A union explains a segment "about as well" when its error exceeds the segment's own by at most
+#: this many noise sigmas.
+TOLERANCE = 0.5
+#: Short LM schedule: a ranking fit, not the final one.
+_FIT_OPTIONS = dict(
+    subsample=100, search_iterations=6, refine_iterations=3, euclidean_iterations=2, noise_bias=False
+)
+
+
+class _Fits:
+    """Cache of superquadric fits and evaluation subsets, keyed by the set of segment labels fitted."""
+
+    def __init__(self, points: np.ndarray, labels: np.ndarray, gen: np.random.Generator) -> None:
+        self.points = points
+        self.labels = labels
+        self.gen = gen
+        self.sq: dict[frozenset, Superquadric | None] = {}
+        self.eval: dict[int, np.ndarray] = {}
+
+    def members(self, group: frozenset) -> np.ndarray:
+        return np.flatnonzero(np.isin(self.labels, list(group)))
+
+    def fit(self, group: frozenset) -> Superquadric | None:
+        if group not in self.sq:
+            idx = self.members(group)
+            if len(idx) > FIT_POINTS:
+                idx = self.gen.choice(idx, FIT_POINTS, replace=False)
+            try:
+                self.sq[group] = fit_superquadric_result(
+                    self.points[idx], rng=self.gen, max_points=FIT_POINTS, **_FIT_OPTIONS
+                ).superquadric
+            except ValueError:  # too few or degenerate points: no model, no merge on this evidence
+                self.sq[group] = None
+        return self.sq[group]
+
+    def error(self, group: frozenset, seg: int) -> float:
+        """``QUANTILE`` of the distances (metres) of segment ``seg``'s points to the fit of ``group``."""
+        if seg not in self.eval:
+            idx = np.flatnonzero(self.labels == seg)
+            if len(idx) > EVAL_POINTS:
+                idx = self.gen.choice(idx, EVAL_POINTS, replace=False)
+            self.eval[seg] = self.points[idx]
+        sq = self.fit(group)
+        if sq is None:
+            return np.inf
+        d = np.abs(surface_distance(self.eval[seg], sq, resolution=None, iterations=3))
+        return float(np.quantile(d, QUANTILE))
+
+
+def union_excess(
+    points: np.ndarray, labels: np.ndarray, sigma: float, gen: np.random.Generator
+) -> tuple[float, float]:
+    """How much worse one superquadric explains two segments than a superquadric each, in sigmas.
+
+    Args:
+        points: (N, 3) metres.
+        labels: (N,) 0 or 1, the segment of every point.
+        sigma: sensor noise, metres.
+        gen: random generator for the subsamples and fits.
+
+    Returns:
+        (max over the two segments of (error of the union's fit - error of the segment's own fit),
+        the larger of the two own errors), both in sigmas, errors as in :func:`merge_geons`.
+    """
+    fits = _Fits(points, np.asarray(labels), gen)
+    union = frozenset([0, 1])
+    own = [max(fits.error(frozenset([s]), s), _PERFECT * sigma) for s in (0, 1)]
+    excess = max(fits.error(union, s) - own[s] for s in (0, 1))
+    return excess / sigma, max(own) / sigma
+
+
+def merge_geons(
+    points: np.ndarray,
+    labels: np.ndarray,
+    adjacent: set[tuple[int, int]],
+    sigma: float,
+    gen: np.random.Generator,
+    *,
+    tolerance: float = TOLERANCE,
+    fits_out: dict | None = None,
+) -> tuple[dict[int, int], list[float]]:
+    """Merge neighbouring segments that one superquadric explains as well as two, best pair first.
+
+    Args:
+        points: (N, 3) metres, the points of all segments.
+        labels: (N,) int segment of every point (>= 0).
+        adjacent: pairs (a, b), a < b, of neighbouring segment labels.
+        sigma: sensor noise, metres (the tolerance's unit).
+        gen: random generator for the subsamples and fits.
+        tolerance: largest excess error of the union's fit on either segment, in sigmas.
+        fits_out: if given, filled with the superquadric fitted to every final segment (by new label;
+            None where the fit failed), for reuse.
+
+    Returns:
+        (the new label of every old one, a merged segment taking the smaller label; the excess, in
+        sigmas, of every pair merged, in order).
+    """
+    labels = np.asarray(labels).copy()
+    groups = {int(s): frozenset([int(s)]) for s in np.unique(labels)}
+    fits = _Fits(points, labels, gen)
+    adjacent = {(min(a, b), max(a, b)) for a, b in adjacent if a != b}
+    done = []
+    while adjacent:
+        best = None
+        for a, b in sorted(adjacent):
+            union = groups[a] | groups[b]
+            if union not in fits.sq:
+                na, nb = len(fits.members(groups[a])), len(fits.members(groups[b]))
+                if min(na, nb) < MINORITY * (na + nb):  # the union's fit is the majority's fit
+                    fits.sq[union] = fits.fit(groups[a] if na >= nb else groups[b])
+            excess = max(
+                max(fits.error(union, s) - max(fits.error(groups[g], s), _PERFECT * sigma) for s in groups[g])
+                for g in (a, b)
+            )
+            if best is None or excess < best[0]:
+                best = (excess, a, b)
+        excess, a, b = best
+        if excess > tolerance * sigma:
+            break
+        done.append(round(float(excess / sigma), 3))
+        groups[a] = groups[a] | groups.pop(b)
+        adjacent = {
+            (min(p, q), max(p, q)) for p, q in ((a if p == b else p, a if q == b else q) for p, q in adjacent)
+        }
+        adjacent = {pq for pq in adjacent if pq[0] != pq[1]}
+    if fits_out is not None:
+        fits_out.update({g: fits.fit(members) for g, members in groups.items()})
+    return {s: g for g, members in groups.items() for s in members}, done
+
+
+def refine_boundaries(
+    reps: np.ndarray,
+    labels: np.ndarray,
+    neighbours: np.ndarray,
+    sigma: float,
+    gen: np.random.Generator,
+    *,
+    margin: float = 1.0,
+    rounds: int = 2,
+    superquadrics: dict | None = None,
+    fits_out: dict | None = None,
+) -> tuple[np.ndarray, int]:
+    """Give boundary representatives to the neighbouring segment whose superquadric passes nearer.
+
+    One superquadric is fitted per segment; a representative with a neighbour in another segment moves
+    to the segment (among its own and its neighbours') whose superquadric surface is nearest, if nearer
+    than its own segment's by more than ``margin`` sigmas. Repeated ``rounds`` times with the same fits
+    (the border moves by about one representative per round).
+
+    Args:
+        reps: (R, 3) surface representatives, metres.
+        labels: (R,) int segment of every representative (>= 0).
+        neighbours: (R, k) indices of each representative's nearest representatives.
+        sigma: noise, metres.
+        gen: random generator for the fits' subsamples.
+        margin: required improvement, in sigmas.
+        rounds: passes over the border.
+        superquadrics: fits already made of some segments (by label), reused instead of refitted.
+        fits_out: if given, filled with the superquadric of every segment (by label; fitted before
+            the border moved).
+
+    Returns:
+        (new labels, number of moves).
+    """
+    labels = np.asarray(labels).copy()
+    ids = np.unique(labels)
+    if len(ids) < 2:
+        return labels, 0
+    fits = _Fits(reps, labels, gen)
+    known = superquadrics or {}
+    sqs = [known[int(s)] if int(s) in known else fits.fit(frozenset([int(s)])) for s in ids]
+    if fits_out is not None:
+        fits_out.update({int(s): sq for s, sq in zip(ids, sqs, strict=True)})
+    lut = np.full(int(ids.max()) + 1, -1, dtype=np.int64)
+    lut[ids] = np.arange(len(ids))
+    dist = np.full((len(reps), len(ids)), np.nan)  # distance of a representative to each segment's fit
+    moved = 0
+    for _ in range(rounds):
+        nb = lut[labels[neighbours]]  # (R, k) segment index of every neighbour
+        own = lut[labels]
+        border = np.flatnonzero(np.any(nb != own[:, None], axis=1))
+        if len(border) == 0:
+            break
+        for j, sq in enumerate(sqs):
+            todo = border[np.isnan(dist[border, j])]
+            if len(todo):
+                dist[todo, j] = (
+                    np.inf
+                    if sq is None
+                    else np.abs(surface_distance(reps[todo], sq, resolution=None, iterations=3))
+                )
+        present = np.zeros((len(border), len(ids)), dtype=bool)
+        present[np.repeat(np.arange(len(border)), nb.shape[1]), nb[border].ravel()] = True
+        d = np.where(present, dist[border], np.inf)
+        best = np.argmin(d, axis=1)
+        d_own = dist[border, own[border]]
+        move = (best != own[border]) & (d[np.arange(len(border)), best] < d_own - margin * sigma)
+        if not move.any():
+            break
+        labels[border[move]] = ids[best[move]]
+        moved += int(move.sum())
+    return labels, moved

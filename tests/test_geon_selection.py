@@ -1,0 +1,112 @@
+"""Tests of one-vs-two superquadric model selection between neighbouring segments."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planner.perception.geon_selection import TOLERANCE, merge_geons, union_excess
+
+SIGMA = 0.001
+
+
+def _box(rng, n, half, centre=(0.0, 0.0, 0.0)):
+    """Area-uniform points on a box surface, with Gaussian noise SIGMA."""
+    half = np.asarray(half, float)
+    areas = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]] * 2)
+    out = []
+    for f, m in enumerate(rng.multinomial(n, areas / areas.sum())):
+        p = rng.uniform(-1, 1, (m, 3)) * half
+        p[:, f % 3] = half[f % 3] * (1 if f < 3 else -1)
+        out.append(p)
+    p = np.vstack(out) + centre
+    return p + rng.normal(0.0, SIGMA, p.shape)
+
+
+def _sphere(rng, n, r, centre):
+    v = rng.normal(size=(n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    p = v * r + centre
+    return p + rng.normal(0.0, SIGMA, p.shape)
+
+
+def _halves_of_a_box(rng):
+    p = _box(rng, 3000, [0.06, 0.03, 0.015])
+    return p, (p[:, 0] > 0.01).astype(np.int64)
+
+
+def _stick_and_ball(rng):
+    """A thin box (a handle) and a ball at its end: two geons."""
+    stick = _box(rng, 1500, [0.06, 0.01, 0.01])
+    ball = _sphere(rng, 1500, 0.03, [0.085, 0.0, 0.0])
+    stick = stick[np.linalg.norm(stick - [0.085, 0, 0], axis=1) > 0.03]
+    ball = ball[~np.all(np.abs(ball) <= [0.06, 0.01, 0.01], axis=1)]
+    return np.vstack([stick, ball]), np.r_[np.zeros(len(stick), np.int64), np.ones(len(ball), np.int64)]
+
+
+def test_one_superquadric_explains_two_halves_of_a_box():
+    for seed in range(3):
+        pts, labels = _halves_of_a_box(np.random.default_rng(seed))
+        excess, own = union_excess(pts, labels, SIGMA, np.random.default_rng(seed))
+        assert excess <= TOLERANCE, (seed, excess)
+        assert own < 3.0  # each half is itself a box: fitted near the noise (1.645 sigma is perfect)
+
+
+def test_one_superquadric_does_not_explain_a_stick_and_a_ball():
+    for seed in range(3):
+        pts, labels = _stick_and_ball(np.random.default_rng(seed))
+        excess, _ = union_excess(pts, labels, SIGMA, np.random.default_rng(seed))
+        assert excess > 3 * TOLERANCE, (seed, excess)
+
+
+def test_merge_geons_merges_box_pieces_and_keeps_the_ball():
+    rng = np.random.default_rng(4)
+    box = _box(rng, 3000, [0.06, 0.03, 0.015])
+    ball = _sphere(rng, 1200, 0.025, [0.0, 0.0, 0.015 + 0.025])
+    pts = np.vstack([box, ball])
+    labels = np.r_[(box[:, 0] > 0).astype(np.int64), np.full(len(ball), 2)]
+    mapping, merged = merge_geons(pts, labels, {(0, 1), (0, 2), (1, 2)}, SIGMA, np.random.default_rng(0))
+    assert mapping[0] == mapping[1] != mapping[2]
+    assert len(merged) == 1 and merged[0] <= TOLERANCE
+
+
+def test_merge_geons_same_seed_same_result():
+    pts, labels = _halves_of_a_box(np.random.default_rng(5))
+    a = merge_geons(pts, labels, {(0, 1)}, SIGMA, np.random.default_rng(3))
+    b = merge_geons(pts, labels, {(0, 1)}, SIGMA, np.random.default_rng(3))
+    assert a == b
+
+
+def test_refine_boundaries_moves_a_misassigned_rim_back_to_its_part():
+    from scipy.spatial import cKDTree
+
+    from planner.perception.geon_selection import refine_boundaries
+
+    rng = np.random.default_rng(6)
+    box = _box(rng, 600, [0.06, 0.03, 0.015])
+    ball = _sphere(rng, 300, 0.02, [0.0, 0.0, 0.015 + 0.02])
+    ball = ball[ball[:, 2] > 0.016]  # the ball sits on the box's top face
+    reps = np.vstack([box, ball])
+    true = np.r_[np.zeros(len(box), np.int64), np.ones(len(ball), np.int64)]
+    labels = true.copy()
+    rim = (true == 1) & (reps[:, 2] < 0.015 + 0.006)  # the ball's lowest 6 mm given to the box
+    labels[rim] = 0
+    _, nb = cKDTree(reps).query(reps, k=9)
+    out, moved = refine_boundaries(reps, labels, nb, SIGMA, np.random.default_rng(0))
+    wrong_before, wrong_after = np.sum(labels != true), np.sum(out != true)
+    assert rim.sum() >= 20 and moved > 0
+    assert wrong_after < 0.5 * wrong_before, (wrong_before, wrong_after)
+    # the box's own top face stays with the box
+    assert np.all(
+        out[(true == 0) & (np.abs(reps[:, 2] - 0.015) < 0.003) & (np.hypot(*reps[:, :2].T) > 0.03)] == 0
+    )
+
+
+def test_refine_boundaries_leaves_one_segment_alone():
+    from planner.perception.geon_selection import refine_boundaries
+
+    pts, _ = _halves_of_a_box(np.random.default_rng(7))
+    labels = np.zeros(len(pts), np.int64)
+    out, moved = refine_boundaries(
+        pts, labels, np.zeros((len(pts), 1), np.int64), SIGMA, np.random.default_rng(0)
+    )
+    assert moved == 0 and np.array_equal(out, labels)
