@@ -25,7 +25,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull, cKDTree
 
-from planner.errors import InputError, MeshError, PointCloudError
+from planner.errors import InputError, MeshError
+from planner.perception.points import as_coordinates
 
 __all__ = [
     "ObjectPart",
@@ -129,7 +130,7 @@ class DailyObject:
         Raises:
             PointCloudError: not an (N, 3) array of finite numbers.
         """
-        pts = _as_query_points(points)
+        pts = as_coordinates(points, allow_empty=True, check_units=False)
         if len(self.parts) == 1:
             return np.zeros(len(pts), dtype=np.int64)
         dist = np.stack([_surface_distance(tree, pts) for tree in self._part_trees], axis=1)
@@ -750,18 +751,6 @@ def write_assets(directory: Path = ASSET_DIR) -> list[Path]:
 # --------------------------------------------------------------------------------------------------
 # Nearest-part queries
 # --------------------------------------------------------------------------------------------------
-
-
-def _as_query_points(points) -> np.ndarray:
-    try:
-        pts = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise PointCloudError(f"points must be numeric (N, 3) coordinates in metres: {exc}") from None
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise PointCloudError(f"points must have shape (N, 3); got {pts.shape}")
-    if not np.isfinite(pts).all():
-        raise PointCloudError("points contain NaN or inf coordinates")
-    return pts
 
 
 def _candidate_tree(mesh: trimesh.Trimesh, spacing: float = 0.002) -> tuple[cKDTree, np.ndarray, np.ndarray]:

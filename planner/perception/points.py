@@ -8,14 +8,47 @@ import numpy as np
 
 from planner.errors import FileFormatError, PointCloudError, UnitsError
 
-__all__ = ["as_points", "read_points", "MAX_EXTENT_M"]
+__all__ = ["as_coordinates", "as_points", "read_points", "MAX_EXTENT_M"]
 
 #: Largest object extent accepted, metres. Anything larger is taken for millimetres (or a scene).
 MAX_EXTENT_M = 2.0
 
 
+def as_coordinates(points, *, name: str = "points", allow_empty: bool = False, check_units: bool = True):
+    """Check that ``points`` are (N, 3) finite coordinates in metres; return float64 (N, 3).
+
+    The shape, type and unit checks every reader of points shares; :func:`as_points` adds what a
+    fit needs on top (enough distinct, non-collinear points).
+
+    Raises:
+        PointCloudError: wrong shape or type, empty (unless ``allow_empty``), NaN or inf.
+        UnitsError: extent over ``MAX_EXTENT_M`` (looks like millimetres), when ``check_units``.
+    """
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise PointCloudError(f"{name} must be numeric (N, 3) coordinates in metres: {exc}") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise PointCloudError(f"{name} must have shape (N, 3); got {arr.shape}")
+    if arr.shape[0] == 0:
+        if allow_empty:
+            return arr
+        raise PointCloudError(f"{name} is empty; at least one point is needed")
+    if not np.isfinite(arr).all():
+        bad = int((~np.isfinite(arr)).any(axis=1).sum())
+        raise PointCloudError(f"{name} has {bad} point(s) with NaN or inf coordinates")
+    if check_units:
+        extent = float(np.max(arr.max(axis=0) - arr.min(axis=0)))
+        if extent > MAX_EXTENT_M:
+            raise UnitsError(
+                f"{name} spans {extent:.3g} units; geongrasp works in metres and accepts objects up to "
+                f"{MAX_EXTENT_M} m (millimetres? divide by 1000)"
+            )
+    return arr
+
+
 def as_points(points, *, min_points: int = 10, name: str = "points") -> np.ndarray:
-    """Check a point cloud and return it as a contiguous (N, 3) float64 array.
+    """Check a point cloud for fitting and return it as a contiguous (N, 3) float64 array.
 
     Args:
         points: (N, 3) array-like, metres.
@@ -26,23 +59,7 @@ def as_points(points, *, min_points: int = 10, name: str = "points") -> np.ndarr
         PointCloudError: wrong shape, too few (distinct) points, NaN/inf, or collinear points.
         UnitsError: extent over ``MAX_EXTENT_M`` (looks like millimetres).
     """
-    try:
-        arr = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise PointCloudError(f"{name} must be numeric (N, 3) coordinates in metres: {exc}") from None
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise PointCloudError(f"{name} must have shape (N, 3); got {arr.shape}")
-    if arr.shape[0] == 0:
-        raise PointCloudError(f"{name} is empty; at least {min_points} points are needed")
-    if not np.isfinite(arr).all():
-        bad = int((~np.isfinite(arr)).any(axis=1).sum())
-        raise PointCloudError(f"{name} has {bad} point(s) with NaN or inf coordinates")
-    extent = float(np.max(arr.max(axis=0) - arr.min(axis=0)))
-    if extent > MAX_EXTENT_M:
-        raise UnitsError(
-            f"{name} spans {extent:.3g} units; geongrasp works in metres and accepts objects up to "
-            f"{MAX_EXTENT_M} m (millimetres? divide by 1000)"
-        )
+    arr = as_coordinates(points, name=name)
     n_distinct = len(np.unique(np.round(arr, 9), axis=0)) if arr.shape[0] <= 200_000 else arr.shape[0]
     if n_distinct < min_points:
         what = "all points are duplicates" if n_distinct == 1 else f"only {n_distinct} distinct points"
