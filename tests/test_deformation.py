@@ -46,6 +46,19 @@ def test_residual_jacobian_matches_finite_differences(mode):
 
 
 @pytest.mark.parametrize("mode", ["bend", "taper"])
+def test_jacobian_on_demand_equals_the_residuals_jacobian(mode):
+    """The LM takes the Jacobian of accepted steps only: from the value's parts, it is the same."""
+    st = _state(mode)
+    p = np.random.default_rng(1).normal(0, 0.6, (70, 3))
+    r, jac, gnorm = M._residual(p, st, mode)
+    r_value, parts = M._residual_value(p, st, mode)
+    jac_lazy, gnorm_lazy = M._residual_jacobian(p, st, mode, parts)
+    np.testing.assert_array_equal(r_value, r)
+    np.testing.assert_array_equal(jac_lazy, jac)
+    np.testing.assert_array_equal(gnorm_lazy, gnorm)
+
+
+@pytest.mark.parametrize("mode", ["bend", "taper"])
 @pytest.mark.parametrize("axis", [0, 1, 2])
 def test_displacement_fields_are_the_first_order_deformation(mode, axis):
     rng = np.random.default_rng(1)

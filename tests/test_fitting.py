@@ -225,3 +225,33 @@ def test_residual_jacobians_match_finite_differences(which, shape):
         plus, _ = fn(F._step(batch, step, (1e-9, 1e9)), False)
         minus, _ = fn(F._step(batch, -step, (1e-9, 1e9)), False)
         np.testing.assert_allclose(jac[..., k], (plus - minus) / (2 * h), rtol=1e-4, atol=1e-6)
+
+
+def test_validated_entry_point_has_the_public_defaults_and_fit():
+    """``perceive`` skips re-validating its parts through ``_fit_points``: same options, same fit."""
+    import inspect
+
+    from planner.perception.fitting import _fit_points
+
+    public = inspect.signature(fit_superquadric_result).parameters
+    inner = inspect.signature(_fit_points).parameters
+    assert {k: v.default for k, v in public.items() if k != "points"} == {
+        k: v.default for k, v in inner.items() if k != "pts"
+    }
+    rng = np.random.default_rng(31)
+    sq = random_superquadric(rng)
+    pts = sq.sample_surface(600, rng) + rng.normal(0, 0.001, (600, 3))
+    a, b = fit_superquadric_result(pts, rng=2), _fit_points(pts, rng=2)
+    assert a.superquadric.to_dict() == b.superquadric.to_dict()
+    assert a.median_abs_distance == b.median_abs_distance
+
+
+@pytest.mark.parametrize("thickness, flat", [(0.0, True), (0.0012, True), (0.002, False), (0.01, False)])
+def test_flat_box_decision_at_the_threshold(thickness, flat):
+    """The cheap eigenvalue test in front of the SVD only ever rules out clouds well above the
+    flatness threshold (spread 1.5 min_scale = 1.5 mm): near it the SVD decides."""
+    from planner.perception.fitting import _flat_box
+
+    rng = np.random.default_rng(32)
+    pts = np.c_[rng.uniform(-0.05, 0.05, (800, 2)), rng.normal(0, 1.0, 800) * thickness]
+    assert (_flat_box(pts, 1e-3) is not None) == flat

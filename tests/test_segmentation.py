@@ -252,3 +252,55 @@ def test_same_seed_same_labels(mode):
 def test_bad_input_raises_typed_errors(points, kwargs, error):
     with pytest.raises(error):
         segment(points, **kwargs)
+
+
+# ----------------------------------------------------------------------------- fast internals
+def test_adjacent_pairs_are_the_pairs_meeting_twice():
+    from planner.perception.segmentation import _adjacent_pairs
+
+    rng = np.random.default_rng(21)
+    labels = rng.integers(0, 7, 300)
+    neighbours = rng.integers(0, 300, (300, 9))
+    expected = {}
+    for i, row in enumerate(neighbours):
+        for j in row:
+            a, b = labels[i], labels[j]
+            if a != b:
+                key = (int(min(a, b)), int(max(a, b)))
+                expected[key] = expected.get(key, 0) + 1
+    assert _adjacent_pairs(labels, neighbours) == {k for k, n in expected.items() if n >= 2}
+    assert _adjacent_pairs(np.zeros(10, dtype=np.int64), neighbours[:10] % 10) == set()
+
+
+def test_depth_is_the_shorter_way_out_along_the_unoriented_normal():
+    from planner.perception.segmentation import _depth, _Surface
+
+    rng = np.random.default_rng(22)
+    reps = rng.normal(0, 0.05, (60, 3))
+    normals = rng.normal(size=(60, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    surface = _Surface.build(reps, normals, np.arange(60), 0.001, rng)
+    h = surface.proj.max(axis=0) + np.float32(0.01) * rng.random(surface.proj.shape[1]).astype(np.float32)
+    idx = np.arange(0, 60, 3)
+    # reference: the distance along +n and along -n to every facet crossed, the shorter of the two
+    cos = normals[idx] @ surface_directions(surface, normals)
+    slack = h[None, :] - surface.proj[idx]
+    with np.errstate(divide="ignore"):
+        up = np.where(cos > 1e-6, slack / cos, np.inf).min(axis=1)
+        down = np.where(cos < -1e-6, -slack / cos, np.inf).min(axis=1)
+    np.testing.assert_allclose(_depth(surface.probe(idx), h), np.minimum(up, down), rtol=1e-5)
+
+
+def surface_directions(surface, normals):
+    """The k-DOP directions of a built surface (recovered from its projections, least squares)."""
+    return np.linalg.lstsq(surface.reps, surface.proj.astype(np.float64), rcond=None)[0]
+
+
+def test_validated_entry_point_is_segment():
+    from planner.perception.segmentation import _segment
+
+    pts, _ = mug(np.random.default_rng(23), n=2000)
+    a = segment(pts, rng=5)
+    b = _segment(pts, k_max=3, mode=DEFAULT_MODE, rng=5, sigma=None)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    assert a.scores["merge_costs"] == b.scores["merge_costs"]

@@ -20,14 +20,17 @@ EPS_BOUNDS = (0.1, 2.0)
 def _exp_rotation(w: np.ndarray) -> np.ndarray:
     """Rotation matrices from rotation vectors, (..., 3) -> (..., 3, 3) (Rodrigues)."""
     w = np.asarray(w, dtype=float)
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    theta = np.sqrt(_sum3(w * w))[..., None, None]
     k = np.zeros(w.shape[:-1] + (3, 3))
     k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
     k = k - np.swapaxes(k, -1, -2)
     small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe**2)
+    if small.any():
+        safe = np.where(small, 1.0, theta)
+        a = np.where(small, 1.0, np.sin(safe) / safe)
+        b = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe**2)
+    else:  # the usual case: the same values without the selections
+        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / theta**2
     return np.eye(3) + a * k + b * (k @ k)
 
 
@@ -76,15 +79,26 @@ class _LogF:
 
 def _log_sum(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """log(e^x + e^y) and the shares e^x, e^y of the sum, with one exp and one log1p."""
-    t = np.exp(-np.abs(x - y))
-    inv = 1.0 / (1.0 + t)
+    t = np.subtract(x, y)  # exp(-|x - y|), in place
+    np.abs(t, out=t)
+    np.negative(t, out=t)
+    np.exp(t, out=t)
+    inv = t + 1.0
+    np.divide(1.0, inv, out=inv)
+    t_inv = t * inv
     x_big = x >= y
-    return np.maximum(x, y) + np.log1p(t), np.where(x_big, inv, t * inv), np.where(x_big, t * inv, inv)
+    total = np.log1p(t)
+    total += np.maximum(x, y)
+    return total, np.where(x_big, inv, t_inv), np.where(x_big, t_inv, inv)
 
 
 def _log_f(q: np.ndarray, b: _Batch) -> _LogF:
     e1, e2 = b.shape[:, 0:1], b.shape[:, 1:2]
-    lsq = 2.0 * (np.log(np.maximum(np.abs(q), 1e-150)) - np.log(b.scale)[:, None, :])
+    lsq = np.abs(q)  # 2 (log |q| - log a), in place: the largest arrays of the kernels
+    np.maximum(lsq, 1e-150, out=lsq)
+    np.log(lsq, out=lsq)
+    lsq -= np.log(b.scale)[:, None, :]
+    lsq *= 2.0
     lx, ly, lz = lsq[..., 0] / e2, lsq[..., 1] / e2, lsq[..., 2] / e1
     la, ux, uy = _log_sum(lx, ly)
     lg = (e2 / e1) * la
@@ -96,26 +110,52 @@ def _dlogf_dq(q: np.ndarray, t: _LogF, b: _Batch) -> np.ndarray:
     """Gradient of log F with respect to canonical points, (H, N, 3)."""
     two_e1 = 2.0 / b.shape[:, 0:1]
     safe = np.where(np.abs(q) < 1e-150, 1e-150, q)
-    share = np.stack([t.wg * t.ux, t.wg * t.uy, t.wz], -1)
-    return two_e1[..., None] * share / safe
+    share = np.empty(q.shape)
+    np.multiply(t.wg, t.ux, out=share[..., 0])
+    np.multiply(t.wg, t.uy, out=share[..., 1])
+    share[..., 2] = t.wz
+    np.multiply(two_e1[..., None], share, out=share)
+    return np.divide(share, safe, out=share)
 
 
-def _dlogf_dshape(t: _LogF, b: _Batch) -> np.ndarray:
-    """Derivatives of log F with respect to (a1, a2, a3, e1, e2) at fixed canonical points, (H, N, 5)."""
+def _dlogf_dshape(t: _LogF, b: _Batch, out: np.ndarray | None = None) -> np.ndarray:
+    """Derivatives of log F with respect to (a1, a2, a3, e1, e2) at fixed canonical points, (H, N, 5),
+    written into ``out`` (H, N, 5) if given (a Jacobian's columns, without a temporary)."""
     a = b.scale[:, None, :]
     e1 = b.shape[:, 0:1]
     wg, wz, ux, uy = t.wg, t.wz, t.ux, t.uy
-    two_e1 = 2.0 / e1
-    return np.stack(
-        [
-            -two_e1 * wg * ux / a[..., 0],
-            -two_e1 * wg * uy / a[..., 1],
-            -two_e1 * wz / a[..., 2],
-            -(wg * t.lg + wz * t.lz) / e1,
-            wg * (t.la - ux * t.lx - uy * t.ly) / e1,
-        ],
-        -1,
-    )
+    minus_two_e1 = -(2.0 / e1)
+    minus_two_e1_wg = minus_two_e1 * wg
+    if out is None:
+        out = np.empty(wg.shape + (5,))
+    out[..., 0] = minus_two_e1_wg * ux / a[..., 0]
+    out[..., 1] = minus_two_e1_wg * uy / a[..., 1]
+    out[..., 2] = minus_two_e1 * wz / a[..., 2]
+    out[..., 3] = -(wg * t.lg + wz * t.lz) / e1
+    out[..., 4] = wg * (t.la - ux * t.lx - uy * t.ly) / e1
+    return out
+
+
+def _clip(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """``np.clip(x, lo, hi)`` (same values, NaN included) without its argument handling, which costs
+    more than the clipping on the optimisers' small arrays."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
+def _sum3(x: np.ndarray) -> np.ndarray:
+    """x[..., 0] + x[..., 1] + x[..., 2] of (..., 3): ``x.sum(axis=-1)`` in the same order, without
+    the overhead of a reduction over a short axis."""
+    return x[..., 0] + x[..., 1] + x[..., 2]
+
+
+def _cross(u: np.ndarray, v: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Cross products u x v of (..., 3) arrays into ``out`` (..., 3) (``np.cross`` without its copies)."""
+    u0, u1, u2 = u[..., 0], u[..., 1], u[..., 2]
+    v0, v1, v2 = v[..., 0], v[..., 1], v[..., 2]
+    np.subtract(u1 * v2, u2 * v1, out=out[..., 0])
+    np.subtract(u2 * v0, u0 * v2, out=out[..., 1])
+    np.subtract(u0 * v1, u1 * v0, out=out[..., 2])
+    return out
 
 
 def _residual(p: np.ndarray, b: _Batch, *, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
@@ -126,7 +166,7 @@ def _residual(p: np.ndarray, b: _Batch, *, jacobian: bool) -> tuple[np.ndarray, 
     q = (p[None] - b.centre[:, None, :]) @ b.rotation
     t = _log_f(q, b)
     e1 = b.shape[:, 0:1]
-    norm_q = np.sqrt((q * q).sum(axis=-1))
+    norm_q = np.sqrt(_sum3(q * q))
     big_e = np.exp(-0.5 * e1 * t.lf)
     r = norm_q * (1.0 - big_e)
     if not jacobian:
@@ -136,10 +176,12 @@ def _residual(p: np.ndarray, b: _Batch, *, jacobian: bool) -> tuple[np.ndarray, 
         q, t, b
     )
     jac = np.empty(r.shape + (11,))
-    jac[..., 0:5] = c[..., None] * _dlogf_dshape(t, b)
+    _dlogf_dshape(t, b, out=jac[..., 0:5])
+    jac[..., 0:5] *= c[..., None]
     jac[..., 3] += 0.5 * norm_q * big_e * t.lf
-    jac[..., 5:8] = np.cross(g, q)
-    jac[..., 8:11] = -(g @ np.swapaxes(b.rotation, 1, 2))
+    _cross(g, q, out=jac[..., 5:8])
+    np.matmul(g, np.swapaxes(b.rotation, 1, 2), out=jac[..., 8:11])
+    np.negative(jac[..., 8:11], out=jac[..., 8:11])
     return r, jac
 
 
@@ -170,7 +212,7 @@ def _project(x: np.ndarray, b: _Batch) -> tuple[np.ndarray, _LogF]:
 def _unit_normal(s: np.ndarray, t: _LogF, b: _Batch) -> tuple[np.ndarray, np.ndarray]:
     """Unit outward normals (H, N, 3) at canonical points and |grad log F| (H, N, 1)."""
     grad = _dlogf_dq(s, t, b)
-    gnorm = np.maximum(np.linalg.norm(grad, axis=-1, keepdims=True), 1e-300)
+    gnorm = np.maximum(np.sqrt(_sum3(grad * grad))[..., None], 1e-300)
     return grad / gnorm, gnorm
 
 
@@ -179,14 +221,20 @@ def _foot_points(q: np.ndarray, b: _Batch, iterations: int) -> tuple[np.ndarray,
     the radial foot point, refined by steps to the foot on the tangent plane, each re-projected
     radially onto the surface (a step that does not bring the point closer is not taken)."""
     s, t = _project(q, b)
-    dist = ((q - s) ** 2).sum(axis=-1)
+    dist = _sum3((q - s) ** 2)
     for _ in range(iterations):
         n, _ = _unit_normal(s, t, b)
-        s_new, t_new = _project(q - ((q - s) * n).sum(axis=-1, keepdims=True) * n, b)
-        d_new = ((q - s_new) ** 2).sum(axis=-1)
+        s_new, t_new = _project(q - _sum3((q - s) * n)[..., None] * n, b)
+        d_new = _sum3((q - s_new) ** 2)
         better = d_new < dist
         s = np.where(better[..., None], s_new, s)
-        t = _LogF(*(np.where(better, u, v) for u, v in zip(_log_fields(t_new), _log_fields(t), strict=True)))
+        # (lf is 0 at every projection: the one field not to select)
+        t = _LogF(
+            *(
+                u if u is t_new.lf else np.where(better, u, v)
+                for u, v in zip(_log_fields(t_new), _log_fields(t), strict=True)
+            )
+        )
         dist = np.where(better, d_new, dist)
     return s, t
 
@@ -195,29 +243,43 @@ def _log_fields(t: _LogF) -> tuple[np.ndarray, ...]:
     return t.lx, t.ly, t.lz, t.la, t.lg, t.lf, t.ux, t.uy, t.wg, t.wz
 
 
+def _canonical(p: np.ndarray, b: _Batch) -> np.ndarray:
+    """Points (N, 3) in each hypothesis' canonical frame, (H, N, 3)."""
+    return (p[None] - b.centre[:, None, :]) @ b.rotation
+
+
 def _euclidean_residual(
-    p: np.ndarray, b: _Batch, *, jacobian: bool, iterations: int = 2, bias: np.ndarray | float = 0.0
+    p: np.ndarray,
+    b: _Batch,
+    *,
+    jacobian: bool,
+    iterations: int = 2,
+    bias: np.ndarray | float = 0.0,
+    feet: tuple[np.ndarray, _LogF] | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Signed distances (H, N) of points to the tangent plane at their approximate closest surface
     point, less ``bias`` (H, N), and, optionally, the Jacobian (H, N, 11) (the implicit-function
-    derivative d(log F) / |grad log F|)."""
-    q = (p[None] - b.centre[:, None, :]) @ b.rotation
-    s, t = _foot_points(q, b, iterations)
+    derivative d(log F) / |grad log F|). ``feet``: ``_foot_points(_canonical(p, b), b, iterations)``
+    if already computed."""
+    q = _canonical(p, b)
+    s, t = _foot_points(q, b, iterations) if feet is None else feet
     n, gnorm = _unit_normal(s, t, b)
-    r = ((q - s) * n).sum(axis=-1) - bias
+    r = _sum3((q - s) * n) - bias
     if not jacobian:
         return r, None
     jac = np.empty(r.shape + (11,))
-    jac[..., 0:5] = _dlogf_dshape(t, b) / gnorm
-    jac[..., 5:8] = np.cross(n, s)
-    jac[..., 8:11] = -(n @ np.swapaxes(b.rotation, 1, 2))
+    _dlogf_dshape(t, b, out=jac[..., 0:5])
+    jac[..., 0:5] /= gnorm
+    _cross(n, s, out=jac[..., 5:8])
+    np.matmul(n, np.swapaxes(b.rotation, 1, 2), out=jac[..., 8:11])
+    np.negative(jac[..., 8:11], out=jac[..., 8:11])
     return r, jac
 
 
 def _step(b: _Batch, delta: np.ndarray, scale_bounds: tuple[float, float]) -> _Batch:
     return _Batch(
-        scale=np.clip(b.scale + delta[:, 0:3], *scale_bounds),
-        shape=np.clip(b.shape + delta[:, 3:5], *EPS_BOUNDS),
+        scale=_clip(b.scale + delta[:, 0:3], *scale_bounds),
+        shape=_clip(b.shape + delta[:, 3:5], *EPS_BOUNDS),
         rotation=b.rotation @ _exp_rotation(delta[:, 5:8]),
         centre=b.centre + delta[:, 8:11],
         sigma=b.sigma,
@@ -225,13 +287,15 @@ def _step(b: _Batch, delta: np.ndarray, scale_bounds: tuple[float, float]) -> _B
     )
 
 
-def _noise_bias(p: np.ndarray, b: _Batch, step: float = 1e-5) -> np.ndarray:
+def _noise_bias(
+    p: np.ndarray, b: _Batch, step: float = 1e-5, feet: tuple[np.ndarray, _LogF] | None = None
+) -> np.ndarray:
     """Expected signed distance (H, N) of noisy points to the true surface: sigma^2 times the mean
     curvature at their foot points (isotropic noise pushes points out of convex surfaces on average,
     so plain least squares inflates them). Capped at sigma / 2 where the surface curves on the scale
-    of the noise (sharp edges), which the second-order expansion does not describe."""
-    q = (p[None] - b.centre[:, None, :]) @ b.rotation
-    s, _ = _foot_points(q, b, 2)
+    of the noise (sharp edges), which the second-order expansion does not describe. ``feet``:
+    ``_foot_points(_canonical(p, b), b, 2)`` if already computed."""
+    s, _ = _foot_points(_canonical(p, b), b, 2) if feet is None else feet
 
     def unit_normal(x):
         g = _dlogf_dq(x, _log_f(x, b), b)

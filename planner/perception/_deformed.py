@@ -12,7 +12,17 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from planner.perception._batch import EPS_BOUNDS, _Batch, _dlogf_dq, _dlogf_dshape, _exp_rotation, _log_f
+from planner.perception._batch import (
+    EPS_BOUNDS,
+    _Batch,
+    _clip,
+    _cross,
+    _dlogf_dq,
+    _dlogf_dshape,
+    _exp_rotation,
+    _log_f,
+    _sum3,
+)
 from planner.perception.outliers import _ellipsoid_area
 
 #: Parameters of the undeformed model; each deformation adds two.
@@ -125,7 +135,7 @@ def _radial(q: np.ndarray, scale: np.ndarray, shape: np.ndarray):
     )
     qq = q[None]
     t = _log_f(qq, b)
-    norm_q = np.sqrt((qq * qq).sum(axis=-1))
+    norm_q = np.sqrt(_sum3(qq * qq))
     big_e = np.exp(-0.5 * shape[0] * t.lf)
     r = norm_q * (1.0 - big_e)
     c = norm_q * big_e * (0.5 * shape[0])
@@ -141,32 +151,50 @@ def _residual(p: np.ndarray, st: _State, mode: str, *, jacobian: bool = True):
     """Radial residuals (N,) of normalised points; with ``jacobian`` also d/d parameters (N, 13)
     [scale (3), shape (2), local rotation vector (3), centre (3), deformation (2)] and the norm of
     the residual's gradient in space (N,)."""
+    r, radial = _residual_value(p, st, mode)
+    if not jacobian:
+        return r, None, None
+    return (r, *_residual_jacobian(p, st, mode, radial))
+
+
+def _residual_value(p: np.ndarray, st: _State, mode: str) -> tuple[np.ndarray, tuple]:
+    """Radial residuals (N,) and what :func:`_residual_jacobian` needs of them (the undeformed
+    radial gradient and shape derivatives): the LM asks for the Jacobian of accepted steps only."""
     d = (p - st.centre) @ st.rotation
     if mode == "bend":
-        q, pull_back, d_def = _unbend(d, *st.deform, jacobian=jacobian)
+        q = _unbend(d, *st.deform, jacobian=False)[0]
     else:
-        q, jac_d, d_def, d_a3 = _untaper(d, st.deform, st.scale[2])
+        q = _untaper(d, st.deform, st.scale[2])[0]
+    r, grad_q, d_shape = _radial(q, st.scale, st.shape)
+    return r, (d, grad_q, d_shape)
+
+
+def _residual_jacobian(p: np.ndarray, st: _State, mode: str, radial: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """The Jacobian (N, 13) and the gradient norms (N,) of :func:`_residual`, from the ``radial``
+    parts that :func:`_residual_value` returned for the same points and state."""
+    d, grad_q, d_shape = radial
+    if mode == "bend":
+        _, pull_back, d_def = _unbend(d, *st.deform, jacobian=True)
+    else:
+        _, jac_d, d_def, d_a3 = _untaper(d, st.deform, st.scale[2])
 
         def pull_back(g: np.ndarray) -> np.ndarray:
             return np.einsum("ni,nij->nj", g, jac_d)
 
-    r, grad_q, d_shape = _radial(q, st.scale, st.shape)
-    if not jacobian:
-        return r, None, None
     grad_d = pull_back(grad_q)
     jac = np.empty((len(p), _N_BASE + 2))
     jac[:, 0:5] = d_shape
     if mode == "taper":
         jac[:, 2] += (grad_q * d_a3).sum(axis=1)
-    jac[:, 5:8] = np.cross(grad_d, d)
+    _cross(grad_d, d, out=jac[:, 5:8])
     jac[:, 8:11] = -(grad_d @ st.rotation.T)
     jac[:, 11:13] = np.einsum("ni,nik->nk", grad_q, d_def)
-    return r, jac, np.linalg.norm(grad_d, axis=1)
+    return jac, np.sqrt(_sum3(grad_d * grad_d))
 
 
 def _apply(st: _State, delta: np.ndarray, mode: str, scale_bounds: tuple[float, float]) -> _State:
     """The state moved by an LM step (13,), kept feasible."""
-    scale = np.clip(st.scale + delta[0:3], *scale_bounds)
+    scale = _clip(st.scale + delta[0:3], *scale_bounds)
     deform = st.deform + delta[11:13]
     if mode == "bend":
         k, alpha = deform
@@ -178,7 +206,7 @@ def _apply(st: _State, delta: np.ndarray, mode: str, scale_bounds: tuple[float, 
         deform = np.clip(deform, -1.0, 1.0)
     return _State(
         scale=scale,
-        shape=np.clip(st.shape + delta[3:5], *EPS_BOUNDS),
+        shape=_clip(st.shape + delta[3:5], *EPS_BOUNDS),
         rotation=st.rotation @ _exp_rotation(delta[5:8]),
         centre=st.centre + delta[8:11],
         deform=deform,
@@ -206,8 +234,10 @@ class _Noise:
         )
         return p_in / (p_in + self.w0 / self.box_volume)
 
-    def update(self, e: np.ndarray, w: np.ndarray) -> _Noise:
-        sigma = max(float(np.sqrt(np.sum(w * e**2) / max(w.sum(), 1e-12))), 1e-4)
+    def update(self, e: np.ndarray, w: np.ndarray, weighted_sse: float | None = None) -> _Noise:
+        """M-step; ``weighted_sse`` is ``np.sum(w * e**2)`` if the caller has it."""
+        sse = np.sum(w * e**2) if weighted_sse is None else weighted_sse
+        sigma = max(float(np.sqrt(sse / max(w.sum(), 1e-12))), 1e-4)
         w0 = float(np.clip(1.0 - w.mean(), 1e-3, 0.5)) if self.enabled else 0.0
         return replace(self, sigma=sigma, w0=w0)
 
@@ -222,30 +252,35 @@ def _lm(
     tol: float = 1e-4,
     bias: np.ndarray | float = 0.0,
     first_order: bool = True,
+    initial: tuple[np.ndarray, tuple] | None = None,
 ) -> tuple[_State, _Noise, np.ndarray]:
     """Weighted LM with EM re-weighting; returns the state, the noise model and the final residuals (N,).
 
     Residuals: first-order Euclidean distances (radial ones over their gradient's norm) if
-    ``first_order``, else radial distances; less ``bias`` (N,), normalised units."""
+    ``first_order``, else radial distances; less ``bias`` (N,), normalised units. ``initial``:
+    :func:`_residual_value` of ``p`` at ``st``, if the caller has it."""
     grad_bounds = _GRAD_BOUNDS if first_order else (1.0, 1.0)
-    r, jac, gnorm = _residual(p, st, mode)
+    r, radial = _residual_value(p, st, mode) if initial is None else initial
+    jac, gnorm = _residual_jacobian(p, st, mode, radial)
     lam = 1e-3
     for _ in range(iterations):
-        scale = 1.0 / np.clip(gnorm, *grad_bounds)
+        scale = 1.0 / _clip(gnorm, *grad_bounds)
         e, je = r * scale - bias, jac * scale[:, None]
         area = float(_ellipsoid_area(st.scale[None])[0])
         w = noise.weights(e, area)
-        noise = noise.update(e, w)
-        cost = float(np.sum(w * e**2))
+        sse = np.sum(w * e**2)
+        noise = noise.update(e, w, sse)
+        cost = float(sse)
         jw = je * w[:, None]
         jtj = jw.T @ je
         diag = np.maximum(np.diag(jtj), 1e-9 * max(float(np.max(np.diag(jtj))), 1e-30))
         delta = -np.linalg.solve(jtj + lam * np.diag(diag), jw.T @ e)
         trial = _apply(st, delta, mode, scale_bounds)
-        r_t, jac_t, gnorm_t = _residual(p, trial, mode)
+        r_t, radial_t = _residual_value(p, trial, mode)
         cost_t = float(np.sum(w * (r_t * scale - bias) ** 2))
         if cost_t < cost:
-            st, r, jac, gnorm = trial, r_t, jac_t, gnorm_t
+            st, r = trial, r_t
+            jac, gnorm = _residual_jacobian(p, trial, mode, radial_t)
             lam = max(lam * 0.3, 1e-9)
             if cost - cost_t <= tol * cost:
                 break

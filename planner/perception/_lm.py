@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.perception._batch import _Batch, _residual, _step
+from planner.perception._batch import _Batch, _clip, _residual, _step
 from planner.perception.outliers import _OutlierModel
 
 
@@ -17,25 +17,32 @@ def _lm(
     scale_bounds: tuple[float, float],
     residual=_residual,
     tol: float = 1e-8,
-) -> tuple[_Batch, np.ndarray, np.ndarray, np.ndarray]:
+    initial: tuple[np.ndarray, np.ndarray] | None = None,
+    return_jacobian: bool = False,
+) -> (
+    tuple[_Batch, np.ndarray, np.ndarray, np.ndarray]
+    | tuple[_Batch, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+):
     """Weighted LM with EM re-weighting each iteration, all hypotheses at once.
 
     The noise model (sigma, w0) starts from the batch's where known (so that a later stage does not
-    first take the outliers for inliers), else from the residuals' RMS and w0 = 0.1.
+    first take the outliers for inliers), else from the residuals' RMS and w0 = 0.1. ``initial``:
+    the residuals (H, N) and Jacobian (H, N, 11) at ``b``, if the caller has them (updated in place).
 
     Returns the batch (with its noise model), the mixture NLL (H,), the weights (H, N) and the
-    residuals (H, N).
+    residuals (H, N); with ``return_jacobian`` also the Jacobian (H, N, 11) there (to start a
+    continuation on the same points as ``initial``).
     """
     h = len(b.scale)
-    r, jac = residual(p, b, jacobian=True)
+    r, jac = residual(p, b, jacobian=True) if initial is None else initial
     sigma = np.where(np.isnan(b.sigma), np.maximum(np.sqrt(np.mean(r**2, axis=1)), model.sigma_min), b.sigma)
     w0 = np.where(np.isnan(b.w0), 0.1, b.w0) if model.enabled else np.zeros(h)
     lam = np.full(h, 1e-3)
     eye = np.eye(11)
     for _ in range(iterations):
-        w, _ = model.weights(r, sigma, w0)
-        sigma, w0 = model.update(r, w)
+        w, _ = model.weights(r, sigma, w0, nll=False)
         cost = (w * r**2).sum(axis=1)
+        sigma, w0 = model.update(r, w, cost)
         jw = jac * w[..., None]
         jwt = np.swapaxes(jw, 1, 2)
         jtj = jwt @ jac
@@ -47,13 +54,15 @@ def _lm(
         r_t, jac_t = residual(p, trial, jacobian=True)
         cost_t = (w * r_t**2).sum(axis=1)
         ok = cost_t < cost
-        b = b.where(ok, trial)
-        r = np.where(ok[:, None], r_t, r)
-        jac = np.where(ok[:, None, None], jac_t, jac)
-        lam = np.clip(np.where(ok, lam * 0.3, lam * 10.0), 1e-9, 1e9)
+        if ok.all():
+            b, r, jac = trial, r_t, jac_t
+        elif ok.any():  # in place: the Jacobians are the largest arrays here
+            b = b.where(ok, trial)
+            r[ok], jac[ok] = r_t[ok], jac_t[ok]
+        lam = _clip(np.where(ok, lam * 0.3, lam * 10.0), 1e-9, 1e9)
         done = (ok & (cost - cost_t <= tol * cost)) | (cost <= 1e-24 * p.shape[0]) | (lam >= 1e8)
         if done.all():
             break
     w, nll = model.weights(r, sigma, w0)
     b.sigma, b.w0 = sigma, w0
-    return b, nll, w, r
+    return (b, nll, w, r, jac) if return_jacobian else (b, nll, w, r)

@@ -41,8 +41,8 @@ from planner.perception._deformed import (
     _N_BASE,
     _lm,
     _Noise,
-    _radial,
-    _residual,
+    _residual_jacobian,
+    _residual_value,
     _State,
     _unbend,
     _untaper,
@@ -102,11 +102,12 @@ def _displacements(q: np.ndarray, scale: np.ndarray, mode: str, axis: int) -> np
 
 def _evidence(p: np.ndarray, w: np.ndarray, st: _State) -> list[DeformationEvidence]:
     """Score test of every mode and axis at an undeformed state; the best axis of each mode."""
-    d = (p - st.centre) @ st.rotation
-    r, jac, gnorm = _residual(p, replace(st, deform=np.zeros(2)), "taper")
+    undeformed = replace(st, deform=np.zeros(2))
+    r, radial = _residual_value(p, undeformed, "taper")
+    jac, gnorm = _residual_jacobian(p, undeformed, "taper", radial)
     scale = np.sqrt(w) / np.clip(gnorm, *_GRAD_BOUNDS)
     e, base = r * scale, jac[:, :_N_BASE] * scale[:, None]
-    _, grad_q, _ = _radial(d, st.scale, st.shape)
+    d, grad_q, _ = radial  # a zero taper leaves the points as they are: the radial gradient there
     n = float(w.sum())
 
     def rss(design: np.ndarray) -> tuple[float, np.ndarray]:
@@ -325,9 +326,10 @@ def _best_start(p, starts, noise, mode, scale_bounds, iterations, start_points: 
     first = max(1, iterations // 3)
     runs = []
     for st in starts:
-        r0, _, _ = _residual(p[:start_points], st, mode, jacobian=False)
+        r0, radial = _residual_value(p[:start_points], st, mode)
         sigma = max(float(np.sqrt(np.median(r0**2))) * 1.4826, 1e-3)
-        runs.append(_lm(p[:start_points], st, replace(noise, sigma=sigma), mode, scale_bounds, first))
+        noise_st = replace(noise, sigma=sigma)
+        runs.append(_lm(p[:start_points], st, noise_st, mode, scale_bounds, first, initial=(r0, radial)))
     st, nz, _ = min(runs, key=lambda run: float(np.median(np.abs(run[2]))))
     bias = _noise_bias_of(p, st, mode, nz.sigma)
     st, _, _ = _lm(p, st, nz, mode, scale_bounds, iterations - first, bias=bias, first_order=False)

@@ -36,9 +36,11 @@ from planner.errors import InputError
 from planner.perception._batch import (
     EPS_BOUNDS,
     _Batch,
+    _canonical,
     _concat,
     _euclidean_residual,
     _exp_rotation,
+    _foot_points,
     _noise_bias,
 )
 from planner.perception._lm import _lm
@@ -203,9 +205,19 @@ def _search(
 ) -> _Batch:
     """Successive halving over hypotheses on a subsample; returns the best (a batch of one)."""
     short = max(1, iterations // 3)
-    b, nll, _, _ = _lm(sub, starts, model, iterations=short, scale_bounds=scale_bounds, tol=1e-4)
-    b = b.take(np.argsort(nll)[:keep])
-    b, nll, _, _ = _lm(sub, b, model, iterations=iterations - short, scale_bounds=scale_bounds, tol=1e-4)
+    b, nll, _, r, jac = _lm(
+        sub, starts, model, iterations=short, scale_bounds=scale_bounds, tol=1e-4, return_jacobian=True
+    )
+    kept = np.argsort(nll)[:keep]
+    b, nll, _, _ = _lm(
+        sub,
+        b.take(kept),
+        model,
+        iterations=iterations - short,
+        scale_bounds=scale_bounds,
+        tol=1e-4,
+        initial=(r[kept], jac[kept]),
+    )
     best = b.take([int(np.argmin(nll))])
     return best
 
@@ -288,7 +300,40 @@ def fit_superquadric_result(
     Raises:
         PointCloudError, UnitsError: bad points. InputError: unknown ``deform``.
     """
-    pts = as_points(points)
+    return _fit_points(
+        as_points(points),
+        rng=rng,
+        deform=deform,
+        outliers=outliers,
+        subsample=subsample,
+        search_iterations=search_iterations,
+        keep=keep,
+        refine_iterations=refine_iterations,
+        euclidean_iterations=euclidean_iterations,
+        noise_bias=noise_bias,
+        max_points=max_points,
+        min_scale=min_scale,
+    )
+
+
+def _fit_points(
+    pts: np.ndarray,
+    *,
+    rng: np.random.Generator | int | None = None,
+    deform: str = "none",
+    outliers: bool = True,
+    subsample: int = 200,
+    search_iterations: int = 9,
+    keep: int = 1,
+    refine_iterations: int = 6,
+    euclidean_iterations: int = 3,
+    noise_bias: bool = True,
+    max_points: int = 2000,
+    min_scale: float = 1e-3,
+) -> SuperquadricFit:
+    """:func:`fit_superquadric_result` (same options and defaults) of points (N, 3) float64 that
+    ``as_points`` has already accepted, or a part of such a cloud (as in ``perceive``): validating
+    again would cost ~2 ms a fit on 5,000 points."""
     if deform not in DEFORM_MODES:
         raise InputError(f"deform must be one of {DEFORM_MODES}; got {deform!r}")
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(0 if rng is None else rng)
@@ -323,11 +368,20 @@ def fit_superquadric_result(
     best = cands.take([int(np.argmin(model.score(r_mid)))])
     model = replace(model, surface_area=float(_ellipsoid_area(best.scale)[0]))
     final = p if len(p) <= max_points else p[gen.choice(len(p), size=max_points, replace=False)]
-    residual = _euclidean_residual
-    if noise_bias:
-        residual = partial(_euclidean_residual, bias=_noise_bias(final, best))
+    residual, initial = _euclidean_residual, None
+    if noise_bias:  # the bias and the first residuals share their foot points
+        feet = _foot_points(_canonical(final, best), best, 2)
+        bias = _noise_bias(final, best, feet=feet)
+        residual = partial(_euclidean_residual, bias=bias)
+        initial = residual(final, best, jacobian=True, feet=feet)
     best, _, w, r = _lm(
-        final, best, model, iterations=euclidean_iterations, scale_bounds=scale_bounds, residual=residual
+        final,
+        best,
+        model,
+        iterations=euclidean_iterations,
+        scale_bounds=scale_bounds,
+        residual=residual,
+        initial=initial,
     )
     if len(final) < len(p):  # weights and distances of every point
         r, _ = _euclidean_residual(p, best, jacobian=False)
@@ -363,7 +417,12 @@ def _flat_box(pts: np.ndarray, min_scale: float) -> Superquadric | None:
     from scipy.special import gamma
 
     centre = pts.mean(axis=0)
-    _, sv, vt = np.linalg.svd(pts - centre, full_matrices=False)
+    centred = pts - centre
+    # The scatter matrix's smallest eigenvalue (sv[2]^2, to rounding far below the threshold) rules
+    # out most clouds for the price of a 3 x 3 problem; the SVD decides the rest.
+    if np.linalg.eigvalsh(centred.T @ centred)[0] > len(pts) * (3.0 * min_scale) ** 2:
+        return None
+    _, sv, vt = np.linalg.svd(centred, full_matrices=False)
     spread = float(sv[2] / np.sqrt(len(pts)))
     if spread > 1.5 * min_scale:
         return None

@@ -66,6 +66,7 @@ class _Fits:
         self.gen = gen
         self.sq: dict[frozenset, Superquadric | None] = {}
         self.eval: dict[int, np.ndarray] = {}
+        self.errors: dict[tuple[frozenset, int], float] = {}  # a group's fit is never refitted
 
     def members(self, group: frozenset) -> np.ndarray:
         return np.flatnonzero(np.isin(self.labels, list(group)))
@@ -85,6 +86,8 @@ class _Fits:
 
     def error(self, group: frozenset, seg: int) -> float:
         """``QUANTILE`` of the distances (metres) of segment ``seg``'s points to the fit of ``group``."""
+        if (group, seg) in self.errors:
+            return self.errors[group, seg]
         if seg not in self.eval:
             idx = np.flatnonzero(self.labels == seg)
             if len(idx) > EVAL_POINTS:
@@ -92,9 +95,12 @@ class _Fits:
             self.eval[seg] = self.points[idx]
         sq = self.fit(group)
         if sq is None:
-            return np.inf
-        d = np.abs(surface_distance(self.eval[seg], sq, resolution=None, iterations=3))
-        return float(np.quantile(d, QUANTILE))
+            error = np.inf
+        else:
+            d = np.abs(surface_distance(self.eval[seg], sq, resolution=None, iterations=3))
+            error = float(np.quantile(d, QUANTILE))
+        self.errors[group, seg] = error
+        return error
 
 
 def union_excess(

@@ -29,17 +29,18 @@ class _OutlierModel:
     sigma_min: float
     enabled: bool
 
-    def weights(self, r: np.ndarray, sigma: np.ndarray, w0: np.ndarray):
-        """E-step: inlier probabilities (H, N) and the mixture's negative log-likelihood (H,)."""
+    def weights(self, r: np.ndarray, sigma: np.ndarray, w0: np.ndarray, *, nll: bool = True):
+        """E-step: inlier probabilities (H, N) and the mixture's negative log-likelihood (H,) (None
+        unless ``nll``: the LM's iterations need the weights only)."""
         s = sigma[:, None]
         p_in = (
             (1.0 - w0[:, None]) * np.exp(-0.5 * (r / s) ** 2) / (np.sqrt(2 * np.pi) * s * self.surface_area)
         )
         if not self.enabled:
-            return np.ones_like(r), -np.log(np.maximum(p_in, 1e-300)).sum(axis=1)
+            return np.ones_like(r), -np.log(np.maximum(p_in, 1e-300)).sum(axis=1) if nll else None
         p_out = w0[:, None] / self.box_volume
         total = p_in + p_out
-        return p_in / total, -np.log(total).sum(axis=1)
+        return p_in / total, -np.log(total).sum(axis=1) if nll else None
 
     def score(self, r: np.ndarray, em_iterations: int = 5) -> np.ndarray:
         """Mixture NLL (H,) of fixed residuals (H, N), after a few EM updates of sigma and w0."""
@@ -47,14 +48,18 @@ class _OutlierModel:
         sigma = np.maximum(np.sqrt(np.mean(r**2, axis=1)), self.sigma_min)
         w0 = np.full(h, 0.1 if self.enabled else 0.0)
         for _ in range(em_iterations):
-            w, nll = self.weights(r, sigma, w0)
+            w, _ = self.weights(r, sigma, w0, nll=False)
             sigma, w0 = self.update(r, w)
         return self.weights(r, sigma, w0)[1]
 
-    def update(self, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """M-step for the noise: sigma (H,) and outlier fraction w0 (H,)."""
-        sigma = np.sqrt((w * r**2).sum(axis=1) / np.maximum(w.sum(axis=1), 1e-12))
-        w0 = np.clip(1.0 - w.mean(axis=1), 1e-3, 0.5) if self.enabled else np.zeros(len(r))
+    def update(
+        self, r: np.ndarray, w: np.ndarray, weighted_sse: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """M-step for the noise: sigma (H,) and outlier fraction w0 (H,); ``weighted_sse`` (H,) is
+        ``(w * r**2).sum(axis=1)`` if the caller has it."""
+        sse = (w * r**2).sum(axis=1) if weighted_sse is None else weighted_sse
+        sigma = np.sqrt(sse / np.maximum(w.sum(axis=1), 1e-12))
+        w0 = np.minimum(np.maximum(1.0 - w.mean(axis=1), 1e-3), 0.5) if self.enabled else np.zeros(len(r))
         return np.maximum(sigma, self.sigma_min), w0
 
 

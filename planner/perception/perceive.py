@@ -6,12 +6,12 @@ import time
 
 import numpy as np
 
-from planner.perception.fitting import fit_superquadric_result
+from planner.perception.fitting import _fit_points
 from planner.perception.model import ObjectModel, Part
 from planner.perception.occupancy import OccupancyGrid
 from planner.perception.points import as_points
 from planner.perception.primitives import classify_primitive, describe_parts
-from planner.perception.segmentation import segment
+from planner.perception.segmentation import DEFAULT_MODE, _segment
 
 __all__ = ["perceive", "MIN_POINTS", "MIN_PART_POINTS"]
 
@@ -59,8 +59,10 @@ def perceive(
     t0 = time.perf_counter()
     grid = OccupancyGrid.from_points(pts, resolution=resolution, sigma=sigma)
     t1 = time.perf_counter()
-    seg_kwargs = {} if segmentation is None else {"mode": segmentation}
-    seg = segment(pts, k_max=k_max, rng=seg_rng, **seg_kwargs)
+    # pts passed as_points above: the stages below take them as they are
+    seg = _segment(
+        pts, k_max=k_max, mode=DEFAULT_MODE if segmentation is None else segmentation, rng=seg_rng, sigma=None
+    )
     t2 = time.perf_counter()
     timings["grid"] = 1000 * (t1 - t0)
     timings["segmentation"] = 1000 * (t2 - t1)
@@ -77,7 +79,7 @@ def perceive(
         idx = np.flatnonzero(relabel == new)
         p = pts[idx]
         mode = deform if deform is not None else ("none" if new == 0 else "auto")
-        fit = fit_superquadric_result(p, rng=fit_rng, deform=mode)
+        fit = _fit_points(p, rng=fit_rng, deform=mode)
         fits.append(fit.superquadric)
         fit_errors.append(fit.median_abs_distance)
         part_points.append(p)

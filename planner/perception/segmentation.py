@@ -146,7 +146,19 @@ def segment(
         PointCloudError, UnitsError: unusable cloud.
         InputError: bad ``k_max``, ``mode``, ``sigma`` or an unknown option.
     """
-    pts = as_points(points)
+    return _segment(as_points(points), k_max=k_max, mode=mode, rng=rng, sigma=sigma, **options)
+
+
+def _segment(
+    pts: np.ndarray,
+    *,
+    k_max: int,
+    mode: str,
+    rng: np.random.Generator | int | None,
+    sigma: float | None,
+    **options,
+) -> Segmentation:
+    """:func:`segment` of points (N, 3) that ``as_points`` has already accepted (``perceive`` has)."""
     if not isinstance(k_max, (int, np.integer)) or k_max < 1:
         raise InputError(f"k_max must be an integer >= 1; got {k_max!r}")
     if mode not in MODES:
@@ -261,10 +273,16 @@ _SURFACE_K = 10
 _TARGET_REPS = 800
 
 
-def _isolated(pts: np.ndarray) -> np.ndarray:
-    """(N,) bool: points whose k-th neighbour is over ``_SPARSE_FACTOR`` x the median distance away."""
-    d, _ = cKDTree(pts).query(pts, k=min(_KNN + 1, len(pts)))
+def _isolated(pts: np.ndarray, knn: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(N,) bool: points whose k-th neighbour is over ``_SPARSE_FACTOR`` x the median distance away
+    (``knn``: the points' ``_knn`` if already queried)."""
+    d, _ = _knn(pts) if knn is None else knn
     return d[:, -1] > _SPARSE_FACTOR * float(np.median(d[:, -1]))
+
+
+def _knn(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distances and indices (N, k) of every point's ``_KNN`` nearest neighbours, itself first."""
+    return cKDTree(pts).query(pts, k=min(_KNN + 1, len(pts)))
 
 
 def _voxel_reps(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -286,16 +304,19 @@ def _kmeans(x: np.ndarray, k: int, gen: np.random.Generator, iters: int = 25) ->
         centres[j] = x[gen.choice(len(x), p=d2 / d2.sum())] if d2.sum() > 0 else x[gen.integers(len(x))]
         d2 = np.minimum(d2, np.sum((x - centres[j]) ** 2, axis=1))
     labels = np.zeros(len(x), dtype=np.int64)
+    two_x = 2.0 * x  # loop invariants: the doubled points and contiguous coordinate columns
+    columns = [np.ascontiguousarray(x[:, a]) for a in range(x.shape[1])]
     for it in range(iters):
         # |x - c|^2 without the |x|^2 term, which does not change the nearest centre
-        new = np.argmin(np.sum(centres * centres, axis=1)[None, :] - 2.0 * x @ centres.T, axis=1)
+        new = np.argmin(np.sum(centres * centres, axis=1)[None, :] - two_x @ centres.T, axis=1)
         if it and np.array_equal(new, labels):
             break
         labels = new
         counts = np.bincount(labels, minlength=k)
-        for a in range(x.shape[1]):
-            s = np.bincount(labels, weights=x[:, a], minlength=k)
-            centres[:, a] = np.where(counts > 0, s / np.maximum(counts, 1), centres[:, a])
+        occupied, divisor = counts > 0, np.maximum(counts, 1)
+        for a, column in enumerate(columns):
+            s = np.bincount(labels, weights=column, minlength=k)
+            centres[:, a] = np.where(occupied, s / divisor, centres[:, a])
     return _compact(labels)[0]
 
 
@@ -341,6 +362,16 @@ def _kdop_directions(normals: np.ndarray, gen: np.random.Generator) -> np.ndarra
     return np.vstack([_UNIFORM_DIRECTIONS, centres])
 
 
+def _adjacent_pairs(labels: np.ndarray, neighbours: np.ndarray) -> set[tuple[int, int]]:
+    """Pairs (a, b), a < b, of labels (R,) >= 0 that meet at least twice in the (R, k) neighbour lists."""
+    a, b = np.repeat(labels, neighbours.shape[1]), labels[neighbours.ravel()]
+    cross = a != b
+    lo, hi = np.minimum(a[cross], b[cross]), np.maximum(a[cross], b[cross])
+    base = int(labels.max(initial=0)) + 1  # one integer per pair: a 1-D unique is far cheaper than rows'
+    codes, counts = np.unique(lo * base + hi, return_counts=True)
+    return {(int(c // base), int(c % base)) for c, n in zip(codes, counts, strict=True) if n >= 2}
+
+
 def _buried(excess: np.ndarray, deep: float) -> float:
     """Fraction of probes buried deeper than ``deep`` (metres), plus a small tie-breaker for shallower ones.
 
@@ -350,7 +381,10 @@ def _buried(excess: np.ndarray, deep: float) -> float:
     n = len(excess)
     if n == 0:
         return 0.0
-    return float(np.count_nonzero(excess > deep) / n + 0.05 * np.clip(excess / deep, 0.0, 1.0).sum() / n)
+    shallow = excess / deep
+    np.maximum(shallow, 0.0, out=shallow)  # clip to [0, 1] in place (``np.clip``'s checks cost more here)
+    np.minimum(shallow, 1.0, out=shallow)
+    return float(np.count_nonzero(excess > deep) / n + 0.05 * shallow.sum() / n)
 
 
 @dataclass(frozen=True)
@@ -364,8 +398,8 @@ class _Surface:
         noise: noise estimated from the data, metres.
         neighbours: (R, k) indices of each representative's nearest representatives (itself first).
         proj: (R, D) projections on the k-DOP directions, metres.
-        inv_up, inv_down: (R, D) 1 / |cos| between each normal and each direction where the direction
-            is crossed going along +n (resp. -n), else ``_FAR``.
+        inv_cos: (R, D) 1 / |cos| between each normal and each direction where the direction is
+            crossed going along +n or -n (|cos| > 1e-6), else ``_FAR``.
     """
 
     reps: np.ndarray
@@ -374,41 +408,52 @@ class _Surface:
     noise: float
     neighbours: np.ndarray
     proj: np.ndarray
-    inv_up: np.ndarray
-    inv_down: np.ndarray
+    inv_cos: np.ndarray
 
     @classmethod
     def build(
-        cls, reps: np.ndarray, normals: np.ndarray, inv: np.ndarray, noise: float, gen: np.random.Generator
+        cls,
+        reps: np.ndarray,
+        normals: np.ndarray,
+        inv: np.ndarray,
+        noise: float,
+        gen: np.random.Generator,
+        neighbours: np.ndarray | None = None,
     ) -> _Surface:
-        """Neighbours, k-DOP projections and ray factors of the given representatives."""
-        _, nb = cKDTree(reps).query(reps, k=min(_KNN + 1, len(reps)))
+        """Neighbours (``_knn``, unless given), k-DOP projections and ray factors of the given
+        representatives."""
+        nb = _knn(reps)[1] if neighbours is None else neighbours
         directions = _kdop_directions(normals, gen)
         f4 = np.float32  # depths need ~0.1 mm on ~0.1 m: single precision halves the cost of merging
         cos = (normals @ directions.T).astype(f4)
         far = f4(_FAR)
         with np.errstate(divide="ignore"):
             inv_cos = f4(1.0) / cos
-        up = np.where(cos > 1e-6, inv_cos, far)
-        down = np.where(cos < -1e-6, -inv_cos, far)
+        # Normals are unoriented: the boundary is reached along +n where cos > 0, along -n where cos < 0,
+        # so one factor 1 / |cos| per direction serves both ways.
+        crossed = np.where(cos > 1e-6, inv_cos, np.where(cos < -1e-6, -inv_cos, far))
         proj = (reps @ directions.T).astype(f4)
-        return cls(reps, normals, inv, noise, nb, proj, up, down)
+        return cls(reps, normals, inv, noise, nb, proj, crossed)
 
-    def probe(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The rows of ``proj``, ``inv_up`` and ``inv_down`` of representatives ``idx`` (see ``_depth``)."""
-        return self.proj[idx], self.inv_up[idx], self.inv_down[idx]
+    def probe(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rows of ``proj`` and ``inv_cos`` of representatives ``idx`` (see ``_depth``)."""
+        return self.proj[idx], self.inv_cos[idx]
 
 
-def _depth(probe: tuple[np.ndarray, np.ndarray, np.ndarray], h: np.ndarray) -> np.ndarray:
+def _depth(probe: tuple[np.ndarray, np.ndarray], h: np.ndarray) -> np.ndarray:
     """(M,) depth of probed representatives inside the k-DOP ``h`` along their normal line, metres.
 
     The distance to the boundary along +n or -n, whichever is shorter (normals are unoriented): on a
     convex surface it is the noise; on the wall behind a handle, the gap to the handle. ``probe`` is
-    :meth:`_Surface.probe` of the representatives.
+    :meth:`_Surface.probe` of the representatives; ``h`` (D,) must cover them (their own piece's
+    support function or a union's).
     """
-    proj, up, down = probe
-    slack = np.maximum(h[None, :] - proj, 0.0)
-    return np.minimum((slack * up).min(axis=1), (slack * down).min(axis=1))
+    proj, inv_cos = probe
+    # h covers the probes (it is their piece's support, or a union's), so the slack is never negative;
+    # in place: this runs for every candidate merge.
+    slack = np.subtract(h[None, :], proj)
+    slack *= inv_cos
+    return slack.min(axis=1)
 
 
 class _Pieces:
@@ -429,20 +474,14 @@ class _Pieces:
         self.probes, self.support, self.own = {}, {}, {}
         for c in self.members:
             self._describe(c)
-        nb = surface.neighbours
-        a = np.repeat(labels, nb.shape[1])
-        b = labels[nb.ravel()]
-        cross = a != b
-        pairs, counts = np.unique(
-            np.sort(np.stack([a[cross], b[cross]], axis=1), axis=1), axis=0, return_counts=True
-        )
-        self.adjacent = {(int(p), int(q)) for (p, q), c in zip(pairs, counts, strict=True) if c >= 2}
+        self.adjacent = _adjacent_pairs(labels, surface.neighbours)
 
-    def _describe(self, c: int) -> None:
+    def _describe(self, c: int, support: np.ndarray | None = None) -> None:
+        """Probes, support function (``support`` if known) and the probes' own depths of piece c."""
         m = self.members[c]
         idx = m[self.gen.choice(len(m), _PROBES, replace=False)] if len(m) > _PROBES else m
         self.probes[c] = self.surface.probe(idx)
-        self.support[c] = self.surface.proj[m].max(axis=0)
+        self.support[c] = self.surface.proj[m].max(axis=0) if support is None else support
         self.own[c] = _depth(self.probes[c], self.support[c])
 
     def merge_cost(self, p: int, q: int) -> float:
@@ -452,17 +491,18 @@ class _Pieces:
         convex part, about 1 or more for a handle and the body wall behind it.
         """
         h = np.maximum(self.support[p], self.support[q])
-        buried = sum(
-            _buried(_depth(self.probes[c], h) - self.own[c], self.deep) * len(self.members[c]) for c in (p, q)
-        )
-        return buried / min(len(self.members[p]), len(self.members[q]))
+        n_p, n_q = len(self.members[p]), len(self.members[q])
+        buried_p = _buried(_depth(self.probes[p], h) - self.own[p], self.deep) * n_p
+        buried_q = _buried(_depth(self.probes[q], h) - self.own[q], self.deep) * n_q
+        return (buried_p + buried_q) / min(n_p, n_q)
 
     def merge(self, p: int, q: int) -> None:
         """Merge piece q into piece p."""
         self.members[p] = np.concatenate([self.members[p], self.members.pop(q)])
+        union = np.maximum(self.support[p], self.support[q])  # the support of a union, exactly
         del self.probes[q], self.own[q], self.support[q], self.version[q]
         self.version[p] += 1
-        self._describe(p)
+        self._describe(p, union)
         adj = set()
         for a, b in self.adjacent:
             a, b = (p if a == q else a), (p if b == q else b)
@@ -558,13 +598,14 @@ def _surface(pts: np.ndarray, sigma: float | None, gen: np.random.Generator) -> 
     off_plane = np.sum((pts - reps[inv]) * normals[inv], axis=1)
     # (floored at a thousandth of the extent, so that noiseless synthetic clouds keep finite thresholds)
     noise = max(1.4826 * float(np.median(np.abs(off_plane))), 1e-3 * extent)
-    isolated = _isolated(reps)
-    if isolated.any():
-        keep = np.flatnonzero(~isolated)
-        lut = np.full(len(reps), -1, dtype=np.int64)
-        lut[keep] = np.arange(len(keep))
-        reps, normals, inv = reps[keep], normals[keep], lut[inv]
-    return _Surface.build(reps, normals, inv, noise, gen)
+    knn = _knn(reps)
+    isolated = _isolated(reps, knn)
+    if not isolated.any():  # the same representatives: their neighbours are known
+        return _Surface.build(reps, normals, inv, noise, gen, neighbours=knn[1])
+    keep = np.flatnonzero(~isolated)
+    lut = np.full(len(reps), -1, dtype=np.int64)
+    lut[keep] = np.arange(len(keep))
+    return _Surface.build(reps[keep], normals[keep], lut[inv], noise, gen)
 
 
 def _absorb(surface: _Surface, labels: np.ndarray, margin: float) -> np.ndarray:
@@ -769,13 +810,7 @@ def _merge_geons(
     (see :mod:`planner.perception.geon_selection`), testing on the input points (N, 3)."""
     if len(np.unique(labels)) < 2:
         return labels, []
-    nb = surface.neighbours
-    a, b = np.repeat(labels, nb.shape[1]), labels[nb.ravel()]
-    cross = a != b
-    pairs, counts = np.unique(
-        np.sort(np.stack([a[cross], b[cross]], axis=1), axis=1), axis=0, return_counts=True
-    )
-    adjacent = {(int(p), int(q)) for (p, q), c in zip(pairs, counts, strict=True) if c >= 2}
+    adjacent = _adjacent_pairs(labels, surface.neighbours)
     kept = surface.inv >= 0
     mapping, excess = merge_geons(
         pts[kept], labels[surface.inv[kept]], adjacent, sigma, gen, fits_out=fits_out

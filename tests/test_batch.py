@@ -1,0 +1,94 @@
+"""Batched superquadric kernels: the fast helpers give numpy's exact values, the shared-work paths
+give the same residuals, Jacobians and fits as the plain ones."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from planner.perception import _batch as B
+from planner.perception._lm import _lm
+from planner.perception.outliers import _OutlierModel
+
+
+def _random_batch(rng, h=4):
+    return B._Batch(
+        scale=rng.uniform(0.3, 1.2, (h, 3)),
+        shape=rng.uniform(0.2, 1.8, (h, 2)),
+        rotation=Rotation.random(h, random_state=rng).as_matrix(),
+        centre=rng.normal(0, 0.1, (h, 3)),
+        sigma=np.full(h, 0.05),
+        w0=np.full(h, 0.1),
+    )
+
+
+def test_helpers_give_numpys_exact_values():
+    rng = np.random.default_rng(0)
+    u, v = rng.normal(size=(2, 5, 7, 3))
+    u[0, 0] = [0.0, -0.0, 1e-200]
+    np.testing.assert_array_equal(B._sum3(u * u), (u * u).sum(axis=-1))
+    np.testing.assert_array_equal(B._cross(u, v, out=np.empty_like(u)), np.cross(u, v))
+    x = np.array([-2.0, 0.5, 3.0, np.nan, -np.inf])
+    np.testing.assert_array_equal(B._clip(x, -1.0, 1.0), np.clip(x, -1.0, 1.0))
+
+
+def test_dlogf_dshape_into_a_jacobian_slice_equals_the_plain_call():
+    rng = np.random.default_rng(1)
+    b = _random_batch(rng)
+    t = B._log_f(rng.normal(size=(4, 50, 3)), b)
+    jac = np.full((4, 50, 11), np.nan)
+    B._dlogf_dshape(t, b, out=jac[..., 0:5])
+    np.testing.assert_array_equal(jac[..., 0:5], B._dlogf_dshape(t, b))
+    assert np.isnan(jac[..., 5:]).all()  # nothing written outside the slice
+
+
+def test_radial_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(2)
+    b = _random_batch(rng, h=2)
+    p = rng.normal(0, 0.8, (40, 3))
+    _, jac = B._residual(p, b, jacobian=True)
+    step = 1e-6
+    for k in range(11):
+        delta = np.zeros((2, 11))
+        delta[:, k] = step
+        r_p, _ = B._residual(p, B._step(b, delta, (1e-6, 1e6)), jacobian=False)
+        r_m, _ = B._residual(p, B._step(b, -delta, (1e-6, 1e6)), jacobian=False)
+        fd = (r_p - r_m) / (2 * step)
+        np.testing.assert_allclose(jac[..., k], fd, rtol=1e-4, atol=1e-6, err_msg=f"column {k}")
+
+
+def test_shared_foot_points_give_the_same_bias_and_residuals():
+    rng = np.random.default_rng(3)
+    b = _random_batch(rng)
+    p = rng.normal(0, 0.8, (60, 3))
+    feet = B._foot_points(B._canonical(p, b), b, 2)
+    bias = B._noise_bias(p, b)
+    np.testing.assert_array_equal(B._noise_bias(p, b, feet=feet), bias)
+    r0, j0 = B._euclidean_residual(p, b, jacobian=True, bias=bias)
+    r1, j1 = B._euclidean_residual(p, b, jacobian=True, bias=bias, feet=feet)
+    np.testing.assert_array_equal(r0, r1)
+    np.testing.assert_array_equal(j0, j1)
+
+
+def test_lm_started_from_known_residuals_is_the_same_lm():
+    rng = np.random.default_rng(4)
+    b = _random_batch(rng)
+    p = rng.normal(0, 0.8, (80, 3))
+    model = _OutlierModel(box_volume=8.0, surface_area=4.0, sigma_min=2e-3, enabled=True)
+    plain = _lm(p, b, model, iterations=4, scale_bounds=(1e-3, 10.0))
+    known = _lm(
+        p, b, model, iterations=4, scale_bounds=(1e-3, 10.0), initial=B._residual(p, b, jacobian=True)
+    )
+    for x, y in zip(plain[1:], known[1:], strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(plain[0].scale, known[0].scale)
+
+
+@pytest.mark.parametrize("h", [1, 5])
+def test_exp_rotation_is_a_rotation(h):
+    w = np.random.default_rng(5).normal(size=(h, 3))
+    w[0] = 0.0
+    r = B._exp_rotation(w)
+    np.testing.assert_allclose(r @ np.swapaxes(r, 1, 2), np.broadcast_to(np.eye(3), (h, 3, 3)), atol=1e-12)
+    np.testing.assert_allclose(r, Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
