@@ -1,10 +1,11 @@
 """Speed of whole perception (grid + segmentation + fits) on 5,000-point clouds of the daily set.
 
-    python -m benchmarks.bench_perception [--repeats 5] [--n-points 5000] [--sensor laser] [--json]
+    python -m benchmarks.bench_perception [--repeats 5] [--n-points 5000] [--sensor S] [--deform M] [--json]
 
 Prints per object the median wall time of ``planner.perceive`` over repeats and its stages, and the
 median over all objects. Target (issue 2, item 3): median <= 100 ms on one core. Run it with
-``OMP_NUM_THREADS=1`` to measure one core.
+``OMP_NUM_THREADS=1`` to measure one core. ``--deform`` passes a deformation mode to every part's fit
+(default: perceive's own policy, bend/taper-capable fits on the smaller parts).
 """
 
 from __future__ import annotations
@@ -20,15 +21,15 @@ from sim.objects import object_set
 from sim.sensors import SENSORS
 
 
-def run(repeats: int, n_points: int, sensor: str, seed: int) -> dict:
+def run(repeats: int, n_points: int, sensor: str, seed: int, deform: str | None = None) -> dict:
     rows = []
     for obj in object_set("daily"):
         cloud = SENSORS[sensor](obj, n_points, rng=seed)
-        perceive(cloud.points, rng=seed)  # warm-up: imports, caches
+        perceive(cloud.points, rng=seed, deform=deform)  # warm-up: imports, caches
         times, stages = [], []
         for r in range(repeats):
             t0 = time.perf_counter()
-            model = perceive(cloud.points, rng=seed + r)
+            model = perceive(cloud.points, rng=seed + r, deform=deform)
             times.append(1000 * (time.perf_counter() - t0))
             stages.append(model.timings_ms)
         rows.append(
@@ -46,6 +47,7 @@ def run(repeats: int, n_points: int, sensor: str, seed: int) -> dict:
     return {
         "n_points": n_points,
         "sensor": sensor,
+        "deform": deform or "default",
         "repeats": repeats,
         "rows": rows,
         "median_ms": float(np.median([r["ms"] for r in rows])),
@@ -59,13 +61,17 @@ def main() -> None:
     ap.add_argument("--n-points", type=int, default=5000)
     ap.add_argument("--sensor", default="laser", choices=sorted(SENSORS))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--deform", default=None, choices=["none", "taper", "bend", "auto"])
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    res = run(args.repeats, args.n_points, args.sensor, args.seed)
+    res = run(args.repeats, args.n_points, args.sensor, args.seed, args.deform)
     if args.json:
         print(json.dumps(res))
         return
-    print(f"perceive on {res['n_points']} {res['sensor']} points, median of {res['repeats']} runs")
+    print(
+        f"perceive on {res['n_points']} {res['sensor']} points, deform {res['deform']}, "
+        f"median of {res['repeats']} runs"
+    )
     print(f"{'object':<16}{'k':>3}{'true':>5}{'total ms':>10}{'grid':>8}{'seg':>8}{'fit':>8}")
     for r in res["rows"]:
         print(
