@@ -34,8 +34,8 @@ import math
 import numpy as np
 from scipy.special import expit, logit, ndtr
 
-from planner.errors import DemonstrationError, InputError, PointCloudError, UnitsError
-from planner.perception.points import MAX_EXTENT_M
+from planner.errors import DemonstrationError, InputError
+from planner.perception.points import as_coordinates
 
 __all__ = ["OccupancyGrid"]
 
@@ -44,27 +44,6 @@ _OFFSET = 1 << (_BITS - 1)  # cell indices are stored shifted to be non-negative
 _MASK = (1 << _BITS) - 1
 _STRIDE = np.array([1 << (2 * _BITS), 1 << _BITS, 1], dtype=np.int64)
 _MIN_MASS = 1e-9  # masses below this are treated as zero (cells untouched)
-
-
-def _as_measurements(points, name: str = "points") -> np.ndarray:
-    """Validate (N, 3) finite metres (N >= 1); return float64."""
-    try:
-        arr = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise PointCloudError(f"{name} must be numeric (N, 3) coordinates in metres: {exc}") from None
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise PointCloudError(f"{name} must have shape (N, 3); got {arr.shape}")
-    if arr.shape[0] == 0:
-        raise PointCloudError(f"{name} is empty; at least one point is needed")
-    if not np.isfinite(arr).all():
-        raise PointCloudError(f"{name} has NaN or inf coordinates")
-    extent = float(np.max(arr.max(axis=0) - arr.min(axis=0)))
-    if extent > MAX_EXTENT_M:
-        raise UnitsError(
-            f"{name} spans {extent:.3g} units; geongrasp works in metres and accepts objects up to "
-            f"{MAX_EXTENT_M} m (millimetres? divide by 1000)"
-        )
-    return arr
 
 
 class OccupancyGrid:
@@ -125,7 +104,7 @@ class OccupancyGrid:
     # ---------------------------------------------------------------- cells and keys
     def cell_index(self, points) -> np.ndarray:
         """(N, 3) int64 indices of the cells holding ``points`` ((N, 3) metres)."""
-        pts = _as_measurements(points)
+        pts = as_coordinates(points)
         return np.floor(pts / self.resolution).astype(np.int64)
 
     def cell_centers(self, cells) -> np.ndarray:
@@ -175,7 +154,7 @@ class OccupancyGrid:
             PointCloudError: wrong shape, empty, NaN/inf.
             UnitsError: batch extent over 2 m (millimetres?).
         """
-        pts = _as_measurements(points)
+        pts = as_coordinates(points)
         u = pts / self.resolution
         cells = np.floor(u).astype(np.int64)
         m_axis = self._axis_mass(u - cells)
@@ -208,7 +187,7 @@ class OccupancyGrid:
             PointCloudError: bad contact points.
             DemonstrationError: forces not (N,) finite and >= 0.
         """
-        pts = _as_measurements(points, name="contact points")
+        pts = as_coordinates(points, name="contact points")
         f = np.asarray(forces, dtype=np.float64)
         if f.shape != (len(pts),) or not np.isfinite(f).all() or (f < 0).any():
             raise DemonstrationError(
