@@ -113,7 +113,9 @@ def test_penetration_of_a_pose_inside_the_object(box_scene):
     assert clean.penetration_mm == 0.0
 
 
-def test_unstable_simulation_is_recorded_not_raised(box_scene):
+def test_unstable_simulation_is_recorded_not_raised(box_scene, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning log, MUJOCO_LOG.TXT, to the working directory
+
     def poison(name, scene):
         if name == "start":
             scene.data.qvel[scene.object_dof] = np.nan
