@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from shapes import box_surface_points
 
 from planner.perception.geon_selection import TOLERANCE, merge_geons, union_excess
 
@@ -11,14 +12,7 @@ SIGMA = 0.001
 
 def _box(rng, n, half, centre=(0.0, 0.0, 0.0)):
     """Area-uniform points on a box surface, with Gaussian noise SIGMA."""
-    half = np.asarray(half, float)
-    areas = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]] * 2)
-    out = []
-    for f, m in enumerate(rng.multinomial(n, areas / areas.sum())):
-        p = rng.uniform(-1, 1, (m, 3)) * half
-        p[:, f % 3] = half[f % 3] * (1 if f < 3 else -1)
-        out.append(p)
-    p = np.vstack(out) + centre
+    p = box_surface_points(rng, n, half, centre)
     return p + rng.normal(0.0, SIGMA, p.shape)
 
 

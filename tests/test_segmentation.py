@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from shapes import box_surface_points
 
 from planner.errors import InputError, PointCloudError, UnitsError
 from planner.perception.segmentation import DEFAULT_MODE, MODES, Segmentation, mdl_score, segment
@@ -25,14 +26,7 @@ def _cylinder(rng, n, r, z0, z1):
 
 
 def _box(rng, n, half):
-    half = np.asarray(half, float)
-    areas = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]] * 2)
-    out = []
-    for f, m in enumerate(rng.multinomial(n, areas / areas.sum())):
-        p = rng.uniform(-1, 1, (m, 3)) * half
-        p[:, f % 3] = half[f % 3] * (1 if f < 3 else -1)
-        out.append(p)
-    return np.vstack(out)
+    return box_surface_points(rng, n, half)
 
 
 def _handle_arc(rng, n, centre, radius, tube):
