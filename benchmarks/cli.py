@@ -16,11 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from planner.errors import GeonGraspError, InputError
+from sim.assets import ASSETS
 
 __all__ = ["main", "build_parser", "DEFAULT_KB"]
 
 #: Knowledge base shipped with the package, learned from the default protocol's demonstrations.
-DEFAULT_KB = Path(__file__).resolve().parents[1] / "assets" / "kb" / "default.json"
+DEFAULT_KB = ASSETS / "kb" / "default.json"
 
 
 class _Parser(argparse.ArgumentParser):

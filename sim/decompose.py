@@ -23,6 +23,7 @@ import numpy as np
 import trimesh
 
 from planner.errors import InputError, MeshError
+from sim.assets import ASSETS
 from sim.meshes import check_metres
 
 __all__ = [
@@ -42,7 +43,7 @@ __all__ = [
 ]
 
 #: Hulls shipped with the package (one ``<key>.npz`` per mesh and settings).
-ASSETS_HULLS_DIR = Path(__file__).resolve().parents[1] / "assets" / "hulls"
+ASSETS_HULLS_DIR = ASSETS / "hulls"
 
 #: Bumped when the cache file layout or the hashing changes (old files are then simply not found).
 CACHE_FORMAT = 1

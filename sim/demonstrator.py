@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from planner.errors import DemonstrationError
 from planner.learning.demonstrations import GRASP_TYPES, TASKS, Demonstration, ObjectRef
+from sim.assets import ASSETS
 
 __all__ = [
     "PROTOCOL_SCHEMA",
@@ -47,7 +48,7 @@ __all__ = [
 ]
 
 PROTOCOL_SCHEMA = "geongrasp.protocol/1"
-DEFAULT_PROTOCOL = Path(__file__).resolve().parent.parent / "assets" / "protocols" / "default.json"
+DEFAULT_PROTOCOL = ASSETS / "protocols" / "default.json"
 
 _FRAME_DT_S = 1.0 / 30.0
 _FINGER_GAP_M = 0.017  # spacing of neighbouring fingertips along a handle or body, metres

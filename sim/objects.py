@@ -27,6 +27,7 @@ from scipy.spatial import ConvexHull, cKDTree
 
 from planner.errors import InputError, MeshError
 from planner.perception.points import as_coordinates
+from sim.assets import ASSETS
 
 __all__ = [
     "ObjectPart",
@@ -44,7 +45,7 @@ __all__ = [
 
 #: Where canonical (variant 0) unions are shipped: ``<category>.npz`` with ``vertices``, ``faces``,
 #: ``face_labels``.
-ASSET_DIR = Path(__file__).resolve().parents[1] / "assets" / "objects"
+ASSET_DIR = ASSETS / "objects"
 
 #: Vertex coordinates are rounded to this grid (metres) before the union, so that last-ulp differences
 #: of trigonometric functions between machines rarely change the boolean's input.
