@@ -2,8 +2,9 @@
 
     python -m benchmarks.bench_perception [--repeats 5] [--n-points 5000] [--sensor S] [--deform M] [--json]
 
-Prints per object the median wall time of ``planner.perceive`` over repeats and its stages, and the
-median over all objects. Target (issue 2, item 3): median <= 100 ms on one core. Run it with
+Prints per object the median wall time of ``planner.perceive`` over repeats and its stages, its median
+process CPU time (one core's work: steadier than wall time on a shared machine), and the medians over
+all objects. Target (issue 2, item 3): median <= 100 ms on one core. Run it with
 ``OMP_NUM_THREADS=1`` to measure one core. ``--deform`` passes a deformation mode to every part's fit
 (default: perceive's own policy, bend/taper-capable fits on the smaller parts).
 """
@@ -26,11 +27,12 @@ def run(repeats: int, n_points: int, sensor: str, seed: int, deform: str | None 
     for obj in object_set("daily"):
         cloud = SENSORS[sensor](obj, n_points, rng=seed)
         perceive(cloud.points, rng=seed, deform=deform)  # warm-up: imports, caches
-        times, stages = [], []
+        times, cpu, stages = [], [], []
         for r in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             model = perceive(cloud.points, rng=seed + r, deform=deform)
             times.append(1000 * (time.perf_counter() - t0))
+            cpu.append(1000 * (time.process_time() - c0))
             stages.append(model.timings_ms)
         rows.append(
             {
@@ -38,6 +40,7 @@ def run(repeats: int, n_points: int, sensor: str, seed: int, deform: str | None 
                 "k": model.k,
                 "true_k": len(obj.parts),
                 "ms": float(np.median(times)),
+                "cpu_ms": float(np.median(cpu)),
                 **{
                     f"{s}_ms": float(np.median([st[s] for st in stages]))
                     for s in ("grid", "segmentation", "fit")
@@ -51,6 +54,7 @@ def run(repeats: int, n_points: int, sensor: str, seed: int, deform: str | None 
         "repeats": repeats,
         "rows": rows,
         "median_ms": float(np.median([r["ms"] for r in rows])),
+        "median_cpu_ms": float(np.median([r["cpu_ms"] for r in rows])),
         "max_ms": float(np.max([r["ms"] for r in rows])),
     }
 
@@ -72,13 +76,16 @@ def main() -> None:
         f"perceive on {res['n_points']} {res['sensor']} points, deform {res['deform']}, "
         f"median of {res['repeats']} runs"
     )
-    print(f"{'object':<16}{'k':>3}{'true':>5}{'total ms':>10}{'grid':>8}{'seg':>8}{'fit':>8}")
+    print(f"{'object':<16}{'k':>3}{'true':>5}{'total ms':>10}{'cpu ms':>8}{'grid':>8}{'seg':>8}{'fit':>8}")
     for r in res["rows"]:
         print(
-            f"{r['object']:<16}{r['k']:>3}{r['true_k']:>5}{r['ms']:>10.1f}{r['grid_ms']:>8.1f}"
+            f"{r['object']:<16}{r['k']:>3}{r['true_k']:>5}{r['ms']:>10.1f}{r['cpu_ms']:>8.1f}{r['grid_ms']:>8.1f}"
             f"{r['segmentation_ms']:>8.1f}{r['fit_ms']:>8.1f}"
         )
-    print(f"median over objects: {res['median_ms']:.1f} ms (max {res['max_ms']:.1f} ms); target <= 100 ms")
+    print(
+        f"median over objects: {res['median_ms']:.1f} ms wall (max {res['max_ms']:.1f} ms), "
+        f"{res['median_cpu_ms']:.1f} ms CPU; target <= 100 ms on one core"
+    )
 
 
 if __name__ == "__main__":

@@ -60,7 +60,7 @@ def as_points(points, *, min_points: int = 10, name: str = "points") -> np.ndarr
         UnitsError: extent over ``MAX_EXTENT_M`` (looks like millimetres).
     """
     arr = as_coordinates(points, name=name)
-    n_distinct = len(np.unique(np.round(arr, 9), axis=0)) if arr.shape[0] <= 200_000 else arr.shape[0]
+    n_distinct = _n_distinct(arr) if arr.shape[0] <= 200_000 else arr.shape[0]
     if n_distinct < min_points:
         what = "all points are duplicates" if n_distinct == 1 else f"only {n_distinct} distinct points"
         raise PointCloudError(f"{name}: {what}; at least {min_points} distinct points are needed")
@@ -69,6 +69,13 @@ def as_points(points, *, min_points: int = 10, name: str = "points") -> np.ndarr
     if sv[1] <= 1e-6 * max(sv[0], 1e-12) or sv[1] < 1e-7:
         raise PointCloudError(f"{name} is collinear (all points on one line): there is no surface to fit")
     return np.ascontiguousarray(arr)
+
+
+def _n_distinct(arr: np.ndarray) -> int:
+    """Number of distinct rows of (N, 3) float64 at nanometre resolution: the rows' bytes compared
+    whole (``+ 0.0`` makes -0.0 and 0.0 one value), twice as fast as ``np.unique(..., axis=0)``."""
+    rows = np.ascontiguousarray(np.round(arr, 9) + 0.0)
+    return len(np.unique(rows.view(np.dtype((np.void, rows.itemsize * 3))).ravel()))
 
 
 def read_points(path: str | Path) -> np.ndarray:
