@@ -286,6 +286,10 @@ def grasp_to_base_pose(scene: Scene, pose_grasp_in_object: np.ndarray) -> np.nda
     return _mul(world_grasp, _inv(scene.hand.pose_grasp_in_base))
 
 
+#: A grasp quaternion's norm may differ from 1 by this much (printed with 3 decimals); it is renormalised.
+_QUAT_NORM_TOLERANCE = 0.01
+
+
 def validate_pose(pose) -> np.ndarray:
     """Check a grasp pose (7,) x y z qw qx qy qz and return it with a unit quaternion.
 
@@ -299,8 +303,8 @@ def validate_pose(pose) -> np.ndarray:
     if p.shape != (7,) or not np.isfinite(p).all():
         raise InputError(f"a grasp pose is 7 finite numbers x y z qw qx qy qz (metres), got {np.shape(pose)}")
     n = np.linalg.norm(p[3:])
-    if not 0.5 < n < 1.5:
-        raise InputError(f"the grasp quaternion (w, x, y, z) must be unit length, got norm {n:.3g}")
+    if abs(n - 1.0) > _QUAT_NORM_TOLERANCE:  # rounding is renormalised; anything else is a mistake
+        raise InputError(f"the grasp quaternion (w, x, y, z) must be unit length, got norm {n:.4g}")
     if np.abs(p[:3]).max() > 2.0:
         raise InputError("grasp position is over 2 m from the object origin; geongrasp works in metres")
     return np.concatenate([p[:3], p[3:] / n])

@@ -132,6 +132,8 @@ def test_bad_inputs_are_refused(box_scene):
         run_trial(None, None, [0, 0, 0], "lift", scene=box_scene)
     with pytest.raises(InputError, match="unit length"):
         run_trial(None, None, [0, 0, 0, 0, 0, 0, 0], "lift", scene=box_scene)
+    with pytest.raises(InputError, match="unit length"):  # an unnormalised quaternion is a mistake
+        run_trial(None, None, [0, 0, 0.1, 0.7, 0, 0, 0], "lift", scene=box_scene)
     with pytest.raises(InputError, match="metres"):
         run_trial(None, None, [0, 0, 50.0, 1, 0, 0, 0], "lift", scene=box_scene)
     with pytest.raises(InputError, match="parallel"):
@@ -224,3 +226,12 @@ def test_allegro_top_grasp_of_the_box_lifts_with_fingertip_contacts():
     assert r.lifted and r.task_success
     held = r.pad_forces[-1] > 0.2
     assert held.sum() >= 2 and held[3]  # the thumb and at least one finger
+
+
+def test_validate_pose_renormalises_rounded_quaternions_only():
+    from sim.executor import validate_pose
+
+    pose = validate_pose([0.0, 0.0, 0.1, 0.707, 0.0, 0.707, 0.0])  # printed with 3 decimals
+    assert np.isclose(np.linalg.norm(pose[3:]), 1.0)
+    with pytest.raises(InputError, match="unit length"):
+        validate_pose([0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.2])
