@@ -34,6 +34,7 @@ import mujoco
 import numpy as np
 
 from planner.errors import InputError
+from sim.hands import quat_to_mat
 from sim.scene import Scene, build_scene
 
 __all__ = [
@@ -214,12 +215,6 @@ def _inv(a: np.ndarray) -> np.ndarray:
     pos, quat = np.zeros(3), np.zeros(4)
     mujoco.mju_negPose(pos, quat, a[:3], a[3:])
     return np.concatenate([pos, quat])
-
-
-def _mat(quat: np.ndarray) -> np.ndarray:
-    m = np.zeros(9)
-    mujoco.mju_quat2Mat(m, quat)
-    return m.reshape(3, 3)
 
 
 def _axis_angle_quat(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -522,7 +517,7 @@ def _task_lift(tr: _Trial, z0: float) -> bool:
 
 def _tilt_axis(tr: _Trial) -> np.ndarray:
     """Horizontal unit axis perpendicular to the closing axis (along the approach if closing is vertical)."""
-    rot = _mat(tr.target[3:]) @ _mat(tr.scene.hand.pose_grasp_in_base[3:])
+    rot = quat_to_mat(tr.target[3:]) @ quat_to_mat(tr.scene.hand.pose_grasp_in_base[3:])
     axis = np.cross(rot[:, 0], [0.0, 0.0, 1.0])
     if np.linalg.norm(axis) < 0.3:
         axis = rot[:, 2] * np.array([1.0, 1.0, 0.0])
@@ -551,7 +546,7 @@ def _task_pour(tr: _Trial) -> bool:
     tr.follow("tilt", tilt_path, check_drop=True)
     hold = np.repeat(tilt_path[-1:], int(round(s.pour_hold_s / tr.dt)), axis=0)
     tr.follow("pour_hold", hold, check_drop=True)
-    up = _mat(tr.scene.pose_object[3:])[:, 2]
+    up = quat_to_mat(tr.scene.pose_object[3:])[:, 2]
     tilt = np.rad2deg(np.arccos(np.clip(up[2], -1.0, 1.0)))
     ok = tr.held and tilt >= s.pour_deg - 15.0
     tr.phases[-1] = replace(tr.phases[-1], outcome=f"{'poured' if ok else 'failed'} tilt={tilt:.0f}deg")
@@ -590,7 +585,7 @@ def _task_place(tr: _Trial, z0: float) -> bool:
         if tr.unheld_s >= 0.05 and not tr.last_force().any():
             break
     tr.phase("release", "released" if not tr.held else "still_held", start)
-    approach = (_mat(tr.target[3:]) @ tr.scene.hand.approach_axis).copy()
+    approach = (quat_to_mat(tr.target[3:]) @ tr.scene.hand.approach_axis).copy()
     back = tr.target.copy()
     back[:3] -= s.backoff * approach
     tr.move("retreat", back, s.approach_speed, check_drop=False)
@@ -600,7 +595,7 @@ def _task_place(tr: _Trial, z0: float) -> bool:
         if i >= 5 and np.abs(tr.d.qvel[dof : dof + 6]).max() < 0.005:
             break
     pose = tr.scene.pose_object
-    up = _mat(pose[3:])[:, 2]
+    up = quat_to_mat(pose[3:])[:, 2]
     tilt = float(np.rad2deg(np.arccos(np.clip(up[2], -1.0, 1.0))))
     dist = float(np.linalg.norm(pose[:2] - target_xy))
     speed = float(np.linalg.norm(tr.d.qvel[tr.scene.object_dof : tr.scene.object_dof + 3]))
@@ -669,7 +664,7 @@ def run_trial(
     t0 = time.perf_counter()
     pose_base = grasp_to_base_pose(scene, pose)
     penetration = _penetration_mm(scene, pose_base)
-    approach_world = _mat(pose_base[3:]) @ scene.hand.approach_axis
+    approach_world = quat_to_mat(pose_base[3:]) @ scene.hand.approach_axis
     pregrasp = pose_base.copy()
     pregrasp[:3] -= s.backoff * approach_world
     scene.reset(pregrasp)

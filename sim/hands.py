@@ -21,7 +21,16 @@ import numpy as np
 
 from planner.errors import HandModelError
 
-__all__ = ["Hand", "Robotiq2F85", "WonikAllegro", "HandBinding", "HANDS", "load_hand", "hand_model_path"]
+__all__ = [
+    "Hand",
+    "Robotiq2F85",
+    "WonikAllegro",
+    "HandBinding",
+    "HANDS",
+    "load_hand",
+    "hand_model_path",
+    "quat_to_mat",
+]
 
 
 def hand_model_path(robot: str, entry: str) -> str:
@@ -215,12 +224,12 @@ class Hand(ABC):
     @property
     def approach_axis(self) -> np.ndarray:
         """(3,) unit approach direction (palm -> object) in the hand base frame."""
-        return _quat_to_mat(self.pose_grasp_in_base[3:])[:, 2]
+        return quat_to_mat(self.pose_grasp_in_base[3:])[:, 2]
 
     @property
     def closing_axis(self) -> np.ndarray:
         """(3,) unit closing direction in the hand base frame."""
-        return _quat_to_mat(self.pose_grasp_in_base[3:])[:, 0]
+        return quat_to_mat(self.pose_grasp_in_base[3:])[:, 0]
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r})"
@@ -320,7 +329,7 @@ def load_hand(name: str | Hand) -> Hand:
     return hand
 
 
-def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
+def quat_to_mat(quat: np.ndarray) -> np.ndarray:
     """(3, 3) rotation matrix of a unit quaternion (w, x, y, z)."""
     mat = np.zeros(9)
     mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=float))

@@ -26,6 +26,7 @@ import numpy as np
 import trimesh
 
 from planner.errors import MeshError, SimulationError
+from sim.camera import look_at
 from sim.hands import Hand, HandBinding, load_hand
 
 __all__ = ["ContactSettings", "CONTACT", "Scene", "build_scene", "object_hulls", "DEFAULT_DENSITY"]
@@ -142,14 +143,8 @@ def _mass_properties(hulls, visual, density: float, mass: float | None):
 
 def _look_at(eye, target) -> np.ndarray:
     """(4,) quaternion of a camera at ``eye`` looking at ``target`` with world z up."""
-    fwd = np.asarray(target, float) - np.asarray(eye, float)
-    fwd /= np.linalg.norm(fwd)
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
-    mat = np.column_stack([right, up, -fwd])  # camera looks along its -z
     quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, mat.ravel())
+    mujoco.mju_mat2Quat(quat, look_at(eye, target)[:3, :3].ravel())
     return quat
 
 
