@@ -23,11 +23,21 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from scipy.spatial import ConvexHull, cKDTree
+from scipy.spatial import cKDTree
 
 from planner.errors import InputError, MeshError
 from planner.perception.points import as_coordinates
 from sim.assets import ASSETS
+from sim.part_meshes import (
+    arc,
+    fillet_profile,
+    polyline,
+    revolve,
+    rot_y,
+    rounded_box,
+    transformed,
+    tube,
+)
 
 __all__ = [
     "ObjectPart",
@@ -50,10 +60,6 @@ ASSET_DIR = ASSETS / "objects"
 #: Vertex coordinates are rounded to this grid (metres) before the union, so that last-ulp differences
 #: of trigonometric functions between machines rarely change the boolean's input.
 _VERTEX_GRID_M = 1e-7
-
-#: Angular resolution of revolved parts and swept tubes (segments around the axis).
-_N_AROUND = 40
-_N_TUBE = 16
 
 
 # --------------------------------------------------------------------------------------------------
@@ -142,156 +148,6 @@ class DailyObject:
 
 
 # --------------------------------------------------------------------------------------------------
-# Part mesh builders (watertight, outward normals, moderate resolution)
-# --------------------------------------------------------------------------------------------------
-
-
-def _ring_faces(n_rings: int, n_around: int, offset: int = 0) -> np.ndarray:
-    """(2 * (n_rings - 1) * n_around, 3) faces joining consecutive vertex rings, ring-major layout."""
-    i, j = np.meshgrid(np.arange(n_rings - 1), np.arange(n_around), indexing="ij")
-    a = i * n_around + j
-    b = i * n_around + (j + 1) % n_around
-    c = a + n_around
-    d = b + n_around
-    quads = np.stack([np.stack([a, b, d], -1), np.stack([a, d, c], -1)], axis=2)
-    return quads.reshape(-1, 3) + offset
-
-
-def _cap_faces(ring_start: int, n_around: int, pole: int, flip: bool) -> np.ndarray:
-    j = np.arange(n_around)
-    f = np.stack([np.full(n_around, pole), ring_start + (j + 1) % n_around, ring_start + j], axis=1)
-    return f[:, ::-1] if flip else f
-
-
-def _closed_rings(rings: np.ndarray, pole_start: np.ndarray, pole_end: np.ndarray) -> trimesh.Trimesh:
-    """Close a stack of vertex rings (R, M, 3) with a fan to a pole vertex at each end."""
-    n_rings, n_around, _ = rings.shape
-    verts = np.vstack([rings.reshape(-1, 3), pole_start, pole_end])
-    p0, p1 = len(verts) - 2, len(verts) - 1
-    faces = np.vstack(
-        [
-            _ring_faces(n_rings, n_around),
-            _cap_faces(0, n_around, p0, flip=False),
-            _cap_faces((n_rings - 1) * n_around, n_around, p1, flip=True),
-        ]
-    )
-    mesh = trimesh.Trimesh(verts, faces, process=False)
-    if mesh.volume < 0:  # ring orientation depends on the frame's handedness: make normals outward
-        mesh = trimesh.Trimesh(verts, faces[:, ::-1], process=False)
-    return mesh
-
-
-def revolve(
-    radius: np.ndarray, z: np.ndarray, *, z_poles: tuple[float, float] | None = None
-) -> trimesh.Trimesh:
-    """Solid of revolution about +z.
-
-    Args:
-        radius: (P,) profile radii, metres, all > 0, bottom to top.
-        z: (P,) profile heights, metres, increasing.
-        z_poles: heights of the bottom and top pole vertices; default ``z[0], z[-1]`` (flat caps).
-    """
-    t = np.linspace(0.0, 2.0 * np.pi, _N_AROUND, endpoint=False)
-    rings = np.stack(
-        [
-            radius[:, None] * np.cos(t)[None],
-            radius[:, None] * np.sin(t)[None],
-            np.broadcast_to(z[:, None], (len(z), len(t))),
-        ],
-        axis=-1,
-    )
-    zb, zt = (z[0], z[-1]) if z_poles is None else z_poles
-    return _closed_rings(rings, np.array([[0.0, 0.0, zb]]), np.array([[0.0, 0.0, zt]]))
-
-
-def tube(
-    path: np.ndarray, half_width: float, half_thickness: float, normal: np.ndarray, *, squareness: float = 1.0
-):
-    """Sweep a superellipse cross-section along a planar polyline.
-
-    Args:
-        path: (P, 3) centre line, metres.
-        half_width: cross-section semi-axis along ``normal`` (out of the path's plane), metres.
-        half_thickness: cross-section semi-axis in the path's plane, metres.
-        normal: (3,) unit normal of the plane that holds the path.
-        squareness: superellipse exponent of the section: 1 ellipse, < 1 towards a rounded rectangle.
-    """
-    tangent = np.gradient(path, axis=0)
-    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-    inplane = np.cross(normal[None], tangent)
-    inplane /= np.linalg.norm(inplane, axis=1, keepdims=True)
-    t = np.linspace(0.0, 2.0 * np.pi, _N_TUBE, endpoint=False)
-    c, s = np.cos(t), np.sin(t)
-    u = np.sign(c) * np.abs(c) ** squareness * half_thickness
-    v = np.sign(s) * np.abs(s) ** squareness * half_width
-    rings = path[:, None] + u[None, :, None] * inplane[:, None] + v[None, :, None] * normal[None, None]
-    return _closed_rings(rings, path[:1], path[-1:])
-
-
-def rounded_box(extents: Sequence[float], radius: float, n_arc: int = 4) -> trimesh.Trimesh:
-    """Box with rounded edges and corners (convex hull of corner sphere octants), centred at the origin.
-
-    Args:
-        extents: (3,) full side lengths, metres.
-        radius: edge/corner radius, metres, less than half the smallest side.
-        n_arc: segments per quarter circle.
-    """
-    half = np.asarray(extents, dtype=float) / 2.0 - radius
-    a = np.linspace(0.0, np.pi / 2.0, n_arc + 1)
-    th, ph = np.meshgrid(a, a, indexing="ij")
-    octant = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1).reshape(-1, 3)
-    signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T
-    pts = (signs[:, None] * (half[None, None] + radius * octant[None])).reshape(-1, 3)
-    pts = np.unique(np.round(pts, 12), axis=0)
-    hull = ConvexHull(pts)
-    mesh = trimesh.Trimesh(pts, hull.simplices, process=True)
-    trimesh.repair.fix_normals(mesh)
-    return mesh
-
-
-def arc(
-    center: np.ndarray, radius: float, angle0: float, angle1: float, n: int, plane: str = "xz"
-) -> np.ndarray:
-    """(n, 3) points of a circular arc in the ``xz`` or ``xy`` plane; angles from +x, radians."""
-    a = np.linspace(angle0, angle1, n)
-    pts = np.zeros((n, 3))
-    pts[:, 0] = radius * np.cos(a)
-    pts[:, 2 if plane == "xz" else 1] = radius * np.sin(a)
-    return pts + center
-
-
-def _rot_y(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _transformed(mesh: trimesh.Trimesh, rotation: np.ndarray | None = None, translation=(0.0, 0.0, 0.0)):
-    v = mesh.vertices if rotation is None else mesh.vertices @ rotation.T
-    return trimesh.Trimesh(v + np.asarray(translation), mesh.faces, process=False)
-
-
-def _polyline(*points) -> np.ndarray:
-    """Densify a polyline through the given points (about 4 mm steps) for a smooth sweep."""
-    pts = np.asarray(points, dtype=float)
-    out = [pts[:1]]
-    for p, q in zip(pts[:-1], pts[1:], strict=True):
-        n = max(2, int(np.ceil(np.linalg.norm(q - p) / 0.004)) + 1)
-        out.append(p + np.linspace(0.0, 1.0, n)[1:, None] * (q - p))
-    return np.vstack(out)
-
-
-def _fillet_profile(r: float, h: float, fillet: float, n: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """Radius/height profile of a cylinder of radius r, height h with rounded bottom and top edges."""
-    a = np.linspace(0.0, np.pi / 2.0, n + 1)
-    bottom_r = r - fillet + fillet * np.sin(a)
-    bottom_z = fillet - fillet * np.cos(a)
-    return (
-        np.concatenate([bottom_r, bottom_r[::-1]]),
-        np.concatenate([bottom_z, h - bottom_z[::-1]]),
-    )
-
-
-# --------------------------------------------------------------------------------------------------
 # Categories: a parameter family each, {name: (canonical, low, high)} in metres (or radians/ratios)
 # --------------------------------------------------------------------------------------------------
 
@@ -300,7 +156,7 @@ _Family = dict[str, tuple[float, float, float]]
 
 def _mug(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     r, h = p["radius"], p["height"]
-    body = revolve(*_fillet_profile(r, h, 0.004))
+    body = revolve(*fillet_profile(r, h, 0.004))
     # C-shaped handle: an arc of a circle in the xz plane whose ends sink into the wall.
     zc = h * p["handle_z"]
     rh = p["handle_span"] / 2.0
@@ -354,7 +210,7 @@ def _bottle(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     r, hb, rn, ln = p["radius"], p["body_height"], p["neck_radius"], p["neck_length"]
     shoulder = hb * p["shoulder"]
     a = np.linspace(0.0, np.pi / 2.0, 7)[1:]
-    fr, fz = _fillet_profile(r, shoulder, 0.006)
+    fr, fz = fillet_profile(r, shoulder, 0.006)
     fr, fz = fr[:5], fz[:5]  # rounded bottom edge only
     sr = rn * 1.15 + (r - rn * 1.15) * np.cos(a)
     sz = shoulder + (hb - shoulder) * np.sin(a)
@@ -362,8 +218,8 @@ def _bottle(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     nz = np.array([hb - 0.006, hb + ln])
     neck = revolve(np.array([rn, rn]), nz)
     rc, hc = rn * p["cap_ratio"], p["cap_height"]
-    cap = revolve(*_fillet_profile(rc, hc, 0.0015, n=2))
-    cap = _transformed(cap, translation=(0.0, 0.0, hb + ln - 0.003))
+    cap = revolve(*fillet_profile(rc, hc, 0.0015, n=2))
+    cap = transformed(cap, translation=(0.0, 0.0, hb + ln - 0.003))
     return [("body", body), ("neck", neck), ("cap", cap)]
 
 
@@ -408,11 +264,11 @@ def _nunchuck(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     u = np.linspace(-1.0, 1.0, 20)[1:-1]
     profile = r * np.sqrt(1.0 - u**2) * (1.0 + p["egg"] * u)  # thicker towards +x (the head end)
     egg = revolve(profile, u * length / 2.0, z_poles=(-length / 2.0, length / 2.0))
-    body = _transformed(egg, _rot_y(np.pi / 2.0))
+    body = transformed(egg, rot_y(np.pi / 2.0))
     body = trimesh.Trimesh(body.vertices * np.array([1.0, 1.0, p["flat"]]), body.faces, process=False)
     hl, hw, ht = p["head_length"], p["head_width"], p["head_height"]
     head = rounded_box([hl, hw, ht], 0.006)
-    head = _transformed(head, translation=(length / 2.0 - 0.45 * hl, 0.0, r * p["flat"] * 0.55))
+    head = transformed(head, translation=(length / 2.0 - 0.45 * hl, 0.0, r * p["flat"] * 0.55))
     return [("body", body), ("head", head)]
 
 
@@ -438,7 +294,7 @@ def _ladle(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     start = np.array([0.35 * rb, 0.0, z0])
     bend = np.array([rb + 0.012, 0.0, z0])
     tip = bend + length * np.array([np.cos(tilt), 0.0, np.sin(tilt)])
-    path = _polyline(start, bend, tip)
+    path = polyline(start, bend, tip)
     handle = tube(path, p["handle_width"] / 2.0, t, np.array([0.0, 1.0, 0.0]), squareness=0.5)
     return [("head", bowl), ("handle", handle)]
 
@@ -468,15 +324,13 @@ def _jug(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     c = np.array([max(r_top, r_low) + reach - (zt - zl) / 2.0, 0.0, (zt + zl) / 2.0])
     rr = (zt - zl) / 2.0
     loop = arc(c, rr, -np.pi / 2.0, np.pi / 2.0, 20)
-    path = _polyline([r_low - 0.010, 0.0, zl], loop[0])[:-1]
-    path = np.vstack([path, loop, _polyline(loop[-1], [r_top - 0.010, 0.0, zt])[1:]])
+    path = polyline([r_low - 0.010, 0.0, zl], loop[0])[:-1]
+    path = np.vstack([path, loop, polyline(loop[-1], [r_top - 0.010, 0.0, zt])[1:]])
     handle = tube(path, p["handle_width"] / 2.0, p["handle_thickness"] / 2.0, np.array([0.0, 1.0, 0.0]))
     # spout: a flattened lip box tilted up, half sunk into the rim opposite the handle
     r_rim = radius[-2]
     spout = rounded_box([p["spout_length"], p["spout_width"], 0.012], 0.004)
-    spout = _transformed(
-        spout, _rot_y(-0.35), translation=(-(r_rim + 0.1 * p["spout_length"]), 0.0, h - 0.008)
-    )
+    spout = transformed(spout, rot_y(-0.35), translation=(-(r_rim + 0.1 * p["spout_length"]), 0.0, h - 0.008))
     return [("body", body), ("handle", handle), ("spout", spout)]
 
 
@@ -497,11 +351,11 @@ def _hammer(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     length, rh = p["handle_length"], p["handle_radius"]
     z = np.array([0.0, 0.004, length - 0.004, length])
     grip = revolve(np.array([rh * 0.8, rh, rh * p["neck_ratio"], rh * p["neck_ratio"] * 0.8]), z)
-    handle = _transformed(grip, _rot_y(np.pi / 2.0))  # along +x, the head end at x = length
+    handle = transformed(grip, rot_y(np.pi / 2.0))  # along +x, the head end at x = length
     handle = trimesh.Trimesh(handle.vertices * np.array([1.0, 1.0, p["oval"]]), handle.faces, process=False)
     hx, hy = p["head_size"], p["head_length"]
     head = rounded_box([hx, hy, hx * 0.95], 0.003)
-    head = _transformed(head, translation=(length - 0.35 * hx, p["head_offset"] * hy, 0.0))
+    head = transformed(head, translation=(length - 0.35 * hx, p["head_offset"] * hy, 0.0))
     return [("handle", handle), ("head", head)]
 
 
@@ -527,8 +381,8 @@ def _pan(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     tilt = p["handle_tilt"]
     zh = h - p["handle_thickness"] / 2.0 - 0.002
     start = np.array([r - 0.015, 0.0, zh])
-    tip = start + np.array([0.015 + p["handle_length"], 0.0, 0.0]) @ _rot_y(tilt)
-    path = _polyline(start, tip)
+    tip = start + np.array([0.015 + p["handle_length"], 0.0, 0.0]) @ rot_y(tilt)
+    path = polyline(start, tip)
     handle = tube(
         path, p["handle_width"] / 2.0, p["handle_thickness"] / 2.0, np.array([0, 1.0, 0]), squareness=0.6
     )
@@ -549,7 +403,7 @@ _PAN: _Family = {
 def _spray_bottle(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     r, hb, rn, ln = p["radius"], p["body_height"], p["neck_radius"], p["neck_length"]
     a = np.linspace(0.0, np.pi / 2.0, 5)[1:]
-    fr, fz = _fillet_profile(r, hb, 0.006)
+    fr, fz = fillet_profile(r, hb, 0.006)
     fr, fz = fr[:5], fz[:5]
     shoulder = hb - 0.02
     sr = rn * 1.2 + (r - rn * 1.2) * np.cos(a)
@@ -558,7 +412,7 @@ def _spray_bottle(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     neck = revolve(np.array([rn, rn]), np.array([hb - 0.006, hb + ln]))
     hl, hw, hh = p["head_length"], p["head_width"], p["head_height"]
     head = rounded_box([hl, hw, hh], 0.006)
-    head = _transformed(head, translation=(-p["head_forward"] * hl, 0.0, hb + ln + hh / 2.0 - 0.004))
+    head = transformed(head, translation=(-p["head_forward"] * hl, 0.0, hb + ln + hh / 2.0 - 0.004))
     return [("body", body), ("neck", neck), ("head", head)]
 
 
