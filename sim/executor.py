@@ -34,7 +34,17 @@ import mujoco
 import numpy as np
 
 from planner.errors import InputError
-from sim.hands import quat_to_mat
+from sim.poses import (
+    axis_angle_quat,
+    grasp_pose,
+    inv_pose,
+    mul_pose,
+    quat_mul_batch,
+    quat_to_mat,
+    relative_poses,
+    slerp,
+    validate_pose,
+)
 from sim.scene import Scene, build_scene
 
 __all__ = [
@@ -45,6 +55,7 @@ __all__ = [
     "run_trial",
     "grasp_pose",
     "grasp_to_base_pose",
+    "validate_pose",
 ]
 
 TASKS: tuple[str, ...] = ("lift", "pour", "place")
@@ -204,112 +215,17 @@ class _Dropped(Exception):
     pass
 
 
-# ---------------------------------------------------------------- pose helpers (w, x, y, z quaternions)
-def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    pos, quat = np.zeros(3), np.zeros(4)
-    mujoco.mju_mulPose(pos, quat, a[:3], a[3:], b[:3], b[3:])
-    return np.concatenate([pos, quat])
-
-
-def _inv(a: np.ndarray) -> np.ndarray:
-    pos, quat = np.zeros(3), np.zeros(4)
-    mujoco.mju_negPose(pos, quat, a[:3], a[3:])
-    return np.concatenate([pos, quat])
-
-
-def _axis_angle_quat(axis: np.ndarray, angle: float) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_axisAngle2Quat(q, axis, angle)
-    return q
-
-
-def _quat_mul_batch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, 4) Hamilton products of (N, 4) quaternions (w, x, y, z)."""
-    w1, x1, y1, z1 = a.T
-    w2, x2, y2, z2 = b.T
-    return np.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ],
-        axis=1,
-    )
-
-
-def _relative_poses(frame: np.ndarray, body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Poses (N, 7) of ``body`` in ``frame`` (both (N, 7) world): positions (N, 3), quaternions (N, 4)."""
-    conj = frame[:, 3:] * np.array([1.0, -1.0, -1.0, -1.0])
-    conj /= np.linalg.norm(conj, axis=1, keepdims=True)
-    d = np.concatenate([np.zeros((len(frame), 1)), body[:, :3] - frame[:, :3]], axis=1)
-    pos = _quat_mul_batch(_quat_mul_batch(conj, d), frame[:, 3:])[:, 1:]
-    quat = _quat_mul_batch(conj, body[:, 3:])
-    return pos, quat / np.linalg.norm(quat, axis=1, keepdims=True)
-
-
-def grasp_pose(position, approach, closing) -> np.ndarray:
-    """A grasp pose (7,) x y z qw qx qy qz from its centre and axes (object frame).
-
-    Args:
-        position: (3,) grasp centre, metres.
-        approach: (3,) approach direction (palm -> object), the frame's +z.
-        closing: (3,) closing direction, the frame's +x; made orthogonal to ``approach``.
-
-    Raises:
-        InputError: zero or parallel axes.
-    """
-    z = np.asarray(approach, dtype=float)
-    x = np.asarray(closing, dtype=float)
-    nz = np.linalg.norm(z)
-    if not nz > 0:
-        raise InputError("the approach axis must be a nonzero 3-vector")
-    z = z / nz
-    x = x - np.dot(x, z) * z
-    nx = np.linalg.norm(x)
-    if not nx > 1e-9:
-        raise InputError("the closing axis must not be parallel to the approach axis")
-    x = x / nx
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, np.column_stack([x, np.cross(z, x), z]).ravel())
-    return np.concatenate([np.asarray(position, dtype=float), quat])
-
-
 def grasp_to_base_pose(scene: Scene, pose_grasp_in_object: np.ndarray) -> np.ndarray:
     """(7,) world pose of the hand base that puts the grasp frame at ``pose_grasp_in_object``."""
-    world_grasp = _mul(scene.pose_object_rest, pose_grasp_in_object)
-    return _mul(world_grasp, _inv(scene.hand.pose_grasp_in_base))
-
-
-#: A grasp quaternion's norm may differ from 1 by this much (printed with 3 decimals); it is renormalised.
-_QUAT_NORM_TOLERANCE = 0.01
-
-
-def validate_pose(pose) -> np.ndarray:
-    """Check a grasp pose (7,) x y z qw qx qy qz and return it with a unit quaternion.
-
-    Raises:
-        InputError: wrong shape, non-finite, zero quaternion, or a position that is not in metres.
-    """
-    try:
-        p = np.asarray(pose, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"a grasp pose is 7 numbers x y z qw qx qy qz (metres), got {pose!r}") from None
-    if p.shape != (7,) or not np.isfinite(p).all():
-        raise InputError(f"a grasp pose is 7 finite numbers x y z qw qx qy qz (metres), got {np.shape(pose)}")
-    n = np.linalg.norm(p[3:])
-    if abs(n - 1.0) > _QUAT_NORM_TOLERANCE:  # rounding is renormalised; anything else is a mistake
-        raise InputError(f"the grasp quaternion (w, x, y, z) must be unit length, got norm {n:.4g}")
-    if np.abs(p[:3]).max() > 2.0:
-        raise InputError("grasp position is over 2 m from the object origin; geongrasp works in metres")
-    return np.concatenate([p[:3], p[3:] / n])
+    world_grasp = mul_pose(scene.pose_object_rest, pose_grasp_in_object)
+    return mul_pose(world_grasp, inv_pose(scene.hand.pose_grasp_in_base))
 
 
 def _perturb(pose: np.ndarray, rng: np.random.Generator, s: TrialSettings) -> np.ndarray:
     dpos = rng.normal(0.0, s.pose_noise_m, 3)
     rotvec = rng.normal(0.0, np.deg2rad(s.pose_noise_deg), 3)
     angle = float(np.linalg.norm(rotvec))
-    dq = _axis_angle_quat(rotvec / angle, angle) if angle > 0 else np.array([1.0, 0, 0, 0])
+    dq = axis_angle_quat(rotvec / angle, angle) if angle > 0 else np.array([1.0, 0, 0, 0])
     quat = np.zeros(4)
     mujoco.mju_mulQuat(quat, pose[3:], dq)
     return np.concatenate([pose[:3] + dpos, quat])
@@ -413,7 +329,7 @@ class _Trial:
         if last - first < 1:
             return 0.0, 0.0
         q = self.qpos[max(first - 1, 0) : last]
-        rel_pos, rel_quat = _relative_poses(q[:, self._hq : self._hq + 7], q[:, self._oq : self._oq + 7])
+        rel_pos, rel_quat = relative_poses(q[:, self._hq : self._hq + 7], q[:, self._oq : self._oq + 7])
         dpos = np.linalg.norm(rel_pos - rel_pos[0], axis=1).max()
         dots = np.clip(np.abs(rel_quat @ rel_quat[0]), 0.0, 1.0)
         return 1e3 * float(dpos), float(np.rad2deg(2.0 * np.arccos(dots.min())))
@@ -432,7 +348,7 @@ class _Trial:
         a = np.arange(1, n + 1) / n
         path = np.empty((n, 7))  # the whole path at once: keeps the per-step work small
         path[:, :3] = start[:3] + a[:, None] * (goal[:3] - start[:3])
-        path[:, 3:] = _slerp(start[3:], goal[3:], a)
+        path[:, 3:] = slerp(start[3:], goal[3:], a)
         self.follow(name, path, check_drop=check_drop)
 
     def follow(self, name: str, path: np.ndarray, *, check_drop: bool) -> None:
@@ -449,20 +365,6 @@ class _Trial:
                 self.phase(name, "dropped", start_step)
                 raise _Dropped
         self.phase(name, "done", start_step)
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """(N, 4) unit quaternions from ``q0`` to ``q1`` at fractions ``a`` (N,)."""
-    dot = float(np.dot(q0, q1))
-    if dot < 0.0:
-        q1, dot = -q1, -dot
-    a = np.asarray(a, dtype=float)[:, None]
-    if dot > 0.9995:
-        q = q0 + a * (q1 - q0)
-    else:
-        theta = np.arccos(dot)
-        q = (np.sin((1 - a) * theta) * q0 + np.sin(a * theta) * q1) / np.sin(theta)
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
 # ---------------------------------------------------------------- phases
@@ -532,13 +434,13 @@ def _tilt_path(base: np.ndarray, centre: np.ndarray, axis: np.ndarray, angles: n
     v = base[:3] - centre
     pos = centre + v * c + np.cross(axis, v) * s + axis * (axis @ v) * (1 - c)  # Rodrigues
     q = np.concatenate([np.cos(angles / 2)[:, None], np.sin(angles / 2)[:, None] * axis], axis=1)
-    return np.concatenate([pos, _quat_mul_batch(q, np.repeat(base[None, 3:], len(angles), axis=0))], axis=1)
+    return np.concatenate([pos, quat_mul_batch(q, np.repeat(base[None, 3:], len(angles), axis=0))], axis=1)
 
 
 def _task_pour(tr: _Trial) -> bool:
     s = tr.s
     base = tr.target.copy()
-    centre = _mul(base, tr.scene.hand.pose_grasp_in_base)[:3]
+    centre = mul_pose(base, tr.scene.hand.pose_grasp_in_base)[:3]
     n = max(1, int(round(s.pour_s / tr.dt)))
     angles = np.deg2rad(s.pour_deg) * 0.5 * (1 - np.cos(np.pi * np.arange(1, n + 1) / n))  # smooth ends
     tilt_path = _tilt_path(base, centre, _tilt_axis(tr), angles)

@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 
 from planner.errors import HandModelError
+from sim.poses import quat_to_mat
 
 __all__ = [
     "Hand",
@@ -29,7 +30,6 @@ __all__ = [
     "HANDS",
     "load_hand",
     "hand_model_path",
-    "quat_to_mat",
 ]
 
 
@@ -327,10 +327,3 @@ def load_hand(name: str | Hand) -> Hand:
     hand = _HAND_CLASSES[name]()
     hand_model_path(hand.name, hand.entry)  # fail early and clearly when the model is absent
     return hand
-
-
-def quat_to_mat(quat: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation matrix of a unit quaternion (w, x, y, z)."""
-    mat = np.zeros(9)
-    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=float))
-    return mat.reshape(3, 3)

@@ -13,7 +13,8 @@ import pytest
 
 from benchmarks.bench_trial import OBJECT_SIM, REAL_GRASPS, SCRIPTED, scene_for
 from planner.errors import InputError, SimulationError
-from sim.executor import TASKS, TrialSettings, _relative_poses, grasp_pose, run_trial
+from sim.executor import TASKS, TrialSettings, grasp_pose, run_trial
+from sim.poses import relative_poses
 from sim.scene import build_scene
 
 pytestmark = pytest.mark.menagerie
@@ -172,7 +173,7 @@ def test_relative_poses_match_mujoco():
 
     frames = np.array([rand_pose() for _ in range(5)])
     bodies = np.array([rand_pose() for _ in range(5)])
-    pos, quat = _relative_poses(frames, bodies)
+    pos, quat = relative_poses(frames, bodies)
     for f, b, p, q in zip(frames, bodies, pos, quat, strict=True):
         fp, fq = np.zeros(3), np.zeros(4)
         mujoco.mju_negPose(fp, fq, f[:3], f[3:])
