@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -71,7 +72,7 @@ def _add_source_args(p: argparse.ArgumentParser, *, required: bool = True) -> No
     src.add_argument("--mesh", type=Path, help="mesh file (OBJ/STL/PLY/GLB, metres)")
     src.add_argument("--points", type=Path, help="point cloud (.npy, .npz 'points', .xyz/.txt/.csv, .ply)")
     src.add_argument(
-        "--object", help="built-in object: a daily category, e.g. mug, or a variant, e.g. mug_v3"
+        "--object", help="built-in object: a daily category, e.g. mug, or a variant, e.g. mug_v3 (or mug/3)"
     )
     p.add_argument("--sensor", default="laser", help="sensor for --mesh/--object: laser, inhand or depth")
     p.add_argument(
@@ -80,15 +81,11 @@ def _add_source_args(p: argparse.ArgumentParser, *, required: bool = True) -> No
 
 
 def parse_object_name(name: str):
-    """``mug`` -> (``mug``, 0); ``mug_v3`` -> (``mug``, 3)."""
+    """The built-in object named ``mug``, ``mug_v3`` or ``mug/3``."""
     from sim.objects import make_object
+    from sim.objects import parse_object_name as parse
 
-    category, variant = name, 0
-    if "_v" in name:
-        head, _, tail = name.rpartition("_v")
-        if tail.isdigit():
-            category, variant = head, int(tail)
-    return make_object(category, variant)
+    return make_object(*parse(name))
 
 
 def load_source(args) -> tuple[object | None, np.ndarray | None]:
@@ -204,7 +201,7 @@ def _add_trial(sub) -> None:
     p = sub.add_parser("trial", help="execute one given grasp in MuJoCo and judge it")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--mesh", type=Path, help="object mesh (OBJ/STL/PLY/GLB, metres)")
-    src.add_argument("--object", help="built-in object, e.g. mug or mug_v3")
+    src.add_argument("--object", help="built-in object, e.g. mug or mug_v3 (or mug/3)")
     p.set_defaults(points=None)
     p.add_argument("--hand", default="robotiq_2f85", help="Menagerie hand: robotiq_2f85 or wonik_allegro")
     p.add_argument(
@@ -234,7 +231,9 @@ def _add_demos(sub) -> None:
     p.add_argument(
         "--protocol", type=Path, default=None, help="protocol JSON (default: assets/protocols/default.json)"
     )
-    p.add_argument("--objects", default="daily", help="'daily' or categories: mug,pan or mug/2")
+    p.add_argument(
+        "--objects", default="daily", help="'daily' or objects: mug,pan or a variant mug_v2 (or mug/2)"
+    )
     p.add_argument(
         "--variants", type=int, default=None, help="shape variants 0..N-1 of each category (default 1)"
     )
@@ -337,6 +336,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warnings(command: str) -> None:
+    """Warnings (a repaired mesh, ...) as one ``geongrasp CMD: warning: ...`` line each on stderr,
+    without the source line Python would print."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"geongrasp {command}: warning: {message}", file=sys.stderr)
+
+    warnings.showwarning = show
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -344,6 +353,16 @@ def main(argv: list[str] | None = None) -> int:
     except _UsageError as exc:
         print(f"{exc}", file=sys.stderr)
         return 2
+    shown = warnings.showwarning
+    if not os.environ.get("GEONGRASP_DEBUG"):
+        _one_line_warnings(args.command)
+    try:
+        return _run(args)
+    finally:
+        warnings.showwarning = shown
+
+
+def _run(args) -> int:
     try:
         doc, text = args.func(args)
     except GeonGraspError as exc:

@@ -22,7 +22,7 @@ from planner.learning.knowledge import KnowledgeBase, learn_knowledge
 from planner.perception.model import ObjectModel
 from planner.perception.points import as_points, read_points
 from sim.demonstrator import DEFAULT_PROTOCOL, generate_demonstrations, load_protocol
-from sim.objects import CATEGORIES, DailyObject, make_object, object_set
+from sim.objects import CATEGORIES, DailyObject, make_object, object_set, parse_object_name
 
 __all__ = [
     "LEARN_SENSOR",
@@ -41,7 +41,8 @@ LEARN_POINTS = 3000
 
 
 def resolve_objects(objects: str | Sequence, variants: Sequence[int] = (0,)) -> list[DailyObject]:
-    """Objects from a set name (``"daily"``), category names (``"mug"``, ``"mug/2"``) or DailyObjects.
+    """Objects from a set name (``"daily"``), object names (``"mug"``: each of ``variants``; ``"mug_v2"``
+    or ``"mug/2"``: that variant) or DailyObjects.
 
     Raises:
         InputError: an unknown set or category.
@@ -55,14 +56,9 @@ def resolve_objects(objects: str | Sequence, variants: Sequence[int] = (0,)) -> 
         if isinstance(o, DailyObject):
             out.append(o)
             continue
-        cat, _, var = str(o).partition("/")
-        if cat not in CATEGORIES:
-            raise InputError(
-                f"unknown object {o!r}; built-in categories: {', '.join(CATEGORIES)} (or the set 'daily')"
-            )
-        if var and not var.isdigit():
-            raise InputError(f"object {o!r}: the variant after '/' must be an integer >= 0, e.g. 'mug/2'")
-        out.extend(make_object(cat, int(v)) for v in ([var] if var else variants))
+        cat, var = parse_object_name(o)
+        named = "/" in str(o) or str(o).strip() != cat  # a variant was named: that one only
+        out.extend(make_object(cat, v) for v in ([var] if named else variants))
     return out
 
 

@@ -46,6 +46,7 @@ __all__ = [
     "OBJECT_SETS",
     "make_object",
     "object_set",
+    "parse_object_name",
     "variant_parameters",
     "variant_rng",
     "sample_surface",
@@ -493,6 +494,25 @@ def make_object(category: str, variant: int = 0) -> DailyObject:
         v = np.round((m.vertices - centre) / _VERTEX_GRID_M) * _VERTEX_GRID_M
         out.append(ObjectPart(name=name, mesh=trimesh.Trimesh(v, m.faces, process=False)))
     return DailyObject(category=category, variant=variant, parts=tuple(out))
+
+
+def parse_object_name(name: str) -> tuple[str, int]:
+    """``"mug"`` -> ("mug", 0); a variant as its name ``"mug_v3"`` or as ``"mug/3"`` -> ("mug", 3).
+
+    Raises:
+        InputError: an unknown category, or a variant that is not an integer >= 0.
+    """
+    text = str(name).strip()
+    category, variant = text, "0"
+    if "/" in text:
+        category, _, variant = text.partition("/")
+    elif "_v" in text and text.rpartition("_v")[2].isdigit():
+        category, _, variant = text.rpartition("_v")
+    if category not in _BUILDERS:
+        raise InputError(f"unknown object {name!r}; built-in categories: {', '.join(CATEGORIES)}")
+    if not variant.isdigit():
+        raise InputError(f"object {name!r}: the variant must be an integer >= 0, e.g. 'mug_v2' or 'mug/2'")
+    return category, int(variant)
 
 
 def object_set(name: str = "daily", variants: int | Sequence[int] = (0,)) -> list[DailyObject]:

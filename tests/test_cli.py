@@ -95,3 +95,17 @@ def test_trial_command_judges_a_top_grasp_and_an_empty_one(capsys):
 def test_trial_bad_input(capsys, argv, needle):
     code, out, err = run(["trial", "--object", "sponge", "--task", "lift", *argv], capsys)
     assert code == 2 and out == "" and needle in err and len(err.strip().splitlines()) == 1
+
+
+def test_warnings_are_one_line(tmp_path, capsys):
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.06, 0.05, 0.04))
+    soup = trimesh.Trimesh(box.vertices, box.faces[:-1], process=False)  # one face missing: repaired
+    path = tmp_path / "open_box.stl"
+    soup.export(path)
+    code, out, err = run(["perceive", "--mesh", str(path), "--n-points", "2000"], capsys)
+    assert code == 0, err
+    warns = [line for line in err.splitlines() if "warning" in line]
+    assert warns and all(line.startswith("geongrasp perceive: warning: ") for line in warns)
+    assert "check_mesh" not in err and "Warning:" not in err  # no source line, no category name

@@ -225,3 +225,28 @@ def test_object_set():
 def test_bad_input_raises_typed_errors(call, match):
     with pytest.raises(InputError, match=match):
         call()
+
+
+@pytest.mark.parametrize(
+    "name, expected",
+    [
+        ("mug", ("mug", 0)),
+        ("mug_v3", ("mug", 3)),
+        ("mug/3", ("mug", 3)),
+        ("spray_bottle_v2", ("spray_bottle", 2)),
+    ],
+)
+def test_object_names_in_both_spellings(name, expected):
+    from sim.objects import parse_object_name
+
+    assert parse_object_name(name) == expected
+
+
+@pytest.mark.parametrize(
+    "name, needle", [("cat", "unknown object"), ("mug/x", "integer"), ("mug/-1", "integer")]
+)
+def test_bad_object_names(name, needle):
+    from sim.objects import parse_object_name
+
+    with pytest.raises(InputError, match=needle):
+        parse_object_name(name)
