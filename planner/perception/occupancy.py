@@ -44,6 +44,7 @@ _OFFSET = 1 << (_BITS - 1)  # cell indices are stored shifted to be non-negative
 _MASK = (1 << _BITS) - 1
 _STRIDE = np.array([1 << (2 * _BITS), 1 << _BITS, 1], dtype=np.int64)
 _MIN_MASS = 1e-9  # masses below this are treated as zero (cells untouched)
+_CHUNK = 32768  # points fused at a time: bounds the (points x block cells) work arrays to ~30 MB
 
 
 class OccupancyGrid:
@@ -155,6 +156,10 @@ class OccupancyGrid:
             UnitsError: batch extent over 2 m (millimetres?).
         """
         pts = as_coordinates(points)
+        for start in range(0, len(pts), _CHUNK):  # bounded memory: a block of cells per point
+            self._update(pts[start : start + _CHUNK])
+
+    def _update(self, pts: np.ndarray) -> None:
         u = pts / self.resolution
         cells = np.floor(u).astype(np.int64)
         m_axis = self._axis_mass(u - cells)
