@@ -534,7 +534,7 @@ def assign_contacts(
 
     Without ``surface_distances`` a contact takes the part of the nearest segmented point. With them
     (one callable per part mapping (K, 3) metres to (K,) signed distances to the part's model
-    surface, e.g. ``Superquadric.radial_distance``), a contact takes, among the parts that have a
+    surface, e.g. ``surface_distance`` of its superquadric), a contact takes, among the parts that have a
     point within ``max_distance`` of it, the part whose surface it lies closest to: a part is its
     fitted primitive, so a contact on a handle goes to the handle even where the segmentation gave
     some handle points to the body (``benchmarks/bench_learning.py`` reports the learned tables

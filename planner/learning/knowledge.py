@@ -35,6 +35,7 @@ from planner.learning.demonstrations import (
 )
 from planner.learning.grasp_types import GraspTypeClassifier, grasp_features
 from planner.perception.model import ObjectModel, PartDescriptor
+from planner.perception.superquadric import Superquadric, surface_distance
 
 __all__ = ["KB_SCHEMA", "KnownObject", "KnowledgeBase", "Observation", "observe", "learn_knowledge"]
 
@@ -267,14 +268,16 @@ def observe(
         max_distance: metres; contacts farther from every segmented point belong to no part.
         normalised: divide (D_f, D_c) by the object's mean squared radius.
         overlay: also record the contacts on ``model.grid`` (counts and forces per cell).
-        by_surface: assign contacts by the parts' superquadric surfaces (see
-            :func:`~planner.learning.demonstrations.assign_contacts`); nearest segmented point if False
-            or if a part has no superquadric with ``radial_distance``.
+        by_surface: assign contacts by their true (Euclidean) distances to the parts' superquadric
+            surfaces (see :func:`~planner.learning.demonstrations.assign_contacts`); nearest segmented
+            point if False or if a part has no superquadric. The radial distance measured worse
+            (``benchmarks/bench_learning.py``: tables off by 0.108 on the mug with exact segments,
+            against 0.050 Euclidean): off a thin handle's mid-line it is not a distance.
     """
     contacts = extract_contacts(demo, force_threshold=force_threshold)
     if overlay and model.grid is not None:
         overlay_contacts(model.grid, contacts)
-    surfaces = [getattr(p.superquadric, "radial_distance", None) for p in model.parts]
+    surfaces = [_surface_distance_of(p.superquadric) for p in model.parts]
     part_of = assign_contacts(
         model.points,
         model.labels,
@@ -288,6 +291,13 @@ def observe(
     centroid = model.points.mean(axis=0)
     scale = float(np.mean(np.sum((model.points - centroid) ** 2, axis=1))) if normalised else None
     return Observation(part, grasp_features(demo, contacts, centroid, scale_m2=scale), len(contacts))
+
+
+def _surface_distance_of(sq):
+    """(K, 3) metres -> (K,) distances to the surface of ``sq``, or None if it is not a superquadric."""
+    if not isinstance(sq, Superquadric):
+        return None
+    return lambda x: surface_distance(x, sq, resolution=None, iterations=4)
 
 
 def learn_knowledge(
