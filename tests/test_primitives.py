@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from planner.perception.primitives import PRIMITIVES, classify_primitive, describe_parts
+from planner.perception.primitives import PRIMITIVES, classify_primitive, describe_parts, equivalent_scale
 from planner.perception.superquadric import Superquadric
 
 
@@ -31,6 +31,8 @@ def sq(scale, shape, taper=(0.0, 0.0), bend=(0.0, 0.0), translation=(0.0, 0.0, 0
         (((0.03, 0.03, 0.06), (0.1, 1.0), (0.5, 0.5)), "tapered_cylinder"),
         (((0.03, 0.04, 0.06), (0.1, 0.1), (0.5, 0.0)), "tapered_box"),
         (((0.006, 0.006, 0.04), (0.2, 1.0), (0.0, 0.0), (20.0, 0.0)), "bent_cylinder"),
+        (((0.085, 0.085, 0.06), (0.1, 2.0)), "box"),  # a cube fitted as its rhombic twin
+        (((0.03, 0.05, 0.06), (0.1, 1.8)), "box"),  # a rhombic prism: straight-edged too
     ],
 )
 def test_classes(params, expected):
@@ -62,3 +64,31 @@ def test_descriptors_are_relative_and_rotation_free_about_z():
     assert d2[1].radial == pytest.approx(d_handle.radial, rel=1e-9)
     assert d2[1].height == pytest.approx(d_handle.height, rel=1e-9)
     assert type(d_handle).from_dict(d_handle.to_dict()).to_dict() == d_handle.to_dict()
+
+
+def test_a_cube_has_the_same_descriptor_whichever_twin_its_fit_chose():
+    """A cube of half-side 6 cm: fitted as a square cross-section, or as the rhombus turned 45 degrees
+    whose semi-axes are the half-diagonals (what real cube meshes gave)."""
+    square = sq((0.06, 0.06, 0.06), (0.1, 0.1))
+    rhombus = sq((0.06 * np.sqrt(2.0), 0.06 * np.sqrt(2.0), 0.06), (0.1, 2.0))
+    assert np.allclose(equivalent_scale(rhombus), [0.06, 0.06, 0.06])
+    assert np.allclose(equivalent_scale(square), square.scale)
+    pts = [np.random.default_rng(0).normal(size=(50, 3)) * 0.05]
+    d_square = describe_parts([square], ["box"], pts)[0]
+    d_rhombus = describe_parts([rhombus], ["box"], pts)[0]
+    assert np.allclose(d_square.size, d_rhombus.size)
+    # an elongated rhombus is a genuine rhombic prism: its semi-axes stay
+    assert np.allclose(equivalent_scale(sq((0.03, 0.05, 0.06), (0.1, 1.8))), [0.03, 0.05, 0.06])
+
+
+def test_cube_meshes_are_boxes():
+    import trimesh
+
+    from planner.perception.fitting import fit_superquadric
+    from sim.sensors import laser
+
+    for side in (0.04, 0.12):
+        cube = trimesh.creation.box(extents=(side, side, side))
+        fit = fit_superquadric(laser(cube, 3000, rng=1).points, rng=0)
+        assert classify_primitive(fit) == "box"
+        assert np.allclose(equivalent_scale(fit), side / 2, rtol=0.08)

@@ -13,7 +13,7 @@ import numpy as np
 
 from planner.perception.model import PartDescriptor
 
-__all__ = ["PRIMITIVES", "PrimitiveThresholds", "classify_primitive", "describe_parts"]
+__all__ = ["PRIMITIVES", "PrimitiveThresholds", "classify_primitive", "describe_parts", "equivalent_scale"]
 
 #: Every class name :func:`classify_primitive` can return.
 PRIMITIVES = (
@@ -56,7 +56,8 @@ DEFAULT_THRESHOLDS = PrimitiveThresholds()
 def classify_primitive(sq, thresholds: PrimitiveThresholds = DEFAULT_THRESHOLDS) -> str:
     """Name the primitive a fitted superquadric stands for.
 
-    ε2 >= ``round_min`` gives a round cross-section (local xy), ε1 <= ``square_max`` flat ends along
+    ε2 in [``round_min``, 2 - ``round_min``] gives a round cross-section (local xy; ε2 near 0 is a
+    rectangle, near 2 a rhombus, both straight-edged), ε1 <= ``square_max`` flat ends along
     the local z axis: round and flat-ended is a cylinder, round all over an ellipsoid (a sphere when
     its axes are near equal), flat-sided a box. A part whose smallest semi-axis is under
     ``flat_ratio`` of its middle one is a flat box (the paper's plane); a stick, thin in two
@@ -77,7 +78,9 @@ def classify_primitive(sq, thresholds: PrimitiveThresholds = DEFAULT_THRESHOLDS)
     bend = np.asarray(getattr(sq, "bend", np.zeros(2)), dtype=float)
     bent = abs(bend[0]) * a[2] >= t.bend_angle
     tapered = bool(np.max(np.abs(taper)) >= t.taper)
-    round_cross = e2 >= t.round_min
+    # eps2 near 1 is a curved (elliptic) cross-section; near 0 a rectangle, near 2 a rhombus (the
+    # square rotated by 45 degrees: a fit may land on either twin): both straight-edged.
+    round_cross = t.round_min <= e2 <= 2.0 - t.round_min
     flat_ends = e1 <= t.square_max
     a_sorted = np.sort(a)
     flatness = a_sorted[0] / a_sorted[1]
@@ -92,6 +95,21 @@ def classify_primitive(sq, thresholds: PrimitiveThresholds = DEFAULT_THRESHOLDS)
     if round_cross:
         return "sphere" if ratio >= t.equal_ratio else "ellipsoid"
     return "tapered_box" if tapered else "box"
+
+
+def equivalent_scale(sq, thresholds: PrimitiveThresholds = DEFAULT_THRESHOLDS) -> np.ndarray:
+    """(3,) semi-axes, metres, with a rhombic cross-section read as the square it is.
+
+    A cross-section with ε2 near 2 and near-equal semi-axes a1, a2 is a square turned by 45 degrees
+    whose semi-axes are its half-diagonals; its twin (EMS's "switching") has half-sides
+    ``a 2^((1 - ε2) / 2)``. Other shapes keep their semi-axes. So a cube's descriptor has three equal
+    sizes whichever twin its fit chose.
+    """
+    a = np.asarray(sq.scale, dtype=float).copy()
+    e2 = float(sq.shape[1])
+    if e2 > 2.0 - thresholds.round_min and min(a[0], a[1]) >= 0.8 * max(a[0], a[1]):
+        a[:2] = 0.5 * (a[0] + a[1]) * 2.0 ** (0.5 * (1.0 - e2))
+    return a
 
 
 def describe_parts(superquadrics, primitives, points_per_part) -> list[PartDescriptor]:
@@ -120,7 +138,7 @@ def describe_parts(superquadrics, primitives, points_per_part) -> list[PartDescr
         out.append(
             PartDescriptor(
                 primitive=prim,
-                size=np.sort(np.asarray(sq.scale, dtype=float))[::-1].copy(),
+                size=np.sort(equivalent_scale(sq))[::-1].copy(),
                 height=float((centre[2] - z_lo) / height),
                 radial=float(np.linalg.norm(centre[:2] - axis_xy) / span_xy),
                 volume_fraction=float(vol / total),
