@@ -291,7 +291,7 @@ def fit_deformation(
     unsupported = {mode: support.unsupported(sq) for mode, sq in fits.items()}
     best = min(unsupported.values())
     eligible = [mode for mode in fits if unsupported[mode] <= best + _SUPPORT_MARGIN]
-    choice = min(eligible, key=bic)
+    choice = eligible[0] if len(eligible) == 1 else min(eligible, key=bic)
     return fits[choice], choice
 
 
