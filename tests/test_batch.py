@@ -92,3 +92,21 @@ def test_exp_rotation_is_a_rotation(h):
     r = B._exp_rotation(w)
     np.testing.assert_allclose(r @ np.swapaxes(r, 1, 2), np.broadcast_to(np.eye(3), (h, 3, 3)), atol=1e-12)
     np.testing.assert_allclose(r, Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(0.35, 1.85), (1.9, 0.3), (0.1, 0.1), (0.5, 1.4)])
+def test_euclidean_residual_never_undershoots_the_true_distance(shape):
+    """Points all around sharp-edged shapes: the distance to the tangent plane at a foot point that has
+    not converged can be centimetres short (an outlier passing for an inlier); the distance to the
+    foot point, a surface point, cannot. The side is that of F (+ outside)."""
+    from planner.perception.superquadric import Superquadric, surface_distance
+
+    rng = np.random.default_rng(6)
+    rot = Rotation.random(random_state=1).as_matrix()
+    sq = Superquadric([0.04, 0.05, 0.03], shape, rot, [0.01, 0.0, -0.02])
+    b = B._Batch(sq.scale[None], sq.shape[None], rot[None], sq.translation[None], np.ones(1), np.ones(1))
+    p = rng.uniform(-0.08, 0.08, (2000, 3))
+    r, _ = B._euclidean_residual(p, b, jacobian=False)
+    d = surface_distance(p, sq, resolution=256)
+    assert np.all(np.abs(r[0]) >= np.abs(d) - 5e-5)  # 0.05 mm: the reference's own error
+    np.testing.assert_array_equal(r[0] > 0, sq.inside_outside(p) > 1.0)

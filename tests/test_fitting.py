@@ -58,6 +58,24 @@ def test_recovers_random_superquadrics_from_noisy_points_with_outliers():
     assert np.median(errors) < 1.5e-4
 
 
+def test_outliers_cost_a_diamond_section_little_over_its_noise_only_fit():
+    """Same shape, same noisy points, with and without 250 outliers: the outliers may cost a few per
+    cent (some land on the surface), not a different fit. A diamond-like section (eps2 ~ 1.8) has sharp
+    edges, where a far outlier's distance to the tangent plane at an unconverged foot point can be near
+    zero, so that it passed for an inlier and pinned the fit (1.4-2.7 times the noise-only error)."""
+    ratios = []
+    for k in range(4):
+        rng = np.random.default_rng(200 + k)
+        rot = Rotation.random(random_state=rng).as_matrix()
+        truth = Superquadric([0.039, 0.051, 0.052], [0.35, 1.82], rot, [0.01, -0.02, 0.0])
+        pts = truth.sample_surface(1000, rng) + rng.normal(scale=1e-3, size=(1000, 3))
+        outliers = truth.translation + rng.uniform(-0.078, 0.078, (250, 3))
+        noise_only = surface_error(truth, fit_superquadric(pts), np.random.default_rng(k))
+        cluttered = surface_error(truth, fit_superquadric(np.r_[pts, outliers]), np.random.default_rng(k))
+        ratios.append(cluttered / noise_only)
+    assert max(ratios) < 1.25
+
+
 def test_half_view_is_completed_plausibly():
     rng = np.random.default_rng(102)
     errors = []
@@ -255,3 +273,21 @@ def test_flat_box_decision_at_the_threshold(thickness, flat):
     rng = np.random.default_rng(32)
     pts = np.c_[rng.uniform(-0.05, 0.05, (800, 2)), rng.normal(0, 1.0, 800) * thickness]
     assert (_flat_box(pts, 1e-3) is not None) == flat
+
+
+def test_close_twins_are_told_apart_on_all_points():
+    """Only a runner-up within the margin of the subsample's best goes on to the all-points decision."""
+    from planner.perception.fitting import _TWIN_MARGIN, _contenders
+
+    m = _TWIN_MARGIN
+    assert list(_contenders(np.array([3.0 + 1.5 * m, 3.0, 3.0 + 0.5 * m, 90.0]))) == [1, 2]
+    assert list(_contenders(np.array([3.0 + 1.5 * m, 3.0, 3.0 + 2.0 * m]))) == [1]
+    assert list(_contenders(np.array([1.0]))) == [0]
+
+
+def test_a_tie_between_twins_goes_to_the_smaller():
+    from planner.perception.fitting import _TIE_NATS, _likelier_or_smaller
+
+    small, big = [0.02, 0.03, 0.04], [0.03, 0.03, 0.04]
+    assert _likelier_or_smaller(np.array([10.0, 10.0 + 0.5 * _TIE_NATS]), np.array([big, small])) == 1
+    assert _likelier_or_smaller(np.array([10.0, 10.0 + 2.0 * _TIE_NATS]), np.array([big, small])) == 0

@@ -216,12 +216,15 @@ def _unit_normal(s: np.ndarray, t: _LogF, b: _Batch) -> tuple[np.ndarray, np.nda
     return grad / gnorm, gnorm
 
 
-def _foot_points(q: np.ndarray, b: _Batch, iterations: int) -> tuple[np.ndarray, _LogF]:
-    """Approximate closest surface points (H, N, 3) to canonical points q, and log F's parts there:
-    the radial foot point, refined by steps to the foot on the tangent plane, each re-projected
+def _foot_points(q: np.ndarray, b: _Batch, iterations: int) -> tuple[np.ndarray, _LogF, np.ndarray]:
+    """Approximate closest surface points (H, N, 3) to canonical points q, log F's parts there, and
+    which points are outside (H, N) bool (F > 1: farther out than their radial foot point).
+
+    The radial foot point is refined by steps to the foot on the tangent plane, each re-projected
     radially onto the surface (a step that does not bring the point closer is not taken)."""
     s, t = _project(q, b)
     dist = _sum3((q - s) ** 2)
+    outside = _sum3(q * q) > _sum3(s * s)
     for _ in range(iterations):
         n, _ = _unit_normal(s, t, b)
         s_new, t_new = _project(q - _sum3((q - s) * n)[..., None] * n, b)
@@ -236,11 +239,17 @@ def _foot_points(q: np.ndarray, b: _Batch, iterations: int) -> tuple[np.ndarray,
             )
         )
         dist = np.where(better, d_new, dist)
-    return s, t
+    return s, t, outside
 
 
 def _log_fields(t: _LogF) -> tuple[np.ndarray, ...]:
     return t.lx, t.ly, t.lz, t.la, t.lg, t.lf, t.ux, t.uy, t.wg, t.wz
+
+
+def _take_feet(feet: tuple[np.ndarray, _LogF, np.ndarray], idx) -> tuple[np.ndarray, _LogF, np.ndarray]:
+    """The hypotheses ``idx`` of a ``_foot_points`` result."""
+    s, t, outside = feet
+    return s[idx], _LogF(*(x[idx] for x in _log_fields(t))), outside[idx]
 
 
 def _canonical(p: np.ndarray, b: _Batch) -> np.ndarray:
@@ -255,16 +264,24 @@ def _euclidean_residual(
     jacobian: bool,
     iterations: int = 2,
     bias: np.ndarray | float = 0.0,
-    feet: tuple[np.ndarray, _LogF] | None = None,
+    feet: tuple[np.ndarray, _LogF, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """Signed distances (H, N) of points to the tangent plane at their approximate closest surface
-    point, less ``bias`` (H, N), and, optionally, the Jacobian (H, N, 11) (the implicit-function
-    derivative d(log F) / |grad log F|). ``feet``: ``_foot_points(_canonical(p, b), b, iterations)``
-    if already computed."""
+    """Distances (H, N) of points to their approximate closest surface point, + outside (F > 1), less
+    ``bias`` (H, N), and, optionally, the Jacobian (H, N, 11) (the implicit-function derivative
+    d(log F) / |grad log F|, exact where the foot point is the closest point). ``feet``:
+    ``_foot_points(_canonical(p, b), b, iterations)`` if already computed.
+
+    The distance to a surface point never undershoots the true distance; the distance to the tangent
+    plane there does where the foot point has not converged (near sharp edges: by centimetres for far
+    points), and would let a far outlier pass for an inlier. Where it has converged the two agree.
+    The side comes from F, not from the normal at an unconverged foot point."""
     q = _canonical(p, b)
-    s, t = _foot_points(q, b, iterations) if feet is None else feet
+    s, t, outside = _foot_points(q, b, iterations) if feet is None else feet
     n, gnorm = _unit_normal(s, t, b)
-    r = _sum3((q - s) * n) - bias
+    off = q - s
+    r = np.sqrt(_sum3(off * off))
+    np.negative(r, out=r, where=~outside)
+    r -= bias
     if not jacobian:
         return r, None
     jac = np.empty(r.shape + (11,))
@@ -288,14 +305,14 @@ def _step(b: _Batch, delta: np.ndarray, scale_bounds: tuple[float, float]) -> _B
 
 
 def _noise_bias(
-    p: np.ndarray, b: _Batch, step: float = 1e-5, feet: tuple[np.ndarray, _LogF] | None = None
+    p: np.ndarray, b: _Batch, step: float = 1e-5, feet: tuple[np.ndarray, _LogF, np.ndarray] | None = None
 ) -> np.ndarray:
     """Expected signed distance (H, N) of noisy points to the true surface: sigma^2 times the mean
     curvature at their foot points (isotropic noise pushes points out of convex surfaces on average,
     so plain least squares inflates them). Capped at sigma / 2 where the surface curves on the scale
     of the noise (sharp edges), which the second-order expansion does not describe. ``feet``:
     ``_foot_points(_canonical(p, b), b, 2)`` if already computed."""
-    s, _ = _foot_points(_canonical(p, b), b, 2) if feet is None else feet
+    s = (_foot_points(_canonical(p, b), b, 2) if feet is None else feet)[0]
 
     def unit_normal(x):
         g = _dlogf_dq(x, _log_f(x, b), b)

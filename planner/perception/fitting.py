@@ -9,10 +9,12 @@ Pipeline of :func:`fit_superquadric_result` (undeformed model, all in normalised
    Jacobian, batched over hypotheses); the best by mixture likelihood runs a few more.
 3. Its "switched" twins (after EMS: eps2 -> 2 - eps2 with a 45 degree turn, which maps squares onto
    diamonds, and the two relabellings of the axes) are refined beside it on a larger subsample and
-   told apart by the likelihood of their (near-)Euclidean point-to-surface distances.
-4. The winner is refined on all points (up to ``max_points``) on those Euclidean distances (closest
-   points by tangent-plane steps from the radial foot point, implicit-function Jacobian), corrected
-   for the outward bias that isotropic noise gives least squares on curved surfaces.
+   told apart by the likelihood of their (near-)Euclidean point-to-surface distances; when the two
+   best are close, by that of all points, and in a tie the smaller wins.
+4. The winner is refined on all points (up to ``max_points``) on those Euclidean distances (to
+   closest points by tangent-plane steps from the radial foot point, implicit-function Jacobian),
+   corrected for the outward bias that isotropic noise gives least squares on curved surfaces (with
+   the noise sigma re-estimated on these distances: the bias grows with its square).
 
 Every LM iteration re-weights the points by the EM step of a Gaussian-uniform mixture (EMS, Liu et
 al., CVPR 2022): an inlier's residual is Gaussian, an outlier is uniform over the cloud's bounding box.
@@ -26,6 +28,7 @@ Figures: ``python -m benchmarks.bench_superquadric`` (see its docstring for the 
 
 from __future__ import annotations
 
+from copy import copy
 from dataclasses import dataclass, replace
 from functools import partial
 
@@ -41,7 +44,9 @@ from planner.perception._batch import (
     _euclidean_residual,
     _exp_rotation,
     _foot_points,
+    _LogF,
     _noise_bias,
+    _take_feet,
 )
 from planner.perception._lm import _lm
 from planner.perception.deformation import fit_deformation
@@ -63,6 +68,16 @@ __all__ = [
 DEFORM_MODES = ("none", "taper", "bend", "auto")
 #: Shape exponents the hypotheses start from: round and boxy.
 _EPS_STARTS = ((1.0, 1.0), (0.3, 0.3))
+#: Twins whose subsample NLLs differ by less than this (nats, on about 300 points) are told apart again
+#: by the likelihood of all points (up to ``max_points``): permuted twins of a shape with eps1 ~ eps2
+#: differ by a few nats on the subsample, so its noise decides which one wins.
+_TWIN_MARGIN = 5.0
+#: EM rounds that re-estimate the noise sigma of the bias on the first Euclidean distances of the final fit.
+_SIGMA_EM_ROUNDS = 3
+#: Twins whose all-points NLLs differ by less than this (nats: a likelihood ratio under e, "not worth
+#: more than a bare mention") are a tie, which the smaller one wins (Solina and Bajcsy's preference for
+#: the least volume that explains the points): in a half view the points do not see the hidden side.
+_TIE_NATS = 1.0
 
 
 @dataclass(frozen=True)
@@ -365,24 +380,15 @@ def _fit_points(
     cands = _concat(best, _switched(best), _permuted(best, 1), _permuted(best, 2))
     cands, _, _, _ = _lm(mid, cands, model, iterations=refine_iterations, scale_bounds=scale_bounds, tol=1e-6)
     r_mid, _ = _euclidean_residual(mid, cands, jacobian=False)
-    best = cands.take([int(np.argmin(model.score(r_mid)))])
-    model = replace(model, surface_area=float(_ellipsoid_area(best.scale)[0]))
+    best = cands.take(_contenders(model.score(r_mid)))
+    model = replace(model, surface_area=float(_ellipsoid_area(best.scale[:1])[0]))
     final = p if len(p) <= max_points else p[gen.choice(len(p), size=max_points, replace=False)]
-    residual, initial = _euclidean_residual, None
-    if noise_bias:  # the bias and the first residuals share their foot points
-        feet = _foot_points(_canonical(final, best), best, 2)
-        bias = _noise_bias(final, best, feet=feet)
-        residual = partial(_euclidean_residual, bias=bias)
-        initial = residual(final, best, jacobian=True, feet=feet)
-    best, _, w, r = _lm(
-        final,
-        best,
-        model,
-        iterations=euclidean_iterations,
-        scale_bounds=scale_bounds,
-        residual=residual,
-        initial=initial,
-    )
+    feet = _foot_points(_canonical(final, best), best, 2)
+    if len(best.scale) > 1:  # close twins, told apart by the likelihood of all points
+        r_f, _ = _euclidean_residual(final, best, jacobian=False, feet=feet)
+        i = _likelier_or_smaller(model.score(r_f), best.scale)
+        best, feet = best.take([i]), _take_feet(feet, [i])
+    best, w, r = _euclidean_fit(final, best, model, scale_bounds, euclidean_iterations, noise_bias, feet)
     if len(final) < len(p):  # weights and distances of every point
         r, _ = _euclidean_residual(p, best, jacobian=False)
         w, _ = model.weights(r, best.sigma, best.w0)
@@ -402,6 +408,53 @@ def _fit_points(
             # Inliers within three robust standard deviations of the deformed surface.
             weights = (np.abs(distances) <= 3.0 * 1.4826 * np.median(np.abs(distances))).astype(float)
     return _report(sq, weights, distances, fitted)
+
+
+def _contenders(nll: np.ndarray) -> np.ndarray:
+    """Indices of the twins still in the running, best first: the best by the NLL (H,) of the
+    subsample, and the runner-up too if it is within ``_TWIN_MARGIN`` nats of it."""
+    order = np.argsort(nll)
+    close = len(order) > 1 and nll[order[1]] - nll[order[0]] < _TWIN_MARGIN
+    return order[: 2 if close else 1]
+
+
+def _likelier_or_smaller(nll: np.ndarray, scale: np.ndarray) -> int:
+    """Index of the likelier of two twins by their NLLs (2,), or, in a tie (``_TIE_NATS``), of the
+    one whose semi-axes (2, 3) enclose the smaller box."""
+    if abs(float(nll[1] - nll[0])) < _TIE_NATS:
+        return int(np.argmin(np.prod(scale, axis=1)))
+    return int(np.argmin(nll))
+
+
+def _euclidean_fit(
+    p: np.ndarray,
+    b: _Batch,
+    model: _OutlierModel,
+    scale_bounds,
+    iterations: int,
+    noise_bias: bool,
+    feet: tuple[np.ndarray, _LogF, np.ndarray],
+) -> tuple[_Batch, np.ndarray, np.ndarray]:
+    """The final LM of a batch of one on (near-)Euclidean distances to points p (N, 3), from its foot
+    points ``feet`` (``_foot_points(_canonical(p, b), b, 2)``); returns it with the weights (1, N) and
+    residuals (1, N) there.
+
+    The noise bias grows with sigma squared, so its sigma is re-estimated (EM) on these distances:
+    the radial stage's is inflated by the radial residual's distortion and the fit's remaining error.
+    (The LM's own noise model is left to its E-steps.)
+    """
+    r, jac = _euclidean_residual(p, b, jacobian=True, feet=feet)
+    residual = _euclidean_residual
+    if noise_bias:  # the bias shares the first residuals' foot points
+        noise = copy(b)
+        noise.sigma, noise.w0 = model.em(r, b.sigma, b.w0, _SIGMA_EM_ROUNDS)
+        bias = _noise_bias(p, noise, feet=feet)
+        residual = partial(_euclidean_residual, bias=bias)
+        r = r - bias
+    b, _, w, r = _lm(
+        p, b, model, iterations=iterations, scale_bounds=scale_bounds, residual=residual, initial=(r, jac)
+    )
+    return b, w, r
 
 
 def _flat_box(pts: np.ndarray, min_scale: float) -> Superquadric | None:

@@ -47,10 +47,18 @@ class _OutlierModel:
         h = len(r)
         sigma = np.maximum(np.sqrt(np.mean(r**2, axis=1)), self.sigma_min)
         w0 = np.full(h, 0.1 if self.enabled else 0.0)
-        for _ in range(em_iterations):
+        sigma, w0 = self.em(r, sigma, w0, em_iterations)
+        return self.weights(r, sigma, w0)[1]
+
+    def em(
+        self, r: np.ndarray, sigma: np.ndarray, w0: np.ndarray, iterations: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The noise model (sigma (H,), w0 (H,)) of fixed residuals (H, N) after ``iterations`` EM
+        rounds from (sigma, w0)."""
+        for _ in range(iterations):
             w, _ = self.weights(r, sigma, w0, nll=False)
             sigma, w0 = self.update(r, w)
-        return self.weights(r, sigma, w0)[1]
+        return sigma, w0
 
     def update(
         self, r: np.ndarray, w: np.ndarray, weighted_sse: np.ndarray | None = None
