@@ -106,7 +106,8 @@ def equivalent_scale(sq, thresholds: PrimitiveThresholds = DEFAULT_THRESHOLDS) -
     sizes whichever twin its fit chose.
     """
     a = np.asarray(sq.scale, dtype=float).copy()
-    e2 = float(sq.shape[1])
+    shape = getattr(sq, "shape", None)  # a bare box model (scale and volume only) keeps its sizes
+    e2 = 1.0 if shape is None else float(shape[1])
     if e2 > 2.0 - thresholds.round_min and min(a[0], a[1]) >= 0.8 * max(a[0], a[1]):
         a[:2] = 0.5 * (a[0] + a[1]) * 2.0 ** (0.5 * (1.0 - e2))
     return a
