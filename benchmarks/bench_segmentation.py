@@ -15,7 +15,8 @@ Run with ``OMP_NUM_THREADS=1`` to measure one core. Targets (issue 2, item 2), b
 
 ``--convex-options`` passes options to the convex mode, for ablations: e.g.
 ``'{"geon_merge": false, "geon_refine": false, "geon_split": false}'`` is the mode without its
-superquadric tests (convexity and cross-section steps only).
+superquadric tests (convexity and cross-section steps only), and ``'{"junctions": false}'`` the mode
+without the waist cue (a neck between two stacked parts, see ``planner.perception.profiles``).
 """
 
 from __future__ import annotations

@@ -174,6 +174,29 @@ def test_geon_options_keep_a_box_whole():
     assert all(excess <= 0.5 for excess, _ in tested), tested
 
 
+def test_convex_mode_finds_bottle_necks():
+    """The built-in bottle (neck 10-15 mm radius between a shoulder and a cap, 1 mm laser noise), five
+    variants x two clouds: the convexity cue alone leaves the neck split between body and cap in about
+    half of them; the waist cue finds it in more, on average much better, without costing the body."""
+    from benchmarks.bench_segmentation import part_ious  # the benchmark's matching: one segment per part
+    from sim.objects import make_object
+    from sim.sensors import laser
+
+    with_cue, without = [], []
+    for variant in range(5):
+        obj = make_object("bottle", variant)
+        for seed in range(2):
+            cloud = laser(obj, 5000, rng=seed * 100_003 + variant)
+            a = part_ious(cloud.labels, segment(cloud.points, rng=seed).labels, 3)
+            b = part_ious(cloud.labels, segment(cloud.points, rng=seed, junctions=False).labels, 3)
+            assert a[0] >= b[0] - 0.03  # the body
+            with_cue.append(a[1])
+            without.append(b[1])
+    with_cue, without = np.array(with_cue), np.array(without)
+    assert with_cue.mean() >= without.mean() + 0.15, (with_cue, without)
+    assert np.sum(with_cue > 0.5) >= np.sum(without > 0.5) + 2, (with_cue, without)
+
+
 def test_convex_mode_reports_a_superquadric_per_segment():
     pts, true = hammer(np.random.default_rng(9))
     seg = segment(pts, rng=0)

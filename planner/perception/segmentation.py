@@ -29,14 +29,22 @@ Two modes:
   6. while fewer than ``k_max`` segments: a cut across a segment's main axis where a cross-section
      profile (radius, or either half-width) steps, against the linear trend of either side (a bottle's
      cap, a knife's handle); a steady taper is no step. While the object is still one segment, a
-     weaker step (down to ``_STEP_PROPOSE``) is a candidate too, and is cut only if one superquadric
+     weaker step (down to ``STEP_PROPOSE``) is a candidate too, and is cut only if one superquadric
      does not explain both sides while one each does (``geon_split``): a nunchuck's head flows into
      its body without a concavity or a sharp step, but no single superquadric is both; a box or a
      remote stays whole;
-  7. ``geon_refine``: border representatives move to the neighbouring segment whose superquadric
+  7. ``junctions``: two neighbouring segments stacked on one axis (a surface of revolution or an
+     extrusion whose segments occupy disjoint stretches of it, each wrapping around it) are re-cut
+     where the cross-section profile near their junction has a *waist*, a step down into a thinner
+     stretch and a step back out of it: a bottle's neck between shoulder and cap, or a spray bottle's
+     between body and head, which the convexity cue leaves split between its neighbours (see
+     :mod:`planner.perception.profiles`). The waist becomes a segment of its own while fewer than
+     ``k_max``; otherwise it goes to the segment most of it came from, that segment's remnant beyond
+     the waist to its other neighbour;
+  8. ``geon_refine``: border representatives move to the neighbouring segment whose superquadric
      passes nearer (a handle's roots, a cap's rim).
 
-  Steps 5-7 fit a few quick superquadrics (about 3 per cloud, ~7 ms each on one core).
+  Steps 5-8 fit a few quick superquadrics (about 3 per cloud, ~7 ms each on one core).
   Labels are given to the centroids and passed to their points.
 """
 
@@ -52,6 +60,7 @@ from scipy.stats import chi2
 from planner.errors import InputError
 from planner.perception.geon_selection import TOLERANCE, merge_geons, refine_boundaries, union_excess
 from planner.perception.points import as_points
+from planner.perception.profiles import STEP_PROPOSE, best_step, waist_cuts
 
 __all__ = ["Segmentation", "segment", "mdl_score", "MODES", "DEFAULT_MODE"]
 
@@ -69,7 +78,8 @@ class Segmentation:
         mode: segmentation mode used.
         scores: diagnostics. ``"gmm"``: ``{"mdl": {K: code length in nats}}``. ``"convex"``: the cost
             of every merge (``merge_costs``, then ``refine_costs`` per re-cutting round), the score of
-            every step cut made (``steps``), the noise used (``noise_m``, metres) and ``k0``; the
+            every step cut made (``steps``), the two step scores of every waist cut (``junctions``),
+            the noise used (``noise_m``, metres) and ``k0``; the
             superquadric tests (see :mod:`planner.perception.geon_selection`): ``geon_splits`` (excess,
             own error) of every weak step tested, ``geon_merges`` (excess) of every merge,
             ``border_moves`` (representatives moved), and ``superquadrics``, the quick fit (a
@@ -140,7 +150,9 @@ def segment(
             about local planes), which keeps the mode scale-free.
         **options: mode options: ``n_init`` (gmm EM restarts per K, 3), ``max_fit_points`` (gmm: EM on
             a seeded subsample of this many points, 2000), ``k0`` (convex: over-segments, 18),
-            ``steps`` (convex: apply the cross-section step cue, True).
+            ``steps`` (convex: apply the cross-section step cue, True), ``junctions`` (convex: re-cut
+            stacked neighbours at a waist, True), ``geon_merge``, ``geon_split``, ``geon_refine``
+            (convex: the superquadric tests, True).
 
     Raises:
         PointCloudError, UnitsError: unusable cloud.
@@ -168,14 +180,14 @@ def _segment(
     gen = np.random.default_rng(rng)
     allowed = {
         "gmm": {"n_init", "max_fit_points"},
-        "convex": {"k0", "steps", "geon_merge", "geon_split", "geon_refine"},
+        "convex": {"k0", "steps", "junctions", "geon_merge", "geon_split", "geon_refine"},
     }[mode]
     unknown = set(options) - allowed
     if unknown:
         raise InputError(
             f"unknown option(s) {sorted(unknown)} for mode {mode!r}; accepted: {sorted(allowed)}"
         )
-    for name in ("steps", "geon_merge", "geon_split", "geon_refine"):
+    for name in ("steps", "junctions", "geon_merge", "geon_split", "geon_refine"):
         if name in options and not isinstance(options[name], (bool, np.bool_)):
             raise InputError(f"option {name} must be True or False; got {options[name]!r}")
     for name, low in (("n_init", 1), ("max_fit_points", 10), ("k0", 1)):
@@ -255,18 +267,8 @@ _ABSORB = 1.0
 #: Representatives per finer piece when a segment is re-cut, and rounds of re-cutting (see ``_refine``).
 _REFINE_SIZE = 20
 _REFINE_ROUNDS = 1
-#: Shortest side of a step cut, as a fraction of the segment's length.
-_STEP_MIN_SIDE = 0.1
-#: Normals this much more spread across than along a direction make it a segment's axis (see _main_axis).
-_SIDE_SURFACE = 0.2
-#: Length of the profile window fitted either side of a candidate cut, as a fraction of the segment.
-_STEP_WINDOW = 0.25
-#: A step must exceed this fraction of the cross-section (and sigma) ...
-_STEP_MIN_RELATIVE = 0.05
-#: A weaker step (down to this) is cut only if two superquadrics explain its sides and one does not.
-_STEP_PROPOSE = 0.4
-#: ... and this many times the scatter of the profile about its two side lines.
-_STEP_Z = 3.0
+#: A junction re-cut at a waist keeps at least this share of either segment's representatives on its side.
+_JUNCTION_KEEP = 0.5
 #: Representatives a representative's tangent plane is fitted to.
 _SURFACE_K = 10
 #: About this many voxel representatives are segmented (then labels go back to every point).
@@ -425,13 +427,12 @@ class _Surface:
         nb = _knn(reps)[1] if neighbours is None else neighbours
         directions = _kdop_directions(normals, gen)
         f4 = np.float32  # depths need ~0.1 mm on ~0.1 m: single precision halves the cost of merging
-        cos = (normals @ directions.T).astype(f4)
-        far = f4(_FAR)
-        with np.errstate(divide="ignore"):
-            inv_cos = f4(1.0) / cos
         # Normals are unoriented: the boundary is reached along +n where cos > 0, along -n where cos < 0,
         # so one factor 1 / |cos| per direction serves both ways.
-        crossed = np.where(cos > 1e-6, inv_cos, np.where(cos < -1e-6, -inv_cos, far))
+        abs_cos = np.abs((normals @ directions.T).astype(f4))
+        with np.errstate(divide="ignore"):
+            crossed = f4(1.0) / abs_cos
+        crossed[abs_cos <= 1e-6] = f4(_FAR)
         proj = (reps @ directions.T).astype(f4)
         return cls(reps, normals, inv, noise, nb, proj, crossed)
 
@@ -628,129 +629,6 @@ def _absorb(surface: _Surface, labels: np.ndarray, margin: float) -> np.ndarray:
     return labels
 
 
-def _best_step(x: np.ndarray, normals: np.ndarray, sigma: float) -> tuple[float, tuple | None]:
-    """The strongest cross-section step along a segment's main axis.
-
-    The segment's points are projected on its main axis (t, see ``_main_axis``); the side surface
-    (normals within 45 degrees of perpendicular to the axis: end faces and the risers of steps would
-    blur it) gives three cross-section profiles along t, per-bin medians of the distance from the
-    axis and of the two half-widths across it (a knife's blade and handle differ in thickness, a
-    bottle's neck and cap in radius). At a candidate cut, each side's profile over a window is fitted
-    by a line and extrapolated across the cut; the step is the smaller of the two mismatches with the
-    other side, so a steady taper is no step. Both sides must be at least ``_STEP_MIN_SIDE`` of the
-    segment long, and the step at least ``_STEP_MIN_RELATIVE`` of the cross-section and sigma.
-
-    Args:
-        x: (M, 3) points of the segment, metres.
-        normals: (M, 3) their unit normals (unoriented).
-        sigma: noise, metres.
-
-    Returns:
-        (step over ``_STEP_Z`` times the profiles' scatter about the side lines, so > 1 is a cut;
-        the cut plane as (point, unit axis, offset along the axis)) — or (0, None) if there is none.
-    """
-    if len(x) < 40:
-        return 0.0, None
-    c = x.mean(axis=0)
-    axis = _main_axis(x - c, normals)
-    t_all = (x - c) @ axis
-    side = np.abs(normals @ axis) < np.sqrt(0.5)
-    if side.sum() < 30:
-        return 0.0, None
-    t = t_all[side]
-    across = (x[side] - c) - t[:, None] * axis
-    uv = across @ np.linalg.eigh(across.T @ across)[1][:, 1:]  # the two directions across the axis
-    lo, hi = float(t_all.min()), float(t_all.max())
-    width = max(sigma, (hi - lo) / 60.0)
-    n_bins = int(np.ceil((hi - lo) / width))
-    side_bins = max(3, int(np.ceil(_STEP_MIN_SIDE * n_bins)))
-    win_bins = max(side_bins, int(np.ceil(_STEP_WINDOW * n_bins)))
-    if n_bins < 2 * side_bins:
-        return 0.0, None
-    b = np.minimum(((t - lo) / width).astype(np.int64), n_bins - 1)
-    count = np.bincount(b, minlength=n_bins)
-    centres = lo + (np.arange(n_bins) + 0.5) * width
-    cuts = np.arange(side_bins, n_bins - side_bins + 1)  # cut c lies between bins c-1 and c
-    lo_b, hi_b = np.maximum(0, cuts - win_bins), np.minimum(n_bins, cuts + win_bins)
-    best, best_cut = 0.0, None
-    for values in (np.linalg.norm(across, axis=1), np.abs(uv[:, 0]), np.abs(uv[:, 1])):
-        prof = _bin_medians(values, b, count)
-        left = _window_lines(centres, prof, count, lo_b, cuts)
-        right = _window_lines(centres, prof, count, cuts, hi_b)
-        t_cut = lo + cuts * width
-        t_l, t_r = 0.5 * (centres[lo_b] + t_cut), 0.5 * (t_cut + centres[hi_b - 1])
-        (sl, il, el, okl), (sr, ir, er, okr) = left, right
-        jump_lr = (sr * t_r + ir) - (sl * t_r + il)  # right line vs left line, at the right window
-        jump_rl = (sr * t_l + ir) - (sl * t_l + il)  # ... and at the left window
-        jump = np.minimum(np.abs(jump_lr), np.abs(jump_rl))
-        size = np.maximum(sl * t_cut + il, sr * t_cut + ir)
-        valid = (
-            okl
-            & okr
-            & (np.sign(jump_lr) == np.sign(jump_rl))
-            & (jump >= np.maximum(sigma, _STEP_MIN_RELATIVE * size))
-        )
-        if not valid.any():
-            continue
-        step = np.where(valid, jump / (_STEP_Z * np.hypot(el, er) + 1e-12), 0.0)
-        j = int(np.argmax(step))
-        if step[j] > best:
-            best, best_cut = float(step[j]), float(t_cut[j])
-    if best_cut is None:
-        return 0.0, None
-    return best, (c, axis, best_cut)
-
-
-def _bin_medians(values: np.ndarray, bins: np.ndarray, count: np.ndarray) -> np.ndarray:
-    """(B,) median of ``values`` per bin (0 for an empty bin, which the line fits skip)."""
-    order = np.lexsort((values, bins))
-    starts = np.concatenate([[0], np.cumsum(count)])
-    last = len(values) - 1
-    lower = values[order[np.clip(starts[:-1] + (count - 1) // 2, 0, last)]]
-    upper = values[order[np.clip(starts[:-1] + count // 2, 0, last)]]
-    return np.where(count > 0, 0.5 * (lower + upper), 0.0)
-
-
-def _window_lines(t: np.ndarray, r: np.ndarray, count: np.ndarray, a: np.ndarray, b: np.ndarray):
-    """Least-squares lines r = s t + i through the occupied bins of windows [a, b), all at once.
-
-    Returns (slope, intercept, RMS residual of the bins about the line, valid) per window; a window
-    is valid with at least 3 occupied bins and 10 points.
-    """
-    ok = (count > 0).astype(np.float64)
-    sums = [
-        np.concatenate([[0.0], np.cumsum(v)])
-        for v in (ok, ok * t, ok * t * t, ok * r, ok * t * r, ok * r * r)
-    ]
-    n, st, stt, sr, str_, srr = (s[b] - s[a] for s in sums)
-    points = np.concatenate([[0], np.cumsum(count)])
-    valid = (n >= 3) & (points[b] - points[a] >= 10)
-    n_ = np.maximum(n, 1.0)
-    den = n_ * stt - st * st
-    slope = np.where(np.abs(den) > 1e-30, (n_ * str_ - st * sr) / np.where(den == 0, 1.0, den), 0.0)
-    icpt = (sr - slope * st) / n_
-    sse = srr - 2 * slope * str_ - 2 * icpt * sr + slope**2 * stt + 2 * slope * icpt * st + n_ * icpt**2
-    rms = np.sqrt(np.maximum(sse, 0.0) / np.maximum(n_ - 2, 1.0))
-    return slope, icpt, rms, valid
-
-
-def _main_axis(centred: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """(3,) unit axis of a segment: the direction most perpendicular to its normals when the segment is
-    mostly a side surface (a surface of revolution or an extrusion, however short), else its longest
-    principal direction."""
-    axis = np.linalg.eigh(normals.T @ normals)[1][:, 0]
-    for _ in range(2):  # end faces (normals along the axis) would tilt it: fit to the side only
-        side = normals[np.abs(normals @ axis) < np.sqrt(0.5)]
-        if len(side) < 10:
-            break
-        evals, evecs = np.linalg.eigh(side.T @ side)
-        axis = evecs[:, 0]
-    else:
-        if evals[0] < _SIDE_SURFACE * evals[1]:
-            return axis
-    return np.linalg.eigh(np.cov(centred.T))[1][:, -1]
-
-
 def _split_steps(
     pts: np.ndarray,
     surface: _Surface,
@@ -772,17 +650,17 @@ def _split_steps(
     while len(np.unique(labels)) < k_max:
         # A weak step is a candidate only in a segmentation that is still one segment (see docstring).
         weak = gen is not None and len(np.unique(labels)) == 1
-        best = (_STEP_PROPOSE if weak else 1.0, None, None)
+        best = (STEP_PROPOSE if weak else 1.0, None, None)
         point_labels = labels[p_rep]
         for seg in np.unique(labels):
             sel = point_labels == seg
-            step, plane = _best_step(p_pts[sel], surface.normals[p_rep[sel]], sigma)
+            step, plane = best_step(p_pts[sel], surface.normals[p_rep[sel]], sigma)
             if step > best[0]:
                 best = (step, seg, plane)
         step, seg, plane = best
         if seg is None:
             break
-        c, axis, t_cut = plane
+        c, axis, t_cut, _ = plane
         idx = np.flatnonzero(labels == seg)
         if step <= 1.0:  # a weak step: cut only where two superquadrics explain the sides, one does not
             sel = point_labels == seg
@@ -796,6 +674,83 @@ def _split_steps(
         labels[idx[(surface.reps[idx] - c) @ axis >= t_cut]] = labels.max() + 1
         found.append(round(float(step), 2))
     return labels, found, tested
+
+
+def _recut_junctions(
+    pts: np.ndarray, surface: _Surface, labels: np.ndarray, k_max: int, sigma: float
+) -> tuple[np.ndarray, list]:
+    """Re-cut stacked neighbours where their profile has a waist (a neck split between its neighbours).
+
+    See :func:`planner.perception.profiles.waist_cuts`. While fewer than ``k_max`` segments, the two
+    segments' representatives below the waist go to the first, those above it to the second, and the
+    waist becomes a segment of its own. Otherwise the waist goes to the segment most of it comes from
+    (a ring of shoulder and lower neck, the upper neck being with the cap), whose remnant beyond the
+    waist (the shoulder's top) goes to that segment's other neighbour (the body), if it has one. The
+    profile is read from the input points (N, 3); the cuts are applied to the representatives (R,)
+    ``labels``.
+
+    Returns:
+        (new labels, the step scores of the two cuts of every waist cut).
+    """
+    labels = labels.copy()
+    kept = surface.inv >= 0
+    p_pts, p_rep = pts[kept], surface.inv[kept]
+    found = []
+    for a, b in sorted(_adjacent_pairs(labels, surface.neighbours)):
+        present = np.unique(labels)
+        if a not in present or b not in present:
+            continue
+        point_labels = labels[p_rep]
+        sel = (point_labels == a) | (point_labels == b)
+        free = len(present) < k_max
+        ctx = None
+        if not free:  # the points of the other segments: a waist may reach the next junction
+            other = ~sel
+            ctx = (p_pts[other], surface.normals[p_rep[other]])
+        cuts = waist_cuts(p_pts[sel], surface.normals[p_rep[sel]], point_labels[sel] == b, sigma, ctx)
+        if cuts is None:
+            continue
+        idx = np.flatnonzero((labels == a) | (labels == b))
+        t = (surface.reps[idx] - cuts.centre) @ cuts.axis
+        side = np.where(t < cuts.cuts[0], 0, np.where(t < cuts.cuts[1], 1, 2))  # before, in, after the waist
+        new = _waist_labels(labels, idx, side, a, b, surface.neighbours, free=free)
+        if new is None:
+            continue
+        labels[idx] = new
+        found.append(cuts.scores)
+    return labels, found
+
+
+def _waist_labels(
+    labels: np.ndarray,
+    idx: np.ndarray,
+    side: np.ndarray,
+    a: int,
+    b: int,
+    neighbours: np.ndarray,
+    free: bool,
+) -> np.ndarray | None:
+    """New labels of the representatives ``idx`` of segments a (first) and b, by their ``side`` of a waist
+    (0 before, 1 in, 2 after), or None if the cut would not re-cut this junction (see _recut_junctions)."""
+    own = labels[idx]
+    if free:
+        new = np.choose(side, [a, int(labels.max()) + 1, b])
+    else:
+        host = a if np.sum((side == 1) & (own == a)) >= np.sum((side == 1) & (own == b)) else b
+        remnant = side == (0 if host == a else 2)
+        new = np.where(side == 1, host, np.where(side == 0, a, b))
+        if remnant.any():
+            around = labels[neighbours[idx[remnant]]].ravel()
+            around = around[(around != a) & (around != b)]
+            if len(around) == 0:
+                return None  # the remnant has nowhere to go
+            new[remnant] = np.bincount(around).argmax()
+    for seg in (a, b):  # each keeps most of its own, so that this junction, not a part beyond it, is re-cut
+        if np.mean(new[own == seg] == seg) < _JUNCTION_KEEP:
+            return None
+    if min(np.count_nonzero(new == v) for v in np.unique(new)) < 5:
+        return None
+    return new
 
 
 def _merge_geons(
@@ -851,6 +806,7 @@ def _segment_convex(
     sigma: float | None,
     k0: int = 18,
     steps: bool = True,
+    junctions: bool = True,
     geon_merge: bool = True,
     geon_split: bool = True,
     geon_refine: bool = True,
@@ -869,11 +825,15 @@ def _segment_convex(
     if geon_merge:
         rep_labels, geons = _merge_geons(pts, surface, rep_labels, sigma, gen, fits_out=fitted)
     found, tested = [], []
+    before = np.bincount(rep_labels)
     if steps:
-        before = np.bincount(rep_labels)
         rep_labels, found, tested = _split_steps(
             pts, surface, rep_labels, k_max, sigma, gen if geon_split else None
         )
+    recut = []
+    if junctions:
+        rep_labels, recut = _recut_junctions(pts, surface, rep_labels, k_max, sigma)
+    if steps or junctions:
         after = np.bincount(rep_labels, minlength=len(before))
         fitted = {c: sq for c, sq in fitted.items() if after[c] == before[c]}  # cut segments: refit
     moves = 0
@@ -898,6 +858,7 @@ def _segment_convex(
             "merge_costs": merges,
             "refine_costs": refined,
             "steps": found,
+            "junctions": recut,
             "border_moves": moves,
             "superquadrics": superquadrics,
             "geon_splits": tested,

@@ -1,0 +1,445 @@
+"""Cross-section profiles along a segment's main axis: steps, and cuts at the junction of stacked parts.
+
+A part stacked on another along a common axis (a bottle's neck on its shoulder, a cap on the neck, a
+spray head on its neck, a hammer's head at the end of its handle) shows in the cross-section profile
+along that axis: the distance of the side surface from the axis (or either half-width across it)
+changes abruptly where one part ends and the next begins, while within a part it is constant or
+tapers steadily. :func:`best_step` finds the strongest such change in a set of points.
+
+:func:`waist_cuts` serves two neighbouring segments that are *stacked* (they occupy disjoint stretches
+of their union's axis, as a body and a neck do; a handle beside a body does not) and coaxial. The
+convexity cue cuts such an object somewhere at the concave junction, often halfway down a thin neck
+(a bottle splits into body + lower neck and upper neck + cap), and a short neck and its cap (a step
+of a couple of millimetres) are rarely told apart by it. The profile of the junction region (the
+shorter segment and as long a stretch of the other) is searched for a *waist*: a step down into a
+thinner stretch and a step back out of it. A step next to a slope (a neck above a sloping shoulder,
+where the two window lines cross) is scored by the mismatch of the lines at the cut itself. The
+windows either side of a candidate cut are a quarter of that region rather than of the whole
+object, so that they do not straddle the next junction. The waist becomes a segment of its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["best_step", "main_axis", "side_axis", "waist_cuts", "WaistCuts", "STEP_PROPOSE"]
+
+#: Shortest side of a step cut, as a fraction of the segment's length.
+_STEP_MIN_SIDE = 0.1
+#: Normals this much more spread across than along a direction make it a segment's axis (see main_axis).
+_SIDE_SURFACE = 0.2
+#: Length of the profile window fitted either side of a candidate cut, as a fraction of the segment.
+_STEP_WINDOW = 0.25
+#: A step must exceed this fraction of the cross-section (and ``min_jump`` sigmas) ...
+_STEP_MIN_RELATIVE = 0.05
+#: ... and this many times the scatter of the profile about its two side lines.
+_STEP_Z = 3.0
+#: A weaker step (down to this) is a candidate cut that another test must confirm.
+STEP_PROPOSE = 0.4
+#: Two segments are stacked when at most this share of either lies within the other's stretch of the axis.
+_STACK_OVERLAP = 0.15
+#: ... and coaxial when each wraps around their union's axis: the mean of the unit vectors from the axis
+#: to its points is at most this long (0 all around, 1 to one side).
+_WRAP = 0.5
+#: Side-surface ratio (see side_axis) of the union of two segments whose junction is re-cut: looser
+#: than for a segment's own axis (a neck's few side normals beside a shoulder's sloping ones).
+_JUNCTION_SIDE = 0.3
+#: Quantile that bounds a segment's stretch of the axis (and 1 - it the other end).
+_STRETCH_QUANTILE = 0.02
+#: A junction on a step this strong relative to the strongest step near it is not moved.
+_JUNCTION_HOLD = 0.5
+#: Bins either side of a given position searched for a step there (``best_step``'s ``only``).
+_NEAR_BINS = 3
+#: Step score enough for a waist's second cut if it is a plain step (see ``best_step``'s ``at_cut``):
+#: the step down into a waist and the step up out of it are evidence together, so the second needs
+#: less on its own.
+_WAIST_STEP = 0.7
+#: Shortest waist, in noise sigmas.
+_MIN_WAIST = 4.0
+#: Largest |cos| between a side point's normal and the axis in a junction's profile: looser than for
+#: a segment's steps (the normals of a thin neck, estimated from few neighbours, tilt).
+_JUNCTION_SIDE_COS = 0.8
+#: Smallest step at a junction, in noise sigmas (a median over a bin of many points is far less noisy
+#: than one point; the scatter test still guards against noise).
+_JUNCTION_MIN_JUMP = 0.5
+
+
+def main_axis(centred: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(3,) unit axis of a segment: the direction most perpendicular to its normals when the segment is
+    mostly a side surface (a surface of revolution or an extrusion, however short), else its longest
+    principal direction.
+
+    Args:
+        centred: (M, 3) points minus their mean, metres.
+        normals: (M, 3) unit normals (unoriented).
+    """
+    axis = side_axis(normals)
+    return np.linalg.eigh(np.cov(centred.T))[1][:, -1] if axis is None else axis
+
+
+def side_axis(
+    normals: np.ndarray, ratio: float = _SIDE_SURFACE, every_start: bool = False
+) -> np.ndarray | None:
+    """(3,) unit axis that the normals (M, 3) are perpendicular to, if the surface is mostly a side
+    surface around one (the normals' spread along it under ``ratio`` times their spread across it,
+    end faces left out), else None.
+
+    The search starts from the direction the normals spread least along; with ``every_start``, from
+    each principal direction of the normals, keeping the best (a short side surface under a large end
+    face, such as a neck under a shoulder's top, spreads its normals least across the axis).
+    """
+    starts = np.linalg.eigh(normals.T @ normals)[1].T
+    best, best_ratio = None, ratio
+    for axis in starts if every_start else starts[:1]:
+        for _ in range(2):  # end faces (normals along the axis) would tilt it: fit to the side only
+            side = normals[np.abs(normals @ axis) < np.sqrt(0.5)]
+            if len(side) < 10:
+                break
+            evals, evecs = np.linalg.eigh(side.T @ side)
+            axis = evecs[:, 0]
+        else:
+            if evals[0] < best_ratio * evals[1]:
+                best, best_ratio = axis, evals[0] / evals[1]
+    return best
+
+
+def best_step(
+    x: np.ndarray,
+    normals: np.ndarray,
+    sigma: float,
+    *,
+    axis: np.ndarray | None = None,
+    centre: np.ndarray | None = None,
+    min_jump: float = 1.0,
+    at_cut: bool = False,
+    only: float | None = None,
+    place: bool = False,
+    side_cos: float = np.sqrt(0.5),
+    anchor: float | None = None,
+) -> tuple[float, tuple | None]:
+    """The strongest cross-section step along a segment's main axis.
+
+    The segment's points are projected on its main axis (t, see :func:`main_axis`); the side surface
+    (normals within 45 degrees of perpendicular to the axis: end faces and the risers of steps would
+    blur it) gives three cross-section profiles along t, per-bin medians of the distance from the
+    axis and of the two half-widths across it (a knife's blade and handle differ in thickness, a
+    bottle's neck and cap in radius). At a candidate cut, each side's profile over a window is fitted
+    by a line and extrapolated across the cut; the step is the smaller of the two mismatches with the
+    other side, so a steady taper is no step. Both sides must be at least ``_STEP_MIN_SIDE`` of the
+    segment long, and the step at least ``_STEP_MIN_RELATIVE`` of the cross-section and ``min_jump``
+    sigmas.
+
+    Args:
+        x: (M, 3) points of the segment, metres.
+        normals: (M, 3) their unit normals (unoriented).
+        sigma: noise, metres.
+        axis: (3,) unit axis to use instead of the segment's own main axis.
+        centre: (3,) origin of t instead of the points' mean, metres.
+        min_jump: smallest step, in sigmas.
+        at_cut: measure the step as the mismatch of the two lines at the cut itself, with no test
+            of the window mismatches' signs: a step next to a slope (a neck above a sloping
+            shoulder), where the two lines cross within a window. A steady taper still matches at
+            the cut.
+        place: move the cut to the threshold that best separates the points of the two sides (see
+            ``_place_cut``) instead of the bin edge.
+        side_cos: largest |cos| between a side point's normal and the axis.
+        anchor: an offset along the axis (metres) that falls on a bin edge.
+        only: score only cuts within ``_NEAR_BINS`` bins of this offset along the axis (metres).
+
+    Returns:
+        (step over ``_STEP_Z`` times the profiles' scatter about the side lines, so > 1 is a cut;
+        the cut plane as (point, unit axis, offset along the axis, rise: the profile after the cut
+        minus before it, metres)) — or (0, None) if there is none.
+    """
+    return _best_steps(
+        x,
+        normals,
+        sigma,
+        (only,),
+        axis=axis,
+        centre=centre,
+        min_jump=min_jump,
+        at_cut=at_cut,
+        place=place,
+        side_cos=side_cos,
+        anchor=anchor,
+    )[0]
+
+
+def _best_steps(
+    x: np.ndarray,
+    normals: np.ndarray,
+    sigma: float,
+    targets: tuple,
+    *,
+    axis: np.ndarray | None = None,
+    centre: np.ndarray | None = None,
+    min_jump: float = 1.0,
+    at_cut: bool = False,
+    place: bool = False,
+    side_cos: float = np.sqrt(0.5),
+    anchor: float | None = None,
+) -> list[tuple[float, tuple | None]]:
+    """:func:`best_step` for several ``only`` targets at once (None: anywhere), one result each."""
+    none = [(0.0, None)] * len(targets)
+    if len(x) < 40:
+        return none
+    c = x.mean(axis=0) if centre is None else centre
+    axis = main_axis(x - x.mean(axis=0), normals) if axis is None else axis
+    t_all = (x - c) @ axis
+    side = np.abs(normals @ axis) < side_cos
+    if side.sum() < 30:
+        return none
+    t = t_all[side]
+    across = (x[side] - c) - t[:, None] * axis
+    uv = across @ np.linalg.eigh(across.T @ across)[1][:, 1:]  # the two directions across the axis
+    lo, hi = float(t_all.min()), float(t_all.max())
+    width = max(sigma, (hi - lo) / 60.0)
+    if anchor is not None:  # a bin edge on the anchor: the same bins whichever way the axis points
+        lo = anchor - np.ceil((anchor - lo) / width) * width
+    n_bins = max(1, int(np.ceil((hi - lo) / width)))
+    side_bins = max(3, int(np.ceil(_STEP_MIN_SIDE * n_bins)))
+    win_bins = max(side_bins, int(np.ceil(_STEP_WINDOW * n_bins)))
+    if n_bins < 2 * side_bins:
+        return none
+    b = np.minimum(((t - lo) / width).astype(np.int64), n_bins - 1)
+    count = np.bincount(b, minlength=n_bins)
+    centres = lo + (np.arange(n_bins) + 0.5) * width
+    cuts = np.arange(side_bins, n_bins - side_bins + 1)  # cut c lies between bins c-1 and c
+    t_cut = lo + cuts * width
+    allowed = [
+        np.ones(len(cuts), bool) if only is None else np.abs(t_cut - only) <= _NEAR_BINS * width
+        for only in targets
+    ]
+    lo_b, hi_b = np.maximum(0, cuts - win_bins), np.minimum(n_bins, cuts + win_bins)
+    found = [[0.0, None, 0.0, None] for _ in targets]  # score, cut, rise, lines
+    for values in (np.linalg.norm(across, axis=1), np.abs(uv[:, 0]), np.abs(uv[:, 1])):
+        prof = _bin_medians(values, b, count)
+        left = _window_lines(centres, prof, count, lo_b, cuts)
+        right = _window_lines(centres, prof, count, cuts, hi_b)
+        t_l, t_r = 0.5 * (centres[lo_b] + t_cut), 0.5 * (t_cut + centres[hi_b - 1])
+        (sl, il, el, okl), (sr, ir, er, okr) = left, right
+        jump_lr = (sr * t_r + ir) - (sl * t_r + il)  # right line vs left line, at the right window
+        jump_rl = (sr * t_l + ir) - (sl * t_l + il)  # ... and at the left window
+        if at_cut:
+            jump = np.abs((sr * t_cut + ir) - (sl * t_cut + il))
+            same_sign = True
+        else:
+            jump = np.minimum(np.abs(jump_lr), np.abs(jump_rl))
+            same_sign = np.sign(jump_lr) == np.sign(jump_rl)
+        size = np.maximum(sl * t_cut + il, sr * t_cut + ir)
+        valid = okl & okr & same_sign & (jump >= np.maximum(min_jump * sigma, _STEP_MIN_RELATIVE * size))
+        if not valid.any():
+            continue
+        step = np.where(valid, jump / (_STEP_Z * np.hypot(el, er) + 1e-12), 0.0)
+        for mask, best in zip(allowed, found, strict=True):
+            if not mask.any():
+                continue
+            j = int(np.argmax(np.where(mask, step, -1.0)))
+            if step[j] > best[0]:
+                rise = (sr[j] - sl[j]) * t_cut[j] + ir[j] - il[j]
+                best[:] = (
+                    float(step[j]),
+                    float(t_cut[j]),
+                    float(rise),
+                    (values, (sl[j], il[j]), (sr[j], ir[j])),
+                )
+    out = []
+    for score, cut, rise, lines in found:
+        if cut is None:
+            out.append((0.0, None))
+            continue
+        if place:  # within a few bins: a window's line may straddle the next step
+            cut = _place_cut(t, lines, t_all[~side], cut, rise, _NEAR_BINS * width)
+        out.append((score, (c, axis, cut, rise)))
+    return out
+
+
+def _place_cut(
+    t_side: np.ndarray, lines: tuple, t_riser: np.ndarray, t_cut: float, rise: float, reach: float
+) -> float:
+    """The cut within ``reach`` of ``t_cut`` that best separates the points of the two side lines.
+
+    A side point belongs to the side whose line passes nearer its profile value; a riser point (normal
+    along the axis: the face where the profile steps) belongs to the wider side, whose end face it
+    is. The cut is the threshold in t with fewest points on the wrong side (the bins of the step
+    search put it anywhere within the riser's stretch, a shoulder's top then going with the neck).
+
+    Args:
+        t_side: (S,) offsets of the side points along the axis, metres.
+        lines: (values (S,) of the side points' profile, (slope, intercept) before, ... after the cut).
+        t_riser: (Q,) offsets of the other points, metres.
+        t_cut: the step's cut, metres.
+        rise: profile after the cut minus before it, metres.
+        reach: how far the cut may move, metres.
+    """
+    values, (sl, il), (sr, ir) = lines
+    near = np.abs(t_side - t_cut) <= reach
+    ts, v = t_side[near], values[near]
+    after = np.abs(v - (sr * ts + ir)) < np.abs(v - (sl * ts + il))
+    tr = t_riser[np.abs(t_riser - t_cut) <= reach]
+    t = np.concatenate([ts, tr])
+    is_after = np.concatenate([after, np.full(len(tr), rise > 0)])  # a riser goes with the wider side
+    if len(t) == 0:
+        return t_cut
+    order = np.argsort(t, kind="stable")
+    t, is_after = t[order], is_after[order]
+    # wrong if a cut at gap i (before point i) leaves an "after" point before it or a "before" one after it
+    wrong = np.concatenate([[0], np.cumsum(is_after)]) + np.concatenate(
+        [np.cumsum((~is_after)[::-1])[::-1], [0]]
+    )
+    i = int(np.argmin(wrong))
+    if i == 0:
+        return float(t[0]) - 1e-9
+    if i == len(t):
+        return float(t[-1]) + 1e-9
+    return float(0.5 * (t[i - 1] + t[i]))
+
+
+def _bin_medians(values: np.ndarray, bins: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """(B,) median of ``values`` (>= 0) per bin (0 for an empty bin, which the line fits skip)."""
+    # one float sort on bin + value scaled into [0, 0.5): the order of np.lexsort((values, bins)), at a
+    # seventh of its cost (values closer than ~1e-14 of the largest may swap, which no median notices)
+    top = float(values.max(initial=0.0))
+    order = np.argsort(bins + values / (2.0 * top) if top > 0 else bins)
+    starts = np.concatenate([[0], np.cumsum(count)])
+    last = len(values) - 1
+    lower = values[order[np.clip(starts[:-1] + (count - 1) // 2, 0, last)]]
+    upper = values[order[np.clip(starts[:-1] + count // 2, 0, last)]]
+    return np.where(count > 0, 0.5 * (lower + upper), 0.0)
+
+
+def _window_lines(t: np.ndarray, r: np.ndarray, count: np.ndarray, a: np.ndarray, b: np.ndarray):
+    """Least-squares lines r = s t + i through the occupied bins of windows [a, b), all at once.
+
+    Returns (slope, intercept, RMS residual of the bins about the line, valid) per window; a window
+    is valid with at least 3 occupied bins and 10 points.
+    """
+    ok = (count > 0).astype(np.float64)
+    sums = [
+        np.concatenate([[0.0], np.cumsum(v)])
+        for v in (ok, ok * t, ok * t * t, ok * r, ok * t * r, ok * r * r)
+    ]
+    n, st, stt, sr, str_, srr = (s[b] - s[a] for s in sums)
+    points = np.concatenate([[0], np.cumsum(count)])
+    valid = (n >= 3) & (points[b] - points[a] >= 10)
+    n_ = np.maximum(n, 1.0)
+    den = n_ * stt - st * st
+    slope = np.where(np.abs(den) > 1e-30, (n_ * str_ - st * sr) / np.where(den == 0, 1.0, den), 0.0)
+    icpt = (sr - slope * st) / n_
+    sse = srr - 2 * slope * str_ - 2 * icpt * sr + slope**2 * stt + 2 * slope * icpt * st + n_ * icpt**2
+    rms = np.sqrt(np.maximum(sse, 0.0) / np.maximum(n_ - 2, 1.0))
+    return slope, icpt, rms, valid
+
+
+@dataclass(frozen=True)
+class WaistCuts:
+    """The two cut planes across a waist, on the shared axis of two stacked segments (see :func:`waist_cuts`).
+
+    Attributes:
+        centre: (3,) origin of the offsets, metres.
+        axis: (3,) unit axis, pointing from the first segment to the second.
+        cuts: offsets of the two cut planes along the axis, ascending, metres.
+        scores: step score of each cut, in the order of ``cuts``.
+    """
+
+    centre: np.ndarray
+    axis: np.ndarray
+    cuts: tuple[float, float]
+    scores: tuple[float, float]
+
+
+def waist_cuts(
+    x: np.ndarray,
+    normals: np.ndarray,
+    upper: np.ndarray,
+    sigma: float,
+    context: tuple[np.ndarray, np.ndarray] | None = None,
+) -> WaistCuts | None:
+    """Both ends of a waist (a neck) near the junction of two stacked segments, if their profile has one.
+
+    The segments' union must be a side surface about one axis (see :func:`side_axis`), the two must
+    occupy disjoint stretches of it (a handle along a body does not) and each must wrap around it (a
+    spout at one side of a rim does not). The junction region is the shorter segment whole, as long a
+    stretch of the other next to the junction, and half as long beyond the shorter one's far end
+    (where only ``context`` has points). Its first cut is the junction itself if that is
+    on a step (scored by the mismatch at the cut: a step next to a sloping shoulder), else the
+    strongest step in the region; the second is the strongest step on the side the profile narrows
+    to, and it must step back out (a waist is thinner than both neighbours, so the far end of a
+    part, a hammer's head or a rounded end, is never cut off) at least ``_MIN_WAIST`` sigmas away.
+
+    Args:
+        x: (M, 3) points of both segments, metres.
+        normals: (M, 3) their unit normals (unoriented).
+        upper: (M,) bool, the points of the second segment.
+        sigma: noise, metres.
+        context: points (K, 3) and normals (K, 3) of neighbouring segments, read in the profile of the
+            junction region (not in the tests of stacking): a waist that reaches the next junction (a
+            ring of shoulder and lower neck between body and cap) shows its far step there.
+
+    Returns:
+        The cuts (the axis oriented from the first segment to the second), or None.
+    """
+    if min(upper.sum(), len(upper) - upper.sum()) < 20:
+        return None
+    c = x.mean(axis=0)
+    axis = side_axis(normals, _JUNCTION_SIDE, every_start=True)
+    if axis is None:
+        return None  # not a surface of revolution or an extrusion: no profile to read
+    t = (x - c) @ axis
+    if np.median(t[upper]) < np.median(t[~upper]):
+        axis, t = -axis, -t
+    q = _STRETCH_QUANTILE
+    lo_a, hi_a = np.quantile(t[~upper], [q, 1.0 - q])
+    lo_b, hi_b = np.quantile(t[upper], [q, 1.0 - q])
+    if max(np.mean(t[~upper] > lo_b), np.mean(t[upper] < hi_a)) > _STACK_OVERLAP:
+        return None  # side by side (a handle along a body), not one after the other
+    across = (x - c) - t[:, None] * axis
+    across /= np.maximum(np.linalg.norm(across, axis=1, keepdims=True), 1e-12)
+    for part in (~upper, upper):  # each wraps around the axis (a handle or a spout to one side does not)
+        if np.linalg.norm(across[part].mean(axis=0)) > _WRAP:
+            return None
+    junction = 0.5 * (hi_a + lo_b)
+    reach = min(hi_a - lo_a, hi_b - lo_b)
+    if hi_a - lo_a <= hi_b - lo_b:
+        lo_r, hi_r = lo_a - 0.5 * reach, junction + reach
+    else:
+        lo_r, hi_r = junction - reach, hi_b + 0.5 * reach
+    if context is not None and len(context[0]):
+        t_ctx = (context[0] - c) @ axis
+        near = (t_ctx >= lo_r) & (t_ctx <= hi_r)
+        x, normals, t = (
+            np.vstack([x, context[0][near]]),
+            np.vstack([normals, context[1][near]]),
+            np.r_[t, t_ctx[near]],
+        )
+    region = (t >= lo_r) & (t <= hi_r)
+    options = dict(
+        axis=axis,
+        centre=c,
+        min_jump=_JUNCTION_MIN_JUMP,
+        at_cut=True,
+        place=True,
+        side_cos=_JUNCTION_SIDE_COS,
+        anchor=junction,
+    )
+    (held, plane_held), (step, plane) = _best_steps(
+        x[region], normals[region], sigma, (junction, None), **options
+    )
+    if held > 1.0 and held >= _JUNCTION_HOLD * step:
+        step, plane = held, plane_held
+    if step <= 1.0:
+        return None
+    first, first_step, rise = plane[2], step, plane[3]
+    piece = region & ((t >= first) if rise < 0 else (t < first))
+    step, plane = best_step(x[piece], normals[piece], sigma, **options)
+    if step <= 1.0:  # weaker: only a step that both window lines see (not a taper's end) will do
+        step, plane = best_step(x[piece], normals[piece], sigma, **{**options, "at_cut": False})
+        if step <= _WAIST_STEP:
+            return None
+    if np.sign(plane[3]) != -np.sign(rise) or abs(plane[2] - first) < _MIN_WAIST * sigma:
+        return None
+    (lo, s_lo), (hi, s_hi) = sorted([(first, round(first_step, 2)), (plane[2], round(step, 2))])
+    return WaistCuts(c, axis, (lo, hi), (s_lo, s_hi))
