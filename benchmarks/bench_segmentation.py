@@ -1,7 +1,7 @@
 """Segmentation against the ground-truth parts of the ``daily`` set, both modes, both sensors.
 
     python -m benchmarks.bench_segmentation [--variants 5] [--seed 0] [--n-points 5000] [--json]
-        [--convex-options '{"geon_merge": true}']
+        [--convex-options '{"geon_merge": true}'] [--single-seeds 3]
 
 For every object variant and sensor, one cloud is drawn and segmented by each mode (``convex``, the
 default, and ``gmm``, the paper's). Parts are matched to segments by the Hungarian method on the
@@ -12,6 +12,13 @@ object of several parts collapsed into one segment, and the segmentation time (m
 process CPU milliseconds). Then per object (both sensors pooled), and the occupancy-grid build time.
 Run with ``OMP_NUM_THREADS=1`` to measure one core. Targets (issue 2, item 2), best mode: median IoU
 >= 0.9 over all parts, >= 0.85 over small parts, collapsed in <= 5 % of runs.
+
+Then the single-part shapes: procedural boxes, cylinders, a sphere, a capsule and a cone, and the real
+primitive meshes of ``../shared/objects/object_sim`` (cubes, cylinders, spheres, pyramids; read there at
+run time when present, never copied), each drawn by both sensors with seeds ``seed .. seed +
+single_seeds - 1`` and segmented by the default mode: the share of runs kept in one segment (K = 1)
+per sensor, and the mean share of points outside the largest segment (issue 2: segmentation must
+not cut simple shapes).
 
 ``--convex-options`` passes options to the convex mode, for ablations: e.g.
 ``'{"geon_merge": false, "geon_refine": false, "geon_split": false}'`` is the mode without its
@@ -26,12 +33,15 @@ import json
 import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
+import trimesh
 from scipy.optimize import linear_sum_assignment
 
 from planner.perception.occupancy import OccupancyGrid
 from planner.perception.segmentation import MODES, segment
+from sim.meshes import load_mesh
 from sim.objects import object_set
 from sim.sensors import SENSORS
 
@@ -97,6 +107,76 @@ def run(variants: int, seed: int, n_points: int, convex_options: dict | None = N
         "grid_ms_median": float(np.median(grid_ms)),
         "runs": runs,
     }
+
+
+#: Real single-part meshes, beside the repository (not part of it).
+REAL_PRIMITIVES = Path(__file__).resolve().parents[2] / "shared" / "objects" / "object_sim"
+_REAL_NAMES = tuple(
+    f"{shape}{size}" for shape in ("cube", "cylinder", "sphere", "pyramid") for size in ("large", "small")
+)
+
+
+def single_part_shapes() -> dict[str, trimesh.Trimesh]:
+    """Simple one-part shapes (metres): procedural ones, and the real primitive meshes if present."""
+    shapes = {
+        "box_6x4x3": trimesh.creation.box(extents=(0.06, 0.04, 0.03)),
+        "box_12x3x3": trimesh.creation.box(extents=(0.12, 0.03, 0.03)),
+        "cyl_r3_h10": trimesh.creation.cylinder(radius=0.03, height=0.10, sections=48),
+        "cyl_r5_h3": trimesh.creation.cylinder(radius=0.05, height=0.03, sections=48),
+        "sphere_r4": trimesh.creation.icosphere(subdivisions=3, radius=0.04),
+        "capsule": trimesh.creation.capsule(height=0.08, radius=0.02),
+        "cone": trimesh.creation.cone(radius=0.04, height=0.08, sections=48),
+    }
+    for name in _REAL_NAMES:
+        path = REAL_PRIMITIVES / name / f"{name}.stl"
+        if path.is_file():
+            shapes["real_" + name] = load_mesh(path)
+    return shapes
+
+
+def run_single_part(seed: int, n_seeds: int, n_points: int, convex_options: dict | None = None) -> dict:
+    """K = 1 rate and mean share of points outside the largest segment, per sensor, on single parts."""
+    rows = []
+    for name, mesh in single_part_shapes().items():
+        for sensor in ("laser", "inhand"):
+            for s in range(seed, seed + n_seeds):
+                seg = segment(SENSORS[sensor](mesh, n_points, rng=s).points, rng=s, **(convex_options or {}))
+                counts = np.bincount(seg.labels[seg.labels >= 0])
+                rows.append(
+                    {
+                        "shape": name,
+                        "sensor": sensor,
+                        "seed": s,
+                        "k": seg.k,
+                        "outside": 1 - counts.max() / counts.sum(),
+                    }
+                )
+            print(f"{name} {sensor}", file=sys.stderr)
+    summary = {
+        sensor: {
+            "runs": len([r for r in rows if r["sensor"] == sensor]),
+            "whole": float(np.mean([r["k"] == 1 for r in rows if r["sensor"] == sensor])),
+            "outside_mean": float(np.mean([r["outside"] for r in rows if r["sensor"] == sensor])),
+        }
+        for sensor in ("laser", "inhand")
+    }
+    return {"seeds": [seed, seed + n_seeds - 1], "summary": summary, "rows": rows}
+
+
+def _print_single(res: dict) -> None:
+    shapes = sorted({r["shape"] for r in res["rows"]}, key=[r["shape"] for r in res["rows"]].index)
+    print(f"\nsingle-part shapes ({len(shapes)}), seeds {res['seeds'][0]}..{res['seeds'][1]}: K per run")
+    for name in shapes:
+        cells = []
+        for sensor in ("laser", "inhand"):
+            ks = [r["k"] for r in res["rows"] if r["shape"] == name and r["sensor"] == sensor]
+            cells.append(f"{sensor}: " + " ".join(map(str, ks)))
+        print(f"  {name:20s} " + " | ".join(cells))
+    for sensor, s in res["summary"].items():
+        print(
+            f"single-part {sensor:7s} runs {s['runs']:3d}  K=1 rate {s['whole']:.2f}  "
+            f"points outside the largest segment {s['outside_mean']:.3f}"
+        )
 
 
 def _summary(runs: list[dict], mode: str, sensor: str) -> dict:
@@ -172,12 +252,19 @@ def main(argv: list[str] | None = None) -> None:
         default={},
         help="JSON options of the convex mode, e.g. geon_merge",
     )
+    ap.add_argument(
+        "--single-seeds", type=int, default=3, help="seeds per single-part shape and sensor (0: skip)"
+    )
     args = ap.parse_args(argv)
     res = run(args.variants, args.seed, args.n_points, args.convex_options)
+    if args.single_seeds > 0:
+        res["single_part"] = run_single_part(args.seed, args.single_seeds, args.n_points, args.convex_options)
     if args.json:
         print(json.dumps(res))
     else:
         _print(res)
+        if "single_part" in res:
+            _print_single(res["single_part"])
 
 
 if __name__ == "__main__":

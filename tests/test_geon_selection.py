@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from shapes import box_surface_points
 
-from planner.perception.geon_selection import TOLERANCE, merge_geons, union_excess
+from planner.perception.geon_selection import TOLERANCE, fit_noise, merge_geons, union_excess
 
 SIGMA = 0.001
 
@@ -104,3 +104,28 @@ def test_refine_boundaries_leaves_one_segment_alone():
         pts, labels, np.zeros((len(pts), 1), np.int64), SIGMA, np.random.default_rng(0)
     )
     assert moved == 0 and np.array_equal(out, labels)
+
+
+def _noisy_halves_of_a_box(rng, noise):
+    p = box_surface_points(rng, 3000, [0.04, 0.02, 0.015])
+    p = p + rng.normal(0.0, noise, p.shape)
+    return p, (p[:, 0] > 0.01).astype(np.int64)
+
+
+def test_fit_noise_reads_the_noise_off_the_segments_fits():
+    """1.4826 x the median distance to each segment's own fit is the sigma of the noise about it."""
+    for noise in (0.001, 0.003):
+        for seed in range(2):
+            pts, labels = _noisy_halves_of_a_box(np.random.default_rng(seed), noise)
+            got = fit_noise(pts, labels, np.random.default_rng(seed))
+            assert abs(got / noise - 1.0) < 0.15, (noise, seed, got)
+
+
+def test_noise_from_fits_still_keeps_a_stick_and_a_ball_apart():
+    for seed in range(3):
+        pts, labels = _stick_and_ball(np.random.default_rng(seed))
+        pts = pts + np.random.default_rng(seed).normal(0.0, 0.002, pts.shape)  # 3 mm in all
+        mapping, _ = merge_geons(
+            pts, labels, {(0, 1)}, SIGMA, np.random.default_rng(seed), noise_from_fits=True
+        )
+        assert mapping[0] != mapping[1], seed

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.perception.profiles import best_step, side_axis, waist_cuts
+from planner.perception.profiles import best_step, main_axis, side_axis, taper_axis, waist_cuts
 
 SIGMA = 0.001
 Z = np.array([0.0, 0.0, 1.0])
@@ -141,3 +141,34 @@ def test_waist_cuts_are_deterministic():
     a = waist_cuts(p, n, p[:, 2] > 0.11, SIGMA)
     b = waist_cuts(p, n, p[:, 2] > 0.11, SIGMA)
     assert a.cuts == b.cuts and a.scores == b.scores
+
+
+def _cone(rng, n, radius, height):
+    """Side of a cone about z (apex up) and its base disc: area-uniform noisy points and exact normals."""
+    slant = np.hypot(radius, height)
+    n_side = int(n * slant / (slant + radius))
+    s = np.sqrt(rng.uniform(0, 1, n_side))  # distance from the apex, as a fraction: area-uniform
+    th = rng.uniform(0, 2 * np.pi, n_side)
+    side = np.c_[s * radius * np.cos(th), s * radius * np.sin(th), height * (1 - s)]
+    side_n = np.c_[height * np.cos(th), height * np.sin(th), np.full(n_side, radius)] / slant
+    rr, th = radius * np.sqrt(rng.uniform(0, 1, n - n_side)), rng.uniform(0, 2 * np.pi, n - n_side)
+    base = np.c_[rr * np.cos(th), rr * np.sin(th), np.zeros(n - n_side)]
+    pts, nrm = np.vstack([side, base]), np.vstack([side_n, np.tile(-Z, (n - n_side, 1))])
+    return pts + rng.normal(0, SIGMA, pts.shape), nrm * rng.choice([-1.0, 1.0], (n, 1))  # unoriented
+
+
+def test_taper_axis_of_a_squat_cone_is_its_axis_where_side_axis_and_pca_fail():
+    rng = np.random.default_rng(0)
+    pts, nrm = _cone(rng, 4000, 0.04, 0.06)  # squat: its longest principal direction is across
+    centred = pts - pts.mean(axis=0)
+    assert side_axis(nrm) is None  # the side normals tilt towards the apex
+    assert abs(np.linalg.eigh(np.cov(centred.T))[1][:, -1] @ Z) < 0.5
+    assert abs(taper_axis(centred, nrm) @ Z) > 0.99
+    assert abs(main_axis(centred, nrm) @ Z) > 0.99
+
+
+def test_taper_axis_is_none_for_a_ball():
+    rng = np.random.default_rng(2)
+    ball = rng.normal(size=(2000, 3))
+    ball /= np.linalg.norm(ball, axis=1, keepdims=True)
+    assert taper_axis(ball - ball.mean(axis=0), ball) is None

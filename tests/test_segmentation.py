@@ -321,3 +321,30 @@ def test_validated_entry_point_is_segment():
     b = _segment(pts, k_max=3, mode=DEFAULT_MODE, rng=5, sigma=None)
     np.testing.assert_array_equal(a.labels, b.labels)
     assert a.scores["merge_costs"] == b.scores["merge_costs"]
+
+
+def test_convex_mode_does_not_cut_a_cone_across():
+    """A cone's side normals tilt towards its apex, so it is no side surface, and its principal axes
+    need not follow it (r 4 cm, h 8 cm: all three spread about alike): the step cue read its profile
+    along a skew axis and cut it (one cloud in eight stayed whole). Read along the taper axis, at least
+    half do."""
+    import trimesh
+
+    from sim.sensors import laser
+
+    cone = trimesh.creation.cone(radius=0.04, height=0.08, sections=48)
+    ks = [segment(laser(cone, 5000, rng=s).points, rng=s).k for s in range(8)]
+    assert sum(k == 1 for k in ks) >= 4 and max(ks) <= 2, ks
+
+
+def test_convex_mode_keeps_an_in_hand_bar_whole():
+    """In-hand strokes (3 mm noise, dense along strokes and sparse between) make the surface noise
+    estimate low (about 1.5 mm), and the superquadric test then refused to merge the pieces of a bar;
+    measured in the noise read off the pieces' own fits, it merges them."""
+    import trimesh
+
+    from sim.sensors import inhand
+
+    bar = trimesh.creation.box(extents=(0.12, 0.03, 0.03))
+    ks = [segment(inhand(bar, 5000, rng=s).points, rng=s).k for s in range(8)]
+    assert sum(k == 1 for k in ks) >= 5, ks

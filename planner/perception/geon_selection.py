@@ -27,6 +27,7 @@ from planner.perception.superquadric import Superquadric, surface_distance
 
 __all__ = [
     "merge_geons",
+    "fit_noise",
     "union_excess",
     "refine_boundaries",
     "MINORITY",
@@ -67,6 +68,7 @@ class _Fits:
         self.sq: dict[frozenset, Superquadric | None] = {}
         self.eval: dict[int, np.ndarray] = {}
         self.errors: dict[tuple[frozenset, int], float] = {}  # a group's fit is never refitted
+        self.own: dict[int, np.ndarray] = {}  # distances (metres) of a segment's points to its own fit
 
     def members(self, group: frozenset) -> np.ndarray:
         return np.flatnonzero(np.isin(self.labels, list(group)))
@@ -99,8 +101,18 @@ class _Fits:
         else:
             d = np.abs(surface_distance(self.eval[seg], sq, resolution=None, iterations=3))
             error = float(np.quantile(d, QUANTILE))
+            if group == frozenset([seg]):
+                self.own[seg] = d
         self.errors[group, seg] = error
         return error
+
+    def residual_noise(self) -> float:
+        """Noise (metres) read off every segment's own fit: 1.4826 x the median distance of its points to
+        it, pooled over the segments (the sigma of Gaussian noise about a fit that is right)."""
+        for seg in np.unique(self.labels):
+            self.error(frozenset([int(seg)]), int(seg))  # fits the segment and measures its points
+        d = list(self.own.values())
+        return 1.4826 * float(np.median(np.concatenate(d))) if d else 0.0
 
 
 def union_excess(
@@ -125,6 +137,19 @@ def union_excess(
     return excess / sigma, max(own) / sigma
 
 
+def fit_noise(points: np.ndarray, labels: np.ndarray, gen: np.random.Generator) -> float:
+    """Noise (metres) read off a quick superquadric fit of every segment: 1.4826 x the median distance of
+    its points (up to ``EVAL_POINTS`` each) to its own fit, pooled; the sigma of Gaussian noise about a
+    fit that is right.
+
+    Args:
+        points: (N, 3) metres.
+        labels: (N,) int segment of every point (>= 0).
+        gen: random generator for the subsamples and fits.
+    """
+    return _Fits(points, np.asarray(labels), gen).residual_noise()
+
+
 def merge_geons(
     points: np.ndarray,
     labels: np.ndarray,
@@ -134,6 +159,7 @@ def merge_geons(
     *,
     tolerance: float = TOLERANCE,
     fits_out: dict | None = None,
+    noise_from_fits: bool = False,
 ) -> tuple[dict[int, int], list[float]]:
     """Merge neighbouring segments that one superquadric explains as well as two, best pair first.
 
@@ -146,6 +172,10 @@ def merge_geons(
         tolerance: largest excess error of the union's fit on either segment, in sigmas.
         fits_out: if given, filled with the superquadric fitted to every final segment (by new label;
             None where the fit failed), for reuse.
+        noise_from_fits: use the larger of ``sigma`` and the noise read off the segments' own fits
+            (see :func:`fit_noise`): a cloud's local-plane estimate is low where the points are
+            dense along strokes and sparse between them (in-hand exploration), which makes every
+            union look worse than it is.
 
     Returns:
         (the new label of every old one, a merged segment taking the smaller label; the excess, in
@@ -154,6 +184,8 @@ def merge_geons(
     labels = np.asarray(labels).copy()
     groups = {int(s): frozenset([int(s)]) for s in np.unique(labels)}
     fits = _Fits(points, labels, gen)
+    if noise_from_fits:
+        sigma = max(sigma, fits.residual_noise())
     adjacent = {(min(a, b), max(a, b)) for a, b in adjacent if a != b}
     done = []
     while adjacent:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["best_step", "main_axis", "side_axis", "waist_cuts", "WaistCuts", "STEP_PROPOSE"]
+__all__ = ["best_step", "main_axis", "side_axis", "taper_axis", "waist_cuts", "WaistCuts", "STEP_PROPOSE"]
 
 #: Shortest side of a step cut, as a fraction of the segment's length.
 _STEP_MIN_SIDE = 0.1
@@ -68,15 +68,49 @@ _JUNCTION_MIN_JUMP = 0.5
 
 def main_axis(centred: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """(3,) unit axis of a segment: the direction most perpendicular to its normals when the segment is
-    mostly a side surface (a surface of revolution or an extrusion, however short), else its longest
-    principal direction.
+    mostly a side surface (a surface of revolution or an extrusion, however short), else the axis its
+    outward normals keep a constant angle to (a tapered side: a cone, a pyramid; see
+    :func:`taper_axis`), else its longest principal direction.
 
     Args:
         centred: (M, 3) points minus their mean, metres.
         normals: (M, 3) unit normals (unoriented).
     """
     axis = side_axis(normals)
+    if axis is None:
+        axis = taper_axis(centred, normals)
     return np.linalg.eigh(np.cov(centred.T))[1][:, -1] if axis is None else axis
+
+
+def taper_axis(centred: np.ndarray, normals: np.ndarray, ratio: float = _SIDE_SURFACE) -> np.ndarray | None:
+    """(3,) unit axis that the outward normals of a tapered side surface keep a constant angle to, or None.
+
+    The side of a cone or a pyramid is no side surface for :func:`side_axis` (its normals tilt towards
+    the apex), and its principal directions need not follow its axis (a squat cone is widest across),
+    so a profile read along them sees steps in a steady taper. Oriented outward (away from the
+    centroid), the side normals all make the same angle with the axis: their spread along it, about
+    their mean, is nil. The search starts from each principal direction of the oriented normals;
+    normals within 45 degrees of the axis (end faces) are left out; the axis is accepted when the
+    spread along it is under ``ratio`` times the smaller spread across it.
+
+    Args:
+        centred: (M, 3) points minus their mean, metres.
+        normals: (M, 3) unit normals (unoriented).
+        ratio: largest spread ratio, as in :func:`side_axis`.
+    """
+    outward = np.where(np.sum(centred * normals, axis=1) < 0.0, -1.0, 1.0)[:, None] * normals
+    best, best_ratio = None, ratio
+    for axis in np.linalg.eigh(np.cov(outward.T))[1].T:
+        for _ in range(2):
+            side = outward[np.abs(outward @ axis) < np.sqrt(0.5)]
+            if len(side) < 10:
+                break
+            evals, evecs = np.linalg.eigh(np.cov(side.T))
+            axis = evecs[:, 0]
+        else:
+            if evals[0] < best_ratio * evals[1]:
+                best, best_ratio = axis, evals[0] / evals[1]
+    return best
 
 
 def side_axis(

@@ -25,14 +25,19 @@ Two modes:
      one that lie on the larger one's hull (the wall under a handle's roots);
   5. ``geon_merge``: neighbouring segments that one superquadric explains about as well as two are
      merged (spurious splits of one part: a sponge's strokes, a body cut in two; see
-     :mod:`planner.perception.geon_selection`);
+     :mod:`planner.perception.geon_selection`), in units of the larger of the surface noise estimate
+     and the noise read off the segments' own fits: in-hand strokes, dense along a stroke and sparse
+     between strokes, make the surface estimate low (about half the tracker's 3 mm), and in that unit
+     the pieces of an in-hand box looked like different geons;
   6. while fewer than ``k_max`` segments: a cut across a segment's main axis where a cross-section
      profile (radius, or either half-width) steps, against the linear trend of either side (a bottle's
      cap, a knife's handle); a steady taper is no step. While the object is still one segment, a
      weaker step (down to ``STEP_PROPOSE``) is a candidate too, and is cut only if one superquadric
      does not explain both sides while one each does (``geon_split``): a nunchuck's head flows into
      its body without a concavity or a sharp step, but no single superquadric is both; a box or a
-     remote stays whole;
+     remote stays whole. A tapered segment (a cone, a pyramid) is read along its taper axis (see
+     :func:`planner.perception.profiles.taper_axis`), not along a principal direction that cuts it
+     at a slant;
   7. ``junctions``: two neighbouring segments stacked on one axis (a surface of revolution or an
      extrusion whose segments occupy disjoint stretches of it, each wrapping around it) are re-cut
      where the cross-section profile near their junction has a *waist*, a step down into a thinner
@@ -647,14 +652,17 @@ def _split_steps(
     kept = surface.inv >= 0
     p_pts, p_rep = pts[kept], surface.inv[kept]
     found, tested = [], []
+    steps_of = {}  # the best step of every segment not cut since it was found
     while len(np.unique(labels)) < k_max:
         # A weak step is a candidate only in a segmentation that is still one segment (see docstring).
         weak = gen is not None and len(np.unique(labels)) == 1
         best = (STEP_PROPOSE if weak else 1.0, None, None)
         point_labels = labels[p_rep]
         for seg in np.unique(labels):
-            sel = point_labels == seg
-            step, plane = best_step(p_pts[sel], surface.normals[p_rep[sel]], sigma)
+            if seg not in steps_of:
+                sel = point_labels == seg
+                steps_of[seg] = best_step(p_pts[sel], surface.normals[p_rep[sel]], sigma)
+            step, plane = steps_of[seg]
             if step > best[0]:
                 best = (step, seg, plane)
         step, seg, plane = best
@@ -672,6 +680,7 @@ def _split_steps(
             if excess <= TOLERANCE:
                 break
         labels[idx[(surface.reps[idx] - c) @ axis >= t_cut]] = labels.max() + 1
+        del steps_of[seg]
         found.append(round(float(step), 2))
     return labels, found, tested
 
@@ -762,13 +771,21 @@ def _merge_geons(
     fits_out: dict | None = None,
 ) -> tuple[np.ndarray, list[float]]:
     """Merge neighbouring segments of the representatives (R,) ``labels`` that one superquadric explains
-    (see :mod:`planner.perception.geon_selection`), testing on the input points (N, 3)."""
+    (see :mod:`planner.perception.geon_selection`), testing on the input points (N, 3), with the noise
+    read off the segments' own fits where that is larger than ``sigma`` (in-hand strokes make the
+    surface estimate low)."""
     if len(np.unique(labels)) < 2:
         return labels, []
     adjacent = _adjacent_pairs(labels, surface.neighbours)
     kept = surface.inv >= 0
     mapping, excess = merge_geons(
-        pts[kept], labels[surface.inv[kept]], adjacent, sigma, gen, fits_out=fits_out
+        pts[kept],
+        labels[surface.inv[kept]],
+        adjacent,
+        sigma,
+        gen,
+        fits_out=fits_out,
+        noise_from_fits=True,
     )
     lut = np.arange(int(labels.max()) + 1)
     for old, new in mapping.items():
