@@ -1,12 +1,17 @@
 """Speed of whole perception (grid + segmentation + fits) on 5,000-point clouds of the daily set.
 
-    python -m benchmarks.bench_perception [--repeats 5] [--n-points 5000] [--sensor S] [--deform M] [--json]
+    python -m benchmarks.bench_perception [--repeats 5] [--n-points 5000] [--sensor S] [--deform M]
+        [--fit-passes 5] [--json]
 
 Prints per object the median wall time of ``planner.perceive`` over repeats and its stages, its median
 process CPU time (one core's work: steadier than wall time on a shared machine), and the medians over
 all objects. Target (issue 2, item 3): median <= 100 ms on one core. Run it with
 ``OMP_NUM_THREADS=1`` to measure one core. ``--deform`` passes a deformation mode to every part's fit
 (default: perceive's own policy, bend/taper-capable fits on the smaller parts).
+
+``fit min`` is the steady figure for before/after comparisons on a shared machine: the parts that
+perceive fitted, each fitted again ``--fit-passes`` times with the same options, the fastest pass of
+each part summed per object (0 passes: not measured).
 """
 
 from __future__ import annotations
@@ -17,12 +22,29 @@ import time
 
 import numpy as np
 
+from planner.perception.fitting import _fit_points
 from planner.perception.perceive import perceive
 from sim.objects import object_set
 from sim.sensors import SENSORS
 
 
-def run(repeats: int, n_points: int, sensor: str, seed: int, deform: str | None = None) -> dict:
+def fit_min_ms(model, passes: int, deform: str | None = None) -> float:
+    """Sum over a model's parts of the fastest of ``passes`` fits of the part's points, ms."""
+    total = 0.0
+    for part in model.parts:
+        mode = deform if deform is not None else ("none" if part.index == 0 else "auto")
+        best = np.inf
+        for _ in range(passes):
+            t0 = time.perf_counter()
+            _fit_points(part.points, rng=0, deform=mode)
+            best = min(best, time.perf_counter() - t0)
+        total += 1000 * best
+    return float(total)
+
+
+def run(
+    repeats: int, n_points: int, sensor: str, seed: int, deform: str | None = None, fit_passes: int = 5
+) -> dict:
     rows = []
     for obj in object_set("daily"):
         cloud = SENSORS[sensor](obj, n_points, rng=seed)
@@ -41,6 +63,7 @@ def run(repeats: int, n_points: int, sensor: str, seed: int, deform: str | None 
                 "true_k": len(obj.parts),
                 "ms": float(np.median(times)),
                 "cpu_ms": float(np.median(cpu)),
+                "fit_min_ms": fit_min_ms(model, fit_passes, deform) if fit_passes > 0 else float("nan"),
                 **{
                     f"{s}_ms": float(np.median([st[s] for st in stages]))
                     for s in ("grid", "segmentation", "fit")
@@ -56,6 +79,9 @@ def run(repeats: int, n_points: int, sensor: str, seed: int, deform: str | None 
         "median_ms": float(np.median([r["ms"] for r in rows])),
         "median_cpu_ms": float(np.median([r["cpu_ms"] for r in rows])),
         "max_ms": float(np.max([r["ms"] for r in rows])),
+        "fit_passes": fit_passes,
+        "median_fit_min_ms": float(np.median([r["fit_min_ms"] for r in rows])),
+        "sum_fit_min_ms": float(np.sum([r["fit_min_ms"] for r in rows])),
     }
 
 
@@ -66,9 +92,10 @@ def main() -> None:
     ap.add_argument("--sensor", default="laser", choices=sorted(SENSORS))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--deform", default=None, choices=["none", "taper", "bend", "auto"])
+    ap.add_argument("--fit-passes", type=int, default=5, help="passes of the steady fit timing (0: off)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    res = run(args.repeats, args.n_points, args.sensor, args.seed, args.deform)
+    res = run(args.repeats, args.n_points, args.sensor, args.seed, args.deform, args.fit_passes)
     if args.json:
         print(json.dumps(res))
         return
@@ -76,16 +103,24 @@ def main() -> None:
         f"perceive on {res['n_points']} {res['sensor']} points, deform {res['deform']}, "
         f"median of {res['repeats']} runs"
     )
-    print(f"{'object':<16}{'k':>3}{'true':>5}{'total ms':>10}{'cpu ms':>8}{'grid':>8}{'seg':>8}{'fit':>8}")
+    print(
+        f"{'object':<16}{'k':>3}{'true':>5}{'total ms':>10}{'cpu ms':>8}{'grid':>8}{'seg':>8}{'fit':>8}"
+        f"{'fit min':>9}"
+    )
     for r in res["rows"]:
         print(
             f"{r['object']:<16}{r['k']:>3}{r['true_k']:>5}{r['ms']:>10.1f}{r['cpu_ms']:>8.1f}{r['grid_ms']:>8.1f}"
-            f"{r['segmentation_ms']:>8.1f}{r['fit_ms']:>8.1f}"
+            f"{r['segmentation_ms']:>8.1f}{r['fit_ms']:>8.1f}{r['fit_min_ms']:>9.1f}"
         )
     print(
         f"median over objects: {res['median_ms']:.1f} ms wall (max {res['max_ms']:.1f} ms), "
         f"{res['median_cpu_ms']:.1f} ms CPU; target <= 100 ms on one core"
     )
+    if res["fit_passes"] > 0:
+        print(
+            f"fit stage, fastest of {res['fit_passes']} passes per part: "
+            f"median {res['median_fit_min_ms']:.1f} ms an object, {res['sum_fit_min_ms']:.1f} ms over all"
+        )
 
 
 if __name__ == "__main__":

@@ -110,3 +110,43 @@ def test_euclidean_residual_never_undershoots_the_true_distance(shape):
     d = surface_distance(p, sq, resolution=256)
     assert np.all(np.abs(r[0]) >= np.abs(d) - 5e-5)  # 0.05 mm: the reference's own error
     np.testing.assert_array_equal(r[0] > 0, sq.inside_outside(p) > 1.0)
+
+
+@pytest.mark.parametrize("which", ["radial", "euclidean"])
+def test_deferred_jacobian_rows_are_the_jacobians_rows(which):
+    rng = np.random.default_rng(7)
+    b = _random_batch(rng, h=5)
+    p = rng.normal(0, 0.8, (60, 3))
+    residual = B._residual if which == "radial" else B._euclidean_residual
+    r, jac = residual(p, b, jacobian=True)
+    r_d, rows = residual(p, b, jacobian="deferred")
+    np.testing.assert_array_equal(r_d, r)
+    np.testing.assert_array_equal(rows(), jac)
+    np.testing.assert_array_equal(rows(np.array([1, 3])), jac[[1, 3]])
+
+
+def test_lm_that_skips_unused_jacobians_is_the_same_lm():
+    """The LM evaluates the Jacobian rows of accepted steps only, and none after its last step: the
+    same iterates as when each row is cut from the whole Jacobian."""
+    rng = np.random.default_rng(8)
+    b = _random_batch(rng, h=4)
+    p = rng.normal(0, 0.8, (80, 3))
+    model = _OutlierModel(box_volume=8.0, surface_area=4.0, sigma_min=2e-3, enabled=True)
+    calls = {"rows": 0}
+
+    def eager(p, b, *, jacobian):
+        r, jac = B._residual(p, b, jacobian=True)
+
+        def rows(idx=slice(None)):
+            calls["rows"] += 1
+            return jac[idx]
+
+        return r, (rows if jacobian == "deferred" else jac)
+
+    lazy = _lm(p, b, model, iterations=5, scale_bounds=(1e-3, 10.0))
+    full = _lm(p, b, model, iterations=5, scale_bounds=(1e-3, 10.0), residual=eager)
+    for x, y in zip(lazy[1:], full[1:], strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(lazy[0].scale, full[0].scale)
+    np.testing.assert_array_equal(lazy[0].rotation, full[0].rotation)
+    assert calls["rows"] <= 4  # five steps, no Jacobian after the last

@@ -180,3 +180,24 @@ def test_mug_handle_scan_is_fitted_as_a_bent_tube():
     assert fit_error(truth, straight) > 2 * fit_error(truth, auto.superquadric)
     # the handle's arc: radius handle_span / 2 = 30 mm (the tube runs along its centre line)
     assert 1.0 / auto.superquadric.bend[0] == pytest.approx(0.030, rel=0.15)
+
+
+def test_deformation_fit_reports_the_distances_it_measured():
+    """``_fit_deformation`` hands back the distances its BIC measured to the chosen surface, which the
+    fit reuses: they are the points' distances to it (to rounding). The bottle's neck: its BIC runs."""
+    from planner.perception.superquadric import surface_distance
+    from sim.objects import make_object
+    from sim.sensors import laser
+
+    obj = make_object("bottle")
+    cloud = laser(obj, 5000, rng=0)
+    pts = cloud.points[cloud.labels == obj.part_names.index("neck")]
+    straight = fit_superquadric_result(pts).superquadric
+    w = np.ones(len(pts))
+    sq, mode, known = D._fit_deformation(pts, straight, w, "auto", 1e-3, True, np.random.default_rng(0))
+    sq2, mode2 = D.fit_deformation(pts, straight, w, "auto", 1e-3, True, np.random.default_rng(0))
+    assert mode == mode2 and sq.to_dict() == sq2.to_dict()
+    assert known is not None
+    idx, d = known
+    assert len(idx) > 100
+    np.testing.assert_allclose(d, surface_distance(pts[idx], sq, resolution=None, iterations=3), atol=1e-12)

@@ -291,3 +291,30 @@ def test_a_tie_between_twins_goes_to_the_smaller():
     small, big = [0.02, 0.03, 0.04], [0.03, 0.03, 0.04]
     assert _likelier_or_smaller(np.array([10.0, 10.0 + 0.5 * _TIE_NATS]), np.array([big, small])) == 1
     assert _likelier_or_smaller(np.array([10.0, 10.0 + 2.0 * _TIE_NATS]), np.array([big, small])) == 0
+
+
+def test_distances_filled_in_from_known_ones_are_the_distances():
+    from planner.perception.fitting import _distances
+
+    rng = np.random.default_rng(21)
+    sq = Superquadric([0.01, 0.012, 0.05], [0.4, 0.9], translation=[0.0, 0.01, 0.0], bend=[15.0, 0.4])
+    pts = sq.sample_surface(400, rng) + rng.normal(scale=1e-3, size=(400, 3))
+    direct = surface_distance(pts, sq, resolution=None, iterations=3)
+    idx = np.sort(rng.choice(400, 300, replace=False))
+    known = (idx, surface_distance(pts[idx], sq, resolution=None, iterations=3))
+    np.testing.assert_allclose(_distances(pts, sq, known), direct, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(_distances(pts, sq, (np.arange(400), direct)), direct, rtol=0, atol=0)
+    np.testing.assert_array_equal(_distances(pts, sq, None), direct)
+
+
+def test_final_distances_of_a_large_cloud_are_those_of_every_point():
+    """Above ``max_points`` the final fit sees a subset; the report's distances and inlier fraction
+    are of all points (the subset's own, the rest's computed): the same as fitting them all would
+    report for that surface."""
+    rng = np.random.default_rng(22)
+    truth = random_superquadric(rng)
+    pts = truth.sample_surface(3000, rng) + rng.normal(scale=1e-3, size=(3000, 3))
+    res = fit_superquadric_result(pts, max_points=1000)
+    d = surface_distance(pts, res.superquadric, resolution=None, iterations=3)
+    assert res.inlier_fraction > 0.95
+    assert res.median_abs_distance == pytest.approx(np.median(np.abs(d)), rel=0.02)

@@ -147,3 +147,19 @@ def test_bad_parameters_and_forces_raise_typed_errors():
         g.add_contacts(np.zeros((1, 3)), np.array([-1.0]))
     with pytest.raises(InputError):
         g.probability(np.zeros((2, 2), dtype=int))
+
+
+@pytest.mark.parametrize("spread", [0.02, 0.6])
+def test_dense_and_sorted_summing_give_the_same_grid(monkeypatch, spread):
+    """Touched cells are summed by a dense index of their bounding box when it is small, else by a
+    sort: bit for bit the same keys and log-odds (a compact cloud, and one spread over 1.2 m)."""
+    import planner.perception.occupancy as occupancy
+
+    rng = np.random.default_rng(11)
+    pts = np.concatenate([_sphere(rng, 3000), rng.uniform(-spread, spread, (200, 3))])
+    dense = OccupancyGrid.from_points(pts, resolution=RES, sigma=SIGMA)
+    monkeypatch.setattr(occupancy, "_DENSE_CELLS_PER_KEY", -(10**9))  # always sort
+    sorted_ = OccupancyGrid.from_points(pts, resolution=RES, sigma=SIGMA)
+    np.testing.assert_array_equal(dense._keys, sorted_._keys)
+    np.testing.assert_array_equal(dense._dlogodds, sorted_._dlogodds)
+    assert dense.n_cells > 1000

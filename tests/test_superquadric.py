@@ -202,3 +202,35 @@ def test_frozen_and_read_only():
         sq.scale = np.ones(3)
     with pytest.raises(ValueError):
         sq.scale[0] = 1.0
+
+
+@pytest.mark.parametrize("name", sorted(SHAPES))
+def test_value_only_paths_give_the_same_values(name):
+    """log F without its gradient and the inverse deformations without their Jacobians (the fast
+    paths of distances and sampling) are the same numbers as the full evaluations."""
+    sq = SHAPES[name]
+    p = np.random.default_rng(3).normal(0, 0.05, (200, 3)) + sq.translation
+    d = (p - sq.translation) @ sq.rotation
+    q_full, _ = sq._bend_inv(d)
+    if np.any(sq.taper != 0):
+        q_full, _ = sq._taper_inv(q_full)
+    np.testing.assert_array_equal(sq.to_canonical(p), q_full)
+    lf, grad = sq._log_f(q_full)
+    lf_only, none = sq._log_f(q_full, gradient=False)
+    np.testing.assert_array_equal(lf_only, lf)
+    assert none is None and grad.shape == (200, 3)
+
+
+def test_sampling_tables_are_shared_and_read_only():
+    from planner.perception import superquadric as S
+
+    sq = SHAPES["boxy"]
+    a = sq.sample_surface(500, np.random.default_rng(4))
+    b = sq.sample_surface(500, np.random.default_rng(4))
+    np.testing.assert_array_equal(a, b)
+    faces = S._shared_grid_faces(64, 128)
+    np.testing.assert_array_equal(faces, S._grid_faces(64, 128))
+    with pytest.raises(ValueError):
+        faces[0, 0] = 1
+    _, faces_of_mesh = sq.mesh(8, 16)
+    faces_of_mesh[0, 0] = 1  # mesh() hands out its own array

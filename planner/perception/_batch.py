@@ -9,6 +9,7 @@ points and small exponents do not overflow.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -158,10 +159,14 @@ def _cross(u: np.ndarray, v: np.ndarray, out: np.ndarray) -> np.ndarray:
     return out
 
 
-def _residual(p: np.ndarray, b: _Batch, *, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
+def _residual(
+    p: np.ndarray, b: _Batch, *, jacobian: bool | str
+) -> tuple[np.ndarray, np.ndarray | Callable[..., np.ndarray] | None]:
     """Radial residuals (H, N) of points p (N, 3) and, optionally, the Jacobian (H, N, 11).
 
     Jacobian columns: d/d scale (3), d/d shape (2), d/d local rotation vector (3), d/d centre (3).
+    ``jacobian="deferred"`` returns, instead of the Jacobian, a function of hypothesis indices (or a
+    slice) that gives their rows of it: the LM needs those of accepted steps only.
     """
     q = (p[None] - b.centre[:, None, :]) @ b.rotation
     t = _log_f(q, b)
@@ -171,18 +176,29 @@ def _residual(p: np.ndarray, b: _Batch, *, jacobian: bool) -> tuple[np.ndarray, 
     r = norm_q * (1.0 - big_e)
     if not jacobian:
         return r, None
+
+    def rows(idx=slice(None)) -> np.ndarray:
+        return _radial_jacobian(q[idx], _take_log(t, idx), norm_q[idx], big_e[idx], b.take(idx))
+
+    return r, (rows if jacobian == "deferred" else rows())
+
+
+def _radial_jacobian(q: np.ndarray, t: _LogF, norm_q: np.ndarray, big_e: np.ndarray, b: _Batch) -> np.ndarray:
+    """The Jacobian (H, N, 11) of :func:`_residual` from its canonical points q (H, N, 3), log F's
+    parts there, |q| (H, N) and F^(-e1/2) (H, N)."""
+    e1 = b.shape[:, 0:1]
     c = norm_q * big_e * (0.5 * e1)  # dr / d log F
     g = (1.0 - big_e)[..., None] * q / np.maximum(norm_q, 1e-300)[..., None] + c[..., None] * _dlogf_dq(
         q, t, b
     )
-    jac = np.empty(r.shape + (11,))
+    jac = np.empty(norm_q.shape + (11,))
     _dlogf_dshape(t, b, out=jac[..., 0:5])
     jac[..., 0:5] *= c[..., None]
     jac[..., 3] += 0.5 * norm_q * big_e * t.lf
     _cross(g, q, out=jac[..., 5:8])
     np.matmul(g, np.swapaxes(b.rotation, 1, 2), out=jac[..., 8:11])
     np.negative(jac[..., 8:11], out=jac[..., 8:11])
-    return r, jac
+    return jac
 
 
 def _project(x: np.ndarray, b: _Batch) -> tuple[np.ndarray, _LogF]:
@@ -246,10 +262,15 @@ def _log_fields(t: _LogF) -> tuple[np.ndarray, ...]:
     return t.lx, t.ly, t.lz, t.la, t.lg, t.lf, t.ux, t.uy, t.wg, t.wz
 
 
+def _take_log(t: _LogF, idx) -> _LogF:
+    """The hypotheses ``idx`` (indices or a slice) of log F's parts."""
+    return _LogF(*(x[idx] for x in _log_fields(t)))
+
+
 def _take_feet(feet: tuple[np.ndarray, _LogF, np.ndarray], idx) -> tuple[np.ndarray, _LogF, np.ndarray]:
     """The hypotheses ``idx`` of a ``_foot_points`` result."""
     s, t, outside = feet
-    return s[idx], _LogF(*(x[idx] for x in _log_fields(t))), outside[idx]
+    return s[idx], _take_log(t, idx), outside[idx]
 
 
 def _canonical(p: np.ndarray, b: _Batch) -> np.ndarray:
@@ -261,15 +282,16 @@ def _euclidean_residual(
     p: np.ndarray,
     b: _Batch,
     *,
-    jacobian: bool,
+    jacobian: bool | str,
     iterations: int = 2,
     bias: np.ndarray | float = 0.0,
     feet: tuple[np.ndarray, _LogF, np.ndarray] | None = None,
-) -> tuple[np.ndarray, np.ndarray | None]:
+) -> tuple[np.ndarray, np.ndarray | Callable[..., np.ndarray] | None]:
     """Distances (H, N) of points to their approximate closest surface point, + outside (F > 1), less
     ``bias`` (H, N), and, optionally, the Jacobian (H, N, 11) (the implicit-function derivative
     d(log F) / |grad log F|, exact where the foot point is the closest point). ``feet``:
-    ``_foot_points(_canonical(p, b), b, iterations)`` if already computed.
+    ``_foot_points(_canonical(p, b), b, iterations)`` if already computed. ``jacobian="deferred"``:
+    as in :func:`_residual`.
 
     The distance to a surface point never undershoots the true distance; the distance to the tangent
     plane there does where the foot point has not converged (near sharp edges: by centimetres for far
@@ -284,13 +306,23 @@ def _euclidean_residual(
     r -= bias
     if not jacobian:
         return r, None
-    jac = np.empty(r.shape + (11,))
+
+    def rows(idx=slice(None)) -> np.ndarray:
+        return _euclidean_jacobian(s[idx], _take_log(t, idx), n[idx], gnorm[idx], b.take(idx))
+
+    return r, (rows if jacobian == "deferred" else rows())
+
+
+def _euclidean_jacobian(s: np.ndarray, t: _LogF, n: np.ndarray, gnorm: np.ndarray, b: _Batch) -> np.ndarray:
+    """The Jacobian (H, N, 11) of :func:`_euclidean_residual` from the foot points s (H, N, 3), log F's
+    parts there, the unit normals n (H, N, 3) and |grad log F| (H, N, 1)."""
+    jac = np.empty(s.shape[:-1] + (11,))
     _dlogf_dshape(t, b, out=jac[..., 0:5])
     jac[..., 0:5] /= gnorm
     _cross(n, s, out=jac[..., 5:8])
     np.matmul(n, np.swapaxes(b.rotation, 1, 2), out=jac[..., 8:11])
     np.negative(jac[..., 8:11], out=jac[..., 8:11])
-    return r, jac
+    return jac
 
 
 def _step(b: _Batch, delta: np.ndarray, scale_bounds: tuple[float, float]) -> _Batch:

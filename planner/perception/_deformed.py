@@ -128,23 +128,40 @@ def _untaper(d: np.ndarray, taper: np.ndarray, a3: float):
     return q, jac, d_taper, d_a3
 
 
-def _radial(q: np.ndarray, scale: np.ndarray, shape: np.ndarray):
-    """Radial residual (N,) at canonical points, its gradient (N, 3) and d/d(scale, shape) (N, 5)."""
-    b = _Batch(
-        scale[None], shape[None], np.eye(3)[None], np.zeros((1, 3)), np.full(1, np.nan), np.full(1, np.nan)
-    )
-    qq = q[None]
-    t = _log_f(qq, b)
-    norm_q = np.sqrt(_sum3(qq * qq))
-    big_e = np.exp(-0.5 * shape[0] * t.lf)
-    r = norm_q * (1.0 - big_e)
-    c = norm_q * big_e * (0.5 * shape[0])
-    grad = (1.0 - big_e)[..., None] * qq / np.maximum(norm_q, 1e-300)[..., None] + c[..., None] * _dlogf_dq(
-        qq, t, b
-    )
-    d_shape = c[..., None] * _dlogf_dshape(t, b)
-    d_shape[..., 3] += 0.5 * norm_q * big_e * t.lf
-    return r[0], grad[0], d_shape[0]
+class _Radial:
+    """The radial residual (N,) at canonical points q (N, 3) of an undeformed superquadric, with its
+    gradient (N, 3) and d/d(scale, shape) (N, 5) evaluated on first use (the LM needs them for
+    accepted steps only)."""
+
+    def __init__(self, q: np.ndarray, scale: np.ndarray, shape: np.ndarray):
+        self._b = _Batch(
+            scale[None],
+            shape[None],
+            np.eye(3)[None],
+            np.zeros((1, 3)),
+            np.full(1, np.nan),
+            np.full(1, np.nan),
+        )
+        self._e1 = shape[0]
+        self._q = q[None]
+        self._t = _log_f(self._q, self._b)
+        self._norm_q = np.sqrt(_sum3(self._q * self._q))
+        self._big_e = np.exp(-0.5 * self._e1 * self._t.lf)
+        self.r = (self._norm_q * (1.0 - self._big_e))[0]
+        self._derivatives: tuple[np.ndarray, np.ndarray] | None = None
+
+    def derivatives(self) -> tuple[np.ndarray, np.ndarray]:
+        """The gradient (N, 3) with respect to q and d/d(scale, shape) (N, 5)."""
+        if self._derivatives is None:
+            qq, t, b, norm_q, big_e = self._q, self._t, self._b, self._norm_q, self._big_e
+            c = norm_q * big_e * (0.5 * self._e1)
+            grad = (1.0 - big_e)[..., None] * qq / np.maximum(norm_q, 1e-300)[..., None] + c[
+                ..., None
+            ] * _dlogf_dq(qq, t, b)
+            d_shape = c[..., None] * _dlogf_dshape(t, b)
+            d_shape[..., 3] += 0.5 * norm_q * big_e * t.lf
+            self._derivatives = grad[0], d_shape[0]
+        return self._derivatives
 
 
 def _residual(p: np.ndarray, st: _State, mode: str, *, jacobian: bool = True):
@@ -157,22 +174,24 @@ def _residual(p: np.ndarray, st: _State, mode: str, *, jacobian: bool = True):
     return (r, *_residual_jacobian(p, st, mode, radial))
 
 
-def _residual_value(p: np.ndarray, st: _State, mode: str) -> tuple[np.ndarray, tuple]:
-    """Radial residuals (N,) and what :func:`_residual_jacobian` needs of them (the undeformed
-    radial gradient and shape derivatives): the LM asks for the Jacobian of accepted steps only."""
+def _residual_value(p: np.ndarray, st: _State, mode: str) -> tuple[np.ndarray, tuple[np.ndarray, _Radial]]:
+    """Radial residuals (N,) and what :func:`_residual_jacobian` needs of them (the points in the
+    posed frame (N, 3) and the undeformed :class:`_Radial`): the LM asks for the Jacobian of accepted
+    steps only."""
     d = (p - st.centre) @ st.rotation
     if mode == "bend":
         q = _unbend(d, *st.deform, jacobian=False)[0]
     else:
         q = _untaper(d, st.deform, st.scale[2])[0]
-    r, grad_q, d_shape = _radial(q, st.scale, st.shape)
-    return r, (d, grad_q, d_shape)
+    rad = _Radial(q, st.scale, st.shape)
+    return rad.r, (d, rad)
 
 
 def _residual_jacobian(p: np.ndarray, st: _State, mode: str, radial: tuple) -> tuple[np.ndarray, np.ndarray]:
     """The Jacobian (N, 13) and the gradient norms (N,) of :func:`_residual`, from the ``radial``
     parts that :func:`_residual_value` returned for the same points and state."""
-    d, grad_q, d_shape = radial
+    d, rad = radial
+    grad_q, d_shape = rad.derivatives()
     if mode == "bend":
         _, pull_back, d_def = _unbend(d, *st.deform, jacobian=True)
     else:
@@ -263,7 +282,7 @@ def _lm(
     r, radial = _residual_value(p, st, mode) if initial is None else initial
     jac, gnorm = _residual_jacobian(p, st, mode, radial)
     lam = 1e-3
-    for _ in range(iterations):
+    for it in range(iterations):
         scale = 1.0 / _clip(gnorm, *grad_bounds)
         e, je = r * scale - bias, jac * scale[:, None]
         area = float(_ellipsoid_area(st.scale[None])[0])
@@ -280,12 +299,15 @@ def _lm(
         cost_t = float(np.sum(w * (r_t * scale - bias) ** 2))
         if cost_t < cost:
             st, r = trial, r_t
-            jac, gnorm = _residual_jacobian(p, trial, mode, radial_t)
+            converged = cost - cost_t <= tol * cost
+            # Radial residuals do not need the gradient norm: no Jacobian after the last step.
+            if first_order or not (converged or it == iterations - 1):
+                jac, gnorm = _residual_jacobian(p, trial, mode, radial_t)
             lam = max(lam * 0.3, 1e-9)
-            if cost - cost_t <= tol * cost:
+            if converged:
                 break
         else:
             lam *= 10.0
             if lam > 1e8:
                 break
-    return st, noise, r / np.clip(gnorm, *grad_bounds)
+    return st, noise, (r / np.clip(gnorm, *grad_bounds) if first_order else r)

@@ -27,7 +27,9 @@ def _lm(
 
     The noise model (sigma, w0) starts from the batch's where known (so that a later stage does not
     first take the outliers for inliers), else from the residuals' RMS and w0 = 0.1. ``initial``:
-    the residuals (H, N) and Jacobian (H, N, 11) at ``b``, if the caller has them (updated in place).
+    the residuals (H, N) and Jacobian (H, N, 11) at ``b``, if the caller has them (overwritten).
+    ``residual(p, b, jacobian=...)`` must accept ``jacobian="deferred"`` (see ``_batch._residual``):
+    the Jacobian is evaluated for accepted steps only, and not after the last one.
 
     Returns the batch (with its noise model), the mixture NLL (H,), the weights (H, N) and the
     residuals (H, N); with ``return_jacobian`` also the Jacobian (H, N, 11) there (to start a
@@ -39,7 +41,7 @@ def _lm(
     w0 = np.where(np.isnan(b.w0), 0.1, b.w0) if model.enabled else np.zeros(h)
     lam = np.full(h, 1e-3)
     eye = np.eye(11)
-    for _ in range(iterations):
+    for it in range(iterations):
         w, _ = model.weights(r, sigma, w0, nll=False)
         cost = (w * r**2).sum(axis=1)
         sigma, w0 = model.update(r, w, cost)
@@ -51,17 +53,24 @@ def _lm(
         lhs = jtj + (lam[:, None] * np.maximum(diag, 1e-12))[:, :, None] * eye
         delta = -np.linalg.solve(lhs, jtr[..., None])[..., 0]
         trial = _step(b, delta, scale_bounds)
-        r_t, jac_t = residual(p, trial, jacobian=True)
+        r_t, jac_rows = residual(p, trial, jacobian="deferred")
         cost_t = (w * r_t**2).sum(axis=1)
         ok = cost_t < cost
-        if ok.all():
-            b, r, jac = trial, r_t, jac_t
-        elif ok.any():  # in place: the Jacobians are the largest arrays here
-            b = b.where(ok, trial)
-            r[ok], jac[ok] = r_t[ok], jac_t[ok]
         lam = _clip(np.where(ok, lam * 0.3, lam * 10.0), 1e-9, 1e9)
         done = (ok & (cost - cost_t <= tol * cost)) | (cost <= 1e-24 * p.shape[0]) | (lam >= 1e8)
-        if done.all():
+        stop = bool(done.all()) or it == iterations - 1
+        need_jac = return_jacobian or not stop  # else no step follows that would use it
+        if ok.all():
+            b, r = trial, r_t
+            if need_jac:
+                jac = jac_rows()
+        elif ok.any():  # in place: the Jacobians are the largest arrays here
+            b = b.where(ok, trial)
+            r[ok] = r_t[ok]
+            if need_jac:
+                idx = np.flatnonzero(ok)
+                jac[idx] = jac_rows(idx)
+        if stop:
             break
     w, nll = model.weights(r, sigma, w0)
     b.sigma, b.w0 = sigma, w0

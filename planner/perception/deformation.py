@@ -107,7 +107,8 @@ def _evidence(p: np.ndarray, w: np.ndarray, st: _State) -> list[DeformationEvide
     jac, gnorm = _residual_jacobian(p, undeformed, "taper", radial)
     scale = np.sqrt(w) / np.clip(gnorm, *_GRAD_BOUNDS)
     e, base = r * scale, jac[:, :_N_BASE] * scale[:, None]
-    d, grad_q, _ = radial  # a zero taper leaves the points as they are: the radial gradient there
+    d, rad = radial
+    grad_q, _ = rad.derivatives()  # a zero taper leaves the points as they are: the radial gradient there
     n = float(w.sum())
 
     def rss(design: np.ndarray) -> tuple[float, np.ndarray]:
@@ -247,6 +248,39 @@ def fit_deformation(
     Returns:
         The chosen superquadric (metres) and its mode ("none", "taper" or "bend").
     """
+    sq, mode, _ = _fit_deformation(
+        pts,
+        sq0,
+        weights,
+        deform,
+        min_scale,
+        outliers,
+        rng,
+        subsample=subsample,
+        iterations=iterations,
+        bic_points=bic_points,
+        min_rss_fall=min_rss_fall,
+    )
+    return sq, mode
+
+
+def _fit_deformation(
+    pts: np.ndarray,
+    sq0: Superquadric,
+    weights: np.ndarray,
+    deform: str,
+    min_scale: float,
+    outliers: bool,
+    rng: np.random.Generator,
+    *,
+    subsample: int = 500,
+    iterations: int = 15,
+    bic_points: int = 1000,
+    min_rss_fall: float = 0.1,
+) -> tuple[Superquadric, str, tuple[np.ndarray, np.ndarray] | None]:
+    """:func:`fit_deformation`, and the Euclidean distances (``surface_distance``, 3 iterations) to the
+    chosen surface of the points it scored, when it measured them: (indices (M,), distances (M,) m;
+    those of the points after normalising and back, the same to rounding)."""
     origin, unit = _normalisation(pts)
     p = (pts - origin) / unit
     inl = _inliers(weights)
@@ -257,8 +291,10 @@ def fit_deformation(
     noise = _Noise(
         sigma=np.nan, w0=0.1 if outliers else 0.0, box_volume=float(np.prod(size)), enabled=outliers
     )
-    n_inl = int(inl.sum())
-    score = p[inl] if n_inl <= bic_points else p[inl][rng.choice(n_inl, size=bic_points, replace=False)]
+    inl_idx = np.flatnonzero(inl)
+    n_inl = len(inl_idx)
+    score_idx = inl_idx if n_inl <= bic_points else inl_idx[rng.choice(n_inl, size=bic_points, replace=False)]
+    score = p[score_idx]
     evidence = {ev.mode: ev for ev in _evidence(score, np.ones(len(score)), st0)}
     support = _Support(score * unit + origin, rng) if deform == "auto" else None
     modes = [
@@ -276,14 +312,15 @@ def fit_deformation(
         st = _best_start(fit_pts, starts, noise, mode, scale_bounds, iterations)
         fits[mode] = _to_superquadric(st, mode, origin, unit)
     if deform != "auto":
-        return fits[deform], deform
+        return fits[deform], deform, None
     if len(fits) == 1:
-        return sq0, "none"
-    score = score * unit + origin
+        return sq0, "none", None
+    score = score * unit + origin  # pts[score_idx] to rounding
     n = len(score)
+    distances = {}
 
     def bic(mode: str) -> float:
-        r = surface_distance(score, fits[mode], resolution=None, iterations=3)
+        distances[mode] = r = surface_distance(score, fits[mode], resolution=None, iterations=3)
         return n * np.log(max(float(np.mean(r**2)), 1e-30)) + (_N_BASE + (mode != "none") * 2) * np.log(n)
 
     # The BIC sees the points' distances only; a surface where there are no points (a slab spanning a
@@ -292,7 +329,8 @@ def fit_deformation(
     best = min(unsupported.values())
     eligible = [mode for mode in fits if unsupported[mode] <= best + _SUPPORT_MARGIN]
     choice = eligible[0] if len(eligible) == 1 else min(eligible, key=bic)
-    return fits[choice], choice
+    known = (score_idx, distances[choice]) if choice in distances else None
+    return fits[choice], choice, known
 
 
 def _warranted(ev: DeformationEvidence, min_rss_fall: float) -> bool:
@@ -302,20 +340,28 @@ def _warranted(ev: DeformationEvidence, min_rss_fall: float) -> bool:
 class _Support:
     """How much of a fitted surface has data near it: surface samples farther than ``radius`` (three
     times the points' spacing, the median distance to the nearest neighbour) from every point are
-    unsupported."""
+    unsupported. The tree and radius are built on first use (most parts never ask)."""
 
     def __init__(self, pts: np.ndarray, rng: np.random.Generator, n_samples: int = 300):
-        from scipy.spatial import cKDTree
-
-        self.tree = cKDTree(pts)
-        nn, _ = self.tree.query(pts, k=2)
-        self.radius = 3.0 * float(np.median(nn[:, 1]))
+        self.pts = pts
         self.rng = rng
         self.n_samples = n_samples
+        self._tree = None
+
+    def _built(self):
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.pts)
+            nn, _ = self._tree.query(self.pts, k=2)
+            self.radius = 3.0 * float(np.median(nn[:, 1]))
+        return self._tree
 
     def unsupported(self, sq: Superquadric) -> float:
-        """Fraction (0..1) of the surface (by area) farther than ``radius`` from the points."""
-        d, _ = self.tree.query(sq.sample_surface(self.n_samples, self.rng, resolution=24))
+        """Fraction (0..1) of the surface (by area) farther than ``radius`` from the points, from
+        ``n_samples`` fresh random surface samples."""
+        tree = self._built()
+        d, _ = tree.query(sq.sample_surface(self.n_samples, self.rng, resolution=24))
         return float(np.mean(d > self.radius))
 
 

@@ -49,7 +49,7 @@ from planner.perception._batch import (
     _take_feet,
 )
 from planner.perception._lm import _lm
-from planner.perception.deformation import fit_deformation
+from planner.perception.deformation import _fit_deformation
 from planner.perception.outliers import _ellipsoid_area, _inliers, _OutlierModel
 from planner.perception.points import as_points
 from planner.perception.superquadric import Superquadric, surface_distance
@@ -382,15 +382,23 @@ def _fit_points(
     r_mid, _ = _euclidean_residual(mid, cands, jacobian=False)
     best = cands.take(_contenders(model.score(r_mid)))
     model = replace(model, surface_area=float(_ellipsoid_area(best.scale[:1])[0]))
-    final = p if len(p) <= max_points else p[gen.choice(len(p), size=max_points, replace=False)]
+    chosen = None if len(p) <= max_points else gen.choice(len(p), size=max_points, replace=False)
+    final = p if chosen is None else p[chosen]
     feet = _foot_points(_canonical(final, best), best, 2)
     if len(best.scale) > 1:  # close twins, told apart by the likelihood of all points
         r_f, _ = _euclidean_residual(final, best, jacobian=False, feet=feet)
         i = _likelier_or_smaller(model.score(r_f), best.scale)
         best, feet = best.take([i]), _take_feet(feet, [i])
-    best, w, r = _euclidean_fit(final, best, model, scale_bounds, euclidean_iterations, noise_bias, feet)
-    if len(final) < len(p):  # weights and distances of every point
-        r, _ = _euclidean_residual(p, best, jacobian=False)
+    best, w, r, bias = _euclidean_fit(
+        final, best, model, scale_bounds, euclidean_iterations, noise_bias, feet
+    )
+    if chosen is not None:  # weights and distances of every point: the final fit's own, the others'
+        rest = np.ones(len(p), dtype=bool)
+        rest[chosen] = False
+        r_all = np.empty((1, len(p)))
+        r_all[:, chosen] = r + bias
+        r_all[:, rest], _ = _euclidean_residual(p[rest], best, jacobian=False)
+        r = r_all
         w, _ = model.weights(r, best.sigma, best.w0)
 
     sq = Superquadric(
@@ -402,12 +410,27 @@ def _fit_points(
     weights, distances = w[0], r[0] * unit
     fitted = "none"
     if deform != "none":
-        sq, fitted = fit_deformation(pts, sq, weights, deform, min_scale, outliers, gen)
+        sq, fitted, known = _fit_deformation(pts, sq, weights, deform, min_scale, outliers, gen)
         if fitted != "none":
-            distances = surface_distance(pts, sq, resolution=None, iterations=3)
+            distances = _distances(pts, sq, known)
             # Inliers within three robust standard deviations of the deformed surface.
             weights = (np.abs(distances) <= 3.0 * 1.4826 * np.median(np.abs(distances))).astype(float)
     return _report(sq, weights, distances, fitted)
+
+
+def _distances(pts: np.ndarray, sq: Superquadric, known: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+    """Euclidean distances (N,) of points (N, 3) to a superquadric, metres, with those the deformation
+    fit already measured (indices, distances) filled in."""
+    if known is None:
+        return surface_distance(pts, sq, resolution=None, iterations=3)
+    idx, d_known = known
+    out = np.empty(len(pts))
+    rest = np.ones(len(pts), dtype=bool)
+    rest[idx] = False
+    out[idx] = d_known
+    if rest.any():
+        out[rest] = surface_distance(pts[rest], sq, resolution=None, iterations=3)
+    return out
 
 
 def _contenders(nll: np.ndarray) -> np.ndarray:
@@ -434,10 +457,10 @@ def _euclidean_fit(
     iterations: int,
     noise_bias: bool,
     feet: tuple[np.ndarray, _LogF, np.ndarray],
-) -> tuple[_Batch, np.ndarray, np.ndarray]:
+) -> tuple[_Batch, np.ndarray, np.ndarray, np.ndarray | float]:
     """The final LM of a batch of one on (near-)Euclidean distances to points p (N, 3), from its foot
     points ``feet`` (``_foot_points(_canonical(p, b), b, 2)``); returns it with the weights (1, N) and
-    residuals (1, N) there.
+    residuals (1, N) there, and the noise bias (1, N) (or 0.0) that these residuals have had taken off.
 
     The noise bias grows with sigma squared, so its sigma is re-estimated (EM) on these distances:
     the radial stage's is inflated by the radial residual's distortion and the fit's remaining error.
@@ -445,6 +468,7 @@ def _euclidean_fit(
     """
     r, jac = _euclidean_residual(p, b, jacobian=True, feet=feet)
     residual = _euclidean_residual
+    bias = 0.0
     if noise_bias:  # the bias shares the first residuals' foot points
         noise = copy(b)
         noise.sigma, noise.w0 = model.em(r, b.sigma, b.w0, _SIGMA_EM_ROUNDS)
@@ -454,7 +478,7 @@ def _euclidean_fit(
     b, _, w, r = _lm(
         p, b, model, iterations=iterations, scale_bounds=scale_bounds, residual=residual, initial=(r, jac)
     )
-    return b, w, r
+    return b, w, r, bias
 
 
 def _flat_box(pts: np.ndarray, min_scale: float) -> Superquadric | None:

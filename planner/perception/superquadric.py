@@ -17,6 +17,7 @@ overflow.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -110,13 +111,16 @@ class Superquadric:
         f = 1.0 + np.outer(q[:, 2] / self.scale[2], self.taper)
         return np.column_stack([q[:, 0] * f[:, 0], q[:, 1] * f[:, 1], q[:, 2]])
 
-    def _taper_inv(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Untaper (N, 3) points; also return the (N, 3, 3) Jacobian d(untapered)/d(tapered)."""
+    def _taper_inv(self, d: np.ndarray, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Untaper (N, 3) points; also return the (N, 3, 3) Jacobian d(untapered)/d(tapered) (None
+        unless ``jacobian``)."""
         kx, ky = self.taper
         a3 = self.scale[2]
         fx = np.maximum(1.0 + kx * d[:, 2] / a3, 1e-6)
         fy = np.maximum(1.0 + ky * d[:, 2] / a3, 1e-6)
         q = np.column_stack([d[:, 0] / fx, d[:, 1] / fy, d[:, 2]])
+        if not jacobian:
+            return q, None
         jac = np.zeros((len(d), 3, 3))
         jac[:, 0, 0] = 1.0 / fx
         jac[:, 0, 2] = -d[:, 0] * kx / (a3 * fx**2)
@@ -141,8 +145,9 @@ class Superquadric:
         z_b = np.sin(theta) / k - r * np.sin(theta)
         return np.column_stack([r_b, s, z_b]) @ basis
 
-    def _bend_inv(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Unbend (N, 3) points; also return the (N, 3, 3) Jacobian (None when not bent)."""
+    def _bend_inv(self, d: np.ndarray, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Unbend (N, 3) points; also return the (N, 3, 3) Jacobian (None when not bent or not
+        ``jacobian``)."""
         k = self.bend[0]
         if abs(k) < _BEND_EPS:
             return d, None
@@ -153,6 +158,8 @@ class Superquadric:
         # r = (1 - h) / k written without cancellation for small k.
         r = (2.0 * r_b - k * (r_b**2 + z_b**2)) / (1.0 + h)
         z = np.arctan2(k * z_b, big_d) / k
+        if not jacobian:
+            return np.column_stack([r, s, z]) @ basis, None
         jac_local = np.zeros((len(d), 3, 3))
         jac_local[:, 0, 0] = big_d / h
         jac_local[:, 0, 2] = -k * z_b / h
@@ -165,9 +172,9 @@ class Superquadric:
     def to_canonical(self, points: np.ndarray) -> np.ndarray:
         """Object-frame (N, 3) points, metres -> (N, 3) canonical, undeformed frame."""
         d = (np.asarray(points, dtype=np.float64) - self.translation) @ self.rotation
-        d, _ = self._bend_inv(d)
+        d, _ = self._bend_inv(d, jacobian=False)
         if np.any(self.taper != 0):
-            d, _ = self._taper_inv(d)
+            d, _ = self._taper_inv(d, jacobian=False)
         return d
 
     def from_canonical(self, q: np.ndarray) -> np.ndarray:
@@ -178,8 +185,8 @@ class Superquadric:
     # ----------------------------------------------------------------------------------------------
     # The inside-outside function and what derives from it
 
-    def _log_f(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """log F at canonical points and d(log F)/dq, (N,) and (N, 3)."""
+    def _log_f(self, q: np.ndarray, gradient: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """log F at canonical points and d(log F)/dq, (N,) and (N, 3) (None unless ``gradient``)."""
         a1, a2, a3 = self.scale
         e1, e2 = self.shape
         lx = np.log(np.maximum((q[:, 0] / a1) ** 2, _LOG_FLOOR)) / e2
@@ -188,6 +195,8 @@ class Superquadric:
         la = np.logaddexp(lx, ly)
         lg = (e2 / e1) * la
         lf = np.logaddexp(lg, lz)
+        if not gradient:
+            return lf, None
         wg = np.exp(lg - lf)
         safe = np.where(np.abs(q) < 1e-150, 1e-150, q)
         grad = np.column_stack(
@@ -205,7 +214,7 @@ class Superquadric:
         Args:
             points: (N, 3) metres, object frame.
         """
-        lf, _ = self._log_f(self.to_canonical(points))
+        lf, _ = self._log_f(self.to_canonical(points), gradient=False)
         return np.exp(lf)
 
     def _log_f_object_gradient(self, points) -> tuple[np.ndarray, np.ndarray]:
@@ -241,7 +250,7 @@ class Superquadric:
         sphere and approximates it elsewhere; see :func:`surface_distance` for the true distance.
         """
         q = self.to_canonical(points)
-        lf, _ = self._log_f(q)
+        lf, _ = self._log_f(q, gradient=False)
         return np.linalg.norm(q, axis=1) * -np.expm1(-0.5 * self.shape[0] * lf)
 
     # ----------------------------------------------------------------------------------------------
@@ -276,9 +285,8 @@ class Superquadric:
         The arc is tabulated by the polar angle of the unit superellipse, which (unlike the parameter
         angle) spreads the flat sides of boxy shapes over many table entries.
         """
-        phi = np.linspace(lo, hi, 4097)
-        c, s = np.cos(phi), np.sin(phi)
-        rad = (np.abs(c) ** (2.0 / e) + np.abs(s) ** (2.0 / e)) ** (-0.5 * e)
+        phi, c, s, abs_c, abs_s = _arc_table(lo, hi)
+        rad = (abs_c ** (2.0 / e) + abs_s ** (2.0 / e)) ** (-0.5 * e)
         ux, uy = c * rad, s * rad
         length = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(ax * ux), np.diff(ay * uy)))])
         phi_even = np.interp(np.linspace(0.0, length[-1], n), length, phi)
@@ -319,7 +327,7 @@ class Superquadric:
         """
         n_eta, n_omega = resolution, 2 * resolution
         q_vert = self._canonical_mesh_vertices(n_eta, n_omega)
-        faces = _grid_faces(n_eta, n_omega)
+        faces = _shared_grid_faces(n_eta, n_omega)
         d_vert = self._bend_fwd(self._taper_fwd(q_vert)) if self.is_deformed else q_vert
         tri = d_vert[faces]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
@@ -329,7 +337,7 @@ class Superquadric:
         u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
         qt = q_vert[faces[pick]]
         q = qt[:, 0] + u[:, None] * (qt[:, 1] - qt[:, 0]) + v[:, None] * (qt[:, 2] - qt[:, 0])
-        lf, _ = self._log_f(q)
+        lf, _ = self._log_f(q, gradient=False)
         q = q * np.exp(-0.5 * self.shape[0] * lf)[:, None]
         return self.from_canonical(q)
 
@@ -400,6 +408,26 @@ class Superquadric:
             ) from None
 
 
+@lru_cache(maxsize=8)
+def _arc_table(lo: float, hi: float) -> tuple[np.ndarray, ...]:
+    """The polar angles (4097,) of an arc-length table over [lo, hi] rad, their cosines and sines and
+    the absolute values of these (read-only: shared by every superquadric's tables)."""
+    phi = np.linspace(lo, hi, 4097)
+    c, s = np.cos(phi), np.sin(phi)
+    out = (phi, c, s, np.abs(c), np.abs(s))
+    for a in out:
+        a.flags.writeable = False
+    return out
+
+
+@lru_cache(maxsize=8)
+def _shared_grid_faces(n_eta: int, n_omega: int) -> np.ndarray:
+    """:func:`_grid_faces`, computed once per grid size (read-only)."""
+    faces = _grid_faces(n_eta, n_omega)
+    faces.flags.writeable = False
+    return faces
+
+
 def _grid_faces(n_eta: int, n_omega: int) -> np.ndarray:
     """Faces (M, 3) of a latitude-longitude vertex grid, longitude wrapping, outward for a convex shape."""
     i, j = np.meshgrid(np.arange(n_eta - 1), np.arange(n_omega), indexing="ij")
@@ -433,7 +461,7 @@ def surface_distance(
     p = np.asarray(points, dtype=np.float64)
     if resolution is None:
         q = sq.to_canonical(p)
-        lf, _ = sq._log_f(q)
+        lf, _ = sq._log_f(q, gradient=False)
         best = sq.from_canonical(q * np.exp(-0.5 * sq.shape[0] * lf)[:, None])
         best_d = np.linalg.norm(p - best, axis=1)
     else:
@@ -447,7 +475,7 @@ def surface_distance(
         off = p - s
         s_t = s + step[:, None] * (off - np.sum(off * n, axis=1, keepdims=True) * n)
         q = sq.to_canonical(s_t)
-        lf, _ = sq._log_f(q)
+        lf, _ = sq._log_f(q, gradient=False)
         s_new = sq.from_canonical(q * np.exp(-0.5 * e1 * lf)[:, None])
         d_new = np.linalg.norm(p - s_new, axis=1)
         better = d_new < best_d
@@ -457,5 +485,5 @@ def surface_distance(
         step = np.where(better, np.minimum(1.0, 2.0 * step), 0.5 * step)
         s = best
     dist = best_d
-    lf_p, _ = sq._log_f(sq.to_canonical(p))
+    lf_p, _ = sq._log_f(sq.to_canonical(p), gradient=False)
     return np.where(lf_p > 0, dist, -dist)
