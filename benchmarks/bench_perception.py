@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from planner.perception.fitting import _fit_points
-from planner.perception.perceive import perceive
+from planner.perception.perceive import part_deformation, perceive
 from sim.objects import object_set
 from sim.sensors import SENSORS
 
@@ -32,7 +32,7 @@ def fit_min_ms(model, passes: int, deform: str | None = None) -> float:
     """Sum over a model's parts of the fastest of ``passes`` fits of the part's points, ms."""
     total = 0.0
     for part in model.parts:
-        mode = deform if deform is not None else ("none" if part.index == 0 else "auto")
+        mode = part_deformation(part.index, deform)
         best = np.inf
         for _ in range(passes):
             t0 = time.perf_counter()

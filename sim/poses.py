@@ -105,7 +105,8 @@ def validate_pose(pose) -> np.ndarray:
     """Check a grasp pose (7,) x y z qw qx qy qz and return it with a unit quaternion.
 
     Raises:
-        InputError: wrong shape, non-finite, zero quaternion, or a position that is not in metres.
+        InputError: wrong shape, non-finite, a quaternion whose norm is off 1 by more than 1 %, or a
+            position that is not in metres.
     """
     try:
         p = np.asarray(pose, dtype=float)

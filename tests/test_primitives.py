@@ -33,6 +33,7 @@ def sq(scale, shape, taper=(0.0, 0.0), bend=(0.0, 0.0), translation=(0.0, 0.0, 0
         (((0.006, 0.006, 0.04), (0.2, 1.0), (0.0, 0.0), (20.0, 0.0)), "bent_cylinder"),
         (((0.085, 0.085, 0.06), (0.1, 2.0)), "box"),  # a cube fitted as its rhombic twin
         (((0.03, 0.05, 0.06), (0.1, 1.8)), "box"),  # a rhombic prism: straight-edged too
+        (((0.085, 0.085, 0.018), (0.1, 2.0)), "box"),  # a 12 x 12 x 3.6 cm slab as its rhombic twin
     ],
 )
 def test_classes(params, expected):

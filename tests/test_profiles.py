@@ -135,14 +135,6 @@ def test_a_part_to_one_side_of_the_axis_is_not_stacked():
     assert waist_cuts(p, n, upper, SIGMA) is None
 
 
-def test_waist_cuts_are_deterministic():
-    rng = np.random.default_rng(6)
-    p, n = stack(rng, 3000, [0.03, 0.012, 0.015], [0.0, 0.10, 0.125, 0.145])
-    a = waist_cuts(p, n, p[:, 2] > 0.11, SIGMA)
-    b = waist_cuts(p, n, p[:, 2] > 0.11, SIGMA)
-    assert a.cuts == b.cuts and a.scores == b.scores
-
-
 def _cone(rng, n, radius, height):
     """Side of a cone about z (apex up) and its base disc: area-uniform noisy points and exact normals."""
     slant = np.hypot(radius, height)

@@ -293,11 +293,15 @@ def observe(
     return Observation(part, grasp_features(demo, contacts, centroid, scale_m2=scale), len(contacts))
 
 
+#: Refinement steps of a contact's distance to a part's surface (contacts lie near it: a few suffice).
+_CONTACT_DISTANCE_ITERATIONS = 4
+
+
 def _surface_distance_of(sq):
     """(K, 3) metres -> (K,) distances to the surface of ``sq``, or None if it is not a superquadric."""
     if not isinstance(sq, Superquadric):
         return None
-    return lambda x: surface_distance(x, sq, resolution=None, iterations=4)
+    return lambda x: surface_distance(x, sq, resolution=None, iterations=_CONTACT_DISTANCE_ITERATIONS)
 
 
 def learn_knowledge(

@@ -389,17 +389,22 @@ def _fit_points(
         r_f, _ = _euclidean_residual(final, best, jacobian=False, feet=feet)
         i = _likelier_or_smaller(model.score(r_f), best.scale)
         best, feet = best.take([i]), _take_feet(feet, [i])
+        model = replace(model, surface_area=float(_ellipsoid_area(best.scale)[0]))
     best, w, r, bias = _euclidean_fit(
         final, best, model, scale_bounds, euclidean_iterations, noise_bias, feet
     )
-    if chosen is not None:  # weights and distances of every point: the final fit's own, the others'
+    # Weights and distances of every point, without the noise-bias offset (a distance, whatever the
+    # cloud's size): the final fit's own, and the others' where it used a subset.
+    if chosen is None:
+        r = r + bias
+    else:
         rest = np.ones(len(p), dtype=bool)
         rest[chosen] = False
         r_all = np.empty((1, len(p)))
         r_all[:, chosen] = r + bias
         r_all[:, rest], _ = _euclidean_residual(p[rest], best, jacobian=False)
         r = r_all
-        w, _ = model.weights(r, best.sigma, best.w0)
+    w, _ = model.weights(r, best.sigma, best.w0)
 
     sq = Superquadric(
         scale=best.scale[0] * unit,

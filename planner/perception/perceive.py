@@ -13,7 +13,7 @@ from planner.perception.points import as_points
 from planner.perception.primitives import classify_primitive, describe_parts
 from planner.perception.segmentation import DEFAULT_MODE, _segment
 
-__all__ = ["perceive", "MIN_POINTS", "MIN_PART_POINTS"]
+__all__ = ["perceive", "part_deformation", "MIN_POINTS", "MIN_PART_POINTS"]
 
 #: Fewest distinct points ``perceive`` accepts.
 MIN_POINTS = 30
@@ -78,7 +78,7 @@ def perceive(
     for new in range(len(ids)):
         idx = np.flatnonzero(relabel == new)
         p = pts[idx]
-        mode = deform if deform is not None else ("none" if new == 0 else "auto")
+        mode = part_deformation(new, deform)
         fit = _fit_points(p, rng=fit_rng, deform=mode)
         fits.append(fit.superquadric)
         fit_errors.append(fit.median_abs_distance)
@@ -104,6 +104,14 @@ def perceive(
     return ObjectModel(
         parts=parts, labels=relabel, points=pts, grid=grid, segmentation=seg.mode, timings_ms=timings
     )
+
+
+def part_deformation(index: int, deform: str | None = None) -> str:
+    """The deformation mode ``perceive`` fits to its part ``index`` (0 = largest): ``deform`` if given,
+    else "none" for the largest part and "auto" for the others."""
+    if deform is not None:
+        return deform
+    return "none" if index == 0 else "auto"
 
 
 def _fold_small_segments(points: np.ndarray, labels: np.ndarray) -> np.ndarray:

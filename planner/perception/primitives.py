@@ -35,7 +35,7 @@ class PrimitiveThresholds:
 
     Attributes:
         square_max: ε1 at or below this gives flat ends along the local z axis.
-        round_min: ε2 at or above this gives a round cross-section.
+        round_min: ε2 in [round_min, 2 - round_min] gives a round cross-section.
         flat_ratio: smallest / middle semi-axis at or below this makes a "flat" part (the paper's plane).
         equal_ratio: smallest / largest semi-axis at or above this makes an ellipsoid a sphere.
         taper: |taper| at or above this counts as tapered.
@@ -72,7 +72,7 @@ def classify_primitive(sq, thresholds: PrimitiveThresholds = DEFAULT_THRESHOLDS)
         One of :data:`PRIMITIVES`.
     """
     t = thresholds
-    a = np.asarray(sq.scale, dtype=float)
+    a = equivalent_scale(sq, t)  # a rhombic twin's half-diagonals would read a slab as flat
     e1, e2 = (float(v) for v in sq.shape)
     taper = np.asarray(getattr(sq, "taper", np.zeros(2)), dtype=float)
     bend = np.asarray(getattr(sq, "bend", np.zeros(2)), dtype=float)

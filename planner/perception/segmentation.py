@@ -706,9 +706,9 @@ def _recut_junctions(
     p_pts, p_rep = pts[kept], surface.inv[kept]
     found = []
     for a, b in sorted(_adjacent_pairs(labels, surface.neighbours)):
-        present = np.unique(labels)
-        if a not in present or b not in present:
+        if (a, b) not in _adjacent_pairs(labels, surface.neighbours):  # an earlier cut parted them
             continue
+        present = np.unique(labels)
         point_labels = labels[p_rep]
         sel = (point_labels == a) | (point_labels == b)
         free = len(present) < k_max
@@ -842,7 +842,7 @@ def _segment_convex(
     if geon_merge:
         rep_labels, geons = _merge_geons(pts, surface, rep_labels, sigma, gen, fits_out=fitted)
     found, tested = [], []
-    before = np.bincount(rep_labels)
+    before = rep_labels.copy()
     if steps:
         rep_labels, found, tested = _split_steps(
             pts, surface, rep_labels, k_max, sigma, gen if geon_split else None
@@ -850,9 +850,10 @@ def _segment_convex(
     recut = []
     if junctions:
         rep_labels, recut = _recut_junctions(pts, surface, rep_labels, k_max, sigma)
-    if steps or junctions:
-        after = np.bincount(rep_labels, minlength=len(before))
-        fitted = {c: sq for c, sq in fitted.items() if after[c] == before[c]}  # cut segments: refit
+    if steps or junctions:  # a segment that lost or gained a point is refitted
+        moved = before != rep_labels
+        changed = set(np.unique(np.concatenate([before[moved], rep_labels[moved]])).tolist())
+        fitted = {c: sq for c, sq in fitted.items() if c not in changed}
     moves = 0
     if geon_refine:
         rep_labels, moves = refine_boundaries(
