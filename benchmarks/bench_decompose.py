@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import OBJECT_SIM
 from sim.decompose import (
     ASSETS_HULLS_DIR,
     DEFAULT_SETTINGS,
@@ -34,7 +35,7 @@ from sim.decompose import (
 )
 from sim.meshes import MeshRepairWarning, load_mesh
 
-REAL_DIR = Path(__file__).resolve().parents[2] / "shared" / "objects" / "object_sim"
+REAL_DIR = OBJECT_SIM
 
 #: Real meshes of the default run: the issue's mug and waterbottle plus a spread of shapes.
 REAL_SUBSET = ("mug", "waterbottle", "hammer", "banana", "stanfordbunny", "knife")

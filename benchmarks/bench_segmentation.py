@@ -33,12 +33,12 @@ import json
 import sys
 import time
 from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
 import trimesh
 from scipy.optimize import linear_sum_assignment
 
+from benchmarks import OBJECT_SIM
 from planner.perception.occupancy import OccupancyGrid
 from planner.perception.segmentation import MODES, segment
 from sim.meshes import load_mesh
@@ -110,7 +110,7 @@ def run(variants: int, seed: int, n_points: int, convex_options: dict | None = N
 
 
 #: Real single-part meshes, beside the repository (not part of it).
-REAL_PRIMITIVES = Path(__file__).resolve().parents[2] / "shared" / "objects" / "object_sim"
+REAL_PRIMITIVES = OBJECT_SIM
 _REAL_NAMES = tuple(
     f"{shape}{size}" for shape in ("cube", "cylinder", "sphere", "pyramid") for size in ("large", "small")
 )

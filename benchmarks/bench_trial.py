@@ -31,6 +31,7 @@ from pathlib import Path
 import mujoco
 import trimesh
 
+from benchmarks import OBJECT_SIM
 from sim.executor import TASKS, TrialResult, grasp_pose, run_trial
 from sim.scene import CONTACT, Scene, build_scene
 
@@ -46,9 +47,6 @@ __all__ = [
     "hull_cache_dir",
     "main",
 ]
-
-#: The real object meshes (metres, centred); shared by tests and this benchmark.
-OBJECT_SIM = Path(__file__).resolve().parents[1].parent / "shared" / "objects" / "object_sim"
 
 _DOWN, _X, _Y = [0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]
 

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import OBJECT_SIM
+
 OBJECTS = ("mug", "bottle", "hammer", "pan", "spray_bottle", "ladle")
 COLOURS = ("tab:orange", "tab:blue", "tab:green")
 
@@ -61,7 +63,7 @@ def trial_figure(path: Path, seed: int = 0) -> Path | None:
     from sim.meshes import load_mesh
     from sim.render import render_trial
 
-    mug = Path(__file__).resolve().parents[2] / "shared" / "objects" / "object_sim" / "mug" / "mug.stl"
+    mug = OBJECT_SIM / "mug" / "mug.stl"
     if not mug.is_file():
         return None
     pose = grasp_pose([0.0525, 0.0, 0.02], approach=[0, 0, -1], closing=[0, 1, 0])

@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 
+from benchmarks import OBJECT_SIM
 from planner.errors import FileFormatError, InputError, MeshError, UnitsError
 from sim.meshes import MeshRepairWarning, check_mesh, fill_holes, load_mesh
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "objects" / "object_sim"
+REAL = OBJECT_SIM
 
 
 def _sphere() -> trimesh.Trimesh:
