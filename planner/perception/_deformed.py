@@ -8,9 +8,11 @@ local rotation vector (3), centre (3), deformation (2): (kx, ky) or (k, alpha).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import math
+from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 
 from planner.perception._batch import (
     EPS_BOUNDS,
@@ -19,11 +21,9 @@ from planner.perception._batch import (
     _cross,
     _dlogf_dq,
     _dlogf_dshape,
-    _exp_rotation,
     _log_f,
     _sum3,
 )
-from planner.perception.outliers import _ellipsoid_area
 
 #: Parameters of the undeformed model; each deformation adds two.
 _N_BASE = 11
@@ -65,67 +65,88 @@ def _unbend_in_plane(r_b: np.ndarray, z_b: np.ndarray, k: float) -> tuple[np.nda
 def _unbend(d: np.ndarray, k: float, alpha: float, *, jacobian: bool = True):
     """Unbend (N, 3) points (bend of curvature k toward angle alpha about z).
 
-    Returns q (N, 3) and, when ``jacobian``, the pull-back of gradients (a function taking dr/dq
-    (N, 3) to dr/dd (N, 3)) and d(q)/d(k, alpha) (N, 3, 2) (central differences of the in-plane map
-    for k, analytic for alpha)."""
+    Returns q (N, 3) and, when ``jacobian``, what :func:`_bend_gradients` needs (else None): the
+    points in the bending plane's frame (N, 3) (rows u, v, z of ``_bend_basis``), their unbent
+    in-plane coordinates and the basis."""
     if abs(k) < 1e-12:
-        return d, (lambda g: g), np.zeros((len(d), 3, 2))
+        return d, None
     basis = _bend_basis(alpha)
     local = d @ basis.T
     r_b, z_b = local[:, 0], local[:, 2]
     r, z = _unbend_in_plane(r_b, z_b, k)
-    q_local = np.column_stack([r, local[:, 1], z])
-    q = q_local @ basis
-    if not jacobian:
-        return q, None, None
-    big_d, kz = 1.0 - k * r_b, k * z_b
-    h2 = big_d**2 + kz**2
+    q_local = local.copy()
+    q_local[:, 0], q_local[:, 2] = r, z
+    return q_local @ basis, ((local, q_local, basis) if jacobian else None)
+
+
+def _bend_gradients(
+    g: np.ndarray, k: float, parts: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """From dr/dq (N, 3) at unbent points: dr/dd (N, 3) at the bent ones (the pull-back through the
+    unbending map) and dr/d(k, alpha) (N, 2), analytic; ``parts`` from :func:`_unbend` (None: no bend).
+
+    In the bending plane's frame (u toward the arc's centre, v across, z along), with D = 1 - k u and
+    h = |(D, k z)|, the unbending map is r = (2u - k(u^2 + z^2)) / (1 + h), z' = atan2(k z, D) / k and
+    leaves v alone; turning the plane by alpha moves a point's local coordinates by (v, -u, 0)."""
+    if parts is None:
+        return g, np.zeros((len(g), 2))
+    local, q_local, basis = parts
+    u, v, z = local[:, 0], local[:, 1], local[:, 2]
+    r, zq = q_local[:, 0], q_local[:, 2]
+    big_d, kz = 1.0 - k * u, k * z
+    h2 = big_d * big_d + kz * kz
     h = np.sqrt(h2)
-    # The in-plane Jacobian d(r, z)/d(r_b, z_b); the across-plane coordinate is unchanged.
-    j_rr, j_rz, j_zr, j_zz = big_d / h, -kz / h, kz / h2, big_d / h2
-
-    def pull_back(g: np.ndarray) -> np.ndarray:
-        g_local = g @ basis.T
-        out = np.column_stack(
-            [
-                g_local[:, 0] * j_rr + g_local[:, 2] * j_zr,
-                g_local[:, 1],
-                g_local[:, 0] * j_rz + g_local[:, 2] * j_zz,
-            ]
-        )
-        return out @ basis
-
-    hk = 1e-6 * (1.0 + abs(k))
-    r_p, z_p = _unbend_in_plane(r_b, z_b, k + hk)
-    r_m, z_m = _unbend_in_plane(r_b, z_b, k - hk)
-    d_k = np.column_stack([r_p - r_m, np.zeros_like(r), z_p - z_m]) @ basis / (2 * hk)
-    # q = B^T f(B d) with dB/dalpha = T B: dq/dalpha = B^T J_f (T B d) + (T B)^T f.
-    turn = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-    t_local = d @ (turn @ basis).T
-    moved = np.column_stack(
-        [
-            j_rr * t_local[:, 0] + j_rz * t_local[:, 2],
-            t_local[:, 1],
-            j_zr * t_local[:, 0] + j_zz * t_local[:, 2],
-        ]
-    )
-    d_alpha = moved @ basis + q_local @ (turn @ basis)
-    return q, pull_back, np.stack([d_k, d_alpha], axis=-1)
+    g_loc = g @ basis.T
+    g0, g1, g2 = g_loc[:, 0], g_loc[:, 1], g_loc[:, 2]
+    # d(r, z')/d(u, z): [[D/h, -kz/h], [kz/h^2, D/h^2]]
+    dr_du, dr_dz, dz_du, dz_dz = big_d / h, -kz / h, kz / h2, big_d / h2
+    out = np.empty_like(g_loc)
+    out[:, 0] = g0 * dr_du + g2 * dz_du
+    out[:, 1] = g1
+    out[:, 2] = g0 * dr_dz + g2 * dz_dz
+    # d/dk at fixed (u, z): dh/dk = (k (u^2 + z^2) - u) / h; r = n / (1 + h) with n = 2u - k(u^2 + z^2);
+    # z' = phi / k with d phi / dk = z / h^2.
+    rho2 = u * u + z * z
+    dh = (k * rho2 - u) / h
+    dr_dk = (-rho2 - r * dh) / (1.0 + h)
+    dz_dk = (z / h2 - zq) / k
+    d_def = np.empty((len(g), 2))
+    d_def[:, 0] = g0 * dr_dk + g2 * dz_dk
+    # d/dalpha: the local point moves by (v, -u, 0) and the unbent one turns back with the basis.
+    d_def[:, 1] = g0 * v * (dr_du - 1.0) + g1 * (r - u) + g2 * v * dz_du
+    return out @ basis, d_def
 
 
-def _untaper(d: np.ndarray, taper: np.ndarray, a3: float):
-    """Untaper (N, 3) points; returns q, d(q)/d(d) (N, 3, 3), d(q)/d(kx, ky) (N, 3, 2), d(q)/d(a3) (N, 3)."""
+def _untapered(d: np.ndarray, taper: np.ndarray, a3: float) -> np.ndarray:
+    """Untapered (N, 3) points: q = (x / fx, y / fy, z) with f = max(1 + k z / a3, 1e-6) per axis."""
     f = np.maximum(1.0 + np.outer(d[:, 2] / a3, taper), 1e-6)  # (N, 2)
-    q = np.column_stack([d[:, 0] / f[:, 0], d[:, 1] / f[:, 1], d[:, 2]])
-    jac = np.zeros((len(d), 3, 3))
-    jac[:, 0, 0], jac[:, 1, 1], jac[:, 2, 2] = 1.0 / f[:, 0], 1.0 / f[:, 1], 1.0
-    jac[:, 0:2, 2] = -q[:, 0:2] * taper / (a3 * f)
-    d_taper = np.zeros((len(d), 3, 2))
-    d_taper[:, 0, 0] = -q[:, 0] * d[:, 2] / (a3 * f[:, 0])
-    d_taper[:, 1, 1] = -q[:, 1] * d[:, 2] / (a3 * f[:, 1])
-    d_a3 = np.zeros((len(d), 3))
-    d_a3[:, 0:2] = q[:, 0:2] * taper * d[:, 2:3] / (a3**2 * f)
-    return q, jac, d_taper, d_a3
+    q = d.copy()
+    q[:, 0:2] /= f
+    return q
+
+
+def _taper_gradients(
+    g: np.ndarray, d: np.ndarray, q: np.ndarray, taper: np.ndarray, a3: float, out: np.ndarray
+) -> np.ndarray:
+    """From dr/dq (N, 3) at untapered points q (N, 3) of tapered ones d (N, 3): dr/dd (N, 3), returned,
+    and, added into the Jacobian rows ``out`` (N, 13), the taper's share of dr/d a3 (column 2) and
+    dr/d(kx, ky) (columns 11, 12). With f = 1 + k z / a3: q = (x / fx, y / fy, z)."""
+    kx, ky = float(taper[0]), float(taper[1])
+    z_a3 = d[:, 2] / a3
+    fx = np.maximum(1.0 + kx * z_a3, 1e-6)
+    fy = np.maximum(1.0 + ky * z_a3, 1e-6)
+    gx, gy = g[:, 0] * q[:, 0] / fx, g[:, 1] * q[:, 1] / fy  # dr/dq times q / f, the common factor
+    grad_d = np.empty_like(g)
+    grad_d[:, 0] = g[:, 0] / fx
+    grad_d[:, 1] = g[:, 1] / fy
+    grad_d[:, 2] = g[:, 2] - (gx * kx + gy * ky) / a3
+    out[:, 2] += (gx * kx + gy * ky) * z_a3 / a3
+    out[:, 11] = -gx * z_a3
+    out[:, 12] = -gy * z_a3
+    return grad_d
+
+
+_EYE, _ORIGIN, _UNKNOWN = np.eye(3)[None], np.zeros((1, 3)), np.full(1, np.nan)
 
 
 class _Radial:
@@ -134,15 +155,10 @@ class _Radial:
     accepted steps only)."""
 
     def __init__(self, q: np.ndarray, scale: np.ndarray, shape: np.ndarray):
-        self._b = _Batch(
-            scale[None],
-            shape[None],
-            np.eye(3)[None],
-            np.zeros((1, 3)),
-            np.full(1, np.nan),
-            np.full(1, np.nan),
-        )
+        # (the kernels read the size and shape of a batch only)
+        self._b = _Batch(scale[None], shape[None], _EYE, _ORIGIN, _UNKNOWN, _UNKNOWN)
         self._e1 = shape[0]
+        self.q = q
         self._q = q[None]
         self._t = _log_f(self._q, self._b)
         self._norm_q = np.sqrt(_sum3(self._q * self._q))
@@ -179,35 +195,28 @@ def _residual_value(p: np.ndarray, st: _State, mode: str) -> tuple[np.ndarray, t
     posed frame (N, 3) and the undeformed :class:`_Radial`): the LM asks for the Jacobian of accepted
     steps only."""
     d = (p - st.centre) @ st.rotation
+    bent = None
     if mode == "bend":
-        q = _unbend(d, *st.deform, jacobian=False)[0]
+        q, bent = _unbend(d, *st.deform)
     else:
-        q = _untaper(d, st.deform, st.scale[2])[0]
+        q = _untapered(d, st.deform, st.scale[2])
     rad = _Radial(q, st.scale, st.shape)
-    return rad.r, (d, rad)
+    return rad.r, (d, rad, bent)
 
 
 def _residual_jacobian(p: np.ndarray, st: _State, mode: str, radial: tuple) -> tuple[np.ndarray, np.ndarray]:
     """The Jacobian (N, 13) and the gradient norms (N,) of :func:`_residual`, from the ``radial``
     parts that :func:`_residual_value` returned for the same points and state."""
-    d, rad = radial
+    d, rad, bent = radial
     grad_q, d_shape = rad.derivatives()
-    if mode == "bend":
-        _, pull_back, d_def = _unbend(d, *st.deform, jacobian=True)
-    else:
-        _, jac_d, d_def, d_a3 = _untaper(d, st.deform, st.scale[2])
-
-        def pull_back(g: np.ndarray) -> np.ndarray:
-            return np.einsum("ni,nij->nj", g, jac_d)
-
-    grad_d = pull_back(grad_q)
     jac = np.empty((len(p), _N_BASE + 2))
     jac[:, 0:5] = d_shape
-    if mode == "taper":
-        jac[:, 2] += (grad_q * d_a3).sum(axis=1)
+    if mode == "bend":
+        grad_d, jac[:, 11:13] = _bend_gradients(grad_q, float(st.deform[0]), bent)
+    else:
+        grad_d = _taper_gradients(grad_q, d, rad.q, st.deform, float(st.scale[2]), out=jac)
     _cross(grad_d, d, out=jac[:, 5:8])
     jac[:, 8:11] = -(grad_d @ st.rotation.T)
-    jac[:, 11:13] = np.einsum("ni,nik->nk", grad_q, d_def)
     return jac, np.sqrt(_sum3(grad_d * grad_d))
 
 
@@ -220,16 +229,49 @@ def _apply(st: _State, delta: np.ndarray, mode: str, scale_bounds: tuple[float, 
         if k < 0:  # the same arc, described with a positive curvature
             k, alpha = -k, alpha + np.pi
         k = min(k, _MAX_BEND / max(scale[0], scale[1]))
-        deform = np.array([k, np.angle(np.exp(1j * alpha))])
+        deform = np.array([k, math.atan2(math.sin(alpha), math.cos(alpha))])
     else:
-        deform = np.clip(deform, -1.0, 1.0)
+        deform = _clip(deform, -1.0, 1.0)
     return _State(
         scale=scale,
         shape=_clip(st.shape + delta[3:5], *EPS_BOUNDS),
-        rotation=st.rotation @ _exp_rotation(delta[5:8]),
+        rotation=st.rotation @ _exp_rotation_one(delta[5], delta[6], delta[7]),
         centre=st.centre + delta[8:11],
         deform=deform,
     )
+
+
+def _exp_rotation_one(x: float, y: float, z: float) -> np.ndarray:
+    """The rotation matrix (3, 3) of one rotation vector (Rodrigues; ``_exp_rotation`` without the
+    array machinery, which costs more than the arithmetic for a single vector)."""
+    theta = math.sqrt(x * x + y * y + z * z)
+    if theta < 1e-8:
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    return np.array(
+        [
+            [1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y],
+            [b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x],
+            [b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)],
+        ]
+    )
+
+
+def _area_of(scale: np.ndarray) -> float:
+    """Surface area of the ellipsoid of semi-axes ``scale`` (3,) (``outliers._ellipsoid_area`` of one)."""
+    p = 1.6075
+    a, b, c = (float(s) ** p for s in scale)
+    return 4.0 * math.pi * ((a * b + a * c + b * c) / 3.0) ** (1.0 / p)
+
+
+def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solution of a x = b for a symmetric positive definite a (the damped normal equations), by
+    Cholesky (LAPACK's dposv: a fraction of ``np.linalg.solve``'s call overhead); LU if a is not
+    positive definite to rounding."""
+    c, x, info = _dposv(a, b)
+    return x if info == 0 else np.linalg.solve(a, b)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -248,17 +290,18 @@ class _Noise:
     def weights(self, e: np.ndarray, area: float) -> np.ndarray:
         if not self.enabled:
             return np.ones_like(e)
-        p_in = (
-            (1.0 - self.w0) * np.exp(-0.5 * (e / self.sigma) ** 2) / (np.sqrt(2 * np.pi) * self.sigma * area)
-        )
+        z = e / self.sigma
+        p_in = np.exp(-0.5 * z * z)
+        p_in *= (1.0 - self.w0) / (math.sqrt(2.0 * math.pi) * self.sigma * area)
         return p_in / (p_in + self.w0 / self.box_volume)
 
     def update(self, e: np.ndarray, w: np.ndarray, weighted_sse: float | None = None) -> _Noise:
         """M-step; ``weighted_sse`` is ``np.sum(w * e**2)`` if the caller has it."""
         sse = np.sum(w * e**2) if weighted_sse is None else weighted_sse
-        sigma = max(float(np.sqrt(sse / max(w.sum(), 1e-12))), 1e-4)
-        w0 = float(np.clip(1.0 - w.mean(), 1e-3, 0.5)) if self.enabled else 0.0
-        return replace(self, sigma=sigma, w0=w0)
+        total = float(w.sum())
+        sigma = max(math.sqrt(sse / max(total, 1e-12)), 1e-4)
+        w0 = min(max(1.0 - total / len(w), 1e-3), 0.5) if self.enabled else 0.0
+        return _Noise(sigma, w0, self.box_volume, self.enabled)
 
 
 def _lm(
@@ -285,18 +328,22 @@ def _lm(
     for it in range(iterations):
         scale = 1.0 / _clip(gnorm, *grad_bounds)
         e, je = r * scale - bias, jac * scale[:, None]
-        area = float(_ellipsoid_area(st.scale[None])[0])
+        area = _area_of(st.scale)
         w = noise.weights(e, area)
-        sse = np.sum(w * e**2)
+        sse = float(np.dot(w, e * e))
         noise = noise.update(e, w, sse)
-        cost = float(sse)
+        cost = sse
         jw = je * w[:, None]
         jtj = jw.T @ je
-        diag = np.maximum(np.diag(jtj), 1e-9 * max(float(np.max(np.diag(jtj))), 1e-30))
-        delta = -np.linalg.solve(jtj + lam * np.diag(diag), jw.T @ e)
+        diag = jtj.diagonal()
+        diag = np.maximum(diag, 1e-9 * max(float(diag.max()), 1e-30))
+        lhs = jtj.copy()
+        lhs.flat[:: lhs.shape[0] + 1] += lam * diag
+        delta = -_solve_spd(lhs, jw.T @ e)
         trial = _apply(st, delta, mode, scale_bounds)
         r_t, radial_t = _residual_value(p, trial, mode)
-        cost_t = float(np.sum(w * (r_t * scale - bias) ** 2))
+        e_t = r_t * scale - bias
+        cost_t = float(np.dot(w, e_t * e_t))
         if cost_t < cost:
             st, r = trial, r_t
             converged = cost - cost_t <= tol * cost

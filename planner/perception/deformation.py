@@ -15,16 +15,18 @@ the centroid, unit RMS radius):
 2. Starts: for bending, the circle through the cloud's principal plane (curvature, arc length,
    tube radii, bending plane: a handle is a torus arc) and the linearised step of (1); for tapering,
    the linearised step along the best axis.
-3. LM on a subsample with 13 parameters: the Jacobian is analytic for size, shape and pose (chain
-   rule through the deformation's inverse map) and for the deformation (central differences of the
-   cheap in-plane unbending map). Each start runs a third of the iterations on first-order Euclidean
-   residuals (radial distances over the norm of their gradient, the divisor frozen within an
-   iteration), which keeps thin tubes in the right basin; the best continues on radial residuals
-   less the noise's curvature bias, which measured more accurate on handles (see the benchmark).
-   Points are weighted by the Gaussian-uniform outlier model.
-4. For "auto", the BIC of the points' distances picks among the fits, but only among those whose
-   surface is about as well supported by points as the best (a slab spanning a C-shaped handle has
-   small residuals and a lot of surface where there are no points).
+3. LM on a subsample with 13 parameters, the Jacobian analytic (chain rule through the deformation's
+   inverse map, whose own derivatives are closed-form). Each start runs a third of the iterations
+   on first-order Euclidean residuals (radial distances over the norm of their gradient, the divisor
+   frozen within an iteration), which keeps thin tubes in the right basin; the best continues on
+   radial residuals less the noise's curvature bias, which measured more accurate on handles (see
+   the benchmark). Points are weighted by the Gaussian-uniform outlier model. For "auto" with both
+   modes warranted, only the mode whose best start went best (median residual) is continued: the
+   other's second two thirds cost as much again and, on the benchmark's bent and tapered shapes,
+   changed no choice for the worse.
+4. For "auto", the BIC of the points' distances picks between that fit and none, among those whose
+   surface is about as well supported by points as the better supported one's (a slab spanning a
+   C-shaped handle has small residuals and a lot of surface where there are no points).
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from planner.perception._deformed import (
     _residual_value,
     _State,
     _unbend,
-    _untaper,
+    _untapered,
 )
 from planner.perception.outliers import _inliers
 from planner.perception.superquadric import Superquadric, surface_distance
@@ -107,22 +109,35 @@ def _evidence(p: np.ndarray, w: np.ndarray, st: _State) -> list[DeformationEvide
     jac, gnorm = _residual_jacobian(p, undeformed, "taper", radial)
     scale = np.sqrt(w) / np.clip(gnorm, *_GRAD_BOUNDS)
     e, base = r * scale, jac[:, :_N_BASE] * scale[:, None]
-    d, rad = radial
+    d, rad, _ = radial
     grad_q, _ = rad.derivatives()  # a zero taper leaves the points as they are: the radial gradient there
     n = float(w.sum())
 
-    def rss(design: np.ndarray) -> tuple[float, np.ndarray]:
-        norm = np.maximum(np.linalg.norm(design, axis=0), 1e-300)
-        coef, *_ = np.linalg.lstsq(design / norm, e, rcond=None)
-        return max(float(np.sum((e - (design / norm) @ coef) ** 2)), 1e-30), coef / norm
+    # Least squares on the undeformed columns once (an orthonormal basis of their span, columns scaled
+    # to unit norm and singular values cut as ``lstsq`` cuts them); each mode's two columns are then
+    # regressed on what is left (Frisch-Waugh-Lovell: the same fit and coefficients as the full design).
+    unit = base / np.maximum(np.linalg.norm(base, axis=0), 1e-300)
+    u, sv, _ = np.linalg.svd(unit, full_matrices=False)
+    cut = np.finfo(float).eps * (max(unit.shape) + 2) * sv[0]  # lstsq's rcond on the whole design
+    span = u[:, sv > cut]
+    e_rest = e - span @ (span.T @ e)
+    rss0 = max(float(e_rest @ e_rest), 1e-30)
 
-    rss0, _ = rss(base)
+    def rss(feat: np.ndarray) -> tuple[float, np.ndarray]:
+        norm = np.maximum(np.linalg.norm(feat, axis=0), 1e-300)
+        rest = feat / norm
+        rest = rest - span @ (span.T @ rest)
+        # (a column the undeformed ones already span is cut, as in the whole design)
+        coef, *_ = np.linalg.lstsq(rest, e_rest, rcond=cut / max(float(np.linalg.norm(rest)), 1e-300))
+        res = e_rest - rest @ coef
+        return max(float(res @ res), 1e-30), coef / norm
+
     out = []
     for mode in FITTED_MODES:
         best = None
         for axis in range(3):
             feat = np.einsum("ni,nik->nk", grad_q, _displacements(d, st.scale, mode, axis)) * scale[:, None]
-            rss1, coef = rss(np.column_stack([base, feat]))
+            rss1, coef = rss(feat)
             gain = n * np.log(rss0 / rss1) - 2.0 * np.log(max(n, 2.0))
             if best is None or gain > best.bic_gain:
                 best = DeformationEvidence(mode, axis, float(gain), rss1 / rss0, coef[-2:])
@@ -228,7 +243,8 @@ def fit_deformation(
     min_rss_fall: float = 0.1,
 ) -> tuple[Superquadric, str]:
     """Add tapering or bending to an undeformed fit; "auto" keeps what the BIC prefers among the fits
-    whose surface the points support about as well as the best one's.
+    whose surface the points support about as well as the best one's (of the warranted modes, only
+    the one whose starts went best is fitted to the end).
 
     Args:
         pts: (N, 3) metres, the cloud of the undeformed fit.
@@ -301,15 +317,23 @@ def _fit_deformation(
         m for m in FITTED_MODES if deform == m or (deform == "auto" and _warranted(evidence[m], min_rss_fall))
     ]
     circle = _circle_start(score) if deform in ("bend", "auto") else None
+    unsupported = {}  # mode -> fraction of its fit's surface without points near it
     if support is not None and "bend" not in modes and circle is not None:
-        if support.unsupported(sq0) > _MAX_UNSUPPORTED:
+        unsupported["none"] = support.unsupported(sq0)
+        if unsupported["none"] > _MAX_UNSUPPORTED:
             modes.append("bend")  # a curved part the undeformed fit spans with surface where there is none
     fits = {"none": sq0}
+    runs = {}
     for mode in modes:
         starts = [_linear_start(st0, evidence[mode])]
         if mode == "bend" and circle is not None:
             starts.append(circle)
-        st = _best_start(fit_pts, starts, noise, mode, scale_bounds, iterations)
+        runs[mode] = _start_runs(fit_pts, starts, noise, mode, scale_bounds, iterations)
+    if deform == "auto" and len(runs) > 1:  # only the mode whose starts went best is finished
+        keep = min(runs, key=lambda m: _spread(runs[m]))
+        runs = {keep: runs[keep]}
+    for mode, run in runs.items():
+        st = _finish(fit_pts, run, mode, scale_bounds, iterations)
         fits[mode] = _to_superquadric(st, mode, origin, unit)
     if deform != "auto":
         return fits[deform], deform, None
@@ -325,7 +349,9 @@ def _fit_deformation(
 
     # The BIC sees the points' distances only; a surface where there are no points (a slab spanning a
     # C-shaped handle) is ruled out by the support of the fitted surface.
-    unsupported = {mode: support.unsupported(sq) for mode, sq in fits.items()}
+    for mode, sq in fits.items():
+        if mode not in unsupported:
+            unsupported[mode] = support.unsupported(sq)
     best = min(unsupported.values())
     eligible = [mode for mode in fits if unsupported[mode] <= best + _SUPPORT_MARGIN]
     choice = eligible[0] if len(eligible) == 1 else min(eligible, key=bic)
@@ -369,6 +395,12 @@ def _best_start(p, starts, noise, mode, scale_bounds, iterations, start_points: 
     """Each start for a third of the iterations on the first ``start_points`` of the (random)
     subsample, first-order residuals; the best (median |residual|) for the rest on all of it, radial
     residuals less the noise bias."""
+    run = _start_runs(p, starts, noise, mode, scale_bounds, iterations, start_points)
+    return _finish(p, run, mode, scale_bounds, iterations)
+
+
+def _start_runs(p, starts, noise, mode, scale_bounds, iterations, start_points: int = 250) -> tuple:
+    """The first third of :func:`_best_start`: the best of its starts' runs (state, noise, residuals)."""
     first = max(1, iterations // 3)
     runs = []
     for st in starts:
@@ -376,7 +408,19 @@ def _best_start(p, starts, noise, mode, scale_bounds, iterations, start_points: 
         sigma = max(float(np.sqrt(np.median(r0**2))) * 1.4826, 1e-3)
         noise_st = replace(noise, sigma=sigma)
         runs.append(_lm(p[:start_points], st, noise_st, mode, scale_bounds, first, initial=(r0, radial)))
-    st, nz, _ = min(runs, key=lambda run: float(np.median(np.abs(run[2]))))
+    return min(runs, key=_spread)
+
+
+def _spread(run: tuple) -> float:
+    """Median |first-order residual| of a start's run: how starts (and modes) are compared."""
+    return float(np.median(np.abs(run[2])))
+
+
+def _finish(p, run: tuple, mode, scale_bounds, iterations) -> _State:
+    """The rest of :func:`_best_start`: the run continued on all of ``p``, radial residuals less the
+    noise bias."""
+    first = max(1, iterations // 3)
+    st, nz, _ = run
     bias = _noise_bias_of(p, st, mode, nz.sigma)
     st, _, _ = _lm(p, st, nz, mode, scale_bounds, iterations - first, bias=bias, first_order=False)
     return st
@@ -387,11 +431,7 @@ def _noise_bias_of(p: np.ndarray, st: _State, mode: str, sigma: float) -> np.nda
     curvature of the undeformed cross-section at their foot points (isotropic noise pushes points out
     of convex surfaces, which plain least squares follows); the bend's own curvature is left out."""
     d = (p - st.centre) @ st.rotation
-    q = (
-        _unbend(d, *st.deform, jacobian=False)[0]
-        if mode == "bend"
-        else _untaper(d, st.deform, st.scale[2])[0]
-    )
+    q = _unbend(d, *st.deform, jacobian=False)[0] if mode == "bend" else _untapered(d, st.deform, st.scale[2])
     b = _Batch(
         st.scale[None], st.shape[None], np.eye(3)[None], np.zeros((1, 3)), np.full(1, sigma), np.zeros(1)
     )

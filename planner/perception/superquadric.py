@@ -221,6 +221,9 @@ class Superquadric:
         """log F and its gradient with respect to object-frame points, (N,) and (N, 3) 1/m."""
         p = np.asarray(points, dtype=np.float64)
         d = (p - self.translation) @ self.rotation
+        if not self.is_deformed:  # the identity Jacobian: the gradient as it is
+            lf, grad_q = self._log_f(d)
+            return lf, grad_q @ self.rotation.T
         jac = np.broadcast_to(np.eye(3), (len(p), 3, 3))
         d, jb = self._bend_inv(d)
         if jb is not None:
