@@ -462,6 +462,8 @@ def surface_distance(
         (N,) metres.
     """
     p = np.asarray(points, dtype=np.float64)
+    if resolution is None and not sq.is_deformed:
+        return _undeformed_distance(p, sq, iterations)
     if resolution is None:
         q = sq.to_canonical(p)
         lf, _ = sq._log_f(q, gradient=False)
@@ -490,3 +492,28 @@ def surface_distance(
     dist = best_d
     lf_p, _ = sq._log_f(sq.to_canonical(p), gradient=False)
     return np.where(lf_p > 0, dist, -dist)
+
+
+def _undeformed_distance(p: np.ndarray, sq: Superquadric, iterations: int) -> np.ndarray:
+    """:func:`surface_distance` from the radial foot points for an undeformed superquadric: the same
+    steps, taken in its canonical frame (a rigid motion away, so distances are the same there)."""
+    q = (p - sq.translation) @ sq.rotation
+    e1 = sq.shape[0]
+    lf_p, _ = sq._log_f(q, gradient=False)
+    best = q * np.exp(-0.5 * e1 * lf_p)[:, None]
+    best_d = np.linalg.norm(q - best, axis=1)
+    s, step = best, np.ones(len(q))
+    for _ in range(iterations):
+        _, g = sq._log_f(s)
+        n = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+        off = q - s
+        s_t = s + step[:, None] * (off - np.sum(off * n, axis=1, keepdims=True) * n)
+        lf, _ = sq._log_f(s_t, gradient=False)
+        s_new = s_t * np.exp(-0.5 * e1 * lf)[:, None]
+        d_new = np.linalg.norm(q - s_new, axis=1)
+        better = d_new < best_d
+        best = np.where(better[:, None], s_new, best)
+        best_d = np.where(better, d_new, best_d)
+        step = np.where(better, np.minimum(1.0, 2.0 * step), 0.5 * step)
+        s = best
+    return np.where(lf_p > 0, best_d, -best_d)
