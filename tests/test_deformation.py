@@ -12,19 +12,23 @@ from planner.perception.superquadric import Superquadric
 
 
 def _state(mode):
-    deform = np.array([0.7, 0.4]) if mode == "bend" else np.array([0.3, -0.2])
+    deform = {"bend": [0.7, 0.4], "strong_bend": [2.2, -2.5], "taper": [0.3, -0.2]}[mode]
+    mode = "bend" if mode == "strong_bend" else mode
     return M._State(
         scale=np.array([0.3, 0.25, 1.2]),
         shape=np.array([0.4, 0.9]),
         rotation=Rotation.random(random_state=7).as_matrix(),
         centre=np.array([0.1, -0.05, 0.02]),
-        deform=deform,
+        deform=np.array(deform),
     )
 
 
-@pytest.mark.parametrize("mode", ["bend", "taper"])
+@pytest.mark.parametrize("mode", ["bend", "strong_bend", "taper"])
 def test_residual_jacobian_matches_finite_differences(mode):
+    """All 13 columns, the deformation's own closed-form derivatives included; "strong_bend" turns the
+    tube's axis by more than 2.5 rad over its length."""
     st = _state(mode)
+    mode = "bend" if mode == "strong_bend" else mode
     rng = np.random.default_rng(0)
     sq = Superquadric(st.scale, st.shape, st.rotation, st.centre, **{mode: st.deform})
     p = sq.sample_surface(80, rng) + rng.normal(scale=0.05, size=(80, 3))
@@ -49,6 +53,7 @@ def test_residual_jacobian_matches_finite_differences(mode):
 def test_jacobian_on_demand_equals_the_residuals_jacobian(mode):
     """The LM takes the Jacobian of accepted steps only: from the value's parts, it is the same."""
     st = _state(mode)
+    mode = "bend" if mode == "strong_bend" else mode
     p = np.random.default_rng(1).normal(0, 0.6, (70, 3))
     r, jac, gnorm = M._residual(p, st, mode)
     r_value, parts = M._residual_value(p, st, mode)
@@ -201,3 +206,18 @@ def test_deformation_fit_reports_the_distances_it_measured():
     idx, d = known
     assert len(idx) > 100
     np.testing.assert_allclose(d, surface_distance(pts[idx], sq, resolution=None, iterations=3), atol=1e-12)
+
+
+def test_single_rotation_and_spd_solve_match_numpy():
+    """The single-state LM's own small kernels: Rodrigues for one vector, the Cholesky solve."""
+    from planner.perception._batch import _exp_rotation
+
+    rng = np.random.default_rng(4)
+    for w in [*rng.normal(size=(5, 3)), np.array([1e-10, 0.0, 0.0]), np.zeros(3)]:
+        np.testing.assert_allclose(M._exp_rotation_one(*w), _exp_rotation(w), atol=1e-15)
+    a = rng.normal(size=(13, 13))
+    a = a @ a.T + np.eye(13)
+    b = rng.normal(size=13)
+    np.testing.assert_allclose(M._solve_spd(a, b), np.linalg.solve(a, b), rtol=1e-10)
+    indefinite = np.diag([1.0, -2.0, 3.0])  # not positive definite: solved by LU instead
+    np.testing.assert_allclose(M._solve_spd(indefinite, np.ones(3)), [1.0, -0.5, 1 / 3], rtol=1e-12)

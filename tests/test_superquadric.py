@@ -144,6 +144,20 @@ def test_surface_distance_is_exact_along_normals_of_convex_shapes(shape):
     assert np.all(err > -1e-9)  # distances to surface points: never below the true distance
 
 
+@pytest.mark.parametrize("shape", [(0.4, 1.3), (0.1, 0.1), (1.9, 1.9), (1.0, 0.15)])
+def test_undeformed_distance_from_radial_feet_is_the_general_one(shape):
+    """From radial foot points, an undeformed superquadric's distances are computed in its canonical
+    frame; a taper of 1e-12 (deformed, so the general path) gives the same distances."""
+    sq = Superquadric([0.03, 0.05, 0.07], shape, ROT, [0.01, 0.02, -0.03])
+    near = Superquadric(sq.scale, sq.shape, sq.rotation, sq.translation, taper=[1e-12, 0.0])
+    rng = np.random.default_rng(12)
+    p = sq.sample_surface(400, rng) + rng.normal(scale=4e-3, size=(400, 3))
+    fast = surface_distance(p, sq, resolution=None, iterations=3)
+    general = surface_distance(p, near, resolution=None, iterations=3)
+    assert near.is_deformed and not sq.is_deformed
+    np.testing.assert_allclose(fast, general, rtol=0, atol=1e-9)
+
+
 def test_surface_distance_is_signed_and_beats_radial_distance():
     sq = Superquadric([0.01, 0.02, 0.06], [0.5, 1.0])
     rng = np.random.default_rng(11)
