@@ -126,8 +126,11 @@ def test_handle_bend_is_recovered(seed):
     auto = fit_superquadric_result(pts, deform="auto", rng=seed)
     assert auto.deform == "bend"
     assert bent.superquadric.bend[0] == pytest.approx(33.0, rel=0.1)
-    assert fit_error(pts, bent.superquadric) < 1e-3  # about the noise's 0.67 mm
-    assert fit_error(pts, bent.superquadric) < 0.7 * fit_error(pts, straight.superquadric)
+    # the true surface's own error is the noise's (about 0.66 mm): the bent fit comes within 10 % of
+    # it, the straight one stays more than 30 % above it
+    floor = fit_error(pts, truth)
+    assert fit_error(pts, bent.superquadric) < 1.1 * floor
+    assert fit_error(pts, straight.superquadric) > 1.3 * floor
 
 
 def test_same_seed_same_deformed_fit():
@@ -189,14 +192,13 @@ def test_mug_handle_scan_is_fitted_as_a_bent_tube():
 
 def test_deformation_fit_reports_the_distances_it_measured():
     """``_fit_deformation`` hands back the distances its BIC measured to the chosen surface, which the
-    fit reuses: they are the points' distances to it (to rounding). The bottle's neck: its BIC runs."""
+    fit reuses: they are the points' distances to it (to rounding). A tapered shape: its BIC runs
+    (the taper's fit and the undeformed one are both well supported)."""
     from planner.perception.superquadric import surface_distance
-    from sim.objects import make_object
-    from sim.sensors import laser
 
-    obj = make_object("bottle")
-    cloud = laser(obj, 5000, rng=0)
-    pts = cloud.points[cloud.labels == obj.part_names.index("neck")]
+    rng = np.random.default_rng(0)
+    tapered = Superquadric([0.02, 0.03, 0.05], [0.5, 0.8], taper=[0.4, -0.3])
+    pts = tapered.sample_surface(800, rng) + rng.normal(scale=1e-3, size=(800, 3))
     straight = fit_superquadric_result(pts).superquadric
     w = np.ones(len(pts))
     sq, mode, known = D._fit_deformation(pts, straight, w, "auto", 1e-3, True, np.random.default_rng(0))

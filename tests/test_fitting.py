@@ -318,3 +318,37 @@ def test_final_distances_of_a_large_cloud_are_those_of_every_point():
     d = surface_distance(pts, res.superquadric, resolution=None, iterations=3)
     assert res.inlier_fraction > 0.95
     assert res.median_abs_distance == pytest.approx(np.median(np.abs(d)), rel=0.02)
+
+
+def _tube_wall(rng: np.random.Generator, radii, length: float, n: int = 1500) -> np.ndarray:
+    """Points on the side wall of an elliptic tube along z (no caps), 1 mm noise, metres."""
+    theta, z = rng.uniform(0, 2 * np.pi, n), rng.uniform(-length / 2, length / 2, n)
+    wall = np.column_stack([radii[0] * np.cos(theta), radii[1] * np.sin(theta), z])
+    turn = Rotation.random(random_state=rng).as_matrix()
+    return (wall + rng.normal(scale=1e-3, size=(n, 3))) @ turn.T
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_tube_seen_without_caps_is_as_long_as_its_points(seed):
+    """Nothing in the residuals of a capless wall bounds its length; the fit is cut to the points'
+    reach (flat ends) and fits the wall as closely."""
+    rng = np.random.default_rng(seed)
+    radii = (0.03, 0.03) if seed % 2 == 0 else (0.03, 0.018)
+    pts = _tube_wall(rng, radii, 0.10)
+    res = fit_superquadric_result(pts, rng=seed)
+    sq = res.superquadric
+    assert 2 * sq.scale.max() == pytest.approx(0.10, rel=0.25)
+    np.testing.assert_allclose(np.sort(sq.scale)[:2], np.sort(radii), rtol=0.1)
+    assert res.median_abs_distance < 1e-3  # 1 mm noise: a median |distance| of about 0.67 mm
+
+
+def test_surfaces_whose_ends_are_seen_are_not_trimmed():
+    """A closed cylinder, and the same seen from one side (half view), keep the plain fit."""
+    rng = np.random.default_rng(5)
+    sq = Superquadric([0.02, 0.03, 0.06], [0.2, 1.0], Rotation.random(random_state=rng).as_matrix())
+    whole = sq.sample_surface(1000, rng) + rng.normal(scale=1e-3, size=(1000, 3))
+    half = whole[whole @ sq.rotation[:, 2] > 0]
+    for pts in (whole, half):
+        trimmed = fit_superquadric_result(pts, rng=0).superquadric
+        plain = fit_superquadric_result(pts, rng=0, trim_unseen=False).superquadric
+        np.testing.assert_array_equal(trimmed.scale, plain.scale)

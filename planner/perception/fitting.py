@@ -15,6 +15,11 @@ Pipeline of :func:`fit_superquadric_result` (undeformed model, all in normalised
    closest points by tangent-plane steps from the radial foot point, implicit-function Jacobian),
    corrected for the outward bias that isotropic noise gives least squares on curved surfaces (with
    the noise sigma re-estimated on these distances: the bias grows with its square).
+5. When the points reach neither end of one of the fit's axes (a tube seen without its caps: nothing in
+   the residuals bounds its length, and the fit drifts long, to several times the points' extent),
+   it is refitted with that semi-axis cut to the points' reach and flat ends, and the shorter fit is
+   kept unless it explains the points worse by more than 0.05 nats a point (a residual spread ~5 %
+   larger).
 
 Every LM iteration re-weights the points by the EM step of a Gaussian-uniform mixture (EMS, Liu et
 al., CVPR 2022): an inlier's residual is Gaussian, an outlier is uniform over the cloud's bounding box.
@@ -78,6 +83,20 @@ _SIGMA_EM_ROUNDS = 3
 #: more than a bare mention") are a tie, which the smaller one wins (Solina and Bajcsy's preference for
 #: the least volume that explains the points): in a half view the points do not see the hidden side.
 _TIE_NATS = 1.0
+#: An axis of a fit is "unseen" when the inliers' reach along it (their ``_REACH_QUANTILE`` and
+#: 1 - ``_REACH_QUANTILE`` quantiles) stays within ``_UNSEEN`` of its semi-axis on both sides: no end
+#: of it is near the points (on a whole surface, or one seen from one side, an end is).
+_REACH_QUANTILE = 0.01
+_UNSEEN = 0.7
+#: The shorter refit of an unseen axis: it starts with flat ends (eps1; the axis relabelled z), its
+#: semi-axis may grow to this much beyond the points' reach, it runs this many radial LM iterations
+#: before the Euclidean ones, and it is kept unless it explains the points worse by more than
+#: ``_SHORTER_TOLERANCE`` nats a point (mixture likelihood; for Gaussian residuals, a residual spread
+#: about 5 % larger): the price of no longer claiming surface where nothing was seen.
+_FLAT_ENDS = 0.1
+_LENGTH_SLACK = 0.25
+_SHORTER_RADIAL_ITERATIONS = 6
+_SHORTER_TOLERANCE = 0.05
 
 
 @dataclass(frozen=True)
@@ -285,6 +304,7 @@ def fit_superquadric_result(
     noise_bias: bool = True,
     max_points: int = 2000,
     min_scale: float = 1e-3,
+    trim_unseen: bool = True,
 ) -> SuperquadricFit:
     """Fit a superquadric to points and report the fit's quality.
 
@@ -308,6 +328,10 @@ def fit_superquadric_result(
         max_points: the final fit uses a random subset of this many points when there are more
             (its accuracy no longer improves much, its cost keeps growing); all are scored.
         min_scale: smallest semi-axis, metres.
+        trim_unseen: when the points reach neither end of one of the fit's axes (a tube whose caps
+            were not seen: nothing in the residuals bounds its length, and the fit tends to drift
+            long), refit it with that length cut to the points' reach, and keep that fit if it
+            explains the points about as well (see ``_shorter_if_unseen``).
 
     Returns:
         A :class:`SuperquadricFit`.
@@ -328,6 +352,7 @@ def fit_superquadric_result(
         noise_bias=noise_bias,
         max_points=max_points,
         min_scale=min_scale,
+        trim_unseen=trim_unseen,
     )
 
 
@@ -345,6 +370,7 @@ def _fit_points(
     noise_bias: bool = True,
     max_points: int = 2000,
     min_scale: float = 1e-3,
+    trim_unseen: bool = True,
 ) -> SuperquadricFit:
     """:func:`fit_superquadric_result` (same options and defaults) of points (N, 3) float64 that
     ``as_points`` has already accepted, or a part of such a cloud (as in ``perceive``): validating
@@ -393,6 +419,12 @@ def _fit_points(
     best, w, r, bias = _euclidean_fit(
         final, best, model, scale_bounds, euclidean_iterations, noise_bias, feet
     )
+    if trim_unseen:
+        shorter = _shorter_if_unseen(
+            final, best, w, r + bias, model, scale_bounds, euclidean_iterations, noise_bias
+        )
+        if shorter is not None:
+            best, w, r, bias = shorter
     # Weights and distances of every point, without the noise-bias offset (a distance, whatever the
     # cloud's size): the final fit's own, and the others' where it used a subset.
     if chosen is None:
@@ -484,6 +516,45 @@ def _euclidean_fit(
         p, b, model, iterations=iterations, scale_bounds=scale_bounds, residual=residual, initial=(r, jac)
     )
     return b, w, r, bias
+
+
+def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
+    """The fit refitted with its length along an axis cut to the points' reach there, when neither end
+    of that axis is anywhere near the points (a tube whose caps were not seen: nothing in the residuals
+    bounds its length, and the fit drifts long) and the shorter one explains the points as well; None
+    otherwise. Returns what ``_euclidean_fit`` returns."""
+    inl = w[0] > 0.5
+    if inl.sum() < 10:
+        return None
+    q = _canonical(p[inl], b)[0]
+    lo, hi = np.quantile(q, [_REACH_QUANTILE, 1.0 - _REACH_QUANTILE], axis=0)
+    a = b.scale[0]
+    unseen = (hi < _UNSEEN * a) & (lo > -_UNSEEN * a)
+    if not unseen.any():
+        return None
+    k = int(np.argmax(np.where(unseen, a / np.maximum(hi - lo, 1e-12), 0.0)))
+    half = 0.5 * float(hi[k] - lo[k])
+    order = [(k + 1) % 3, (k + 2) % 3, k]  # the unseen axis becomes z, the one eps1 shapes the ends of
+    rot = b.rotation[0][:, order]
+    centre = b.centre[0] + b.rotation[0][:, k] * 0.5 * float(hi[k] + lo[k])
+    across = b.shape[0, 1] if k == 2 else b.shape[0, 0]
+    start = _Batch(
+        scale=np.array([[a[order[0]], a[order[1]], half]]),
+        shape=np.array([[_FLAT_ENDS, across]]),
+        rotation=rot[None],
+        centre=centre[None],
+        sigma=b.sigma.copy(),
+        w0=b.w0.copy(),
+    )
+    bounds = (scale_bounds[0], np.array([[scale_bounds[1], scale_bounds[1], half * (1.0 + _LENGTH_SLACK)]]))
+    start, _, _, _ = _lm(
+        p, start, model, iterations=_SHORTER_RADIAL_ITERATIONS, scale_bounds=bounds, tol=1e-6
+    )
+    feet = _foot_points(_canonical(p, start), start, 2)
+    out = _euclidean_fit(p, start, model, bounds, iterations, noise_bias, feet)
+    r_new = out[2] + out[3]
+    nll_old, nll_new = model.score(np.vstack([r, r_new]))  # both without their noise-bias offsets
+    return out if nll_new <= nll_old + _SHORTER_TOLERANCE * len(p) else None
 
 
 def _flat_box(pts: np.ndarray, min_scale: float) -> Superquadric | None:

@@ -54,7 +54,12 @@ EVAL_POINTS = 300
 TOLERANCE = 0.5
 #: Short LM schedule: a ranking fit, not the final one.
 _FIT_OPTIONS = dict(
-    subsample=100, search_iterations=6, refine_iterations=3, euclidean_iterations=1, noise_bias=False
+    subsample=100,
+    search_iterations=6,
+    refine_iterations=3,
+    euclidean_iterations=1,
+    noise_bias=False,
+    trim_unseen=False,
 )
 
 
