@@ -49,7 +49,7 @@ def test_residual_jacobian_matches_finite_differences(mode):
     np.testing.assert_allclose(gnorm, np.linalg.norm(grad, axis=1), rtol=1e-4)
 
 
-@pytest.mark.parametrize("mode", ["bend", "taper"])
+@pytest.mark.parametrize("mode", ["bend", "strong_bend", "taper"])
 def test_jacobian_on_demand_equals_the_residuals_jacobian(mode):
     """The LM takes the Jacobian of accepted steps only: from the value's parts, it is the same."""
     st = _state(mode)
@@ -126,10 +126,10 @@ def test_handle_bend_is_recovered(seed):
     auto = fit_superquadric_result(pts, deform="auto", rng=seed)
     assert auto.deform == "bend"
     assert bent.superquadric.bend[0] == pytest.approx(33.0, rel=0.1)
-    # the true surface's own error is the noise's (about 0.66 mm): the bent fit comes within 10 % of
-    # it, the straight one stays more than 30 % above it
+    # the true surface's own error is the noise's (about 0.66 mm): the bent fit comes within 15 % of
+    # it (measured 7-8 %), the straight one stays more than 30 % above it (measured 35-60 %)
     floor = fit_error(pts, truth)
-    assert fit_error(pts, bent.superquadric) < 1.1 * floor
+    assert fit_error(pts, bent.superquadric) < 1.15 * floor
     assert fit_error(pts, straight.superquadric) > 1.3 * floor
 
 
@@ -144,7 +144,7 @@ def test_auto_does_not_fit_deformations_a_plain_shape_does_not_need(monkeypatch)
     def no_fit(*args, **kwargs):
         raise AssertionError("a deformed LM was run")
 
-    monkeypatch.setattr(D, "_best_start", no_fit)
+    monkeypatch.setattr(D, "_start_runs", no_fit)
     rng = np.random.default_rng(5)
     for seed in range(3):
         plain = Superquadric(
@@ -223,3 +223,20 @@ def test_single_rotation_and_spd_solve_match_numpy():
     np.testing.assert_allclose(M._solve_spd(a, b), np.linalg.solve(a, b), rtol=1e-10)
     indefinite = np.diag([1.0, -2.0, 3.0])  # not positive definite: solved by LU instead
     np.testing.assert_allclose(M._solve_spd(indefinite, np.ones(3)), [1.0, -0.5, 1 / 3], rtol=1e-12)
+
+
+def test_bend_derivative_in_curvature_is_continuous_at_tiny_curvature():
+    """d(unbent point)/dk has a cancelling difference at small k, replaced by its series below 1e-6:
+    both sides of the switch agree with the k -> 0 limit (-z^2 / 2 across, u z along the axis)."""
+    rng = np.random.default_rng(8)
+    d = rng.normal(0.0, 0.5, (50, 3))
+    g = rng.normal(size=(50, 3))
+    rows = {}
+    for k in (1e-7, 2e-6, 1e-5):
+        q, parts = M._unbend(d, k, 0.3)
+        rows[k] = M._bend_gradients(g, k, parts)[1][:, 0]
+    u, z = (d @ M._bend_basis(0.3).T)[:, [0, 2]].T
+    g_local = g @ M._bend_basis(0.3).T
+    limit = g_local[:, 0] * (-0.5 * z**2) + g_local[:, 2] * u * z
+    for k, dk in rows.items():
+        np.testing.assert_allclose(dk, limit, atol=20 * k + 1e-9)

@@ -352,3 +352,16 @@ def test_surfaces_whose_ends_are_seen_are_not_trimmed():
         trimmed = fit_superquadric_result(pts, rng=0).superquadric
         plain = fit_superquadric_result(pts, rng=0, trim_unseen=False).superquadric
         np.testing.assert_array_equal(trimmed.scale, plain.scale)
+
+
+@pytest.mark.parametrize("seed", [0, 2, 4])
+def test_a_curved_sheet_is_not_cut_along_its_arc(seed):
+    """A 60 degree patch of a cylinder wall reaches no end of two axes; cutting it along its arc would
+    call a fifth of it outliers, and is refused: the fit is the one without the trim."""
+    rng = np.random.default_rng(seed)
+    t, z = rng.uniform(-np.pi / 6, np.pi / 6, 1500), rng.uniform(-0.02, 0.02, 1500)
+    sheet = np.column_stack([0.05 * np.cos(t), 0.05 * np.sin(t), z]) + rng.normal(scale=1e-3, size=(1500, 3))
+    sheet = sheet @ Rotation.random(random_state=seed).as_matrix().T
+    trimmed = fit_superquadric_result(sheet, rng=0).superquadric
+    plain = fit_superquadric_result(sheet, rng=0, trim_unseen=False).superquadric
+    np.testing.assert_array_equal(trimmed.scale, plain.scale)

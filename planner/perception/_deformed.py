@@ -109,7 +109,10 @@ def _bend_gradients(
     rho2 = u * u + z * z
     dh = (k * rho2 - u) / h
     dr_dk = (-rho2 - r * dh) / (1.0 + h)
-    dz_dk = (z / h2 - zq) / k
+    if abs(k) < 1e-6:  # the difference below cancels: its series, z' = z + k u z + k^2 (u^2 z - z^3 / 3)
+        dz_dk = u * z + 2.0 * k * (u * u * z - z**3 / 3.0)
+    else:
+        dz_dk = (z / h2 - zq) / k
     d_def = np.empty((len(g), 2))
     d_def[:, 0] = g0 * dr_dk + g2 * dz_dk
     # d/dalpha: the local point moves by (v, -u, 0) and the unbent one turns back with the basis.
@@ -190,10 +193,10 @@ def _residual(p: np.ndarray, st: _State, mode: str, *, jacobian: bool = True):
     return (r, *_residual_jacobian(p, st, mode, radial))
 
 
-def _residual_value(p: np.ndarray, st: _State, mode: str) -> tuple[np.ndarray, tuple[np.ndarray, _Radial]]:
-    """Radial residuals (N,) and what :func:`_residual_jacobian` needs of them (the points in the
-    posed frame (N, 3) and the undeformed :class:`_Radial`): the LM asks for the Jacobian of accepted
-    steps only."""
+def _residual_value(p: np.ndarray, st: _State, mode: str) -> tuple[np.ndarray, tuple]:
+    """Radial residuals (N,) and what :func:`_residual_jacobian` needs of them: the points in the
+    posed frame (N, 3), the undeformed :class:`_Radial` and, for a bend, what :func:`_unbend` keeps
+    for :func:`_bend_gradients` (else None). The LM asks for the Jacobian of accepted steps only."""
     d = (p - st.centre) @ st.rotation
     bent = None
     if mode == "bend":

@@ -118,7 +118,7 @@ def _evidence(p: np.ndarray, w: np.ndarray, st: _State) -> list[DeformationEvide
     # regressed on what is left (Frisch-Waugh-Lovell: the same fit and coefficients as the full design).
     unit = base / np.maximum(np.linalg.norm(base, axis=0), 1e-300)
     u, sv, _ = np.linalg.svd(unit, full_matrices=False)
-    cut = np.finfo(float).eps * (max(unit.shape) + 2) * sv[0]  # lstsq's rcond on the whole design
+    cut = np.finfo(float).eps * max(unit.shape[0], unit.shape[1] + 2) * sv[0]  # lstsq's default cut
     span = u[:, sv > cut]
     e_rest = e - span @ (span.T @ e)
     rss0 = max(float(e_rest @ e_rest), 1e-30)
@@ -127,8 +127,11 @@ def _evidence(p: np.ndarray, w: np.ndarray, st: _State) -> list[DeformationEvide
         norm = np.maximum(np.linalg.norm(feat, axis=0), 1e-300)
         rest = feat / norm
         rest = rest - span @ (span.T @ rest)
-        # (a column the undeformed ones already span is cut, as in the whole design)
-        coef, *_ = np.linalg.lstsq(rest, e_rest, rcond=cut / max(float(np.linalg.norm(rest)), 1e-300))
+        # What the undeformed columns leave of the mode's, with directions they (nearly) span cut at
+        # the same threshold as theirs (the whole design's rank cut).
+        u2, s2, vt2 = np.linalg.svd(rest, full_matrices=False)
+        keep = s2 > cut
+        coef = vt2[keep].T @ ((u2[:, keep].T @ e_rest) / s2[keep])
         res = e_rest - rest @ coef
         return max(float(res @ res), 1e-30), coef / norm
 
@@ -391,16 +394,10 @@ class _Support:
         return float(np.mean(d > self.radius))
 
 
-def _best_start(p, starts, noise, mode, scale_bounds, iterations, start_points: int = 250) -> _State:
-    """Each start for a third of the iterations on the first ``start_points`` of the (random)
-    subsample, first-order residuals; the best (median |residual|) for the rest on all of it, radial
-    residuals less the noise bias."""
-    run = _start_runs(p, starts, noise, mode, scale_bounds, iterations, start_points)
-    return _finish(p, run, mode, scale_bounds, iterations)
-
-
 def _start_runs(p, starts, noise, mode, scale_bounds, iterations, start_points: int = 250) -> tuple:
-    """The first third of :func:`_best_start`: the best of its starts' runs (state, noise, residuals)."""
+    """Each start for a third of the iterations on the first ``start_points`` of the (random)
+    subsample, first-order residuals; returns the best run (state, noise, residuals) by
+    :func:`_spread`."""
     first = max(1, iterations // 3)
     runs = []
     for st in starts:
@@ -417,8 +414,8 @@ def _spread(run: tuple) -> float:
 
 
 def _finish(p, run: tuple, mode, scale_bounds, iterations) -> _State:
-    """The rest of :func:`_best_start`: the run continued on all of ``p``, radial residuals less the
-    noise bias."""
+    """A start's run (of :func:`_start_runs`) continued for the rest of the iterations on all of ``p``,
+    radial residuals less the noise bias."""
     first = max(1, iterations // 3)
     st, nz, _ = run
     bias = _noise_bias_of(p, st, mode, nz.sigma)

@@ -97,6 +97,10 @@ _FLAT_ENDS = 0.1
 _LENGTH_SLACK = 0.25
 _SHORTER_RADIAL_ITERATIONS = 6
 _SHORTER_TOLERANCE = 0.05
+#: ... and it must keep the inliers: at most this share of the long fit's inlier weight may be lost
+#: (measured: capless tubes lose none, the daily objects' cut parts up to 3 %; cutting a curved sheet
+#: along its arc, which this must refuse, loses 5.5-19 %).
+_SHORTER_LOSS = 0.04
 
 
 @dataclass(frozen=True)
@@ -521,8 +525,11 @@ def _euclidean_fit(
 def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
     """The fit refitted with its length along an axis cut to the points' reach there, when neither end
     of that axis is anywhere near the points (a tube whose caps were not seen: nothing in the residuals
-    bounds its length, and the fit drifts long) and the shorter one explains the points as well; None
-    otherwise. Returns what ``_euclidean_fit`` returns."""
+    bounds its length, and the fit drifts long) and the shorter one explains the points about as well
+    (mixture likelihood within ``_SHORTER_TOLERANCE`` nats a point, inlier weight within
+    ``_SHORTER_LOSS``); None otherwise. When several axes are unseen (a curved sheet), only the one
+    the fit overshoots most is cut, once. ``r``: the fit's residuals (1, N) without the noise-bias
+    offset. Returns what ``_euclidean_fit`` returns."""
     inl = w[0] > 0.5
     if inl.sum() < 10:
         return None
@@ -552,9 +559,16 @@ def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
     )
     feet = _foot_points(_canonical(p, start), start, 2)
     out = _euclidean_fit(p, start, model, bounds, iterations, noise_bias, feet)
-    r_new = out[2] + out[3]
-    nll_old, nll_new = model.score(np.vstack([r, r_new]))  # both without their noise-bias offsets
-    return out if nll_new <= nll_old + _SHORTER_TOLERANCE * len(p) else None
+    both = np.vstack([r, out[2] + out[3]])  # both without their noise-bias offsets
+    nll_old, nll_new = model.score(both)
+    # The score re-estimates the outlier share too: a shorter fit of a curved sheet could stay within
+    # the tolerance by calling points outliers. It must keep the points the long one explains.
+    sigma, w0 = model.em(
+        both, np.maximum(np.sqrt(np.mean(both**2, axis=1)), model.sigma_min), b.w0.repeat(2), 5
+    )
+    inl_old, inl_new = model.weights(both, sigma, w0, nll=False)[0].sum(axis=1)
+    kept = nll_new <= nll_old + _SHORTER_TOLERANCE * len(p) and inl_new >= (1.0 - _SHORTER_LOSS) * inl_old
+    return out if kept else None
 
 
 def _flat_box(pts: np.ndarray, min_scale: float) -> Superquadric | None:
