@@ -43,7 +43,8 @@ def perceive(
         deform: superquadric deformations to fit on every part ("none", "taper", "bend" or "auto"; see
             ``fit_superquadric_result``). ``None`` (default): "auto" on every part but the largest,
             "none" on the largest, so that handles can come out bent (the paper's bent cylinder)
-            while the body's fit stays cheap; each deformation tried costs ~15 ms a part.
+            while the body's fit stays cheap; a part whose score test warrants a deformation costs
+            ~10 ms more.
 
     Returns:
         The :class:`ObjectModel`, parts ordered by point count, largest first.
