@@ -462,58 +462,56 @@ def surface_distance(
         (N,) metres.
     """
     p = np.asarray(points, dtype=np.float64)
+    e1 = sq.shape[0]
     if resolution is None and not sq.is_deformed:
-        return _undeformed_distance(p, sq, iterations)
+        # The same steps in the canonical frame, a rigid motion away (the same distances), cheaper.
+        q = (p - sq.translation) @ sq.rotation
+        lf_p, _ = sq._log_f(q, gradient=False)
+        start = q * np.exp(-0.5 * e1 * lf_p)[:, None]
+
+        def project_c(x: np.ndarray) -> np.ndarray:
+            return x * np.exp(-0.5 * e1 * sq._log_f(x, gradient=False)[0])[:, None]
+
+        def normals_c(s: np.ndarray) -> np.ndarray:
+            g = sq._log_f(s)[1]
+            return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+
+        dist = _refined_distance(
+            q, start, np.linalg.norm(q - start, axis=1), normals_c, project_c, iterations
+        )
+        return np.where(lf_p > 0, dist, -dist)
+
+    def project(x: np.ndarray) -> np.ndarray:
+        q = sq.to_canonical(x)
+        return sq.from_canonical(q * np.exp(-0.5 * e1 * sq._log_f(q, gradient=False)[0])[:, None])
+
     if resolution is None:
-        q = sq.to_canonical(p)
-        lf, _ = sq._log_f(q, gradient=False)
-        best = sq.from_canonical(q * np.exp(-0.5 * sq.shape[0] * lf)[:, None])
+        best = project(p)
         best_d = np.linalg.norm(p - best, axis=1)
     else:
         verts = sq.from_canonical(sq._canonical_mesh_vertices(resolution, 2 * resolution))
         best_d, idx = cKDTree(verts).query(p)
         best = verts[idx]
-    s, step = best, np.ones(len(p))
-    e1 = sq.shape[0]
-    for _ in range(iterations):
-        n = sq.normals(s)
-        off = p - s
-        s_t = s + step[:, None] * (off - np.sum(off * n, axis=1, keepdims=True) * n)
-        q = sq.to_canonical(s_t)
-        lf, _ = sq._log_f(q, gradient=False)
-        s_new = sq.from_canonical(q * np.exp(-0.5 * e1 * lf)[:, None])
-        d_new = np.linalg.norm(p - s_new, axis=1)
-        better = d_new < best_d
-        # Where the step made things worse (sharp edges), go back to the best point and halve it.
-        best = np.where(better[:, None], s_new, best)
-        best_d = np.where(better, d_new, best_d)
-        step = np.where(better, np.minimum(1.0, 2.0 * step), 0.5 * step)
-        s = best
-    dist = best_d
+    dist = _refined_distance(p, best, best_d, sq.normals, project, iterations)
     lf_p, _ = sq._log_f(sq.to_canonical(p), gradient=False)
     return np.where(lf_p > 0, dist, -dist)
 
 
-def _undeformed_distance(p: np.ndarray, sq: Superquadric, iterations: int) -> np.ndarray:
-    """:func:`surface_distance` from the radial foot points for an undeformed superquadric: the same
-    steps, taken in its canonical frame (a rigid motion away, so distances are the same there)."""
-    q = (p - sq.translation) @ sq.rotation
-    e1 = sq.shape[0]
-    lf_p, _ = sq._log_f(q, gradient=False)
-    best = q * np.exp(-0.5 * e1 * lf_p)[:, None]
-    best_d = np.linalg.norm(q - best, axis=1)
-    s, step = best, np.ones(len(q))
+def _refined_distance(p, best, best_d, normals, project, iterations: int) -> np.ndarray:
+    """:func:`surface_distance`'s refinement in whatever frame p (N, 3) is given: from surface points
+    ``best`` (N, 3) at distances ``best_d`` (N,), steps to the foot point on the tangent plane
+    (``normals(s)``: unit normals at surface points) re-projected radially onto the surface
+    (``project``); a step that makes a point no nearer is undone and halved (sharp edges). Returns the
+    distances (N,), never below the true ones (they are to surface points)."""
+    s, step = best, np.ones(len(p))
     for _ in range(iterations):
-        _, g = sq._log_f(s)
-        n = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
-        off = q - s
-        s_t = s + step[:, None] * (off - np.sum(off * n, axis=1, keepdims=True) * n)
-        lf, _ = sq._log_f(s_t, gradient=False)
-        s_new = s_t * np.exp(-0.5 * e1 * lf)[:, None]
-        d_new = np.linalg.norm(q - s_new, axis=1)
+        n = normals(s)
+        off = p - s
+        s_new = project(s + step[:, None] * (off - np.sum(off * n, axis=1, keepdims=True) * n))
+        d_new = np.linalg.norm(p - s_new, axis=1)
         better = d_new < best_d
         best = np.where(better[:, None], s_new, best)
         best_d = np.where(better, d_new, best_d)
         step = np.where(better, np.minimum(1.0, 2.0 * step), 0.5 * step)
         s = best
-    return np.where(lf_p > 0, best_d, -best_d)
+    return best_d
