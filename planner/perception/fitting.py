@@ -540,7 +540,7 @@ def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
     if not unseen.any():
         return None
     k = int(np.argmax(np.where(unseen, a / np.maximum(hi - lo, 1e-12), 0.0)))
-    half = 0.5 * float(hi[k] - lo[k])
+    half = max(0.5 * float(hi[k] - lo[k]), scale_bounds[0])
     order = [(k + 1) % 3, (k + 2) % 3, k]  # the unseen axis becomes z, the one eps1 shapes the ends of
     rot = b.rotation[0][:, order]
     centre = b.centre[0] + b.rotation[0][:, k] * 0.5 * float(hi[k] + lo[k])
