@@ -162,13 +162,14 @@ def _cross(u: np.ndarray, v: np.ndarray, out: np.ndarray) -> np.ndarray:
 def _residual(
     p: np.ndarray, b: _Batch, *, jacobian: bool | str
 ) -> tuple[np.ndarray, np.ndarray | Callable[..., np.ndarray] | None]:
-    """Radial residuals (H, N) of points p (N, 3) and, optionally, the Jacobian (H, N, 11).
+    """Radial residuals (H, N) of points p (N, 3) (or (H, N, 3), each hypothesis its own) and,
+    optionally, the Jacobian (H, N, 11).
 
     Jacobian columns: d/d scale (3), d/d shape (2), d/d local rotation vector (3), d/d centre (3).
     ``jacobian="deferred"`` returns, instead of the Jacobian, a function of hypothesis indices (or a
     slice) that gives their rows of it: the LM needs those of accepted steps only.
     """
-    q = (p[None] - b.centre[:, None, :]) @ b.rotation
+    q = _canonical(p, b)
     t = _log_f(q, b)
     e1 = b.shape[:, 0:1]
     norm_q = np.sqrt(_sum3(q * q))
@@ -274,8 +275,8 @@ def _take_feet(feet: tuple[np.ndarray, _LogF, np.ndarray], idx) -> tuple[np.ndar
 
 
 def _canonical(p: np.ndarray, b: _Batch) -> np.ndarray:
-    """Points (N, 3) in each hypothesis' canonical frame, (H, N, 3)."""
-    return (p[None] - b.centre[:, None, :]) @ b.rotation
+    """Points (N, 3), or each hypothesis' own (H, N, 3), in each hypothesis' canonical frame, (H, N, 3)."""
+    return ((p[None] if p.ndim == 2 else p) - b.centre[:, None, :]) @ b.rotation
 
 
 def _euclidean_residual(

@@ -57,7 +57,7 @@ def _lm(
         cost_t = (w * r_t**2).sum(axis=1)
         ok = cost_t < cost
         lam = _clip(np.where(ok, lam * 0.3, lam * 10.0), 1e-9, 1e9)
-        done = (ok & (cost - cost_t <= tol * cost)) | (cost <= 1e-24 * p.shape[0]) | (lam >= 1e8)
+        done = (ok & (cost - cost_t <= tol * cost)) | (cost <= 1e-24 * p.shape[-2]) | (lam >= 1e8)
         stop = bool(done.all()) or it == iterations - 1
         need_jac = return_jacobian or not stop  # else no step follows that would use it
         if ok.all():

@@ -239,25 +239,68 @@ def _switched(b: _Batch) -> _Batch:
 
 
 def _search(
-    sub: np.ndarray, starts: _Batch, model: _OutlierModel, scale_bounds, iterations: int, keep: int
-) -> _Batch:
-    """Successive halving over hypotheses on a subsample; returns the best (a batch of one)."""
+    sub: np.ndarray,
+    starts: _Batch,
+    model: _OutlierModel,
+    scale_bounds,
+    iterations: int,
+    keep: int,
+    owner=None,
+) -> tuple[_Batch, np.ndarray]:
+    """Successive halving over hypotheses on a subsample; returns the best of each cloud (a batch of
+    one a cloud) and their owners. ``owner`` (H,): the cloud of every start when several are fitted
+    side by side (``sub`` then (H, N, 3), ``model`` and ``scale_bounds`` per row), else None."""
+    owner = np.zeros(len(starts.scale), dtype=np.int64) if owner is None else owner
     short = max(1, iterations // 3)
     b, nll, _, r, jac = _lm(
         sub, starts, model, iterations=short, scale_bounds=scale_bounds, tol=1e-4, return_jacobian=True
     )
-    kept = np.argsort(nll)[:keep]
+    kept = _best_of_each(nll, owner, keep)
     b, nll, _, _ = _lm(
-        sub,
+        _rows(sub, kept),
         b.take(kept),
-        model,
+        _model_rows(model, kept),
         iterations=iterations - short,
-        scale_bounds=scale_bounds,
+        scale_bounds=_bound_rows(scale_bounds, kept),
         tol=1e-4,
         initial=(r[kept], jac[kept]),
     )
-    best = b.take([int(np.argmin(nll))])
-    return best
+    best = _best_of_each(nll, owner[kept], 1)
+    return b.take(best), owner[kept][best]
+
+
+def _best_of_each(values: np.ndarray, owner: np.ndarray, count: int) -> np.ndarray:
+    """Indices of the ``count`` smallest values (H,) of every owner, owners in order."""
+    if not owner.any():  # one cloud
+        return np.argsort(values)[:count]
+    out = []
+    for c in np.unique(owner):
+        idx = np.flatnonzero(owner == c)
+        out.append(idx[np.argsort(values[idx])[:count]])
+    return np.concatenate(out)
+
+
+def _rows(p: np.ndarray, idx) -> np.ndarray:
+    """Points of the hypotheses ``idx``: shared points (N, 3) as they are, per-row ones (H, N, 3) taken."""
+    return p if p.ndim == 2 else p[idx]
+
+
+def _model_rows(model: _OutlierModel, idx) -> _OutlierModel:
+    """The outlier model of the hypotheses ``idx`` (per-row volumes and areas taken)."""
+    if np.ndim(model.box_volume) == 0 and np.ndim(model.surface_area) == 0:
+        return model
+    return replace(
+        model,
+        box_volume=np.asarray(model.box_volume)[idx] if np.ndim(model.box_volume) else model.box_volume,
+        surface_area=np.asarray(model.surface_area)[idx]
+        if np.ndim(model.surface_area)
+        else model.surface_area,
+    )
+
+
+def _bound_rows(bounds, idx):
+    """Scale bounds of the hypotheses ``idx`` (per-row (H, 1) bounds taken)."""
+    return tuple(x if np.ndim(x) == 0 else x[idx] for x in bounds)
 
 
 def _permuted(b: _Batch, shift: int) -> _Batch:
@@ -386,43 +429,88 @@ def _fit_points(
     if flat is not None:
         return _report(flat, np.ones(len(pts)), surface_distance(pts, flat, resolution=64), "none")
 
-    # Work in normalised units: centred on the centroid, unit RMS radius.
-    origin = pts.mean(axis=0)
-    unit = float(np.sqrt(np.mean(np.sum((pts - origin) ** 2, axis=1))))
-    p = (pts - origin) / unit
-    lo, hi = p.min(axis=0), p.max(axis=0)
-    scale_bounds = (min_scale / unit, 2.0 * float(np.max(hi - lo)))
-    sub = _dense_sample(p, subsample, gen)
-    starts = _hypotheses(sub, scale_bounds)
-    model = _OutlierModel(
-        box_volume=float(np.prod(np.maximum(hi - lo, scale_bounds[0]))),
-        surface_area=float(_ellipsoid_area(starts.scale[:1])[0]),
-        sigma_min=2e-3,
-        enabled=outliers,
+    cloud = _prepare(pts, gen, subsample, max_points, min_scale)
+    (core,) = _fit_core(
+        [cloud], outliers, search_iterations, keep, refine_iterations, euclidean_iterations, noise_bias
+    )
+    return _finish(
+        pts, cloud, core, gen, deform, outliers, min_scale, euclidean_iterations, noise_bias, trim_unseen
     )
 
-    n_mid = int(1.5 * subsample)
-    mid = p if len(p) <= n_mid else p[gen.choice(len(p), size=n_mid, replace=False)]
-    best = _search(sub, starts, model, scale_bounds, search_iterations, keep)
-    model = replace(model, surface_area=float(_ellipsoid_area(best.scale)[0]))
-    # The best hypothesis and its switched and permuted twins are refined side by side, and told apart
-    # by the (near-)Euclidean likelihood: the radial one can prefer the wrong twin of a boxy shape.
-    cands = _concat(best, _switched(best), _permuted(best, 1), _permuted(best, 2))
-    cands, _, _, _ = _lm(mid, cands, model, iterations=refine_iterations, scale_bounds=scale_bounds, tol=1e-6)
-    r_mid, _ = _euclidean_residual(mid, cands, jacobian=False)
-    best = cands.take(_contenders(model.score(r_mid)))
-    model = replace(model, surface_area=float(_ellipsoid_area(best.scale[:1])[0]))
-    chosen = None if len(p) <= max_points else gen.choice(len(p), size=max_points, replace=False)
-    final = p if chosen is None else p[chosen]
-    feet = _foot_points(_canonical(final, best), best, 2)
-    if len(best.scale) > 1:  # close twins, told apart by the likelihood of all points
-        r_f, _ = _euclidean_residual(final, best, jacobian=False, feet=feet)
-        i = _likelier_or_smaller(model.score(r_f), best.scale)
-        best, feet = best.take([i]), _take_feet(feet, [i])
-        model = replace(model, surface_area=float(_ellipsoid_area(best.scale)[0]))
-    best, w, r, bias = _euclidean_fit(
-        final, best, model, scale_bounds, euclidean_iterations, noise_bias, feet
-    )
+
+def _fit_many(
+    clouds: list[np.ndarray],
+    *,
+    rng: np.random.Generator,
+    max_points: int,
+    trim_unseen: bool = True,
+    **options,
+) -> list[SuperquadricFit | None]:
+    """Undeformed :func:`fit_superquadric_result` of several clouds (each (N, 3) float64), the clouds
+    of equal sizes fitted side by side (one LM over all their hypotheses): each result is the one a fit
+    of that cloud alone with the same generator, in the same order, would give. None for a cloud that
+    ``as_points`` refuses (too few or degenerate points)."""
+    subsample = options.get("subsample", 200)
+    min_scale = options.get("min_scale", 1e-3)
+    core_options = {
+        k: options.get(k, d)
+        for k, d in (
+            ("search_iterations", 9),
+            ("keep", 1),
+            ("refine_iterations", 6),
+            ("euclidean_iterations", 3),
+            ("noise_bias", True),
+        )
+    }
+    outliers = options.get("outliers", True)
+    out: list = [None] * len(clouds)
+    ready = {}  # sizes -> [(index, points, cloud)]
+    for i, pts in enumerate(clouds):
+        try:
+            pts = as_points(pts)
+        except ValueError:
+            continue
+        flat = _flat_box(pts, min_scale)
+        if flat is not None:
+            out[i] = _report(flat, np.ones(len(pts)), surface_distance(pts, flat, resolution=64), "none")
+            continue
+        cloud = _prepare(pts, rng, subsample, max_points, min_scale)
+        ready.setdefault((len(cloud.sub), len(cloud.mid), len(cloud.final)), []).append((i, pts, cloud))
+    for group in ready.values():
+        cores = _fit_core([c for _, _, c in group], outliers, **core_options)
+        for (i, pts, cloud), core in zip(group, cores, strict=True):
+            out[i] = _finish(
+                pts,
+                cloud,
+                core,
+                rng,
+                "none",
+                outliers,
+                min_scale,
+                core_options["euclidean_iterations"],
+                core_options["noise_bias"],
+                trim_unseen,
+            )
+    return out
+
+
+def _finish(
+    pts: np.ndarray,
+    cloud: _Cloud,
+    core: tuple,
+    gen: np.random.Generator,
+    deform: str,
+    outliers: bool,
+    min_scale: float,
+    euclidean_iterations: int,
+    noise_bias: bool,
+    trim_unseen: bool,
+) -> SuperquadricFit:
+    """Step 5 of the module docstring, the weights and distances of every point, the deformation, and
+    the report, from a cloud's :func:`_fit_core` result."""
+    best, w, r, bias, model = core
+    p, chosen, final, scale_bounds = cloud.p, cloud.chosen, cloud.final, cloud.bounds
+    origin, unit = cloud.origin, cloud.unit
     if trim_unseen:
         shorter = _shorter_if_unseen(
             final, best, w, r + bias, model, scale_bounds, euclidean_iterations, noise_bias
@@ -459,6 +547,123 @@ def _fit_points(
     return _report(sq, weights, distances, fitted)
 
 
+@dataclass
+class _Cloud:
+    """One cloud ready for :func:`_fit_core`, in normalised units (centred on its centroid, unit RMS
+    radius): the points, the dense subsample that ranks the starts, the larger one that tells twins
+    apart, the final fit's points (a random subset of ``max_points`` when there are more: ``chosen``),
+    the scale bounds and the bounding box's volume."""
+
+    p: np.ndarray
+    origin: np.ndarray
+    unit: float
+    sub: np.ndarray
+    mid: np.ndarray
+    chosen: np.ndarray | None
+    final: np.ndarray
+    bounds: tuple[float, float]
+    box_volume: float
+
+
+def _prepare(
+    pts: np.ndarray, gen: np.random.Generator, subsample: int, max_points: int, min_scale: float
+) -> _Cloud:
+    origin = pts.mean(axis=0)
+    unit = float(np.sqrt(np.mean(np.sum((pts - origin) ** 2, axis=1))))
+    p = (pts - origin) / unit
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    bounds = (min_scale / unit, 2.0 * float(np.max(hi - lo)))
+    sub = _dense_sample(p, subsample, gen)
+    n_mid = int(1.5 * subsample)
+    mid = p if len(p) <= n_mid else p[gen.choice(len(p), size=n_mid, replace=False)]
+    chosen = None if len(p) <= max_points else gen.choice(len(p), size=max_points, replace=False)
+    final = p if chosen is None else p[chosen]
+    box_volume = float(np.prod(np.maximum(hi - lo, bounds[0])))
+    return _Cloud(p, origin, unit, sub, mid, chosen, final, bounds, box_volume)
+
+
+def _fit_core(
+    clouds: list[_Cloud],
+    outliers: bool,
+    search_iterations: int,
+    keep: int,
+    refine_iterations: int,
+    euclidean_iterations: int,
+    noise_bias: bool,
+) -> list[tuple[_Batch, np.ndarray, np.ndarray, np.ndarray | float, _OutlierModel]]:
+    """Steps 2-4 of the module docstring for one cloud, or for several side by side (one LM over all
+    their hypotheses: the per-iteration overhead is shared; their ``sub``, ``mid`` and ``final``
+    must then have the same sizes). Each cloud's result is what it would be alone.
+
+    Returns, per cloud: the fit (a batch of one), the weights (1, N) and residuals (1, N) of its
+    final points (less the noise bias), the noise bias, and its outlier model.
+    """
+    n = len(clouds)
+    volume = np.array([c.box_volume for c in clouds])
+    lo = np.array([c.bounds[0] for c in clouds])
+    hi = np.array([c.bounds[1] for c in clouds])
+
+    def setup(owner: np.ndarray, area: np.ndarray) -> tuple[_OutlierModel, tuple]:
+        """Outlier model and scale bounds of rows owned by ``owner`` (H,), areas by cloud."""
+        if n == 1:
+            return _OutlierModel(float(volume[0]), float(area[0]), 2e-3, outliers), clouds[0].bounds
+        return _OutlierModel(volume[owner], area[owner], 2e-3, outliers), (lo[owner, None], hi[owner, None])
+
+    def points(name: str, owner: np.ndarray) -> np.ndarray:
+        return getattr(clouds[0], name) if n == 1 else np.stack([getattr(c, name) for c in clouds])[owner]
+
+    starts = [_hypotheses(c.sub, c.bounds) for c in clouds]
+    owner = np.repeat(np.arange(n), [len(s.scale) for s in starts])
+    model, bounds = setup(owner, np.array([float(_ellipsoid_area(s.scale[:1])[0]) for s in starts]))
+    best, own = _search(
+        points("sub", owner),
+        starts[0] if n == 1 else _concat(*starts),
+        model,
+        bounds,
+        search_iterations,
+        keep,
+        owner if n > 1 else None,
+    )
+    # The best hypothesis and its switched and permuted twins are refined side by side, and told apart
+    # by the (near-)Euclidean likelihood: the radial one can prefer the wrong twin of a boxy shape.
+    cands = _concat(best, _switched(best), _permuted(best, 1), _permuted(best, 2))
+    own = np.tile(own, 4)
+    model, bounds = setup(own, _ellipsoid_area(best.scale))
+    mid = points("mid", own)
+    cands, _, _, _ = _lm(mid, cands, model, iterations=refine_iterations, scale_bounds=bounds, tol=1e-6)
+    r_mid, _ = _euclidean_residual(mid, cands, jacobian=False)
+    picked = _contenders(model.score(r_mid), own)
+    best, own = cands.take(picked), own[picked]
+    first = np.flatnonzero(np.r_[True, own[1:] != own[:-1]])  # each cloud's likelier contender
+    model, bounds = setup(own, _ellipsoid_area(best.scale[first]))
+    final = points("final", own)
+    feet = _foot_points(_canonical(final, best), best, 2)
+    if len(best.scale) > n:  # close twins, told apart by the likelihood of all points
+        r_f, _ = _euclidean_residual(final, best, jacobian=False, feet=feet)
+        nll = model.score(r_f)
+        pick = []
+        for c in range(n):
+            idx = np.flatnonzero(own == c)
+            pick.append(
+                int(idx[_likelier_or_smaller(nll[idx], best.scale[idx])]) if len(idx) > 1 else int(idx[0])
+            )
+        best, feet, own = best.take(pick), _take_feet(feet, pick), own[pick]
+        model, bounds = setup(own, _ellipsoid_area(best.scale))
+        final = points("final", own)
+    area = _ellipsoid_area(best.scale) if n > 1 else np.array([model.surface_area])
+    best, w, r, bias = _euclidean_fit(final, best, model, bounds, euclidean_iterations, noise_bias, feet)
+    return [
+        (
+            best.take([c]),
+            w[c : c + 1],
+            r[c : c + 1],
+            bias if np.ndim(bias) == 0 else bias[c : c + 1],
+            _OutlierModel(float(volume[c]), float(area[c]), 2e-3, outliers),
+        )
+        for c in range(n)
+    ]
+
+
 def _distances(pts: np.ndarray, sq: Superquadric, known: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
     """Euclidean distances (N,) of points (N, 3) to a superquadric, metres, with those the deformation
     fit already measured (indices, distances) filled in."""
@@ -474,12 +679,17 @@ def _distances(pts: np.ndarray, sq: Superquadric, known: tuple[np.ndarray, np.nd
     return out
 
 
-def _contenders(nll: np.ndarray) -> np.ndarray:
+def _contenders(nll: np.ndarray, owner: np.ndarray | None = None) -> np.ndarray:
     """Indices of the twins still in the running, best first: the best by the NLL (H,) of the
-    subsample, and the runner-up too if it is within ``_TWIN_MARGIN`` nats of it."""
-    order = np.argsort(nll)
-    close = len(order) > 1 and nll[order[1]] - nll[order[0]] < _TWIN_MARGIN
-    return order[: 2 if close else 1]
+    subsample, and the runner-up too if it is within ``_TWIN_MARGIN`` nats of it; of every owner
+    (H,) in turn, if given."""
+    if owner is None or not owner.any():
+        order = np.argsort(nll)
+        close = len(order) > 1 and nll[order[1]] - nll[order[0]] < _TWIN_MARGIN
+        return order[: 2 if close else 1]
+    return np.concatenate(
+        [idx[_contenders(nll[idx])] for idx in (np.flatnonzero(owner == c) for c in np.unique(owner))]
+    )
 
 
 def _likelier_or_smaller(nll: np.ndarray, scale: np.ndarray) -> int:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import norm
 
-from planner.perception.fitting import fit_superquadric_result
+from planner.perception.fitting import _fit_many, fit_superquadric_result
 from planner.perception.superquadric import Superquadric, surface_distance
 
 __all__ = [
@@ -78,28 +78,50 @@ class _Fits:
     def members(self, group: frozenset) -> np.ndarray:
         return np.flatnonzero(np.isin(self.labels, list(group)))
 
+    def _subsample(self, group: frozenset) -> np.ndarray:
+        idx = self.members(group)
+        if len(idx) > FIT_POINTS:
+            idx = self.gen.choice(idx, FIT_POINTS, replace=False)
+        return self.points[idx]
+
     def fit(self, group: frozenset) -> Superquadric | None:
         if group not in self.sq:
-            idx = self.members(group)
-            if len(idx) > FIT_POINTS:
-                idx = self.gen.choice(idx, FIT_POINTS, replace=False)
             try:
                 self.sq[group] = fit_superquadric_result(
-                    self.points[idx], rng=self.gen, max_points=FIT_POINTS, **_FIT_OPTIONS
+                    self._subsample(group), rng=self.gen, max_points=FIT_POINTS, **_FIT_OPTIONS
                 ).superquadric
             except ValueError:  # too few or degenerate points: no model, no merge on this evidence
                 self.sq[group] = None
         return self.sq[group]
 
-    def error(self, group: frozenset, seg: int) -> float:
-        """``QUANTILE`` of the distances (metres) of segment ``seg``'s points to the fit of ``group``."""
-        if (group, seg) in self.errors:
-            return self.errors[group, seg]
+    def fit_many(self, groups: list[frozenset], evals: list[int | None] | None = None) -> None:
+        """Fit the groups not yet fitted side by side (:func:`fitting._fit_many`), with the same results
+        and random draws as :meth:`fit` of each in turn; ``evals``: the segment whose evaluation subset
+        :meth:`error` would draw before each group's fit (None: none)."""
+        todo, clouds = [], []
+        for j, group in enumerate(groups):
+            if evals is not None and evals[j] is not None:
+                self._evaluation(evals[j])
+            if group not in self.sq and group not in todo:
+                todo.append(group)
+                clouds.append(self._subsample(group))
+        fitted = _fit_many(clouds, rng=self.gen, max_points=FIT_POINTS, **_FIT_OPTIONS)
+        for group, res in zip(todo, fitted, strict=True):
+            self.sq[group] = None if res is None else res.superquadric
+
+    def _evaluation(self, seg: int) -> np.ndarray:
         if seg not in self.eval:
             idx = np.flatnonzero(self.labels == seg)
             if len(idx) > EVAL_POINTS:
                 idx = self.gen.choice(idx, EVAL_POINTS, replace=False)
             self.eval[seg] = self.points[idx]
+        return self.eval[seg]
+
+    def error(self, group: frozenset, seg: int) -> float:
+        """``QUANTILE`` of the distances (metres) of segment ``seg``'s points to the fit of ``group``."""
+        if (group, seg) in self.errors:
+            return self.errors[group, seg]
+        self._evaluation(seg)
         sq = self.fit(group)
         if sq is None:
             error = np.inf
@@ -114,8 +136,10 @@ class _Fits:
     def residual_noise(self) -> float:
         """Noise (metres) read off every segment's own fit: 1.4826 x the median distance of its points to
         it, pooled over the segments (the sigma of Gaussian noise about a fit that is right)."""
-        for seg in np.unique(self.labels):
-            self.error(frozenset([int(seg)]), int(seg))  # fits the segment and measures its points
+        segs = [int(s) for s in np.unique(self.labels)]
+        self.fit_many([frozenset([s]) for s in segs], evals=segs)
+        for seg in segs:
+            self.error(frozenset([seg]), seg)  # measures the segment's points against its fit
         d = list(self.own.values())
         return 1.4826 * float(np.median(np.concatenate(d))) if d else 0.0
 
@@ -137,6 +161,7 @@ def union_excess(
     """
     fits = _Fits(points, np.asarray(labels), gen)
     union = frozenset([0, 1])
+    fits.fit_many([frozenset([0]), frozenset([1]), union], evals=[0, 1, None])
     own = [max(fits.error(frozenset([s]), s), _PERFECT * sigma) for s in (0, 1)]
     excess = max(fits.error(union, s) - own[s] for s in (0, 1))
     return excess / sigma, max(own) / sigma
@@ -195,12 +220,19 @@ def merge_geons(
     done = []
     while adjacent:
         best = None
+        if noise_from_fits:  # every segment is measured and fitted: a round's new unions are its only draws
+            fits.fit_many(
+                [
+                    groups[a] | groups[b]
+                    for a, b in sorted(adjacent)
+                    if groups[a] | groups[b] not in fits.sq and not _minority(fits, groups[a], groups[b])
+                ]
+            )
         for a, b in sorted(adjacent):
             union = groups[a] | groups[b]
-            if union not in fits.sq:
+            if union not in fits.sq and _minority(fits, groups[a], groups[b]):
                 na, nb = len(fits.members(groups[a])), len(fits.members(groups[b]))
-                if min(na, nb) < MINORITY * (na + nb):  # the union's fit is the majority's fit
-                    fits.sq[union] = fits.fit(groups[a] if na >= nb else groups[b])
+                fits.sq[union] = fits.fit(groups[a] if na >= nb else groups[b])  # the majority's fit
             excess = max(
                 max(fits.error(union, s) - max(fits.error(groups[g], s), _PERFECT * sigma) for s in groups[g])
                 for g in (a, b)
@@ -219,6 +251,12 @@ def merge_geons(
     if fits_out is not None:
         fits_out.update({g: fits.fit(members) for g, members in groups.items()})
     return {s: g for g, members in groups.items() for s in members}, done
+
+
+def _minority(fits: _Fits, a: frozenset, b: frozenset) -> bool:
+    """Whether one of two groups has under ``MINORITY`` of their union's points."""
+    na, nb = len(fits.members(a)), len(fits.members(b))
+    return min(na, nb) < MINORITY * (na + nb)
 
 
 def refine_boundaries(
@@ -261,6 +299,7 @@ def refine_boundaries(
         return labels, 0
     fits = _Fits(reps, labels, gen)
     known = superquadrics or {}
+    fits.fit_many([frozenset([int(s)]) for s in ids if int(s) not in known])
     sqs = [known[int(s)] if int(s) in known else fits.fit(frozenset([int(s)])) for s in ids]
     if fits_out is not None:
         fits_out.update({int(s): sq for s, sq in zip(ids, sqs, strict=True)})

@@ -19,7 +19,8 @@ class _OutlierModel:
     Attributes:
         box_volume: volume of the cloud's bounding box, normalised units cubed.
         surface_area: area the inliers spread over, normalised units squared; one value for all
-            hypotheses, so that their likelihoods differ by their residuals only.
+            hypotheses of a cloud, so that their likelihoods differ by their residuals only.
+        Both are floats, or arrays (H,) when hypotheses of several clouds are fitted side by side.
         sigma_min: floor of the inlier residual's standard deviation, normalised units.
         enabled: if False every point is an inlier.
     """
@@ -33,12 +34,11 @@ class _OutlierModel:
         """E-step: inlier probabilities (H, N) and the mixture's negative log-likelihood (H,) (None
         unless ``nll``: the LM's iterations need the weights only)."""
         s = sigma[:, None]
-        p_in = (
-            (1.0 - w0[:, None]) * np.exp(-0.5 * (r / s) ** 2) / (np.sqrt(2 * np.pi) * s * self.surface_area)
-        )
+        area, volume = _column(self.surface_area), _column(self.box_volume)
+        p_in = (1.0 - w0[:, None]) * np.exp(-0.5 * (r / s) ** 2) / (np.sqrt(2 * np.pi) * s * area)
         if not self.enabled:
             return np.ones_like(r), -np.log(np.maximum(p_in, 1e-300)).sum(axis=1) if nll else None
-        p_out = w0[:, None] / self.box_volume
+        p_out = w0[:, None] / volume
         total = p_in + p_out
         return p_in / total, -np.log(total).sum(axis=1) if nll else None
 
@@ -69,6 +69,11 @@ class _OutlierModel:
         sigma = np.sqrt(sse / np.maximum(w.sum(axis=1), 1e-12))
         w0 = np.minimum(np.maximum(1.0 - w.mean(axis=1), 1e-3), 0.5) if self.enabled else np.zeros(len(r))
         return np.maximum(sigma, self.sigma_min), w0
+
+
+def _column(x):
+    """A per-hypothesis value (H,) as a column (H, 1) against (H, N) residuals; a scalar as it is."""
+    return x if np.ndim(x) == 0 else np.asarray(x)[:, None]
 
 
 def _ellipsoid_area(scale: np.ndarray) -> np.ndarray:
