@@ -19,6 +19,7 @@ def _lm(
     tol: float = 1e-8,
     initial: tuple[np.ndarray, np.ndarray] | None = None,
     return_jacobian: bool = False,
+    owner: np.ndarray | None = None,
 ) -> (
     tuple[_Batch, np.ndarray, np.ndarray, np.ndarray]
     | tuple[_Batch, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -31,6 +32,10 @@ def _lm(
     ``residual(p, b, jacobian=...)`` must accept ``jacobian="deferred"`` (see ``_batch._residual``):
     the Jacobian is evaluated for accepted steps only, and not after the last one.
 
+    ``owner`` (H,): the cloud of every hypothesis when several clouds are fitted side by side; a
+    cloud's hypotheses stop (and stay as they are) at the iteration where they would stop alone, so
+    that each cloud's result is the one it would get alone.
+
     Returns the batch (with its noise model), the mixture NLL (H,), the weights (H, N) and the
     residuals (H, N); with ``return_jacobian`` also the Jacobian (H, N, 11) there (to start a
     continuation on the same points as ``initial``).
@@ -41,10 +46,16 @@ def _lm(
     w0 = np.where(np.isnan(b.w0), 0.1, b.w0) if model.enabled else np.zeros(h)
     lam = np.full(h, 1e-3)
     eye = np.eye(11)
+    several = owner is not None and owner.any()
+    active = np.ones(h, dtype=bool)  # hypotheses of clouds still iterating
     for it in range(iterations):
         w, _ = model.weights(r, sigma, w0, nll=False)
         cost = (w * r**2).sum(axis=1)
-        sigma, w0 = model.update(r, w, cost)
+        if several and not active.all():
+            sigma_new, w0_new = model.update(r, w, cost)
+            sigma, w0 = np.where(active, sigma_new, sigma), np.where(active, w0_new, w0)
+        else:
+            sigma, w0 = model.update(r, w, cost)
         jw = jac * w[..., None]
         jwt = np.swapaxes(jw, 1, 2)
         jtj = jwt @ jac
@@ -55,10 +66,20 @@ def _lm(
         trial = _step(b, delta, scale_bounds)
         r_t, jac_rows = residual(p, trial, jacobian="deferred")
         cost_t = (w * r_t**2).sum(axis=1)
-        ok = cost_t < cost
+        ok = (cost_t < cost) & active
         lam = _clip(np.where(ok, lam * 0.3, lam * 10.0), 1e-9, 1e9)
         done = (ok & (cost - cost_t <= tol * cost)) | (cost <= 1e-24 * p.shape[-2]) | (lam >= 1e8)
-        stop = bool(done.all()) or it == iterations - 1
+        if several:  # a cloud stops when all its hypotheses are done, as it would alone
+            finished = np.zeros(h, dtype=bool)
+            for c in np.unique(owner[active]):
+                rows = active & (owner == c)
+                if done[rows].all():
+                    finished |= rows
+            stopping_now = finished
+            stop = bool((active & ~finished).sum() == 0) or it == iterations - 1
+        else:
+            stopping_now = None
+            stop = bool(done.all()) or it == iterations - 1
         need_jac = return_jacobian or not stop  # else no step follows that would use it
         if ok.all():
             b, r = trial, r_t
@@ -72,6 +93,8 @@ def _lm(
                 jac[idx] = jac_rows(idx)
         if stop:
             break
+        if stopping_now is not None:
+            active &= ~stopping_now
     w, nll = model.weights(r, sigma, w0)
     b.sigma, b.w0 = sigma, w0
     return (b, nll, w, r, jac) if return_jacobian else (b, nll, w, r)

@@ -253,7 +253,14 @@ def _search(
     owner = np.zeros(len(starts.scale), dtype=np.int64) if owner is None else owner
     short = max(1, iterations // 3)
     b, nll, _, r, jac = _lm(
-        sub, starts, model, iterations=short, scale_bounds=scale_bounds, tol=1e-4, return_jacobian=True
+        sub,
+        starts,
+        model,
+        iterations=short,
+        scale_bounds=scale_bounds,
+        tol=1e-4,
+        return_jacobian=True,
+        owner=owner,
     )
     kept = _best_of_each(nll, owner, keep)
     b, nll, _, _ = _lm(
@@ -264,6 +271,7 @@ def _search(
         scale_bounds=_bound_rows(scale_bounds, kept),
         tol=1e-4,
         initial=(r[kept], jac[kept]),
+        owner=owner[kept],
     )
     best = _best_of_each(nll, owner[kept], 1)
     return b.take(best), owner[kept][best]
@@ -441,57 +449,84 @@ def _fit_points(
 def _fit_many(
     clouds: list[np.ndarray],
     *,
-    rng: np.random.Generator,
-    max_points: int,
+    rng: np.random.Generator | list[np.random.Generator],
+    deform: str | list[str] = "none",
+    max_points: int = 2000,
     trim_unseen: bool = True,
+    validated: bool = False,
     **options,
 ) -> list[SuperquadricFit | None]:
-    """Undeformed :func:`fit_superquadric_result` of several clouds (each (N, 3) float64), the clouds
-    of equal sizes fitted side by side (one LM over all their hypotheses): each result is the one a fit
-    of that cloud alone with the same generator, in the same order, would give. None for a cloud that
-    ``as_points`` refuses (too few or degenerate points)."""
+    """:func:`fit_superquadric_result` of several clouds (each (N, 3) float64), side by side where they
+    can be (one LM over all their hypotheses: the search and twins of clouds whose subsamples have the
+    same sizes, the final fits of those whose final points do): each result is the one a fit of that
+    cloud alone would give, with the same generator (``rng``: one a cloud, or one shared in the clouds'
+    order, then with ``deform="none"`` only: a deformation fit draws after every cloud's subsamples) and
+    ``deform`` (one, or one a cloud). None for a cloud that ``as_points`` refuses; ``validated``:
+    the clouds are parts of a cloud ``as_points`` accepted and are taken as they are (see
+    :func:`_fit_points`)."""
+    n = len(clouds)
+    gens = rng if isinstance(rng, list) else [rng] * n
+    modes = deform if isinstance(deform, list) else [deform] * n
+    if not isinstance(rng, list) and any(m != "none" for m in modes):
+        raise InputError("deformation fits of several clouds need one generator a cloud")
+    for m in modes:
+        if m not in DEFORM_MODES:
+            raise InputError(f"deform must be one of {DEFORM_MODES}; got {m!r}")
     subsample = options.get("subsample", 200)
     min_scale = options.get("min_scale", 1e-3)
-    core_options = {
-        k: options.get(k, d)
-        for k, d in (
-            ("search_iterations", 9),
-            ("keep", 1),
-            ("refine_iterations", 6),
-            ("euclidean_iterations", 3),
-            ("noise_bias", True),
-        )
-    }
     outliers = options.get("outliers", True)
-    out: list = [None] * len(clouds)
-    ready = {}  # sizes -> [(index, points, cloud)]
+    iterations = {
+        k: options.get(k, d) for k, d in (("search_iterations", 9), ("keep", 1), ("refine_iterations", 6))
+    }
+    euclidean_iterations = options.get("euclidean_iterations", 3)
+    noise_bias = options.get("noise_bias", True)
+    out: list = [None] * n
+    ready = []  # (index, points, cloud)
     for i, pts in enumerate(clouds):
-        try:
-            pts = as_points(pts)
-        except ValueError:
-            continue
+        if not validated:
+            try:
+                pts = as_points(pts)
+            except ValueError:
+                continue
         flat = _flat_box(pts, min_scale)
         if flat is not None:
             out[i] = _report(flat, np.ones(len(pts)), surface_distance(pts, flat, resolution=64), "none")
             continue
-        cloud = _prepare(pts, rng, subsample, max_points, min_scale)
-        ready.setdefault((len(cloud.sub), len(cloud.mid), len(cloud.final)), []).append((i, pts, cloud))
-    for group in ready.values():
-        cores = _fit_core([c for _, _, c in group], outliers, **core_options)
+        ready.append((i, pts, _prepare(pts, gens[i], subsample, max_points, min_scale)))
+    contenders = {}
+    for group in _same_sizes(ready, lambda c: (len(c.sub), len(c.mid))):
+        ranked = _rank([c for _, _, c in group], outliers, **iterations)
+        contenders.update({i: b for (i, _, _), b in zip(group, ranked, strict=True)})
+    for group in _same_sizes(ready, lambda c: len(c.final)):
+        cores = _final(
+            [c for _, _, c in group],
+            [contenders[i] for i, _, _ in group],
+            outliers,
+            euclidean_iterations,
+            noise_bias,
+        )
         for (i, pts, cloud), core in zip(group, cores, strict=True):
             out[i] = _finish(
                 pts,
                 cloud,
                 core,
-                rng,
-                "none",
+                gens[i],
+                modes[i],
                 outliers,
                 min_scale,
-                core_options["euclidean_iterations"],
-                core_options["noise_bias"],
+                euclidean_iterations,
+                noise_bias,
                 trim_unseen,
             )
     return out
+
+
+def _same_sizes(ready: list, key) -> list[list]:
+    """``ready`` (index, points, cloud) grouped by ``key(cloud)``, in order of first appearance."""
+    groups: dict = {}
+    for item in ready:
+        groups.setdefault(key(item[2]), []).append(item)
+    return list(groups.values())
 
 
 def _finish(
@@ -593,30 +628,44 @@ def _fit_core(
 ) -> list[tuple[_Batch, np.ndarray, np.ndarray, np.ndarray | float, _OutlierModel]]:
     """Steps 2-4 of the module docstring for one cloud, or for several side by side (one LM over all
     their hypotheses: the per-iteration overhead is shared; their ``sub``, ``mid`` and ``final``
-    must then have the same sizes). Each cloud's result is what it would be alone.
+    must then have the same sizes). Each cloud's result is what it would be alone: see
+    :func:`_final` for what it returns."""
+    contenders = _rank(clouds, outliers, search_iterations, keep, refine_iterations)
+    return _final(clouds, contenders, outliers, euclidean_iterations, noise_bias)
 
-    Returns, per cloud: the fit (a batch of one), the weights (1, N) and residuals (1, N) of its
-    final points (less the noise bias), the noise bias, and its outlier model.
-    """
-    n = len(clouds)
+
+def _setup(
+    clouds: list[_Cloud], owner: np.ndarray, area: np.ndarray, outliers: bool
+) -> tuple[_OutlierModel, tuple]:
+    """Outlier model and scale bounds of hypotheses owned by ``owner`` (H,) (cloud indices), the
+    inliers' areas by cloud; scalars for one cloud."""
+    if len(clouds) == 1:
+        c = clouds[0]
+        return _OutlierModel(c.box_volume, float(area[0]), 2e-3, outliers), c.bounds
     volume = np.array([c.box_volume for c in clouds])
-    lo = np.array([c.bounds[0] for c in clouds])
-    hi = np.array([c.bounds[1] for c in clouds])
+    lo, hi = (np.array([c.bounds[i] for c in clouds]) for i in (0, 1))
+    return _OutlierModel(volume[owner], area[owner], 2e-3, outliers), (lo[owner, None], hi[owner, None])
 
-    def setup(owner: np.ndarray, area: np.ndarray) -> tuple[_OutlierModel, tuple]:
-        """Outlier model and scale bounds of rows owned by ``owner`` (H,), areas by cloud."""
-        if n == 1:
-            return _OutlierModel(float(volume[0]), float(area[0]), 2e-3, outliers), clouds[0].bounds
-        return _OutlierModel(volume[owner], area[owner], 2e-3, outliers), (lo[owner, None], hi[owner, None])
 
-    def points(name: str, owner: np.ndarray) -> np.ndarray:
-        return getattr(clouds[0], name) if n == 1 else np.stack([getattr(c, name) for c in clouds])[owner]
+def _points(clouds: list[_Cloud], name: str, owner: np.ndarray) -> np.ndarray:
+    """The clouds' ``name`` points of every hypothesis (H, N, 3), or one cloud's (N, 3)."""
+    return (
+        getattr(clouds[0], name) if len(clouds) == 1 else np.stack([getattr(c, name) for c in clouds])[owner]
+    )
 
+
+def _rank(
+    clouds: list[_Cloud], outliers: bool, search_iterations: int, keep: int, refine_iterations: int
+) -> list[_Batch]:
+    """Steps 2-3: the search, and the twins refined and ranked; returns every cloud's contenders
+    (one or two, best first). The clouds' ``sub`` and ``mid`` must have the same sizes."""
+    n = len(clouds)
     starts = [_hypotheses(c.sub, c.bounds) for c in clouds]
     owner = np.repeat(np.arange(n), [len(s.scale) for s in starts])
-    model, bounds = setup(owner, np.array([float(_ellipsoid_area(s.scale[:1])[0]) for s in starts]))
+    area = np.array([float(_ellipsoid_area(s.scale[:1])[0]) for s in starts])
+    model, bounds = _setup(clouds, owner, area, outliers)
     best, own = _search(
-        points("sub", owner),
+        _points(clouds, "sub", owner),
         starts[0] if n == 1 else _concat(*starts),
         model,
         bounds,
@@ -628,15 +677,36 @@ def _fit_core(
     # by the (near-)Euclidean likelihood: the radial one can prefer the wrong twin of a boxy shape.
     cands = _concat(best, _switched(best), _permuted(best, 1), _permuted(best, 2))
     own = np.tile(own, 4)
-    model, bounds = setup(own, _ellipsoid_area(best.scale))
-    mid = points("mid", own)
-    cands, _, _, _ = _lm(mid, cands, model, iterations=refine_iterations, scale_bounds=bounds, tol=1e-6)
+    model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), outliers)
+    mid = _points(clouds, "mid", own)
+    cands, _, _, _ = _lm(
+        mid, cands, model, iterations=refine_iterations, scale_bounds=bounds, tol=1e-6, owner=own
+    )
     r_mid, _ = _euclidean_residual(mid, cands, jacobian=False)
     picked = _contenders(model.score(r_mid), own)
     best, own = cands.take(picked), own[picked]
+    return [best.take(np.flatnonzero(own == c)) for c in range(n)]
+
+
+def _final(
+    clouds: list[_Cloud],
+    contenders: list[_Batch],
+    outliers: bool,
+    euclidean_iterations: int,
+    noise_bias: bool,
+) -> list[tuple[_Batch, np.ndarray, np.ndarray, np.ndarray | float, _OutlierModel]]:
+    """Step 4 from every cloud's contenders: close twins told apart on the final points, then the
+    Euclidean fit. The clouds' ``final`` must have the same sizes.
+
+    Returns, per cloud: the fit (a batch of one), the weights (1, N) and residuals (1, N) of its
+    final points (less the noise bias), the noise bias, and its outlier model.
+    """
+    n = len(clouds)
+    best = contenders[0] if n == 1 else _concat(*contenders)
+    own = np.repeat(np.arange(n), [len(c.scale) for c in contenders])
     first = np.flatnonzero(np.r_[True, own[1:] != own[:-1]])  # each cloud's likelier contender
-    model, bounds = setup(own, _ellipsoid_area(best.scale[first]))
-    final = points("final", own)
+    model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale[first]), outliers)
+    final = _points(clouds, "final", own)
     feet = _foot_points(_canonical(final, best), best, 2)
     if len(best.scale) > n:  # close twins, told apart by the likelihood of all points
         r_f, _ = _euclidean_residual(final, best, jacobian=False, feet=feet)
@@ -648,17 +718,19 @@ def _fit_core(
                 int(idx[_likelier_or_smaller(nll[idx], best.scale[idx])]) if len(idx) > 1 else int(idx[0])
             )
         best, feet, own = best.take(pick), _take_feet(feet, pick), own[pick]
-        model, bounds = setup(own, _ellipsoid_area(best.scale))
-        final = points("final", own)
+        model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), outliers)
+        final = _points(clouds, "final", own)
     area = _ellipsoid_area(best.scale) if n > 1 else np.array([model.surface_area])
-    best, w, r, bias = _euclidean_fit(final, best, model, bounds, euclidean_iterations, noise_bias, feet)
+    best, w, r, bias = _euclidean_fit(
+        final, best, model, bounds, euclidean_iterations, noise_bias, feet, owner=own
+    )
     return [
         (
             best.take([c]),
             w[c : c + 1],
             r[c : c + 1],
             bias if np.ndim(bias) == 0 else bias[c : c + 1],
-            _OutlierModel(float(volume[c]), float(area[c]), 2e-3, outliers),
+            _OutlierModel(clouds[c].box_volume, float(area[c]), 2e-3, outliers),
         )
         for c in range(n)
     ]
@@ -708,8 +780,10 @@ def _euclidean_fit(
     iterations: int,
     noise_bias: bool,
     feet: tuple[np.ndarray, _LogF, np.ndarray],
+    owner: np.ndarray | None = None,
 ) -> tuple[_Batch, np.ndarray, np.ndarray, np.ndarray | float]:
-    """The final LM of a batch of one on (near-)Euclidean distances to points p (N, 3), from its foot
+    """The final LM of a batch of one (or one a cloud, ``owner`` as in ``_lm``) on (near-)Euclidean
+    distances to points p (N, 3) (or (H, N, 3)), from its foot
     points ``feet`` (``_foot_points(_canonical(p, b), b, 2)``); returns it with the weights (1, N) and
     residuals (1, N) there, and the noise bias (1, N) (or 0.0) that these residuals have had taken off.
 
@@ -727,7 +801,14 @@ def _euclidean_fit(
         residual = partial(_euclidean_residual, bias=bias)
         r = r - bias
     b, _, w, r = _lm(
-        p, b, model, iterations=iterations, scale_bounds=scale_bounds, residual=residual, initial=(r, jac)
+        p,
+        b,
+        model,
+        iterations=iterations,
+        scale_bounds=scale_bounds,
+        residual=residual,
+        initial=(r, jac),
+        owner=owner,
     )
     return b, w, r, bias
 

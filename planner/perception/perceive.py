@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from planner.perception.fitting import _fit_points
+from planner.perception.fitting import _fit_many
 from planner.perception.model import ObjectModel, Part
 from planner.perception.occupancy import OccupancyGrid
 from planner.perception.points import as_points
@@ -75,16 +75,17 @@ def perceive(
     for new, old in enumerate(ids):
         relabel[labels == old] = new
 
-    fits, fit_errors, part_points, part_indices = [], [], [], []
-    for new in range(len(ids)):
-        idx = np.flatnonzero(relabel == new)
-        p = pts[idx]
-        mode = part_deformation(new, deform)
-        fit = _fit_points(p, rng=fit_rng, deform=mode)
-        fits.append(fit.superquadric)
-        fit_errors.append(fit.median_abs_distance)
-        part_points.append(p)
-        part_indices.append(idx)
+    # The parts are fitted side by side (each with its own generator: the same fits as one by one).
+    part_indices = [np.flatnonzero(relabel == new) for new in range(len(ids))]
+    part_points = [pts[idx] for idx in part_indices]
+    results = _fit_many(
+        part_points,
+        rng=fit_rng.spawn(len(ids)),
+        deform=[part_deformation(new, deform) for new in range(len(ids))],
+        validated=True,
+    )
+    fits = [res.superquadric for res in results]
+    fit_errors = [res.median_abs_distance for res in results]
     timings["fit"] = 1000 * (time.perf_counter() - t2)
 
     primitives = [classify_primitive(sq) for sq in fits]
