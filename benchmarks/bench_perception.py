@@ -10,8 +10,9 @@ all objects. Target (issue 2, item 3): median <= 100 ms on one core. Run it with
 (default: perceive's own policy, bend/taper-capable fits on the smaller parts).
 
 ``fit min`` is the steady figure for before/after comparisons on a shared machine: the parts that
-perceive fitted, each fitted again ``--fit-passes`` times with the same options, the fastest pass of
-each part summed per object (0 passes: not measured).
+perceive fitted, each fitted again ``--fit-passes`` times with the same options, one by one (perceive
+fits them side by side, which is faster), the fastest pass of each part summed per object (0 passes:
+not measured).
 """
 
 from __future__ import annotations

@@ -365,3 +365,44 @@ def test_a_curved_sheet_is_not_cut_along_its_arc(seed):
     trimmed = fit_superquadric_result(sheet, rng=0).superquadric
     plain = fit_superquadric_result(sheet, rng=0, trim_unseen=False).superquadric
     np.testing.assert_array_equal(trimmed.scale, plain.scale)
+
+
+def _same_fit(a, b) -> None:
+    for name in ("scale", "shape", "rotation", "translation", "taper", "bend"):
+        np.testing.assert_array_equal(getattr(a.superquadric, name), getattr(b.superquadric, name))
+    assert (a.median_abs_distance, a.inlier_fraction, a.deform) == (
+        b.median_abs_distance,
+        b.inlier_fraction,
+        b.deform,
+    )
+
+
+def test_clouds_fitted_side_by_side_get_the_fits_they_get_alone():
+    """``_fit_many`` runs one LM over the hypotheses of several clouds: each cloud's fit, deformed or
+    not, equals its own fit with the same generator, whatever it is batched with (clouds of other
+    sizes are fitted in their own batches)."""
+    from planner.perception.fitting import _fit_many, _fit_points
+
+    rng = np.random.default_rng(30)
+    clouds = []
+    for n in (400, 400, 1200, 150, 400):
+        truth = random_superquadric(rng)
+        clouds.append(truth.sample_surface(n, rng) + rng.normal(scale=1e-3, size=(n, 3)))
+    clouds.append(_tube_wall(rng, (0.03, 0.02), 0.08, n=400))  # the capless cut, in a batch
+    modes = ["none", "auto", "none", "taper", "auto", "none"]
+    alone = [
+        _fit_points(c, rng=np.random.default_rng(i), deform=m)
+        for i, (c, m) in enumerate(zip(clouds, modes, strict=True))
+    ]
+    batched = _fit_many(clouds, rng=[np.random.default_rng(i) for i in range(len(clouds))], deform=modes)
+    for a, b in zip(alone, batched, strict=True):
+        _same_fit(a, b)
+    # One shared generator, in the clouds' order (undeformed fits only).
+    shared_alone = np.random.default_rng(7)
+    alone = [fit_superquadric_result(c, rng=shared_alone) for c in clouds]
+    shared = np.random.default_rng(7)
+    for a, b in zip(alone, _fit_many(clouds, rng=shared), strict=True):
+        _same_fit(a, b)
+    assert shared.integers(1 << 30) == shared_alone.integers(1 << 30)  # the same draws
+    with pytest.raises(InputError):
+        _fit_many(clouds, rng=shared, deform="auto")

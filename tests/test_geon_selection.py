@@ -129,3 +129,24 @@ def test_noise_from_fits_still_keeps_a_stick_and_a_ball_apart():
             pts, labels, {(0, 1)}, SIGMA, np.random.default_rng(seed), noise_from_fits=True
         )
         assert mapping[0] != mapping[1], seed
+
+
+def test_fits_of_several_groups_at_once_are_those_of_one_at_a_time():
+    """``_Fits.fit_many`` fits side by side, with the draws and results of :meth:`_Fits.fit` in turn
+    (evaluation subsets drawn where ``error`` would draw them)."""
+    from planner.perception.geon_selection import _Fits
+
+    rng = np.random.default_rng(40)
+    p, labels = _stick_and_ball(rng)
+    labels = labels + 2 * (p[:, 2] > 0.005)  # four segments
+    groups = [frozenset([s]) for s in range(4)] + [frozenset([0, 1])]
+    one, many = _Fits(p, labels, np.random.default_rng(3)), _Fits(p, labels, np.random.default_rng(3))
+    for g, s in zip(groups, [0, 1, 2, 3, None], strict=True):
+        if s is not None:
+            one.error(g, s)
+        one.fit(g)
+    many.fit_many(groups, evals=[0, 1, 2, 3, None])
+    for g in groups:
+        np.testing.assert_array_equal(one.sq[g].scale, many.sq[g].scale)
+        np.testing.assert_array_equal(one.sq[g].rotation, many.sq[g].rotation)
+    assert one.gen.integers(1 << 30) == many.gen.integers(1 << 30)
