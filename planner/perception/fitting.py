@@ -21,6 +21,11 @@ Pipeline of :func:`fit_superquadric_result` (undeformed model, all in normalised
    kept unless it explains the points worse by more than 0.05 nats a point (a residual spread ~5 %
    larger).
 
+Several clouds can be fitted side by side (``_fit_many``: an object's parts in ``perceive``, the
+segments a ranking step compares): one LM runs over all their hypotheses, each cloud's stopping where
+it would stop alone, so that every fit is the one it would get alone; the per-iteration overhead,
+most of a small fit's cost, is shared.
+
 Every LM iteration re-weights the points by the EM step of a Gaussian-uniform mixture (EMS, Liu et
 al., CVPR 2022): an inlier's residual is Gaussian, an outlier is uniform over the cloud's bounding box.
 Tapering and bending (``deform``) are added afterwards by :mod:`planner.perception.deformation`
