@@ -406,3 +406,5 @@ def test_clouds_fitted_side_by_side_get_the_fits_they_get_alone():
     assert shared.integers(1 << 30) == shared_alone.integers(1 << 30)  # the same draws
     with pytest.raises(InputError):
         _fit_many(clouds, rng=shared, deform="auto")
+    with pytest.raises(TypeError):
+        _fit_many(clouds, rng=shared, search_iteration=3)  # a misspelt option

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from shapes import box_surface_points
 
+from planner.perception.fitting import fit_superquadric_result
 from planner.perception.geon_selection import TOLERANCE, fit_noise, merge_geons, union_excess
 
 SIGMA = 0.001
@@ -150,3 +151,18 @@ def test_fits_of_several_groups_at_once_are_those_of_one_at_a_time():
         np.testing.assert_array_equal(one.sq[g].scale, many.sq[g].scale)
         np.testing.assert_array_equal(one.sq[g].rotation, many.sq[g].rotation)
     assert one.gen.integers(1 << 30) == many.gen.integers(1 << 30)
+
+
+def test_ranking_fits_draw_nothing_of_their_own():
+    """``_Fits.fit_many`` draws every group's subsample first; that gives the draws of one fit at a
+    time only while a ranking fit of ``FIT_POINTS`` points draws nothing itself (its dense subsample,
+    its twins' points and its final points are then all of them)."""
+    from planner.perception.geon_selection import _FIT_OPTIONS, FIT_POINTS
+
+    assert FIT_POINTS <= int(1.5 * _FIT_OPTIONS["subsample"])
+    rng = np.random.default_rng(41)
+    p = _box(rng, FIT_POINTS, [0.03, 0.02, 0.01])
+    gen = np.random.default_rng(5)
+    state = gen.bit_generator.state
+    fit_superquadric_result(p, rng=gen, max_points=FIT_POINTS, **_FIT_OPTIONS)
+    assert gen.bit_generator.state == state

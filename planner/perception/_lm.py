@@ -14,7 +14,7 @@ def _lm(
     model: _OutlierModel,
     *,
     iterations: int,
-    scale_bounds: tuple[float, float],
+    scale_bounds: tuple,
     residual=_residual,
     tol: float = 1e-8,
     initial: tuple[np.ndarray, np.ndarray] | None = None,
@@ -24,7 +24,8 @@ def _lm(
     tuple[_Batch, np.ndarray, np.ndarray, np.ndarray]
     | tuple[_Batch, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 ):
-    """Weighted LM with EM re-weighting each iteration, all hypotheses at once.
+    """Weighted LM with EM re-weighting each iteration, all hypotheses at once. ``scale_bounds``: the
+    (lower, upper) semi-axes, floats or arrays broadcasting against the scales (H, 3) (per row, per axis).
 
     The noise model (sigma, w0) starts from the batch's where known (so that a later stage does not
     first take the outliers for inliers), else from the residuals' RMS and w0 = 0.1. ``initial``:

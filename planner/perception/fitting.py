@@ -454,7 +454,7 @@ def _fit_points(
 def _fit_many(
     clouds: list[np.ndarray],
     *,
-    rng: np.random.Generator | list[np.random.Generator],
+    rng: np.random.Generator | int | None | list[np.random.Generator],
     deform: str | list[str] = "none",
     max_points: int = 2000,
     trim_unseen: bool = True,
@@ -469,7 +469,12 @@ def _fit_many(
     ``deform`` (one, or one a cloud). None for a cloud that ``as_points`` refuses; ``validated``:
     the clouds are parts of a cloud ``as_points`` accepted and are taken as they are (see
     :func:`_fit_points`)."""
+    unknown = set(options) - _FIT_OPTION_NAMES
+    if unknown:
+        raise TypeError(f"_fit_many() got unexpected options {sorted(unknown)}")
     n = len(clouds)
+    if not isinstance(rng, list) and not isinstance(rng, np.random.Generator):
+        rng = np.random.default_rng(0 if rng is None else rng)
     gens = rng if isinstance(rng, list) else [rng] * n
     modes = deform if isinstance(deform, list) else [deform] * n
     if not isinstance(rng, list) and any(m != "none" for m in modes):
@@ -524,6 +529,22 @@ def _fit_many(
                 trim_unseen,
             )
     return out
+
+
+#: The fit options ``_fit_many`` passes on (those of ``_fit_points`` but the generator, the deformation,
+#: ``max_points`` and ``trim_unseen``, which it takes itself).
+_FIT_OPTION_NAMES = frozenset(
+    {
+        "outliers",
+        "subsample",
+        "search_iterations",
+        "keep",
+        "refine_iterations",
+        "euclidean_iterations",
+        "noise_bias",
+        "min_scale",
+    }
+)
 
 
 def _same_sizes(ready: list, key) -> list[list]:
@@ -787,8 +808,8 @@ def _euclidean_fit(
     feet: tuple[np.ndarray, _LogF, np.ndarray],
     owner: np.ndarray | None = None,
 ) -> tuple[_Batch, np.ndarray, np.ndarray, np.ndarray | float]:
-    """The final LM of a batch of one (or one a cloud, ``owner`` as in ``_lm``) on (near-)Euclidean
-    distances to points p (N, 3) (or (H, N, 3)), from its foot
+    """The final LM of a batch of one (or of one a cloud, ``owner`` as in ``_lm``; the (1, N) shapes
+    below are then (H, N)) on (near-)Euclidean distances to points p (N, 3) (or (H, N, 3)), from its foot
     points ``feet`` (``_foot_points(_canonical(p, b), b, 2)``); returns it with the weights (1, N) and
     residuals (1, N) there, and the noise bias (1, N) (or 0.0) that these residuals have had taken off.
 

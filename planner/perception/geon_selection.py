@@ -97,7 +97,11 @@ class _Fits:
     def fit_many(self, groups: list[frozenset], evals: list[int | None] | None = None) -> None:
         """Fit the groups not yet fitted side by side (:func:`fitting._fit_many`), with the same results
         and random draws as :meth:`fit` of each in turn; ``evals``: the segment whose evaluation subset
-        :meth:`error` would draw before each group's fit (None: none)."""
+        :meth:`error` would draw before each group's fit (None: none).
+
+        The draws are the same because a ranking fit of at most ``FIT_POINTS`` points draws nothing of
+        its own (``FIT_POINTS`` is at most 1.5 times its ``subsample`` and its ``max_points``; a test
+        holds this): all the draws are the groups' subsamples, here drawn first, in turn."""
         todo, clouds = [], []
         for j, group in enumerate(groups):
             if evals is not None and evals[j] is not None:
@@ -105,7 +109,17 @@ class _Fits:
             if group not in self.sq and group not in todo:
                 todo.append(group)
                 clouds.append(self._subsample(group))
-        fitted = _fit_many(clouds, rng=self.gen, max_points=FIT_POINTS, **_FIT_OPTIONS)
+        try:
+            fitted = _fit_many(clouds, rng=self.gen, max_points=FIT_POINTS, **_FIT_OPTIONS)
+        except ValueError:  # one cloud's fit failed: each alone, as :meth:`fit` would (they draw nothing)
+            fitted = []
+            for cloud in clouds:
+                try:
+                    fitted.append(
+                        fit_superquadric_result(cloud, rng=self.gen, max_points=FIT_POINTS, **_FIT_OPTIONS)
+                    )
+                except ValueError:
+                    fitted.append(None)
         for group, res in zip(todo, fitted, strict=True):
             self.sq[group] = None if res is None else res.superquadric
 

@@ -25,8 +25,8 @@ class _OutlierModel:
         enabled: if False every point is an inlier.
     """
 
-    box_volume: float
-    surface_area: float
+    box_volume: float | np.ndarray
+    surface_area: float | np.ndarray
     sigma_min: float
     enabled: bool
 
