@@ -176,8 +176,11 @@ def test_geon_options_keep_a_box_whole():
 
 def test_convex_mode_finds_bottle_necks():
     """The built-in bottle (neck 10-15 mm radius between a shoulder and a cap, 1 mm laser noise), five
-    variants x two clouds: the convexity cue alone leaves the neck split between body and cap in about
-    half of them; the waist cue finds it in more, on average much better, without costing the body."""
+    variants x six clouds: the convexity cue alone finds the neck (IoU > 0.5) in about a third of them;
+    the waist cue finds it in more and on average better, without costing the body. Measured: neck IoU
+    0.41 against 0.30 (found in 14 clouds against 8) with manifold3d 4.0's variant meshes, 0.45
+    against 0.30 (16 against 10) with 3.5's; the effect varies with the sampled clouds (on the first
+    two clouds a variant it was +0.22 with 3.5, +0.15 with 4.0), so the test takes thirty."""
     from benchmarks.bench_segmentation import part_ious  # the benchmark's matching: one segment per part
     from sim.objects import make_object
     from sim.sensors import laser
@@ -185,7 +188,7 @@ def test_convex_mode_finds_bottle_necks():
     with_cue, without = [], []
     for variant in range(5):
         obj = make_object("bottle", variant)
-        for seed in range(2):
+        for seed in range(6):
             cloud = laser(obj, 5000, rng=seed * 100_003 + variant)
             a = part_ious(cloud.labels, segment(cloud.points, rng=seed).labels, 3)
             b = part_ious(cloud.labels, segment(cloud.points, rng=seed, junctions=False).labels, 3)
@@ -193,8 +196,8 @@ def test_convex_mode_finds_bottle_necks():
             with_cue.append(a[1])
             without.append(b[1])
     with_cue, without = np.array(with_cue), np.array(without)
-    assert with_cue.mean() >= without.mean() + 0.15, (with_cue, without)
-    assert np.sum(with_cue > 0.5) >= np.sum(without > 0.5) + 2, (with_cue, without)
+    assert with_cue.mean() >= without.mean() + 0.07, (with_cue, without)
+    assert np.sum(with_cue > 0.5) >= np.sum(without > 0.5) + 4, (with_cue, without)
 
 
 def test_convex_mode_reports_a_superquadric_per_segment():
