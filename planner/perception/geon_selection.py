@@ -204,6 +204,7 @@ def merge_geons(
     tolerance: float = TOLERANCE,
     fits_out: dict | None = None,
     noise_from_fits: bool = False,
+    noise_out: list | None = None,
 ) -> tuple[dict[int, int], list[float]]:
     """Merge neighbouring segments that one superquadric explains as well as two, best pair first.
 
@@ -220,6 +221,14 @@ def merge_geons(
             (see :func:`fit_noise`): a cloud's local-plane estimate is low where the points are
             dense along strokes and sparse between them (in-hand exploration), which makes every
             union look worse than it is.
+        noise_out: if given, the noise used (metres, after ``noise_from_fits``) is appended to it.
+
+    A segment's error is measured against its own fit, and never credited with less than a perfect
+    fit's (``_PERFECT`` sigmas). A minority segment (see ``MINORITY``) is modelled by the majority's
+    fit, and is not credited with less than that fit's error on the majority's own points either: a
+    fragment's own fit, to a few hundred points, follows their noise, and the fragments of a box or a
+    sphere left by in-hand strokes looked like geons of their own though the box's fit explained them
+    as well as it explained the box.
 
     Returns:
         (the new label of every old one, a merged segment taking the smaller label; the excess, in
@@ -230,6 +239,8 @@ def merge_geons(
     fits = _Fits(points, labels, gen)
     if noise_from_fits:
         sigma = max(sigma, fits.residual_noise())
+    if noise_out is not None:
+        noise_out.append(sigma)
     adjacent = {(min(a, b), max(a, b)) for a, b in adjacent if a != b}
     done = []
     while adjacent:
@@ -244,11 +255,16 @@ def merge_geons(
             )
         for a, b in sorted(adjacent):
             union = groups[a] | groups[b]
-            if union not in fits.sq and _minority(fits, groups[a], groups[b]):
+            minority = _minority(fits, groups[a], groups[b])
+            if union not in fits.sq and minority:
                 na, nb = len(fits.members(groups[a])), len(fits.members(groups[b]))
                 fits.sq[union] = fits.fit(groups[a] if na >= nb else groups[b])  # the majority's fit
+            floor = _PERFECT * sigma
+            if minority:  # a fragment the majority's fit explains as well as the majority itself
+                major = a if len(fits.members(groups[a])) >= len(fits.members(groups[b])) else b
+                floor = max(floor, max(fits.error(union, s) for s in groups[major]))
             excess = max(
-                max(fits.error(union, s) - max(fits.error(groups[g], s), _PERFECT * sigma) for s in groups[g])
+                max(fits.error(union, s) - max(fits.error(groups[g], s), floor) for s in groups[g])
                 for g in (a, b)
             )
             if best is None or excess < best[0]:

@@ -28,14 +28,18 @@ Two modes:
      :mod:`planner.perception.geon_selection`), in units of the larger of the surface noise estimate
      and the noise read off the segments' own fits: in-hand strokes, dense along a stroke and sparse
      between strokes, make the surface estimate low (about half the tracker's 3 mm), and in that unit
-     the pieces of an in-hand box looked like different geons;
+     the pieces of an in-hand box looked like different geons. A small segment (under ``MINORITY``
+     of the union) is compared with the larger one's fit, and merges when that fit explains it as
+     well as it explains the larger one's own points (a fragment's own fit follows its noise);
   6. while fewer than ``k_max`` segments: a cut across a segment's main axis where a cross-section
      profile (radius, or either half-width) steps, against the linear trend of either side (a bottle's
-     cap, a knife's handle); a steady taper is no step. While the object is still one segment, a
-     weaker step (down to ``STEP_PROPOSE``) is a candidate too, and is cut only if one superquadric
-     does not explain both sides while one each does (``geon_split``): a nunchuck's head flows into
-     its body without a concavity or a sharp step, but no single superquadric is both; a box or a
-     remote stays whole. A tapered segment (a cone, a pyramid) is read along its taper axis (see
+     cap, a knife's handle); a steady taper is no step. A step that is not clearly strong
+     (``_STEP_CONFIRM``) is cut only if one superquadric does not explain both sides while one each
+     does (``geon_split``, in the geon merge's noise unit): in-hand strokes give single shapes steps
+     as strong as a cap's. While the object is still one segment, a weaker step (down to
+     ``STEP_PROPOSE``) is a candidate too: a nunchuck's head flows into its body without a
+     concavity or a sharp step, but no single superquadric is both; a box or a remote stays whole.
+     A tapered segment (a cone, a pyramid) is read along its taper axis (see
      :func:`planner.perception.profiles.taper_axis`), not along a principal direction that cuts it
      at a slant;
   7. ``junctions``: two neighbouring segments stacked on one axis (a surface of revolution or an
@@ -261,6 +265,10 @@ _KNN = 8
 _SPARSE_FACTOR = 5.0
 #: A representative buried this many sigma deeper in a union's hull than in its piece's counts as concave.
 _DEEP = 2.5
+#: A cross-section step scored up to this (see ``best_step``; > 1 is a step) is cut only if the
+#: superquadric test confirms it: in-hand strokes give single boxes, cylinders and spheres steps scored
+#: up to ~1.4 (their uneven density shifts the profile's medians), as strong as real caps' (1.1-1.7).
+_STEP_CONFIRM = 1.5
 #: Pieces merge while the buried fraction of either stays below this.
 _MERGE_FRACTION = 0.3
 #: Representatives a piece is probed with for convexity.
@@ -641,12 +649,16 @@ def _split_steps(
     k_max: int,
     sigma: float,
     gen: np.random.Generator | None = None,
+    geon_sigma: float | None = None,
 ) -> tuple[np.ndarray, list, list]:
     """Cut segments at cross-section steps (strongest first) while fewer than k_max segments.
 
     The profile is read from the input points (N, 3) of each segment (with their representative's
     normal), which are several times denser than the representatives; the cut is applied to the
-    representatives (R,) ``labels``.
+    representatives (R,) ``labels``. With a generator (``geon_split``), a step scored up to
+    ``_STEP_CONFIRM`` is cut only if one superquadric does not explain both sides while one each
+    does (:func:`union_excess`, in units of ``geon_sigma``, the geon merge's noise, else ``sigma``);
+    a segment whose step fails keeps it uncut.
     """
     labels = labels.copy()
     kept = surface.inv >= 0
@@ -670,15 +682,16 @@ def _split_steps(
             break
         c, axis, t_cut, _ = plane
         idx = np.flatnonzero(labels == seg)
-        if step <= 1.0:  # a weak step: cut only where two superquadrics explain the sides, one does not
-            sel = point_labels == seg
+        if step <= _STEP_CONFIRM and gen is not None:  # cut only where two superquadrics explain the
+            sel = point_labels == seg  # sides and one does not
             side = ((p_pts[sel] - c) @ axis >= t_cut).astype(np.int64)
-            if min(side.sum(), len(side) - side.sum()) < 20:
-                break
-            excess, own = union_excess(p_pts[sel], side, sigma, gen)
-            tested.append((round(excess, 2), round(own, 2)))
-            if excess <= TOLERANCE:
-                break
+            excess = -np.inf
+            if min(side.sum(), len(side) - side.sum()) >= 20:
+                excess, own = union_excess(p_pts[sel], side, sigma if geon_sigma is None else geon_sigma, gen)
+                tested.append((round(excess, 2), round(own, 2)))
+            if excess <= TOLERANCE:  # this segment keeps its step uncut until it changes
+                steps_of[seg] = (0.0, None)
+                continue
         labels[idx[(surface.reps[idx] - c) @ axis >= t_cut]] = labels.max() + 1
         del steps_of[seg]
         found.append(round(float(step), 2))
@@ -769,6 +782,7 @@ def _merge_geons(
     sigma: float,
     gen: np.random.Generator,
     fits_out: dict | None = None,
+    noise_out: list | None = None,
 ) -> tuple[np.ndarray, list[float]]:
     """Merge neighbouring segments of the representatives (R,) ``labels`` that one superquadric explains
     (see :mod:`planner.perception.geon_selection`), testing on the input points (N, 3), with the noise
@@ -786,6 +800,7 @@ def _merge_geons(
         gen,
         fits_out=fits_out,
         noise_from_fits=True,
+        noise_out=noise_out,
     )
     lut = np.arange(int(labels.max()) + 1)
     for old, new in mapping.items():
@@ -838,14 +853,22 @@ def _segment_convex(
         pieces, costs = _refine(pieces, k_max, min_size)
         refined.append(costs)
     rep_labels = _absorb(surface, pieces.labels(), _ABSORB * sigma)
-    geons, fitted = [], {}
+    geons, fitted, geon_noise = [], {}, []
     if geon_merge:
-        rep_labels, geons = _merge_geons(pts, surface, rep_labels, sigma, gen, fits_out=fitted)
+        rep_labels, geons = _merge_geons(
+            pts, surface, rep_labels, sigma, gen, fits_out=fitted, noise_out=geon_noise
+        )
     found, tested = [], []
     before = rep_labels.copy()
     if steps:
         rep_labels, found, tested = _split_steps(
-            pts, surface, rep_labels, k_max, sigma, gen if geon_split else None
+            pts,
+            surface,
+            rep_labels,
+            k_max,
+            sigma,
+            gen if geon_split else None,
+            geon_sigma=geon_noise[0] if geon_noise else None,
         )
     recut = []
     if junctions:
