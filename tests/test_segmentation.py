@@ -351,3 +351,27 @@ def test_convex_mode_keeps_an_in_hand_bar_whole():
     bar = trimesh.creation.box(extents=(0.12, 0.03, 0.03))
     ks = [segment(inhand(bar, 5000, rng=s).points, rng=s).k for s in range(8)]
     assert sum(k == 1 for k in ks) >= 5, ks
+
+
+def test_in_hand_single_shapes_mostly_stay_whole():
+    """In-hand strokes left fragments of simple shapes that the larger segment's fit explains as well as
+    its own points (their own fits, to a few hundred points, follow their noise), and cross-section
+    steps as strong as a cap's: a box, a sphere and two cylinders came out whole in 14 of 32 runs.
+    Fragments compared with the larger fit, and steps up to 1.5 confirmed by the superquadric test,
+    they do in 28 (the box in every run)."""
+    import trimesh
+
+    from sim.sensors import inhand
+
+    shapes = {
+        "box": trimesh.creation.box(extents=(0.06, 0.04, 0.03)),
+        "sphere": trimesh.creation.icosphere(subdivisions=4, radius=0.04),
+        "flat cylinder": trimesh.creation.cylinder(radius=0.05, height=0.03, sections=48),
+        "tall cylinder": trimesh.creation.cylinder(radius=0.03, height=0.10, sections=48),
+    }
+    ks = {
+        name: [segment(inhand(mesh, 5000, rng=s).points, rng=s).k for s in range(8)]
+        for name, mesh in shapes.items()
+    }
+    assert sum(k == 1 for v in ks.values() for k in v) >= 24, ks
+    assert sum(k == 1 for k in ks["box"]) >= 7, ks
