@@ -375,3 +375,30 @@ def test_in_hand_single_shapes_mostly_stay_whole():
     }
     assert sum(k == 1 for v in ks.values() for k in v) >= 24, ks
     assert sum(k == 1 for k in ks["box"]) >= 7, ks
+
+
+def test_the_wall_between_a_handle_s_roots_goes_to_the_body():
+    """The built-in mug's body wall between the handle's roots, given to the handle (as the convexity
+    cue often does: the body's hull, built without it, falls short of it), lies on the body's
+    superquadric with its normals along that surface's: it goes back to the body, and the handle
+    keeps its own representatives."""
+    from planner.perception.fitting import fit_superquadric
+    from planner.perception.segmentation import _absorb_walls, _surface
+    from sim.objects import make_object
+    from sim.sensors import laser
+
+    cloud = laser(make_object("mug"), 5000, rng=0)
+    surface = _surface(cloud.points, None, np.random.default_rng(0))
+    kept = surface.inv >= 0
+    counts = np.bincount(surface.inv[kept], minlength=len(surface.reps))
+    handle_share = np.bincount(surface.inv[kept], weights=cloud.labels[kept], minlength=len(surface.reps))
+    truth = (handle_share > 0.5 * counts).astype(np.int64)  # 1: handle
+    x, y, z = surface.reps.T
+    wall = (truth == 0) & (x > 0.012) & (np.abs(y) < 0.012) & (np.abs(z) < 0.03)
+    assert wall.sum() >= 10
+    labels = truth.copy()
+    labels[wall] = 1
+    body = fit_superquadric(surface.reps[labels == 0], rng=0)  # fitted without the wall
+    new, moved = _absorb_walls(surface, labels, {0: body, 1: None}, surface.noise)
+    assert np.mean(new[wall] == 0) >= 0.8, (np.mean(new[wall] == 0), moved)
+    assert np.mean(new[truth == 1] == 1) >= 0.95

@@ -51,7 +51,9 @@ Two modes:
      ``k_max``; otherwise it goes to the segment most of it came from, that segment's remnant beyond
      the waist to its other neighbour;
   8. ``geon_refine``: border representatives move to the neighbouring segment whose superquadric
-     passes nearer (a handle's roots, a cap's rim).
+     passes nearer (a handle's roots, a cap's rim); then the representatives of the largest
+     segment's neighbours that lie on its superquadric, their normals along its surface's, go to it
+     (the wall between a handle's roots, which the handle's fit spans).
 
   Steps 5-8 fit a few quick superquadrics (about 3 per cloud, ~7 ms each on one core).
   Labels are given to the centroids and passed to their points.
@@ -70,6 +72,7 @@ from planner.errors import InputError
 from planner.perception.geon_selection import TOLERANCE, merge_geons, refine_boundaries, union_excess
 from planner.perception.points import as_points
 from planner.perception.profiles import STEP_PROPOSE, best_step, waist_cuts
+from planner.perception.superquadric import surface_distance
 
 __all__ = ["Segmentation", "segment", "mdl_score", "MODES", "DEFAULT_MODE"]
 
@@ -91,7 +94,8 @@ class Segmentation:
             the noise used (``noise_m``, metres) and ``k0``; the
             superquadric tests (see :mod:`planner.perception.geon_selection`): ``geon_splits`` (excess,
             own error) of every weak step tested, ``geon_merges`` (excess) of every merge,
-            ``border_moves`` (representatives moved), and ``superquadrics``, the quick fit (a
+            ``border_moves`` (representatives moved), ``wall_moves`` (representatives given to the
+            largest segment as its wall), and ``superquadrics``, the quick fit (a
             :class:`Superquadric`, or None) of every segment by label, a start for a final fit.
     """
 
@@ -269,6 +273,10 @@ _DEEP = 2.5
 #: superquadric test confirms it: in-hand strokes give single boxes, cylinders and spheres steps scored
 #: up to ~1.4 (their uneven density shifts the profile's medians), as strong as real caps' (1.1-1.7).
 _STEP_CONFIRM = 1.5
+#: A neighbour's representative this near the largest segment's fit (sigmas), with its normal within
+#: ``_WALL_ANGLE`` (radians) of that surface's, is the largest segment's wall (see ``_absorb_walls``).
+_WALL_DISTANCE = 1.5
+_WALL_ANGLE = np.radians(25.0)
 #: Pieces merge while the buried fraction of either stays below this.
 _MERGE_FRACTION = 0.3
 #: Representatives a piece is probed with for convexity.
@@ -642,6 +650,41 @@ def _absorb(surface: _Surface, labels: np.ndarray, margin: float) -> np.ndarray:
     return labels
 
 
+def _absorb_walls(
+    surface: _Surface, labels: np.ndarray, fitted: dict, sigma: float
+) -> tuple[np.ndarray, int]:
+    """Give the largest segment the representatives of its neighbours that lie on its superquadric.
+
+    The wall between a handle's roots often goes with the handle: its hull-based absorption
+    (:func:`_absorb`) misses it, since the body's hull, built without the wall, falls short of it,
+    and the handle's own fit then spans the D that handle and wall make (a slab, not a bent tube), so
+    the border refinement keeps it there too. A representative of a neighbouring segment within
+    ``_WALL_DISTANCE`` sigmas of the largest segment's fit (``fitted``, by label), whose normal is
+    within ``_WALL_ANGLE`` of that surface's, is wall; at most half of a segment moves, as in
+    :func:`_absorb`. Returns the new labels (R,) and the number moved.
+    """
+    labels = labels.copy()
+    ids, counts = np.unique(labels, return_counts=True)
+    big = int(ids[np.argmax(counts)])
+    sq = fitted.get(big)
+    if len(ids) < 2 or sq is None:
+        return labels, 0
+    adjacent = _adjacent_pairs(labels, surface.neighbours)
+    moved = 0
+    for small in (int(i) for i in ids if i != big):
+        if (min(small, big), max(small, big)) not in adjacent:
+            continue
+        idx = np.flatnonzero(labels == small)
+        x = surface.reps[idx]
+        near = np.abs(surface_distance(x, sq, resolution=None, iterations=3)) < _WALL_DISTANCE * sigma
+        along = np.abs(np.sum(sq.normals(x) * surface.normals[idx], axis=1)) > np.cos(_WALL_ANGLE)
+        wall = near & along
+        if 0 < wall.sum() < 0.5 * len(idx):
+            labels[idx[wall]] = big
+            moved += int(wall.sum())
+    return labels, moved
+
+
 def _split_steps(
     pts: np.ndarray,
     surface: _Surface,
@@ -882,6 +925,9 @@ def _segment_convex(
         rep_labels, moves = refine_boundaries(
             surface.reps, rep_labels, surface.neighbours, sigma, gen, superquadrics=fitted, fits_out=fitted
         )
+    walls = 0
+    if geon_refine:
+        rep_labels, walls = _absorb_walls(surface, rep_labels, fitted, sigma)
     labels = np.where(surface.inv >= 0, rep_labels[np.maximum(surface.inv, 0)], -1)
     compact, k = _compact(labels)
     # the superquadric fitted to each final segment, where one was (for reuse as a fit's start)
@@ -901,6 +947,7 @@ def _segment_convex(
             "steps": found,
             "junctions": recut,
             "border_moves": moves,
+            "wall_moves": walls,
             "superquadrics": superquadrics,
             "geon_splits": tested,
             "geon_merges": geons,
