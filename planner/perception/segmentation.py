@@ -93,7 +93,7 @@ class Segmentation:
             every step cut made (``steps``), the two step scores of every waist cut (``junctions``),
             the noise used (``noise_m``, metres) and ``k0``; the
             superquadric tests (see :mod:`planner.perception.geon_selection`): ``geon_splits`` (excess,
-            own error) of every weak step tested, ``geon_merges`` (excess) of every merge,
+            own error) of every step tested, ``geon_merges`` (excess) of every merge,
             ``border_moves`` (representatives moved), ``wall_moves`` (representatives given to the
             largest segment as its wall), and ``superquadrics``, the quick fit (a
             :class:`Superquadric`, or None) of every segment by label, a start for a final fit.
@@ -920,13 +920,11 @@ def _segment_convex(
         moved = before != rep_labels
         changed = set(np.unique(np.concatenate([before[moved], rep_labels[moved]])).tolist())
         fitted = {c: sq for c, sq in fitted.items() if c not in changed}
-    moves = 0
+    moves = walls = 0
     if geon_refine:
         rep_labels, moves = refine_boundaries(
             surface.reps, rep_labels, surface.neighbours, sigma, gen, superquadrics=fitted, fits_out=fitted
         )
-    walls = 0
-    if geon_refine:
         rep_labels, walls = _absorb_walls(surface, rep_labels, fitted, sigma)
     labels = np.where(surface.inv >= 0, rep_labels[np.maximum(surface.inv, 0)], -1)
     compact, k = _compact(labels)
