@@ -166,20 +166,3 @@ def test_ranking_fits_draw_nothing_of_their_own():
     state = gen.bit_generator.state
     fit_superquadric_result(p, rng=gen, max_points=FIT_POINTS, **_FIT_OPTIONS)
     assert gen.bit_generator.state == state
-
-
-def test_merge_geons_reports_the_noise_it_used():
-    """``noise_out`` receives the noise unit of the tests: the given sigma, or with ``noise_from_fits``
-    the larger of it and the noise read off the segments' fits (what the step test then uses)."""
-    rng = np.random.default_rng(6)
-    pts, labels = _halves_of_a_box(rng)
-    pairs = {(0, 1)}
-    used = []
-    merge_geons(pts, labels, pairs, SIGMA, np.random.default_rng(0), noise_out=used)
-    assert used == [SIGMA]
-    used = []
-    merge_geons(
-        pts, labels, pairs, 0.2 * SIGMA, np.random.default_rng(0), noise_from_fits=True, noise_out=used
-    )
-    read = fit_noise(pts, labels, np.random.default_rng(0))
-    assert used[0] == max(0.2 * SIGMA, read) and 0.7 * SIGMA < used[0] < 1.5 * SIGMA

@@ -204,7 +204,6 @@ def merge_geons(
     tolerance: float = TOLERANCE,
     fits_out: dict | None = None,
     noise_from_fits: bool = False,
-    noise_out: list | None = None,
 ) -> tuple[dict[int, int], list[float]]:
     """Merge neighbouring segments that one superquadric explains as well as two, best pair first.
 
@@ -221,7 +220,6 @@ def merge_geons(
             (see :func:`fit_noise`): a cloud's local-plane estimate is low where the points are
             dense along strokes and sparse between them (in-hand exploration), which makes every
             union look worse than it is.
-        noise_out: if given, the noise used (metres, after ``noise_from_fits``) is appended to it.
 
     A segment's error is measured against its own fit, and never credited with less than a perfect
     fit's (``_PERFECT`` sigmas). A minority segment (see ``MINORITY``) is modelled by the majority's
@@ -239,8 +237,6 @@ def merge_geons(
     fits = _Fits(points, labels, gen)
     if noise_from_fits:
         sigma = max(sigma, fits.residual_noise())
-    if noise_out is not None:
-        noise_out.append(sigma)
     adjacent = {(min(a, b), max(a, b)) for a, b in adjacent if a != b}
     done = []
     while adjacent:

@@ -35,10 +35,10 @@ Two modes:
      profile (radius, or either half-width) steps, against the linear trend of either side (a bottle's
      cap, a knife's handle); a steady taper is no step. A step that is not clearly strong
      (``_STEP_CONFIRM``) is cut only if one superquadric does not explain both sides while one each
-     does (``geon_split``, in the geon merge's noise unit): in-hand strokes give single shapes steps
-     as strong as a cap's. While the object is still one segment, a weaker step (down to
-     ``STEP_PROPOSE``) is a candidate too: a nunchuck's head flows into its body without a
-     concavity or a sharp step, but no single superquadric is both; a box or a remote stays whole.
+     does (``geon_split``): in-hand strokes give single shapes steps as strong as a cap's. While the
+     object is still one segment, a weaker step (down to ``STEP_PROPOSE``) is a candidate too: a
+     nunchuck's head flows into its body without a concavity or a sharp step, but no single
+     superquadric is both; a box or a remote stays whole.
      A tapered segment (a cone, a pyramid) is read along its taper axis (see
      :func:`planner.perception.profiles.taper_axis`), not along a principal direction that cuts it
      at a slant;
@@ -692,7 +692,6 @@ def _split_steps(
     k_max: int,
     sigma: float,
     gen: np.random.Generator | None = None,
-    geon_sigma: float | None = None,
 ) -> tuple[np.ndarray, list, list]:
     """Cut segments at cross-section steps (strongest first) while fewer than k_max segments.
 
@@ -700,8 +699,10 @@ def _split_steps(
     normal), which are several times denser than the representatives; the cut is applied to the
     representatives (R,) ``labels``. With a generator (``geon_split``), a step scored up to
     ``_STEP_CONFIRM`` is cut only if one superquadric does not explain both sides while one each
-    does (:func:`union_excess`, in units of ``geon_sigma``, the geon merge's noise, else ``sigma``);
-    a segment whose step fails keeps it uncut.
+    does (:func:`union_excess`, in units of ``sigma``); a segment whose step fails keeps it uncut.
+    (In the geon merge's larger noise unit the test grew lenient where neither side fits well: an
+    in-hand ladle stayed whole; on 90 in-hand clouds of the multi-part objects, 4 collapsed against
+    2 in this unit.)
     """
     labels = labels.copy()
     kept = surface.inv >= 0
@@ -730,7 +731,7 @@ def _split_steps(
             side = ((p_pts[sel] - c) @ axis >= t_cut).astype(np.int64)
             excess = -np.inf
             if min(side.sum(), len(side) - side.sum()) >= 20:
-                excess, own = union_excess(p_pts[sel], side, sigma if geon_sigma is None else geon_sigma, gen)
+                excess, own = union_excess(p_pts[sel], side, sigma, gen)
                 tested.append((round(excess, 2), round(own, 2)))
             if excess <= TOLERANCE:  # this segment keeps its step uncut until it changes
                 steps_of[seg] = (0.0, None)
@@ -825,7 +826,6 @@ def _merge_geons(
     sigma: float,
     gen: np.random.Generator,
     fits_out: dict | None = None,
-    noise_out: list | None = None,
 ) -> tuple[np.ndarray, list[float]]:
     """Merge neighbouring segments of the representatives (R,) ``labels`` that one superquadric explains
     (see :mod:`planner.perception.geon_selection`), testing on the input points (N, 3), with the noise
@@ -843,7 +843,6 @@ def _merge_geons(
         gen,
         fits_out=fits_out,
         noise_from_fits=True,
-        noise_out=noise_out,
     )
     lut = np.arange(int(labels.max()) + 1)
     for old, new in mapping.items():
@@ -896,22 +895,14 @@ def _segment_convex(
         pieces, costs = _refine(pieces, k_max, min_size)
         refined.append(costs)
     rep_labels = _absorb(surface, pieces.labels(), _ABSORB * sigma)
-    geons, fitted, geon_noise = [], {}, []
+    geons, fitted = [], {}
     if geon_merge:
-        rep_labels, geons = _merge_geons(
-            pts, surface, rep_labels, sigma, gen, fits_out=fitted, noise_out=geon_noise
-        )
+        rep_labels, geons = _merge_geons(pts, surface, rep_labels, sigma, gen, fits_out=fitted)
     found, tested = [], []
     before = rep_labels.copy()
     if steps:
         rep_labels, found, tested = _split_steps(
-            pts,
-            surface,
-            rep_labels,
-            k_max,
-            sigma,
-            gen if geon_split else None,
-            geon_sigma=geon_noise[0] if geon_noise else None,
+            pts, surface, rep_labels, k_max, sigma, gen if geon_split else None
         )
     recut = []
     if junctions:
