@@ -80,3 +80,33 @@ def test_a_flat_cloud_is_a_flat_box():
 def test_bad_input(points, error):
     with pytest.raises(error):
         planner.perceive(points)
+
+
+def test_a_smaller_part_is_fitted_without_its_points_inside_the_body():
+    """A handle's segment keeps a few body points at its roots, inside the body's surface; they are
+    left out of its fit, unless so many are inside that the body's fit, not the part, is in doubt."""
+    from planner.perception.perceive import _outside
+    from planner.perception.superquadric import Superquadric
+
+    body = Superquadric(scale=np.array([0.04, 0.04, 0.05]), shape=np.array([0.2, 1.0]))
+    rng = np.random.default_rng(0)
+    handle = rng.uniform([0.045, -0.005, -0.03], [0.07, 0.005, 0.03], size=(150, 3))
+    roots = np.array([[0.038, 0.0, 0.02], [0.039, 0.0, -0.02], [0.037, 0.001, 0.0]])
+    kept = _outside(np.vstack([handle, roots]), body)
+    np.testing.assert_array_equal(kept, handle)
+    recessed = np.vstack([handle[:20], rng.uniform(-0.03, 0.03, size=(30, 3))])  # 60 % inside
+    np.testing.assert_array_equal(_outside(recessed, body), recessed)
+    np.testing.assert_array_equal(_outside(handle, None), handle)
+
+
+def test_the_held_out_jug_s_handle_fits_as_a_bent_cylinder():
+    """The demo's scan of the jug (a category it never learns from), variant 1: its handle's segment
+    has 5 body points among its 158, at its roots, and with them its fit was a 60 mm "sphere" through the
+    curved strip of the handle's points, which matched no learned handle."""
+    from benchmarks.learning_pipeline import object_cloud
+    from planner.learning.demonstrations import ObjectRef
+
+    points, _ = object_cloud(ObjectRef.daily("jug", 1), seed=1000, sensor="laser")
+    model = planner.perceive(points, rng=0)
+    assert model.parts[1].primitive == "bent_cylinder", [p.primitive for p in model.parts]
+    assert max(model.parts[1].superquadric.scale) < 0.08

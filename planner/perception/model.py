@@ -66,7 +66,9 @@ class Part:
         superquadric: the fitted ``planner.Superquadric``.
         primitive: primitive class name.
         descriptor: the part's :class:`PartDescriptor`.
-        fit_error: median Euclidean distance of the part's inlier points to its superquadric surface, metres.
+        fit_error: median Euclidean distance of the part's inlier points to its superquadric surface, metres
+            (of the points it was fitted to: a smaller part's points inside the largest part's
+            quick fit are left out of its fit, see ``perceive``).
     """
 
     index: int

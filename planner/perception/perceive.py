@@ -75,11 +75,15 @@ def perceive(
     for new, old in enumerate(ids):
         relabel[labels == old] = new
 
-    # The parts are fitted side by side (each with its own generator: the same fits as one by one).
+    # The parts are fitted side by side (each with its own generator: the same fits as one by one);
+    # the smaller ones without their points inside the body's quick fit (see _outside).
     part_indices = [np.flatnonzero(relabel == new) for new in range(len(ids))]
     part_points = [pts[idx] for idx in part_indices]
+    quick = seg.scores.get("superquadrics") or []
+    body = quick[ids[0]] if ids and len(quick) > ids[0] else None
+    fit_points = [part_points[0]] + [_outside(p, body) for p in part_points[1:]]
     results = _fit_many(
-        part_points,
+        fit_points,
         rng=fit_rng.spawn(len(ids)),
         deform=[part_deformation(new, deform) for new in range(len(ids))],
         validated=True,
@@ -106,6 +110,28 @@ def perceive(
     return ObjectModel(
         parts=parts, labels=relabel, points=pts, grid=grid, segmentation=seg.mode, timings_ms=timings
     )
+
+
+def _outside(points: np.ndarray, body) -> np.ndarray:
+    """The points (N, 3) of a smaller part that its fit is given: those outside the largest part's
+    quick superquadric ``body`` (None: all), unless more than ``_MAX_INSIDE`` of them are inside.
+
+    A handle's segment keeps a few of the body's points at its roots (inside the body's surface,
+    within the noise); a few percent of them were enough to turn a handle's fit into a large shell
+    through the curved strip of its points (the held-out jug's handle: a 60 mm "sphere"; without its
+    5 body points of 158, a bent cylinder 5.6 x 8.8 x 53 mm). A part mostly inside the body's fit
+    (the fit is poor, or the part is recessed) keeps all its points.
+    """
+    if body is None:
+        return points
+    inside = body.radial_distance(points) < 0.0
+    if 0 < inside.sum() <= _MAX_INSIDE * len(points) and len(points) - inside.sum() >= MIN_PART_POINTS:
+        return points[~inside]
+    return points
+
+
+#: Largest share of a smaller part's points inside the largest part's fit that its fit leaves out.
+_MAX_INSIDE = 0.2
 
 
 def part_deformation(index: int, deform: str | None = None) -> str:
