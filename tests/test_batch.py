@@ -8,6 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from planner.perception import _batch as B
+from planner.perception import _lm as lm_module
 from planner.perception._lm import _lm
 from planner.perception.outliers import _OutlierModel
 
@@ -125,9 +126,10 @@ def test_deferred_jacobian_rows_are_the_jacobians_rows(which):
     np.testing.assert_array_equal(rows(np.array([1, 3])), jac[[1, 3]])
 
 
-def test_lm_that_skips_unused_jacobians_is_the_same_lm():
-    """The LM evaluates the Jacobian rows of accepted steps only, and none after its last step: the
-    same iterates as when each row is cut from the whole Jacobian."""
+def test_lm_that_skips_unused_jacobians_is_the_same_lm(monkeypatch):
+    """The (numpy) LM evaluates the Jacobian rows of accepted steps only, and none after its last step:
+    the same iterates as when each row is cut from the whole Jacobian."""
+    monkeypatch.setattr(lm_module, "FUSED", False)
     rng = np.random.default_rng(8)
     b = _random_batch(rng, h=4)
     p = rng.normal(0, 0.8, (80, 3))
@@ -150,3 +152,48 @@ def test_lm_that_skips_unused_jacobians_is_the_same_lm():
     np.testing.assert_array_equal(lazy[0].scale, full[0].scale)
     np.testing.assert_array_equal(lazy[0].rotation, full[0].rotation)
     assert calls["rows"] <= 4  # five steps, no Jacobian after the last
+
+
+@pytest.mark.parametrize("which", ["radial", "euclidean", "euclidean_bias"])
+@pytest.mark.parametrize("side_by_side", [False, True])
+def test_compiled_lm_is_the_numpy_lm(monkeypatch, which, side_by_side):
+    """The compiled LM (``_kernels.lm``) takes the numpy LM's steps: the same iterates, noise model,
+    weights and NLLs to rounding (summed in another order, which eight steps from random starts
+    amplify to ~1e-9), on either residual, one cloud or several side by side (per-row
+    points, owners that stop at different iterations)."""
+    from functools import partial
+
+    rng = np.random.default_rng(11)
+    h = 6
+    b = _random_batch(rng, h=h)
+    b.sigma, b.w0 = np.full(h, np.nan), np.full(h, np.nan)
+    if side_by_side:
+        p = rng.normal(0, 0.8, (h, 90, 3))
+        owner = np.repeat(np.arange(3), 2)
+        model = _OutlierModel(
+            box_volume=np.full(h, 8.0), surface_area=np.linspace(3.0, 5.0, h), sigma_min=2e-3, enabled=True
+        )
+        bounds = (1e-3, np.full((h, 1), 10.0))
+    else:
+        p = rng.normal(0, 0.8, (90, 3))
+        owner = None
+        model = _OutlierModel(box_volume=8.0, surface_area=4.0, sigma_min=2e-3, enabled=True)
+        bounds = (1e-3, 10.0)
+    residual = {
+        "radial": B._residual,
+        "euclidean": B._euclidean_residual,
+        "euclidean_bias": partial(B._euclidean_residual, bias=rng.normal(0, 0.01, (h, p.shape[-2]))),
+    }[which]
+    out = {}
+    for fused in (False, True):
+        monkeypatch.setattr(lm_module, "FUSED", fused)
+        out[fused] = _lm(
+            p, b, model, iterations=8, scale_bounds=bounds, residual=residual, tol=1e-6, owner=owner
+        )
+    (b0, nll0, w0, r0), (b1, nll1, w1, r1) = out[False], out[True]
+    for x, y in zip(B._fields(b0), B._fields(b1), strict=True):
+        np.testing.assert_allclose(y, x, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(nll1, nll0, rtol=1e-6)
+    np.testing.assert_allclose(w1, w0, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(r1, r0, rtol=1e-6, atol=1e-8)
+    assert not np.allclose(b1.scale, b.scale)  # the LM moved

@@ -2,10 +2,25 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
-from planner.perception._batch import _Batch, _clip, _residual, _step
+from planner.perception._batch import (
+    EPS_BOUNDS,
+    _Batch,
+    _clip,
+    _euclidean_residual,
+    _fields,
+    _residual,
+    _step,
+)
+from planner.perception._kernels import euclidean_residuals, lm, radial_residuals
 from planner.perception.outliers import _OutlierModel
+
+#: The radial LM runs on the compiled kernels of ``_kernels`` (False: on the numpy ones of ``_batch``,
+#: the reference they are tested against).
+FUSED = True
 
 
 def _lm(
@@ -41,6 +56,10 @@ def _lm(
     residuals (H, N); with ``return_jacobian`` also the Jacobian (H, N, 11) there (to start a
     continuation on the same points as ``initial``).
     """
+    if FUSED and (residual is _residual or _euclidean_bias(residual) is not None):
+        bias = None if residual is _residual else _euclidean_bias(residual)
+        out = _lm_fused(p, b, model, iterations, scale_bounds, tol, owner, bias)
+        return out + (None,) if return_jacobian else out
     h = len(b.scale)
     r, jac = residual(p, b, jacobian=True) if initial is None else initial
     sigma = np.where(np.isnan(b.sigma), np.maximum(np.sqrt(np.mean(r**2, axis=1)), model.sigma_min), b.sigma)
@@ -99,3 +118,78 @@ def _lm(
     w, nll = model.weights(r, sigma, w0)
     b.sigma, b.w0 = sigma, w0
     return (b, nll, w, r, jac) if return_jacobian else (b, nll, w, r)
+
+
+def _lm_fused(
+    p: np.ndarray,
+    b: _Batch,
+    model: _OutlierModel,
+    iterations: int,
+    scale_bounds: tuple,
+    tol: float,
+    owner: np.ndarray | None,
+    bias=None,
+) -> tuple[_Batch, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_lm` compiled (:func:`_kernels.lm`), on the radial residual (``bias`` None) or on the
+    Euclidean one less ``bias`` (a float or (H, N)): the same steps, to rounding. Returns what ``_lm``
+    does (no Jacobian)."""
+    h = len(b.scale)
+    pts = np.ascontiguousarray(p[None] if p.ndim == 2 else p, dtype=np.float64)
+    prow = np.zeros(h, dtype=np.int64) if p.ndim == 2 else np.arange(h, dtype=np.int64)
+    n = pts.shape[1]
+    out = _Batch(*(np.array(x, dtype=np.float64, order="C") for x in _fields(b)))
+    r = np.empty((h, n))
+    if bias is None:
+        offset = np.zeros((h, 0))
+        radial_residuals(pts, prow, out.scale, out.shape, out.rotation, out.centre, r)
+    else:
+        offset = np.array(np.broadcast_to(np.asarray(bias, dtype=np.float64), (h, n)), order="C")
+        euclidean_residuals(pts, prow, offset, out.scale, out.shape, out.rotation, out.centre, r)
+    out.sigma = np.where(
+        np.isnan(out.sigma), np.maximum(np.sqrt(np.mean(r**2, axis=1)), model.sigma_min), out.sigma
+    )
+    out.w0 = np.where(np.isnan(out.w0), 0.1, out.w0) if model.enabled else np.zeros(h)
+    lo, hi = (np.broadcast_to(np.asarray(x, dtype=np.float64), (h, 3)).copy() for x in scale_bounds)
+    several = owner is not None and bool(owner.any())
+    lm(
+        pts,
+        prow,
+        bias is not None,
+        offset,
+        out.scale,
+        out.shape,
+        out.rotation,
+        out.centre,
+        out.sigma,
+        out.w0,
+        np.broadcast_to(np.asarray(model.surface_area, dtype=np.float64), (h,)).copy(),
+        np.broadcast_to(np.asarray(model.box_volume, dtype=np.float64), (h,)).copy(),
+        bool(model.enabled),
+        float(model.sigma_min),
+        int(iterations),
+        lo,
+        hi,
+        float(EPS_BOUNDS[0]),
+        float(EPS_BOUNDS[1]),
+        float(tol),
+        np.zeros(h, dtype=np.int64) if owner is None else np.asarray(owner, dtype=np.int64),
+        several,
+        r,
+    )
+    w, nll = model.weights(r, out.sigma, out.w0)
+    return out, nll, w, r
+
+
+def _euclidean_bias(residual):
+    """The noise bias of a residual function that is ``_euclidean_residual`` (itself: 0.0, or a
+    ``partial`` of it with only ``bias`` bound), else None (not one the compiled LM knows)."""
+    if residual is _euclidean_residual:
+        return 0.0
+    if (
+        isinstance(residual, partial)
+        and residual.func is _euclidean_residual
+        and not residual.args
+        and set(residual.keywords) == {"bias"}
+    ):
+        return residual.keywords["bias"]
+    return None

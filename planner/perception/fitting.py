@@ -275,7 +275,7 @@ def _search(
         iterations=iterations - short,
         scale_bounds=_bound_rows(scale_bounds, kept),
         tol=1e-4,
-        initial=(r[kept], jac[kept]),
+        initial=None if jac is None else (r[kept], jac[kept]),
         owner=owner[kept],
     )
     best = _best_of_each(nll, owner[kept], 1)

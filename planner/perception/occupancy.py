@@ -171,9 +171,16 @@ class OccupancyGrid:
         ).reshape(len(pts), -1)
         # Measurements sharing a cell share the block's keys: aggregate per home cell first.
         home, inv = np.unique(self._keys_of(cells), return_inverse=True)
-        # logit(p0 + (p_hit - p0) m) - logit(p0) = log1p(a m) - log1p(-b m)
+        # logit(p0 + (p_hit - p0) m) - logit(p0) = log((1 + a m) / (1 - b m)): one log where two log1p
+        # would cost three times as much; exact to ~1e-16 in absolute terms, which is all a sum of
+        # log-odds sees (below _MIN_MASS the increment is dropped anyway)
         gain = self.p_hit - self.p_prior
-        dl = np.log1p((gain / self.p_prior) * mass) - np.log1p((-gain / (1.0 - self.p_prior)) * mass)
+        num = (gain / self.p_prior) * mass
+        num += 1.0
+        den = (-gain / (1.0 - self.p_prior)) * mass
+        den += 1.0
+        np.divide(num, den, out=num)
+        dl = np.log(num, out=num)
         dl[mass < _MIN_MASS] = 0.0
         nb = self._block.size
         flat = np.bincount(

@@ -1,0 +1,468 @@
+"""Compiled (numba) kernels of the radial LM: one pass over a batch's points gives what an LM iteration
+needs of them.
+
+The numpy kernels of ``_batch`` evaluate the same residual and Jacobian array by array; an iteration
+of the LM then costs some 150 numpy calls, whose fixed overhead, not their arithmetic, bounds the
+fits on the few hundred points a hypothesis search uses. Here each point is visited once: its radial
+residual, its E-step weight and its Jacobian row, folded at once into the weighted normal equations
+(J^T W J, J^T W r), so that no (H, N, 11) array is ever built. The formulas are those of
+``_batch._residual`` and ``_batch._radial_jacobian`` (a test holds the two to rounding).
+
+Compiled on first use and cached on disk (``cache=True``) next to this file.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_TINY = 1e-150
+_SQRT_2PI = math.sqrt(2.0 * math.pi)
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _log_sum(x: float, y: float) -> tuple[float, float, float]:
+    """log(e^x + e^y) and the shares e^x, e^y of the sum (as ``_batch._log_sum``)."""
+    t = math.exp(-abs(x - y))
+    inv = 1.0 / (t + 1.0)
+    total = math.log1p(t) + max(x, y)
+    if x >= y:
+        return total, inv, t * inv
+    return total, t * inv, inv
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _point(q0, q1, q2, la1, la2, la3, two_over_e2, two_over_e1, e2_over_e1, half_e1):
+    """Radial residual of one canonical point and what its Jacobian needs: (r, norm_q, big_e, lx, ly,
+    lz, la, lg, lf, ux, uy, wg, wz)."""
+    lx = (math.log(max(abs(q0), _TINY)) - la1) * two_over_e2
+    ly = (math.log(max(abs(q1), _TINY)) - la2) * two_over_e2
+    lz = (math.log(max(abs(q2), _TINY)) - la3) * two_over_e1
+    la, ux, uy = _log_sum(lx, ly)
+    lg = e2_over_e1 * la
+    lf, wg, wz = _log_sum(lg, lz)
+    norm_q = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+    big_e = math.exp(-half_e1 * lf)
+    return norm_q * (1.0 - big_e), norm_q, big_e, lx, ly, lz, la, lg, lf, ux, uy, wg, wz
+
+
+@njit(cache=True, nogil=True)
+def _system(p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, r_out, w_out, jtj, jtr, row):
+    """One hypothesis at its points p (N, 3): radial residuals r_out (N,), E-step weights w_out (N,)
+    under (sigma, w0, area, volume; all 1 unless ``enabled``), and the weighted normal equations jtj
+    (11, 11), jtr (11,). Returns the weighted cost and the weights' sum."""
+    a1, a2, a3 = scale[0], scale[1], scale[2]
+    la1, la2, la3 = math.log(a1), math.log(a2), math.log(a3)
+    e1, e2 = shape[0], shape[1]
+    two_e1, two_e2, inv_e1 = 2.0 / e1, 2.0 / e2, 1.0 / e1
+    e2_e1, half_e1 = e2 / e1, 0.5 * e1
+    cx, cy, cz = centre[0], centre[1], centre[2]
+    norm_in = (1.0 - w0) / (_SQRT_2PI * sigma * area)
+    p_out = w0 / volume
+    inv_a1, inv_a2, inv_a3, inv_s = 1.0 / a1, 1.0 / a2, 1.0 / a3, 1.0 / sigma
+    jtj[:, :] = 0.0
+    jtr[:] = 0.0
+    cost = 0.0
+    wsum = 0.0
+    for k in range(p.shape[0]):
+        dx, dy, dz = p[k, 0] - cx, p[k, 1] - cy, p[k, 2] - cz
+        q0 = dx * rot[0, 0] + dy * rot[1, 0] + dz * rot[2, 0]
+        q1 = dx * rot[0, 1] + dy * rot[1, 1] + dz * rot[2, 1]
+        q2 = dx * rot[0, 2] + dy * rot[1, 2] + dz * rot[2, 2]
+        r, norm_q, big_e, lx, ly, lz, la, lg, lf, ux, uy, wg, wz = _point(
+            q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1
+        )
+        if enabled:
+            z = r * inv_s
+            p_in = norm_in * math.exp(-0.5 * z * z)
+            w = p_in / (p_in + p_out)
+        else:
+            w = 1.0
+        r_out[k] = r
+        w_out[k] = w
+        cost += w * r * r
+        wsum += w
+        # the Jacobian row (as _batch._radial_jacobian)
+        c = norm_q * big_e * half_e1
+        inv_n = (1.0 - big_e) / max(norm_q, 1e-300)
+        s0 = q0 if abs(q0) >= _TINY else _TINY
+        s1 = q1 if abs(q1) >= _TINY else _TINY
+        s2 = q2 if abs(q2) >= _TINY else _TINY
+        g0 = inv_n * q0 + c * (two_e1 * (wg * ux) / s0)
+        g1 = inv_n * q1 + c * (two_e1 * (wg * uy) / s1)
+        g2 = inv_n * q2 + c * (two_e1 * wz / s2)
+        row[0] = c * (-two_e1 * wg * ux * inv_a1)
+        row[1] = c * (-two_e1 * wg * uy * inv_a2)
+        row[2] = c * (-two_e1 * wz * inv_a3)
+        row[3] = c * (-(wg * lg + wz * lz) * inv_e1) + 0.5 * norm_q * big_e * lf
+        row[4] = c * (wg * (la - ux * lx - uy * ly) * inv_e1)
+        row[5] = g1 * q2 - g2 * q1
+        row[6] = g2 * q0 - g0 * q2
+        row[7] = g0 * q1 - g1 * q0
+        row[8] = -(g0 * rot[0, 0] + g1 * rot[0, 1] + g2 * rot[0, 2])
+        row[9] = -(g0 * rot[1, 0] + g1 * rot[1, 1] + g2 * rot[1, 2])
+        row[10] = -(g0 * rot[2, 0] + g1 * rot[2, 1] + g2 * rot[2, 2])
+        for i in range(11):
+            wi = w * row[i]
+            jtr[i] += wi * r
+            for j in range(i, 11):
+                jtj[i, j] += wi * row[j]
+    for i in range(11):
+        for j in range(i):
+            jtj[i, j] = jtj[j, i]
+    return cost, wsum
+
+
+@njit(cache=True, nogil=True)
+def _cost(p, scale, shape, rot, centre, w, r_out):
+    """Radial residuals r_out (N,) of one hypothesis at its points p (N, 3), and their cost sum(w r^2)
+    under fixed weights w (N,) (None: all 1)."""
+    la1, la2, la3 = math.log(scale[0]), math.log(scale[1]), math.log(scale[2])
+    e1, e2 = shape[0], shape[1]
+    two_e1, two_e2, e2_e1, half_e1 = 2.0 / e1, 2.0 / e2, e2 / e1, 0.5 * e1
+    cx, cy, cz = centre[0], centre[1], centre[2]
+    cost = 0.0
+    for k in range(p.shape[0]):
+        dx, dy, dz = p[k, 0] - cx, p[k, 1] - cy, p[k, 2] - cz
+        q0 = dx * rot[0, 0] + dy * rot[1, 0] + dz * rot[2, 0]
+        q1 = dx * rot[0, 1] + dy * rot[1, 1] + dz * rot[2, 1]
+        q2 = dx * rot[0, 2] + dy * rot[1, 2] + dz * rot[2, 2]
+        r = _point(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1)[0]
+        r_out[k] = r
+        cost += w[k] * r * r
+    return cost
+
+
+@njit(cache=True, nogil=True)
+def _rotation_step(rot, w, out):
+    """out = rot @ exp(w) (Rodrigues), rot (3, 3), w (3,), as ``_batch._exp_rotation``."""
+    theta = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    if theta < 1e-8:
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
+    k = np.zeros((3, 3))
+    k[0, 1], k[0, 2], k[1, 2] = -w[2], w[1], -w[0]
+    k[1, 0], k[2, 0], k[2, 1] = w[2], -w[1], w[0]
+    e = np.eye(3) + a * k + b * (k @ k)
+    out[:, :] = rot @ e
+
+
+@njit(cache=True, nogil=True)
+def lm(
+    p,
+    prow,
+    euclidean,
+    bias,
+    scale,
+    shape,
+    rotation,
+    centre,
+    sigma,
+    w0,
+    area,
+    volume,
+    enabled,
+    sigma_min,
+    iterations,
+    lo,
+    hi,
+    eps_lo,
+    eps_hi,
+    tol,
+    owner,
+    several,
+    r,
+):
+    """The weighted LM with EM re-weighting of ``_lm._lm``, compiled, on the radial residual or (if
+    ``euclidean``) on the Euclidean one less ``bias`` (H, N) (not read otherwise): the batch
+    (scale (H, 3), shape (H, 2), rotation (H, 3, 3), centre (H, 3), noise sigma (H,), w0 (H,)) is
+    updated in place; hypothesis h sees the points p[prow[h]] (p: (M, N, 3)); ``lo``, ``hi`` (H, 3)
+    bound the scales; ``owner`` (H,) is the cloud of every hypothesis (``several``: more than one).
+    Writes the residuals at the result into r (H, N)."""
+    h_count, n = len(prow), p.shape[1]
+    lam = np.full(h_count, 1e-3)
+    active = np.ones(h_count, dtype=np.bool_)
+    done = np.zeros(h_count, dtype=np.bool_)
+    ok = np.zeros(h_count, dtype=np.bool_)
+    w = np.empty((h_count, n))
+    r_t = np.empty(n)
+    jtj = np.empty((11, 11))
+    jtr = np.empty(11)
+    row = np.empty(11)
+    t_scale = np.empty(3)
+    t_shape = np.empty(2)
+    t_rot = np.empty((3, 3))
+    t_centre = np.empty(3)
+    for _ in range(iterations):
+        for h in range(h_count):
+            if not active[h]:
+                continue
+            pts = p[prow[h]]
+            if euclidean:
+                cost, wsum = _euclid_system(
+                    pts,
+                    bias[h],
+                    scale[h],
+                    shape[h],
+                    rotation[h],
+                    centre[h],
+                    sigma[h],
+                    w0[h],
+                    area[h],
+                    volume[h],
+                    enabled,
+                    r[h],
+                    w[h],
+                    jtj,
+                    jtr,
+                    row,
+                )
+            else:
+                cost, wsum = _system(
+                    pts,
+                    scale[h],
+                    shape[h],
+                    rotation[h],
+                    centre[h],
+                    sigma[h],
+                    w0[h],
+                    area[h],
+                    volume[h],
+                    enabled,
+                    r[h],
+                    w[h],
+                    jtj,
+                    jtr,
+                    row,
+                )
+            sigma[h] = max(math.sqrt(cost / max(wsum, 1e-12)), sigma_min)
+            w0[h] = min(max(1.0 - wsum / n, 1e-3), 0.5) if enabled else 0.0
+            for i in range(11):
+                jtj[i, i] += lam[h] * max(jtj[i, i], 1e-12)
+            delta = -np.linalg.solve(jtj, jtr)
+            for i in range(3):
+                t_scale[i] = min(max(scale[h, i] + delta[i], lo[h, i]), hi[h, i])
+                t_centre[i] = centre[h, i] + delta[8 + i]
+            for i in range(2):
+                t_shape[i] = min(max(shape[h, i] + delta[3 + i], eps_lo), eps_hi)
+            _rotation_step(rotation[h], delta[5:8], t_rot)
+            if euclidean:
+                cost_t = _euclid_cost(pts, bias[h], t_scale, t_shape, t_rot, t_centre, w[h], r_t)
+            else:
+                cost_t = _cost(pts, t_scale, t_shape, t_rot, t_centre, w[h], r_t)
+            ok[h] = cost_t < cost
+            lam[h] = min(max(lam[h] * 0.3 if ok[h] else lam[h] * 10.0, 1e-9), 1e9)
+            done[h] = (ok[h] and cost - cost_t <= tol * cost) or cost <= 1e-24 * n or lam[h] >= 1e8
+            if ok[h]:
+                scale[h] = t_scale
+                shape[h] = t_shape
+                rotation[h] = t_rot
+                centre[h] = t_centre
+                r[h] = r_t
+        # a cloud stops when all its hypotheses are done, as it would alone
+        all_stopped = True
+        if several:
+            for h in range(h_count):
+                if active[h]:
+                    c = owner[h]
+                    finished = True
+                    for g in range(h_count):
+                        if active[g] and owner[g] == c and not done[g]:
+                            finished = False
+                            break
+                    if not finished:
+                        all_stopped = False
+            if not all_stopped:
+                for h in range(h_count):
+                    if active[h]:
+                        c = owner[h]
+                        finished = True
+                        for g in range(h_count):
+                            if active[g] and owner[g] == c and not done[g]:
+                                finished = False
+                                break
+                        if finished:
+                            for g in range(h_count):
+                                if owner[g] == c:
+                                    active[g] = False
+        else:
+            for h in range(h_count):
+                if not done[h]:
+                    all_stopped = False
+        if all_stopped:
+            break
+
+
+@njit(cache=True, nogil=True)
+def radial_residuals(p, prow, scale, shape, rotation, centre, r):
+    """Radial residuals r (H, N) of a batch, hypothesis h at the points p[prow[h]]."""
+    ones = np.ones(p.shape[1])
+    for h in range(len(prow)):
+        _cost(p[prow[h]], scale[h], shape[h], rotation[h], centre[h], ones, r[h])
+
+
+# --------------------------------------------------------------------------------------------------
+# The (near-)Euclidean residual: distances to approximate closest surface points (``_batch``'s
+# ``_foot_points``, ``_euclidean_residual`` and ``_euclidean_jacobian``, point by point).
+
+
+@njit(cache=True, nogil=True)
+def _parts(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1):
+    """log F's parts at a canonical point: (lx, ly, lz, la, lg, lf, ux, uy, wg, wz)."""
+    lx = (math.log(max(abs(q0), _TINY)) - la1) * two_e2
+    ly = (math.log(max(abs(q1), _TINY)) - la2) * two_e2
+    lz = (math.log(max(abs(q2), _TINY)) - la3) * two_e1
+    la, ux, uy = _log_sum(lx, ly)
+    lg = e2_e1 * la
+    lf, wg, wz = _log_sum(lg, lz)
+    return lx, ly, lz, la, lg, lf, ux, uy, wg, wz
+
+
+@njit(cache=True, nogil=True)
+def _foot(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1, e1_e2):
+    """The approximate closest surface point of a canonical point (``_batch._foot_points`` with two
+    refinements): (s0, s1, s2, whether the point is outside, and log F's parts at s: lx, ly, lz, la,
+    lg, ux, uy, wg, wz)."""
+    lx, ly, lz, la, lg, lf, ux, uy, wg, wz = _parts(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1)
+    f = math.exp(-half_e1 * lf)
+    s0, s1, s2 = q0 * f, q1 * f, q2 * f
+    shift = lf * e1_e2
+    lx, ly, lz, la, lg = lx - shift, ly - shift, lz - lf, la - shift, lg - lf
+    d0, d1, d2 = q0 - s0, q1 - s1, q2 - s2
+    dist = d0 * d0 + d1 * d1 + d2 * d2
+    outside = q0 * q0 + q1 * q1 + q2 * q2 > s0 * s0 + s1 * s1 + s2 * s2
+    for _ in range(2):
+        n0, n1, n2, _g = _normal(s0, s1, s2, ux, uy, wg, wz, two_e1)
+        along = (q0 - s0) * n0 + (q1 - s1) * n1 + (q2 - s2) * n2
+        x0, x1, x2 = q0 - along * n0, q1 - along * n1, q2 - along * n2
+        nlx, nly, nlz, nla, nlg, nlf, nux, nuy, nwg, nwz = _parts(
+            x0, x1, x2, la1, la2, la3, two_e2, two_e1, e2_e1
+        )
+        f = math.exp(-half_e1 * nlf)
+        t0, t1, t2 = x0 * f, x1 * f, x2 * f
+        d0, d1, d2 = q0 - t0, q1 - t1, q2 - t2
+        d_new = d0 * d0 + d1 * d1 + d2 * d2
+        if d_new < dist:
+            shift = nlf * e1_e2
+            s0, s1, s2 = t0, t1, t2
+            lx, ly, lz, la, lg = nlx - shift, nly - shift, nlz - nlf, nla - shift, nlg - nlf
+            ux, uy, wg, wz = nux, nuy, nwg, nwz
+            dist = d_new
+    return s0, s1, s2, outside, lx, ly, lz, la, lg, ux, uy, wg, wz
+
+
+@njit(cache=True, nogil=True)
+def _normal(s0, s1, s2, ux, uy, wg, wz, two_e1):
+    """Unit outward normal at a canonical point from log F's shares there, and |grad log F|."""
+    g0 = two_e1 * (wg * ux) / (s0 if abs(s0) >= _TINY else _TINY)
+    g1 = two_e1 * (wg * uy) / (s1 if abs(s1) >= _TINY else _TINY)
+    g2 = two_e1 * wz / (s2 if abs(s2) >= _TINY else _TINY)
+    gnorm = max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-300)
+    return g0 / gnorm, g1 / gnorm, g2 / gnorm, gnorm
+
+
+@njit(cache=True, nogil=True)
+def _euclid_point(p, k, scale, shape, rot, centre, consts):
+    """Canonical point k of p, its foot point and its signed distance (without a bias)."""
+    la1, la2, la3, two_e2, two_e1, e2_e1, half_e1, e1_e2 = consts
+    dx, dy, dz = p[k, 0] - centre[0], p[k, 1] - centre[1], p[k, 2] - centre[2]
+    q0 = dx * rot[0, 0] + dy * rot[1, 0] + dz * rot[2, 0]
+    q1 = dx * rot[0, 1] + dy * rot[1, 1] + dz * rot[2, 1]
+    q2 = dx * rot[0, 2] + dy * rot[1, 2] + dz * rot[2, 2]
+    foot = _foot(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1, e1_e2)
+    s0, s1, s2, outside = foot[0], foot[1], foot[2], foot[3]
+    d0, d1, d2 = q0 - s0, q1 - s1, q2 - s2
+    r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    return (r if outside else -r), foot
+
+
+@njit(cache=True, nogil=True)
+def _consts(scale, shape):
+    e1, e2 = shape[0], shape[1]
+    return (
+        math.log(scale[0]),
+        math.log(scale[1]),
+        math.log(scale[2]),
+        2.0 / e2,
+        2.0 / e1,
+        e2 / e1,
+        0.5 * e1,
+        e1 / e2,
+    )
+
+
+@njit(cache=True, nogil=True)
+def _euclid_system(
+    p, bias, scale, shape, rot, centre, sigma, w0, area, volume, enabled, r_out, w_out, jtj, jtr, row
+):
+    """:func:`_system` on the Euclidean residual less ``bias`` (N,)."""
+    consts = _consts(scale, shape)
+    two_e1 = consts[4]
+    inv_e1 = 1.0 / shape[0]
+    inv_a1, inv_a2, inv_a3 = 1.0 / scale[0], 1.0 / scale[1], 1.0 / scale[2]
+    norm_in = (1.0 - w0) / (_SQRT_2PI * sigma * area)
+    p_out = w0 / volume
+    inv_s = 1.0 / sigma
+    jtj[:, :] = 0.0
+    jtr[:] = 0.0
+    cost = 0.0
+    wsum = 0.0
+    for k in range(p.shape[0]):
+        r, foot = _euclid_point(p, k, scale, shape, rot, centre, consts)
+        r -= bias[k]
+        s0, s1, s2, _o, lx, ly, lz, la, lg, ux, uy, wg, wz = foot
+        if enabled:
+            z = r * inv_s
+            p_in = norm_in * math.exp(-0.5 * z * z)
+            w = p_in / (p_in + p_out)
+        else:
+            w = 1.0
+        r_out[k] = r
+        w_out[k] = w
+        cost += w * r * r
+        wsum += w
+        n0, n1, n2, gnorm = _normal(s0, s1, s2, ux, uy, wg, wz, two_e1)
+        inv_g = 1.0 / gnorm
+        row[0] = (-two_e1 * wg * ux * inv_a1) * inv_g
+        row[1] = (-two_e1 * wg * uy * inv_a2) * inv_g
+        row[2] = (-two_e1 * wz * inv_a3) * inv_g
+        row[3] = (-(wg * lg + wz * lz) * inv_e1) * inv_g
+        row[4] = (wg * (la - ux * lx - uy * ly) * inv_e1) * inv_g
+        row[5] = n1 * s2 - n2 * s1
+        row[6] = n2 * s0 - n0 * s2
+        row[7] = n0 * s1 - n1 * s0
+        row[8] = -(n0 * rot[0, 0] + n1 * rot[0, 1] + n2 * rot[0, 2])
+        row[9] = -(n0 * rot[1, 0] + n1 * rot[1, 1] + n2 * rot[1, 2])
+        row[10] = -(n0 * rot[2, 0] + n1 * rot[2, 1] + n2 * rot[2, 2])
+        for i in range(11):
+            wi = w * row[i]
+            jtr[i] += wi * r
+            for j in range(i, 11):
+                jtj[i, j] += wi * row[j]
+    for i in range(11):
+        for j in range(i):
+            jtj[i, j] = jtj[j, i]
+    return cost, wsum
+
+
+@njit(cache=True, nogil=True)
+def _euclid_cost(p, bias, scale, shape, rot, centre, w, r_out):
+    """:func:`_cost` on the Euclidean residual less ``bias`` (N,)."""
+    consts = _consts(scale, shape)
+    cost = 0.0
+    for k in range(p.shape[0]):
+        r = _euclid_point(p, k, scale, shape, rot, centre, consts)[0] - bias[k]
+        r_out[k] = r
+        cost += w[k] * r * r
+    return cost
+
+
+@njit(cache=True, nogil=True)
+def euclidean_residuals(p, prow, bias, scale, shape, rotation, centre, r):
+    """Euclidean residuals r (H, N) less ``bias`` (H, N) of a batch, hypothesis h at p[prow[h]]."""
+    ones = np.ones(p.shape[1])
+    for h in range(len(prow)):
+        _euclid_cost(p[prow[h]], bias[h], scale[h], shape[h], rotation[h], centre[h], ones, r[h])
