@@ -311,6 +311,37 @@ def test_depth_is_the_shorter_way_out_along_the_unoriented_normal():
     np.testing.assert_allclose(_depth(surface.probe(idx), h), np.minimum(up, down), rtol=1e-5)
 
 
+def test_compiled_merge_cost_is_the_numpy_formula():
+    """``_Pieces.merge_cost`` (compiled) is, bit for bit, the float32 numpy formula it replaced: the
+    probes' depths in the union's k-DOP less their own, the share buried deeper than ``deep`` plus the
+    0.05 tie-breaker, weighted by the pieces' sizes over the smaller one's."""
+    from planner.perception.segmentation import _depth, _Pieces, _Surface
+
+    rng = np.random.default_rng(23)
+    reps = rng.normal(0, 0.05, (400, 3))
+    normals = rng.normal(size=(400, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    surface = _Surface.build(reps, normals, np.arange(400), 0.001, rng)
+    labels = (reps[:, 0] > 0).astype(int) + 2 * (reps[:, 1] > 0.03)
+    deep = 0.0025
+    pieces = _Pieces(surface, labels, deep, rng)
+
+    def numpy_buried(excess):
+        n = len(excess)
+        shallow = np.minimum(np.maximum(excess / deep, 0.0), 1.0)
+        return float(np.count_nonzero(excess > deep) / n + 0.05 * shallow.sum() / n)
+
+    costs = []
+    for p, q in [(0, 1), (0, 2), (1, 3), (2, 3), (0, 3)]:
+        h = np.maximum(pieces.support[p], pieces.support[q])
+        n_p, n_q = len(pieces.members[p]), len(pieces.members[q])
+        b_p = numpy_buried(_depth(pieces.probes[p], h) - pieces.own[p]) * n_p
+        b_q = numpy_buried(_depth(pieces.probes[q], h) - pieces.own[q]) * n_q
+        costs.append(pieces.merge_cost(p, q))
+        assert costs[-1] == (b_p + b_q) / min(n_p, n_q)
+    assert max(costs) > 0.0  # random normals: some probes are buried
+
+
 def surface_directions(surface, normals):
     """The k-DOP directions of a built surface (recovered from its projections, least squares)."""
     return np.linalg.lstsq(surface.reps, surface.proj.astype(np.float64), rcond=None)[0]

@@ -248,3 +248,36 @@ def test_sampling_tables_are_shared_and_read_only():
         faces[0, 0] = 1
     _, faces_of_mesh = sq.mesh(8, 16)
     faces_of_mesh[0, 0] = 1  # mesh() hands out its own array
+
+
+def test_compiled_radial_distance_is_the_numpy_refinement():
+    """``surface_distance(resolution=None)`` of an undeformed superquadric runs compiled; it gives,
+    bit for bit, what the numpy refinement (``_refined_distance`` in the canonical frame from the radial
+    foot points, the side from log F) gives."""
+    from planner.perception.superquadric import _refined_distance
+
+    rng = np.random.default_rng(31)
+    for t in range(12):
+        sq = Superquadric(
+            rng.uniform(0.01, 0.08, 3),
+            rng.uniform(0.1, 1.9, 2),
+            Rotation.random(random_state=t).as_matrix(),
+            rng.normal(0, 0.02, 3),
+        )
+        p = rng.normal(0, 0.05, (300, 3))
+        q = (p - sq.translation) @ sq.rotation
+        e1 = sq.shape[0]
+        lf_p, _ = sq._log_f(q, gradient=False)
+        start = q * np.exp(-0.5 * e1 * lf_p)[:, None]
+
+        def project_c(x, sq=sq, e1=e1):
+            return x * np.exp(-0.5 * e1 * sq._log_f(x, gradient=False)[0])[:, None]
+
+        def normals_c(s, sq=sq):
+            g = sq._log_f(s)[1]
+            return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+
+        dist = _refined_distance(q, start, np.linalg.norm(q - start, axis=1), normals_c, project_c, 3)
+        np.testing.assert_array_equal(
+            surface_distance(p, sq, resolution=None, iterations=3), np.where(lf_p > 0, dist, -dist)
+        )

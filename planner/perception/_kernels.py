@@ -466,3 +466,196 @@ def euclidean_residuals(p, prow, bias, scale, shape, rotation, centre, r):
     ones = np.ones(p.shape[1])
     for h in range(len(prow)):
         _euclid_cost(p[prow[h]], bias[h], scale[h], shape[h], rotation[h], centre[h], ones, r[h])
+
+
+# --------------------------------------------------------------------------------------------------
+# Segmentation
+
+
+@njit(cache=True, nogil=True)
+def lloyd(x, centres, iters):
+    """Lloyd's iterations of k-means on points x (R, D) from ``centres`` (k, D) (updated in place):
+    each point to its nearest centre (|c|^2 - 2 x.c, the |x|^2 term left out), each occupied centre to
+    its points' mean, until no label changes or ``iters`` rounds. Returns the labels (R,)."""
+    r_count, dim = x.shape
+    k = centres.shape[0]
+    labels = np.zeros(r_count, dtype=np.int64)
+    sums = np.empty((k, dim))
+    counts = np.empty(k, dtype=np.int64)
+    cc = np.empty(k)
+    for it in range(iters):
+        for j in range(k):
+            s = 0.0
+            for a in range(dim):
+                s += centres[j, a] * centres[j, a]
+            cc[j] = s
+        changed = False
+        for i in range(r_count):
+            best, best_j = np.inf, 0
+            for j in range(k):
+                d = 0.0
+                for a in range(dim):
+                    d += 2.0 * x[i, a] * centres[j, a]
+                d = cc[j] - d
+                if d < best:
+                    best, best_j = d, j
+            if best_j != labels[i]:
+                changed = True
+            labels[i] = best_j
+        if it and not changed:
+            break
+        sums[:, :] = 0.0
+        counts[:] = 0
+        for i in range(r_count):
+            counts[labels[i]] += 1
+            for a in range(dim):
+                sums[labels[i], a] += x[i, a]
+        for j in range(k):
+            if counts[j] > 0:
+                for a in range(dim):
+                    centres[j, a] = sums[j, a] / counts[j]
+    return labels
+
+
+@njit(cache=True, nogil=True)
+def _pairwise_sum32(a, n):
+    """numpy's sum of a float32 array of at most 128 values (its pairwise scheme, bit for bit)."""
+    if n < 8:
+        res = np.float32(0.0)
+        for i in range(n):
+            res += a[i]
+        return res
+    r = a[:8].copy()
+    i = 8
+    while i < n - (n % 8):
+        for j in range(8):
+            r[j] += a[i + j]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        res += a[i]
+        i += 1
+    return res
+
+
+@njit(cache=True, nogil=True)
+def _buried(proj, inv_cos, own, h, deep, buf):
+    """Fraction of probes that the k-DOP h buries deeper than ``deep`` (metres) below their own depth,
+    plus a small tie-breaker for shallower ones (at most 0.05: it orders otherwise free merges so that
+    a wall patch joins the wall it continues rather than the root of a handle it touches). Depths as
+    ``segmentation._depth``; float32 arithmetic and numpy's summation, so the value is the one numpy
+    gives for ``count(excess > deep) / m + 0.05 * clip(excess / deep, 0, 1).sum() / m``."""
+    m, d = proj.shape
+    if m == 0:
+        return 0.0
+    deeper = 0
+    for i in range(m):
+        best = np.float32(np.inf)
+        for j in range(d):
+            v = (h[j] - proj[i, j]) * inv_cos[i, j]
+            if v < best:
+                best = v
+        excess = best - own[i]
+        if excess > deep:
+            deeper += 1
+        s = excess / deep
+        buf[i] = min(max(s, np.float32(0.0)), np.float32(1.0))
+    tie = np.float32(0.05) * _pairwise_sum32(buf, m) / np.float32(m)
+    return deeper / m + np.float64(tie)  # numpy: a float64 count share plus the float32 tie-breaker
+
+
+@njit(cache=True, nogil=True)
+def merge_cost(proj_p, inv_p, own_p, support_p, n_p, proj_q, inv_q, own_q, support_q, n_q, deep):
+    """``segmentation._Pieces.merge_cost`` of two pieces from their probes (projections, ray factors and
+    own depths, float32), supports (D,) float32, sizes and ``deep`` (float32), in one pass."""
+    h = np.maximum(support_p, support_q)
+    buf = np.empty(max(proj_p.shape[0], proj_q.shape[0]), dtype=np.float32)
+    buried_p = _buried(proj_p, inv_p, own_p, h, deep, buf) * n_p
+    buried_q = _buried(proj_q, inv_q, own_q, h, deep, buf) * n_q
+    return (buried_p + buried_q) / min(n_p, n_q)
+
+
+# --------------------------------------------------------------------------------------------------
+# Distances to an undeformed superquadric (``superquadric.surface_distance``, radial start)
+
+_LOGE2 = 0.693147180559945309417232121458176568
+
+
+@njit(cache=True, nogil=True)
+def _logaddexp(x, y):
+    """numpy's ``logaddexp``, the same steps."""
+    if x == y:
+        return x + _LOGE2
+    tmp = x - y
+    if tmp > 0:
+        return x + math.log1p(math.exp(-tmp))
+    if tmp <= 0:
+        return y + math.log1p(math.exp(tmp))
+    return tmp
+
+
+@njit(cache=True, nogil=True)
+def _sq_log_f(q0, q1, q2, a1, a2, a3, e1, e2):
+    """``Superquadric._log_f``'s parts at one canonical point: (lx, ly, lz, la, lg, lf)."""
+    t = q0 / a1
+    lx = math.log(max(t * t, 1e-300)) / e2
+    t = q1 / a2
+    ly = math.log(max(t * t, 1e-300)) / e2
+    t = q2 / a3
+    lz = math.log(max(t * t, 1e-300)) / e1
+    la = _logaddexp(lx, ly)
+    lg = (e2 / e1) * la
+    return lx, ly, lz, la, lg, _logaddexp(lg, lz)
+
+
+@njit(cache=True, nogil=True)
+def _sq_project(x0, x1, x2, a1, a2, a3, e1, e2):
+    lf = _sq_log_f(x0, x1, x2, a1, a2, a3, e1, e2)[5]
+    f = math.exp(-0.5 * e1 * lf)
+    return x0 * f, x1 * f, x2 * f
+
+
+@njit(cache=True, nogil=True)
+def _sq_normal(s0, s1, s2, a1, a2, a3, e1, e2):
+    lx, ly, lz, la, lg, lf = _sq_log_f(s0, s1, s2, a1, a2, a3, e1, e2)
+    wg = math.exp(lg - lf)
+    c = 2.0 / e1
+    g0 = c * wg * math.exp(lx - la) / (_TINY if abs(s0) < _TINY else s0)
+    g1 = c * wg * math.exp(ly - la) / (_TINY if abs(s1) < _TINY else s1)
+    g2 = c * math.exp(lz - lf) / (_TINY if abs(s2) < _TINY else s2)
+    norm = max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-300)
+    return g0 / norm, g1 / norm, g2 / norm
+
+
+@njit(cache=True, nogil=True)
+def surface_distance_radial(q, scale, shape, iterations, out):
+    """Signed distances out (N,) of canonical points q (N, 3) to an undeformed superquadric, from each
+    point's radial foot point refined as ``superquadric._refined_distance`` does (tangent-plane steps
+    re-projected radially, a step that does not bring the point nearer undone and halved): the steps
+    of ``surface_distance(..., resolution=None)``, point by point, to the same values."""
+    a1, a2, a3 = scale[0], scale[1], scale[2]
+    e1, e2 = shape[0], shape[1]
+    for k in range(q.shape[0]):
+        q0, q1, q2 = q[k, 0], q[k, 1], q[k, 2]
+        lf_p = _sq_log_f(q0, q1, q2, a1, a2, a3, e1, e2)[5]
+        f = math.exp(-0.5 * e1 * lf_p)
+        b0, b1, b2 = q0 * f, q1 * f, q2 * f
+        d0, d1, d2 = q0 - b0, q1 - b1, q2 - b2
+        best_d = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        step = 1.0
+        for _ in range(iterations):
+            n0, n1, n2 = _sq_normal(b0, b1, b2, a1, a2, a3, e1, e2)
+            o0, o1, o2 = q0 - b0, q1 - b1, q2 - b2
+            dot = o0 * n0 + o1 * n1 + o2 * n2
+            x0 = b0 + step * (o0 - dot * n0)
+            x1 = b1 + step * (o1 - dot * n1)
+            x2 = b2 + step * (o2 - dot * n2)
+            t0, t1, t2 = _sq_project(x0, x1, x2, a1, a2, a3, e1, e2)
+            d0, d1, d2 = q0 - t0, q1 - t1, q2 - t2
+            d_new = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            if d_new < best_d:
+                b0, b1, b2, best_d = t0, t1, t2, d_new
+                step = min(1.0, 2.0 * step)
+            else:
+                step = 0.5 * step
+        out[k] = best_d if lf_p > 0 else -best_d

@@ -46,6 +46,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from planner.errors import InputError
+from planner.perception import _lm as _lm_module
 from planner.perception._batch import (
     EPS_BOUNDS,
     _Batch,
@@ -817,7 +818,8 @@ def _euclidean_fit(
     the radial stage's is inflated by the radial residual's distortion and the fit's remaining error.
     (The LM's own noise model is left to its E-steps.)
     """
-    r, jac = _euclidean_residual(p, b, jacobian=True, feet=feet)
+    # (the compiled LM evaluates its own Jacobians: the numpy one needs the first)
+    r, jac = _euclidean_residual(p, b, jacobian=not _lm_module.FUSED, feet=feet)
     residual = _euclidean_residual
     bias = 0.0
     if noise_bias:  # the bias shares the first residuals' foot points
@@ -833,7 +835,7 @@ def _euclidean_fit(
         iterations=iterations,
         scale_bounds=scale_bounds,
         residual=residual,
-        initial=(r, jac),
+        initial=None if jac is None else (r, jac),
         owner=owner,
     )
     return b, w, r, bias

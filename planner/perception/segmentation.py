@@ -69,6 +69,8 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from planner.errors import InputError
+from planner.perception._kernels import lloyd
+from planner.perception._kernels import merge_cost as kernel_merge_cost
 from planner.perception.geon_selection import TOLERANCE, merge_geons, refine_boundaries, union_excess
 from planner.perception.points import as_points
 from planner.perception.profiles import STEP_PROPOSE, best_step, waist_cuts
@@ -318,7 +320,8 @@ def _voxel_reps(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _kmeans(x: np.ndarray, k: int, gen: np.random.Generator, iters: int = 25) -> np.ndarray:
-    """Lloyd's k-means with k-means++ seeding; returns (R,) labels in [0, k)."""
+    """Lloyd's k-means (compiled: :func:`_kernels.lloyd`) with k-means++ seeding; returns (R,) labels
+    in [0, k)."""
     k = min(k, len(x))
     centres = np.empty((k, x.shape[1]))
     centres[0] = x[gen.integers(len(x))]
@@ -326,20 +329,7 @@ def _kmeans(x: np.ndarray, k: int, gen: np.random.Generator, iters: int = 25) ->
     for j in range(1, k):
         centres[j] = x[gen.choice(len(x), p=d2 / d2.sum())] if d2.sum() > 0 else x[gen.integers(len(x))]
         d2 = np.minimum(d2, np.sum((x - centres[j]) ** 2, axis=1))
-    labels = np.zeros(len(x), dtype=np.int64)
-    two_x = 2.0 * x  # loop invariants: the doubled points and contiguous coordinate columns
-    columns = [np.ascontiguousarray(x[:, a]) for a in range(x.shape[1])]
-    for it in range(iters):
-        # |x - c|^2 without the |x|^2 term, which does not change the nearest centre
-        new = np.argmin(np.sum(centres * centres, axis=1)[None, :] - two_x @ centres.T, axis=1)
-        if it and np.array_equal(new, labels):
-            break
-        labels = new
-        counts = np.bincount(labels, minlength=k)
-        occupied, divisor = counts > 0, np.maximum(counts, 1)
-        for a, column in enumerate(columns):
-            s = np.bincount(labels, weights=column, minlength=k)
-            centres[:, a] = np.where(occupied, s / divisor, centres[:, a])
+    labels = lloyd(np.ascontiguousarray(x, dtype=np.float64), centres, iters)
     return _compact(labels)[0]
 
 
@@ -393,21 +383,6 @@ def _adjacent_pairs(labels: np.ndarray, neighbours: np.ndarray) -> set[tuple[int
     base = int(labels.max(initial=0)) + 1  # one integer per pair: a 1-D unique is far cheaper than rows'
     codes, counts = np.unique(lo * base + hi, return_counts=True)
     return {(int(c // base), int(c % base)) for c, n in zip(codes, counts, strict=True) if n >= 2}
-
-
-def _buried(excess: np.ndarray, deep: float) -> float:
-    """Fraction of probes buried deeper than ``deep`` (metres), plus a small tie-breaker for shallower ones.
-
-    The tie-breaker (at most 0.05) orders otherwise free merges so that a wall patch joins the wall it
-    continues rather than the root of a handle it touches.
-    """
-    n = len(excess)
-    if n == 0:
-        return 0.0
-    shallow = excess / deep
-    np.maximum(shallow, 0.0, out=shallow)  # clip to [0, 1] in place (``np.clip``'s checks cost more here)
-    np.minimum(shallow, 1.0, out=shallow)
-    return float(np.count_nonzero(excess > deep) / n + 0.05 * shallow.sum() / n)
 
 
 @dataclass(frozen=True)
@@ -490,6 +465,7 @@ class _Pieces:
     def __init__(self, surface: _Surface, labels: np.ndarray, deep: float, gen: np.random.Generator) -> None:
         self.surface = surface
         self.deep = deep
+        self._deep32 = np.float32(deep)  # as numpy compares and divides the float32 depths by it
         self.gen = gen
         self.members = {int(c): np.flatnonzero(labels == c) for c in np.unique(labels)}
         self.version = dict.fromkeys(self.members, 0)
@@ -512,11 +488,12 @@ class _Pieces:
         Counted in representatives (estimated from each piece's probes): about 0 for two pieces of one
         convex part, about 1 or more for a handle and the body wall behind it.
         """
-        h = np.maximum(self.support[p], self.support[q])
-        n_p, n_q = len(self.members[p]), len(self.members[q])
-        buried_p = _buried(_depth(self.probes[p], h) - self.own[p], self.deep) * n_p
-        buried_q = _buried(_depth(self.probes[q], h) - self.own[q], self.deep) * n_q
-        return (buried_p + buried_q) / min(n_p, n_q)
+        # compiled (:func:`_kernels.merge_cost`): _buried of _depth in the union less the own depths
+        (proj_p, inv_p), (proj_q, inv_q) = self.probes[p], self.probes[q]
+        return kernel_merge_cost(
+            proj_p, inv_p, self.own[p], self.support[p], len(self.members[p]),
+            proj_q, inv_q, self.own[q], self.support[q], len(self.members[q]), self._deep32,
+        )  # fmt: skip
 
     def merge(self, p: int, q: int) -> None:
         """Merge piece q into piece p."""

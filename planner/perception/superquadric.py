@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 from scipy.special import beta as beta_fn
 
 from planner.errors import InputError
+from planner.perception._kernels import surface_distance_radial
 
 __all__ = ["Superquadric", "surface_distance"]
 
@@ -464,22 +465,14 @@ def surface_distance(
     p = np.asarray(points, dtype=np.float64)
     e1 = sq.shape[0]
     if resolution is None and not sq.is_deformed:
-        # The same steps in the canonical frame, a rigid motion away (the same distances), cheaper.
-        q = (p - sq.translation) @ sq.rotation
-        lf_p, _ = sq._log_f(q, gradient=False)
-        start = q * np.exp(-0.5 * e1 * lf_p)[:, None]
-
-        def project_c(x: np.ndarray) -> np.ndarray:
-            return x * np.exp(-0.5 * e1 * sq._log_f(x, gradient=False)[0])[:, None]
-
-        def normals_c(s: np.ndarray) -> np.ndarray:
-            g = sq._log_f(s)[1]
-            return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
-
-        dist = _refined_distance(
-            q, start, np.linalg.norm(q - start, axis=1), normals_c, project_c, iterations
+        # The same steps in the canonical frame, a rigid motion away (the same distances), compiled
+        # (point by point, the same values as the numpy steps below would give).
+        q = np.ascontiguousarray((p - sq.translation) @ sq.rotation)
+        out = np.empty(len(q))
+        surface_distance_radial(
+            q, np.asarray(sq.scale, dtype=np.float64), np.asarray(sq.shape, dtype=np.float64), iterations, out
         )
-        return np.where(lf_p > 0, dist, -dist)
+        return out
 
     def project(x: np.ndarray) -> np.ndarray:
         q = sq.to_canonical(x)
