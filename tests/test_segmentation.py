@@ -342,6 +342,37 @@ def test_compiled_merge_cost_is_the_numpy_formula():
     assert max(costs) > 0.0  # random normals: some probes are buried
 
 
+def test_kmeans_is_the_numpy_lloyd_with_kmeans_plus_plus_seeding():
+    """``_kmeans`` (inlined seeding draws, compiled Lloyd iterations) labels points as the plain numpy
+    k-means++ / Lloyd it replaced does, from the same generator."""
+    from planner.perception.segmentation import _compact, _kmeans
+
+    def reference(x, k, gen, iters=25):
+        centres = np.empty((k, x.shape[1]))
+        centres[0] = x[gen.integers(len(x))]
+        d2 = np.sum((x - centres[0]) ** 2, axis=1)
+        for j in range(1, k):
+            centres[j] = x[gen.choice(len(x), p=d2 / d2.sum())]
+            d2 = np.minimum(d2, np.sum((x - centres[j]) ** 2, axis=1))
+        labels = np.zeros(len(x), dtype=np.int64)
+        for it in range(iters):
+            new = np.argmin(((x[:, None, :] - centres[None]) ** 2).sum(axis=2), axis=1)
+            if it and np.array_equal(new, labels):
+                break
+            labels = new
+            for j in range(k):
+                if np.any(labels == j):
+                    centres[j] = x[labels == j].mean(axis=0)
+        return _compact(labels)[0]
+
+    rng = np.random.default_rng(24)
+    for k in (2, 6, 18):
+        x = np.vstack([rng.normal(c, 0.01, (120, 3)) for c in rng.normal(0, 0.1, (k, 3))])
+        np.testing.assert_array_equal(
+            _kmeans(x, k, np.random.default_rng(k)), reference(x, k, np.random.default_rng(k))
+        )
+
+
 def surface_directions(surface, normals):
     """The k-DOP directions of a built surface (recovered from its projections, least squares)."""
     return np.linalg.lstsq(surface.reps, surface.proj.astype(np.float64), rcond=None)[0]

@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit
 
 _TINY = 1e-150
+_LOG1P_BELOW = 1e-4
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
 
 
@@ -27,7 +28,7 @@ def _log_sum(x: float, y: float) -> tuple[float, float, float]:
     """log(e^x + e^y) and the shares e^x, e^y of the sum (as ``_batch._log_sum``)."""
     t = math.exp(-abs(x - y))
     inv = 1.0 / (t + 1.0)
-    total = math.log1p(t) + max(x, y)
+    total = math.log1p(t) + max(x, y) if t < _LOG1P_BELOW else math.log(t + 1.0) + max(x, y)
     if x >= y:
         return total, inv, t * inv
     return total, t * inv, inv
@@ -659,3 +660,33 @@ def surface_distance_radial(q, scale, shape, iterations, out):
             else:
                 step = 0.5 * step
         out[k] = best_d if lf_p > 0 else -best_d
+
+
+# --------------------------------------------------------------------------------------------------
+# Occupancy grid
+
+
+@njit(cache=True, nogil=True)
+def block_increments(m_axis, inv, n_home, a, b, min_mass):
+    """Log-odds increments of every measurement's block of cells, summed per home cell: m_axis (N, 3,
+    W) the Gaussian mass per axis, inv (N,) each measurement's home cell (of ``n_home``); a cell's
+    mass m = m_x m_y m_z (z fastest) adds log((1 + a m) / (1 - b m)) (0 below ``min_mass``). Returns
+    (n_home * W^3,) sums, added in measurement order (what ``np.bincount`` gives)."""
+    w = m_axis.shape[2]
+    nb = w * w * w
+    out = np.zeros(n_home * nb)
+    for i in range(m_axis.shape[0]):
+        base = inv[i] * nb
+        j = 0
+        for x in range(w):
+            mx = m_axis[i, 0, x]
+            for y in range(w):
+                mxy = mx * m_axis[i, 1, y]
+                for z in range(w):
+                    m = mxy * m_axis[i, 2, z]
+                    if m >= min_mass:
+                        out[base + j] += math.log((a * m + 1.0) / (b * m + 1.0))
+                    else:
+                        out[base + j] += 0.0
+                    j += 1
+    return out

@@ -35,6 +35,7 @@ import numpy as np
 from scipy.special import expit, logit, ndtr
 
 from planner.errors import DemonstrationError, InputError
+from planner.perception._kernels import block_increments
 from planner.perception.points import as_coordinates
 
 __all__ = ["OccupancyGrid"]
@@ -166,25 +167,19 @@ class OccupancyGrid:
         u = pts / self.resolution
         cells = np.floor(u).astype(np.int64)
         m_axis = self._axis_mass(u - cells)
-        mass = (
-            m_axis[:, 0, :, None, None] * m_axis[:, 1, None, :, None] * m_axis[:, 2, None, None, :]
-        ).reshape(len(pts), -1)
         # Measurements sharing a cell share the block's keys: aggregate per home cell first.
         home, inv = np.unique(self._keys_of(cells), return_inverse=True)
-        # logit(p0 + (p_hit - p0) m) - logit(p0) = log((1 + a m) / (1 - b m)): one log where two log1p
-        # would cost three times as much; exact to ~1e-16 in absolute terms, which is all a sum of
-        # log-odds sees (below _MIN_MASS the increment is dropped anyway)
+        # logit(p0 + (p_hit - p0) m) - logit(p0) = log((1 + a m) / (1 - b m)) for the mass m of a cell
+        # (one log where two log1p would cost three times as much; exact to ~1e-16 in absolute terms,
+        # which is all a sum of log-odds sees); compiled, summed per home cell in measurement order
         gain = self.p_hit - self.p_prior
-        num = (gain / self.p_prior) * mass
-        num += 1.0
-        den = (-gain / (1.0 - self.p_prior)) * mass
-        den += 1.0
-        np.divide(num, den, out=num)
-        dl = np.log(num, out=num)
-        dl[mass < _MIN_MASS] = 0.0
-        nb = self._block.size
-        flat = np.bincount(
-            (inv[:, None] * nb + np.arange(nb)).ravel(), weights=dl.ravel(), minlength=len(home) * nb
+        flat = block_increments(
+            m_axis,
+            inv.astype(np.int64),
+            len(home),
+            gain / self.p_prior,
+            -gain / (1.0 - self.p_prior),
+            _MIN_MASS,
         )
         touched = flat > 0.0
         ukeys, sums = self._sum_over_blocks(home, touched, flat[touched])

@@ -327,7 +327,13 @@ def _kmeans(x: np.ndarray, k: int, gen: np.random.Generator, iters: int = 25) ->
     centres[0] = x[gen.integers(len(x))]
     d2 = np.sum((x - centres[0]) ** 2, axis=1)
     for j in range(1, k):
-        centres[j] = x[gen.choice(len(x), p=d2 / d2.sum())] if d2.sum() > 0 else x[gen.integers(len(x))]
+        total = d2.sum()
+        if total > 0:  # gen.choice(len(x), p=d2 / total), the same draw without its argument checks
+            cdf = np.cumsum(d2 / total)
+            cdf /= cdf[-1]
+            centres[j] = x[int(np.searchsorted(cdf, gen.random(), side="right"))]
+        else:
+            centres[j] = x[gen.integers(len(x))]
         d2 = np.minimum(d2, np.sum((x - centres[j]) ** 2, axis=1))
     labels = lloyd(np.ascontiguousarray(x, dtype=np.float64), centres, iters)
     return _compact(labels)[0]
