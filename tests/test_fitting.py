@@ -408,3 +408,32 @@ def test_clouds_fitted_side_by_side_get_the_fits_they_get_alone():
         _fit_many(clouds, rng=shared, deform="auto")
     with pytest.raises(TypeError):
         _fit_many(clouds, rng=shared, search_iteration=3)  # a misspelt option
+
+
+def test_compiled_foot_points_and_noise_bias_are_the_numpy_ones(monkeypatch):
+    """The compiled Euclidean residuals, foot points and noise bias of the final fit (``_feet``,
+    ``_feet_noise_bias``) are the numpy ones (``_foot_points``, ``_euclidean_residual``,
+    ``_noise_bias``) to rounding, on shared points and on per-hypothesis points."""
+    from planner.perception import _lm as lm_module
+    from planner.perception._batch import _Batch
+    from planner.perception.fitting import _feet, _feet_noise_bias
+
+    rng = np.random.default_rng(41)
+    h = 5
+    b = _Batch(
+        rng.uniform(0.3, 1.5, (h, 3)),
+        rng.uniform(0.1, 1.9, (h, 2)),
+        Rotation.random(h, random_state=2).as_matrix(),
+        rng.normal(0, 0.2, (h, 3)),
+        rng.uniform(0.01, 0.05, h),
+        np.full(h, 0.1),
+    )
+    for p in (rng.normal(0, 1.0, (200, 3)), rng.normal(0, 1.0, (h, 200, 3))):
+        out = {}
+        for fused in (False, True):
+            monkeypatch.setattr(lm_module, "FUSED", fused)
+            r, s = _feet(p, b)
+            out[fused] = (r, s, _feet_noise_bias(s, b))
+        for x, y in zip(out[False], out[True], strict=True):
+            np.testing.assert_allclose(y, x, rtol=1e-9, atol=1e-12)
+        assert np.abs(out[True][2]).max() > 0  # curved surfaces: a bias

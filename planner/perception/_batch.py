@@ -268,12 +268,6 @@ def _take_log(t: _LogF, idx) -> _LogF:
     return _LogF(*(x[idx] for x in _log_fields(t)))
 
 
-def _take_feet(feet: tuple[np.ndarray, _LogF, np.ndarray], idx) -> tuple[np.ndarray, _LogF, np.ndarray]:
-    """The hypotheses ``idx`` of a ``_foot_points`` result."""
-    s, t, outside = feet
-    return s[idx], _take_log(t, idx), outside[idx]
-
-
 def _canonical(p: np.ndarray, b: _Batch) -> np.ndarray:
     """Points (N, 3), or each hypothesis' own (H, N, 3), in each hypothesis' canonical frame, (H, N, 3)."""
     return ((p[None] if p.ndim == 2 else p) - b.centre[:, None, :]) @ b.rotation

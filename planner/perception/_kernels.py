@@ -690,3 +690,42 @@ def block_increments(m_axis, inv, n_home, a, b, min_mass):
                         out[base + j] += 0.0
                     j += 1
     return out
+
+
+@njit(cache=True, nogil=True)
+def euclidean_feet(p, prow, scale, shape, rotation, centre, r, s):
+    """Euclidean residuals r (H, N) of a batch (no bias), hypothesis h at p[prow[h]], and the foot
+    points s (H, N, 3) they are measured to, canonical (``_batch._foot_points``, two refinements)."""
+    for h in range(len(prow)):
+        pts = p[prow[h]]
+        consts = _consts(scale[h], shape[h])
+        for k in range(pts.shape[0]):
+            d, foot = _euclid_point(pts, k, scale[h], shape[h], rotation[h], centre[h], consts)
+            r[h, k] = d
+            s[h, k, 0], s[h, k, 1], s[h, k, 2] = foot[0], foot[1], foot[2]
+
+
+@njit(cache=True, nogil=True)
+def noise_bias(s, scale, shape, sigma, step, out):
+    """``_batch._noise_bias`` at canonical foot points s (H, N, 3): sigma^2 / 2 times the divergence of
+    the unit normal (forward differences of ``step``), capped at sigma / 2, into out (H, N)."""
+    for h in range(s.shape[0]):
+        la1, la2, la3, two_e2, two_e1, e2_e1, _half, _e1_e2 = _consts(scale[h], shape[h])
+        sg = sigma[h]
+        for k in range(s.shape[1]):
+            x = s[h, k]
+            t = _parts(x[0], x[1], x[2], la1, la2, la3, two_e2, two_e1, e2_e1)
+            n0 = _normal(x[0], x[1], x[2], t[6], t[7], t[8], t[9], two_e1)
+            div = 0.0
+            for a in range(3):
+                y0, y1, y2 = x[0], x[1], x[2]
+                if a == 0:
+                    y0 = y0 + step
+                elif a == 1:
+                    y1 = y1 + step
+                else:
+                    y2 = y2 + step
+                u = _parts(y0, y1, y2, la1, la2, la3, two_e2, two_e1, e2_e1)
+                na = _normal(y0, y1, y2, u[6], u[7], u[8], u[9], two_e1)
+                div += (na[a] - n0[a]) / step
+            out[h, k] = min(max((0.5 * (sg * sg)) * div, -0.5 * sg), 0.5 * sg)

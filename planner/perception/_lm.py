@@ -137,7 +137,7 @@ def _lm_fused(
     pts = np.ascontiguousarray(p[None] if p.ndim == 2 else p, dtype=np.float64)
     prow = np.zeros(h, dtype=np.int64) if p.ndim == 2 else np.arange(h, dtype=np.int64)
     n = pts.shape[1]
-    out = _Batch(*(np.array(x, dtype=np.float64, order="C") for x in _fields(b)))
+    out = _Batch(*(np.array(x, dtype=np.float64, order="C") for x in _fields(b)))  # updated in place
     r = np.empty((h, n))
     if bias is None:
         offset = np.zeros((h, 0))
@@ -193,3 +193,9 @@ def _euclidean_bias(residual):
     ):
         return residual.keywords["bias"]
     return None
+
+
+def _contiguous(b: _Batch) -> _Batch:
+    """The batch with C-contiguous float64 fields (what the compiled kernels take); copies only
+    where a field is not."""
+    return _Batch(*(np.ascontiguousarray(x, dtype=np.float64) for x in _fields(b)))

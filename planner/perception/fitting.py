@@ -55,11 +55,11 @@ from planner.perception._batch import (
     _euclidean_residual,
     _exp_rotation,
     _foot_points,
-    _LogF,
     _noise_bias,
-    _take_feet,
 )
-from planner.perception._lm import _lm
+from planner.perception._kernels import euclidean_feet
+from planner.perception._kernels import noise_bias as kernel_noise_bias
+from planner.perception._lm import _contiguous, _lm
 from planner.perception.deformation import _fit_deformation
 from planner.perception.outliers import _ellipsoid_area, _inliers, _OutlierModel
 from planner.perception.points import as_points
@@ -588,7 +588,7 @@ def _finish(
         rest[chosen] = False
         r_all = np.empty((1, len(p)))
         r_all[:, chosen] = r + bias
-        r_all[:, rest], _ = _euclidean_residual(p[rest], best, jacobian=False)
+        r_all[:, rest] = _feet(p[rest], best)[0]
         r = r_all
     w, _ = model.weights(r, best.sigma, best.w0)
 
@@ -709,7 +709,7 @@ def _rank(
     cands, _, _, _ = _lm(
         mid, cands, model, iterations=refine_iterations, scale_bounds=bounds, tol=1e-6, owner=own
     )
-    r_mid, _ = _euclidean_residual(mid, cands, jacobian=False)
+    r_mid = _feet(mid, cands)[0]
     picked = _contenders(model.score(r_mid), own)
     best, own = cands.take(picked), own[picked]
     return [best.take(np.flatnonzero(own == c)) for c in range(n)]
@@ -734,17 +734,16 @@ def _final(
     first = np.flatnonzero(np.r_[True, own[1:] != own[:-1]])  # each cloud's likelier contender
     model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale[first]), outliers)
     final = _points(clouds, "final", own)
-    feet = _foot_points(_canonical(final, best), best, 2)
+    feet = _feet(final, best)
     if len(best.scale) > n:  # close twins, told apart by the likelihood of all points
-        r_f, _ = _euclidean_residual(final, best, jacobian=False, feet=feet)
-        nll = model.score(r_f)
+        nll = model.score(feet[0])
         pick = []
         for c in range(n):
             idx = np.flatnonzero(own == c)
             pick.append(
                 int(idx[_likelier_or_smaller(nll[idx], best.scale[idx])]) if len(idx) > 1 else int(idx[0])
             )
-        best, feet, own = best.take(pick), _take_feet(feet, pick), own[pick]
+        best, feet, own = best.take(pick), (feet[0][pick], feet[1][pick]), own[pick]
         model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), outliers)
         final = _points(clouds, "final", own)
     area = _ellipsoid_area(best.scale) if n > 1 else np.array([model.surface_area])
@@ -806,12 +805,12 @@ def _euclidean_fit(
     scale_bounds,
     iterations: int,
     noise_bias: bool,
-    feet: tuple[np.ndarray, _LogF, np.ndarray],
+    feet: tuple[np.ndarray, np.ndarray],
     owner: np.ndarray | None = None,
 ) -> tuple[_Batch, np.ndarray, np.ndarray, np.ndarray | float]:
     """The final LM of a batch of one (or of one a cloud, ``owner`` as in ``_lm``; the (1, N) shapes
     below are then (H, N)) on (near-)Euclidean distances to points p (N, 3) (or (H, N, 3)), from its foot
-    points ``feet`` (``_foot_points(_canonical(p, b), b, 2)``); returns it with the weights (1, N) and
+    points ``feet`` (:func:`_feet` of p and b); returns it with the weights (1, N) and
     residuals (1, N) there, and the noise bias (1, N) (or 0.0) that these residuals have had taken off.
 
     The noise bias grows with sigma squared, so its sigma is re-estimated (EM) on these distances:
@@ -819,13 +818,13 @@ def _euclidean_fit(
     (The LM's own noise model is left to its E-steps.)
     """
     # (the compiled LM evaluates its own Jacobians: the numpy one needs the first)
-    r, jac = _euclidean_residual(p, b, jacobian=not _lm_module.FUSED, feet=feet)
+    r, s = feet
     residual = _euclidean_residual
     bias = 0.0
     if noise_bias:  # the bias shares the first residuals' foot points
         noise = copy(b)
         noise.sigma, noise.w0 = model.em(r, b.sigma, b.w0, _SIGMA_EM_ROUNDS)
-        bias = _noise_bias(p, noise, feet=feet)
+        bias = _feet_noise_bias(s, noise)
         residual = partial(_euclidean_residual, bias=bias)
         r = r - bias
     b, _, w, r = _lm(
@@ -835,10 +834,36 @@ def _euclidean_fit(
         iterations=iterations,
         scale_bounds=scale_bounds,
         residual=residual,
-        initial=None if jac is None else (r, jac),
         owner=owner,
     )
     return b, w, r, bias
+
+
+def _feet(p: np.ndarray, b: _Batch) -> tuple[np.ndarray, np.ndarray]:
+    """Euclidean residuals (H, N) of points p (N, 3) (or (H, N, 3)) to a batch, no bias, and the foot
+    points (H, N, 3, canonical) they are measured to (``_foot_points`` with two refinements):
+    compiled, or in numpy when ``_lm.FUSED`` is off (the same values, to rounding)."""
+    h = len(b.scale)
+    if not _lm_module.FUSED:
+        feet = _foot_points(_canonical(p, b), b, 2)
+        return _euclidean_residual(p, b, jacobian=False, feet=feet)[0], feet[0]
+    pts = np.ascontiguousarray(p[None] if p.ndim == 2 else p, dtype=np.float64)
+    prow = np.zeros(h, dtype=np.int64) if p.ndim == 2 else np.arange(h, dtype=np.int64)
+    r, s = np.empty((h, pts.shape[1])), np.empty((h, pts.shape[1], 3))
+    c = _contiguous(b)
+    euclidean_feet(pts, prow, c.scale, c.shape, c.rotation, c.centre, r, s)
+    return r, s
+
+
+def _feet_noise_bias(s: np.ndarray, b: _Batch) -> np.ndarray:
+    """``_batch._noise_bias`` (H, N) of a batch at its foot points s (H, N, 3, canonical), compiled
+    unless ``_lm.FUSED`` is off."""
+    if not _lm_module.FUSED:
+        return _noise_bias(None, b, feet=(s,))
+    out = np.empty(s.shape[:2])
+    c = _contiguous(b)
+    kernel_noise_bias(np.ascontiguousarray(s), c.scale, c.shape, c.sigma, 1e-5, out)
+    return out
 
 
 def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
@@ -876,7 +901,7 @@ def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
     start, _, _, _ = _lm(
         p, start, model, iterations=_SHORTER_RADIAL_ITERATIONS, scale_bounds=bounds, tol=1e-6
     )
-    feet = _foot_points(_canonical(p, start), start, 2)
+    feet = _feet(p, start)
     out = _euclidean_fit(p, start, model, bounds, iterations, noise_bias, feet)
     both = np.vstack([r, out[2] + out[3]])  # both without their noise-bias offsets
     nll_old, nll_new = model.score(both)
