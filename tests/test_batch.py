@@ -197,3 +197,23 @@ def test_compiled_lm_is_the_numpy_lm(monkeypatch, which, side_by_side):
     np.testing.assert_allclose(w1, w0, rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(r1, r0, rtol=1e-6, atol=1e-8)
     assert not np.allclose(b1.scale, b.scale)  # the LM moved
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_compiled_mixture_em_is_the_numpy_em(monkeypatch, enabled):
+    """``_OutlierModel.em`` and ``.score`` run compiled (``_kernels.mixture_em``): the numpy rounds'
+    noise model and NLL, to rounding, with per-row areas and volumes."""
+    rng = np.random.default_rng(12)
+    r = np.vstack([rng.normal(0, 0.02, 300), np.r_[rng.normal(0, 0.01, 240), rng.uniform(-1, 1, 60)]])
+    model = _OutlierModel(
+        box_volume=np.array([8.0, 5.0]), surface_area=np.array([4.0, 3.0]), sigma_min=2e-3, enabled=enabled
+    )
+    out = {}
+    for fused in (False, True):
+        monkeypatch.setattr(lm_module, "FUSED", fused)
+        sigma, w0 = model.em(r, np.array([0.05, 0.05]), np.array([0.1, 0.1]), 4)
+        out[fused] = (sigma, w0, model.score(r))
+    for x, y in zip(out[False], out[True], strict=True):
+        np.testing.assert_allclose(y, x, rtol=1e-10, atol=1e-14)
+    if enabled:
+        assert out[True][1][1] > out[True][1][0]  # the second row's uniform tail is seen as outliers

@@ -729,3 +729,43 @@ def noise_bias(s, scale, shape, sigma, step, out):
                 na = _normal(y0, y1, y2, u[6], u[7], u[8], u[9], two_e1)
                 div += (na[a] - n0[a]) / step
             out[h, k] = min(max((0.5 * (sg * sg)) * div, -0.5 * sg), 0.5 * sg)
+
+
+# --------------------------------------------------------------------------------------------------
+# The Gaussian-uniform outlier model's EM on fixed residuals (``outliers._OutlierModel``)
+
+
+@njit(cache=True, nogil=True)
+def mixture_em(r, sigma, w0, area, volume, enabled, sigma_min, iterations, nll):
+    """``iterations`` EM rounds of the noise model (sigma (H,), w0 (H,), updated in place) on fixed
+    residuals r (H, N), areas and volumes (H,); then, into nll (H,), the mixture's negative
+    log-likelihood at the result (``_OutlierModel.em`` and ``.weights``, row by row)."""
+    h_count, n = r.shape
+    c = math.sqrt(2.0 * math.pi)
+    for h in range(h_count):
+        s, f = sigma[h], w0[h]
+        for _ in range(iterations):
+            norm_in = (1.0 - f) / (c * s * area[h])
+            p_out = f / volume[h]
+            sse = 0.0
+            wsum = 0.0
+            for k in range(n):
+                z = r[h, k] / s
+                if enabled:
+                    p_in = norm_in * math.exp(-0.5 * z * z)
+                    w = p_in / (p_in + p_out)
+                else:
+                    w = 1.0
+                sse += w * r[h, k] * r[h, k]
+                wsum += w
+            s = max(math.sqrt(sse / max(wsum, 1e-12)), sigma_min)
+            f = min(max(1.0 - wsum / n, 1e-3), 0.5) if enabled else 0.0
+        sigma[h], w0[h] = s, f
+        norm_in = (1.0 - f) / (c * s * area[h])
+        p_out = f / volume[h]
+        total = 0.0
+        for k in range(n):
+            z = r[h, k] / s
+            p_in = norm_in * math.exp(-0.5 * z * z)
+            total -= math.log(p_in + p_out) if enabled else math.log(max(p_in, 1e-300))
+        nll[h] = total

@@ -47,6 +47,8 @@ class _OutlierModel:
         h = len(r)
         sigma = np.maximum(np.sqrt(np.mean(r**2, axis=1)), self.sigma_min)
         w0 = np.full(h, 0.1 if self.enabled else 0.0)
+        if _compiled():
+            return self._em_compiled(r, sigma, w0, em_iterations)[2]
         sigma, w0 = self.em(r, sigma, w0, em_iterations)
         return self.weights(r, sigma, w0)[1]
 
@@ -55,10 +57,36 @@ class _OutlierModel:
     ) -> tuple[np.ndarray, np.ndarray]:
         """The noise model (sigma (H,), w0 (H,)) of fixed residuals (H, N) after ``iterations`` EM
         rounds from (sigma, w0)."""
+        if _compiled():
+            return self._em_compiled(r, sigma, w0, iterations)[:2]
         for _ in range(iterations):
             w, _ = self.weights(r, sigma, w0, nll=False)
             sigma, w0 = self.update(r, w)
         return sigma, w0
+
+    def _em_compiled(
+        self, r: np.ndarray, sigma: np.ndarray, w0: np.ndarray, iterations: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`em` compiled (``_kernels.mixture_em``; the same rounds, to rounding), and the NLL
+        (H,) at its result."""
+        from planner.perception._kernels import mixture_em
+
+        h = len(r)
+        sigma = np.array(np.broadcast_to(sigma, (h,)), dtype=np.float64)
+        w0 = np.array(np.broadcast_to(w0, (h,)), dtype=np.float64)
+        nll = np.empty(h)
+        mixture_em(
+            np.ascontiguousarray(r, dtype=np.float64),
+            sigma,
+            w0,
+            np.array(np.broadcast_to(np.asarray(self.surface_area, dtype=np.float64), (h,))),
+            np.array(np.broadcast_to(np.asarray(self.box_volume, dtype=np.float64), (h,))),
+            bool(self.enabled),
+            float(self.sigma_min),
+            int(iterations),
+            nll,
+        )
+        return sigma, w0, nll
 
     def update(
         self, r: np.ndarray, w: np.ndarray, weighted_sse: np.ndarray | None = None
@@ -69,6 +97,13 @@ class _OutlierModel:
         sigma = np.sqrt(sse / np.maximum(w.sum(axis=1), 1e-12))
         w0 = np.minimum(np.maximum(1.0 - w.mean(axis=1), 1e-3), 0.5) if self.enabled else np.zeros(len(r))
         return np.maximum(sigma, self.sigma_min), w0
+
+
+def _compiled() -> bool:
+    """Whether the compiled kernels are on (``_lm.FUSED``, the one switch)."""
+    from planner.perception import _lm
+
+    return _lm.FUSED
 
 
 def _column(x):
