@@ -60,7 +60,10 @@ def as_points(points, *, min_points: int = 10, name: str = "points") -> np.ndarr
         UnitsError: extent over ``MAX_EXTENT_M`` (looks like millimetres).
     """
     arr = as_coordinates(points, name=name)
-    n_distinct = _n_distinct(arr) if arr.shape[0] <= 200_000 else arr.shape[0]
+    if _n_distinct(arr[: 8 * min_points]) >= min_points:  # enough among the first rows: no full count
+        n_distinct = min_points
+    else:
+        n_distinct = _n_distinct(arr) if arr.shape[0] <= 200_000 else arr.shape[0]
     if n_distinct < min_points:
         what = "all points are duplicates" if n_distinct == 1 else f"only {n_distinct} distinct points"
         raise PointCloudError(f"{name}: {what}; at least {min_points} distinct points are needed")
