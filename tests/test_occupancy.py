@@ -36,6 +36,22 @@ def test_single_measurement_matches_the_sensor_model():
         assert g.probability(cell[None])[0] == pytest.approx(expected, rel=1e-9)
 
 
+def test_many_measurements_add_their_log_odds_per_cell():
+    """Every cell's log-odds is the prior's plus one sensor-model increment per measurement whose block
+    of cells (its home cell and the cells within the grid's radius) holds it, whichever cells the
+    measurements fall in (measurements sharing a home cell are summed together first)."""
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-0.006, 0.009, (40, 3))  # a few cells: many measurements share home cells
+    g = OccupancyGrid.from_points(pts, resolution=RES, sigma=SIGMA)
+    for cell in [np.array(c) for c in [(0, 0, 0), (1, 1, 0), (-1, 0, 1), (2, -1, 1)]]:
+        near = np.abs(np.floor(pts / RES).astype(int) - cell).max(axis=1) <= g._radius
+        assert 0 < near.sum() < len(pts)
+        masses = [_cell_mass(z, cell, RES, SIGMA) for z in pts[near]]
+        l0 = logit(g.p_prior)
+        total = l0 + sum(logit(g.p_prior + (g.p_hit - g.p_prior) * m) - l0 for m in masses)
+        assert g.probability(cell[None])[0] == pytest.approx(expit(total), rel=1e-9)
+
+
 def test_repeated_measurements_raise_probability_monotonically_and_cross_the_threshold():
     g = OccupancyGrid(RES, sigma=SIGMA)
     z = np.array([[0.0025, 0.0025, 0.0025]])  # the centre of cell (0, 0, 0)

@@ -1,14 +1,23 @@
-"""Compiled (numba) kernels of the radial LM: one pass over a batch's points gives what an LM iteration
-needs of them.
+"""Compiled (numba) kernels of perception's hot loops, each point visited once.
 
-The numpy kernels of ``_batch`` evaluate the same residual and Jacobian array by array; an iteration
-of the LM then costs some 150 numpy calls, whose fixed overhead, not their arithmetic, bounds the
-fits on the few hundred points a hypothesis search uses. Here each point is visited once: its radial
-residual, its E-step weight and its Jacobian row, folded at once into the weighted normal equations
-(J^T W J, J^T W r), so that no (H, N, 11) array is ever built. The formulas are those of
-``_batch._residual`` and ``_batch._radial_jacobian`` (a test holds the two to rounding).
+The numpy code they stand in for evaluates residuals, Jacobians and distances array by array: an LM
+iteration costs some 150 numpy calls, whose fixed overhead, not their arithmetic, bounded the fits on
+the few hundred points a hypothesis search uses. Here:
 
-Compiled on first use and cached on disk (``cache=True``) next to this file.
+- ``lm``: the weighted LM with EM re-weighting of ``_lm._lm`` on the radial or the (near-)Euclidean
+  residual; each iteration folds every point's residual, E-step weight and Jacobian row at once into
+  the weighted normal equations (J^T W J, J^T W r): no (H, N, 11) array is built. Formulas: those of
+  ``_batch`` (``_residual``, ``_radial_jacobian``, ``_foot_points``, ``_euclidean_residual``,
+  ``_euclidean_jacobian``);
+- ``euclidean_feet``, ``noise_bias``, ``mixture_em``: the final fits' foot points, noise bias and the
+  outlier model's EM rounds on fixed residuals;
+- ``surface_distance_radial`` (``superquadric.surface_distance`` from radial foot points), ``lloyd``
+  (k-means iterations), ``merge_cost`` (the convex merging's cost) and ``block_increments`` (the
+  occupancy grid's log-odds increments).
+
+Tests hold each to the numpy code: bit for bit where the order of operations is kept (the last four),
+to rounding elsewhere (sums in another order). Compiled on first use (about 25 s on this project's
+machine) and cached on disk (``cache=True``) next to this file.
 """
 
 from __future__ import annotations
@@ -19,11 +28,12 @@ import numpy as np
 from numba import njit
 
 _TINY = 1e-150
+#: Below this, log(1 + t) loses digits that log1p keeps (and log1p costs twice as much).
 _LOG1P_BELOW = 1e-4
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
 
 
-@njit(cache=True, fastmath=False, nogil=True)
+@njit(cache=True, nogil=True)
 def _log_sum(x: float, y: float) -> tuple[float, float, float]:
     """log(e^x + e^y) and the shares e^x, e^y of the sum (as ``_batch._log_sum``)."""
     t = math.exp(-abs(x - y))
@@ -34,19 +44,54 @@ def _log_sum(x: float, y: float) -> tuple[float, float, float]:
     return total, t * inv, inv
 
 
-@njit(cache=True, fastmath=False, nogil=True)
+@njit(cache=True, nogil=True)
 def _point(q0, q1, q2, la1, la2, la3, two_over_e2, two_over_e1, e2_over_e1, half_e1):
     """Radial residual of one canonical point and what its Jacobian needs: (r, norm_q, big_e, lx, ly,
     lz, la, lg, lf, ux, uy, wg, wz)."""
-    lx = (math.log(max(abs(q0), _TINY)) - la1) * two_over_e2
-    ly = (math.log(max(abs(q1), _TINY)) - la2) * two_over_e2
-    lz = (math.log(max(abs(q2), _TINY)) - la3) * two_over_e1
-    la, ux, uy = _log_sum(lx, ly)
-    lg = e2_over_e1 * la
-    lf, wg, wz = _log_sum(lg, lz)
+    lx, ly, lz, la, lg, lf, ux, uy, wg, wz = _parts(
+        q0, q1, q2, la1, la2, la3, two_over_e2, two_over_e1, e2_over_e1
+    )
     norm_q = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
     big_e = math.exp(-half_e1 * lf)
     return norm_q * (1.0 - big_e), norm_q, big_e, lx, ly, lz, la, lg, lf, ux, uy, wg, wz
+
+
+@njit(cache=True, nogil=True)
+def _to_canonical(p, k, rot, centre):
+    """Point k of p (N, 3) in a hypothesis' canonical frame: (p[k] - centre) @ rot."""
+    dx, dy, dz = p[k, 0] - centre[0], p[k, 1] - centre[1], p[k, 2] - centre[2]
+    return (
+        dx * rot[0, 0] + dy * rot[1, 0] + dz * rot[2, 0],
+        dx * rot[0, 1] + dy * rot[1, 1] + dz * rot[2, 1],
+        dx * rot[0, 2] + dy * rot[1, 2] + dz * rot[2, 2],
+    )
+
+
+@njit(cache=True, nogil=True)
+def _weight(r, inv_s, norm_in, p_out, enabled):
+    """E-step weight of a residual: the posterior of the Gaussian inlier (1 without the outlier model)."""
+    if not enabled:
+        return 1.0
+    z = r * inv_s
+    p_in = norm_in * math.exp(-0.5 * z * z)
+    return p_in / (p_in + p_out)
+
+
+@njit(cache=True, nogil=True)
+def _accumulate(w, r, row, jtj, jtr):
+    """Add a point's weighted Jacobian row to the normal equations (the upper triangle of jtj)."""
+    for i in range(11):
+        wi = w * row[i]
+        jtr[i] += wi * r
+        for j in range(i, 11):
+            jtj[i, j] += wi * row[j]
+
+
+@njit(cache=True, nogil=True)
+def _symmetrise(jtj):
+    for i in range(11):
+        for j in range(i):
+            jtj[i, j] = jtj[j, i]
 
 
 @njit(cache=True, nogil=True)
@@ -59,7 +104,6 @@ def _system(p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, r_ou
     e1, e2 = shape[0], shape[1]
     two_e1, two_e2, inv_e1 = 2.0 / e1, 2.0 / e2, 1.0 / e1
     e2_e1, half_e1 = e2 / e1, 0.5 * e1
-    cx, cy, cz = centre[0], centre[1], centre[2]
     norm_in = (1.0 - w0) / (_SQRT_2PI * sigma * area)
     p_out = w0 / volume
     inv_a1, inv_a2, inv_a3, inv_s = 1.0 / a1, 1.0 / a2, 1.0 / a3, 1.0 / sigma
@@ -68,19 +112,11 @@ def _system(p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, r_ou
     cost = 0.0
     wsum = 0.0
     for k in range(p.shape[0]):
-        dx, dy, dz = p[k, 0] - cx, p[k, 1] - cy, p[k, 2] - cz
-        q0 = dx * rot[0, 0] + dy * rot[1, 0] + dz * rot[2, 0]
-        q1 = dx * rot[0, 1] + dy * rot[1, 1] + dz * rot[2, 1]
-        q2 = dx * rot[0, 2] + dy * rot[1, 2] + dz * rot[2, 2]
+        q0, q1, q2 = _to_canonical(p, k, rot, centre)
         r, norm_q, big_e, lx, ly, lz, la, lg, lf, ux, uy, wg, wz = _point(
             q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1
         )
-        if enabled:
-            z = r * inv_s
-            p_in = norm_in * math.exp(-0.5 * z * z)
-            w = p_in / (p_in + p_out)
-        else:
-            w = 1.0
+        w = _weight(r, inv_s, norm_in, p_out, enabled)
         r_out[k] = r
         w_out[k] = w
         cost += w * r * r
@@ -105,31 +141,21 @@ def _system(p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, r_ou
         row[8] = -(g0 * rot[0, 0] + g1 * rot[0, 1] + g2 * rot[0, 2])
         row[9] = -(g0 * rot[1, 0] + g1 * rot[1, 1] + g2 * rot[1, 2])
         row[10] = -(g0 * rot[2, 0] + g1 * rot[2, 1] + g2 * rot[2, 2])
-        for i in range(11):
-            wi = w * row[i]
-            jtr[i] += wi * r
-            for j in range(i, 11):
-                jtj[i, j] += wi * row[j]
-    for i in range(11):
-        for j in range(i):
-            jtj[i, j] = jtj[j, i]
+        _accumulate(w, r, row, jtj, jtr)
+    _symmetrise(jtj)
     return cost, wsum
 
 
 @njit(cache=True, nogil=True)
 def _cost(p, scale, shape, rot, centre, w, r_out):
     """Radial residuals r_out (N,) of one hypothesis at its points p (N, 3), and their cost sum(w r^2)
-    under fixed weights w (N,) (None: all 1)."""
+    under fixed weights w (N,)."""
     la1, la2, la3 = math.log(scale[0]), math.log(scale[1]), math.log(scale[2])
     e1, e2 = shape[0], shape[1]
     two_e1, two_e2, e2_e1, half_e1 = 2.0 / e1, 2.0 / e2, e2 / e1, 0.5 * e1
-    cx, cy, cz = centre[0], centre[1], centre[2]
     cost = 0.0
     for k in range(p.shape[0]):
-        dx, dy, dz = p[k, 0] - cx, p[k, 1] - cy, p[k, 2] - cz
-        q0 = dx * rot[0, 0] + dy * rot[1, 0] + dz * rot[2, 0]
-        q1 = dx * rot[0, 1] + dy * rot[1, 1] + dz * rot[2, 1]
-        q2 = dx * rot[0, 2] + dy * rot[1, 2] + dz * rot[2, 2]
+        q0, q1, q2 = _to_canonical(p, k, rot, centre)
         r = _point(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1)[0]
         r_out[k] = r
         cost += w[k] * r * r
@@ -369,10 +395,7 @@ def _normal(s0, s1, s2, ux, uy, wg, wz, two_e1):
 def _euclid_point(p, k, scale, shape, rot, centre, consts):
     """Canonical point k of p, its foot point and its signed distance (without a bias)."""
     la1, la2, la3, two_e2, two_e1, e2_e1, half_e1, e1_e2 = consts
-    dx, dy, dz = p[k, 0] - centre[0], p[k, 1] - centre[1], p[k, 2] - centre[2]
-    q0 = dx * rot[0, 0] + dy * rot[1, 0] + dz * rot[2, 0]
-    q1 = dx * rot[0, 1] + dy * rot[1, 1] + dz * rot[2, 1]
-    q2 = dx * rot[0, 2] + dy * rot[1, 2] + dz * rot[2, 2]
+    q0, q1, q2 = _to_canonical(p, k, rot, centre)
     foot = _foot(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1, e1_e2)
     s0, s1, s2, outside = foot[0], foot[1], foot[2], foot[3]
     d0, d1, d2 = q0 - s0, q1 - s1, q2 - s2
@@ -415,12 +438,7 @@ def _euclid_system(
         r, foot = _euclid_point(p, k, scale, shape, rot, centre, consts)
         r -= bias[k]
         s0, s1, s2, _o, lx, ly, lz, la, lg, ux, uy, wg, wz = foot
-        if enabled:
-            z = r * inv_s
-            p_in = norm_in * math.exp(-0.5 * z * z)
-            w = p_in / (p_in + p_out)
-        else:
-            w = 1.0
+        w = _weight(r, inv_s, norm_in, p_out, enabled)
         r_out[k] = r
         w_out[k] = w
         cost += w * r * r
@@ -438,14 +456,8 @@ def _euclid_system(
         row[8] = -(n0 * rot[0, 0] + n1 * rot[0, 1] + n2 * rot[0, 2])
         row[9] = -(n0 * rot[1, 0] + n1 * rot[1, 1] + n2 * rot[1, 2])
         row[10] = -(n0 * rot[2, 0] + n1 * rot[2, 1] + n2 * rot[2, 2])
-        for i in range(11):
-            wi = w * row[i]
-            jtr[i] += wi * r
-            for j in range(i, 11):
-                jtj[i, j] += wi * row[j]
-    for i in range(11):
-        for j in range(i):
-            jtj[i, j] = jtj[j, i]
+        _accumulate(w, r, row, jtj, jtr)
+    _symmetrise(jtj)
     return cost, wsum
 
 

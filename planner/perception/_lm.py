@@ -18,8 +18,9 @@ from planner.perception._batch import (
 from planner.perception._kernels import euclidean_residuals, lm, radial_residuals
 from planner.perception.outliers import _OutlierModel
 
-#: The radial LM runs on the compiled kernels of ``_kernels`` (False: on the numpy ones of ``_batch``,
-#: the reference they are tested against).
+#: The LM on the radial and Euclidean residuals, the final fits' foot points and noise bias, and the
+#: outlier model's EM rounds run compiled (``_kernels``); False: in numpy (``_batch``, ``outliers``),
+#: the reference the tests hold the compiled ones to.
 FUSED = True
 
 
@@ -55,6 +56,10 @@ def _lm(
     Returns the batch (with its noise model), the mixture NLL (H,), the weights (H, N) and the
     residuals (H, N); with ``return_jacobian`` also the Jacobian (H, N, 11) there (to start a
     continuation on the same points as ``initial``).
+
+    With ``FUSED`` (the default) and the radial residual, or the Euclidean one (possibly a ``partial``
+    binding its ``bias``), the LM runs compiled (:func:`_lm_fused`): ``initial`` is not needed there
+    and the Jacobian returned is None.
     """
     if FUSED and (residual is _residual or _euclidean_bias(residual) is not None):
         bias = None if residual is _residual else _euclidean_bias(residual)
@@ -134,8 +139,7 @@ def _lm_fused(
     Euclidean one less ``bias`` (a float or (H, N)): the same steps, to rounding. Returns what ``_lm``
     does (no Jacobian)."""
     h = len(b.scale)
-    pts = np.ascontiguousarray(p[None] if p.ndim == 2 else p, dtype=np.float64)
-    prow = np.zeros(h, dtype=np.int64) if p.ndim == 2 else np.arange(h, dtype=np.int64)
+    pts, prow = _kernel_points(p, h)
     n = pts.shape[1]
     out = _Batch(*(np.array(x, dtype=np.float64, order="C") for x in _fields(b)))  # updated in place
     r = np.empty((h, n))
@@ -193,6 +197,14 @@ def _euclidean_bias(residual):
     ):
         return residual.keywords["bias"]
     return None
+
+
+def _kernel_points(p: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points shared by H hypotheses (N, 3), or one set each (H, N, 3), as the kernels take them: a
+    C-contiguous (M, N, 3) array and the row of it every hypothesis sees (H,)."""
+    if p.ndim == 2:
+        return np.ascontiguousarray(p[None], dtype=np.float64), np.zeros(h, dtype=np.int64)
+    return np.ascontiguousarray(p, dtype=np.float64), np.arange(h, dtype=np.int64)
 
 
 def _contiguous(b: _Batch) -> _Batch:

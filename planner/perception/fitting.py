@@ -59,7 +59,7 @@ from planner.perception._batch import (
 )
 from planner.perception._kernels import euclidean_feet
 from planner.perception._kernels import noise_bias as kernel_noise_bias
-from planner.perception._lm import _contiguous, _lm
+from planner.perception._lm import _contiguous, _kernel_points, _lm
 from planner.perception.deformation import _fit_deformation
 from planner.perception.outliers import _ellipsoid_area, _inliers, _OutlierModel
 from planner.perception.points import as_points
@@ -817,7 +817,6 @@ def _euclidean_fit(
     the radial stage's is inflated by the radial residual's distortion and the fit's remaining error.
     (The LM's own noise model is left to its E-steps.)
     """
-    # (the compiled LM evaluates its own Jacobians: the numpy one needs the first)
     r, s = feet
     residual = _euclidean_residual
     bias = 0.0
@@ -847,8 +846,7 @@ def _feet(p: np.ndarray, b: _Batch) -> tuple[np.ndarray, np.ndarray]:
     if not _lm_module.FUSED:
         feet = _foot_points(_canonical(p, b), b, 2)
         return _euclidean_residual(p, b, jacobian=False, feet=feet)[0], feet[0]
-    pts = np.ascontiguousarray(p[None] if p.ndim == 2 else p, dtype=np.float64)
-    prow = np.zeros(h, dtype=np.int64) if p.ndim == 2 else np.arange(h, dtype=np.int64)
+    pts, prow = _kernel_points(p, h)
     r, s = np.empty((h, pts.shape[1])), np.empty((h, pts.shape[1], 3))
     c = _contiguous(b)
     euclidean_feet(pts, prow, c.scale, c.shape, c.rotation, c.centre, r, s)
