@@ -494,7 +494,8 @@ class _Pieces:
         Counted in representatives (estimated from each piece's probes): about 0 for two pieces of one
         convex part, about 1 or more for a handle and the body wall behind it.
         """
-        # compiled (:func:`_kernels.merge_cost`): _buried of _depth in the union less the own depths
+        # compiled (:func:`_kernels.merge_cost`): the share of each piece's probes that the union's
+        # k-DOP buries ``deep`` deeper than their own (``_depth``), with the small tie-breaker
         (proj_p, inv_p), (proj_q, inv_q) = self.probes[p], self.probes[q]
         return kernel_merge_cost(
             proj_p, inv_p, self.own[p], self.support[p], len(self.members[p]),
