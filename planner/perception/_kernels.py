@@ -200,14 +200,13 @@ def lm(
     eps_hi,
     tol,
     owner,
-    several,
     r,
 ):
     """The weighted LM with EM re-weighting of ``_lm._lm``, compiled, on the radial residual or (if
     ``euclidean``) on the Euclidean one less ``bias`` (H, N) (not read otherwise): the batch
     (scale (H, 3), shape (H, 2), rotation (H, 3, 3), centre (H, 3), noise sigma (H,), w0 (H,)) is
     updated in place; hypothesis h sees the points p[prow[h]] (p: (M, N, 3)); ``lo``, ``hi`` (H, 3)
-    bound the scales; ``owner`` (H,) is the cloud of every hypothesis (``several``: more than one).
+    bound the scales; ``owner`` (H,) is the cloud of every hypothesis (all 0: one cloud).
     Writes the residuals at the result into r (H, N)."""
     h_count, n = len(prow), p.shape[1]
     lam = np.full(h_count, 1e-3)
@@ -289,36 +288,22 @@ def lm(
                 rotation[h] = t_rot
                 centre[h] = t_centre
                 r[h] = r_t
-        # a cloud stops when all its hypotheses are done, as it would alone
+        # a cloud stops when all its (active) hypotheses are done, as it would alone; all stop together
+        # when every cloud has (one cloud: when all its hypotheses are done)
+        finished = np.zeros(h_count, dtype=np.bool_)
+        for h in range(h_count):
+            if active[h]:
+                finished[h] = True
+                for g in range(h_count):
+                    if active[g] and owner[g] == owner[h] and not done[g]:
+                        finished[h] = False
+                        break
         all_stopped = True
-        if several:
-            for h in range(h_count):
-                if active[h]:
-                    c = owner[h]
-                    finished = True
-                    for g in range(h_count):
-                        if active[g] and owner[g] == c and not done[g]:
-                            finished = False
-                            break
-                    if not finished:
-                        all_stopped = False
-            if not all_stopped:
-                for h in range(h_count):
-                    if active[h]:
-                        c = owner[h]
-                        finished = True
-                        for g in range(h_count):
-                            if active[g] and owner[g] == c and not done[g]:
-                                finished = False
-                                break
-                        if finished:
-                            for g in range(h_count):
-                                if owner[g] == c:
-                                    active[g] = False
-        else:
-            for h in range(h_count):
-                if not done[h]:
-                    all_stopped = False
+        for h in range(h_count):
+            if active[h] and not finished[h]:
+                all_stopped = False
+        if not all_stopped:
+            active &= ~finished
         if all_stopped:
             break
 

@@ -154,7 +154,6 @@ def _lm_fused(
     )
     out.w0 = np.where(np.isnan(out.w0), 0.1, out.w0) if model.enabled else np.zeros(h)
     lo, hi = (np.broadcast_to(np.asarray(x, dtype=np.float64), (h, 3)).copy() for x in scale_bounds)
-    several = owner is not None and bool(owner.any())
     lm(
         pts,
         prow,
@@ -177,7 +176,6 @@ def _lm_fused(
         float(EPS_BOUNDS[1]),
         float(tol),
         np.zeros(h, dtype=np.int64) if owner is None else np.asarray(owner, dtype=np.int64),
-        several,
         r,
     )
     w, nll = model.weights(r, out.sigma, out.w0)
