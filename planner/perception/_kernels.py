@@ -95,10 +95,13 @@ def _symmetrise(jtj):
 
 
 @njit(cache=True, nogil=True)
-def _system(p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, r_out, w_out, jtj, jtr, row):
+def _system(
+    p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, w_prev, r_out, w_out, jtj, jtr, row
+):
     """One hypothesis at its points p (N, 3): radial residuals r_out (N,), E-step weights w_out (N,)
     under (sigma, w0, area, volume; all 1 unless ``enabled``), and the weighted normal equations jtj
-    (11, 11), jtr (11,). Returns the weighted cost and the weights' sum."""
+    (11, 11), jtr (11,). Returns the cost under the weights w_prev (N,) (what :func:`_cost` returns;
+    w_prev may be w_out, read before it is written), the weighted cost and the weights' sum."""
     a1, a2, a3 = scale[0], scale[1], scale[2]
     la1, la2, la3 = math.log(a1), math.log(a2), math.log(a3)
     e1, e2 = shape[0], shape[1]
@@ -109,6 +112,7 @@ def _system(p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, r_ou
     inv_a1, inv_a2, inv_a3, inv_s = 1.0 / a1, 1.0 / a2, 1.0 / a3, 1.0 / sigma
     jtj[:, :] = 0.0
     jtr[:] = 0.0
+    cost_prev = 0.0
     cost = 0.0
     wsum = 0.0
     for k in range(p.shape[0]):
@@ -116,6 +120,7 @@ def _system(p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, r_ou
         r, norm_q, big_e, lx, ly, lz, la, lg, lf, ux, uy, wg, wz = _point(
             q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1
         )
+        cost_prev += w_prev[k] * r * r
         w = _weight(r, inv_s, norm_in, p_out, enabled)
         r_out[k] = r
         w_out[k] = w
@@ -143,7 +148,7 @@ def _system(p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, r_ou
         row[10] = -(g0 * rot[2, 0] + g1 * rot[2, 1] + g2 * rot[2, 2])
         _accumulate(w, r, row, jtj, jtr)
     _symmetrise(jtj)
-    return cost, wsum
+    return cost_prev, cost, wsum
 
 
 @njit(cache=True, nogil=True)
@@ -175,6 +180,53 @@ def _rotation_step(rot, w, out):
     k[1, 0], k[2, 0], k[2, 1] = w[2], -w[1], w[0]
     e = np.eye(3) + a * k + b * (k @ k)
     out[:, :] = rot @ e
+
+
+@njit(cache=True, nogil=True)
+def _evaluate(
+    euclidean,
+    p,
+    bias,
+    scale,
+    shape,
+    rot,
+    centre,
+    sigma,
+    w0,
+    area,
+    volume,
+    enabled,
+    w_prev,
+    r_out,
+    w_out,
+    jtj,
+    jtr,
+    row,
+):
+    """:func:`_euclid_system` (``bias`` (N,)) or :func:`_system` (``bias`` not read)."""
+    if euclidean:
+        return _euclid_system(
+            p,
+            bias,
+            scale,
+            shape,
+            rot,
+            centre,
+            sigma,
+            w0,
+            area,
+            volume,
+            enabled,
+            w_prev,
+            r_out,
+            w_out,
+            jtj,
+            jtr,
+            row,
+        )
+    return _system(
+        p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, w_prev, r_out, w_out, jtj, jtr, row
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -222,13 +274,28 @@ def lm(
     t_shape = np.empty(2)
     t_rot = np.empty((3, 3))
     t_centre = np.empty(3)
-    for _ in range(iterations):
+    # The system at an accepted trial point, built with the trial's evaluation: it is the next
+    # iteration's (that iteration's noise model is known by then), so that iteration reads it.
+    ready = np.zeros(h_count, dtype=np.bool_)
+    jtj_next = np.empty((h_count, 11, 11))
+    jtr_next = np.empty((h_count, 11))
+    w_next = np.empty((h_count, n))
+    cost_next = np.empty(h_count)
+    wsum_next = np.empty(h_count)
+    for it in range(iterations):
+        last = it == iterations - 1
         for h in range(h_count):
             if not active[h]:
                 continue
             pts = p[prow[h]]
-            if euclidean:
-                cost, wsum = _euclid_system(
+            if ready[h]:
+                jtj[:, :] = jtj_next[h]
+                jtr[:] = jtr_next[h]
+                w[h] = w_next[h]
+                cost, wsum = cost_next[h], wsum_next[h]
+            else:
+                cost, wsum = _evaluate(
+                    euclidean,
                     pts,
                     bias[h],
                     scale[h],
@@ -240,30 +307,13 @@ def lm(
                     area[h],
                     volume[h],
                     enabled,
+                    w[h],
                     r[h],
                     w[h],
                     jtj,
                     jtr,
                     row,
-                )
-            else:
-                cost, wsum = _system(
-                    pts,
-                    scale[h],
-                    shape[h],
-                    rotation[h],
-                    centre[h],
-                    sigma[h],
-                    w0[h],
-                    area[h],
-                    volume[h],
-                    enabled,
-                    r[h],
-                    w[h],
-                    jtj,
-                    jtr,
-                    row,
-                )
+                )[1:]
             sigma[h] = max(math.sqrt(cost / max(wsum, 1e-12)), sigma_min)
             w0[h] = min(max(1.0 - wsum / n, 1e-3), 0.5) if enabled else 0.0
             for i in range(11):
@@ -275,11 +325,34 @@ def lm(
             for i in range(2):
                 t_shape[i] = min(max(shape[h, i] + delta[3 + i], eps_lo), eps_hi)
             _rotation_step(rotation[h], delta[5:8], t_rot)
-            if euclidean:
-                cost_t = _euclid_cost(pts, bias[h], t_scale, t_shape, t_rot, t_centre, w[h], r_t)
+            if last:  # no iteration follows: the trial's cost alone
+                if euclidean:
+                    cost_t = _euclid_cost(pts, bias[h], t_scale, t_shape, t_rot, t_centre, w[h], r_t)
+                else:
+                    cost_t = _cost(pts, t_scale, t_shape, t_rot, t_centre, w[h], r_t)
             else:
-                cost_t = _cost(pts, t_scale, t_shape, t_rot, t_centre, w[h], r_t)
+                cost_t, cost_next[h], wsum_next[h] = _evaluate(
+                    euclidean,
+                    pts,
+                    bias[h],
+                    t_scale,
+                    t_shape,
+                    t_rot,
+                    t_centre,
+                    sigma[h],
+                    w0[h],
+                    area[h],
+                    volume[h],
+                    enabled,
+                    w[h],
+                    r_t,
+                    w_next[h],
+                    jtj_next[h],
+                    jtr_next[h],
+                    row,
+                )
             ok[h] = cost_t < cost
+            ready[h] = ok[h] and not last
             lam[h] = min(max(lam[h] * 0.3 if ok[h] else lam[h] * 10.0, 1e-9), 1e9)
             done[h] = (ok[h] and cost - cost_t <= tol * cost) or cost <= 1e-24 * n or lam[h] >= 1e8
             if ok[h]:
@@ -405,7 +478,7 @@ def _consts(scale, shape):
 
 @njit(cache=True, nogil=True)
 def _euclid_system(
-    p, bias, scale, shape, rot, centre, sigma, w0, area, volume, enabled, r_out, w_out, jtj, jtr, row
+    p, bias, scale, shape, rot, centre, sigma, w0, area, volume, enabled, w_prev, r_out, w_out, jtj, jtr, row
 ):
     """:func:`_system` on the Euclidean residual less ``bias`` (N,)."""
     consts = _consts(scale, shape)
@@ -417,12 +490,14 @@ def _euclid_system(
     inv_s = 1.0 / sigma
     jtj[:, :] = 0.0
     jtr[:] = 0.0
+    cost_prev = 0.0
     cost = 0.0
     wsum = 0.0
     for k in range(p.shape[0]):
         r, foot = _euclid_point(p, k, scale, shape, rot, centre, consts)
         r -= bias[k]
         s0, s1, s2, _o, lx, ly, lz, la, lg, ux, uy, wg, wz = foot
+        cost_prev += w_prev[k] * r * r
         w = _weight(r, inv_s, norm_in, p_out, enabled)
         r_out[k] = r
         w_out[k] = w
@@ -443,7 +518,7 @@ def _euclid_system(
         row[10] = -(n0 * rot[2, 0] + n1 * rot[2, 1] + n2 * rot[2, 2])
         _accumulate(w, r, row, jtj, jtr)
     _symmetrise(jtj)
-    return cost, wsum
+    return cost_prev, cost, wsum
 
 
 @njit(cache=True, nogil=True)

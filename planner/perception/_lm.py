@@ -145,13 +145,17 @@ def _lm_fused(
     r = np.empty((h, n))
     if bias is None:
         offset = np.zeros((h, 0))
-        radial_residuals(pts, prow, out.scale, out.shape, out.rotation, out.centre, r)
     else:
         offset = np.array(np.broadcast_to(np.asarray(bias, dtype=np.float64), (h, n)), order="C")
-        euclidean_residuals(pts, prow, offset, out.scale, out.shape, out.rotation, out.centre, r)
-    out.sigma = np.where(
-        np.isnan(out.sigma), np.maximum(np.sqrt(np.mean(r**2, axis=1)), model.sigma_min), out.sigma
-    )
+    # The residuals at the start: for a noise model not yet known (the first iteration evaluates them
+    # again, with the Jacobian), or when no iteration follows.
+    unknown = np.isnan(out.sigma)
+    if unknown.any() or iterations < 1:
+        if bias is None:
+            radial_residuals(pts, prow, out.scale, out.shape, out.rotation, out.centre, r)
+        else:
+            euclidean_residuals(pts, prow, offset, out.scale, out.shape, out.rotation, out.centre, r)
+        out.sigma = np.where(unknown, np.maximum(np.sqrt(np.mean(r**2, axis=1)), model.sigma_min), out.sigma)
     out.w0 = np.where(np.isnan(out.w0), 0.1, out.w0) if model.enabled else np.zeros(h)
     lo, hi = (np.broadcast_to(np.asarray(x, dtype=np.float64), (h, 3)).copy() for x in scale_bounds)
     lm(
