@@ -179,3 +179,20 @@ def test_dense_and_sorted_summing_give_the_same_grid(monkeypatch, spread):
     np.testing.assert_array_equal(dense._keys, sorted_._keys)
     np.testing.assert_array_equal(dense._dlogodds, sorted_._dlogodds)
     assert dense.n_cells > 1000
+
+
+@pytest.mark.parametrize("radius, cells_per_sigma", [(1, RES / SIGMA), (2, 1.0), (3, 0.4)])
+def test_compiled_axis_mass_is_scipys_normal_mass_per_cell(radius, cells_per_sigma):
+    """The compiled per-axis Gaussian mass of the 2 radius + 1 cells around a measurement is the
+    difference of scipy's normal CDF at the cell faces (to 1-2 ulp: libm's erf, not scipy's), at the
+    home cell's faces too."""
+    from planner.perception._kernels import axis_mass
+
+    rng = np.random.default_rng(7)
+    frac = rng.random((4000, 3))
+    frac[:3], frac[3:6] = 0.0, 1.0 - 1e-12
+    faces = np.arange(-radius, radius + 2, dtype=np.float64)
+    expected = np.diff(ndtr((faces[None, None, :] - frac[:, :, None]) * cells_per_sigma), axis=2)
+    got = axis_mass(frac, radius, cells_per_sigma)
+    assert got.shape == (4000, 3, 2 * radius + 1)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)

@@ -12,11 +12,13 @@ the few hundred points a hypothesis search uses. Here:
 - ``euclidean_feet``, ``noise_bias``, ``mixture_em``: the final fits' foot points, noise bias and the
   outlier model's EM rounds on fixed residuals;
 - ``surface_distance_radial`` (``superquadric.surface_distance`` from radial foot points), ``lloyd``
-  (k-means iterations), ``merge_cost`` (the convex merging's cost) and ``block_increments`` (the
-  occupancy grid's log-odds increments).
+  (k-means iterations), ``merge_cost`` (the convex merging's cost), ``arc_lengths`` (the arc-length
+  tables of the surface sampling), ``axis_mass`` and
+  ``block_increments`` (the occupancy grid's Gaussian masses and log-odds increments).
 
-Tests hold each to the numpy code: bit for bit where the order of operations is kept (the last four),
-to rounding elsewhere (sums in another order). Compiled on first use (about 25 s on this project's
+Tests hold each to the numpy code: bit for bit where the order of operations is kept (the last five but
+``axis_mass``), to rounding elsewhere (sums in another order; ``axis_mass`` calls libm's erf and erfc
+where scipy has its own: 1-2 ulp). Compiled on first use (about 25 s on this project's
 machine) and cached on disk (``cache=True``) next to this file.
 """
 
@@ -31,6 +33,7 @@ _TINY = 1e-150
 #: Below this, log(1 + t) loses digits that log1p keeps (and log1p costs twice as much).
 _LOG1P_BELOW = 1e-4
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
+_SQRT1_2 = math.sqrt(0.5)
 
 
 @njit(cache=True, nogil=True)
@@ -736,6 +739,71 @@ def surface_distance_radial(q, scale, shape, iterations, out):
 
 # --------------------------------------------------------------------------------------------------
 # Occupancy grid
+
+
+@njit(cache=True, nogil=True)
+def _array_power(x, y):
+    """x ** y as numpy computes it for an array and a scalar exponent: its fast paths (y = 2, 1, 0.5,
+    -1, 0) and libm's pow otherwise."""
+    if y == 2.0:
+        return x * x
+    if y == 1.0:
+        return x
+    if y == 0.5:
+        return math.sqrt(x)
+    if y == -1.0:
+        return 1.0 / x
+    if y == 0.0:
+        return 1.0
+    return x**y
+
+
+@njit(cache=True, nogil=True)
+def arc_lengths(c, s, abs_c, abs_s, e, ax, ay):
+    """Cumulative arc length (M,) of the curve (ax C^e, ay S^e) over a table of polar angles given by
+    their cosines, sines and the absolute values of these (M,) (``Superquadric._arc_length_angles``'s
+    table): the unit superellipse's radius at each angle, then the lengths of the chords, summed."""
+    m = len(c)
+    out = np.empty(m)
+    out[0] = 0.0
+    p, q = 2.0 / e, -0.5 * e
+    prev_x = prev_y = 0.0
+    for i in range(m):
+        rad = _array_power(_array_power(abs_c[i], p) + _array_power(abs_s[i], p), q)
+        x, y = ax * (c[i] * rad), ay * (s[i] * rad)
+        if i > 0:
+            out[i] = out[i - 1] + math.hypot(x - prev_x, y - prev_y)
+        prev_x, prev_y = x, y
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _ndtr(x):
+    """The standard normal CDF, as scipy's ``ndtr`` computes it (erf near 0, erfc in the tails)."""
+    t = x * _SQRT1_2
+    z = abs(t)
+    if z < _SQRT1_2:
+        return 0.5 + 0.5 * math.erf(t)
+    y = 0.5 * math.erfc(z)
+    return 1.0 - y if t > 0.0 else y
+
+
+@njit(cache=True, nogil=True)
+def axis_mass(frac, radius, cells_per_sigma):
+    """Gaussian mass per axis over a block of 2 radius + 1 cells: (N, 3, W) from the measurements'
+    offsets ``frac`` (N, 3) in [0, 1) within their home cells, ``cells_per_sigma`` = resolution /
+    sigma; the mass of cell o is CDF(o + 1 - frac) - CDF(o - frac) (the grid's ``_axis_mass``)."""
+    w = 2 * radius + 1
+    out = np.empty((frac.shape[0], 3, w))
+    for i in range(frac.shape[0]):
+        for a in range(3):
+            f = frac[i, a]
+            lower = _ndtr((-radius - f) * cells_per_sigma)
+            for o in range(w):
+                upper = _ndtr((o - radius + 1 - f) * cells_per_sigma)
+                out[i, a, o] = upper - lower
+                lower = upper
+    return out
 
 
 @njit(cache=True, nogil=True)

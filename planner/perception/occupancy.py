@@ -32,10 +32,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.special import expit, logit, ndtr
+from scipy.special import expit, logit
 
 from planner.errors import DemonstrationError, InputError
-from planner.perception._kernels import block_increments
+from planner.perception._kernels import axis_mass, block_increments
 from planner.perception.points import as_coordinates
 
 __all__ = ["OccupancyGrid"]
@@ -148,9 +148,7 @@ class OccupancyGrid:
     # ---------------------------------------------------------------- measurements
     def _axis_mass(self, frac: np.ndarray) -> np.ndarray:
         """(N, 3, W) Gaussian mass per axis over the W cells of the block, ``frac`` (N, 3) in [0, 1)."""
-        o = np.arange(-self._radius, self._radius + 2, dtype=np.float64)  # W + 1 cell faces
-        cdf = ndtr((o[None, None, :] - frac[:, :, None]) * (self.resolution / self.sigma))
-        return np.diff(cdf, axis=2)
+        return axis_mass(np.ascontiguousarray(frac), self._radius, self.resolution / self.sigma)
 
     def update(self, points) -> None:
         """Fuse one batch of measurements, (N, 3) metres: a log-odds increment per nearby cell.

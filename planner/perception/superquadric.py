@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 from scipy.special import beta as beta_fn
 
 from planner.errors import InputError
-from planner.perception._kernels import surface_distance_radial
+from planner.perception._kernels import arc_lengths, surface_distance_radial
 
 __all__ = ["Superquadric", "surface_distance"]
 
@@ -290,9 +290,7 @@ class Superquadric:
         angle) spreads the flat sides of boxy shapes over many table entries.
         """
         phi, c, s, abs_c, abs_s = _arc_table(lo, hi)
-        rad = (abs_c ** (2.0 / e) + abs_s ** (2.0 / e)) ** (-0.5 * e)
-        ux, uy = c * rad, s * rad
-        length = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(ax * ux), np.diff(ay * uy)))])
+        length = arc_lengths(c, s, abs_c, abs_s, float(e), float(ax), float(ay))  # compiled
         phi_even = np.interp(np.linspace(0.0, length[-1], n), length, phi)
         c, s = np.cos(phi_even), np.sin(phi_even)
         rad = (np.abs(c) ** (2.0 / e) + np.abs(s) ** (2.0 / e)) ** (-0.5 * e)
