@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
 
+from planner.perception import _lm as _lm_module
 from planner.perception._batch import (
     EPS_BOUNDS,
     _Batch,
@@ -24,6 +25,7 @@ from planner.perception._batch import (
     _log_f,
     _sum3,
 )
+from planner.perception._kernels import deformed_lm
 
 #: Parameters of the undeformed model; each deformation adds two.
 _N_BASE = 11
@@ -323,7 +325,12 @@ def _lm(
 
     Residuals: first-order Euclidean distances (radial ones over their gradient's norm) if
     ``first_order``, else radial distances; less ``bias`` (N,), normalised units. ``initial``:
-    :func:`_residual_value` of ``p`` at ``st``, if the caller has it."""
+    :func:`_residual_value` of ``p`` at ``st``, if the caller has it.
+
+    Runs compiled (``_kernels.deformed_lm``: the same steps, to rounding) unless ``_lm.FUSED`` is
+    off; ``initial`` is then not needed."""
+    if _lm_module.FUSED:
+        return _lm_compiled(p, st, noise, mode, scale_bounds, iterations, tol, bias, first_order)
     grad_bounds = _GRAD_BOUNDS if first_order else (1.0, 1.0)
     r, radial = _residual_value(p, st, mode) if initial is None else initial
     jac, gnorm = _residual_jacobian(p, st, mode, radial)
@@ -361,3 +368,46 @@ def _lm(
             if lam > 1e8:
                 break
     return st, noise, (r / np.clip(gnorm, *grad_bounds) if first_order else r)
+
+
+def _lm_compiled(
+    p: np.ndarray,
+    st: _State,
+    noise: _Noise,
+    mode: str,
+    scale_bounds: tuple[float, float],
+    iterations: int,
+    tol: float,
+    bias: np.ndarray | float,
+    first_order: bool,
+) -> tuple[_State, _Noise, np.ndarray]:
+    """:func:`_lm` by ``_kernels.deformed_lm``."""
+    n = len(p)
+    fields = [np.array(x, dtype=np.float64, order="C") for x in (st.scale, st.shape, st.rotation, st.centre)]
+    deform = np.array(st.deform, dtype=np.float64)
+    model = np.array([noise.sigma, noise.w0], dtype=np.float64)
+    grad_lo, grad_hi = _GRAD_BOUNDS if first_order else (1.0, 1.0)
+    out = np.empty(n)
+    deformed_lm(
+        np.ascontiguousarray(p, dtype=np.float64),
+        *fields,
+        deform,
+        mode == "bend",
+        model,
+        float(noise.box_volume),
+        bool(noise.enabled),
+        float(scale_bounds[0]),
+        float(scale_bounds[1]),
+        float(EPS_BOUNDS[0]),
+        float(EPS_BOUNDS[1]),
+        _MAX_BEND,
+        int(iterations),
+        float(tol),
+        np.ascontiguousarray(np.broadcast_to(np.asarray(bias, dtype=np.float64), (n,))),
+        float(grad_lo),
+        float(grad_hi),
+        bool(first_order),
+        out,
+    )
+    state = _State(scale=fields[0], shape=fields[1], rotation=fields[2], centre=fields[3], deform=deform)
+    return state, _Noise(float(model[0]), float(model[1]), noise.box_volume, noise.enabled), out
