@@ -240,3 +240,40 @@ def test_bend_derivative_in_curvature_is_continuous_at_tiny_curvature():
     limit = g_local[:, 0] * (-0.5 * z**2) + g_local[:, 2] * u * z
     for k, dk in rows.items():
         np.testing.assert_allclose(dk, limit, atol=20 * k + 1e-9)
+
+
+@pytest.mark.parametrize("mode", ["bend", "strong_bend", "taper"])
+@pytest.mark.parametrize("first_order", [True, False])
+@pytest.mark.parametrize("outliers", [True, False])
+def test_compiled_deformed_lm_takes_the_numpy_steps(mode, first_order, outliers, monkeypatch):
+    """The deformation fits' LM runs compiled (``_kernels.deformed_lm``); from a perturbed start on
+    noisy points of a deformed shape (some of them outliers) it ends where the numpy LM
+    (``_lm.FUSED`` off) ends, with the same noise model and residuals, to rounding; a zero bend (the
+    unbent limit) too."""
+    from planner.perception import _lm as L
+
+    rng = np.random.default_rng(5)
+    st = _state(mode)
+    mode = "bend" if mode == "strong_bend" else mode
+    sq = Superquadric(st.scale, st.shape, st.rotation, st.centre, **{mode: st.deform})
+    surface = sq.sample_surface(400, rng) + rng.normal(0, 0.01, (400, 3))
+    p = np.vstack([surface, rng.uniform(-1.5, 1.5, (40, 3))])
+    bias = rng.normal(0.0, 2e-3, len(p)) if not first_order else 0.0
+    noise = M._Noise(sigma=0.03, w0=0.1, box_volume=27.0, enabled=outliers)
+    unbent = np.array([0.0, 0.4])
+    starts = [
+        M._State(st.scale * 1.15, st.shape * 0.8, st.rotation, st.centre + 0.03, st.deform * 0.7),
+        M._State(st.scale, st.shape, st.rotation, st.centre, unbent if mode == "bend" else st.deform),
+    ]
+    for start in starts:
+        fits = []
+        for fused in (False, True):
+            monkeypatch.setattr(L, "FUSED", fused)
+            fits.append(M._lm(p, start, noise, mode, (1e-3, 5.0), 10, bias=bias, first_order=first_order))
+        (a, na, ra), (b, nb, rb) = fits
+        assert not np.allclose(a.scale, start.scale)  # it moved
+        for x, y in ((a.scale, b.scale), (a.shape, b.shape), (a.rotation, b.rotation), (a.centre, b.centre)):
+            np.testing.assert_allclose(y, x, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(b.deform, a.deform, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose([nb.sigma, nb.w0], [na.sigma, na.w0], rtol=1e-7, atol=1e-10)
+        np.testing.assert_allclose(rb, ra, rtol=1e-6, atol=1e-9)
