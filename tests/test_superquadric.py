@@ -285,16 +285,18 @@ def test_compiled_radial_distance_is_the_numpy_refinement():
 
 @pytest.mark.parametrize("e", [0.1, 0.37, 0.5, 1.0, 1.5, 1.9, 2.0, 4.0])
 def test_compiled_arc_length_table_is_the_numpy_one(e):
-    """The surface sampling's arc-length table runs compiled; it is, bit for bit, the numpy formula
-    (the superellipse's radius at every tabulated polar angle, chord lengths, cumulative sum), numpy's
-    fast paths of ``**`` (exponents 2, 1, 0.5, -1) included."""
+    """The surface sampling's arc-length table runs compiled (the superellipse's radius by exp and
+    log); it is the numpy formula (the radius at every tabulated polar angle by powers, chord
+    lengths, cumulative sum) to 1e-13 relative."""
     from planner.perception._kernels import arc_lengths
     from planner.perception.superquadric import _arc_table
 
     for lo, hi in ((-np.pi / 2, np.pi / 2), (-np.pi, np.pi)):
-        phi, c, s, abs_c, abs_s = _arc_table(lo, hi)
+        phi, c, s, log_c, log_s = _arc_table(lo, hi)
+        np.testing.assert_allclose(np.exp(log_c), np.abs(c), rtol=1e-14, atol=0)
         for ax, ay in ((1.0, 1.0), (0.03, 0.07), (2.0, 0.5)):
-            rad = (abs_c ** (2.0 / e) + abs_s ** (2.0 / e)) ** (-0.5 * e)
+            rad = (np.abs(c) ** (2.0 / e) + np.abs(s) ** (2.0 / e)) ** (-0.5 * e)
             ux, uy = c * rad, s * rad
             expected = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(ax * ux), np.diff(ay * uy)))])
-            np.testing.assert_array_equal(arc_lengths(c, s, abs_c, abs_s, e, ax, ay), expected)
+            got = arc_lengths(c, s, log_c, log_s, e, ax, ay)
+            np.testing.assert_allclose(got, expected, rtol=1e-13, atol=1e-13 * expected[-1])

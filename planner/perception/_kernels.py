@@ -742,34 +742,19 @@ def surface_distance_radial(q, scale, shape, iterations, out):
 
 
 @njit(cache=True, nogil=True)
-def _array_power(x, y):
-    """x ** y as numpy computes it for an array and a scalar exponent: its fast paths (y = 2, 1, 0.5,
-    -1, 0) and libm's pow otherwise."""
-    if y == 2.0:
-        return x * x
-    if y == 1.0:
-        return x
-    if y == 0.5:
-        return math.sqrt(x)
-    if y == -1.0:
-        return 1.0 / x
-    if y == 0.0:
-        return 1.0
-    return x**y
-
-
-@njit(cache=True, nogil=True)
-def arc_lengths(c, s, abs_c, abs_s, e, ax, ay):
+def arc_lengths(c, s, log_c, log_s, e, ax, ay):
     """Cumulative arc length (M,) of the curve (ax C^e, ay S^e) over a table of polar angles given by
-    their cosines, sines and the absolute values of these (M,) (``Superquadric._arc_length_angles``'s
-    table): the unit superellipse's radius at each angle, then the lengths of the chords, summed."""
+    their cosines, sines and the logarithms of their absolute values (M,) (``Superquadric.
+    _arc_length_angles``'s table): the unit superellipse's radius (|c|^(2/e) + |s|^(2/e))^(-e/2) at
+    each angle, by exp and log (a third of the cost of three pows; to ~1e-15 relative), then the
+    lengths of the chords, summed."""
     m = len(c)
     out = np.empty(m)
     out[0] = 0.0
     p, q = 2.0 / e, -0.5 * e
     prev_x = prev_y = 0.0
     for i in range(m):
-        rad = _array_power(_array_power(abs_c[i], p) + _array_power(abs_s[i], p), q)
+        rad = math.exp(q * math.log(math.exp(p * log_c[i]) + math.exp(p * log_s[i])))
         x, y = ax * (c[i] * rad), ay * (s[i] * rad)
         if i > 0:
             out[i] = out[i - 1] + math.hypot(x - prev_x, y - prev_y)

@@ -289,8 +289,8 @@ class Superquadric:
         The arc is tabulated by the polar angle of the unit superellipse, which (unlike the parameter
         angle) spreads the flat sides of boxy shapes over many table entries.
         """
-        phi, c, s, abs_c, abs_s = _arc_table(lo, hi)
-        length = arc_lengths(c, s, abs_c, abs_s, float(e), float(ax), float(ay))  # compiled
+        phi, c, s, log_c, log_s = _arc_table(lo, hi)
+        length = arc_lengths(c, s, log_c, log_s, float(e), float(ax), float(ay))  # compiled
         phi_even = np.interp(np.linspace(0.0, length[-1], n), length, phi)
         c, s = np.cos(phi_even), np.sin(phi_even)
         rad = (np.abs(c) ** (2.0 / e) + np.abs(s) ** (2.0 / e)) ** (-0.5 * e)
@@ -413,10 +413,12 @@ class Superquadric:
 @lru_cache(maxsize=8)
 def _arc_table(lo: float, hi: float) -> tuple[np.ndarray, ...]:
     """The polar angles (4097,) of an arc-length table over [lo, hi] rad, their cosines and sines and
-    the absolute values of these (read-only: shared by every superquadric's tables)."""
+    the logarithms of the absolute values of these (-inf at 0) (read-only: shared by every
+    superquadric's tables)."""
     phi = np.linspace(lo, hi, 4097)
     c, s = np.cos(phi), np.sin(phi)
-    out = (phi, c, s, np.abs(c), np.abs(s))
+    with np.errstate(divide="ignore"):
+        out = (phi, c, s, np.log(np.abs(c)), np.log(np.abs(s)))
     for a in out:
         a.flags.writeable = False
     return out
