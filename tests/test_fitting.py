@@ -437,3 +437,44 @@ def test_compiled_foot_points_and_noise_bias_are_the_numpy_ones(monkeypatch):
         for x, y in zip(out[False], out[True], strict=True):
             np.testing.assert_allclose(y, x, rtol=1e-9, atol=1e-12)
         assert np.abs(out[True][2]).max() > 0  # curved surfaces: a bias
+
+
+def test_compiled_neighbour_distances_are_the_k_d_trees():
+    """The dense subsample's k-th neighbour distances on small clouds are brute force (compiled):
+    the same values as the k-d tree's, duplicates and clouds smaller than k included."""
+    from scipy.spatial import cKDTree
+
+    from planner.perception._kernels import kth_neighbour_distance
+
+    rng = np.random.default_rng(12)
+    for t in range(30):
+        p = rng.normal(size=(int(rng.integers(3, 300)), 3)) * rng.uniform(0.01, 0.1)
+        if t % 3 == 0:
+            p[: len(p) // 3] = p[0]  # duplicates
+        pool = p[rng.choice(len(p), min(len(p), 150), replace=False)]
+        expected = cKDTree(p).query(pool, k=7)[0][:, -1]
+        np.testing.assert_array_equal(kth_neighbour_distance(pool, p, 6), expected)
+
+
+def test_quantile_is_numpys():
+    """``_quantile.quantile`` (numpy's linear quantile without its argument handling) gives
+    ``np.quantile``'s values, bit for bit: several quantiles or one, along an axis or of all values,
+    the ends and ties included."""
+    from planner.perception._quantile import quantile
+
+    rng = np.random.default_rng(13)
+    for t in range(300):
+        shape = [
+            (int(rng.integers(1, 400)),),
+            (int(rng.integers(1, 300)), 3),
+            (6, int(rng.integers(1, 300)), 3),
+        ]
+        x = rng.normal(size=shape[t % 3]) * 10 ** rng.uniform(-3, 2)
+        if t % 7 == 0:
+            x = np.round(x, 1)
+        axis = [None, 0, 1][t % 3] if t % 5 else None
+        qs = [[0.02, 0.98], [0.01, 0.99], 0.9, [0.0, 1.0], 0.5, [0.1, 0.9, 0.3]][t % 6]
+        expected = np.quantile(x, qs, axis=axis)
+        got = quantile(x, qs, axis=axis)
+        assert np.shape(got) == np.shape(expected)
+        np.testing.assert_array_equal(got, expected)

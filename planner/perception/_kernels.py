@@ -11,7 +11,8 @@ the few hundred points a hypothesis search uses. Here:
   ``_euclidean_jacobian``);
 - ``euclidean_feet``, ``noise_bias``, ``mixture_em``: the final fits' foot points, noise bias and the
   outlier model's EM rounds on fixed residuals;
-- ``surface_distance_radial`` (``superquadric.surface_distance`` from radial foot points), ``lloyd``
+- ``kth_neighbour_distance`` (the fits' dense subsample on small clouds), ``surface_distance_radial``
+  (``superquadric.surface_distance`` from radial foot points), ``lloyd``
   (k-means iterations), ``merge_cost`` (the convex merging's cost), ``arc_lengths`` (the arc-length
   tables of the surface sampling), ``axis_mass`` and
   ``block_increments`` (the occupancy grid's Gaussian masses and log-odds increments).
@@ -739,6 +740,30 @@ def surface_distance_radial(q, scale, shape, iterations, out):
 
 # --------------------------------------------------------------------------------------------------
 # Occupancy grid
+
+
+@njit(cache=True, nogil=True)
+def kth_neighbour_distance(pool, p, k):
+    """Distance (M,) of every point of ``pool`` (M, 3) to its k-th nearest point of p (N, 3) (the
+    (k+1)-th, counting a pool point's own copy in p), by brute force: for the small clouds where
+    that beats a k-d tree; the same values as ``cKDTree.query(pool, k + 1)[0][:, -1]`` (squared
+    distances summed in the same order; inf where p has fewer points)."""
+    out = np.empty(len(pool))
+    best = np.empty(k + 1)
+    for i in range(len(pool)):
+        best[:] = np.inf
+        x0, x1, x2 = pool[i, 0], pool[i, 1], pool[i, 2]
+        for j in range(len(p)):
+            d0, d1, d2 = p[j, 0] - x0, p[j, 1] - x1, p[j, 2] - x2
+            d = d0 * d0 + d1 * d1 + d2 * d2
+            if d < best[k]:
+                m = k
+                while m > 0 and best[m - 1] > d:
+                    best[m] = best[m - 1]
+                    m -= 1
+                best[m] = d
+        out[i] = math.sqrt(best[k])
+    return out
 
 
 @njit(cache=True, nogil=True)

@@ -57,9 +57,10 @@ from planner.perception._batch import (
     _foot_points,
     _noise_bias,
 )
-from planner.perception._kernels import euclidean_feet
+from planner.perception._kernels import euclidean_feet, kth_neighbour_distance
 from planner.perception._kernels import noise_bias as kernel_noise_bias
 from planner.perception._lm import _contiguous, _kernel_points, _lm
+from planner.perception._quantile import quantile
 from planner.perception.deformation import _fit_deformation
 from planner.perception.outliers import _ellipsoid_area, _inliers, _OutlierModel
 from planner.perception.points import as_points
@@ -185,6 +186,11 @@ def _log_rotation(r: np.ndarray) -> np.ndarray:
 # Initial hypotheses
 
 
+#: Up to this many (pool, point) pairs the dense subsample's neighbour distances are brute force
+#: (compiled; faster than building and querying a k-d tree there).
+_BRUTE_FORCE_PAIRS = 250_000
+
+
 def _dense_sample(
     p: np.ndarray, n: int, rng: np.random.Generator, k: int = 6, ratio: float = 3.0
 ) -> np.ndarray:
@@ -196,8 +202,10 @@ def _dense_sample(
     pool = p if len(p) <= int(1.5 * n) else p[rng.choice(len(p), size=int(1.5 * n), replace=False)]
     if len(p) <= 4 * k:
         return pool[:n]
-    dist, _ = cKDTree(p, balanced_tree=False, compact_nodes=False).query(pool, k=k + 1)
-    kth = dist[:, -1]
+    if _lm_module.FUSED and len(pool) * len(p) <= _BRUTE_FORCE_PAIRS:
+        kth = kth_neighbour_distance(pool, p, k)
+    else:
+        kth = cKDTree(p, balanced_tree=False, compact_nodes=False).query(pool, k=k + 1)[0][:, -1]
     keep = pool[kth <= ratio * np.median(kth)]
     return keep[:n] if len(keep) >= min(n, max(10, len(pool) // 4)) else pool[:n]
 
@@ -218,7 +226,7 @@ def _hypotheses(p: np.ndarray, scale_bounds: tuple[float, float]) -> _Batch:
         rotations += [r, r @ turn]
     rotations = np.array(rotations)
     local = np.einsum("nj,hjk->hnk", p, rotations)
-    lo, hi = np.quantile(local, [0.02, 0.98], axis=1)
+    lo, hi = quantile(local, [0.02, 0.98], axis=1)
     half = np.clip(0.5 * (hi - lo), *scale_bounds)
     mid = np.einsum("hij,hj->hi", rotations, 0.5 * (hi + lo))
     n_eps = len(_EPS_STARTS)
@@ -876,7 +884,7 @@ def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
     if inl.sum() < 10:
         return None
     q = _canonical(p[inl], b)[0]
-    lo, hi = np.quantile(q, [_REACH_QUANTILE, 1.0 - _REACH_QUANTILE], axis=0)
+    lo, hi = quantile(q, [_REACH_QUANTILE, 1.0 - _REACH_QUANTILE], axis=0)
     a = b.scale[0]
     unseen = (hi < _UNSEEN * a) & (lo > -_UNSEEN * a)
     if not unseen.any():
@@ -960,7 +968,7 @@ def _flat_box(pts: np.ndarray, min_scale: float) -> Superquadric | None:
     # The outline: the superellipse of least area that holds 99 % of the points.
     u = np.maximum(np.abs(local[:, :2] - mid_local[:2]) / half, 1e-12)
     eps = np.linspace(EPS_BOUNDS[0], EPS_BOUNDS[1], 39)[:, None]
-    radius = np.quantile(np.sum(u[None] ** (2.0 / eps[..., None]), axis=2) ** (eps / 2), 0.99, axis=1)
+    radius = quantile(np.sum(u[None] ** (2.0 / eps[..., None]), axis=2) ** (eps / 2), 0.99, axis=1)
     area = radius**2 * gamma(1 + eps[:, 0] / 2) ** 2 / gamma(1 + eps[:, 0])
     best_e = int(np.argmin(area))
     e2, half = float(eps[best_e, 0]), half * radius[best_e]
