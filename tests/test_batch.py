@@ -199,6 +199,40 @@ def test_compiled_lm_is_the_numpy_lm(monkeypatch, which, side_by_side):
     assert not np.allclose(b1.scale, b.scale)  # the LM moved
 
 
+@pytest.mark.parametrize("side_by_side", [False, True])
+def test_compiled_euclidean_lm_from_foot_records(monkeypatch, side_by_side):
+    """The compiled Euclidean LM started from the foot records of ``fitting._feet`` (its first system
+    built from them, not from new foot points), with its noise model known (no start residuals), takes
+    exactly the steps it takes without them, and the numpy LM's to rounding."""
+    from functools import partial
+
+    from planner.perception.fitting import _feet
+
+    rng = np.random.default_rng(17)
+    h = 4
+    b = _random_batch(rng, h=h)
+    b.sigma, b.w0 = np.full(h, 0.05), np.full(h, 0.1)
+    p = rng.normal(0, 0.8, (h, 120, 3)) if side_by_side else rng.normal(0, 0.8, (120, 3))
+    owner = np.repeat(np.arange(2), 2) if side_by_side else None
+    model = _OutlierModel(box_volume=8.0, surface_area=4.0, sigma_min=2e-3, enabled=True)
+    residual = partial(B._euclidean_residual, bias=rng.normal(0, 0.01, (h, 120)))
+    kw = dict(iterations=6, scale_bounds=(1e-3, 10.0), residual=residual, tol=1e-6, owner=owner)
+    records = _feet(p, b, records=True)[2]
+    assert records.shape == (h, 120, 13)
+    plain = _lm(p, b, model, **kw)
+    started = _lm(p, b, model, feet=records, **kw)
+    for x, y in zip(B._fields(plain[0]), B._fields(started[0]), strict=True):
+        np.testing.assert_array_equal(y, x)
+    for x, y in zip(plain[1:], started[1:], strict=True):
+        np.testing.assert_array_equal(y, x)
+    monkeypatch.setattr(lm_module, "FUSED", False)
+    reference = _lm(p, b, model, **kw)
+    for x, y in zip(B._fields(reference[0]), B._fields(started[0]), strict=True):
+        np.testing.assert_allclose(y, x, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(started[3], reference[3], rtol=1e-6, atol=1e-8)
+    assert not np.allclose(started[0].scale, b.scale)
+
+
 @pytest.mark.parametrize("enabled", [True, False])
 def test_compiled_mixture_em_is_the_numpy_em(monkeypatch, enabled):
     """``_OutlierModel.em`` and ``.score`` run compiled (``_kernels.mixture_em``): the numpy rounds'

@@ -206,8 +206,10 @@ def _evaluate(
     jtj,
     jtr,
     row,
+    feet,
 ):
-    """:func:`_euclid_system` (``bias`` (N,)) or :func:`_system` (``bias`` not read)."""
+    """:func:`_euclid_system` (``bias`` (N,), ``feet`` (N, 13) or empty) or :func:`_system` (``bias``
+    and ``feet`` not read)."""
     if euclidean:
         return _euclid_system(
             p,
@@ -227,6 +229,7 @@ def _evaluate(
             jtj,
             jtr,
             row,
+            feet,
         )
     return _system(
         p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, w_prev, r_out, w_out, jtj, jtr, row
@@ -257,12 +260,15 @@ def lm(
     tol,
     owner,
     r,
+    feet,
 ):
     """The weighted LM with EM re-weighting of ``_lm._lm``, compiled, on the radial residual or (if
     ``euclidean``) on the Euclidean one less ``bias`` (H, N) (not read otherwise): the batch
     (scale (H, 3), shape (H, 2), rotation (H, 3, 3), centre (H, 3), noise sigma (H,), w0 (H,)) is
     updated in place; hypothesis h sees the points p[prow[h]] (p: (M, N, 3)); ``lo``, ``hi`` (H, 3)
-    bound the scales; ``owner`` (H,) is the cloud of every hypothesis (all 0: one cloud).
+    bound the scales; ``owner`` (H,) is the cloud of every hypothesis (all 0: one cloud); ``feet``
+    (H, N, 13): the Euclidean residual's foot records at the start (:func:`euclidean_feet`), which
+    spare the first iteration finding the foot points again, or empty (H = 0).
     Writes the residuals at the result into r (H, N)."""
     h_count, n = len(prow), p.shape[1]
     lam = np.full(h_count, 1e-3)
@@ -286,6 +292,7 @@ def lm(
     w_next = np.empty((h_count, n))
     cost_next = np.empty(h_count)
     wsum_next = np.empty(h_count)
+    no_feet = np.empty((0, 13))
     for it in range(iterations):
         last = it == iterations - 1
         for h in range(h_count):
@@ -317,6 +324,7 @@ def lm(
                     jtj,
                     jtr,
                     row,
+                    feet[h] if it == 0 and feet.shape[0] > 0 else no_feet,
                 )[1:]
             sigma[h] = max(math.sqrt(cost / max(wsum, 1e-12)), sigma_min)
             w0[h] = min(max(1.0 - wsum / n, 1e-3), 0.5) if enabled else 0.0
@@ -354,6 +362,7 @@ def lm(
                     jtj_next[h],
                     jtr_next[h],
                     row,
+                    no_feet,
                 )
             ok[h] = cost_t < cost
             ready[h] = ok[h] and not last
@@ -482,9 +491,28 @@ def _consts(scale, shape):
 
 @njit(cache=True, nogil=True)
 def _euclid_system(
-    p, bias, scale, shape, rot, centre, sigma, w0, area, volume, enabled, w_prev, r_out, w_out, jtj, jtr, row
+    p,
+    bias,
+    scale,
+    shape,
+    rot,
+    centre,
+    sigma,
+    w0,
+    area,
+    volume,
+    enabled,
+    w_prev,
+    r_out,
+    w_out,
+    jtj,
+    jtr,
+    row,
+    feet,
 ):
-    """:func:`_system` on the Euclidean residual less ``bias`` (N,)."""
+    """:func:`_system` on the Euclidean residual less ``bias`` (N,); from the points' foot records
+    ``feet`` (N, 13) (:func:`euclidean_feet`'s, at this hypothesis) instead of finding the foot
+    points again, if they are given (else ``feet`` is empty)."""
     consts = _consts(scale, shape)
     two_e1 = consts[4]
     inv_e1 = 1.0 / shape[0]
@@ -497,10 +525,29 @@ def _euclid_system(
     cost_prev = 0.0
     cost = 0.0
     wsum = 0.0
+    known = feet.shape[0] > 0
     for k in range(p.shape[0]):
-        r, foot = _euclid_point(p, k, scale, shape, rot, centre, consts)
-        r -= bias[k]
-        s0, s1, s2, _o, lx, ly, lz, la, lg, ux, uy, wg, wz = foot
+        if known:
+            f = feet[k]
+            r = f[0] - bias[k]
+            s0, s1, s2, lx, ly, lz, la, lg, ux, uy, wg, wz = (
+                f[1],
+                f[2],
+                f[3],
+                f[4],
+                f[5],
+                f[6],
+                f[7],
+                f[8],
+                f[9],
+                f[10],
+                f[11],
+                f[12],
+            )
+        else:
+            r, foot = _euclid_point(p, k, scale, shape, rot, centre, consts)
+            r -= bias[k]
+            s0, s1, s2, _o, lx, ly, lz, la, lg, ux, uy, wg, wz = foot
         cost_prev += w_prev[k] * r * r
         w = _weight(r, inv_s, norm_in, p_out, enabled)
         r_out[k] = r
@@ -843,9 +890,12 @@ def block_increments(m_axis, inv, n_home, a, b, min_mass):
 
 
 @njit(cache=True, nogil=True)
-def euclidean_feet(p, prow, scale, shape, rotation, centre, r, s):
+def euclidean_feet(p, prow, scale, shape, rotation, centre, r, s, records):
     """Euclidean residuals r (H, N) of a batch (no bias), hypothesis h at p[prow[h]], and the foot
-    points s (H, N, 3) they are measured to, canonical (``_batch._foot_points``, two refinements)."""
+    points s (H, N, 3) they are measured to, canonical (``_batch._foot_points``, two refinements);
+    unless ``records`` is empty, also every point's foot record (H, N, 13): the residual, the foot
+    point and log F's parts there, what the Euclidean LM's first system needs (see ``lm``)."""
+    keep = records.shape[0] > 0
     for h in range(len(prow)):
         pts = p[prow[h]]
         consts = _consts(scale[h], shape[h])
@@ -853,6 +903,11 @@ def euclidean_feet(p, prow, scale, shape, rotation, centre, r, s):
             d, foot = _euclid_point(pts, k, scale[h], shape[h], rotation[h], centre[h], consts)
             r[h, k] = d
             s[h, k, 0], s[h, k, 1], s[h, k, 2] = foot[0], foot[1], foot[2]
+            if keep:
+                rec = records[h, k]
+                rec[0], rec[1], rec[2], rec[3] = d, foot[0], foot[1], foot[2]
+                rec[4], rec[5], rec[6], rec[7], rec[8] = foot[4], foot[5], foot[6], foot[7], foot[8]
+                rec[9], rec[10], rec[11], rec[12] = foot[9], foot[10], foot[11], foot[12]
 
 
 @njit(cache=True, nogil=True)

@@ -36,6 +36,7 @@ def _lm(
     initial: tuple[np.ndarray, np.ndarray] | None = None,
     return_jacobian: bool = False,
     owner: np.ndarray | None = None,
+    feet: np.ndarray | None = None,
 ) -> (
     tuple[_Batch, np.ndarray, np.ndarray, np.ndarray]
     | tuple[_Batch, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -59,11 +60,14 @@ def _lm(
 
     With ``FUSED`` (the default) and the radial residual, or the Euclidean one (possibly a ``partial``
     binding its ``bias``), the LM runs compiled (:func:`_lm_fused`): ``initial`` is not needed there
-    and the Jacobian returned is None.
+    and the Jacobian returned is None; ``feet``, the Euclidean residual's foot records at ``b``
+    (H, N, 13) from ``fitting._feet``, if the caller has them, spare it finding them again.
     """
     if FUSED and (residual is _residual or _euclidean_bias(residual) is not None):
         bias = None if residual is _residual else _euclidean_bias(residual)
-        out = _lm_fused(p, b, model, iterations, scale_bounds, tol, owner, bias)
+        out = _lm_fused(
+            p, b, model, iterations, scale_bounds, tol, owner, bias, None if bias is None else feet
+        )
         return out + (None,) if return_jacobian else out
     h = len(b.scale)
     r, jac = residual(p, b, jacobian=True) if initial is None else initial
@@ -134,10 +138,11 @@ def _lm_fused(
     tol: float,
     owner: np.ndarray | None,
     bias=None,
+    feet: np.ndarray | None = None,
 ) -> tuple[_Batch, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`_lm` compiled (:func:`_kernels.lm`), on the radial residual (``bias`` None) or on the
-    Euclidean one less ``bias`` (a float or (H, N)): the same steps, to rounding. Returns what ``_lm``
-    does (no Jacobian)."""
+    Euclidean one less ``bias`` (a float or (H, N)): the same steps, to rounding; ``feet``: the foot
+    records (H, N, 13) at ``b``, or None. Returns what ``_lm`` does (no Jacobian)."""
     h = len(b.scale)
     pts, prow = _kernel_points(p, h)
     n = pts.shape[1]
@@ -181,6 +186,7 @@ def _lm_fused(
         float(tol),
         np.zeros(h, dtype=np.int64) if owner is None else np.asarray(owner, dtype=np.int64),
         r,
+        np.empty((0, 0, 13)) if feet is None else np.ascontiguousarray(feet, dtype=np.float64),
     )
     w, nll = model.weights(r, out.sigma, out.w0)
     return out, nll, w, r

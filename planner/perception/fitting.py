@@ -742,7 +742,7 @@ def _final(
     first = np.flatnonzero(np.r_[True, own[1:] != own[:-1]])  # each cloud's likelier contender
     model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale[first]), outliers)
     final = _points(clouds, "final", own)
-    feet = _feet(final, best)
+    feet = _feet(final, best, records=True)
     if len(best.scale) > n:  # close twins, told apart by the likelihood of all points
         nll = model.score(feet[0])
         pick = []
@@ -751,7 +751,8 @@ def _final(
             pick.append(
                 int(idx[_likelier_or_smaller(nll[idx], best.scale[idx])]) if len(idx) > 1 else int(idx[0])
             )
-        best, feet, own = best.take(pick), (feet[0][pick], feet[1][pick]), own[pick]
+        best, own = best.take(pick), own[pick]
+        feet = tuple(None if x is None else x[pick] for x in feet)
         model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), outliers)
         final = _points(clouds, "final", own)
     area = _ellipsoid_area(best.scale) if n > 1 else np.array([model.surface_area])
@@ -820,12 +821,14 @@ def _euclidean_fit(
     below are then (H, N)) on (near-)Euclidean distances to points p (N, 3) (or (H, N, 3)), from its foot
     points ``feet`` (:func:`_feet` of p and b); returns it with the weights (1, N) and
     residuals (1, N) there, and the noise bias (1, N) (or 0.0) that these residuals have had taken off.
+    ``feet`` may carry the foot records too (``_feet(..., records=True)``), for the compiled LM.
 
     The noise bias grows with sigma squared, so its sigma is re-estimated (EM) on these distances:
     the radial stage's is inflated by the radial residual's distortion and the fit's remaining error.
     (The LM's own noise model is left to its E-steps.)
     """
-    r, s = feet
+    r, s = feet[0], feet[1]
+    records = feet[2] if len(feet) > 2 else None
     residual = _euclidean_residual
     bias = 0.0
     if noise_bias:  # the bias shares the first residuals' foot points
@@ -842,23 +845,27 @@ def _euclidean_fit(
         scale_bounds=scale_bounds,
         residual=residual,
         owner=owner,
+        feet=records,
     )
     return b, w, r, bias
 
 
-def _feet(p: np.ndarray, b: _Batch) -> tuple[np.ndarray, np.ndarray]:
+def _feet(p: np.ndarray, b: _Batch, records: bool = False) -> tuple[np.ndarray, ...]:
     """Euclidean residuals (H, N) of points p (N, 3) (or (H, N, 3)) to a batch, no bias, and the foot
     points (H, N, 3, canonical) they are measured to (``_foot_points`` with two refinements):
-    compiled, or in numpy when ``_lm.FUSED`` is off (the same values, to rounding)."""
+    compiled, or in numpy when ``_lm.FUSED`` is off (the same values, to rounding). With ``records``
+    also the compiled LM's foot records (H, N, 13) (None in numpy), for an LM starting at ``b``."""
     h = len(b.scale)
     if not _lm_module.FUSED:
         feet = _foot_points(_canonical(p, b), b, 2)
-        return _euclidean_residual(p, b, jacobian=False, feet=feet)[0], feet[0]
+        r = _euclidean_residual(p, b, jacobian=False, feet=feet)[0]
+        return (r, feet[0], None) if records else (r, feet[0])
     pts, prow = _kernel_points(p, h)
     r, s = np.empty((h, pts.shape[1])), np.empty((h, pts.shape[1], 3))
+    rec = np.empty((h, pts.shape[1], 13) if records else (0, 0, 13))
     c = _contiguous(b)
-    euclidean_feet(pts, prow, c.scale, c.shape, c.rotation, c.centre, r, s)
-    return r, s
+    euclidean_feet(pts, prow, c.scale, c.shape, c.rotation, c.centre, r, s, rec)
+    return (r, s, rec) if records else (r, s)
 
 
 def _feet_noise_bias(s: np.ndarray, b: _Batch) -> np.ndarray:
@@ -907,7 +914,7 @@ def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
     start, _, _, _ = _lm(
         p, start, model, iterations=_SHORTER_RADIAL_ITERATIONS, scale_bounds=bounds, tol=1e-6
     )
-    feet = _feet(p, start)
+    feet = _feet(p, start, records=True)
     out = _euclidean_fit(p, start, model, bounds, iterations, noise_bias, feet)
     both = np.vstack([r, out[2] + out[3]])  # both without their noise-bias offsets
     nll_old, nll_new = model.score(both)
