@@ -530,20 +530,8 @@ def _euclid_system(
         if known:
             f = feet[k]
             r = f[0] - bias[k]
-            s0, s1, s2, lx, ly, lz, la, lg, ux, uy, wg, wz = (
-                f[1],
-                f[2],
-                f[3],
-                f[4],
-                f[5],
-                f[6],
-                f[7],
-                f[8],
-                f[9],
-                f[10],
-                f[11],
-                f[12],
-            )
+            s0, s1, s2, lx, ly, lz, la, lg = f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]
+            ux, uy, wg, wz = f[9], f[10], f[11], f[12]
         else:
             r, foot = _euclid_point(p, k, scale, shape, rot, centre, consts)
             r -= bias[k]
