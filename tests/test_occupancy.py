@@ -196,3 +196,20 @@ def test_compiled_axis_mass_is_scipys_normal_mass_per_cell(radius, cells_per_sig
     got = axis_mass(frac, radius, cells_per_sigma)
     assert got.shape == (4000, 3, 2 * radius + 1)
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)
+
+
+def test_thousands_of_measurements_of_one_cell_add_up_without_overflow():
+    """A home cell's measurements multiply their sensor-model factors before one log is taken; with
+    thousands of them the product is folded into the sum before it overflows: the log-odds is still
+    the sum of every measurement's increment."""
+    g = OccupancyGrid(RES, sigma=SIGMA)
+    z = np.array([0.0012, 0.0031, 0.0007])
+    n = 5000
+    g.update(np.repeat(z[None], n, axis=0))
+    cell = np.floor(z / RES).astype(int)
+    m = _cell_mass(z, cell, RES, SIGMA)
+    l0 = logit(g.p_prior)
+    increment = logit(g.p_prior + (g.p_hit - g.p_prior) * m) - l0
+    assert n * increment > 1000  # far beyond what a product of the factors could hold
+    assert np.isfinite(g._dlogodds).all()
+    assert g._dlogodds.max() == pytest.approx(n * increment, rel=1e-9)

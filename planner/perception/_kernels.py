@@ -14,13 +14,15 @@ the few hundred points a hypothesis search uses. Here:
 - ``kth_neighbour_distance`` (the fits' dense subsample on small clouds), ``surface_distance_radial``
   (``superquadric.surface_distance`` from radial foot points), ``lloyd``
   (k-means iterations), ``merge_cost`` (the convex merging's cost), ``arc_lengths`` (the arc-length
-  tables of the surface sampling), ``axis_mass`` and
-  ``block_increments`` (the occupancy grid's Gaussian masses and log-odds increments).
+  tables of the surface sampling), ``axis_mass``, ``block_increments`` and ``dense_block_sums``
+  (the occupancy grid's Gaussian masses, log-odds increments and their sums per cell).
 
-Tests hold each to the numpy code: bit for bit where the order of operations is kept (the last five but
-``axis_mass``), to rounding elsewhere (sums in another order; ``axis_mass`` calls libm's erf and erfc
-where scipy has its own: 1-2 ulp). Compiled on first use (about 25 s on this project's
-machine) and cached on disk (``cache=True``) next to this file.
+Tests hold each to the numpy code: bit for bit where the order of operations is kept (``lloyd``,
+``merge_cost``, ``surface_distance_radial``, ``kth_neighbour_distance``, ``dense_block_sums``), to
+rounding elsewhere (sums in another order; ``axis_mass`` calls libm's erf and erfc where scipy has
+its own, 1-2 ulp; ``block_increments`` takes one log of a product where numpy summed logs; ``lm``,
+``deformed_lm``, ``arc_lengths``). Compiled on first use (about 25 s on this project's machine) and
+cached on disk (``cache=True``) next to this file.
 """
 
 from __future__ import annotations
@@ -855,10 +857,14 @@ def axis_mass(frac, radius, cells_per_sigma):
 def block_increments(m_axis, inv, n_home, a, b, min_mass):
     """Log-odds increments of every measurement's block of cells, summed per home cell: m_axis (N, 3,
     W) the Gaussian mass per axis, inv (N,) each measurement's home cell (of ``n_home``); a cell's
-    mass m = m_x m_y m_z (z fastest) adds log((1 + a m) / (1 - b m)) (0 below ``min_mass``). Returns
-    (n_home * W^3,) sums, added in measurement order (what ``np.bincount`` gives)."""
+    mass m = m_x m_y m_z (z fastest) adds log((1 + a m) / (1 + b m)) (0 below ``min_mass``). Returns
+    (n_home * W^3,) sums. The measurements of a home cell multiply their factors (1 + a m),
+    (1 + b m) into one ratio per cell, whose single log is the sum of theirs to rounding (folded into
+    the sum before the products could overflow)."""
     w = m_axis.shape[2]
     nb = w * w * w
+    num = np.ones(n_home * nb)
+    den = np.ones(n_home * nb)
     out = np.zeros(n_home * nb)
     for i in range(m_axis.shape[0]):
         base = inv[i] * nb
@@ -870,11 +876,43 @@ def block_increments(m_axis, inv, n_home, a, b, min_mass):
                 for z in range(w):
                     m = mxy * m_axis[i, 2, z]
                     if m >= min_mass:
-                        out[base + j] += math.log((a * m + 1.0) / (b * m + 1.0))
-                    else:
-                        out[base + j] += 0.0
+                        c = base + j
+                        num[c] *= a * m + 1.0
+                        den[c] *= b * m + 1.0
+                        if num[c] > 1e150 or den[c] < 1e-150:
+                            out[c] += math.log(num[c] / den[c])
+                            num[c] = den[c] = 1.0
                     j += 1
+    for c in range(n_home * nb):
+        if num[c] != den[c]:
+            out[c] += math.log(num[c] / den[c])
     return out
+
+
+@njit(cache=True, nogil=True)
+def dense_block_sums(rel, size, radius, flat):
+    """The grid's per-cell sums over a dense index of the blocks' bounding box: rel (H, 3) the home
+    cells relative to the box's corner, size (3,) its cells per axis, ``flat`` (H * W^3,) the blocks'
+    increments (``block_increments``; a cell counts where its increment is > 0). Adds them in input
+    order, as ``np.bincount`` does: returns the sums (prod(size),) and which cells were touched."""
+    s0, s1 = size[1] * size[2], size[2]
+    w = 2 * radius + 1
+    nb = w * w * w
+    sums = np.zeros(size[0] * size[1] * size[2])
+    hit = np.zeros(size[0] * size[1] * size[2], dtype=np.bool_)
+    for h in range(rel.shape[0]):
+        origin = rel[h, 0] * s0 + rel[h, 1] * s1 + rel[h, 2]
+        j = 0
+        for x in range(-radius, radius + 1):
+            for y in range(-radius, radius + 1):
+                for z in range(-radius, radius + 1):
+                    v = flat[h * nb + j]
+                    if v > 0.0:
+                        c = origin + x * s0 + y * s1 + z
+                        sums[c] += v
+                        hit[c] = True
+                    j += 1
+    return sums, hit
 
 
 @njit(cache=True, nogil=True)

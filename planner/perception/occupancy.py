@@ -35,7 +35,7 @@ import numpy as np
 from scipy.special import expit, logit
 
 from planner.errors import DemonstrationError, InputError
-from planner.perception._kernels import axis_mass, block_increments
+from planner.perception._kernels import axis_mass, block_increments, dense_block_sums
 from planner.perception.points import as_coordinates
 
 __all__ = ["OccupancyGrid"]
@@ -169,7 +169,8 @@ class OccupancyGrid:
         home, inv = np.unique(self._keys_of(cells), return_inverse=True)
         # logit(p0 + (p_hit - p0) m) - logit(p0) = log((1 + a m) / (1 - b m)) for the mass m of a cell
         # (one log where two log1p would cost three times as much; exact to ~1e-16 in absolute terms,
-        # which is all a sum of log-odds sees); compiled, summed per home cell in measurement order
+        # which is all a sum of log-odds sees); compiled, the factors of a home cell's measurements
+        # multiplied, one log per cell of its block
         gain = self.p_hit - self.p_prior
         flat = block_increments(
             m_axis,
@@ -179,33 +180,30 @@ class OccupancyGrid:
             -gain / (1.0 - self.p_prior),
             _MIN_MASS,
         )
-        touched = flat > 0.0
-        ukeys, sums = self._sum_over_blocks(home, touched, flat[touched])
+        ukeys, sums = self._sum_over_blocks(home, flat)
         pos = self._ensure(ukeys)
         self._dlogodds[pos] += sums
 
-    def _sum_over_blocks(
-        self, home: np.ndarray, touched: np.ndarray, values: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """The sorted unique keys (M,) of the ``touched`` (H * B,) cells of the blocks around the cells
-        ``home`` (H,) keys, and the sums (M,) of their ``values``, added in input order: what
-        ``np.unique`` and ``np.bincount`` give. When the blocks' bounding box holds few cells, a dense
-        index of it (which grows with the keys) replaces the sort."""
+    def _sum_over_blocks(self, home: np.ndarray, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The sorted unique keys (M,) of the touched cells (increment > 0 in ``flat`` (H * B,)) of the
+        blocks around the cells of keys ``home`` (H,), and the sums (M,) of their increments, added in
+        input order: what ``np.unique`` and ``np.bincount`` give. When the blocks' bounding box holds
+        few cells, a dense index of it (which grows with the keys; compiled) replaces the sort."""
         cells = self._cells_of(home)
         lo = cells.min(axis=0) - self._radius
         size = cells.max(axis=0) + self._radius + 1 - lo
         n_dense = int(np.prod(size))
+        touched = flat > 0.0
+        values = flat[touched]
         if n_dense > _DENSE_CELLS_PER_KEY * len(values) + 4096:  # a sparse cloud: sort the keys
             keys = (home[:, None] + self._block[None, :]).ravel()[touched]
             ukeys, kinv = np.unique(keys, return_inverse=True)
             return ukeys, np.bincount(kinv, weights=values, minlength=len(ukeys))
         stride = np.array([size[1] * size[2], size[2], 1], dtype=np.int64)
-        o = np.arange(-self._radius, self._radius + 1, dtype=np.int64)
-        block = (o[:, None, None] * stride[0] + o[None, :, None] * stride[1] + o[None, None, :]).ravel()
-        dense = ((cells - lo) @ stride)[:, None] + block[None, :]
-        dense = dense.ravel()[touched]
-        sums = np.bincount(dense, weights=values, minlength=n_dense)
-        hit = np.flatnonzero(np.bincount(dense, minlength=n_dense))
+        sums, touched_cells = dense_block_sums(
+            np.ascontiguousarray(cells - lo), size.astype(np.int64), self._radius, flat
+        )
+        hit = np.flatnonzero(touched_cells)
         hit_cells = np.column_stack([hit // stride[0], (hit // stride[1]) % size[1], hit % size[2]]) + lo
         return (hit_cells + _OFFSET) @ _STRIDE, sums[hit]
 
