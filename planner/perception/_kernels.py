@@ -6,9 +6,12 @@ the few hundred points a hypothesis search uses. Here:
 
 - ``lm``: the weighted LM with EM re-weighting of ``_lm._lm`` on the radial or the (near-)Euclidean
   residual; each iteration folds every point's residual, E-step weight and Jacobian row at once into
-  the weighted normal equations (J^T W J, J^T W r): no (H, N, 11) array is built. Formulas: those of
-  ``_batch`` (``_residual``, ``_radial_jacobian``, ``_foot_points``, ``_euclidean_residual``,
-  ``_euclidean_jacobian``);
+  the weighted normal equations (J^T W J, J^T W r): no (H, N, 11) array is built. The points are
+  evaluated once an iteration: the trial step's evaluation also builds the next iteration's system,
+  used if the step is accepted; the Euclidean LM's first system can come from the foot records of
+  ``euclidean_feet``. Formulas: those of ``_batch`` (``_residual``, ``_radial_jacobian``,
+  ``_foot_points``, ``_euclidean_residual``, ``_euclidean_jacobian``);
+- ``deformed_lm``: ``_deformed._lm``, the tapered or bent superquadric's LM (13 parameters);
 - ``euclidean_feet``, ``noise_bias``, ``mixture_em``: the final fits' foot points, noise bias and the
   outlier model's EM rounds on fixed residuals;
 - ``kth_neighbour_distance`` (the fits' dense subsample on small clouds), ``surface_distance_radial``
@@ -21,7 +24,7 @@ Tests hold each to the numpy code: bit for bit where the order of operations is 
 ``merge_cost``, ``surface_distance_radial``, ``kth_neighbour_distance``, ``dense_block_sums``), to
 rounding elsewhere (sums in another order; ``axis_mass`` calls libm's erf and erfc where scipy has
 its own, 1-2 ulp; ``block_increments`` takes one log of a product where numpy summed logs; ``lm``,
-``deformed_lm``, ``arc_lengths``). Compiled on first use (about 25 s on this project's machine) and
+``deformed_lm``, ``arc_lengths``). Compiled on first use (about 30 s on this project's machine) and
 cached on disk (``cache=True``) next to this file.
 """
 
