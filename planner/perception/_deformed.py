@@ -25,7 +25,7 @@ from planner.perception._batch import (
     _log_f,
     _sum3,
 )
-from planner.perception._kernels import deformed_lm
+from planner.perception._kernels import deformed_lm, exp_rotation_one
 
 #: Parameters of the undeformed model; each deformation adds two.
 _N_BASE = 11
@@ -246,22 +246,10 @@ def _apply(st: _State, delta: np.ndarray, mode: str, scale_bounds: tuple[float, 
     )
 
 
-def _exp_rotation_one(x: float, y: float, z: float) -> np.ndarray:
-    """The rotation matrix (3, 3) of one rotation vector (Rodrigues; ``_exp_rotation`` without the
-    array machinery, which costs more than the arithmetic for a single vector)."""
-    theta = math.sqrt(x * x + y * y + z * z)
-    if theta < 1e-8:
-        a, b = 1.0, 0.5
-    else:
-        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
-    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
-    return np.array(
-        [
-            [1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y],
-            [b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x],
-            [b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)],
-        ]
-    )
+#: The rotation matrix (3, 3) of one rotation vector (Rodrigues; ``_batch._exp_rotation`` without the
+#: array machinery, which costs more than the arithmetic for a single vector): compiled, shared with
+#: the compiled LM.
+_exp_rotation_one = exp_rotation_one
 
 
 def _area_of(scale: np.ndarray) -> float:

@@ -1144,8 +1144,8 @@ def _solve_damped(a, b, out):
 
 
 @njit(cache=True, nogil=True)
-def _rotation_one(rot, x, y, z, out):
-    """out = rot @ exp([x, y, z]) (``_deformed._exp_rotation_one``'s formula)."""
+def exp_rotation_one(x, y, z):
+    """The rotation matrix (3, 3) of one rotation vector (Rodrigues); ``_deformed``'s too."""
     theta = math.sqrt(x * x + y * y + z * z)
     if theta < 1e-8:
         a, b = 1.0, 0.5
@@ -1156,6 +1156,13 @@ def _rotation_one(rot, x, y, z, out):
     e[0, 0], e[0, 1], e[0, 2] = 1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y
     e[1, 0], e[1, 1], e[1, 2] = b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x
     e[2, 0], e[2, 1], e[2, 2] = b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)
+    return e
+
+
+@njit(cache=True, nogil=True)
+def _rotation_one(rot, x, y, z, out):
+    """out = rot @ exp([x, y, z]) (:func:`exp_rotation_one`)."""
+    e = exp_rotation_one(x, y, z)
     for i in range(3):
         for j in range(3):
             out[i, j] = rot[i, 0] * e[0, j] + rot[i, 1] * e[1, j] + rot[i, 2] * e[2, j]
