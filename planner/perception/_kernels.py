@@ -882,7 +882,7 @@ def block_increments(m_axis, inv, n_home, a, b, min_mass):
                         c = base + j
                         num[c] *= a * m + 1.0
                         den[c] *= b * m + 1.0
-                        if num[c] > 1e150 or den[c] < 1e-150:
+                        if not (1e-150 < num[c] < 1e150 and 1e-150 < den[c] < 1e150):
                             out[c] += math.log(num[c] / den[c])
                             num[c] = den[c] = 1.0
                     j += 1
