@@ -194,11 +194,10 @@ class OccupancyGrid:
         size = cells.max(axis=0) + self._radius + 1 - lo
         n_dense = int(np.prod(size))
         touched = flat > 0.0
-        values = flat[touched]
-        if n_dense > _DENSE_CELLS_PER_KEY * len(values) + 4096:  # a sparse cloud: sort the keys
+        if n_dense > _DENSE_CELLS_PER_KEY * int(np.count_nonzero(touched)) + 4096:  # sparse: sort the keys
             keys = (home[:, None] + self._block[None, :]).ravel()[touched]
             ukeys, kinv = np.unique(keys, return_inverse=True)
-            return ukeys, np.bincount(kinv, weights=values, minlength=len(ukeys))
+            return ukeys, np.bincount(kinv, weights=flat[touched], minlength=len(ukeys))
         stride = np.array([size[1] * size[2], size[2], 1], dtype=np.int64)
         sums, touched_cells = dense_block_sums(
             np.ascontiguousarray(cells - lo), size.astype(np.int64), self._radius, flat
