@@ -311,6 +311,32 @@ def test_depth_is_the_shorter_way_out_along_the_unoriented_normal():
     np.testing.assert_allclose(_depth(surface.probe(idx), h), np.minimum(up, down), rtol=1e-5)
 
 
+def test_compiled_kdop_tables_are_the_numpy_ones():
+    """The k-DOP tables of the convex merging (projections and ray factors 1 / |cos|, float32) run
+    compiled; on a real cloud's surface representatives they are, bit for bit, the numpy formulas
+    (float64 products rounded to float32), the uncrossed directions' far factor included."""
+    from planner.perception._kernels import kdop_tables
+    from planner.perception.segmentation import _FAR, _kdop_directions, _surface
+    from sim.objects import make_object
+    from sim.sensors import SENSORS
+
+    pts = SENSORS["laser"](make_object("mug"), 4000, rng=2).points
+    surface = _surface(pts, None, np.random.default_rng(2))
+    directions = _kdop_directions(surface.normals, np.random.default_rng(3))
+    normals = surface.normals.copy()
+    normals[0] = np.cross(directions[0], directions[1])  # perpendicular to two directions: not crossed
+    normals[0] /= np.linalg.norm(normals[0])
+    f4 = np.float32
+    abs_cos = np.abs((normals @ directions.T).astype(f4))
+    with np.errstate(divide="ignore"):
+        crossed = f4(1.0) / abs_cos
+    crossed[abs_cos <= 1e-6] = f4(_FAR)
+    proj, inv_cos = kdop_tables(surface.reps, normals, directions, _FAR)
+    np.testing.assert_array_equal(proj, (surface.reps @ directions.T).astype(f4))
+    np.testing.assert_array_equal(inv_cos, crossed)
+    assert (inv_cos[0, :2] == f4(_FAR)).all() and proj.dtype == inv_cos.dtype == f4
+
+
 def test_compiled_merge_cost_is_the_numpy_formula():
     """``_Pieces.merge_cost`` (compiled) is, bit for bit, the float32 numpy formula it replaced: the
     probes' depths in the union's k-DOP less their own, the share buried deeper than ``deep`` plus the

@@ -783,6 +783,32 @@ def surface_distance_radial(q, scale, shape, iterations, out):
 
 
 @njit(cache=True, nogil=True)
+def kdop_tables(reps, normals, directions, far):
+    """The convex merging's k-DOP tables of representatives (R, 3) with unit normals (R, 3) against
+    directions (D, 3): projections (R, D) and ray factors 1 / |cos| (R, D, ``far`` where |cos| <= 1e-6),
+    float32 (``segmentation._Surface.build``; its float64 dot products in another order than BLAS's,
+    rounded to float32)."""
+    r, d = reps.shape[0], directions.shape[0]
+    proj = np.empty((r, d), dtype=np.float32)
+    inv_cos = np.empty((r, d), dtype=np.float32)
+    one, tiny, far32 = np.float32(1.0), np.float32(1e-6), np.float32(far)
+    for i in range(r):
+        for j in range(d):
+            c = abs(
+                np.float32(
+                    normals[i, 0] * directions[j, 0]
+                    + normals[i, 1] * directions[j, 1]
+                    + normals[i, 2] * directions[j, 2]
+                )
+            )
+            inv_cos[i, j] = far32 if c <= tiny else one / c
+            proj[i, j] = np.float32(
+                reps[i, 0] * directions[j, 0] + reps[i, 1] * directions[j, 1] + reps[i, 2] * directions[j, 2]
+            )
+    return proj, inv_cos
+
+
+@njit(cache=True, nogil=True)
 def kth_neighbour_distance(pool, p, k):
     """Distance (M,) of every point of ``pool`` (M, 3) to its k-th nearest point of p (N, 3) (the
     (k+1)-th, counting a pool point's own copy in p), by brute force: for the small clouds where

@@ -69,7 +69,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from planner.errors import InputError
-from planner.perception._kernels import lloyd
+from planner.perception._kernels import kdop_tables, lloyd
 from planner.perception._kernels import merge_cost as kernel_merge_cost
 from planner.perception.geon_selection import TOLERANCE, merge_geons, refine_boundaries, union_excess
 from planner.perception.points import as_points
@@ -428,14 +428,12 @@ class _Surface:
         representatives."""
         nb = _knn(reps)[1] if neighbours is None else neighbours
         directions = _kdop_directions(normals, gen)
-        f4 = np.float32  # depths need ~0.1 mm on ~0.1 m: single precision halves the cost of merging
-        # Normals are unoriented: the boundary is reached along +n where cos > 0, along -n where cos < 0,
-        # so one factor 1 / |cos| per direction serves both ways.
-        abs_cos = np.abs((normals @ directions.T).astype(f4))
-        with np.errstate(divide="ignore"):
-            crossed = f4(1.0) / abs_cos
-        crossed[abs_cos <= 1e-6] = f4(_FAR)
-        proj = (reps @ directions.T).astype(f4)
+        # Depths need ~0.1 mm on ~0.1 m: single precision halves the cost of merging. Normals are
+        # unoriented: the boundary is reached along +n where cos > 0, along -n where cos < 0, so one
+        # factor 1 / |cos| per direction serves both ways (compiled: ``_kernels.kdop_tables``).
+        proj, crossed = kdop_tables(
+            np.ascontiguousarray(reps), np.ascontiguousarray(normals), np.ascontiguousarray(directions), _FAR
+        )
         return cls(reps, normals, inv, noise, nb, proj, crossed)
 
     def probe(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
