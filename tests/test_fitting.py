@@ -440,20 +440,26 @@ def test_compiled_foot_points_and_noise_bias_are_the_numpy_ones(monkeypatch):
 
 
 def test_compiled_neighbour_distances_are_the_k_d_trees():
-    """The dense subsample's k-th neighbour distances on small clouds are brute force (compiled):
-    the same values as the k-d tree's, duplicates and clouds smaller than k included."""
+    """The dense subsample's k-th neighbour distances (compiled, a grid search): the same values as
+    the k-d tree's, on small and large clouds, flat and elongated ones, with duplicates, and with fewer
+    points than neighbours asked for."""
     from scipy.spatial import cKDTree
 
     from planner.perception._kernels import kth_neighbour_distance
 
     rng = np.random.default_rng(12)
-    for t in range(30):
-        p = rng.normal(size=(int(rng.integers(3, 300)), 3)) * rng.uniform(0.01, 0.1)
+    for t in range(40):
+        n = int(rng.integers(3, 300)) if t % 2 else int(rng.integers(300, 6000))
+        p = rng.normal(size=(n, 3)) * rng.uniform(0.001, 0.1, 3)
         if t % 3 == 0:
-            p[: len(p) // 3] = p[0]  # duplicates
-        pool = p[rng.choice(len(p), min(len(p), 150), replace=False)]
+            p[: n // 3] = p[0]  # duplicates
+        if t % 5 == 0:
+            p[:, 2] = 0.0  # flat
+        pool = p[rng.choice(n, min(n, 300), replace=False)]
         expected = cKDTree(p).query(pool, k=7)[0][:, -1]
         np.testing.assert_array_equal(kth_neighbour_distance(pool, p, 6), expected)
+    same = np.zeros((4, 3))
+    np.testing.assert_array_equal(kth_neighbour_distance(same, same, 6), np.full(4, np.inf))
 
 
 def test_quantile_is_numpys():

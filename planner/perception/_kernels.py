@@ -14,7 +14,7 @@ the few hundred points a hypothesis search uses. Here:
 - ``deformed_lm``: ``_deformed._lm``, the tapered or bent superquadric's LM (13 parameters);
 - ``euclidean_feet``, ``noise_bias``, ``mixture_em``: the final fits' foot points, noise bias and the
   outlier model's EM rounds on fixed residuals;
-- ``kth_neighbour_distance`` (the fits' dense subsample on small clouds), ``surface_distance_radial``
+- ``kth_neighbour_distance`` (the fits' dense subsample), ``surface_distance_radial``
   (``superquadric.surface_distance`` from radial foot points), ``lloyd``
   (k-means iterations), ``merge_cost`` (the convex merging's cost), ``arc_lengths`` (the arc-length
   tables of the surface sampling), ``axis_mass``, ``block_increments`` and ``dense_block_sums``
@@ -809,26 +809,90 @@ def kdop_tables(reps, normals, directions, far):
 
 
 @njit(cache=True, nogil=True)
+def _insert(best, d, k):
+    """Insert the squared distance d into the ascending ``best`` (k + 1,), if it belongs there."""
+    if d < best[k]:
+        m = k
+        while m > 0 and best[m - 1] > d:
+            best[m] = best[m - 1]
+            m -= 1
+        best[m] = d
+
+
+@njit(cache=True, nogil=True)
 def kth_neighbour_distance(pool, p, k):
     """Distance (M,) of every point of ``pool`` (M, 3) to its k-th nearest point of p (N, 3) (the
-    (k+1)-th, counting a pool point's own copy in p), by brute force: for the small clouds where
-    that beats a k-d tree; the same values as ``cKDTree.query(pool, k + 1)[0][:, -1]`` (squared
-    distances summed in the same order; inf where p has fewer points)."""
+    (k+1)-th, counting a pool point's own copy in p): p binned in a uniform grid (about two points a
+    cell of its bounding box; a counting sort), each pool point's cell and then shells of cells around
+    it searched until the k-th best distance is nearer than anything outside them. The values of
+    ``cKDTree.query(pool, k + 1)[0][:, -1]`` (the same squared distances, summed in the same order;
+    inf where p has fewer points), at a fifth of its cost on a few thousand points (no tree to build)."""
+    n = p.shape[0]
+    lo = np.empty(3)
+    hi = np.empty(3)
+    for a in range(3):
+        lo[a] = p[:, a].min()
+        hi[a] = p[:, a].max()
+    span = max(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2], 1e-300)
+    h = span / max(1.0, (n / 2.0) ** (1.0 / 3.0))
+    dims = np.empty(3, dtype=np.int64)
+    for a in range(3):
+        dims[a] = int((hi[a] - lo[a]) / h) + 1
+    n_cells = dims[0] * dims[1] * dims[2]
+    cell = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        c0 = min(int((p[i, 0] - lo[0]) / h), dims[0] - 1)
+        c1 = min(int((p[i, 1] - lo[1]) / h), dims[1] - 1)
+        c2 = min(int((p[i, 2] - lo[2]) / h), dims[2] - 1)
+        cell[i] = (c0 * dims[1] + c1) * dims[2] + c2
+    start = np.zeros(n_cells + 1, dtype=np.int64)  # the points by cell (a counting sort)
+    for i in range(n):
+        start[cell[i] + 1] += 1
+    for c in range(n_cells):
+        start[c + 1] += start[c]
+    order = np.empty(n, dtype=np.int64)
+    fill = start[:-1].copy()
+    for i in range(n):
+        order[fill[cell[i]]] = i
+        fill[cell[i]] += 1
     out = np.empty(len(pool))
     best = np.empty(k + 1)
-    for i in range(len(pool)):
+    reach = max(dims[0], dims[1], dims[2])
+    for q in range(len(pool)):
         best[:] = np.inf
-        x0, x1, x2 = pool[i, 0], pool[i, 1], pool[i, 2]
-        for j in range(len(p)):
-            d0, d1, d2 = p[j, 0] - x0, p[j, 1] - x1, p[j, 2] - x2
-            d = d0 * d0 + d1 * d1 + d2 * d2
-            if d < best[k]:
-                m = k
-                while m > 0 and best[m - 1] > d:
-                    best[m] = best[m - 1]
-                    m -= 1
-                best[m] = d
-        out[i] = math.sqrt(best[k])
+        x0, x1, x2 = pool[q, 0], pool[q, 1], pool[q, 2]
+        c0 = min(max(int((x0 - lo[0]) / h), 0), dims[0] - 1)
+        c1 = min(max(int((x1 - lo[1]) / h), 0), dims[1] - 1)
+        c2 = min(max(int((x2 - lo[2]) / h), 0), dims[2] - 1)
+        for r in range(reach + 1):
+            for i0 in range(c0 - r, c0 + r + 1):
+                if i0 < 0 or i0 >= dims[0]:
+                    continue
+                for i1 in range(c1 - r, c1 + r + 1):
+                    if i1 < 0 or i1 >= dims[1]:
+                        continue
+                    for i2 in range(c2 - r, c2 + r + 1):
+                        if i2 < 0 or i2 >= dims[2]:
+                            continue
+                        if max(abs(i0 - c0), abs(i1 - c1), abs(i2 - c2)) != r:
+                            continue  # an inner cell, searched already
+                        c = (i0 * dims[1] + i1) * dims[2] + i2
+                        for t in range(start[c], start[c + 1]):
+                            j = order[t]
+                            d0, d1, d2 = p[j, 0] - x0, p[j, 1] - x1, p[j, 2] - x2
+                            _insert(best, d0 * d0 + d1 * d1 + d2 * d2, k)
+            # every point outside the searched cube is farther than its faces
+            gap = min(
+                x0 - (lo[0] + (c0 - r) * h),
+                lo[0] + (c0 + r + 1) * h - x0,
+                x1 - (lo[1] + (c1 - r) * h),
+                lo[1] + (c1 + r + 1) * h - x1,
+                x2 - (lo[2] + (c2 - r) * h),
+                lo[2] + (c2 + r + 1) * h - x2,
+            )
+            if gap > 0.0 and best[k] <= gap * gap:
+                break
+        out[q] = math.sqrt(best[k])
     return out
 
 

@@ -186,11 +186,6 @@ def _log_rotation(r: np.ndarray) -> np.ndarray:
 # Initial hypotheses
 
 
-#: Up to this many (pool, point) pairs the dense subsample's neighbour distances are brute force
-#: (compiled; faster than building and querying a k-d tree there).
-_BRUTE_FORCE_PAIRS = 250_000
-
-
 def _dense_sample(
     p: np.ndarray, n: int, rng: np.random.Generator, k: int = 6, ratio: float = 3.0
 ) -> np.ndarray:
@@ -202,7 +197,7 @@ def _dense_sample(
     pool = p if len(p) <= int(1.5 * n) else p[rng.choice(len(p), size=int(1.5 * n), replace=False)]
     if len(p) <= 4 * k:
         return pool[:n]
-    if _lm_module.FUSED and len(pool) * len(p) <= _BRUTE_FORCE_PAIRS:
+    if _lm_module.FUSED:  # compiled: a grid search, the k-d tree's distances
         kth = kth_neighbour_distance(pool, p, k)
     else:
         kth = cKDTree(p, balanced_tree=False, compact_nodes=False).query(pool, k=k + 1)[0][:, -1]
