@@ -311,6 +311,35 @@ def test_depth_is_the_shorter_way_out_along_the_unoriented_normal():
     np.testing.assert_allclose(_depth(surface.probe(idx), h), np.minimum(up, down), rtol=1e-5)
 
 
+def test_compiled_neighbour_lists_are_the_k_d_trees():
+    """The segmentation's neighbour lists (``_knn``, the surface's normals) come from a compiled grid
+    search: the same indices and distances as ``cKDTree.query`` on real clouds' representatives and
+    on random, flat and elongated clouds."""
+    from scipy.spatial import cKDTree
+
+    from planner.perception._kernels import knn
+    from planner.perception.segmentation import _surface
+    from sim.objects import make_object
+    from sim.sensors import SENSORS
+
+    rng = np.random.default_rng(4)
+    clouds = [
+        _surface(SENSORS[sensor](make_object(name), 4000, rng=1).points, None, rng).reps
+        for name, sensor in (("mug", "laser"), ("hammer", "inhand"))
+    ]
+    for t in range(6):
+        c = rng.normal(size=(int(rng.integers(20, 2000)), 3)) * rng.uniform(0.001, 0.1, 3)
+        if t % 3 == 0:
+            c[:, 1] = 0.0
+        clouds.append(c)
+    for c in clouds:
+        for k in (1, 9, 10):
+            d_ref, i_ref = cKDTree(c).query(c, k=k)
+            d, i = knn(np.ascontiguousarray(c), k)
+            np.testing.assert_array_equal(i, i_ref.reshape(len(c), k))
+            np.testing.assert_array_equal(d, d_ref.reshape(len(c), k))
+
+
 def test_compiled_kdop_tables_are_the_numpy_ones():
     """The k-DOP tables of the convex merging (projections and ray factors 1 / |cos|, float32) run
     compiled; on a real cloud's surface representatives they are, bit for bit, the numpy formulas

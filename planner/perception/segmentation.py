@@ -65,11 +65,11 @@ import heapq
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from planner.errors import InputError
 from planner.perception._kernels import kdop_tables, lloyd
+from planner.perception._kernels import knn as kernel_knn
 from planner.perception._kernels import merge_cost as kernel_merge_cost
 from planner.perception.geon_selection import TOLERANCE, merge_geons, refine_boundaries, union_excess
 from planner.perception.points import as_points
@@ -307,7 +307,7 @@ def _isolated(pts: np.ndarray, knn: tuple[np.ndarray, np.ndarray] | None = None)
 
 def _knn(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distances and indices (N, k) of every point's ``_KNN`` nearest neighbours, itself first."""
-    return cKDTree(pts).query(pts, k=min(_KNN + 1, len(pts)))
+    return kernel_knn(np.ascontiguousarray(pts, dtype=np.float64), min(_KNN + 1, len(pts)))  # compiled
 
 
 def _voxel_reps(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -593,7 +593,7 @@ def _surface(pts: np.ndarray, sigma: float | None, gen: np.random.Generator) -> 
     reps, inv = _voxel_reps(pts, voxel)
     if len(reps) > 1.5 * _TARGET_REPS:
         reps, inv = _voxel_reps(pts, voxel * np.sqrt(len(reps) / _TARGET_REPS))
-    _, nb = cKDTree(reps).query(reps, k=min(_SURFACE_K, len(reps)))
+    nb = kernel_knn(reps, min(_SURFACE_K, len(reps)))[1]
     local = reps[nb]
     centre = local.mean(axis=1)
     q = local - centre[:, None]
