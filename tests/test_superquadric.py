@@ -252,7 +252,7 @@ def test_sampling_tables_are_shared_and_read_only():
 
 def test_compiled_radial_distance_is_the_numpy_refinement():
     """``surface_distance(resolution=None)`` of an undeformed superquadric runs compiled; it gives,
-    bit for bit, what the numpy refinement (``_refined_distance`` in the canonical frame from the radial
+    to rounding, what the numpy refinement (``_refined_distance`` in the canonical frame from the radial
     foot points, the side from log F) gives."""
     from planner.perception.superquadric import _refined_distance
 
@@ -278,8 +278,13 @@ def test_compiled_radial_distance_is_the_numpy_refinement():
             return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
 
         dist = _refined_distance(q, start, np.linalg.norm(q - start, axis=1), normals_c, project_c, 3)
-        np.testing.assert_array_equal(
-            surface_distance(p, sq, resolution=None, iterations=3), np.where(lf_p > 0, dist, -dist)
+        # Two computations of one distance: equal to rounding (1e-12 m), not bit for bit (another CPU
+        # fuses or orders the float operations differently).
+        np.testing.assert_allclose(
+            surface_distance(p, sq, resolution=None, iterations=3),
+            np.where(lf_p > 0, dist, -dist),
+            rtol=0,
+            atol=1e-12,
         )
 
 
