@@ -20,6 +20,8 @@ import mujoco
 import numpy as np
 
 from planner.errors import HandModelError
+from planner.grasping.gripper import GripperSpec
+from sim.assets import ASSETS
 from sim.poses import quat_to_mat
 
 __all__ = [
@@ -30,7 +32,11 @@ __all__ = [
     "HANDS",
     "load_hand",
     "hand_model_path",
+    "GRIPPER_SPECS_DIR",
 ]
+
+#: Shipped gripper specs (``<hand name>.json``), measured by ``sim.hand_geometry``.
+GRIPPER_SPECS_DIR = ASSETS / "grippers"
 
 
 def hand_model_path(robot: str, entry: str) -> str:
@@ -215,6 +221,20 @@ class Hand(ABC):
             actuator_ids=np.asarray(act),
             site_ids=np.asarray(site_ids),
         )
+
+    def gripper_spec(self, *, measure: bool = False) -> GripperSpec:
+        """The hand's :class:`planner.GripperSpec`: the shipped one (``assets/grippers/``), or measured
+        on the model (``measure=True``, or nothing shipped; about a second).
+
+        Raises:
+            HandModelError: the hand is not a two-pad gripper.
+        """
+        path = GRIPPER_SPECS_DIR / f"{self.name}.json"
+        if not measure and path.is_file():
+            return GripperSpec.load(path)
+        from sim.hand_geometry import measure_gripper_spec
+
+        return measure_gripper_spec(self)
 
     @property
     def touch_sites(self) -> tuple[str, ...]:

@@ -1,0 +1,340 @@
+"""From contact pairs to hand poses: approach directions, grasp types, pad placement, collisions.
+
+Each contact pair fixes the closing axis x (p -> q) and the grasp centre between the contacts; the
+approach direction z turns about x (``n_approaches`` angles, the first straight from above where x
+allows it). The grasp frame's origin goes where the pads, closed to the pair's width, sit on the
+contacts (a four-bar gripper's pads rise as they close: ``GripperSpec.pad_center_z``), then slides
+along z by a fraction of the pad's height when the centred placement collides (toward the pad tips
+first: away from the table and the palm).
+
+A candidate is dropped when the hand would pass through the object or the table: the *whole*
+perceived object's points (every part, not only the grasped one) inside the hand's boxes at the grasp
+(fingers closed to the width plus a clearance), inside the open hand's boxes swept back along the
+approach by ``backoff`` (the executor's pre-grasp distance), or inside the pads' closing path short of
+the contacts (the pads would meet the object there first); or any of those boxes below the support
+plane. A few points are tolerated (outliers). Everything is vectorised over candidates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from planner.errors import InputError
+from planner.grasping.contacts import ContactPairs
+from planner.grasping.gripper import GripperSpec
+from planner.learning.demonstrations import GRASP_TYPES
+
+__all__ = [
+    "SynthesisOptions",
+    "Candidates",
+    "approach_candidates",
+    "collision_free",
+    "grasp_types_of",
+    "voxel_thin",
+    "best_collision_free",
+]
+
+_UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class SynthesisOptions:
+    """Settings of candidate synthesis (metres, radians).
+
+    Attributes:
+        n_samples: surface samples on the part (each may give an antipodal pair).
+        n_approaches: approach directions about each contact line.
+        width_margin: room left on each side at the widest opening: widths up to
+            ``max_opening - 2 width_margin`` are accepted.
+        clearance: free space kept between the hand and the object beside the contacts.
+        table_clearance: how far above the support plane every box of the hand must stay.
+        backoff: how far back along the approach the open hand's path is checked (the executor's
+            pre-grasp distance).
+        max_points_in_hand: points tolerated inside the hand's boxes (sensor outliers).
+        top_deg: an approach within this angle of straight down is a top grasp.
+        side_deg: an approach within this angle of horizontal is a side grasp.
+        below_deg: approaches from more than this angle below horizontal are not generated.
+        pad_slides: pad placements tried, in order of preference, as fractions of the pad height along
+            +z (0: the contacts at the pads' centre; 0.4: a tenth of the pad height from the tips).
+        handle_width_ratio: a grasp on a handle-like part is a handle grasp when its width is at most this
+            times the part's middle diameter (it closes across the thin section, not along the part).
+        voxel: the object's points are thinned to one per cell of this size for the collision test.
+    """
+
+    n_samples: int = 400
+    n_approaches: int = 12
+    width_margin: float = 0.004
+    clearance: float = 0.003
+    table_clearance: float = 0.003
+    backoff: float = 0.06
+    max_points_in_hand: int = 2
+    top_deg: float = 45.0
+    side_deg: float = 45.0
+    below_deg: float = 30.0
+    pad_slides: tuple[float, ...] = (0.0, 0.15, -0.15, 0.3, -0.3, 0.4)
+    handle_width_ratio: float = 1.2
+    voxel: float = 0.004
+
+    def __post_init__(self) -> None:
+        if self.n_samples < 1 or self.n_approaches < 1 or self.max_points_in_hand < 0:
+            raise InputError("n_samples and n_approaches must be >= 1, max_points_in_hand >= 0")
+        for name in ("width_margin", "clearance", "table_clearance", "backoff", "voxel"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise InputError(f"SynthesisOptions.{name} must be a finite length >= 0 m; got {v}")
+        if not self.pad_slides or any(abs(s) >= 0.5 for s in self.pad_slides):
+            raise InputError("SynthesisOptions.pad_slides must be fractions of the pad height in (-0.5, 0.5)")
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Grasp candidates (object frame, metres).
+
+    Attributes:
+        origin: (G, 3) grasp frame origins. rotation: (G, 3, 3) columns x (closing), y, z (approach).
+        pair: (G,) index of each candidate's contact pair. angle: (G,) index of its approach angle.
+        width: (G,) contact width. slide: (G,) pad placement (fraction of the pad height).
+        types: (G, 3) bool, which of the grasp types (``planner.learning.GRASP_TYPES``: top, side,
+            handle) the candidate is.
+    """
+
+    origin: np.ndarray
+    rotation: np.ndarray
+    pair: np.ndarray
+    angle: np.ndarray
+    width: np.ndarray
+    slide: np.ndarray
+    types: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.origin)
+
+    def select(self, mask) -> Candidates:
+        return Candidates(
+            self.origin[mask], self.rotation[mask], self.pair[mask], self.angle[mask], self.width[mask],
+            self.slide[mask], self.types[mask],
+        )  # fmt: skip
+
+
+def _approach_basis(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (N, 3) spanning the plane normal to each x: the first as close to straight
+    down as x allows (any horizontal direction when x is vertical), the second x times the first."""
+    down = -_UP - (x @ -_UP)[:, None] * x
+    norm = np.linalg.norm(down, axis=1)
+    vertical = norm < 1e-6
+    if vertical.any():  # x vertical: start from a horizontal direction
+        h = np.cross(x[vertical], [1.0, 0.0, 0.0])
+        h[np.linalg.norm(h, axis=1) < 1e-6] = [0.0, 1.0, 0.0]
+        down[vertical] = h
+        norm[vertical] = np.linalg.norm(h, axis=1)
+    a = down / norm[:, None]
+    return a, np.cross(x, a)
+
+
+def grasp_types_of(
+    approach: np.ndarray, width: np.ndarray, handle_like: bool, part_diameter: float, opts: SynthesisOptions
+) -> np.ndarray:
+    """(G, 3) bool membership of each grasp in :data:`GRASP_TYPES`.
+
+    Top: the approach within ``top_deg`` of straight down. Side: within ``side_deg`` of horizontal.
+    Handle: on a handle-like part (see ``planner.grasping.plan``: a smaller part, or an elongated one),
+    closing across its thin section (width at most ``handle_width_ratio`` times the part's middle
+    diameter), from any approach not from below.
+    """
+    elevation = np.degrees(np.arcsin(np.clip(-approach[:, 2], -1.0, 1.0)))  # 90: straight down
+    top = elevation >= 90.0 - opts.top_deg
+    side = np.abs(elevation) <= opts.side_deg
+    handle = np.full(len(approach), bool(handle_like)) & (width <= opts.handle_width_ratio * part_diameter)
+    handle &= elevation >= -opts.side_deg
+    return np.column_stack([top, side, handle])
+
+
+def approach_candidates(
+    pairs: ContactPairs,
+    spec: GripperSpec,
+    support_z: float,
+    *,
+    handle_like: bool,
+    part_diameter: float,
+    opts: SynthesisOptions,
+) -> Candidates:
+    """Every (pair, approach angle, pad slide) candidate whose hand stays above the support plane,
+    before the test against the object's points.
+
+    Args:
+        pairs: contact pairs on the part.
+        spec: the gripper.
+        support_z: height of the support plane, m.
+        handle_like: the part may be held as a handle (see :func:`grasp_types_of`).
+        part_diameter: twice the part's middle semi-axis, m.
+        opts: synthesis settings.
+    """
+    n, a_count, s_count = len(pairs), opts.n_approaches, len(opts.pad_slides)
+    x = pairs.axis
+    a, b = _approach_basis(x)
+    theta = 2.0 * np.pi * np.arange(a_count) / a_count
+    z = np.cos(theta)[None, :, None] * a[:, None] + np.sin(theta)[None, :, None] * b[:, None]  # (n, A, 3)
+    xx = np.broadcast_to(x[:, None], z.shape)
+    rot = np.stack([xx, np.cross(z, xx), z], axis=-1)  # columns x, y = z cross x, z
+    width = np.broadcast_to(pairs.width[:, None], (n, a_count))
+    pad_z = spec.pad_center_z(width)  # (n, A)
+    slides = np.asarray(opts.pad_slides, dtype=np.float64)
+    offset = pad_z[..., None] + slides[None, None, :] * spec.pad_size[2]  # (n, A, S): contacts' z in the frame
+    origin = pairs.center[:, None, None, :] - offset[..., None] * z[:, :, None, :]
+    shape = (n, a_count, s_count)
+    cand = Candidates(
+        origin=origin.reshape(-1, 3),
+        rotation=np.broadcast_to(rot[:, :, None], shape + (3, 3)).reshape(-1, 3, 3),
+        pair=np.broadcast_to(np.arange(n)[:, None, None], shape).reshape(-1),
+        angle=np.broadcast_to(np.arange(a_count)[None, :, None], shape).reshape(-1),
+        width=np.broadcast_to(width[..., None], shape).reshape(-1),
+        slide=np.broadcast_to(slides, shape).reshape(-1),
+        types=np.zeros((n * a_count * s_count, 3), dtype=bool),
+    )
+    approach = cand.rotation[:, :, 2]
+    types = grasp_types_of(approach, cand.width, handle_like, part_diameter, opts)
+    keep = np.degrees(np.arcsin(np.clip(-approach[:, 2], -1.0, 1.0))) >= -opts.below_deg
+    cand = Candidates(cand.origin, cand.rotation, cand.pair, cand.angle, cand.width, cand.slide, types).select(keep)
+    above = np.ones(len(cand), dtype=bool)
+    for start in range(0, len(cand), 1024):
+        sl = slice(start, start + 1024)
+        boxes = _hand_box_sets(spec, cand.width[sl], opts)
+        above[sl] = _boxes_min_z(cand.origin[sl], cand.rotation[sl], boxes) >= support_z + opts.table_clearance
+    return cand.select(above)
+
+
+def _hand_box_sets(spec: GripperSpec, width: np.ndarray, opts: SynthesisOptions) -> np.ndarray:
+    """(G, M, 2, 3) the boxes checked for each candidate, grasp frame: the fingers at the grasp, the open
+    hand (palm included) swept back along the approach, and each pad's closing path short of its
+    contact."""
+    n_palm = len(spec.palm_boxes)
+    grasp = spec.hand_boxes(width + 2.0 * opts.clearance)[:, :-n_palm]  # the palm is in the sweep
+    sweep = spec.hand_boxes(np.full(len(width), spec.max_opening)).copy()
+    sweep[..., 0, 2] -= opts.backoff
+    pad_open = spec.finger_boxes_at(np.full(len(width), spec.max_opening))[:, 0]
+    pad_shut = spec.finger_boxes_at(width)[:, 0]
+    path = np.stack([np.minimum(pad_open[:, 0], pad_shut[:, 0]), np.maximum(pad_open[:, 1], pad_shut[:, 1])], axis=1)
+    path[:, 0, 0] = 0.5 * width + opts.clearance  # from just outside the contact to the open pad
+    path[:, 1, 0] = np.maximum(path[:, 1, 0], path[:, 0, 0])
+    mirror = path.copy()
+    mirror[:, 0, 0], mirror[:, 1, 0] = -path[:, 1, 0], -path[:, 0, 0]
+    return np.concatenate([grasp, sweep, path[:, None], mirror[:, None]], axis=1)
+
+
+def _boxes_min_z(origin: np.ndarray, rotation: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(G,) lowest object-frame z of any corner of the candidates' boxes (G, M, 2, 3)."""
+    rz = rotation[:, 2, :]  # (G, 3): the z row maps grasp-frame coordinates to object-frame height
+    low = np.minimum(rz[:, None, :] * boxes[:, :, 0, :], rz[:, None, :] * boxes[:, :, 1, :]).sum(axis=2)
+    return origin[:, 2] + low.min(axis=1)
+
+
+def voxel_thin(points: np.ndarray, voxel: float, rng: np.random.Generator) -> np.ndarray:
+    """One point per occupied cell of a ``voxel`` grid (all points when voxel is 0), in random order
+    (the collision test stops at the first few points inside the hand: spread them)."""
+    if voxel > 0:
+        keys = np.floor(points / voxel).astype(np.int64)
+        _, first = np.unique(keys, axis=0, return_index=True)
+        points = points[first]
+    return points[rng.permutation(len(points))]
+
+
+@njit(cache=True, nogil=True)
+def _count_inside(points, origins, rotations, boxes, limit, out):  # pragma: no cover - compiled
+    """out[g] = number of points inside any box of candidate g (stops counting past ``limit``).
+
+    points (N, 3); origins (G, 3); rotations (G, 3, 3), columns the grasp frame's axes; boxes
+    (G, M, 2, 3) in the grasp frame. A point outside the boxes' common bounding box skips the boxes.
+    """
+    n, g_count, m = points.shape[0], origins.shape[0], boxes.shape[1]
+    for g in range(g_count):
+        lo0, lo1, lo2 = boxes[g, 0, 0, 0], boxes[g, 0, 0, 1], boxes[g, 0, 0, 2]
+        hi0, hi1, hi2 = boxes[g, 0, 1, 0], boxes[g, 0, 1, 1], boxes[g, 0, 1, 2]
+        for b in range(1, m):
+            lo0, lo1, lo2 = min(lo0, boxes[g, b, 0, 0]), min(lo1, boxes[g, b, 0, 1]), min(lo2, boxes[g, b, 0, 2])
+            hi0, hi1, hi2 = max(hi0, boxes[g, b, 1, 0]), max(hi1, boxes[g, b, 1, 1]), max(hi2, boxes[g, b, 1, 2])
+        count = 0
+        for i in range(n):
+            dx = points[i, 0] - origins[g, 0]
+            dy = points[i, 1] - origins[g, 1]
+            dz = points[i, 2] - origins[g, 2]
+            x = dx * rotations[g, 0, 0] + dy * rotations[g, 1, 0] + dz * rotations[g, 2, 0]
+            if x < lo0 or x > hi0:
+                continue
+            y = dx * rotations[g, 0, 1] + dy * rotations[g, 1, 1] + dz * rotations[g, 2, 1]
+            if y < lo1 or y > hi1:
+                continue
+            z = dx * rotations[g, 0, 2] + dy * rotations[g, 1, 2] + dz * rotations[g, 2, 2]
+            if z < lo2 or z > hi2:
+                continue
+            for b in range(m):
+                if (
+                    boxes[g, b, 0, 0] <= x <= boxes[g, b, 1, 0]
+                    and boxes[g, b, 0, 1] <= y <= boxes[g, b, 1, 1]
+                    and boxes[g, b, 0, 2] <= z <= boxes[g, b, 1, 2]
+                ):
+                    count += 1
+                    break
+            if count > limit:
+                break
+        out[g] = count
+
+
+def collision_free(
+    cand: Candidates,
+    spec: GripperSpec,
+    points: np.ndarray,
+    opts: SynthesisOptions,
+) -> np.ndarray:
+    """(G,) bool: the candidates whose hand stays clear of the object's points (the support plane is
+    checked by :func:`approach_candidates`).
+
+    Args:
+        cand: the candidates.
+        spec: the gripper.
+        points: (N, 3) the whole object's points (thinned with ``voxel_thin`` by the caller), m; in an
+            order without spatial runs (``voxel_thin``'s), so that a colliding hand is found early.
+        opts: synthesis settings.
+    """
+    boxes = np.ascontiguousarray(_hand_box_sets(spec, cand.width, opts))
+    counts = np.zeros(len(cand), dtype=np.int64)
+    _count_inside(
+        np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(cand.origin),
+        np.ascontiguousarray(cand.rotation), boxes, int(opts.max_points_in_hand), counts,
+    )  # fmt: skip
+    return counts <= opts.max_points_in_hand
+
+
+def best_collision_free(
+    cand: Candidates,
+    order: np.ndarray,
+    spec: GripperSpec,
+    points: np.ndarray,
+    opts: SynthesisOptions,
+    keep: int,
+    *,
+    chunk: int = 512,
+) -> tuple[np.ndarray, int]:
+    """The first ``keep`` collision-free candidates in ``order``, at most one per (pair, approach):
+    the pad slides of one (pair, approach) tried in their order of preference.
+
+    Returns:
+        (indices into ``cand`` of the chosen candidates, number of collision-free candidates tested).
+    """
+    chosen: list[int] = []
+    seen: set[tuple[int, int]] = set()
+    n_free = 0
+    for start in range(0, len(order), chunk):
+        idx = order[start : start + chunk]
+        free = collision_free(cand.select(idx), spec, points, opts)
+        n_free += int(free.sum())
+        for i in idx[free]:
+            key = (int(cand.pair[i]), int(cand.angle[i]))
+            if key not in seen:
+                seen.add(key)
+                chosen.append(int(i))
+        if len(chosen) >= keep:
+            break
+    return np.array(chosen[:keep], dtype=np.int64), n_free

@@ -1,0 +1,339 @@
+"""``planner.plan``: from a point cloud and a task to ranked grasps on the part people would grasp.
+
+Perception (§3) splits the cloud into parts with a superquadric each; inference (§5) gives the
+posterior over the parts for the task and the grasp types people use on each; synthesis puts
+antipodal contact pairs on the most probable part's superquadric, turns them into hand poses of the
+given gripper, drops those that collide with the whole object or the table, and ranks the rest
+(``planner.grasping.ranking``). When no grasp fits the MAP part, the next most probable part is tried,
+and the plan says so.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from planner.errors import InputError
+from planner.grasping.candidates import SynthesisOptions, approach_candidates, best_collision_free, voxel_thin
+from planner.grasping.contacts import antipodal_pairs
+from planner.grasping.gripper import GripperSpec
+from planner.grasping.ranking import QualityFrame, RankOptions, pair_epsilon, robust_epsilon, type_weights
+from planner.learning.demonstrations import GRASP_TYPES, TASKS
+from planner.learning.inference import PartPosterior, part_posterior
+from planner.learning.knowledge import KnowledgeBase
+from planner.perception.model import ObjectModel, Part
+
+__all__ = ["Grasp", "GraspPlan", "plan", "synthesize", "pose_from_frame"]
+
+
+def pose_from_frame(origin: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """(N, 7) poses x y z qw qx qy qz from (N, 3) origins and (N, 3, 3) rotations."""
+    from scipy.spatial.transform import Rotation
+
+    xyzw = Rotation.from_matrix(rotation).as_quat()
+    wxyz = np.column_stack([xyzw[:, 3], xyzw[:, :3]])
+    wxyz *= np.where(wxyz[:, :1] < 0, -1.0, 1.0)  # one sign: w >= 0
+    return np.column_stack([origin, wxyz])
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """One planned grasp.
+
+    Attributes:
+        pose: (7,) the hand's grasp frame in the frame of the points as given: x y z (m), qw qx qy qz;
+            +z the approach, +x the closing direction, origin between the pads.
+        contacts: (2, 3) where the pads meet the part's superquadric, m. normals: (2, 3) outward normals.
+        width: distance between the contacts, m.
+        epsilon: Ferrari-Canny epsilon of the contacts as planned (soft fingers).
+        robustness: expected epsilon under pose error (see ``planner.grasping.ranking``).
+        score: the rank score (``P(type) * robustness``).
+        grasp_type: top, side or handle. type_probability: P(type | part, task).
+        part: index of the part in the plan's object model.
+    """
+
+    pose: np.ndarray
+    contacts: np.ndarray
+    normals: np.ndarray
+    width: float
+    epsilon: float
+    robustness: float
+    score: float
+    grasp_type: str
+    type_probability: float
+    part: int
+
+    def to_dict(self) -> dict:
+        return {
+            "pose": [round(float(v), 6) for v in self.pose],
+            "contacts": np.round(self.contacts, 6).tolist(),
+            "normals": np.round(self.normals, 6).tolist(),
+            "width": round(float(self.width), 6),
+            "epsilon": round(float(self.epsilon), 6),
+            "robustness": round(float(self.robustness), 6),
+            "score": round(float(self.score), 6),
+            "grasp_type": self.grasp_type,
+            "type_probability": round(float(self.type_probability), 6),
+            "part": int(self.part),
+        }
+
+
+@dataclass(frozen=True)
+class PartAttempt:
+    """What synthesis found on one part: how many pairs and candidates survived each step, and why it
+    gave no grasp (None when it gave some)."""
+
+    part: int
+    pairs: int
+    candidates: int
+    collision_free: int
+    reason: str | None
+
+    def to_dict(self) -> dict:
+        return {
+            "part": self.part,
+            "pairs": self.pairs,
+            "candidates": self.candidates,
+            "collision_free": self.collision_free,
+            "reason": self.reason,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class GraspPlan:
+    """Result of :func:`plan`.
+
+    Attributes:
+        task: the task.
+        posterior: the part posterior (``planner.PartPosterior``).
+        model: the perceived object (``planner.ObjectModel``).
+        grasps: the ranked grasps, best first (empty when nothing fits: see ``attempts``).
+        attempts: per part tried, in order, what synthesis found.
+        timings_ms: wall time per stage: perception, inference, synthesis, ranking, total.
+    """
+
+    task: str
+    posterior: PartPosterior
+    model: ObjectModel
+    grasps: tuple[Grasp, ...]
+    attempts: tuple[PartAttempt, ...]
+    timings_ms: dict = field(default_factory=dict)
+
+    @property
+    def map_part(self) -> int:
+        return self.posterior.map_part
+
+    @property
+    def grasped_part(self) -> int | None:
+        """The part the grasps are on (the MAP part unless none fitted it), None without grasps."""
+        return self.grasps[0].part if self.grasps else None
+
+    @property
+    def reason(self) -> str | None:
+        """Why there is no grasp (None when there are grasps)."""
+        if self.grasps:
+            return None
+        return "; ".join(f"part {a.part}: {a.reason}" for a in self.attempts)
+
+    def to_dict(self) -> dict:
+        doc = self.posterior.to_dict()
+        for entry in doc["posterior"]:
+            entry["n_points"] = int(len(self.model.parts[entry["part"]].points))
+        doc.update(
+            {
+                "grasped_part": self.grasped_part,
+                "grasps": [g.to_dict() for g in self.grasps],
+                "attempts": [a.to_dict() for a in self.attempts],
+                "reason": self.reason,
+                "timings_ms": {k: round(float(v), 3) for k, v in self.timings_ms.items()},
+            }
+        )
+        return doc
+
+
+def _quality_frame(model: ObjectModel, spec: GripperSpec, mu: float | None) -> QualityFrame:
+    """Torques about the volume-weighted centre of the parts' superquadrics (a solid object's centre of
+    mass), scaled by the largest distance of a point from it."""
+    vols = np.array([max(p.superquadric.volume(), 1e-12) for p in model.parts])
+    centers = np.array([p.superquadric.translation for p in model.parts])
+    com = (vols[:, None] * centers).sum(axis=0) / vols.sum()
+    radius = float(np.linalg.norm(model.points - com, axis=1).max())
+    return QualityFrame(
+        center=com,
+        torque_scale=1.0 / max(radius, 1e-3),
+        mu=float(spec.friction if mu is None else mu),
+        torsional=spec.torsional_friction,
+    )
+
+
+#: A part whose longest semi-axis is at least this times its middle one is elongated (a handle, a shaft).
+ELONGATED = 2.0
+
+
+def _part_diameter(part: Part) -> float:
+    return 2.0 * float(np.sort(part.superquadric.scale)[1])
+
+
+def handle_like(model: ObjectModel, index: int) -> bool:
+    """Whether a part may be held as a handle: a part smaller than the object's largest, or an
+    elongated one (a hammer's or a pan's handle can be the largest part)."""
+    a = np.sort(model.parts[index].superquadric.scale)
+    return index != 0 or a[2] >= ELONGATED * a[1]
+
+
+def synthesize(
+    model: ObjectModel,
+    part_index: int,
+    spec: GripperSpec,
+    type_probabilities,
+    rng: np.random.Generator,
+    *,
+    support_z: float | None = None,
+    mu: float | None = None,
+    top_k: int = 5,
+    options: SynthesisOptions = SynthesisOptions(),
+    rank: RankOptions = RankOptions(),
+) -> tuple[list[Grasp], PartAttempt]:
+    """Grasps on one part of a perceived object, ranked (see the module docs of ``candidates`` and
+    ``ranking``); with the attempt's counts and, when there are none, the reason."""
+    part = model.parts[part_index]
+    sq = part.superquadric
+    frame = _quality_frame(model, spec, mu)
+    support = float(model.points[:, 2].min()) if support_z is None else float(support_z)
+    max_width = spec.max_opening - 2.0 * options.width_margin
+    pairs = antipodal_pairs(
+        sq, options.n_samples, rng, max_width=max_width, min_width=max(spec.min_opening, 0.002), mu=frame.mu
+    )
+    if len(pairs) == 0:
+        narrow = 2.0 * float(np.min(sq.scale))
+        why = (
+            f"no antipodal pair fits the gripper: the part is {1e3 * narrow:.0f} mm across at its narrowest "
+            f"and {spec.name} opens to {1e3 * max_width:.0f} mm (with margins)"
+            if narrow > max_width
+            else "no antipodal pair inside the friction cones fits the gripper's opening"
+        )
+        return [], PartAttempt(part_index, 0, 0, 0, why)
+    cand = approach_candidates(
+        pairs, spec, support, handle_like=handle_like(model, part_index), part_diameter=_part_diameter(part),
+        opts=options,
+    )  # fmt: skip
+    weight, type_index = type_weights(cand, type_probabilities)
+    cand_keep = weight >= rank.type_floor * weight.max() if len(cand) and weight.max() > 0 else weight >= 0
+    cand, weight, type_index = cand.select(cand_keep), weight[cand_keep], type_index[cand_keep]
+    eps_pair = pair_epsilon(pairs, frame, rank)
+    proxy = weight * eps_pair[cand.pair]
+    # best-first: pad slides of one (pair, approach) are consecutive; the first collision-free wins
+    order = np.lexsort((np.abs(cand.slide), -proxy))
+    points = voxel_thin(model.points, options.voxel, rng)
+    sel, n_free = best_collision_free(cand, order, spec, points, options, rank.keep)
+    attempt_counts = (part_index, len(pairs), len(cand), n_free)
+    if len(sel) == 0:
+        why = (
+            "every candidate grasp would put the hand through the table"
+            if len(cand) == 0
+            else "every candidate grasp collides with the object"
+        )
+        return [], PartAttempt(*attempt_counts, why)
+    kept = cand.select(sel)
+    robust = robust_epsilon(sq, kept, spec, frame, rng, rank)
+    score = weight[sel] * robust
+    best = np.argsort(-score, kind="stable")[:top_k]
+    poses = pose_from_frame(kept.origin[best], kept.rotation[best])
+    grasps = [
+        Grasp(
+            pose=poses[j],
+            contacts=np.stack([pairs.p[kept.pair[i]], pairs.q[kept.pair[i]]]),
+            normals=np.stack([pairs.normal_p[kept.pair[i]], pairs.normal_q[kept.pair[i]]]),
+            width=float(kept.width[i]),
+            epsilon=float(eps_pair[kept.pair[i]]),
+            robustness=float(robust[i]),
+            score=float(score[i]),
+            grasp_type=GRASP_TYPES[int(type_index[sel][i])],
+            type_probability=float(weight[sel][i]),
+            part=part_index,
+        )
+        for j, i in enumerate(best)
+    ]
+    return grasps, PartAttempt(*attempt_counts, None)
+
+
+def _knowledge(knowledge) -> KnowledgeBase:
+    if isinstance(knowledge, KnowledgeBase):
+        return knowledge
+    if isinstance(knowledge, str | Path):
+        return KnowledgeBase.load(knowledge)
+    raise InputError(f"knowledge must be a KnowledgeBase or the path of one; got {type(knowledge).__name__}")
+
+
+def plan(
+    points,
+    task: str,
+    knowledge,
+    gripper: GripperSpec,
+    *,
+    rng: np.random.Generator | int | None = None,
+    top_k: int = 5,
+    model: ObjectModel | None = None,
+    support_z: float | None = None,
+    mu: float | None = None,
+    options: SynthesisOptions = SynthesisOptions(),
+    rank: RankOptions = RankOptions(),
+) -> GraspPlan:
+    """Plan grasps for a task on an object seen as points.
+
+    Args:
+        points: (N, 3) metres, z up (the object rests on a table below its lowest point).
+        task: one of ``place``, ``lift``, ``pour``.
+        knowledge: a ``planner.KnowledgeBase`` or the path of one (JSON).
+        gripper: the hand (``planner.GripperSpec``).
+        rng: seed or generator (perception, contact sampling and the robustness draws).
+        top_k: grasps returned.
+        model: an already perceived model of these points (skips perception).
+        support_z: height of the support plane, m (default: the lowest point of the cloud).
+        mu: friction coefficient for the quality (default: the gripper's pad friction).
+        options, rank: synthesis and ranking settings.
+
+    Returns:
+        The :class:`GraspPlan`; poses are in the frame of ``points``.
+
+    Raises:
+        InputError: unknown task, bad knowledge base or gripper; PointCloudError, UnitsError: bad points.
+    """
+    from planner.perception.perceive import perceive
+
+    if task not in TASKS:
+        raise InputError(f"unknown task {task!r}; accepted: {', '.join(TASKS)}")
+    if not isinstance(gripper, GripperSpec):
+        raise InputError(f"gripper must be a planner.GripperSpec; got {type(gripper).__name__}")
+    if not isinstance(top_k, int | np.integer) or top_k < 1:
+        raise InputError(f"top_k must be an integer >= 1; got {top_k!r}")
+    kb = _knowledge(knowledge)
+    gen = np.random.default_rng(rng)
+    perceive_rng, synth_rng = gen.spawn(2)
+    t0 = time.perf_counter()
+    if model is None:
+        model = perceive(points, rng=perceive_rng)
+    t1 = time.perf_counter()
+    posterior = part_posterior(model, task, kb)
+    t2 = time.perf_counter()
+    grasps: list[Grasp] = []
+    attempts = []
+    for part in np.argsort(-posterior.probabilities, kind="stable"):
+        grasps, attempt = synthesize(
+            model, int(part), gripper, posterior.part_grasp_types[int(part)], synth_rng,
+            support_z=support_z, mu=mu, top_k=top_k, options=options, rank=rank,
+        )  # fmt: skip
+        attempts.append(attempt)
+        if grasps:
+            break
+    t3 = time.perf_counter()
+    timings = {
+        "perception": 1e3 * (t1 - t0),
+        "inference": 1e3 * (t2 - t1),
+        "synthesis": 1e3 * (t3 - t2),
+        "total": 1e3 * (t3 - t0),
+    }
+    return GraspPlan(task, posterior, model, tuple(grasps), tuple(attempts), timings)

@@ -1,0 +1,191 @@
+"""Contact pairs on superquadrics: on the surface, inside the friction cones, the right widths, the
+partner a dense search finds, jaws that meet a sphere where geometry says."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from planner.errors import InputError
+from planner.grasping.contacts import ContactPairs, antipodal_pairs, first_exit, jaw_contacts
+from planner.perception.superquadric import Superquadric
+
+ROT = Rotation.from_rotvec([0.3, -1.1, 0.7]).as_matrix()
+MAX_WIDTH = 0.081  # the 2F-85's opening less its margins, m
+#: Contacts are found by bisection to ~nm: on the surface to this radial distance (m) ...
+SURFACE_ATOL = 1e-6
+#: ... and to this in F (|F - 1|; the boxy shape's F is steep: exponent 2 / 0.1 = 20).
+F_ATOL = 1e-4
+#: Cone angles and widths agree with an independent computation to this (rad, m).
+ANGLE_ATOL = 1e-9
+
+SHAPES = {
+    "sphere": Superquadric([0.02, 0.02, 0.02], [1.0, 1.0], ROT, [0.01, 0.02, 0.03]),
+    "box": Superquadric([0.01, 0.02, 0.03], [0.1, 0.1], ROT, [0.0, 0.01, 0.0]),
+    "cylinder": Superquadric([0.015, 0.015, 0.05], [0.1, 1.0], ROT, [0.0, 0.0, 0.05]),
+    "bent_tube": Superquadric([0.008, 0.01, 0.06], [0.5, 1.0], ROT, [0.02, 0.0, 0.0], bend=[12.0, 0.7]),
+    "tapered": Superquadric([0.02, 0.025, 0.04], [0.6, 0.9], ROT, [0.0, 0.0, 0.02], taper=[0.5, -0.4]),
+}
+
+
+def pairs_of(name: str, n: int = 400, seed: int = 0, **kw) -> ContactPairs:
+    kw.setdefault("max_width", MAX_WIDTH)
+    return antipodal_pairs(SHAPES[name], n, np.random.default_rng(seed), **kw)
+
+
+@pytest.mark.parametrize("name", list(SHAPES))
+def test_pairs_lie_on_the_surface_inside_both_cones_and_within_the_widths(name):
+    sq, mu, min_width = SHAPES[name], 0.5, 0.012
+    pairs = pairs_of(name, mu=mu, min_width=min_width)
+    assert len(pairs) > 50
+    for pts in (pairs.p, pairs.q):
+        assert np.abs(sq.inside_outside(pts) - 1.0).max() < F_ATOL
+        assert np.abs(sq.radial_distance(pts)).max() < SURFACE_ATOL
+    np.testing.assert_allclose(pairs.normal_p, sq.normals(pairs.p), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pairs.normal_q, sq.normals(pairs.q), rtol=0, atol=1e-12)
+    # the contact line, computed here from the points: the force at p pushes along p -> q, at q back
+    line = pairs.q - pairs.p
+    width = np.linalg.norm(line, axis=1)
+    line /= width[:, None]
+    angle_p = np.arccos(np.clip(np.sum(-pairs.normal_p * line, axis=1), -1, 1))
+    angle_q = np.arccos(np.clip(np.sum(pairs.normal_q * line, axis=1), -1, 1))
+    assert max(angle_p.max(), angle_q.max()) <= np.arctan(mu) + ANGLE_ATOL
+    assert angle_p.max() < 1e-6  # p's partner is along p's own inward normal
+    np.testing.assert_allclose(pairs.cone_angles(), np.column_stack([angle_p, angle_q]), rtol=0, atol=1e-7)
+    assert ((width >= min_width) & (width <= MAX_WIDTH)).all()
+    np.testing.assert_allclose(pairs.width, width, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(pairs.center, 0.5 * (pairs.p + pairs.q), rtol=0, atol=1e-15)
+
+
+def test_a_sphere_gives_pairs_across_its_diameter():
+    sq = SHAPES["sphere"]
+    pairs = pairs_of("sphere")
+    np.testing.assert_allclose(pairs.width, 0.04, rtol=0, atol=SURFACE_ATOL)
+    np.testing.assert_allclose(pairs.center, np.broadcast_to(sq.translation, pairs.p.shape), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(pairs.normal_q, -pairs.normal_p, rtol=0, atol=1e-6)
+    # every sample's partner exists; of (p, q) and (q, p) one is kept: about half the samples
+    assert 150 < len(pairs) < 250
+    # too wide for the gripper: no pairs, and none below min_width either
+    assert len(pairs_of("sphere", max_width=0.039)) == 0
+    assert len(pairs_of("sphere", min_width=0.0401)) == 0
+
+
+def test_a_box_gives_widths_equal_to_its_side_lengths():
+    sq = SHAPES["box"]
+    pairs = pairs_of("box", n=600)
+    axis_in_box = pairs.axis @ sq.rotation
+    along = np.argmax(np.abs(axis_in_box), axis=1)
+    for k, side in enumerate(2.0 * sq.scale):
+        w = pairs.width[along == k]
+        assert len(w) > 20, k
+        assert np.median(w) == pytest.approx(side, abs=5e-5)
+        # the rounded edges (eps 0.1) tilt a few normals: most pairs are square to the faces
+        assert np.mean(np.abs(w - side) < 1e-4) > 0.8
+        assert (w >= side - 1e-3).all()  # never shorter than the box is thick
+        assert (np.abs(np.abs(axis_in_box[along == k, k]) - 1.0) < 1 - np.cos(np.arctan(0.5)) + 1e-9).all()
+
+
+def test_a_cylinder_longer_than_the_opening_gives_only_diametral_pairs():
+    sq = SHAPES["cylinder"]
+    pairs = pairs_of("cylinder")
+    assert np.abs(pairs.axis @ sq.rotation[:, 2]).max() < 0.5  # none from cap to cap (100 mm > 81)
+    assert np.median(pairs.width) == pytest.approx(0.030, abs=5e-5)
+    assert (pairs.width <= 0.030 / np.cos(np.arctan(0.5)) + 1e-6).all()
+
+
+def _dense_first_exit(sq, origins, directions, max_length, steps=4001):
+    """Reference: the first of ``steps`` samples along each ray that is outside (F >= 1), m."""
+    t = np.linspace(2e-4, max_length, steps)
+    pts = origins[:, None] + t[None, :, None] * directions[:, None]
+    outside = sq.inside_outside(pts.reshape(-1, 3)).reshape(len(origins), steps) >= 1.0
+    k = np.argmax(outside, axis=1)
+    found = ~outside[:, 0] & outside[np.arange(len(origins)), k]
+    return np.where(found, t[k], np.nan), found, t[1] - t[0]
+
+
+@pytest.mark.parametrize("name", ["bent_tube", "tapered"])
+def test_partner_agrees_with_a_dense_search_along_the_ray(name):
+    sq = SHAPES[name]
+    pairs = pairs_of(name, n=240, seed=3)
+    assert len(pairs) > 20
+    t_ref, found, step = _dense_first_exit(sq, pairs.p, -pairs.normal_p, 1.05 * MAX_WIDTH)
+    assert found.all()
+    # the dense reference is the first sample past the exit: within one of its steps, beyond it
+    err = t_ref - pairs.width
+    assert (err > -1e-9).all() and (err <= step + 1e-9).all()
+    # and the same for every surface sample, through first_exit itself
+    p = sq.sample_surface(120, np.random.default_rng(4))
+    inward = -sq.normals(p)
+    t, got = first_exit(sq, p, inward, 1.05 * MAX_WIDTH)
+    t_ref, found, step = _dense_first_exit(sq, p, inward, 1.05 * MAX_WIDTH)
+    np.testing.assert_array_equal(got, found)
+    assert ((t_ref[got] - t[got] > -1e-9) & (t_ref[got] - t[got] <= step + 1e-9)).all()
+
+
+def test_first_exit_reports_rays_that_do_not_leave_or_start_outside():
+    sq = SHAPES["sphere"]
+    c = sq.translation
+    origins = np.array([c, c, c + [0.1, 0.0, 0.0]])
+    dirs = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+    t, found = first_exit(sq, origins, dirs, 0.015)  # r = 20 mm: the centre's rays do not leave by 15 mm
+    assert not found.any() and np.isnan(t).all()
+    t, found = first_exit(sq, origins, dirs, 0.05)
+    np.testing.assert_array_equal(found, [True, True, False])
+    np.testing.assert_allclose(t[:2], 0.02, rtol=0, atol=1e-7)
+
+
+def test_jaws_meet_a_sphere_where_the_line_enters_it_and_miss_lines_outside():
+    sq, r = SHAPES["sphere"], 0.02
+    rng = np.random.default_rng(5)
+    axes = rng.normal(size=(60, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    off = np.cross(axes, rng.normal(size=(60, 3)))
+    off /= np.linalg.norm(off, axis=1, keepdims=True)
+    d = np.r_[rng.uniform(0.0, 0.8 * r, 40), rng.uniform(1.05 * r, 2 * r, 20)]  # line's distance to the centre
+    along = rng.uniform(-0.005, 0.005, 60)  # the jaws' centre need not be the chord's midpoint
+    foot = sq.translation + d[:, None] * off
+    centers = foot + along[:, None] * axes
+    pairs, hit = jaw_contacts(sq, centers, axes, 0.08)
+    np.testing.assert_array_equal(hit, d < r)
+    half = np.sqrt(r**2 - d[:40] ** 2)
+    np.testing.assert_allclose(pairs.p, foot[:40] - half[:, None] * axes[:40], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(pairs.q, foot[:40] + half[:, None] * axes[:40], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(pairs.width, 2 * half, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(pairs.normal_p, (pairs.p - sq.translation) / r, rtol=0, atol=1e-6)
+    # jaws that start inside the object (opening narrower than it) do not hit, nor does an all-miss batch
+    _, hit = jaw_contacts(sq, foot[:40], axes[:40], 0.9 * 2 * half.min())
+    assert not hit.any()
+    pairs, hit = jaw_contacts(sq, foot[40:], axes[40:], 0.08)
+    assert not hit.any() and len(pairs) == 0 and pairs.p.shape == (0, 3)
+
+
+def test_smaller_friction_keeps_a_subset_of_the_pairs():
+    counts = []
+    for name in ("box", "tapered", "bent_tube"):
+        wide = pairs_of(name, mu=0.8, seed=2)
+        narrow = pairs_of(name, mu=0.2, seed=2)
+        key = {tuple(p) for p in wide.p}
+        assert all(tuple(p) in key for p in narrow.p), name
+        assert (narrow.cone_angles() <= np.arctan(0.2) + ANGLE_ATOL).all()
+        counts.append((len(narrow), len(wide)))
+    assert all(n < w for n, w in counts), counts
+
+
+def test_same_seed_same_pairs_bit_for_bit():
+    a = pairs_of("tapered", seed=11)
+    b = pairs_of("tapered", seed=11)
+    c = pairs_of("tapered", seed=12)
+    for field in ("p", "q", "normal_p", "normal_q"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    assert len(a) != len(c) or not np.array_equal(a.p, c.p)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [dict(max_width=0.0), dict(max_width=float("inf")), dict(max_width=0.05, min_width=0.05),
+     dict(max_width=0.05, min_width=-0.01), dict(max_width=0.05, mu=0.0), dict(max_width=0.05, mu=float("nan"))],
+)  # fmt: skip
+def test_bad_widths_and_friction_are_refused(kw):
+    with pytest.raises(InputError, match="min_width < max_width|mu must be a positive"):
+        antipodal_pairs(SHAPES["sphere"], 10, np.random.default_rng(0), **kw)
