@@ -1,4 +1,4 @@
-"""Execute one grasp in MuJoCo and judge it: lifted, task success, slip, penetration.
+"""Execute one grasp in MuJoCo and judge it by what the object does: lifted, task success, slip.
 
 A trial runs phases on a compiled :class:`sim.scene.Scene`: ``pregrasp`` (the hand, open, placed
 ``backoff`` behind the grasp pose along -approach), ``approach``, ``close`` (until the fingers stop),
@@ -8,15 +8,31 @@ closing axis, or along the approach if the closing axis is vertical) and holds 1
 the object 20 cm along world y, lowers it until it touches the table, opens, backs off and lets it
 settle. Phases end when their goal is reached; a dropped object, or nothing lifted, ends the trial.
 
-Judgement. *Held*: at least ``hand.min_pads`` fingers press on the object with more than ``touch_n``
-(contact sensors). *Dropped*: not held for ``drop_s``. *lifted*: at the end of the lift phase the
-object rose >= ``lifted_rise`` and is held. *task_success*: ``lift`` - still held and risen at the end
-of the shake; ``pour`` - still held and the object's z axis tilted >= ``pour_deg`` - 15 deg;
-``place`` - released, resting, within ``place_tolerance`` of the target and within ``upright_deg`` of
-upright. *slip*: largest change of the object's pose in the hand base frame over the task phase (until
-release for ``place``). *penetration*: deepest hand-object overlap with the open hand teleported to the
-grasp pose. An unstable simulation (NaN, a speed over ``max_speed``, MuJoCo's bad-acceleration reset)
-ends the trial with ``error`` set.
+Judgement, by the object's motion (which links touch it is reported, not required). The *in-hand
+pose* is the object's centre of mass and orientation in the hand base frame; its reference is taken
+when the fingers have closed. *Held*: the in-hand pose is within ``hold_tol_m`` and ``hold_tol_deg``
+of the reference and some link of the hand touches the object. *Dropped*: not held for ``drop_s``
+(the object fell or slid away from the hand). *lifted*: at the end of the lift phase the object rose
+>= ``lifted_rise`` and is held. *task_success*: ``lift`` - still held and risen at the end of the
+shake; ``pour`` - still held and the object's z axis tilted >= ``pour_deg`` - 15 deg; ``place`` -
+released (no hand contact), resting, within ``place_tolerance`` of the target and within
+``upright_deg`` of upright. *slip*: largest change of the object's pose in the hand base frame over
+the task phase (until release for ``place``). *close shift*: how far the object moved (world frame)
+while the fingers closed: near zero when the fingers met it where the plan's contacts are.
+*penetration*: deepest hand-object overlap with the open hand teleported to the grasp pose. Beside
+the judgement, at the end of the lift: the fingers whose net contact force on the object exceeds
+``touch_n``, each finger's force and the whole hand's. An unstable simulation (NaN, a speed over
+``max_speed``, MuJoCo's bad-acceleration reset) ends the trial with ``error`` set.
+
+Hold tolerances (``hold_tol_m`` 30 mm, ``hold_tol_deg`` 30 deg), measured with
+``benchmarks/bench_trial.py``: firm pad grasps move < 1 mm and < 1 deg in the hand between the end of
+the close and the end of the lift; a mug hanging by its handle from the closed 2F-85 settles by up
+to XX mm and XX deg and then stays; an object left behind or falling leaves 30 mm within 0.1 s of
+the hand's rise (0.4 m/s).
+
+After the lift (when ``disturbance`` is on) the :mod:`sim.disturbance` test pushes the object with its
+weight along +-x, +-y, +-z (world) for 1 s each, on a copy of the state, and ramps the push up to find
+the largest force it survives; the task then continues from the undisturbed state.
 
 The hand is driven through its mocap target, updated every ``control_steps`` physics steps.
 
@@ -34,6 +50,7 @@ import mujoco
 import numpy as np
 
 from planner.errors import InputError
+from sim.disturbance import Disturbance, pose_change, push_test
 from sim.poses import (
     axis_angle_quat,
     grasp_pose,
@@ -52,6 +69,7 @@ __all__ = [
     "TrialSettings",
     "PhaseRecord",
     "TrialResult",
+    "Disturbance",
     "run_trial",
     "grasp_pose",
     "grasp_to_base_pose",
@@ -73,8 +91,14 @@ class TrialSettings:
         pour_deg: tilt of the pour task, deg; pour_s: tilt duration, s; pour_hold_s: hold after, s.
         place_offset: carry distance of the place task along world y, m; place_tolerance: allowed
             distance of the placed object from the target, m; upright_deg: allowed tilt when placed, deg.
-        touch_n: net contact force of a finger on the object that counts as touching, N.
+        hold_tol_m, hold_tol_deg: how far (m) and how much (deg) the object may move in the hand base
+            frame, from its pose when the fingers closed, and still count as held (see module doc).
+        touch_n: net contact force of a finger on the object that counts as touching, N (reported).
         drop_s: time without a hold after which the object counts as dropped, s.
+        disturbance: run the disturbance test after the lift (:mod:`sim.disturbance`).
+        disturb_ratio: its push, in multiples of the object's weight; disturb_s: each push, s.
+        disturb_tol_m, disturb_tol_deg: allowed displacement (m) and turn (deg) under a push.
+        disturb_ramp_max: end of the force ramp, in weights; disturb_ramp_s: its duration, s.
         control_steps: physics steps per control update.
         pose_noise_m, pose_noise_deg, friction_jitter: seed-driven perturbations (see module doc).
         max_speed: a norm of the joint velocity vector (m/s and rad/s) above this marks the simulation
@@ -96,8 +120,17 @@ class TrialSettings:
     place_offset: float = 0.20
     place_tolerance: float = 0.03
     upright_deg: float = 15.0
+    hold_tol_m: float = 0.03
+    hold_tol_deg: float = 30.0
     touch_n: float = 0.2
     drop_s: float = 0.1
+    disturbance: bool = True
+    disturb_ratio: float = 1.0
+    disturb_s: float = 1.0
+    disturb_tol_m: float = 0.02
+    disturb_tol_deg: float = 15.0
+    disturb_ramp_max: float = 20.0
+    disturb_ramp_s: float = 0.5
     control_steps: int = 5
     pose_noise_m: float = 0.001
     pose_noise_deg: float = 1.0
@@ -108,15 +141,25 @@ class TrialSettings:
         def finite(v) -> bool:
             return isinstance(v, int | float | np.number) and not isinstance(v, bool) and bool(np.isfinite(v))
 
-        positive = ("approach_speed", "lift_speed", "carry_speed", "max_speed")
-        bad = [k for k, v in vars(self).items() if not finite(v) or (k in positive and v <= 0)]
+        positive = (
+            "approach_speed", "lift_speed", "carry_speed", "max_speed", "hold_tol_m", "hold_tol_deg",
+            "disturb_ratio", "disturb_s", "disturb_tol_m", "disturb_tol_deg", "disturb_ramp_s",
+        )  # fmt: skip
+        numbers = {k: v for k, v in vars(self).items() if k != "disturbance"}
+        bad = [k for k, v in numbers.items() if not finite(v) or (k in positive and v <= 0)]
+        if not isinstance(self.disturbance, bool):
+            bad.append("disturbance")
         if not isinstance(self.control_steps, int | np.integer) or self.control_steps < 1:
             bad.append("control_steps")
         if finite(self.friction_jitter) and not 0.0 <= self.friction_jitter < 1.0:
             bad.append("friction_jitter")
+        ratio, ramp = self.disturb_ratio, self.disturb_ramp_max
+        if finite(ratio) and finite(ramp) and ramp < ratio:
+            bad.append("disturb_ramp_max")
         if bad:
             raise InputError(
-                f"TrialSettings: bad {', '.join(sorted(set(bad)))} (numbers, finite; speeds > 0, "
+                f"TrialSettings: bad {', '.join(sorted(set(bad)))} (numbers, finite; speeds, tolerances "
+                "and disturbance settings > 0, disturb_ramp_max >= disturb_ratio, disturbance a bool, "
                 "control_steps an integer >= 1, friction_jitter in [0, 1))"
             )
 
@@ -144,7 +187,8 @@ class TrialResult:
     """The outcome of one trial.
 
     Attributes:
-        lifted: the object rose >= ``lifted_rise`` and was held at the end of the lift phase.
+        lifted: the object rose >= ``lifted_rise`` and was held (in the hand within the hold
+            tolerances, touched by the hand) at the end of the lift phase.
         task_success: the task's own test passed (see module doc).
         slip_mm: largest displacement of the object in the hand base frame during the task phase, mm.
         slip_deg: largest rotation of the object in the hand frame during the task phase, degrees.
@@ -159,6 +203,18 @@ class TrialResult:
         pad_forces: (T, P) float32 net contact force of each finger (pad) on the object, N.
         commands: (T, 7 + nu) float64 the mocap pose and controls applied before each sample (for replay).
         pose_pregrasp: (7,) world pose of the hand base at the start; friction_scale: the seed's factor.
+        close_shift_mm, close_shift_deg: how far (mm, centre of mass) and how much (deg) the object
+            moved in the world while the fingers closed.
+        lift_shift_mm, lift_shift_deg: how far and how much it moved in the hand base frame from the
+            end of the close to the end of the lift (what the hold tolerances are compared with).
+        touching: the fingers (``hand.pad_bodies`` names) whose net contact force on the object
+            exceeds ``touch_n`` at the end of the lift phase (or of the trial, if it ended before).
+        finger_forces_n: net contact force of each finger (``hand.pad_bodies`` order) at that moment, N.
+        link_forces_n: normal contact force of each hand body touching the object then (body names of
+            the hand's model file), N: shows where the object bears when no pad does.
+        hand_force_n: their sum, N.
+        disturbance: the :class:`sim.disturbance.Disturbance` test after the lift, or None when it
+            did not run (switched off, nothing lifted, or the trial ended before).
     """
 
     lifted: bool
@@ -180,6 +236,15 @@ class TrialResult:
     commands: np.ndarray = field(repr=False)
     pose_pregrasp: np.ndarray = field(repr=False)
     friction_scale: float = 1.0
+    close_shift_mm: float = 0.0
+    close_shift_deg: float = 0.0
+    lift_shift_mm: float = 0.0
+    lift_shift_deg: float = 0.0
+    touching: tuple[str, ...] = ()
+    finger_forces_n: tuple[float, ...] = ()
+    link_forces_n: dict[str, float] = field(default_factory=dict)
+    hand_force_n: float = 0.0
+    disturbance: Disturbance | None = None
 
     def to_dict(self, *, series: bool = False) -> dict:
         """JSON-ready dict with the DESIGN.md names; ``series`` adds the time series as lists."""
@@ -196,6 +261,15 @@ class TrialResult:
             "seed": int(self.seed),
             "hand": self.hand,
             "max_pad_force_n": float(self.max_pad_force_n),
+            "close_shift_mm": float(self.close_shift_mm),
+            "close_shift_deg": float(self.close_shift_deg),
+            "lift_shift_mm": float(self.lift_shift_mm),
+            "lift_shift_deg": float(self.lift_shift_deg),
+            "touching": list(self.touching),
+            "finger_forces_n": [float(f) for f in self.finger_forces_n],
+            "link_forces_n": {k: float(v) for k, v in self.link_forces_n.items()},
+            "hand_force_n": float(self.hand_force_n),
+            "disturbance": self.disturbance.to_dict() if self.disturbance is not None else None,
             "phases": [p.to_dict() for p in self.phases],
         }
         if series:
@@ -221,6 +295,26 @@ def grasp_to_base_pose(scene: Scene, pose_grasp_in_object: np.ndarray) -> np.nda
     return mul_pose(world_grasp, inv_pose(scene.hand.pose_grasp_in_base))
 
 
+def _link_forces(scene: Scene) -> dict[str, float]:
+    """Normal contact force of each hand body on the object now, N (bodies without contact left out)."""
+    m, d = scene.model, scene.data
+    n = d.ncon
+    if n == 0:
+        return {}
+    g1, g2 = d.contact.geom1[:n], d.contact.geom2[:n]
+    hand = np.zeros(m.ngeom, dtype=bool)
+    hand[scene.binding.geom_ids] = True
+    obj = scene.object_geoms
+    out: dict[str, float] = {}
+    buf = np.zeros(6)
+    for i in np.flatnonzero((hand[g1] & obj[g2]) | (hand[g2] & obj[g1])):
+        mujoco.mj_contactForce(m, d, int(i), buf)
+        geom = g1[i] if hand[g1[i]] else g2[i]
+        name = m.body(m.geom_bodyid[geom]).name.split("/", 1)[-1]  # without the scene's "hand/" prefix
+        out[name] = out.get(name, 0.0) + float(buf[0])
+    return dict(sorted(out.items()))
+
+
 def _perturb(pose: np.ndarray, rng: np.random.Generator, s: TrialSettings) -> np.ndarray:
     dpos = rng.normal(0.0, s.pose_noise_m, 3)
     rotvec = rng.normal(0.0, np.deg2rad(s.pose_noise_deg), 3)
@@ -235,8 +329,9 @@ def _perturb(pose: np.ndarray, rng: np.random.Generator, s: TrialSettings) -> np
 class _Trial:
     """State of one running trial: steps the scene, records samples, knows when the object is held.
 
-    Per control period it only copies ``qpos`` and the pad forces; slip is computed once at the end
-    from the log (keeps the per-step overhead small next to ``mj_step``).
+    Per control period it copies ``qpos`` and the pad forces and, once the fingers have closed,
+    compares the object's pose in the hand with the reference; slip is computed once at the end from
+    the log (keeps the per-step overhead small next to ``mj_step``).
     """
 
     def __init__(self, scene: Scene, s: TrialSettings, max_samples: int):
@@ -255,10 +350,12 @@ class _Trial:
         self.phases: list[PhaseRecord] = []
         self.held = False
         self.unheld_s = 0.0
+        self.reference: np.ndarray | None = None  # (7,) the object in the hand when the fingers closed
+        self.shift = (0.0, 0.0)  # in-hand pose change from the reference, m and rad
         self.slip_window: list[int] = []  # [first, last) samples over which slip is measured
         self._oq, self._hq = scene.object_qpos, scene.hand_qpos
         self._bind = scene.binding
-        self._touch2, self._min_pads = s.touch_n**2, scene.hand.min_pads
+        self._tol_m, self._tol_rad = s.hold_tol_m, np.deg2rad(s.hold_tol_deg)
         self._speed2 = s.max_speed**2
         # Views into MjData (its buffers do not move) and a matrix that sums squared force components.
         self._mocap_pos = self.d.mocap_pos[scene.mocap]
@@ -308,11 +405,30 @@ class _Trial:
             raise _Unstable("unstable simulation: bad accelerations (MuJoCo reset the state)")
         self.qpos[n] = d.qpos
         sensed = d.sensordata[self._sensor]
-        f2 = (sensed * sensed) @ self._sum_force2
-        self.force2[n] = f2
+        self.force2[n] = (sensed * sensed) @ self._sum_force2
         self.n = n + 1
-        self.held = np.count_nonzero(f2 > self._touch2) >= self._min_pads
+        if self.reference is not None:
+            dm, drad = self.shift = pose_change(self.reference, self.scene.object_in_hand())
+            self.held = dm < self._tol_m and drad < self._tol_rad and self.scene.hand_touches_object()
         self.unheld_s = 0.0 if self.held else self.unheld_s + self.dt
+
+    def take_reference(self) -> None:
+        """The object's pose in the hand now is the one it must keep to count as held."""
+        self.reference = self.scene.object_in_hand()
+        self.shift = (0.0, 0.0)
+        self.held = self.scene.hand_touches_object()
+        self.unheld_s = 0.0
+
+    def touching(self) -> tuple[tuple[str, ...], tuple[float, ...], dict[str, float]]:
+        """Fingers pressing on the object over ``touch_n``, each finger's force (N) and each link's.
+
+        Finger forces are the contact sensors' net force per finger; link forces the normal forces
+        of the current contacts summed per hand body (a hook on a link shows there), N.
+        """
+        hand = self.scene.hand
+        f = self.last_force() if self.n else np.zeros(len(hand.pad_bodies))
+        names = tuple(b for b, fi in zip(hand.pad_bodies, f, strict=True) if fi > self.s.touch_n)
+        return names, tuple(float(x) for x in f), _link_forces(self.scene)
 
     def start_slip(self) -> None:
         self.slip_window = [self.n, -1]
@@ -368,40 +484,54 @@ class _Trial:
 
 
 # ---------------------------------------------------------------- phases
-def _close(tr: _Trial) -> None:
-    """Close the hand until the fingers stop (on the object or fully closed)."""
-    start = tr.steps
+def _close(tr: _Trial) -> tuple[float, float]:
+    """Close the hand until the fingers stop (on the object or fully closed); take the reference.
+
+    Returns:
+        How far (m, centre of mass) and how much (rad) the object moved in the world meanwhile.
+    """
+    start, first = tr.steps, tr.n - 1
     tr.set_ctrl(tr.scene.hand.close())
     act = tr.scene.binding.actuator_ids
     n_max = int(np.ceil(tr.scene.hand.closing_s / tr.dt))
-    still = 0
+    still, outcome = 0, "timeout"
     for i in range(n_max):
         tr.step()
         moving = np.abs(tr.d.actuator_velocity[act]).max() > 0.05
         still = 0 if moving else still + 1
         if i * tr.dt > 0.05 and still >= 3:
-            tr.phase("close", "held" if tr.held else "closed_empty", start)
-            return
-    tr.phase("close", "timeout_held" if tr.held else "timeout", start)
+            outcome = "closed"
+            break
+    tr.take_reference()
+    names = tr.touching()[0]
+    tr.phase("close", f"{outcome} touching={','.join(names) or 'none'}", start)
+    before = tr.scene.object_com_world(tr.qpos[first])
+    return pose_change(before, tr.scene.object_com_world(tr.qpos[tr.n - 1]))
 
 
 def _lift(tr: _Trial, z0: float) -> bool:
-    """Lift by ``lift_height``; True when the object rose >= ``lifted_rise`` and is held."""
+    """Lift by ``lift_height``; True when the object rose >= ``lifted_rise`` and is held.
+
+    A dropped object (not held for ``drop_s``) ends the lift at once.
+    """
     s = tr.s
     goal = tr.target.copy()
     goal[2] += s.lift_height
     start = tr.steps
-    tr.move("lift", goal, s.lift_speed, check_drop=False)
-    # Let the object catch up with the hand (the weld lags a little), at most 0.2 s.
-    for _ in range(int(np.ceil(0.2 / tr.dt))):
-        if tr.object_z - z0 >= s.lift_height - 0.01 or tr.dropped():
-            break
-        tr.step()
+    dropped = False
+    try:
+        tr.move("lift", goal, s.lift_speed, check_drop=True)
+        # Let the object catch up with the hand (the weld lags a little), at most 0.2 s.
+        for _ in range(int(np.ceil(0.2 / tr.dt))):
+            if tr.object_z - z0 >= s.lift_height - 0.01 or tr.dropped():
+                break
+            tr.step()
+    except _Dropped:
+        dropped = True
     rise = float(tr.object_z - z0)
-    lifted = rise >= s.lifted_rise and tr.held
-    tr.phases[-1] = PhaseRecord(
-        "lift", start, tr.steps, f"lifted rise={rise:.3f}" if lifted else f"failed rise={rise:.3f}"
-    )
+    lifted = not dropped and rise >= s.lifted_rise and tr.held
+    outcome = "lifted" if lifted else "dropped" if dropped or tr.dropped() else "failed"
+    tr.phases[-1] = PhaseRecord("lift", start, tr.steps, f"{outcome} rise={rise:.3f}")
     return lifted
 
 
@@ -482,11 +612,18 @@ def _task_place(tr: _Trial, z0: float) -> bool:
     tr.stop_slip()
     start = tr.steps
     tr.set_ctrl(tr.scene.hand.open())
+    # Retreat once the fingers have let go: fewer than min_pads of them pressing over touch_n for
+    # 0.05 s (counted from the last sample where they did) and none touching now.
+    touch2, min_pads = tr.s.touch_n**2, tr.scene.hand.min_pads
+    pressing = np.flatnonzero(np.count_nonzero(tr.force2[: tr.n] > touch2, axis=1) >= min_pads)
+    open_s = (tr.n - 1 - pressing[-1] if pressing.size else tr.n) * tr.dt
     for _ in range(int(np.ceil(tr.scene.hand.closing_s / tr.dt))):
         tr.step()
-        if tr.unheld_s >= 0.05 and not tr.last_force().any():
+        f2 = tr.force2[tr.n - 1]
+        open_s = open_s + tr.dt if np.count_nonzero(f2 > touch2) < min_pads else 0.0
+        if open_s >= 0.05 and not f2.any():
             break
-    tr.phase("release", "released" if not tr.held else "still_held", start)
+    tr.phase("release", "still_held" if tr.scene.hand_touches_object() else "released", start)
     approach = (quat_to_mat(tr.target[3:]) @ tr.scene.hand.approach_axis).copy()
     back = tr.target.copy()
     back[:3] -= s.backoff * approach
@@ -501,7 +638,8 @@ def _task_place(tr: _Trial, z0: float) -> bool:
     tilt = float(np.rad2deg(np.arccos(np.clip(up[2], -1.0, 1.0))))
     dist = float(np.linalg.norm(pose[:2] - target_xy))
     speed = float(np.linalg.norm(tr.d.qvel[tr.scene.object_dof : tr.scene.object_dof + 3]))
-    ok = tilt <= s.upright_deg and dist <= s.place_tolerance and speed < 0.05 and not tr.held
+    free = not tr.scene.hand_touches_object()
+    ok = tilt <= s.upright_deg and dist <= s.place_tolerance and speed < 0.05 and free
     tr.phase("settle", f"{'placed' if ok else 'failed'} tilt={tilt:.0f}deg dist={1e3 * dist:.0f}mm", start)
     return ok
 
@@ -575,15 +713,23 @@ def run_trial(
     tr = _Trial(scene, s, budget)
     z0 = float(scene.pose_object_rest[2])
     error, lifted, success = None, False, False
+    close_shift, lift_shift, grip, disturbance = (0.0, 0.0), (0.0, 0.0), None, None
     tr.phase("pregrasp", "placed", 0)
     if on_phase:
         on_phase("start", scene)
     try:
         tr.move("approach", pose_base, s.approach_speed, check_drop=False)
-        _close(tr)
+        close_shift = _close(tr)
         if on_phase:
             on_phase("grasp", scene)
         lifted = _lift(tr, z0)
+        lift_shift, grip = tr.shift, tr.touching()
+        if lifted and s.disturbance:
+            disturbance = push_test(
+                scene, tr.d, force_ratio=s.disturb_ratio, push_s=s.disturb_s, tol_m=s.disturb_tol_m,
+                tol_deg=s.disturb_tol_deg, ramp_max=s.disturb_ramp_max, ramp_s=s.disturb_ramp_s,
+                steps_per_check=s.control_steps,
+            )  # fmt: skip
         if lifted:
             if task == "lift":
                 success = _task_lift(tr, z0)
@@ -601,6 +747,7 @@ def run_trial(
     n = tr.n
     slip_mm, slip_deg = tr.slip()
     oq = scene.object_qpos
+    touching, finger_forces, link_forces = grip if grip is not None else tr.touching()
     return TrialResult(
         lifted=bool(lifted),
         task_success=bool(success),
@@ -621,6 +768,15 @@ def run_trial(
         commands=tr.cmd[:n].copy(),
         pose_pregrasp=pregrasp,
         friction_scale=float(friction),
+        close_shift_mm=1e3 * close_shift[0],
+        close_shift_deg=float(np.rad2deg(close_shift[1])),
+        lift_shift_mm=1e3 * lift_shift[0],
+        lift_shift_deg=float(np.rad2deg(lift_shift[1])),
+        touching=touching,
+        finger_forces_n=finger_forces,
+        link_forces_n=link_forces,
+        hand_force_n=float(sum(link_forces.values())),
+        disturbance=disturbance,
     )
 
 

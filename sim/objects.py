@@ -485,7 +485,7 @@ def make_object(category: str, variant: int = 0) -> DailyObject:
     if isinstance(variant, bool) or not isinstance(variant, (int, np.integer)) or variant < 0:
         raise InputError(f"variant must be an integer >= 0 (0 = canonical shape); got {variant!r}")
     variant = int(variant)
-    parts = _BUILDERS[category][0](variant_parameters(category, variant))
+    parts = _at_rest(_BUILDERS[category][0](variant_parameters(category, variant)))
     lo = np.min([m.vertices.min(axis=0) for _, m in parts], axis=0)
     hi = np.max([m.vertices.max(axis=0) for _, m in parts], axis=0)
     centre = (lo + hi) / 2.0
@@ -494,6 +494,35 @@ def make_object(category: str, variant: int = 0) -> DailyObject:
         v = np.round((m.vertices - centre) / _VERTEX_GRID_M) * _VERTEX_GRID_M
         out.append(ObjectPart(name=name, mesh=trimesh.Trimesh(v, m.faces, process=False)))
     return DailyObject(category=category, variant=variant, parts=tuple(out))
+
+
+#: A modelled pose within this tilt (degrees) of its nearest stable resting pose is kept as modelled
+#: (a rounded bottom rocks a few degrees in the simulation, and its faceted hull rests a few degrees off).
+_REST_TILT_DEG = 10.0
+
+
+def _at_rest(parts: list[tuple[str, trimesh.Trimesh]]) -> list[tuple[str, trimesh.Trimesh]]:
+    """The parts tilted, when needed, into the stable resting pose nearest to the modelled one.
+
+    A simulated scene drops the object onto the table in its modelled pose; one that is not at rest
+    there (a ladle modelled with its handle in the air) tips over before the hand arrives, away from
+    where the sensors saw it. The resting poses are those of the parts' convex hull about their
+    volume-weighted centre of mass (trimesh's quasi-static stable poses); the nearest is the one whose
+    up direction is closest to +z, and the tilt onto it turns about a horizontal axis (no yaw).
+    """
+    meshes = [m for _, m in parts]
+    hull = trimesh.convex.convex_hull(np.vstack([m.vertices for m in meshes]))
+    vols = np.array([abs(m.volume) for m in meshes])
+    com = (vols[:, None] * np.array([m.center_mass for m in meshes])).sum(axis=0) / vols.sum()
+    transforms, _ = hull.compute_stable_poses(center_mass=com, n_samples=1, threshold=0.0)
+    ups = np.array([t[:3, :3].T @ [0.0, 0.0, 1.0] for t in transforms])  # modelled-frame up of each pose
+    up = ups[np.argmax(ups[:, 2])]
+    tilt = float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0))))
+    if tilt <= _REST_TILT_DEG:
+        return parts
+    axis = np.cross(up, [0.0, 0.0, 1.0])
+    rot = trimesh.transformations.rotation_matrix(np.radians(tilt), axis / np.linalg.norm(axis))
+    return [(name, transformed(m, rot[:3, :3])) for name, m in parts]
 
 
 def parse_object_name(name: str) -> tuple[str, int]:
@@ -581,12 +610,16 @@ def _union_with_labels(meshes: Sequence[trimesh.Trimesh]) -> tuple[trimesh.Trime
 
 #: Bump when a builder's geometry changes without a change of its canonical parameters.
 _GEOMETRY_VERSION = 1
+#: Categories whose geometry changed since version 1, with their own version (2: the ladle is tilted into
+#: its resting pose by ``_at_rest``); a version bump invalidates only these shipped meshes and hulls.
+_CATEGORY_GEOMETRY_VERSION = {"ladle": 2}
 
 
 def _fingerprint(category: str) -> str:
     """What a shipped canonical mesh was generated from: builder version, parameters and parts."""
     params = {k: float(v) for k, v in variant_parameters(category, 0).items()}
-    text = json.dumps({"v": _GEOMETRY_VERSION, "category": category, "params": params}, sort_keys=True)
+    version = _CATEGORY_GEOMETRY_VERSION.get(category, _GEOMETRY_VERSION)
+    text = json.dumps({"v": version, "category": category, "params": params}, sort_keys=True)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 

@@ -189,7 +189,9 @@ class Scene:
         adr = int(m.sensor_adr[m.sensor("touch0").id])
         self.touch_slice = slice(adr, adr + 4 * n_pads)  # found, force (3) per finger in sensordata
         self._n_pads = n_pads
+        self._hand_touch = int(m.sensor_adr[m.sensor("hand_object").id])  # found, force (3)
         self._on_table = int(m.sensor_adr[m.sensor("object_table").id])
+        self._com_in_object = m.body_ipos[self.object_body].copy()
         self._friction0 = m.geom_friction.copy()
         self.reset()
 
@@ -224,6 +226,34 @@ class Scene:
         """
         data = self.data.sensordata[self.touch_slice].reshape(self._n_pads, 4)
         return np.sqrt((data[:, 1:] ** 2).sum(axis=1))
+
+    def hand_touches_object(self, data: mujoco.MjData | None = None) -> bool:
+        """Whether any link of the hand touches the object (contact sensor, state before the last step)."""
+        return bool((self.data if data is None else data).sensordata[self._hand_touch] > 0)
+
+    def object_in_hand(self, data: mujoco.MjData | None = None) -> np.ndarray:
+        """(7,) the object in the hand base frame: its centre of mass (m) and its frame's orientation.
+
+        From ``qpos`` (the state after the last step). The centre of mass, not the mesh origin, so
+        that a turn about the object's own centre does not read as a displacement.
+        """
+        q = (self.data if data is None else data).qpos
+        oq, hq = self.object_qpos, self.hand_qpos
+        com, inv, out = np.empty(3), np.empty(4), np.empty(7)
+        mujoco.mju_rotVecQuat(com, self._com_in_object, q[oq + 3 : oq + 7])
+        mujoco.mju_negQuat(inv, q[hq + 3 : hq + 7])
+        mujoco.mju_rotVecQuat(out[:3], com + q[oq : oq + 3] - q[hq : hq + 3], inv)
+        mujoco.mju_mulQuat(out[3:], inv, q[oq + 3 : oq + 7])
+        return out
+
+    def object_com_world(self, qpos: np.ndarray) -> np.ndarray:
+        """(7,) the object's centre of mass (m, world) and frame orientation, from a ``qpos`` row."""
+        quat = qpos[self.object_qpos + 3 : self.object_qpos + 7]
+        out = np.empty(7)
+        mujoco.mju_rotVecQuat(out[:3], self._com_in_object, quat)
+        out[:3] += qpos[self.object_qpos : self.object_qpos + 3]
+        out[3:] = quat / np.linalg.norm(quat)
+        return out
 
     def object_on_table(self) -> bool:
         """Whether the object touches the table (contact sensor, state before the last step)."""
@@ -382,6 +412,12 @@ def _add_hand(spec: mujoco.MjSpec, hand: Hand, s: ContactSettings) -> None:
             reftype=mujoco.mjtObj.mjOBJ_BODY, refname="object",
             intprm=[_CONTACT_FOUND_FORCE, _CONTACT_NETFORCE, 1],
         )  # fmt: skip
+    spec.add_sensor(
+        name="hand_object", type=mujoco.mjtSensor.mjSENS_CONTACT,
+        objtype=mujoco.mjtObj.mjOBJ_XBODY, objname="hand_base",
+        reftype=mujoco.mjtObj.mjOBJ_BODY, refname="object",
+        intprm=[_CONTACT_FOUND_FORCE, _CONTACT_NETFORCE, 1],
+    )  # fmt: skip
     spec.add_sensor(
         name="object_table", type=mujoco.mjtSensor.mjSENS_CONTACT,
         objtype=mujoco.mjtObj.mjOBJ_BODY, objname="object", reftype=mujoco.mjtObj.mjOBJ_GEOM, refname="table",
