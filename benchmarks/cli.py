@@ -273,30 +273,94 @@ def _add_learn(sub) -> None:
     p.set_defaults(func=cmd_learn)
 
 
-def cmd_plan(args) -> tuple[dict, str]:
-    from benchmarks.learning_pipeline import posterior_for
+def _pose_text(pose) -> str:
+    return " ".join(f"{v:.4f}" for v in pose)
 
-    if args.task not in ("place", "lift", "pour"):
-        raise InputError(f"unknown task {args.task!r}; accepted: place, lift, pour")
+
+def _plan_text(doc: dict, args, hand_name: str) -> str:
+    post = {e["part"]: e for e in doc["posterior"]}
+    m = doc["map_part"]
+    lines = [f"task {doc['task']}: MAP part {m} ({post[m]['primitive']}, P = {post[m]['probability']:.3f})"]
+    for e in doc["posterior"]:
+        if e["part"] != m:
+            lines.append(f"  part {e['part']}: {e['primitive']:<16} P = {e['probability']:.3f}")
+    if not doc["grasps"]:
+        lines.append(f"no grasp for {hand_name}: {doc['reason']}")
+        return "\n".join(lines)
+    part = doc["grasped_part"]
+    if part != m:
+        lines.append(f"no grasp fits part {m}; grasps on part {part} ({post[part]['primitive']}) instead")
+    lines.append(f"{len(doc['grasps'])} grasp(s) for {hand_name} on part {part}, best first "
+                 "(pose: x y z qw qx qy qz in the input's frame; +z approach, +x closing):")
+    trials = doc.get("validation") or []
+    for i, g in enumerate(doc["grasps"]):
+        line = (f"  #{i + 1} {g['grasp_type']:<6} score {g['score']:.4f}  eps {g['epsilon']:.4f}  "
+                f"width {1e3 * g['width']:.1f} mm  pose {_pose_text(g['pose'])}")
+        if i < len(trials):
+            t = trials[i]
+            line += f"\n      sim: lifted={t['lifted']} task_success={t['task_success']}" + (
+                f" error={t['error']}" if t.get("error") else "")
+        lines.append(line)
+    source = f"--mesh {args.mesh}" if args.mesh is not None else (
+        f"--object {args.object}" if args.object is not None else "--mesh YOUR_MESH")
+    lines.append(
+        f"next: geongrasp trial {source} --hand {hand_name} --grasp \"{_pose_text(doc['grasps'][0]['pose'])}\" "
+        f"--task {doc['task']} --png trial.png"
+    )
+    return "\n".join(lines)
+
+
+def cmd_plan(args) -> tuple[dict, str]:
+    from planner.grasping.plan import plan
+    from planner.learning.demonstrations import TASKS
+    from sim.hands import load_hand
+
+    if args.task not in TASKS:
+        raise InputError(f"unknown task {args.task!r}; accepted: {', '.join(TASKS)}")
+    if args.top < 1:
+        raise InputError(f"--top must be >= 1; got {args.top}")
+    if args.validate and args.points is not None:
+        raise InputError("--validate executes the grasps in MuJoCo and needs the object: give --mesh or --object")
     kb = args.kb if args.kb is not None else DEFAULT_KB
     if not Path(kb).is_file():
         raise InputError(
             f"no knowledge base at {kb}; make one with 'geongrasp learn DEMOS --out KB' and pass --kb"
         )
-    doc = posterior_for(source_points(args), args.task, kb, seed=args.seed)
-    lines = [f"task {doc['task']}: MAP part {doc['map_part']}"]
-    for e in doc["posterior"]:
-        lines.append(f"  part {e['part']}: {e['primitive']:<16} P = {e['probability']:.3f}")
-    return doc, "\n".join(lines)
+    hand = load_hand(args.hand)
+    spec = hand.gripper_spec()
+    source, points = load_source(args)
+    if points is None:
+        points = sense(source, args.sensor, args.n_points, args.seed)
+    result = plan(points, args.task, kb, spec, rng=args.seed, top_k=args.top)
+    doc = result.to_dict()
+    doc["hand"] = hand.name
+    if args.validate:
+        from sim.executor import run_trial
+        from sim.scene import build_scene
+
+        doc["validation"] = []
+        if result.grasps:
+            progress(f"building the scene ({hand.name})")
+            scene = build_scene(source, hand)
+            for i, g in enumerate(result.grasps):
+                trial = run_trial(None, None, g.pose, args.task, args.seed, scene=scene)
+                doc["validation"].append(trial.to_dict())
+                progress(f"  grasp #{i + 1}: lifted={trial.lifted} task_success={trial.task_success}")
+    return doc, _plan_text(doc, args, hand.name)
 
 
 def _add_plan(sub) -> None:
     p = sub.add_parser(
-        "plan", help="the most probable part to grasp for a task (Bayes over a knowledge base)"
+        "plan", help="grasps on the part to grasp for a task (Bayes over a knowledge base), ranked"
     )
     _add_source_args(p)
     p.add_argument("--task", required=True, help="place, lift or pour")
     p.add_argument("--kb", type=Path, default=None, help="knowledge base JSON (default: the shipped one)")
+    p.add_argument("--hand", default="robotiq_2f85", help="Menagerie hand (default robotiq_2f85)")
+    p.add_argument("--top", type=int, default=5, help="grasps to report (default 5)")
+    p.add_argument(
+        "--validate", action="store_true", help="execute each reported grasp in MuJoCo (needs --mesh or --object)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_plan)

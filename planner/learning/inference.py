@@ -112,6 +112,8 @@ class PartPosterior:
         probabilities: (P,) float64, P(part | task), sums to 1.
         primitives: (P,) primitive class per part.
         grasp_types: P(G | MAP part, task) per grasp type name.
+        part_grasp_types: (P, len(GRASP_TYPES)) P(G | part, task) of every part, rows in part order and
+            columns in the order of ``GRASP_TYPES`` (row ``map_part`` is ``grasp_types``).
         source: ``"combination"`` (same primitive combination known), ``"parts"`` (matched part by
             part to other objects) or ``"none"`` (nothing familiar: flat).
         evidence: the matches the posterior rests on, most weight first.
@@ -123,6 +125,7 @@ class PartPosterior:
     grasp_types: dict
     source: str
     evidence: tuple[Match, ...]
+    part_grasp_types: np.ndarray | None = None
 
     @property
     def map_part(self) -> int:
@@ -213,7 +216,8 @@ def part_posterior(
     n = len(descs)
     if not scored:
         flat = {g: 1.0 / len(GRASP_TYPES) for g in GRASP_TYPES}
-        return PartPosterior(task, np.full(n, 1.0 / n), prims, flat, "none", ())
+        flat_parts = np.full((n, len(GRASP_TYPES)), 1.0 / len(GRASP_TYPES))
+        return PartPosterior(task, np.full(n, 1.0 / n), prims, flat, "none", (), flat_parts)
     best = min(c for c, _, _ in scored)
     w = np.array([np.exp(-(c - best) / temperature) for c, _, _ in scored])
     w /= w.sum()
@@ -225,13 +229,14 @@ def part_posterior(
         grasp += wi * g
     post /= post.sum()
     m = int(np.argmax(post))
-    gt = grasp[m] / grasp[m].sum()
+    per_part = grasp / np.maximum(grasp.sum(axis=1, keepdims=True), 1e-300)
+    gt = per_part[m]
     order = np.argsort(-w, kind="stable")
     evidence = tuple(
         Match(scored[i][1].name, scored[i][2], float(scored[i][0]), float(w[i])) for i in order if w[i] > 1e-3
     )
     return PartPosterior(
-        task, post, prims, dict(zip(GRASP_TYPES, gt.tolist(), strict=True)), source, evidence
+        task, post, prims, dict(zip(GRASP_TYPES, gt.tolist(), strict=True)), source, evidence, per_part
     )
 
 

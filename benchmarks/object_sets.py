@@ -1,0 +1,105 @@
+"""Object sets of the benchmarks: the built-in ``daily`` objects and folders of meshes.
+
+A :class:`BenchObject` carries what a benchmark needs of an object: a name, the source a scene and a
+sensor accept (a ``sim.objects.DailyObject`` or a mesh), the true mesh, and — where the object's parts
+are known (the built-in objects) — its part names and a labeller of surface points.
+
+``daily`` holds the built-in categories' unseen shape variants: the shipped knowledge base is learned on
+variants 0 and 1 (``assets/kb/default.json``), so variants from 2 on were never demonstrated. A folder
+holds meshes as ``NAME/NAME.stl|obj|ply`` or flat ``NAME.stl|obj|ply`` files (metres, z up).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from planner.errors import InputError
+
+__all__ = ["BenchObject", "daily_objects", "mesh_folder", "resolve_set", "UNSEEN_VARIANTS", "MESH_SUFFIXES"]
+
+#: The variants of each built-in category that the shipped knowledge base never saw.
+UNSEEN_VARIANTS: tuple[int, ...] = (2,)
+#: Mesh files a folder set reads.
+MESH_SUFFIXES: tuple[str, ...] = (".stl", ".obj", ".ply", ".glb", ".off")
+
+
+@dataclass(frozen=True, eq=False)
+class BenchObject:
+    """One object of a benchmark set.
+
+    Attributes:
+        name: unique name in the set (``mug_v2``, or the mesh's name).
+        source: what ``sim.scene.build_scene`` and the sensors take.
+        mesh: the true mesh, metres, its own frame.
+        category: the built-in category, or None for a mesh.
+        part_names: semantic part names (None when unknown).
+        label_points: ``f(points (N, 3)) -> (N,)`` part index of surface points (None when unknown).
+    """
+
+    name: str
+    source: object
+    mesh: trimesh.Trimesh
+    category: str | None = None
+    part_names: tuple[str, ...] | None = None
+    label_points: Callable[[np.ndarray], np.ndarray] | None = None
+
+    @property
+    def parts_known(self) -> bool:
+        return self.part_names is not None
+
+
+def daily_objects(variants: Sequence[int] = UNSEEN_VARIANTS, categories: Sequence[str] | None = None) -> list[BenchObject]:
+    """The built-in objects of the given variants (every category unless ``categories``)."""
+    from sim.objects import CATEGORIES, make_object
+
+    out = []
+    for cat in categories or CATEGORIES:
+        for v in variants:
+            obj = make_object(cat, v)
+            out.append(BenchObject(obj.name, obj, obj.mesh, cat, obj.part_names, obj.part_labels))
+    return out
+
+
+def mesh_folder(folder: str | Path) -> list[BenchObject]:
+    """Every mesh of a folder (``NAME/NAME.ext`` or flat ``NAME.ext``), sorted by name.
+
+    Raises:
+        InputError: the folder does not exist or holds no mesh.
+    """
+    from sim.meshes import load_mesh
+
+    root = Path(folder)
+    if not root.is_dir():
+        raise InputError(f"object set {folder!r}: not 'daily' and not a folder of meshes")
+    files = {}
+    for path in sorted(root.iterdir()):
+        if path.is_dir():
+            for suffix in MESH_SUFFIXES:
+                f = path / f"{path.name}{suffix}"
+                if f.is_file():
+                    files.setdefault(path.name, f)
+                    break
+        elif path.suffix.lower() in MESH_SUFFIXES:
+            files.setdefault(path.stem, path)
+    if not files:
+        raise InputError(
+            f"object set {folder}: no mesh found (expected NAME/NAME.stl|obj|ply or NAME.stl|obj|ply)"
+        )
+    out = []
+    for name, f in sorted(files.items()):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # repairs are reported by `geongrasp perceive --mesh`
+            mesh = load_mesh(f)
+        out.append(BenchObject(name, mesh, mesh))
+    return out
+
+
+def resolve_set(name: str, variants: Sequence[int] = UNSEEN_VARIANTS) -> list[BenchObject]:
+    """``daily`` or a folder of meshes."""
+    return daily_objects(variants) if name == "daily" else mesh_folder(name)

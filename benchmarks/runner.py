@@ -1,0 +1,155 @@
+"""Run benchmark trials: sense an object, plan with a planner, execute the top grasp in MuJoCo, judge.
+
+A trial is one (object, task, hand, planner, seed). Everything random in it is seeded from the run's
+seed and the trial's key, never from the order of execution: the cloud from (run seed, object, seed) —
+so every planner and task of one seed sees the same cloud —, the planner's generator from the whole key,
+and the execution's perturbation from (run seed, object, task, hand, seed) — so planners are compared on
+the same perturbed executions.
+
+*On the task's part* (built-in objects only): the planned grasp's jaws, closing along its x axis from
+the open gripper, first meet the true mesh on the part the protocol prefers most for the task (ray
+casting; judged the same way for every planner). *Task-correct*: task success and on the task's part.
+"""
+
+from __future__ import annotations
+
+import time
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from benchmarks.baselines import PlanningCase, get_planner
+from benchmarks.object_sets import BenchObject
+from planner.grasping.gripper import GripperSpec
+
+__all__ = ["RunContext", "trial_key", "key_seed", "jaw_mesh_contacts", "run_trial_row"]
+
+
+def trial_key(obj: str, task: str, hand: str, planner: str, seed: int) -> str:
+    return f"{obj}|{task}|{hand}|{planner}|{seed}"
+
+
+def key_seed(run_seed: int, *key) -> np.random.Generator:
+    """A generator seeded by the run's seed and a key (CRC-32 of its parts)."""
+    return np.random.default_rng([int(run_seed), zlib.crc32("|".join(map(str, key)).encode())])
+
+
+@dataclass
+class RunContext:
+    """What every trial of a run shares.
+
+    Attributes:
+        hand: the ``sim.hands.Hand``; spec: its gripper spec. knowledge: the knowledge base.
+        protocol: the demonstration protocol (which part is preferred per task).
+        sensor, n_points: how objects are seen. run_seed: the run's seed.
+        scenes: cache of built scenes per object name.
+    """
+
+    hand: object
+    spec: GripperSpec
+    knowledge: object
+    protocol: object
+    sensor: str = "laser"
+    n_points: int = 5000
+    run_seed: int = 0
+    scenes: dict = field(default_factory=dict)
+
+    def scene(self, obj: BenchObject):
+        from sim.scene import build_scene
+
+        if obj.name not in self.scenes:
+            self.scenes[obj.name] = build_scene(obj.source, self.hand)
+        return self.scenes[obj.name]
+
+
+def _cloud(obj: BenchObject, ctx: RunContext, seed: int) -> np.ndarray:
+    from benchmarks.cli import sense
+
+    rng = key_seed(ctx.run_seed, "cloud", obj.name, seed)
+    return sense(obj.source, ctx.sensor, ctx.n_points, int(rng.integers(2**31)))
+
+
+def jaw_mesh_contacts(mesh, pose: np.ndarray, spec: GripperSpec, grid: tuple[int, int] = (5, 17)) -> np.ndarray:
+    """(2, 3) where each pad of a grasp, closing from the open gripper along its x axis, first meets the
+    mesh (NaN rows where a pad meets nothing): rays over a raster of each pad's face (``grid``: across
+    its width and along its height; 2.3 mm steps along the 2F-85's), the hit nearest to the open pad."""
+    from scipy.spatial.transform import Rotation
+
+    w, x, y, z = pose[3:]
+    rot = Rotation.from_quat([x, y, z, w]).as_matrix()
+    half = 0.5 * spec.max_opening
+    u, v = np.linspace(-0.5, 0.5, grid[0]), np.linspace(-0.5, 0.5, grid[1])
+    out = np.full((2, 3), np.nan)
+    width = spec.max_opening
+    for _ in range(2):  # where the pads sit along z depends on the width they close to
+        face = (u[:, None, None] * spec.pad_size[1] * rot[:, 1] + (v[None, :, None] * spec.pad_size[2]
+                + float(spec.pad_center_z(width))) * rot[:, 2]).reshape(-1, 3)
+        hits_at = []
+        for side in (-1.0, 1.0):
+            origins = pose[:3] + side * half * rot[:, 0] + face
+            dirs = np.broadcast_to(-side * rot[:, 0], origins.shape)
+            hits, ray, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+            travel = np.linalg.norm(hits - origins[ray], axis=1) if len(ray) else np.zeros(0)
+            ok = travel <= spec.max_opening
+            hits_at.append(hits[ok][np.argmin(travel[ok])] if ok.any() else np.full(3, np.nan))
+        out = np.stack(hits_at)
+        if not np.isfinite(out).all():
+            break
+        width = float(np.clip(abs((out[1] - out[0]) @ rot[:, 0]), spec.min_opening, spec.max_opening))
+    return out
+
+
+def _task_part(obj: BenchObject, ctx: RunContext, task: str, pose: np.ndarray) -> tuple[bool | None, list]:
+    """Whether the grasp is on the part the protocol prefers for the task (None: parts unknown), and the
+    true parts its jaws meet."""
+    if not obj.parts_known:
+        return None, []
+    contacts = jaw_mesh_contacts(obj.mesh, pose, ctx.spec)
+    ok = np.isfinite(contacts).all(axis=1)
+    names = [None, None]
+    if ok.any():
+        labels = obj.label_points(contacts[ok])
+        for i, lab in zip(np.flatnonzero(ok), labels, strict=True):
+            names[i] = obj.part_names[int(lab)]
+    want = ctx.protocol.preferred_part(obj.category, obj.part_names, task)
+    return all(n == want for n in names), names
+
+
+def run_trial_row(obj: BenchObject, task: str, planner: str, seed: int, ctx: RunContext) -> dict:
+    """One trial, as the row of ``trials.jsonl`` (DESIGN.md's fields and the trial's own)."""
+    from sim.executor import run_trial
+
+    row = {
+        "object": obj.name, "task": task, "hand": ctx.hand.name, "planner": planner, "seed": int(seed),
+        "trial": trial_key(obj.name, task, ctx.hand.name, planner, seed),
+    }  # fmt: skip
+    points = _cloud(obj, ctx, seed)
+    case = PlanningCase(task, ctx.spec, ctx.knowledge, points, obj.mesh)
+    out = get_planner(planner)(case, key_seed(ctx.run_seed, row["trial"]), 1)
+    row.update({"plan_ms": out.plan_ms, "map_part": out.map_part, "part": out.grasped_part, "reason": out.reason})
+    if out.details:
+        row["planner_details"] = out.details
+    if not out.grasps:
+        row.update(
+            {"lifted": False, "task_success": False, "on_task_part": None if not obj.parts_known else False,
+             "task_correct": False, "pose": None, "sim_ms": 0.0, "error": None, "no_grasp": True}
+        )  # fmt: skip
+        return row
+    g = out.grasps[0]
+    exec_seed = int(key_seed(ctx.run_seed, "exec", obj.name, task, ctx.hand.name, seed).integers(2**31))
+    t0 = time.perf_counter()
+    trial = run_trial(None, None, g.pose, task, exec_seed, scene=ctx.scene(obj))
+    sim_ms = 1e3 * (time.perf_counter() - t0)
+    on_part, contact_parts = _task_part(obj, ctx, task, g.pose)
+    row.update(trial.to_dict())
+    row.update(
+        {
+            "seed": int(seed), "exec_seed": exec_seed, "pose": [float(v) for v in g.pose],
+            "epsilon": None if not np.isfinite(g.epsilon) else float(g.epsilon), "score": float(g.score),
+            "grasp_type": g.grasp_type, "on_task_part": on_part, "contact_parts": contact_parts,
+            "task_correct": bool(trial.task_success and on_part) if on_part is not None else None,
+            "sim_ms": sim_ms, "no_grasp": False,
+        }
+    )  # fmt: skip
+    return row
