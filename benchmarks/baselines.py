@@ -52,19 +52,22 @@ class PlanningCase:
 @dataclass(frozen=True)
 class PlannedGrasp:
     """A ranked grasp: pose (7,) in the mesh frame, its epsilon (NaN when not computed), score, grasp
-    type and the perceived part it is on (None for planners without parts)."""
+    type and the perceived part it is on (None for planners without parts), and the planned contacts
+    (2, 3) where the planner has them."""
 
     pose: np.ndarray
     epsilon: float
     score: float
     grasp_type: str | None = None
     part: int | None = None
+    contacts: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
 class PlannerOutput:
     """Ranked grasps (best first, possibly none), planning time (ms), why there are none, and what the
-    planner chose (the MAP part, the part grasped, the posterior) where it has parts."""
+    planner chose (the MAP part, the part grasped, the posterior) where it has parts; ``model`` is its
+    perceived ``planner.ObjectModel`` (not stored in trial rows)."""
 
     grasps: tuple[PlannedGrasp, ...]
     plan_ms: float
@@ -72,6 +75,7 @@ class PlannerOutput:
     map_part: int | None = None
     grasped_part: int | None = None
     details: dict | None = None
+    model: object = None
 
 
 def _geongrasp(case: PlanningCase, rng: np.random.Generator, top_k: int) -> PlannerOutput:
@@ -79,7 +83,7 @@ def _geongrasp(case: PlanningCase, rng: np.random.Generator, top_k: int) -> Plan
     result = plan(case.points, case.task, case.knowledge, case.spec, rng=rng, top_k=top_k)
     ms = 1e3 * (time.perf_counter() - t0)
     grasps = tuple(
-        PlannedGrasp(g.pose, g.epsilon, g.score, g.grasp_type, g.part) for g in result.grasps
+        PlannedGrasp(g.pose, g.epsilon, g.score, g.grasp_type, g.part, g.contacts) for g in result.grasps
     )
     details = {
         "timings_ms": result.timings_ms,
@@ -87,11 +91,19 @@ def _geongrasp(case: PlanningCase, rng: np.random.Generator, top_k: int) -> Plan
         "primitives": list(result.posterior.primitives),
         "robustness": [g.robustness for g in result.grasps],
     }
-    return PlannerOutput(grasps, ms, result.reason, result.map_part, result.grasped_part, details)
+    return PlannerOutput(
+        grasps, ms, result.reason, result.map_part, result.grasped_part, details, result.model
+    )
 
 
 def antipodal_mesh_pairs(
-    mesh: trimesh.Trimesh, n_samples: int, rng: np.random.Generator, *, max_width: float, min_width: float, mu: float
+    mesh: trimesh.Trimesh,
+    n_samples: int,
+    rng: np.random.Generator,
+    *,
+    max_width: float,
+    min_width: float,
+    mu: float,
 ) -> ContactPairs:
     """Antipodal pairs on a mesh: area-uniform samples p with face normals, the partner q where the ray
     from p along the inward normal leaves the mesh, kept inside both friction cones and the widths."""
@@ -126,7 +138,9 @@ def _antipodal_mesh(case: PlanningCase, rng: np.random.Generator, top_k: int) ->
         min_width=max(spec.min_opening, 0.002), mu=frame.mu,
     )  # fmt: skip
     if len(pairs) == 0:
-        return PlannerOutput((), 1e3 * (time.perf_counter() - t0), "no antipodal pair on the mesh fits the gripper")
+        return PlannerOutput(
+            (), 1e3 * (time.perf_counter() - t0), "no antipodal pair on the mesh fits the gripper"
+        )
     cand = approach_candidates(pairs, spec, support, handle_like=False, part_diameter=0.0, opts=opts)
     eps = pair_epsilon(pairs, frame, rank)
     order = np.lexsort((np.abs(cand.slide), -eps[cand.pair]))
@@ -136,7 +150,9 @@ def _antipodal_mesh(case: PlanningCase, rng: np.random.Generator, top_k: int) ->
     if len(sel) == 0:
         return PlannerOutput((), ms, "every antipodal candidate collides with the mesh or the table")
     poses = pose_from_frame(cand.origin[sel], cand.rotation[sel])
-    grasps = tuple(PlannedGrasp(poses[j], float(eps[cand.pair[i]]), float(eps[cand.pair[i]])) for j, i in enumerate(sel))
+    grasps = tuple(
+        PlannedGrasp(poses[j], float(eps[cand.pair[i]]), float(eps[cand.pair[i]])) for j, i in enumerate(sel)
+    )
     return PlannerOutput(grasps, ms)
 
 

@@ -53,14 +53,17 @@ def context(hand_name: str, seed: int, sensor: str = "laser", kb=None) -> RunCon
 
 
 def fits_gripper(obj: BenchObject, ctx: RunContext) -> bool:
-    """The object has an antipodal pair (on its true mesh) within the gripper's opening."""
+    """The object has an antipodal pair (on its true mesh) within the gripper's opening, with margins,
+    whose normals are within 10 deg of the line between them: parallel pads touch a smooth surface
+    where its normal is along the closing line (a sphere only across its diameter), so the friction
+    cone's chords narrower than the object do not count."""
     from benchmarks.baselines import antipodal_mesh_pairs
     from planner.grasping.candidates import SynthesisOptions
 
     opts = SynthesisOptions()
     pairs = antipodal_mesh_pairs(
         obj.mesh, 2000, np.random.default_rng(0), max_width=ctx.spec.max_opening - 2 * opts.width_margin,
-        min_width=0.002, mu=ctx.spec.friction,
+        min_width=0.002, mu=float(np.tan(np.deg2rad(10.0))),
     )  # fmt: skip
     return len(pairs) > 0
 
@@ -103,19 +106,24 @@ def _failure(row: dict) -> str:
 
 
 def print_summary(rows: list[dict]) -> None:
-    print(f"{'planner':15s} {'task':6s} {'n':>4s}  {'lift':18s} {'task success':18s} {'task-correct':18s} plan ms p50/p95")
-    for e in summarize(rows):
-        def rate(name):
-            return "-" if e[name] is None else format_rate(round(e[name] * e[f"{name}_n"]), e[f"{name}_n"])
+    print(
+        f"{'planner':15s} {'task':6s} {'n':>4s}  {'lift':18s} {'task success':18s} {'task-correct':18s} "
+        "plan ms p50/p95"
+    )
 
+    def rate(e, name):
+        return "-" if e[name] is None else format_rate(round(e[name] * e[f"{name}_n"]), e[f"{name}_n"])
+
+    for e in summarize(rows):
         pm = e["plan_ms"]
         print(
-            f"{e['planner']:15s} {e['task']:6s} {e['trials']:4d}  {rate('lift_success'):18s} "
-            f"{rate('task_success'):18s} {rate('task_correct'):18s} {pm['p50']:.0f}/{pm['p95']:.0f}"
+            f"{e['planner']:15s} {e['task']:6s} {e['trials']:4d}  {rate(e, 'lift_success'):18s} "
+            f"{rate(e, 'task_success'):18s} {rate(e, 'task_correct'):18s} {pm['p50']:.0f}/{pm['p95']:.0f}"
         )
     for e in summarize(rows, keys=("planner",)):
         print(
-            f"{e['planner']:15s} {'all':6s} {e['trials']:4d}  lift {e['lift_success']:.3f}  task {e['task_success']:.3f}  "
+            f"{e['planner']:15s} {'all':6s} {e['trials']:4d}  lift {e['lift_success']:.3f}  "
+            f"task {e['task_success']:.3f}  "
             f"correct {e['task_correct'] if e['task_correct'] is None else round(e['task_correct'], 3)}"
         )
     fails = [r for r in rows if not r["task_success"]]
@@ -138,22 +146,27 @@ def run_auc(objects, tasks, seeds, ctx: RunContext, n_exec: int) -> dict:
             points = _cloud(obj, ctx, seed)
             for task in tasks:
                 rng = key_seed(ctx.run_seed, "auc", obj.name, task, seed)
-                res = plan(points, task, ctx.knowledge, ctx.spec, rng=rng, top_k=24, rank=RankOptions(keep=24))
-                picks = np.unique(np.linspace(0, len(res.grasps) - 1, min(n_exec, len(res.grasps))).round().astype(int))
+                res = plan(
+                    points, task, ctx.knowledge, ctx.spec, rng=rng, top_k=24, rank=RankOptions(keep=24)
+                )
+                picks = np.unique(
+                    np.linspace(0, len(res.grasps) - 1, min(n_exec, len(res.grasps))).round().astype(int)
+                )
                 exec_seed = int(key_seed(ctx.run_seed, "exec", obj.name, task, seed).integers(2**31))
                 for rank_i in picks:
                     g = res.grasps[rank_i]
                     t = run_trial(None, None, g.pose, task, exec_seed, scene=ctx.scene(obj))
                     on_part, _ = _task_part(obj, ctx, task, g.pose)
                     rows.append({
-                        "object": obj.name, "task": task, "seed": seed, "rank": int(rank_i), "epsilon": g.epsilon,
+                        "object": obj.name, "task": task, "seed": seed, "rank": int(rank_i),
+                        "epsilon": g.epsilon,
                         "robustness": g.robustness, "score": g.score, "lifted": t.lifted,
                         "task_success": t.task_success, "on_task_part": on_part,
                         "disturbance": t.to_dict().get("disturbance"),
                     })  # fmt: skip
                 _progress(
                     f"{obj.name:16s} s{seed} {task:5s}: {len(picks)} executed, "
-                    f"{sum(r['task_success'] for r in rows[-len(picks):])} succeeded"
+                    f"{sum(r['task_success'] for r in rows[-len(picks) :])} succeeded"
                 )
     out = {"candidates": len(rows)}
     for label in ("task_success", "lifted"):
@@ -182,7 +195,10 @@ def run_timing(objects, ctx: RunContext, repeats: int) -> dict:
             runs.append((1e3 * (time.perf_counter() - t0), res.timings_ms))
         per.append({
             "object": obj.name, "total_ms": statistics.median(t for t, _ in runs),
-            **{f"{k}_ms": statistics.median(tm[k] for _, tm in runs) for k in ("perception", "inference", "synthesis")},
+            **{
+                f"{k}_ms": statistics.median(tm[k] for _, tm in runs)
+                for k in ("perception", "inference", "synthesis")
+            },
         })  # fmt: skip
         _progress(f"{obj.name:16s} {per[-1]['total_ms']:.0f} ms (synthesis {per[-1]['synthesis_ms']:.0f})")
     return {
@@ -218,23 +234,30 @@ def main(argv: list[str] | None = None) -> int:
         objects = [o for o in objects if o.name in keep]
     if args.objects != "daily":
         fitting = [o for o in objects if fits_gripper(o, ctx)]
-        _progress(f"{len(fitting)} of {len(objects)} meshes fit the gripper; left out: "
-                  + ", ".join(o.name for o in objects if o not in fitting))
+        _progress(
+            f"{len(fitting)} of {len(objects)} meshes fit the gripper; left out: "
+            + ", ".join(o.name for o in objects if o not in fitting)
+        )
         objects = fitting
     tasks = args.tasks.split(",")
     seeds = range(args.seeds)
     if args.timing:
         doc = run_timing(objects, ctx, args.repeats)
         if not args.json:
-            print(f"planning: median {doc['median_total_ms']:.1f} ms an object (perception "
-                  f"{doc['median_perception_ms']:.1f}, synthesis + ranking {doc['median_synthesis_ms']:.1f})")
+            print(
+                f"planning: median {doc['median_total_ms']:.1f} ms an object (perception "
+                f"{doc['median_perception_ms']:.1f}, synthesis + ranking {doc['median_synthesis_ms']:.1f})"
+            )
     elif args.auc:
         doc = run_auc(objects, tasks, seeds, ctx, args.candidates)
         if not args.json:
             for label in ("task_success", "lifted"):
                 d = doc[label]
-                print(f"{doc['candidates']} candidates, {label} rate {d['rate']:.3f}: AUC epsilon "
-                      f"{d['auc_epsilon']:.3f}, robustness {d['auc_robustness']:.3f}, score {d['auc_score']:.3f}")
+                print(
+                    f"{doc['candidates']} candidates, {label} rate {d['rate']:.3f}: AUC epsilon "
+                    f"{d['auc_epsilon']:.3f}, robustness {d['auc_robustness']:.3f}, "
+                    f"score {d['auc_score']:.3f}"
+                )
     else:
         rows = run_rows(objects, tasks, args.planners.split(","), seeds, ctx, args.out)
         doc = {"rows": summarize(rows), "overall": summarize(rows, keys=("planner",))}

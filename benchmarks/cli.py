@@ -290,21 +290,29 @@ def _plan_text(doc: dict, args, hand_name: str) -> str:
     part = doc["grasped_part"]
     if part != m:
         lines.append(f"no grasp fits part {m}; grasps on part {part} ({post[part]['primitive']}) instead")
-    lines.append(f"{len(doc['grasps'])} grasp(s) for {hand_name} on part {part}, best first "
-                 "(pose: x y z qw qx qy qz in the input's frame; +z approach, +x closing):")
+    lines.append(
+        f"{len(doc['grasps'])} grasp(s) for {hand_name} on part {part}, best first "
+        "(pose: x y z qw qx qy qz in the input's frame; +z approach, +x closing):"
+    )
     trials = doc.get("validation") or []
     for i, g in enumerate(doc["grasps"]):
-        line = (f"  #{i + 1} {g['grasp_type']:<6} score {g['score']:.4f}  eps {g['epsilon']:.4f}  "
-                f"width {1e3 * g['width']:.1f} mm  pose {_pose_text(g['pose'])}")
+        line = (
+            f"  #{i + 1} {g['grasp_type']:<6} score {g['score']:.4f}  eps {g['epsilon']:.4f}  "
+            f"width {1e3 * g['width']:.1f} mm  pose {_pose_text(g['pose'])}"
+        )
         if i < len(trials):
             t = trials[i]
             line += f"\n      sim: lifted={t['lifted']} task_success={t['task_success']}" + (
-                f" error={t['error']}" if t.get("error") else "")
+                f" error={t['error']}" if t.get("error") else ""
+            )
         lines.append(line)
-    source = f"--mesh {args.mesh}" if args.mesh is not None else (
-        f"--object {args.object}" if args.object is not None else "--mesh YOUR_MESH")
+    source = (
+        f"--mesh {args.mesh}"
+        if args.mesh is not None
+        else (f"--object {args.object}" if args.object is not None else "--mesh YOUR_MESH")
+    )
     lines.append(
-        f"next: geongrasp trial {source} --hand {hand_name} --grasp \"{_pose_text(doc['grasps'][0]['pose'])}\" "
+        f'next: geongrasp trial {source} --hand {hand_name} --grasp "{_pose_text(doc["grasps"][0]["pose"])}" '
         f"--task {doc['task']} --png trial.png"
     )
     return "\n".join(lines)
@@ -320,7 +328,9 @@ def cmd_plan(args) -> tuple[dict, str]:
     if args.top < 1:
         raise InputError(f"--top must be >= 1; got {args.top}")
     if args.validate and args.points is not None:
-        raise InputError("--validate executes the grasps in MuJoCo and needs the object: give --mesh or --object")
+        raise InputError(
+            "--validate executes the grasps in MuJoCo and needs the object: give --mesh or --object"
+        )
     kb = args.kb if args.kb is not None else DEFAULT_KB
     if not Path(kb).is_file():
         raise InputError(
@@ -359,7 +369,9 @@ def _add_plan(sub) -> None:
     p.add_argument("--hand", default="robotiq_2f85", help="Menagerie hand (default robotiq_2f85)")
     p.add_argument("--top", type=int, default=5, help="grasps to report (default 5)")
     p.add_argument(
-        "--validate", action="store_true", help="execute each reported grasp in MuJoCo (needs --mesh or --object)"
+        "--validate",
+        action="store_true",
+        help="execute each reported grasp in MuJoCo (needs --mesh or --object)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
@@ -369,21 +381,39 @@ def _add_plan(sub) -> None:
 def cmd_demo(args) -> tuple[dict, str]:
     from benchmarks.demo import run_demo
 
-    res = run_demo(args.out, seed=args.seed, progress=progress)
-    text = (
-        f"region accuracy {res['region_accuracy']:.3f} over {len(res['rows'])} object x task "
-        f"(held-out categories {res['held_out_accuracy']:.3f}); per task "
-        + ", ".join(f"{t} {v:.2f}" for t, v in res["per_task"].items())
-        + f"; {res['wall_s']:.0f} s; files in {args.out}"
+    res = run_demo(args.out, seed=args.seed, hand=args.hand, progress=progress)
+
+    def yn(v) -> str:
+        return "-" if v is None else ("yes" if v else "no")
+
+    lines = [
+        f"{'object':<16} {'task':<6} {'part':<8} {'want':<8} {'lifted':<7} {'task ok':<8} on task's part"
+    ]
+    for r in res["rows"]:
+        lines.append(
+            f"{r['object']:<16} {r['task']:<6} {r['map_semantic'] or '-':<8} {r['preferred']:<8} "
+            f"{yn(r['lifted']):<7} {yn(r['task_success']):<8} {yn(r['on_task_part'])}"
+        )
+    lines.append(
+        f"part picked right {res['region_accuracy']:.2f} "
+        f"(held-out categories {res['held_out_accuracy']:.2f}); "
+        f"lifted {res['lift_success']:.2f}, task success {res['task_success']:.2f}, task-correct "
+        f"{res['task_correct']:.2f} over {len(res['rows'])} object x task "
+        f"({res['hand']}); {res['wall_s']:.0f} s"
     )
-    return res, text
+    lines.append(f"report {res['report']}; pictures: {', '.join(res['pictures']) or 'none'}")
+    return res, "\n".join(lines)
 
 
 def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="the main job on the built-in objects: demonstrate, learn, plan, report")
     p.add_argument(
-        "--out", type=Path, default=Path("out/demo"), help="folder for demos, knowledge base, report"
+        "--out",
+        type=Path,
+        default=Path("out/demo"),
+        help="folder for demos, knowledge base, report, pictures",
     )
+    p.add_argument("--hand", default="robotiq_2f85", help="Menagerie hand (default robotiq_2f85)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

@@ -1,11 +1,15 @@
-"""The main job, ``geongrasp demo``: demonstrate, learn, perceive unseen objects, pick the part to grasp.
+"""The main job, ``geongrasp demo``: demonstrate, learn, plan grasps on unseen objects, prove them in MuJoCo.
 
 On the built-in ``daily`` set: the demonstrator produces human-like demonstrations under the default
 protocol for training objects (two shape variants of every category but the held-out ones), the learner
 turns them into a knowledge base, and for each test object (a variant never seen, and whole categories
-never seen: jug and cup) and task, ``plan`` perceives a fresh sensor scan and picks the MAP part. Each
-pick is scored against the part the protocol prefers (via the ground-truth labels of the segment's
-points; the planner never sees them). Files go to ``--out``.
+never seen: jug and cup) and task, ``planner.plan`` perceives a fresh laser scan, picks the MAP part and
+plans grasps on it for the Robotiq 2F-85; the top grasp is executed in MuJoCo (``sim.executor``, on the
+object's CoACD hulls). Each row says which part was picked (scored against the part the protocol
+prefers, via the ground-truth labels of the segment's points: the planner never sees them), whether
+the object was lifted and the task done, and whether the jaws met the task's part (``on_task_part``,
+``benchmarks.runner``). A few executed grasps are rendered to PNG. Files go to ``--out``: the
+demonstrations, the knowledge base, ``report.json`` and ``grasp_*.png``.
 """
 
 from __future__ import annotations
@@ -16,8 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.learning_pipeline import generate_demos, learn, object_cloud, posterior_for
-from planner.learning.demonstrations import TASKS, ObjectRef
+from benchmarks.learning_pipeline import generate_demos, learn
+from benchmarks.object_sets import daily_objects
+from benchmarks.runner import RunContext, key_seed, run_trial_row
+from planner.learning.demonstrations import TASKS
 from sim.demonstrator import load_protocol
 from sim.objects import CATEGORIES
 
@@ -37,7 +43,20 @@ def segment_semantics(part_indices, labels: np.ndarray, part_names) -> list[str]
     ]
 
 
-def run_demo(out_dir: Path, *, seed: int = 0, sensor: str = "laser", progress=print) -> dict:
+def run_demo(
+    out_dir: Path,
+    *,
+    seed: int = 0,
+    sensor: str = "laser",
+    hand: str = "robotiq_2f85",
+    pictures: int = 4,
+    progress=print,
+) -> dict:
+    """Run the main job; returns the report (also written to ``out_dir/report.json``)."""
+    from planner.learning.knowledge import KnowledgeBase
+    from sim.hands import load_hand
+    from sim.render import render_trial
+
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     train = [c for c in CATEGORIES if c not in HELD_OUT]
@@ -47,54 +66,107 @@ def run_demo(out_dir: Path, *, seed: int = 0, sensor: str = "laser", progress=pr
     progress(f"demonstrations: {n} trials of {len(train)} categories x {len(TRAIN_VARIANTS)} variants")
     learn(demos_path, kb_path, seed=seed)
     progress(f"learned {kb_path}")
-    protocol = load_protocol()
-    rows = []
-    tests = [(c, TEST_VARIANT) for c in train] + [(c, v) for c in HELD_OUT for v in (0, 1)]
-    for category, variant in tests:
-        ref = ObjectRef.daily(category, variant)
-        points, labels = object_cloud(ref, seed=seed + 1000, sensor=sensor)  # a scan never learned from
-        from planner.perception.perceive import perceive
-        from sim.objects import make_object
-
-        part_names = make_object(category, variant).part_names
-        model = perceive(points, rng=seed)
-        sem = segment_semantics([p.point_indices for p in model.parts], labels, part_names)
+    hand_model = load_hand(hand)
+    ctx = RunContext(
+        hand=hand_model, spec=hand_model.gripper_spec(), knowledge=KnowledgeBase.load(kb_path),
+        protocol=load_protocol(), sensor=sensor, run_seed=seed,
+    )  # fmt: skip
+    tests = daily_objects((TEST_VARIANT,), train) + daily_objects((0, 1), HELD_OUT)
+    rows, trial_rows = [], []
+    for obj in tests:
         for task in TASKS:
-            t1 = time.perf_counter()
-            plan = posterior_for(points, task, kb_path, seed=seed, model=model)
-            want = protocol.preferred_part(category, part_names, task)
-            got = sem[plan["map_part"]]
-            rows.append(
-                {
-                    "object": ref.key,
-                    "task": task,
-                    "held_out_category": category in HELD_OUT,
-                    "k": model.k,
-                    "primitives": [p.primitive for p in model.parts],
-                    "map_part": plan["map_part"],
-                    "map_semantic": got,
-                    "preferred": want,
-                    "probability": max(e["probability"] for e in plan["posterior"]),
-                    "region_correct": got == want,
-                    "source": plan.get("evidence", {}).get("source"),
-                    "plan_ms": 1000 * (time.perf_counter() - t1) + model.timings_ms["total"],
-                }
+            seen = {}
+            r = run_trial_row(
+                obj, task, "geongrasp", 0, ctx, on_plan=lambda out, pts, s=seen: s.update(out=out, pts=pts)
             )
+            model, points = seen["out"].model, seen["pts"]  # a scan never learned from
+            labels = np.asarray(obj.label_points(points), dtype=np.int64)
+            sem = segment_semantics([p.point_indices for p in model.parts], labels, obj.part_names)
+            want = ctx.protocol.preferred_part(obj.category, obj.part_names, task)
+            got = sem[r["map_part"]]
+            row = {
+                "object": obj.name,
+                "task": task,
+                "held_out_category": obj.category in HELD_OUT,
+                "primitives": (r.get("planner_details") or {}).get("primitives"),
+                "map_part": r["map_part"],
+                "map_semantic": got,
+                "preferred": want,
+                "region_correct": got == want,
+                "grasped_part": r["part"],
+                "grasp_type": r.get("grasp_type"),
+                "contact_parts": r.get("contact_parts"),
+                "lifted": bool(r["lifted"]),
+                "task_success": bool(r["task_success"]),
+                "on_task_part": r["on_task_part"],
+                "task_correct": bool(r["task_correct"]),
+                "disturbance_passed": (r.get("disturbance") or {}).get("passed"),
+                "reason": r["reason"],
+                "pose": r["pose"],
+                "plan_ms": r["plan_ms"],
+                "sim_ms": r["sim_ms"],
+            }
+            rows.append(row)
+            trial_rows.append(r)
             progress(
-                f"  {ref.key:<22} {task:<6} MAP part {plan['map_part']} ({got:<7}) want {want:<7} "
-                f"{'ok' if got == want else 'MISS'}"
+                f"  {obj.name:<16} {task:<6} part {got or '-':<7} (want {want:<7}) "
+                f"lifted={row['lifted']!s:<5} "
+                f"task={row['task_success']!s:<5} on_part={row['on_task_part']}"
+                + (f" no grasp: {r['reason']}" if r.get("no_grasp") else "")
             )
-    acc = float(np.mean([r["region_correct"] for r in rows]))
-    held = [r["region_correct"] for r in rows if r["held_out_category"]]
+    pngs = _pictures(rows, tests, ctx, out_dir, pictures, render_trial)
     report = {
         "rows": rows,
-        "region_accuracy": acc,
-        "held_out_accuracy": float(np.mean(held)),
-        "per_task": {t: float(np.mean([r["region_correct"] for r in rows if r["task"] == t])) for t in TASKS},
+        "region_accuracy": _mean(r["region_correct"] for r in rows),
+        "held_out_accuracy": _mean(r["region_correct"] for r in rows if r["held_out_category"]),
+        "lift_success": _mean(r["lifted"] for r in rows),
+        "task_success": _mean(r["task_success"] for r in rows),
+        "task_correct": _mean(r["task_correct"] for r in rows),
+        "per_task": {
+            t: {
+                k: _mean(r[k] for r in rows if r["task"] == t)
+                for k in ("region_correct", "lifted", "task_success", "task_correct")
+            }
+            for t in TASKS
+        },
+        "hand": hand,
+        "pictures": [str(p) for p in pngs],
         "demos": str(demos_path),
         "kb": str(kb_path),
         "report": str(out_dir / "report.json"),
         "wall_s": time.perf_counter() - t0,
     }
-    (out_dir / "report.json").write_text(json.dumps(report, indent=1))
+    (out_dir / "report.json").write_text(json.dumps(report, indent=1, default=float))
     return report
+
+
+def _mean(values) -> float:
+    v = [bool(x) for x in values]
+    return float(np.mean(v)) if v else float("nan")
+
+
+def _pictures(rows, tests, ctx, out_dir: Path, count: int, render_trial) -> list[Path]:
+    """Render up to ``count`` executed top grasps: first a task-correct one per task (distinct objects),
+    then any other executed ones."""
+    by_name = {o.name: o for o in tests}
+    chosen, used = [], set()
+    for task in TASKS:
+        for r in rows:
+            if r["task"] == task and r["task_correct"] and r["object"] not in used:
+                chosen.append(r)
+                used.add(r["object"])
+                break
+    for r in rows:
+        if len(chosen) >= count:
+            break
+        if r["pose"] is not None and r not in chosen and r["object"] not in used:
+            chosen.append(r)
+            used.add(r["object"])
+    out = []
+    for r in chosen[:count]:
+        obj = by_name[r["object"]]
+        exec_seed = int(key_seed(ctx.run_seed, "exec", obj.name, r["task"], ctx.hand.name, 0).integers(2**31))
+        path = out_dir / f"grasp_{obj.name}_{r['task']}.png"
+        render_trial(obj.source, ctx.hand, np.array(r["pose"]), r["task"], path, exec_seed)
+        out.append(path)
+    return out

@@ -54,7 +54,9 @@ class BenchObject:
         return self.part_names is not None
 
 
-def daily_objects(variants: Sequence[int] = UNSEEN_VARIANTS, categories: Sequence[str] | None = None) -> list[BenchObject]:
+def daily_objects(
+    variants: Sequence[int] = UNSEEN_VARIANTS, categories: Sequence[str] | None = None
+) -> list[BenchObject]:
     """The built-in objects of the given variants (every category unless ``categories``)."""
     from sim.objects import CATEGORIES, make_object
 

@@ -72,6 +72,10 @@ def summarize(rows: Iterable[dict], keys: Sequence[str] = GROUP_KEYS) -> list[di
             entry[f"{name}_n"] = len(subset)
         for name in ("plan_ms", "sim_ms"):
             v = np.array([r[name] for r in rs if r.get(name) is not None], dtype=float)
-            entry[name] = {"p50": round(float(np.percentile(v, 50)), 1), "p95": round(float(np.percentile(v, 95)), 1)} if len(v) else None
+            entry[name] = (
+                {"p50": round(float(np.percentile(v, 50)), 1), "p95": round(float(np.percentile(v, 95)), 1)}
+                if len(v)
+                else None
+            )
         out.append(entry)
     return out

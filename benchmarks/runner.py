@@ -70,33 +70,45 @@ def _cloud(obj: BenchObject, ctx: RunContext, seed: int) -> np.ndarray:
     return sense(obj.source, ctx.sensor, ctx.n_points, int(rng.integers(2**31)))
 
 
-def jaw_mesh_contacts(mesh, pose: np.ndarray, spec: GripperSpec, grid: tuple[int, int] = (5, 17)) -> np.ndarray:
+def jaw_mesh_contacts(
+    mesh, pose: np.ndarray, spec: GripperSpec, step: float = 0.0023, width_step: float = 0.001
+) -> np.ndarray:
     """(2, 3) where each pad of a grasp, closing from the open gripper along its x axis, first meets the
-    mesh (NaN rows where a pad meets nothing): rays over a raster of each pad's face (``grid``: across
-    its width and along its height; 2.3 mm steps along the 2F-85's), the hit nearest to the open pad."""
+    mesh (NaN rows where a pad meets nothing).
+
+    A four-bar gripper's pads move along z as they close (``GripperSpec.pad_center_z``), so the rays
+    cover every height a pad face passes through, on a raster of ``step`` across the pad's width and
+    along z, cast inward from the open pads. Closing in steps of ``width_step`` from the widest
+    opening, a pad meets the mesh at the first width where a ray within the pad's face at that width
+    hits at or before the pad's position; its contact is that ray's hit nearest to the open pad.
+    """
     from scipy.spatial.transform import Rotation
 
     w, x, y, z = pose[3:]
     rot = Rotation.from_quat([x, y, z, w]).as_matrix()
     half = 0.5 * spec.max_opening
-    u, v = np.linspace(-0.5, 0.5, grid[0]), np.linspace(-0.5, 0.5, grid[1])
+    widths = np.arange(spec.max_opening, spec.min_opening - 1e-12, -width_step)
+    centers = spec.pad_center_z(widths)
+    h = 0.5 * spec.pad_size[2]
+    zs = np.arange(centers.min() - h, centers.max() + h + step, step)
+    ys = np.linspace(-0.5, 0.5, max(2, int(np.ceil(spec.pad_size[1] / step)) + 1)) * spec.pad_size[1]
+    face = (ys[:, None, None] * rot[:, 1] + zs[None, :, None] * rot[:, 2]).reshape(-1, 3)
+    ray_z = np.broadcast_to(zs[None, :], (len(ys), len(zs))).reshape(-1)
     out = np.full((2, 3), np.nan)
-    width = spec.max_opening
-    for _ in range(2):  # where the pads sit along z depends on the width they close to
-        face = (u[:, None, None] * spec.pad_size[1] * rot[:, 1] + (v[None, :, None] * spec.pad_size[2]
-                + float(spec.pad_center_z(width))) * rot[:, 2]).reshape(-1, 3)
-        hits_at = []
-        for side in (-1.0, 1.0):
-            origins = pose[:3] + side * half * rot[:, 0] + face
-            dirs = np.broadcast_to(-side * rot[:, 0], origins.shape)
-            hits, ray, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
-            travel = np.linalg.norm(hits - origins[ray], axis=1) if len(ray) else np.zeros(0)
-            ok = travel <= spec.max_opening
-            hits_at.append(hits[ok][np.argmin(travel[ok])] if ok.any() else np.full(3, np.nan))
-        out = np.stack(hits_at)
-        if not np.isfinite(out).all():
-            break
-        width = float(np.clip(abs((out[1] - out[0]) @ rot[:, 0]), spec.min_opening, spec.max_opening))
+    for k, side in enumerate((-1.0, 1.0)):
+        origins = pose[:3] + side * half * rot[:, 0] + face
+        dirs = np.broadcast_to(-side * rot[:, 0], origins.shape)
+        hits, ray, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+        if not len(ray):
+            continue
+        travel = np.linalg.norm(hits - origins[ray], axis=1)
+        hz = ray_z[ray]
+        for wi, c in zip(widths, centers, strict=True):
+            on_pad = (np.abs(hz - c) <= h) & (travel <= half - 0.5 * wi)
+            if on_pad.any():
+                idx = np.flatnonzero(on_pad)
+                out[k] = hits[idx[np.argmin(travel[idx])]]
+                break
     return out
 
 
@@ -116,8 +128,11 @@ def _task_part(obj: BenchObject, ctx: RunContext, task: str, pose: np.ndarray) -
     return all(n == want for n in names), names
 
 
-def run_trial_row(obj: BenchObject, task: str, planner: str, seed: int, ctx: RunContext) -> dict:
-    """One trial, as the row of ``trials.jsonl`` (DESIGN.md's fields and the trial's own)."""
+def run_trial_row(
+    obj: BenchObject, task: str, planner: str, seed: int, ctx: RunContext, on_plan=None
+) -> dict:
+    """One trial, as the row of ``trials.jsonl`` (DESIGN.md's fields and the trial's own); ``on_plan``,
+    when given, is called with the planner's ``PlannerOutput`` and the cloud before the execution."""
     from sim.executor import run_trial
 
     row = {
@@ -127,13 +142,18 @@ def run_trial_row(obj: BenchObject, task: str, planner: str, seed: int, ctx: Run
     points = _cloud(obj, ctx, seed)
     case = PlanningCase(task, ctx.spec, ctx.knowledge, points, obj.mesh)
     out = get_planner(planner)(case, key_seed(ctx.run_seed, row["trial"]), 1)
-    row.update({"plan_ms": out.plan_ms, "map_part": out.map_part, "part": out.grasped_part, "reason": out.reason})
+    if on_plan is not None:
+        on_plan(out, points)
+    row.update(
+        {"plan_ms": out.plan_ms, "map_part": out.map_part, "part": out.grasped_part, "reason": out.reason}
+    )
     if out.details:
         row["planner_details"] = out.details
     if not out.grasps:
         row.update(
             {"lifted": False, "task_success": False, "on_task_part": None if not obj.parts_known else False,
-             "task_correct": False, "pose": None, "sim_ms": 0.0, "error": None, "no_grasp": True}
+             "task_correct": False if obj.parts_known else None, "pose": None, "sim_ms": 0.0, "error": None,
+             "no_grasp": True}
         )  # fmt: skip
         return row
     g = out.grasps[0]

@@ -1,4 +1,4 @@
-"""geongrasp's planner: perception (§3), learning and inference (§4–§5), grasp synthesis.
+"""geongrasp's planner: perception (§3), learning and inference (§4–§5), grasp synthesis and quality.
 
 Pure numpy / scipy / scikit-learn / trimesh; knows nothing of the simulator.
 """
@@ -42,6 +42,13 @@ __all__ = [
     "learn_knowledge",
     "part_posterior",
     "PartPosterior",
+    "GripperSpec",
+    "SynthesisOptions",
+    "RankOptions",
+    "plan",
+    "GraspPlan",
+    "Grasp",
+    "epsilon_quality",
 ]
 
 # Heavier modules load on first use so that `import planner` stays cheap.
@@ -57,6 +64,13 @@ _LAZY = {
     "learn_knowledge": "planner.learning",
     "part_posterior": "planner.learning",
     "PartPosterior": "planner.learning",
+    "GripperSpec": "planner.grasping.gripper",
+    "SynthesisOptions": "planner.grasping.candidates",
+    "RankOptions": "planner.grasping.ranking",
+    "plan": "planner.grasping.plan",
+    "GraspPlan": "planner.grasping.plan",
+    "Grasp": "planner.grasping.plan",
+    "epsilon_quality": "planner.grasping.quality",
 }
 
 

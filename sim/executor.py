@@ -26,9 +26,10 @@ the judgement, at the end of the lift: the fingers whose net contact force on th
 
 Hold tolerances (``hold_tol_m`` 30 mm, ``hold_tol_deg`` 30 deg), measured with
 ``benchmarks/bench_trial.py``: firm pad grasps move < 1 mm and < 1 deg in the hand between the end of
-the close and the end of the lift; a mug hanging by its handle from the closed 2F-85 settles by up
-to XX mm and XX deg and then stays; an object left behind or falling leaves 30 mm within 0.1 s of
-the hand's rise (0.4 m/s).
+the close and the end of the lift; the heavy jug lifted by its handle turns in the hand by up to
+10 mm and 8 deg while it rises and then holds (``python -m benchmarks.bench_grasp``, daily, 3 seeds:
+its successful handle lifts); an object left behind or falling leaves 30 mm within 0.1 s of the hand's
+rise (0.4 m/s).
 
 After the lift (when ``disturbance`` is on) the :mod:`sim.disturbance` test pushes the object with its
 weight along +-x, +-y, +-z (world) for 1 s each, on a copy of the state, and ramps the push up to find

@@ -118,7 +118,10 @@ def measure_gripper_spec(hand, *, samples: int = 15, torsional_friction: float |
         r = np.stack([boxes[b] for b in r_bodies])
         l_mirror = np.stack([boxes[b] for b in l_bodies])
         l_mirror[:, 0, 0], l_mirror[:, 1, 0] = -l_mirror[:, 1, 0], -l_mirror[:, 0, 0].copy()
-        if r.shape != l_mirror.shape or np.abs(np.sort(r, axis=0) - np.sort(l_mirror, axis=0)).max() > _MIRROR_TOL:
+        if (
+            r.shape != l_mirror.shape
+            or np.abs(np.sort(r, axis=0) - np.sort(l_mirror, axis=0)).max() > _MIRROR_TOL
+        ):
             raise HandModelError(f"{hand.name}: its fingers are not mirror images in the grasp frame's x")
         openings.append(max(float(rpad[0, 0] - lpad[1, 0]), 0.0))
         pad_z.append(float(0.5 * (rpad[0, 2] + rpad[1, 2])))

@@ -62,7 +62,9 @@ def test_a_sphere_gives_pairs_across_its_diameter():
     sq = SHAPES["sphere"]
     pairs = pairs_of("sphere")
     np.testing.assert_allclose(pairs.width, 0.04, rtol=0, atol=SURFACE_ATOL)
-    np.testing.assert_allclose(pairs.center, np.broadcast_to(sq.translation, pairs.p.shape), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(
+        pairs.center, np.broadcast_to(sq.translation, pairs.p.shape), rtol=0, atol=1e-6
+    )
     np.testing.assert_allclose(pairs.normal_q, -pairs.normal_p, rtol=0, atol=1e-6)
     # every sample's partner exists; of (p, q) and (q, p) one is kept: about half the samples
     assert 150 < len(pairs) < 250
@@ -142,7 +144,9 @@ def test_jaws_meet_a_sphere_where_the_line_enters_it_and_miss_lines_outside():
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     off = np.cross(axes, rng.normal(size=(60, 3)))
     off /= np.linalg.norm(off, axis=1, keepdims=True)
-    d = np.r_[rng.uniform(0.0, 0.8 * r, 40), rng.uniform(1.05 * r, 2 * r, 20)]  # line's distance to the centre
+    d = np.r_[
+        rng.uniform(0.0, 0.8 * r, 40), rng.uniform(1.05 * r, 2 * r, 20)
+    ]  # line's distance to the centre
     along = rng.uniform(-0.005, 0.005, 60)  # the jaws' centre need not be the chord's midpoint
     foot = sq.translation + d[:, None] * off
     centers = foot + along[:, None] * axes
@@ -183,9 +187,70 @@ def test_same_seed_same_pairs_bit_for_bit():
 
 @pytest.mark.parametrize(
     "kw",
-    [dict(max_width=0.0), dict(max_width=float("inf")), dict(max_width=0.05, min_width=0.05),
-     dict(max_width=0.05, min_width=-0.01), dict(max_width=0.05, mu=0.0), dict(max_width=0.05, mu=float("nan"))],
-)  # fmt: skip
+    [
+        dict(max_width=0.0),
+        dict(max_width=float("inf")),
+        dict(max_width=0.05, min_width=0.05),
+        dict(max_width=0.05, min_width=-0.01),
+        dict(max_width=0.05, mu=0.0),
+        dict(max_width=0.05, mu=float("nan")),
+    ],
+)
 def test_bad_widths_and_friction_are_refused(kw):
     with pytest.raises(InputError, match="min_width < max_width|mu must be a positive"):
         antipodal_pairs(SHAPES["sphere"], 10, np.random.default_rng(0), **kw)
+
+
+# --- pairs read off the points --------------------------------------------------------------------
+
+
+def _torus_points(rng, n, major=0.045, minor=0.012):
+    """Area-uniform points on a torus lying flat (axis z), resting on z = 0."""
+    u, v = rng.uniform(0, 2 * np.pi, (2, 4 * n))
+    keep = rng.uniform(0, major + minor, 4 * n) <= major + minor * np.cos(v)  # area element (R + r cos v)
+    u, v = u[keep][:n], v[keep][:n]
+    ring = major + minor * np.cos(v)
+    return np.column_stack([ring * np.cos(u), ring * np.sin(u), minor * np.sin(v) + minor])
+
+
+def test_cloud_pairs_cross_a_rings_tube_with_outward_normals():
+    from planner.grasping.contacts import cloud_pairs
+
+    rng = np.random.default_rng(0)
+    major, minor = 0.045, 0.012
+    pts = _torus_points(rng, 6000, major, minor)
+    pairs = cloud_pairs(pts, pts, 300, np.random.default_rng(1), max_width=MAX_WIDTH, mu=0.5)
+    assert len(pairs) >= 50
+    # the tube is 24 mm thick: pairs close across it (the sampling leaves ~2 mm of slack), never across
+    # the 66 mm hole between two sides of the ring
+    np.testing.assert_allclose(pairs.width, 2 * minor, atol=0.004)
+    for c, n in ((pairs.p, pairs.normal_p), (pairs.q, pairs.normal_q)):
+        radial = np.column_stack([c[:, 0], c[:, 1]])
+        centre = np.column_stack([major * radial / np.linalg.norm(radial, axis=1, keepdims=True),
+                                  np.full(len(c), minor)])  # fmt: skip
+        out = c - np.column_stack([centre[:, :2], centre[:, 2]])
+        assert np.all(np.sum(n * out, axis=1) > 0), "normals point out of the tube"
+    assert np.all(pairs.cone_angles().max(axis=1) <= np.arctan(0.5) + 1e-12)
+
+
+def test_cloud_pairs_of_a_box_span_its_faces_and_an_open_sheet_gives_none():
+    from planner.grasping.contacts import cloud_pairs
+    from tests.shapes import box_surface_points
+
+    rng = np.random.default_rng(2)
+    half = np.array([0.02, 0.03, 0.035])
+    pts = box_surface_points(rng, 5000, half)
+    pairs = cloud_pairs(pts, pts, 200, np.random.default_rng(3), max_width=MAX_WIDTH, mu=0.5)
+    assert len(pairs) >= 50
+    # each pair joins opposite faces (a line oblique within the cones is a pair too), normals outward
+    face = np.argmax(np.abs(pairs.p) / half, axis=1)
+    rows = np.arange(len(pairs))
+    side = np.sign(pairs.p[rows, face])
+    np.testing.assert_allclose(pairs.p[rows, face], side * half[face], atol=0.002)
+    np.testing.assert_allclose(pairs.q[rows, face], -side * half[face], atol=0.002)
+    assert np.all(np.sum(pairs.normal_p * pairs.p, axis=1) > 0) and np.all(
+        np.sum(pairs.normal_q * pairs.q, axis=1) > 0
+    )
+    # a single sheet of points: no line crosses it an odd number of times both ways
+    sheet = np.column_stack([rng.uniform(-0.03, 0.03, (2000, 2)), np.zeros(2000)])
+    assert len(cloud_pairs(sheet, sheet, 100, np.random.default_rng(4), max_width=MAX_WIDTH)) == 0

@@ -1,6 +1,7 @@
 """End to end through the command line: demonstrate, learn, plan; and the main job."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -78,3 +79,10 @@ def test_demo_main_job(tmp_path, capsys):
     assert doc["region_accuracy"] >= 0.75
     # Held-out categories (jug, cup) are planned through familiar parts only.
     assert doc["held_out_accuracy"] >= 0.5
+    # The planned grasps are executed: 0.87 lifted and 0.82 task-correct at seed 0 (the heavy held-out
+    # jugs slip by their handles); floors below that, far above no grasp at all.
+    assert doc["lift_success"] >= 0.75 and doc["task_correct"] >= 0.7
+    for row in doc["rows"]:
+        assert row["lifted"] is False or len(row["pose"]) == 7
+        assert row["task_correct"] == bool(row["task_success"] and row["on_task_part"])
+    assert doc["pictures"] and all(Path(p).is_file() and Path(p).suffix == ".png" for p in doc["pictures"])

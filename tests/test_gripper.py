@@ -66,8 +66,9 @@ def test_shipped_2f85_spec_equals_the_one_measured_on_the_menagerie_model(hand, 
     assert measured.finger_boxes.shape == shipped.finger_boxes.shape
     assert measured.palm_boxes.shape == shipped.palm_boxes.shape
     for field in ("openings", "pad_z", "pad_size", "finger_boxes", "palm_boxes"):
-        np.testing.assert_allclose(getattr(measured, field), getattr(shipped, field), rtol=0, atol=MEASURE_ATOL,
-                                   err_msg=field)  # fmt: skip
+        np.testing.assert_allclose(
+            getattr(measured, field), getattr(shipped, field), rtol=0, atol=MEASURE_ATOL, err_msg=field
+        )
         np.testing.assert_array_equal(getattr(shipped, field), getattr(spec, field))  # the file it ships
     assert measured.friction == pytest.approx(shipped.friction, abs=1e-9)
     assert measured.torsional_friction == pytest.approx(shipped.torsional_friction, abs=1e-9)
@@ -124,14 +125,16 @@ def test_spec_boxes_cover_the_hand_model_at_the_opening_it_is_at(hand, spec, s):
     verts, right_pad, width = _collision_vertices_in_grasp_frame(hand, s)
     assert 0.01 < width < 0.08
     boxes = spec.hand_boxes(width)
-    outside = np.maximum(boxes[None, :, 0] - verts[:, None], 0) + np.maximum(verts[:, None] - boxes[None, :, 1], 0)
+    outside = np.maximum(boxes[None, :, 0] - verts[:, None], 0) + np.maximum(
+        verts[:, None] - boxes[None, :, 1], 0
+    )
     assert np.linalg.norm(outside, axis=2).min(axis=1).max() < COVER_ATOL
     # and the pad is where the spec says, tightly (its face is where the contacts go)
     pad = boxes[0]
     np.testing.assert_allclose(right_pad.min(axis=0), pad[0], rtol=0, atol=COVER_ATOL)
     np.testing.assert_allclose(right_pad.max(axis=0), pad[1], rtol=0, atol=COVER_ATOL)
-    assert float(spec.pad_center_z(width)) == pytest.approx(0.5 * (right_pad[:, 2].min() + right_pad[:, 2].max()),
-                                                           abs=COVER_ATOL)  # fmt: skip
+    middle = 0.5 * (right_pad[:, 2].min() + right_pad[:, 2].max())
+    assert float(spec.pad_center_z(width)) == pytest.approx(middle, abs=COVER_ATOL)
 
 
 @pytest.mark.menagerie
@@ -156,9 +159,11 @@ def test_interpolation_at_the_table_openings_returns_the_table_rows(spec):
         np.testing.assert_allclose(spec.finger_boxes_at(float(spec.openings[k])), spec.finger_boxes[k],
                                    rtol=0, atol=1e-12)  # fmt: skip
     mid = 0.5 * (spec.openings[:-1] + spec.openings[1:])
-    np.testing.assert_allclose(spec.finger_boxes_at(mid), 0.5 * (spec.finger_boxes[:-1] + spec.finger_boxes[1:]),
-                               rtol=0, atol=1e-12)  # fmt: skip
-    np.testing.assert_allclose(spec.pad_center_z(mid), 0.5 * (spec.pad_z[:-1] + spec.pad_z[1:]), rtol=0, atol=1e-12)
+    halfway = 0.5 * (spec.finger_boxes[:-1] + spec.finger_boxes[1:])
+    np.testing.assert_allclose(spec.finger_boxes_at(mid), halfway, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        spec.pad_center_z(mid), 0.5 * (spec.pad_z[:-1] + spec.pad_z[1:]), rtol=0, atol=1e-12
+    )
     # outside the table: the end rows (the hand cannot open wider or close further)
     np.testing.assert_allclose(spec.finger_boxes_at(0.2), spec.finger_boxes[-1], rtol=0, atol=1e-12)
     np.testing.assert_allclose(spec.finger_boxes_at(-0.01), spec.finger_boxes[0], rtol=0, atol=1e-12)

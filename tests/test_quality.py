@@ -50,7 +50,7 @@ def _sphere(rng, g, k, *, radius=0.04, tilt=0.3):
 
 def _closure(p, n, **kw):
     """The grasps of a batch that are in force closure (by the reference), at least 3 of them."""
-    eps = np.array([epsilon_quality(a, b, **kw) for a, b in zip(p, n)])
+    eps = np.array([epsilon_quality(a, b, **kw) for a, b in zip(p, n, strict=True)])
     keep = eps > 0.0
     assert keep.sum() >= 3, "test set-up: too few force-closure grasps"
     return p[keep], n[keep], eps[keep]
@@ -152,7 +152,7 @@ def test_same_side_contacts_never_close(model, k):
     tilt = np.radians(20.0) * np.sqrt(rng.uniform(size=(g, k)))
     az = rng.uniform(0, 2 * np.pi, (g, k))
     n = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], axis=-1)
-    for a, b in zip(p, n):
+    for a, b in zip(p, n, strict=True):
         assert epsilon_quality(a, b, contact_model=model) == 0.0
     np.testing.assert_array_equal(epsilon_batch(p, n, contact_model=model), 0.0)
 
@@ -160,7 +160,8 @@ def test_same_side_contacts_never_close(model, k):
 def test_two_hard_contacts_never_close():
     p, n = _pairs(np.random.default_rng(3), 50)
     np.testing.assert_array_equal(epsilon_batch(p, n, contact_model="hard", mu=1.5), 0.0)
-    assert all(epsilon_quality(a, b, contact_model="hard", mu=1.5) == 0.0 for a, b in zip(p[:10], n[:10]))
+    hard = [epsilon_quality(a, b, contact_model="hard", mu=1.5) for a, b in zip(p[:10], n[:10], strict=True)]
+    assert hard == [0.0] * 10
 
 
 # --- properties ---------------------------------------------------------------------------------------
@@ -173,7 +174,7 @@ def test_invariant_under_rigid_motion(model, k, n_edges):
     center = 0.01 * rng.normal(size=3)
     kw = dict(contact_model=model, n_edges=n_edges)
     p, n, eps = _closure(p, n, center=center, **kw)
-    for a, b, e in zip(p, n, eps):
+    for a, b, e in zip(p, n, eps, strict=True):
         rot = Rotation.random(random_state=rng).as_matrix()
         shift = rng.normal(size=3)
         moved = epsilon_quality(a @ rot.T + shift, b @ rot.T, center=rot @ center + shift, **kw)
@@ -196,13 +197,15 @@ def test_epsilon_grows_with_mu_and_torsion(model, k):
     p, n = _pairs(rng, 30) if k == 2 else _sphere(rng, 30, k)
     p, n, _ = _closure(p, n, mu=0.5, contact_model=model)
     mus = np.linspace(0.3, 1.2, 7)
-    eps = np.array([[epsilon_quality(a, b, mu=m, contact_model=model) for m in mus] for a, b in zip(p, n)])
+    eps = np.array(
+        [[epsilon_quality(a, b, mu=m, contact_model=model) for m in mus] for a, b in zip(p, n, strict=True)]
+    )
     assert np.all(np.diff(eps, axis=1) >= -TOL)  # never falls (the cones are nested)
     assert np.all(eps[:, -1] > eps[:, 0])  # and does grow over the range
     if model == "soft":
-        hard = np.array([epsilon_quality(a, b, contact_model="hard") for a, b in zip(p, n)])
-        more = np.array([epsilon_quality(a, b, torsional=0.01) for a, b in zip(p, n)])
-        less = np.array([epsilon_quality(a, b, torsional=0.005) for a, b in zip(p, n)])
+        hard = np.array([epsilon_quality(a, b, contact_model="hard") for a, b in zip(p, n, strict=True)])
+        more = np.array([epsilon_quality(a, b, torsional=0.01) for a, b in zip(p, n, strict=True)])
+        less = np.array([epsilon_quality(a, b, torsional=0.005) for a, b in zip(p, n, strict=True)])
         assert np.all(more >= less - TOL) and np.all(less >= hard - TOL) and np.any(more > less)
 
 
@@ -246,7 +249,9 @@ def test_batch_equals_reference(model, k, n_edges, g):
     scale = rng.uniform(15.0, 40.0, g)
     kw = dict(contact_model=model, n_edges=n_edges, mu=0.6)
     batch = epsilon_batch(p, n, center=center, torque_scale=scale, **kw)
-    ref = np.array([epsilon_quality(p[i], n[i], center=center[i], torque_scale=scale[i], **kw) for i in range(g)])
+    ref = np.array(
+        [epsilon_quality(p[i], n[i], center=center[i], torque_scale=scale[i], **kw) for i in range(g)]
+    )
     assert 0.2 < np.mean(ref > 0) < 1.0, "test set-up: want grasps in and out of closure"
     np.testing.assert_allclose(batch, ref, rtol=0, atol=TOL)
     # The reference itself is the hull of the primitive wrenches.
@@ -282,7 +287,7 @@ def test_minkowski_and_volume_against_qhull(model, k, n_edges):
     p, n = _pairs(rng, 12) if k == 2 else _sphere(rng, 40, k)
     kw = dict(contact_model=model, n_edges=n_edges)
     p, n, eps = _closure(p, n, **kw)
-    for a, b, e in zip(p[:4], n[:4], eps[:4]):
+    for a, b, e in zip(p[:4], n[:4], eps[:4], strict=True):
         q = grasp_quality(a, b, **kw)
         w = primitive_wrenches(a, b, **kw)
         total = np.zeros((1, 6))  # Minkowski sum of conv({0} u W_i): sums of one vertex each

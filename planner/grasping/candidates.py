@@ -25,7 +25,6 @@ from numba import njit
 from planner.errors import InputError
 from planner.grasping.contacts import ContactPairs
 from planner.grasping.gripper import GripperSpec
-from planner.learning.demonstrations import GRASP_TYPES
 
 __all__ = [
     "SynthesisOptions",
@@ -62,6 +61,10 @@ class SynthesisOptions:
         handle_width_ratio: a grasp on a handle-like part is a handle grasp when its width is at most this
             times the part's middle diameter (it closes across the thin section, not along the part).
         voxel: the object's points are thinned to one per cell of this size for the collision test.
+        from_points: where a part's superquadric gives no grasp, look for contact pairs on its points.
+        contact_support: a contact farther than this from every observed point of the object is on a
+            surface the superquadric claims and nothing showed (a fit reaching past the points): its
+            pair is dropped.
     """
 
     n_samples: int = 400
@@ -77,11 +80,13 @@ class SynthesisOptions:
     pad_slides: tuple[float, ...] = (0.0, 0.15, -0.15, 0.3, -0.3, 0.4)
     handle_width_ratio: float = 1.2
     voxel: float = 0.004
+    contact_support: float = 0.008
+    from_points: bool = True
 
     def __post_init__(self) -> None:
         if self.n_samples < 1 or self.n_approaches < 1 or self.max_points_in_hand < 0:
             raise InputError("n_samples and n_approaches must be >= 1, max_points_in_hand >= 0")
-        for name in ("width_margin", "clearance", "table_clearance", "backoff", "voxel"):
+        for name in ("width_margin", "clearance", "table_clearance", "backoff", "voxel", "contact_support"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise InputError(f"SynthesisOptions.{name} must be a finite length >= 0 m; got {v}")
@@ -182,7 +187,9 @@ def approach_candidates(
     width = np.broadcast_to(pairs.width[:, None], (n, a_count))
     pad_z = spec.pad_center_z(width)  # (n, A)
     slides = np.asarray(opts.pad_slides, dtype=np.float64)
-    offset = pad_z[..., None] + slides[None, None, :] * spec.pad_size[2]  # (n, A, S): contacts' z in the frame
+    offset = (
+        pad_z[..., None] + slides[None, None, :] * spec.pad_size[2]
+    )  # (n, A, S): contacts' z in the frame
     origin = pairs.center[:, None, None, :] - offset[..., None] * z[:, :, None, :]
     shape = (n, a_count, s_count)
     cand = Candidates(
@@ -197,12 +204,16 @@ def approach_candidates(
     approach = cand.rotation[:, :, 2]
     types = grasp_types_of(approach, cand.width, handle_like, part_diameter, opts)
     keep = np.degrees(np.arcsin(np.clip(-approach[:, 2], -1.0, 1.0))) >= -opts.below_deg
-    cand = Candidates(cand.origin, cand.rotation, cand.pair, cand.angle, cand.width, cand.slide, types).select(keep)
+    cand = Candidates(
+        cand.origin, cand.rotation, cand.pair, cand.angle, cand.width, cand.slide, types
+    ).select(keep)
     above = np.ones(len(cand), dtype=bool)
     for start in range(0, len(cand), 1024):
         sl = slice(start, start + 1024)
         boxes = _hand_box_sets(spec, cand.width[sl], opts)
-        above[sl] = _boxes_min_z(cand.origin[sl], cand.rotation[sl], boxes) >= support_z + opts.table_clearance
+        above[sl] = (
+            _boxes_min_z(cand.origin[sl], cand.rotation[sl], boxes) >= support_z + opts.table_clearance
+        )
     return cand.select(above)
 
 
@@ -216,7 +227,9 @@ def _hand_box_sets(spec: GripperSpec, width: np.ndarray, opts: SynthesisOptions)
     sweep[..., 0, 2] -= opts.backoff
     pad_open = spec.finger_boxes_at(np.full(len(width), spec.max_opening))[:, 0]
     pad_shut = spec.finger_boxes_at(width)[:, 0]
-    path = np.stack([np.minimum(pad_open[:, 0], pad_shut[:, 0]), np.maximum(pad_open[:, 1], pad_shut[:, 1])], axis=1)
+    path = np.stack(
+        [np.minimum(pad_open[:, 0], pad_shut[:, 0]), np.maximum(pad_open[:, 1], pad_shut[:, 1])], axis=1
+    )
     path[:, 0, 0] = 0.5 * width + opts.clearance  # from just outside the contact to the open pad
     path[:, 1, 0] = np.maximum(path[:, 1, 0], path[:, 0, 0])
     mirror = path.copy()
@@ -233,9 +246,10 @@ def _boxes_min_z(origin: np.ndarray, rotation: np.ndarray, boxes: np.ndarray) ->
 
 def voxel_thin(points: np.ndarray, voxel: float, rng: np.random.Generator) -> np.ndarray:
     """One point per occupied cell of a ``voxel`` grid (all points when voxel is 0), in random order
-    (the collision test stops at the first few points inside the hand: spread them)."""
+    (the collision test stops at the first few points inside the hand: spread them). The grid is
+    anchored at the cloud's lowest corner, so a moved cloud keeps the same cells."""
     if voxel > 0:
-        keys = np.floor(points / voxel).astype(np.int64)
+        keys = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
         _, first = np.unique(keys, axis=0, return_index=True)
         points = points[first]
     return points[rng.permutation(len(points))]
@@ -253,8 +267,16 @@ def _count_inside(points, origins, rotations, boxes, limit, out):  # pragma: no 
         lo0, lo1, lo2 = boxes[g, 0, 0, 0], boxes[g, 0, 0, 1], boxes[g, 0, 0, 2]
         hi0, hi1, hi2 = boxes[g, 0, 1, 0], boxes[g, 0, 1, 1], boxes[g, 0, 1, 2]
         for b in range(1, m):
-            lo0, lo1, lo2 = min(lo0, boxes[g, b, 0, 0]), min(lo1, boxes[g, b, 0, 1]), min(lo2, boxes[g, b, 0, 2])
-            hi0, hi1, hi2 = max(hi0, boxes[g, b, 1, 0]), max(hi1, boxes[g, b, 1, 1]), max(hi2, boxes[g, b, 1, 2])
+            lo0, lo1, lo2 = (
+                min(lo0, boxes[g, b, 0, 0]),
+                min(lo1, boxes[g, b, 0, 1]),
+                min(lo2, boxes[g, b, 0, 2]),
+            )
+            hi0, hi1, hi2 = (
+                max(hi0, boxes[g, b, 1, 0]),
+                max(hi1, boxes[g, b, 1, 1]),
+                max(hi2, boxes[g, b, 1, 2]),
+            )
         count = 0
         for i in range(n):
             dx = points[i, 0] - origins[g, 0]

@@ -16,7 +16,7 @@ import numpy as np
 
 from planner.errors import InputError
 
-__all__ = ["ContactPairs", "antipodal_pairs", "jaw_contacts", "first_exit"]
+__all__ = ["ContactPairs", "antipodal_pairs", "cloud_pairs", "first_exit", "jaw_contacts", "point_normals"]
 
 #: Bisection steps after bracketing: the grid step / 2^20 (~2 nm at 2 mm).
 _BISECT = 20
@@ -69,7 +69,7 @@ class ContactPairs:
         return ContactPairs(self.p[mask], self.q[mask], self.normal_p[mask], self.normal_q[mask])
 
 
-def _inside(sq, points: np.ndarray) -> np.ndarray:
+def inside_solid(sq, points: np.ndarray) -> np.ndarray:
     """(...) bool: the (..., 3) points are inside the superquadric (F < 1)."""
     with np.errstate(over="ignore"):  # far points: F overflows to inf, which is outside
         return sq.inside_outside(points.reshape(-1, 3)).reshape(points.shape[:-1]) < 1.0
@@ -80,14 +80,16 @@ def _bisect(sq, origins, directions, lo, hi, inside_at_lo: np.ndarray) -> np.nda
     of the surface ``lo`` is on, per ray."""
     for _ in range(_BISECT):
         mid = 0.5 * (lo + hi)
-        inside = _inside(sq, origins + mid[:, None] * directions)
+        inside = inside_solid(sq, origins + mid[:, None] * directions)
         same = inside == inside_at_lo
         lo = np.where(same, mid, lo)
         hi = np.where(same, hi, mid)
     return 0.5 * (lo + hi)
 
 
-def first_exit(sq, origins, directions, max_length: float, *, steps: int = 40) -> tuple[np.ndarray, np.ndarray]:
+def first_exit(
+    sq, origins, directions, max_length: float, *, steps: int = 40
+) -> tuple[np.ndarray, np.ndarray]:
     """Where rays that start on or inside the surface first leave it.
 
     Args:
@@ -103,7 +105,7 @@ def first_exit(sq, origins, directions, max_length: float, *, steps: int = 40) -
     """
     o, u = np.asarray(origins, dtype=np.float64), np.asarray(directions, dtype=np.float64)
     t = np.linspace(_T_START, max_length, steps)
-    outside = ~_inside(sq, o[:, None, :] + t[None, :, None] * u[:, None, :])  # (N, steps)
+    outside = ~inside_solid(sq, o[:, None, :] + t[None, :, None] * u[:, None, :])  # (N, steps)
     starts_inside = ~outside[:, 0]
     k = np.argmax(outside, axis=1)  # first grid sample outside
     found = starts_inside & outside[np.arange(len(o)), k]
@@ -160,9 +162,7 @@ def antipodal_pairs(
     return pairs.select(keep)
 
 
-def jaw_contacts(
-    sq, centers, axes, max_width: float, *, steps: int = 40
-) -> tuple[ContactPairs, np.ndarray]:
+def jaw_contacts(sq, centers, axes, max_width: float, *, steps: int = 40) -> tuple[ContactPairs, np.ndarray]:
     """Where two jaws closing along a line meet a superquadric.
 
     The jaws start ``max_width / 2`` either side of ``centers`` along ``axes`` and close toward each
@@ -182,7 +182,7 @@ def jaw_contacts(
     c, u = np.asarray(centers, dtype=np.float64), np.asarray(axes, dtype=np.float64)
     half = 0.5 * max_width
     t = np.linspace(-half, half, steps)
-    inside = _inside(sq, c[:, None, :] + t[None, :, None] * u[:, None, :])  # (N, steps)
+    inside = inside_solid(sq, c[:, None, :] + t[None, :, None] * u[:, None, :])  # (N, steps)
     hit = inside.any(axis=1) & ~inside[:, 0] & ~inside[:, -1]
     idx = np.flatnonzero(hit)
     first = np.argmax(inside[idx], axis=1)
@@ -193,3 +193,106 @@ def jaw_contacts(
     p = c[idx] + t_p[:, None] * u[idx]
     q = c[idx] + t_q[:, None] * u[idx]
     return ContactPairs(p, q, sq.normals(p), sq.normals(q)), hit
+
+
+def point_normals(points: np.ndarray, k: int = 12, *, at=None, tree=None) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 3) unit normals of a cloud, unoriented: the least principal axis of the ``k`` nearest
+    neighbours of each point (of the cloud, or of ``at`` (M, 3)); and (M,) their surface variation
+    (least eigenvalue over the sum: 0 on a plane, 1/3 for isotropic scatter; high at edges and in
+    noise). ``tree``: a ``cKDTree`` of the points, if one is at hand."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    k = int(min(k, len(pts)))
+    tree = cKDTree(pts) if tree is None else tree
+    _, idx = tree.query(pts if at is None else np.asarray(at, dtype=np.float64), k=k)
+    nb = pts[idx] - pts[idx].mean(axis=1, keepdims=True)
+    vals, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    return vecs[:, :, 0], vals[:, 0] / np.maximum(vals.sum(axis=1), 1e-300)
+
+
+def _crossings(t: np.ndarray, gap: float) -> np.ndarray:
+    """Sorted ray parameters t (M,) grouped into surface crossings: the first t of each group whose
+    members are closer than ``gap``."""
+    if len(t) == 0:
+        return t
+    t = np.sort(t)
+    return t[np.concatenate([[True], np.diff(t) > gap])]
+
+
+def cloud_pairs(
+    part_points: np.ndarray,
+    points: np.ndarray,
+    n_samples: int,
+    rng: np.random.Generator,
+    *,
+    max_width: float,
+    min_width: float = 0.0,
+    mu: float = 0.5,
+    tube: float = 0.002,
+    max_variation: float = 0.05,
+    chunk: int = 64,
+) -> ContactPairs:
+    """Antipodal contact pairs read off the points, for parts whose superquadric gives none (a ring
+    fitted as an ellipsoid, a thin band, a bowl's rim).
+
+    Each sampled point p of the part takes its cloud normal (:func:`point_normals`); the line through
+    p along it meets the surface wherever points lie within ``tube`` of it, and each run of such
+    points is one crossing. Which way is inward is told by parity: a ray leaving p into the material
+    crosses the surface an odd number of times on its way out of the object, one leaving into free
+    space an even number (so the cloud must close around the object along that line; where its
+    parities disagree, the sample is dropped). The partner q is the first crossing inward; the pair is
+    kept when its width is in ``[min_width, max_width]`` and q's normal is within ``atan(mu)`` of the
+    line (at p the line is the normal).
+
+    Args:
+        part_points: (M, 3) the part's points, m (samples are drawn among them).
+        points: (N, 3) the whole object's points, m.
+        n_samples: samples drawn (at most M).
+        rng: the generator of the samples.
+        max_width, min_width: accepted widths, m. mu: friction coefficient of the cone test.
+        tube: radius of the line's neighbourhood, m. chunk: samples processed at once.
+        max_variation: samples whose neighbourhood's surface variation is above this (edges, corners,
+            noise: their normals are not a surface's) are not used.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    part = np.asarray(part_points, dtype=np.float64)
+    if len(part) == 0 or len(pts) < 3:
+        return ContactPairs(*(np.zeros((0, 3)) for _ in range(4)))
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(pts)
+    picks = rng.choice(len(part), size=min(int(n_samples), len(part)), replace=False)
+    p = part[picks]
+    n, variation = point_normals(pts, at=p, tree=tree)
+    flat = variation <= max_variation  # a pad's contact wants a surface patch, not an edge
+    p, n = p[flat], n[flat]
+    gap = 2.0 * tube
+    sq_norm = np.einsum("ij,ij->i", pts, pts)
+    ps, qs, nps = [], [], []
+    for s in range(0, len(p), chunk):
+        pc, nc = p[s : s + chunk], n[s : s + chunk]
+        # along each line t = (x - p) . n, off it |x - p|^2 - t^2: (N, C) by matrix products
+        t = pts @ nc.T - np.einsum("ij,ij->i", pc, nc)[None, :]
+        d2 = sq_norm[:, None] - 2.0 * (pts @ pc.T) + np.einsum("ij,ij->i", pc, pc)[None, :]
+        near = (d2 - t * t <= tube * tube) & (np.abs(t) > gap)
+        for i in range(len(pc)):
+            ti = t[near[:, i], i]
+            ahead, behind = _crossings(ti[ti > 0], gap), _crossings(-ti[ti < 0], gap)
+            odd_ahead, odd_behind = len(ahead) % 2 == 1, len(behind) % 2 == 1
+            if odd_ahead == odd_behind:
+                continue  # the parities disagree: the line leaves the cloud through a gap
+            d, first = (nc[i], ahead) if odd_ahead else (-nc[i], behind)
+            w = float(first[0])
+            if not (min_width <= w <= max_width):
+                continue
+            ps.append(pc[i])
+            qs.append(pc[i] + w * d)
+            nps.append(-d)
+    if not ps:
+        return ContactPairs(*(np.zeros((0, 3)) for _ in range(4)))
+    p, q, n_p = np.array(ps), np.array(qs), np.array(nps)
+    n_q, _ = point_normals(pts, at=q, tree=tree)
+    n_q *= np.where(np.einsum("ij,ij->i", n_q, n_p) < 0, 1.0, -1.0)[:, None]  # outward at q: along -n_p
+    pairs = ContactPairs(p, q, n_p, n_q)
+    return pairs.select(pairs.cone_angles().max(axis=1) <= np.arctan(mu))

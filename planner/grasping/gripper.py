@@ -33,7 +33,9 @@ def _floats(value, name: str) -> np.ndarray:
     try:
         return np.array(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(f"GripperSpec.{name} must be a (nested) list of numbers; got {type(value).__name__}") from None
+        raise InputError(
+            f"GripperSpec.{name} must be a (nested) list of numbers; got {type(value).__name__}"
+        ) from None
 
 
 def _array(value, shape: tuple, name: str) -> np.ndarray:
@@ -80,7 +82,9 @@ class GripperSpec:
         openings.setflags(write=False)
         fingers = _floats(self.finger_boxes, "finger_boxes")
         if fingers.ndim != 4 or fingers.shape[0] != n or fingers.shape[2:] != (2, 3) or fingers.shape[1] < 1:
-            raise InputError(f"GripperSpec.finger_boxes must be (n, B, 2, 3) with n = {n}; got {fingers.shape}")
+            raise InputError(
+                f"GripperSpec.finger_boxes must be (n, B, 2, 3) with n = {n}; got {fingers.shape}"
+            )
         palm = _floats(self.palm_boxes, "palm_boxes")
         if palm.ndim != 3 or palm.shape[1:] != (2, 3):
             raise InputError(f"GripperSpec.palm_boxes must be (P, 2, 3); got {palm.shape}")
@@ -99,7 +103,12 @@ class GripperSpec:
             raise InputError("GripperSpec.pad_size must be positive (thickness, width, height) in metres")
         for name in ("friction", "torsional_friction"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float | np.number) or not np.isfinite(v) or v < 0:
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float | np.number)
+                or not np.isfinite(v)
+                or v < 0
+            ):
                 raise InputError(f"GripperSpec.{name} must be a finite number >= 0; got {v!r}")
             values[name] = float(v)
         if not isinstance(self.name, str) or not self.name:
@@ -208,6 +217,7 @@ class GripperSpec:
 
     def __repr__(self) -> str:
         return (
-            f"GripperSpec({self.name!r}, opening {1e3 * self.min_opening:.1f}-{1e3 * self.max_opening:.1f} mm, "
+            f"GripperSpec({self.name!r}, "
+            f"opening {1e3 * self.min_opening:.1f}-{1e3 * self.max_opening:.1f} mm, "
             f"pad {np.round(1e3 * self.pad_size, 1).tolist()} mm)"
         )

@@ -15,12 +15,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from planner.errors import InputError
 from planner.grasping.candidates import SynthesisOptions, approach_candidates, best_collision_free, voxel_thin
-from planner.grasping.contacts import antipodal_pairs
+from planner.grasping.contacts import antipodal_pairs, cloud_pairs, inside_solid
 from planner.grasping.gripper import GripperSpec
-from planner.grasping.ranking import QualityFrame, RankOptions, pair_epsilon, robust_epsilon, type_weights
+from planner.grasping.ranking import (
+    QualityFrame,
+    RankOptions,
+    gravity_hold,
+    pair_epsilon,
+    robust_epsilon,
+    type_weights,
+)
 from planner.learning.demonstrations import GRASP_TYPES, TASKS
 from planner.learning.inference import PartPosterior, part_posterior
 from planner.learning.knowledge import KnowledgeBase
@@ -46,13 +54,15 @@ class Grasp:
     Attributes:
         pose: (7,) the hand's grasp frame in the frame of the points as given: x y z (m), qw qx qy qz;
             +z the approach, +x the closing direction, origin between the pads.
-        contacts: (2, 3) where the pads meet the part's superquadric, m. normals: (2, 3) outward normals.
+        contacts: (2, 3) where the pads meet the part, m. normals: (2, 3) outward normals.
         width: distance between the contacts, m.
         epsilon: Ferrari-Canny epsilon of the contacts as planned (soft fingers).
         robustness: expected epsilon under pose error (see ``planner.grasping.ranking``).
-        score: the rank score (``P(type) * robustness``).
+        score: the rank score (``P(type) * robustness * hold``, ``planner.grasping.ranking``).
         grasp_type: top, side or handle. type_probability: P(type | part, task).
         part: index of the part in the plan's object model.
+        surface: where the contacts were found: ``superquadric`` (the part's fit) or ``points`` (the
+            part's points, where its fit gave no grasp).
     """
 
     pose: np.ndarray
@@ -65,6 +75,7 @@ class Grasp:
     grasp_type: str
     type_probability: float
     part: int
+    surface: str = "superquadric"
 
     def to_dict(self) -> dict:
         return {
@@ -78,19 +89,25 @@ class Grasp:
             "grasp_type": self.grasp_type,
             "type_probability": round(float(self.type_probability), 6),
             "part": int(self.part),
+            "surface": self.surface,
         }
 
 
 @dataclass(frozen=True)
 class PartAttempt:
     """What synthesis found on one part: how many pairs and candidates survived each step, and why it
-    gave no grasp (None when it gave some)."""
+    gave no grasp (None when it gave some); ``note`` says how grasps were found when not plainly on
+    the superquadric."""
 
     part: int
     pairs: int
     candidates: int
     collision_free: int
     reason: str | None
+    note: str | None = None
+
+    def counts(self) -> tuple[int, int, int, int]:
+        return self.part, self.pairs, self.candidates, self.collision_free
 
     def to_dict(self) -> dict:
         return {
@@ -99,6 +116,7 @@ class PartAttempt:
             "candidates": self.candidates,
             "collision_free": self.collision_free,
             "reason": self.reason,
+            "note": self.note,
         }
 
 
@@ -184,6 +202,51 @@ def handle_like(model: ObjectModel, index: int) -> bool:
     return index != 0 or a[2] >= ELONGATED * a[1]
 
 
+def _clear_of_other_parts(model: ObjectModel, part_index: int, pairs, clearance: float) -> np.ndarray:
+    """(P,) bool: both pads, ``clearance`` off their contacts along the outward normals, lie outside
+    every other part's superquadric. Parts overlap where the segmentation leaves a part inside
+    another (a patch of a box's face beside the whole box); a pad there would be inside the solid,
+    and a surface cloud is too sparse for the point collision test to see it."""
+    keep = np.ones(len(pairs), dtype=bool)
+    pads = np.concatenate([pairs.p + clearance * pairs.normal_p, pairs.q + clearance * pairs.normal_q])
+    for j, other in enumerate(model.parts):
+        if j != part_index and len(pairs):
+            inside = inside_solid(other.superquadric, pads)
+            keep &= ~(inside[: len(pairs)] | inside[len(pairs) :])
+    return keep
+
+
+def _superquadric_pairs(model: ObjectModel, part_index: int, spec: GripperSpec, rng, frame, options):
+    """Antipodal pairs on the part's superquadric that fit the gripper, lie outside the other parts
+    and on surface the points support; (pairs, None) or (None, why not)."""
+    sq = model.parts[part_index].superquadric
+    max_width = spec.max_opening - 2.0 * options.width_margin
+    pairs = antipodal_pairs(
+        sq, options.n_samples, rng, max_width=max_width, min_width=max(spec.min_opening, 0.002), mu=frame.mu
+    )
+    if len(pairs) == 0:
+        narrow = 2.0 * float(np.min(sq.scale))
+        if narrow > max_width:
+            return None, (
+                f"no antipodal pair fits the gripper: the part is {1e3 * narrow:.0f} mm across at its "
+                f"narrowest and {spec.name} opens to {1e3 * max_width:.0f} mm (with margins)"
+            )
+        return None, "no antipodal pair inside the friction cones fits the gripper's opening"
+    pairs = pairs.select(_clear_of_other_parts(model, part_index, pairs, options.clearance))
+    if len(pairs) == 0:
+        return None, "every antipodal pair on this part has a contact inside another part of the object"
+    tree = cKDTree(model.points)
+    seen = np.max([tree.query(pairs.p)[0], tree.query(pairs.q)[0]], axis=0) <= options.contact_support
+    pairs = pairs.select(seen)
+    if len(pairs) == 0:
+        return None, (
+            "every antipodal pair on this part has a contact more than "
+            f"{1e3 * options.contact_support:.0f} mm from the points (the fitted surface reaches where "
+            "nothing was seen)"
+        )
+    return pairs, None
+
+
 def synthesize(
     model: ObjectModel,
     part_index: int,
@@ -198,37 +261,59 @@ def synthesize(
     rank: RankOptions = RankOptions(),
 ) -> tuple[list[Grasp], PartAttempt]:
     """Grasps on one part of a perceived object, ranked (see the module docs of ``candidates`` and
-    ``ranking``); with the attempt's counts and, when there are none, the reason."""
-    part = model.parts[part_index]
-    sq = part.superquadric
+    ``ranking``); with the attempt's counts and, when there are none, the reason.
+
+    Contacts come from the part's superquadric; where it gives no grasp (a ring fitted as an
+    ellipsoid, a fit that claims surface nothing showed, a thin band), and ``options.from_points``,
+    from the part's points (:func:`planner.grasping.contacts.cloud_pairs`), and the grasps say so
+    (``Grasp.surface``)."""
     frame = _quality_frame(model, spec, mu)
-    support = float(model.points[:, 2].min()) if support_z is None else float(support_z)
+    pairs, why = _superquadric_pairs(model, part_index, spec, rng, frame, options)
+    grasps, attempt = [], PartAttempt(part_index, 0, 0, 0, why)
+    if pairs is not None:
+        grasps, attempt = _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, support_z,
+                                  top_k, options, rank, "superquadric")  # fmt: skip
+    if grasps or not options.from_points:
+        return grasps, attempt
     max_width = spec.max_opening - 2.0 * options.width_margin
-    pairs = antipodal_pairs(
-        sq, options.n_samples, rng, max_width=max_width, min_width=max(spec.min_opening, 0.002), mu=frame.mu
-    )
-    if len(pairs) == 0:
-        narrow = 2.0 * float(np.min(sq.scale))
-        why = (
-            f"no antipodal pair fits the gripper: the part is {1e3 * narrow:.0f} mm across at its narrowest "
-            f"and {spec.name} opens to {1e3 * max_width:.0f} mm (with margins)"
-            if narrow > max_width
-            else "no antipodal pair inside the friction cones fits the gripper's opening"
-        )
-        return [], PartAttempt(part_index, 0, 0, 0, why)
+    cpairs = cloud_pairs(
+        model.parts[part_index].points, model.points, options.n_samples, rng,
+        max_width=max_width, min_width=max(spec.min_opening, 0.002), mu=frame.mu,
+    )  # fmt: skip
+    if len(cpairs) == 0:
+        why = f"{attempt.reason}; from its points: no antipodal pair fits"
+        return [], PartAttempt(*attempt.counts(), why)
+    grasps, cattempt = _ranked(model, part_index, spec, cpairs, type_probabilities, rng, frame, support_z,
+                               top_k, options, rank, "points")  # fmt: skip
+    if grasps:
+        note = f"superquadric: {attempt.reason}; found on its points"
+        return grasps, PartAttempt(*cattempt.counts(), None, note)
+    return [], PartAttempt(*cattempt.counts(), f"{attempt.reason}; from its points: {cattempt.reason}")
+
+
+def _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, support_z, top_k, options, rank,
+            surface: str) -> tuple[list[Grasp], PartAttempt]:  # fmt: skip
+    """Approach candidates around the pairs, the collision test, and the ranking (module doc)."""
+    part = model.parts[part_index]
+    support = float(model.points[:, 2].min()) if support_z is None else float(support_z)
     cand = approach_candidates(
         pairs, spec, support, handle_like=handle_like(model, part_index), part_diameter=_part_diameter(part),
         opts=options,
     )  # fmt: skip
     weight, type_index = type_weights(cand, type_probabilities)
-    cand_keep = weight >= rank.type_floor * weight.max() if len(cand) and weight.max() > 0 else weight >= 0
-    cand, weight, type_index = cand.select(cand_keep), weight[cand_keep], type_index[cand_keep]
+    # the types the inference favours first; the others only where none of those is free (a side grasp
+    # whose palm would meet the table on a low object leaves the top grasp)
+    preferred = weight >= rank.type_floor * weight.max() if len(cand) and weight.max() > 0 else weight >= 0
     eps_pair = pair_epsilon(pairs, frame, rank)
-    proxy = weight * eps_pair[cand.pair]
+    mass = rank.density * float(sum(p.superquadric.volume() for p in model.parts))
+    hold_pair = gravity_hold(pairs.p, pairs.q, frame, mass, rank)
+    proxy = weight * eps_pair[cand.pair] * hold_pair[cand.pair]
     # best-first: pad slides of one (pair, approach) are consecutive; the first collision-free wins
-    order = np.lexsort((np.abs(cand.slide), -proxy))
+    order = np.lexsort((np.abs(cand.slide), -proxy, ~preferred))
     points = voxel_thin(model.points, options.voxel, rng)
     sel, n_free = best_collision_free(cand, order, spec, points, options, rank.keep)
+    if preferred[sel].any():
+        sel = sel[preferred[sel]]
     attempt_counts = (part_index, len(pairs), len(cand), n_free)
     if len(sel) == 0:
         why = (
@@ -238,8 +323,11 @@ def synthesize(
         )
         return [], PartAttempt(*attempt_counts, why)
     kept = cand.select(sel)
-    robust = robust_epsilon(sq, kept, spec, frame, rng, rank)
-    score = weight[sel] * robust
+    if surface == "superquadric":
+        robust = robust_epsilon(part.superquadric, kept, spec, frame, rng, rank)
+    else:  # no surface to meet the perturbed jaws: the planned contacts' epsilon
+        robust = eps_pair[kept.pair]
+    score = weight[sel] * robust * hold_pair[kept.pair]
     best = np.argsort(-score, kind="stable")[:top_k]
     poses = pose_from_frame(kept.origin[best], kept.rotation[best])
     grasps = [
@@ -254,6 +342,7 @@ def synthesize(
             grasp_type=GRASP_TYPES[int(type_index[sel][i])],
             type_probability=float(weight[sel][i]),
             part=part_index,
+            surface=surface,
         )
         for j, i in enumerate(best)
     ]

@@ -1,6 +1,6 @@
 """Rank grasp candidates: force-closure quality, its robustness to pose error, the grasp type people use.
 
-The score of a candidate is ``P(type | part, task) * robust_epsilon``:
+The score of a candidate is ``P(type | part, task) * robust_epsilon * hold``:
 
 * ``robust_epsilon`` is the expectation of the Ferrari-Canny epsilon (soft fingers, torques about the
   object's estimated centre of mass, scaled by the object's radius) when the hand's pose is off by
@@ -9,6 +9,16 @@ The score of a candidate is ``P(type | part, task) * robust_epsilon``:
   and a pose whose jaws miss it counts 0. It rewards grasps that are in force closure (epsilon > 0), that
   hold against the object's weight about its centre of mass (the torque terms), and that stay so when
   the hand lands a few millimetres off: the three ways a planned grasp fails in execution.
+* ``hold`` = 1 / (1 + r^2) weighs the load the grasp will carry, the object's weight, against what two
+  pads squeezing with ``grip_force`` each can resist (epsilon measures the worst direction of a unit
+  grasp, not this load). The weight ``G`` acts at the estimated centre of mass; about the contacts'
+  midpoint it needs, shared by the two soft contacts: the force across the line ``G_t`` (friction), the
+  torque about the line ``T_a`` (torsional friction) and the torque about the axes across it ``T_t``
+  (opposite friction forces ``T_t / w`` at the two contacts, ``w`` apart). Each contact then needs the
+  normal force ``sqrt((|G_t / 2| + |T_t| / w)^2 / mu^2 + (T_a / 2)^2 / torsional^2)`` (its elliptic
+  soft-contact limit, MuJoCo's), and ``r`` is that over ``grip_force``. The mass is a prior: the
+  parts' superquadric volume times ``density``. A mug by its handle (light, short lever) keeps hold
+  ~1; a full jug by its handle's thickness, or a piggy bank by an ear, does not.
 * ``P(type | part, task)`` is the learned probability of the candidate's grasp type on that part for
   the task (eq. 7's grasp-type table): among geometrically equal grasps, the one people use wins. A
   candidate of several types (a top grasp on a handle) takes its most probable type.
@@ -25,7 +35,15 @@ from planner.grasping.contacts import ContactPairs, jaw_contacts
 from planner.grasping.gripper import GripperSpec
 from planner.grasping.quality import epsilon_batch
 
-__all__ = ["RankOptions", "QualityFrame", "pair_epsilon", "robust_epsilon", "type_weights"]
+__all__ = [
+    "RankOptions",
+    "QualityFrame",
+    "gravity_hold",
+    "load_ratio",
+    "pair_epsilon",
+    "robust_epsilon",
+    "type_weights",
+]
 
 
 @dataclass(frozen=True)
@@ -40,6 +58,10 @@ class RankOptions:
         keep: candidates (collision-free) whose robustness is evaluated.
         type_floor: candidates whose type probability is below this fraction of the best available
             are dropped (the grasp type the inference favours).
+        density: prior density of the object for its weight, kg/m^3 (a solid volume of hollow
+            household objects; the simulator's default is the same).
+        grip_force: normal force of each pad, N (the Menagerie 2F-85 squeezes with about 49 N per pad
+            in MuJoCo; 40 keeps a margin).
     """
 
     pose_samples: int = 8
@@ -48,6 +70,8 @@ class RankOptions:
     n_edges: int = 8
     keep: int = 24
     type_floor: float = 0.5
+    density: float = 500.0
+    grip_force: float = 40.0
 
 
 @dataclass(frozen=True)
@@ -97,6 +121,35 @@ def _small_rotations(rotvec: np.ndarray) -> np.ndarray:
     k -= np.transpose(k, (0, 2, 1))
     s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
     return np.eye(3) + s * k + (1.0 - c) * (k @ k)
+
+
+GRAVITY = 9.81
+
+
+def gravity_hold(
+    p: np.ndarray, q: np.ndarray, frame: QualityFrame, mass: float, opts: RankOptions
+) -> np.ndarray:
+    """(G,) the ``hold`` factor (module doc) of contact pairs p, q (G, 3), z up, for an object of
+    ``mass`` kg whose centre of mass is ``frame.center``."""
+    return 1.0 / (1.0 + load_ratio(p, q, frame, mass, opts) ** 2)
+
+
+def load_ratio(
+    p: np.ndarray, q: np.ndarray, frame: QualityFrame, mass: float, opts: RankOptions
+) -> np.ndarray:
+    """(G,) normal force each contact needs to carry the object's weight, over ``opts.grip_force``
+    (module doc; < 1: the pads can hold it)."""
+    d = q - p
+    w = np.maximum(np.linalg.norm(d, axis=1), 1e-6)
+    axis = d / w[:, None]
+    weight = np.array([0.0, 0.0, -mass * GRAVITY])
+    torque = np.cross(frame.center - 0.5 * (p + q), weight)  # (G, 3) about the midpoint
+    t_axis = np.einsum("ij,ij->i", torque, axis)
+    t_across = np.linalg.norm(torque - t_axis[:, None] * axis, axis=1)
+    g_across = np.linalg.norm(weight[None, :] - (axis @ weight)[:, None] * axis, axis=1)
+    friction = 0.5 * g_across + t_across / w
+    need = np.sqrt((friction / frame.mu) ** 2 + (0.5 * t_axis / max(frame.torsional, 1e-9)) ** 2)
+    return need / max(opts.grip_force, 1e-9)
 
 
 def robust_epsilon(

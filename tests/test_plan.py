@@ -1,0 +1,179 @@
+"""planner.plan: ranked grasps on the part to grasp, poses in the frame of the points, reproducible,
+honest about parts no grasp fits, and the command line around it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import planner
+from benchmarks.cli import DEFAULT_KB, main
+from planner.errors import InputError, PointCloudError
+from planner.grasping.gripper import GripperSpec
+from planner.learning.demonstrations import GRASP_TYPES
+from sim.hands import GRIPPER_SPECS_DIR
+from sim.objects import make_object
+from sim.sensors import SENSORS
+
+SPEC = GripperSpec.load(GRIPPER_SPECS_DIR / "robotiq_2f85.json")
+#: Positions of two plans of one cloud, computed in two frames, agree to this (m): perception's grid is
+#: anchored to the cloud, so a shifted cloud gives the same parts up to rounding.
+SHIFT_ATOL = 1e-6
+
+
+@pytest.fixture(scope="module")
+def mug_points() -> np.ndarray:
+    return SENSORS["laser"](make_object("mug", 2), 3000, rng=0).points
+
+
+@pytest.fixture(scope="module")
+def mug_plan(mug_points):
+    return planner.plan(mug_points, "pour", DEFAULT_KB, SPEC, rng=0)
+
+
+def test_public_names():
+    for name in (
+        "plan",
+        "GraspPlan",
+        "Grasp",
+        "GripperSpec",
+        "epsilon_quality",
+        "SynthesisOptions",
+        "RankOptions",
+    ):
+        assert hasattr(planner, name), name
+        assert name in planner.__all__
+
+
+def test_ranked_grasps_on_the_grasped_part(mug_plan):
+    p = mug_plan
+    assert p.grasps, p.reason
+    assert p.reason is None and p.grasped_part == p.grasps[0].part
+    scores = [g.score for g in p.grasps]
+    assert scores == sorted(scores, reverse=True)
+    for g in p.grasps:
+        assert g.part == p.grasped_part and g.grasp_type in GRASP_TYPES
+        assert np.linalg.norm(g.pose[3:]) == pytest.approx(1.0, abs=1e-9) and g.pose[3] >= 0.0
+        assert 0.0 < g.width <= SPEC.max_opening
+        assert np.linalg.norm(g.contacts[1] - g.contacts[0]) == pytest.approx(g.width, abs=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(g.normals, axis=1), 1.0, atol=1e-9)
+        # +x closes along the contact line; the pads' centre sits on it, +z ahead of the origin
+        rot = Rotation.from_quat([*g.pose[4:], g.pose[3]]).as_matrix()
+        line = (g.contacts[1] - g.contacts[0]) / g.width
+        assert abs(abs(rot[:, 0] @ line) - 1.0) < 1e-6
+        mid = g.contacts.mean(axis=0) - g.pose[:3]
+        assert np.linalg.norm(np.cross(mid, rot[:, 2])) < 0.25 * SPEC.pad_size[2] + 1e-9
+        assert 0.0 <= g.epsilon and 0.0 <= g.robustness
+    assert set(p.timings_ms) >= {"perception", "inference", "synthesis", "total"}
+
+
+def test_same_seed_same_plan_and_json(mug_points, mug_plan):
+    again = planner.plan(mug_points, "pour", DEFAULT_KB, SPEC, rng=0)
+    a, b = mug_plan.to_dict(), again.to_dict()
+    a.pop("timings_ms"), b.pop("timings_ms")
+    assert a == b
+    doc = json.loads(json.dumps(mug_plan.to_dict()))
+    for key in (
+        "task",
+        "posterior",
+        "map_part",
+        "grasped_part",
+        "grasps",
+        "attempts",
+        "reason",
+        "timings_ms",
+    ):
+        assert key in doc
+    assert len(doc["grasps"][0]["pose"]) == 7
+
+
+def test_poses_follow_the_points(mug_points, mug_plan):
+    shift = np.array([0.31, -0.22, 0.05])
+    moved = planner.plan(mug_points + shift, "pour", DEFAULT_KB, SPEC, rng=0)
+    assert len(moved.grasps) == len(mug_plan.grasps)
+    for g, h in zip(mug_plan.grasps, moved.grasps, strict=True):
+        np.testing.assert_allclose(h.pose[:3], g.pose[:3] + shift, atol=SHIFT_ATOL)
+        np.testing.assert_allclose(h.pose[3:], g.pose[3:], atol=1e-6)
+
+
+def test_a_part_wider_than_the_gripper_has_no_grasp_and_says_why():
+    rng = np.random.default_rng(1)
+    # a 150 x 140 x 100 mm box on the table: no pair fits the 85 mm opening
+    from tests.shapes import box_surface_points
+
+    pts = box_surface_points(rng, 3000, [0.075, 0.07, 0.05], centre=(0.0, 0.0, 0.05))
+    p = planner.plan(pts, "lift", DEFAULT_KB, SPEC, rng=0)
+    assert p.grasps == () and p.grasped_part is None
+    assert "opens to" in p.reason and "across at its narrowest" in p.reason
+    assert [a.part for a in p.attempts] == sorted(
+        range(len(p.model.parts)), key=lambda i: -p.posterior.probabilities[i]
+    )
+
+
+def test_bad_input_is_refused(mug_points):
+    with pytest.raises(InputError, match="unknown task"):
+        planner.plan(mug_points, "juggle", DEFAULT_KB, SPEC)
+    with pytest.raises(InputError, match="GripperSpec"):
+        planner.plan(mug_points, "pour", DEFAULT_KB, "robotiq_2f85")
+    with pytest.raises(InputError, match="top_k"):
+        planner.plan(mug_points, "pour", DEFAULT_KB, SPEC, top_k=0)
+    with pytest.raises(InputError, match="knowledge"):
+        planner.plan(mug_points, "pour", 42, SPEC)
+    bad = mug_points.copy()
+    bad[3] = np.nan
+    with pytest.raises(PointCloudError):
+        planner.plan(bad, "pour", DEFAULT_KB, SPEC)
+
+
+def run(argv, capsys):
+    code = main(argv)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cli_validate_needs_a_mesh(tmp_path, mug_points, capsys):
+    path = tmp_path / "mug.npy"
+    np.save(path, mug_points)
+    code, out, err = run(["plan", "--points", str(path), "--task", "pour", "--validate"], capsys)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "--mesh" in err
+
+
+@pytest.mark.menagerie
+def test_cli_unknown_hand_is_one_line(capsys):
+    code, out, err = run(["plan", "--object", "mug", "--task", "pour", "--hand", "claw9000"], capsys)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and "claw9000" in err
+
+
+@pytest.mark.menagerie
+def test_cli_plan_json_has_the_grasps_in_the_mesh_frame(capsys):
+    code, out, err = run(["plan", "--object", "mug_v2", "--task", "pour", "--top", "2", "--json"], capsys)
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["hand"] == "robotiq_2f85" and 1 <= len(doc["grasps"]) <= 2
+    lo, hi = make_object("mug", 2).mesh.bounds
+    for g in doc["grasps"]:
+        c = np.array(g["contacts"])
+        assert (c > lo - 0.01).all() and (c < hi + 0.01).all()  # on the object, in its own frame
+
+
+def test_a_ring_lying_flat_is_pinched_across_its_tube_from_its_points():
+    # no superquadric has a hole: the ring's fit is a disc whose only pairs fit across its height
+    # (through the table); the contacts found on the points pinch the 24 mm tube from above
+    from tests.test_contacts import _torus_points
+
+    major, minor = 0.05, 0.012
+    pts = _torus_points(np.random.default_rng(0), 4000, major, minor)
+    p = planner.plan(pts, "lift", DEFAULT_KB, SPEC, rng=0)
+    assert p.grasps, p.reason
+    for g in p.grasps:
+        assert g.surface in ("superquadric", "points")
+        r = np.linalg.norm(g.contacts[:, :2], axis=1)
+        np.testing.assert_allclose(np.hypot(r - major, g.contacts[:, 2] - minor), minor, atol=0.002)
+        assert g.width == pytest.approx(2 * minor, abs=0.003)
+    notes = [a.note for a in p.attempts if a.note]
+    assert any(g.surface == "points" for g in p.grasps) == bool(notes)
+    assert p.to_dict()["grasps"][0]["surface"] == p.grasps[0].surface
