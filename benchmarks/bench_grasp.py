@@ -17,7 +17,8 @@ synthesis + ranking) per object, median of ``--repeats`` after a warm-up, and th
 it with ``OMP_NUM_THREADS=1`` on a quiet machine.
 
 A mesh folder's objects (``../shared/objects/object_sim``) are kept when their narrowest part fits the
-gripper: the antipodal-mesh sampler finds a pair within the opening.
+gripper: the antipodal-mesh sampler finds a pair within the opening (less the planner's margins) whose
+normals are within 10 deg of the line between them (:func:`fits_gripper`).
 """
 
 from __future__ import annotations

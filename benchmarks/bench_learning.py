@@ -114,7 +114,7 @@ def grasp_type_accuracy(demos, models, *, k: float = 2.0) -> dict:
     }
 
 
-def table_errors(protocol, objects, demos, models, *, alpha: float = 1.0, by_surface: bool = True) -> dict:
+def table_errors(protocol, objects, demos, models, *, alpha: float = 1.0, by_surface: bool = False) -> dict:
     kb = learn_knowledge(
         demos, {k: m for k, (m, _) in models.items()}, alpha=alpha, overlay=False, by_surface=by_surface
     )
@@ -271,12 +271,12 @@ def run(seed: int = 0) -> dict:
     _log(f"1. grasp type accuracy {out['grasp_type']['accuracy']:.3f}")
     out["tables_quota"] = table_errors(protocol, objects, demos, models)
     out["tables_iid"] = table_errors(protocol, objects, demos_iid, models)
-    out["tables_quota_nearest_point"] = table_errors(protocol, objects, demos, models, by_surface=False)
+    out["tables_quota_by_surface"] = table_errors(protocol, objects, demos, models, by_surface=True)
     gt_models = _ground_truth_models([ObjectRef.daily(o.category, 0) for o in objects], seed)
-    out["tables_quota_ground_truth_segments"] = table_errors(
-        protocol, objects, demos, gt_models, by_surface=False
+    out["tables_quota_ground_truth_segments"] = table_errors(protocol, objects, demos, gt_models)
+    out["tables_quota_ground_truth_segments_by_surface"] = table_errors(
+        protocol, objects, demos, gt_models, by_surface=True
     )
-    out["tables_quota_ground_truth_segments_by_surface"] = table_errors(protocol, objects, demos, gt_models)
     _log(
         f"2. P(C|T) max abs error: quota {out['tables_quota']['max_abs_error']}, "
         f"iid {out['tables_iid']['max_abs_error']}"
@@ -302,7 +302,7 @@ def _print_text(r: dict) -> None:
     names = (
         "tables_quota",
         "tables_iid",
-        "tables_quota_nearest_point",
+        "tables_quota_by_surface",
         "tables_quota_ground_truth_segments",
         "tables_quota_ground_truth_segments_by_surface",
     )

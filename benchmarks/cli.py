@@ -294,6 +294,9 @@ def _plan_text(doc: dict, args, hand_name: str) -> str:
         f"{len(doc['grasps'])} grasp(s) for {hand_name} on part {part}, best first "
         "(pose: x y z qw qx qy qz in the input's frame; +z approach, +x closing):"
     )
+    for a in doc.get("attempts", []):
+        if a.get("note") and a["part"] == part:
+            lines.append(f"  contacts read off the part's points ({a['note']})")
     trials = doc.get("validation") or []
     for i, g in enumerate(doc["grasps"]):
         line = (
@@ -419,7 +422,93 @@ def _add_demo(sub) -> None:
     p.set_defaults(func=cmd_demo)
 
 
-COMMANDS = [_add_demo, _add_perceive, _add_demos, _add_learn, _add_plan, _add_trial]
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def cmd_bench(args) -> tuple[dict, str]:
+    from benchmarks.bench import BenchSettings, run_bench
+
+    settings = BenchSettings(
+        objects=_names(args.objects), tasks=_names(args.tasks), hands=_names(args.hands),
+        planners=_names(args.planners), trials=args.trials, seed=args.seed, sensor=args.sensor,
+        n_points=args.n_points, kb=None if args.kb is None else str(args.kb), timeout_s=args.timeout,
+        only=_names(args.only or ""),
+    )  # fmt: skip
+    doc = run_bench(
+        settings, args.out, workers=args.workers, backend=args.backend, resume=args.resume,
+        progress=not args.json, pictures=not args.no_pictures,
+    )  # fmt: skip
+    lines = [
+        f"{'planner':<15} {'task':<6} {'hand':<13} {'n':>4}  {'lift':<18} {'task success':<18} task-correct"
+    ]
+    for e in doc["overall"]:
+
+        def r(name, e=e):
+            return (
+                "-"
+                if e.get(name) is None
+                else f"{e[name]:.2f} [{e[name + '_ci'][0]:.2f}, {e[name + '_ci'][1]:.2f}]"
+            )
+
+        lines.append(
+            f"{e['planner']:<15} {e['task']:<6} {e['hand']:<13} {e['trials']:>4}  {r('lift_success'):<18} "
+            f"{r('task_success'):<18} {r('task_correct')}"
+        )
+    if doc["errors"]:
+        lines.append(f"{len(doc['errors'])} trial(s) with errors (see summary.md)")
+    lines.append(f"results: {args.out}/trials.jsonl, {args.out}/summary.md")
+    if args.min_task_correct is not None:
+        floor_rows = [
+            e for e in doc["planners"] if e["planner"] == "geongrasp" and e["task_correct"] is not None
+        ]
+        if not floor_rows:
+            raise InputError(
+                "--min-task-correct needs geongrasp trials on objects whose parts are known (daily)"
+            )
+        worst = min(e["task_correct"] for e in floor_rows)
+        doc["floor"] = {
+            "min_task_correct": args.min_task_correct,
+            "task_correct": worst,
+            "passed": worst >= args.min_task_correct,
+        }
+        lines.append(
+            f"floor: geongrasp task-correct {worst:.3f} {'>=' if doc['floor']['passed'] else '<'} "
+            f"{args.min_task_correct}"
+        )
+    return doc, "\n".join(lines)
+
+
+def _add_bench(sub) -> None:
+    p = sub.add_parser(
+        "bench", help="compare planners over object sets, tasks and hands in MuJoCo",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )  # fmt: skip
+    p.add_argument("--objects", default="daily", help="comma-separated sets: 'daily' or mesh folders")
+    p.add_argument("--only", default=None, help="comma-separated object names to keep from the sets")
+    p.add_argument("--tasks", default="lift,pour,place", help="comma-separated tasks")
+    p.add_argument("--hands", default="robotiq_2f85", help="comma-separated Menagerie hands")
+    p.add_argument("--planners", default="geongrasp,antipodal-mesh,centroid-top", help="comma-separated")
+    p.add_argument("--trials", type=int, default=1, help="trials per object, task, hand and planner")
+    p.add_argument("--seed", type=int, default=0, help="the run's seed (every trial's seed derives from it)")
+    p.add_argument("--sensor", default="laser", help="simulated sensor: laser, inhand or depth")
+    p.add_argument("--n-points", type=int, default=5000, help="points per sensor cloud")
+    p.add_argument("--kb", type=Path, default=None, help="knowledge base (default: the shipped one)")
+    p.add_argument("--workers", type=int, default=1, help="trials run at once")
+    p.add_argument("--backend", default="process", choices=["process", "ray"], help="where trials run")
+    p.add_argument("--timeout", type=float, default=300.0, help="seconds before a trial is recorded as hung")
+    p.add_argument("--out", type=Path, required=True, help="run folder (trials.jsonl, summary.md, ...)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--no-pictures", action="store_true", help="skip the charts and grasp pictures")
+    p.add_argument(
+        "--min-task-correct", type=float, default=None,
+        help="exit 1 when geongrasp's task-correct success (per hand) falls below this (a CI floor)",
+    )  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    p.set_defaults(func=cmd_bench)
+
+
+COMMANDS = [_add_demo, _add_perceive, _add_demos, _add_learn, _add_plan, _add_trial, _add_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -475,6 +564,8 @@ def _run(args) -> int:
         )
         return 1
     emit(doc, getattr(args, "json", False), text)
+    if isinstance(doc, dict) and isinstance(doc.get("floor"), dict) and not doc["floor"]["passed"]:
+        return 1
     return 0
 
 

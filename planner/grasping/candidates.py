@@ -207,13 +207,16 @@ def approach_candidates(
     cand = Candidates(
         cand.origin, cand.rotation, cand.pair, cand.angle, cand.width, cand.slide, types
     ).select(keep)
-    above = np.ones(len(cand), dtype=bool)
-    for start in range(0, len(cand), 1024):
-        sl = slice(start, start + 1024)
-        boxes = _hand_box_sets(spec, cand.width[sl], opts)
-        above[sl] = (
-            _boxes_min_z(cand.origin[sl], cand.rotation[sl], boxes) >= support_z + opts.table_clearance
-        )
+    # the boxes depend on the width alone and a pad slide moves them along the approach: the lowest
+    # corner of each (pair, approach) is computed once, and each slide adds its origin's height
+    boxes = _hand_box_sets(spec, pairs.width, opts)  # (n, M, 2, 3)
+    rz = rot[:, :, 2, :]  # (n, A, 3): object-frame height of grasp-frame coordinates
+    low = (
+        np.minimum(rz[:, :, None, :] * boxes[:, None, :, 0, :], rz[:, :, None, :] * boxes[:, None, :, 1, :])
+        .sum(axis=3)
+        .min(axis=2)
+    )  # (n, A)
+    above = cand.origin[:, 2] + low[cand.pair, cand.angle] >= support_z + opts.table_clearance
     return cand.select(above)
 
 
@@ -237,20 +240,15 @@ def _hand_box_sets(spec: GripperSpec, width: np.ndarray, opts: SynthesisOptions)
     return np.concatenate([grasp, sweep, path[:, None], mirror[:, None]], axis=1)
 
 
-def _boxes_min_z(origin: np.ndarray, rotation: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """(G,) lowest object-frame z of any corner of the candidates' boxes (G, M, 2, 3)."""
-    rz = rotation[:, 2, :]  # (G, 3): the z row maps grasp-frame coordinates to object-frame height
-    low = np.minimum(rz[:, None, :] * boxes[:, :, 0, :], rz[:, None, :] * boxes[:, :, 1, :]).sum(axis=2)
-    return origin[:, 2] + low.min(axis=1)
-
-
 def voxel_thin(points: np.ndarray, voxel: float, rng: np.random.Generator) -> np.ndarray:
     """One point per occupied cell of a ``voxel`` grid (all points when voxel is 0), in random order
     (the collision test stops at the first few points inside the hand: spread them). The grid is
     anchored at the cloud's lowest corner, so a moved cloud keeps the same cells."""
     if voxel > 0:
-        keys = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
-        _, first = np.unique(keys, axis=0, return_index=True)
+        cells = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
+        span = cells.max(axis=0) + 1
+        keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]  # one integer a cell
+        _, first = np.unique(keys, return_index=True)
         points = points[first]
     return points[rng.permutation(len(points))]
 

@@ -257,7 +257,7 @@ def observe(
     max_distance: float = 0.03,
     normalised: bool = True,
     overlay: bool = False,
-    by_surface: bool = True,
+    by_surface: bool = False,
 ) -> Observation:
     """Contacts of one demonstration assigned to the model's parts, and its grasp-type features.
 
@@ -269,10 +269,14 @@ def observe(
         normalised: divide (D_f, D_c) by the object's mean squared radius.
         overlay: also record the contacts on ``model.grid`` (counts and forces per cell).
         by_surface: assign contacts by their true (Euclidean) distances to the parts' superquadric
-            surfaces (see :func:`~planner.learning.demonstrations.assign_contacts`); nearest segmented
-            point if False or if a part has no superquadric. The radial distance measured worse
-            (``benchmarks/bench_learning.py``: tables off by 0.108 on the mug with exact segments,
-            against 0.050 Euclidean): off a thin handle's mid-line it is not a distance.
+            surfaces (see :func:`~planner.learning.demonstrations.assign_contacts`) instead of the
+            part of the nearest segmented point (the default). The nearest point measured better
+            (``benchmarks/bench_learning.py``, seed 0: the learned tables off the protocol by at most
+            0.225 against 0.272 with perceived segments, 0.046 against 0.050 with exact ones): a
+            small handle's fit is thinner than the fingers' reach around it, and contacts on its
+            inner side lie nearer the body's surface (the held-out cup's handle demonstrations went
+            to the body 14 times in 30 by surface, 6 by nearest point). The radial distance measured
+            worse still (0.108 on the mug with exact segments).
     """
     contacts = extract_contacts(demo, force_threshold=force_threshold)
     if overlay and model.grid is not None:
@@ -313,7 +317,7 @@ def learn_knowledge(
     classifier: GraspTypeClassifier | None = None,
     normalised: bool = True,
     overlay: bool = True,
-    by_surface: bool = True,
+    by_surface: bool = False,
 ) -> KnowledgeBase:
     """Build the knowledge base from demonstrations and the perceived model of each object.
 

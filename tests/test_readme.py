@@ -1,0 +1,33 @@
+"""The README's Python example runs as written and its commands name real subcommands and benchmarks."""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from benchmarks.cli import build_parser
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+
+
+def test_python_example_runs(monkeypatch, capsys):
+    (block,) = re.findall(r"```python\n(.*?)```", README, flags=re.S)
+    monkeypatch.chdir(ROOT)
+    exec(compile(block, "README.md", "exec"), {})
+    printed = capsys.readouterr().out.split("\n")
+    assert printed[1].split()[0] in ("True", "False")  # trial.lifted
+
+
+@pytest.mark.parametrize("line", [ln for ln in README.splitlines() if ln.lstrip().startswith("geongrasp ")])
+def test_command_lines_parse(line):
+    args = [a.replace("$M", "mesh.stl") for a in shlex.split(line.split("#")[0])[1:]]
+    build_parser().parse_args(args)  # argparse exits (SystemExit) on an unknown option or subcommand
+
+
+def test_benchmark_modules_named_exist():
+    for mod in set(re.findall(r"python -m (benchmarks\.\w+)", README)):
+        assert (ROOT / (mod.replace(".", "/") + ".py")).is_file(), mod
