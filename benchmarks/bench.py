@@ -322,7 +322,13 @@ def _execute(todo: list[TrialSpec], settings: BenchSettings, workers: int, backe
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        # fork where there is one: the workers start with the parent's imports and compiled kernels
+        # (loaded by a warm-up plan here), not a second of start-up each; spawn elsewhere
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        if method == "fork":
+            for hand in settings.hands:
+                _context(settings, hand)
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method)) as pool:
             futures = [pool.submit(_run_one_dicts, asdict(s), settings.to_dict()) for s in todo]
             for f in as_completed(futures):
                 on_row(f.result())

@@ -1,8 +1,11 @@
-"""The ``geongrasp`` command line.
+"""geongrasp: part-based grasp planning, proven in MuJoCo.
 
 Every subcommand takes ``--json`` (one JSON document on stdout); those that draw random numbers take
 ``--seed`` (default 0). Progress goes to stderr. Exit 0 on success, 2 on bad input with a one-line
 message (never a traceback), 1 on an internal error (one line; ``GEONGRASP_DEBUG=1`` shows the traceback).
+
+Output paths follow one rule: a file's missing parent folders are made; a path whose parent is a file,
+or a file path that is a folder (or the reverse), is refused before any work (exit 2).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.errors import GeonGraspError, InputError
+from planner.learning.demonstrations import TASKS
 from sim.assets import ASSETS
 
 __all__ = ["main", "build_parser", "DEFAULT_KB"]
@@ -62,6 +66,37 @@ def emit(doc: dict, as_json: bool, text: str | None = None) -> None:
 
 def progress(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
+
+
+def output_file(path: Path, what: str) -> Path:
+    """Check an output file path before the work: make its missing parent folders; refuse (InputError)
+    a path that is a folder or lies under a file."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{what} {path} is a folder; give a file path")
+    _make_parents(path, what)
+    return path
+
+
+def output_dir(path: Path, what: str) -> Path:
+    """Check an output folder before the work: make it (and its parents); refuse a path that is a file."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{what} {path} is a file; give a folder")
+    _make_parents(path / "x", what)
+    return path
+
+
+def _make_parents(path: Path, what: str) -> None:
+    for parent in reversed(path.parents):
+        if parent.exists() and not parent.is_dir():
+            raise InputError(f"{what} {path}: {parent} is a file, not a folder")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{what} {path}: cannot make its folder ({exc.strerror})") from None
+    if not os.access(path.parent, os.W_OK):
+        raise InputError(f"{what} {path}: its folder is not writable")
 
 
 # --------------------------------------------------------------------------------------- sources
@@ -163,6 +198,8 @@ def parse_pose(text: str) -> np.ndarray:
         raise InputError(f"--grasp must be 7 numbers 'x y z qw qx qy qz'; got {text!r}") from None
     if values.shape != (7,):
         raise InputError(f"--grasp must be 7 numbers 'x y z qw qx qy qz'; got {len(fields)}")
+    if not np.all(np.isfinite(values)):
+        raise InputError(f"--grasp must be 7 finite numbers 'x y z qw qx qy qz'; got {text!r}")
     from sim.executor import validate_pose
 
     return validate_pose(values)
@@ -174,6 +211,10 @@ def cmd_trial(args) -> tuple[dict, str]:
     from sim.scene import build_scene
 
     pose = parse_pose(args.grasp)
+    if args.task not in TASKS:
+        raise InputError(f"unknown task {args.task!r}; accepted: {', '.join(TASKS)}")
+    if args.png is not None:
+        output_file(args.png, "--png")
     hand = load_hand(args.hand)
     source, points = load_source(args)
     if source is None:
@@ -209,7 +250,7 @@ def _add_trial(sub) -> None:
         required=True,
         help="grasp frame in the object frame: 'x y z qw qx qy qz' (+z approach, +x closing)",
     )
-    p.add_argument("--task", required=True, choices=["lift", "pour", "place"])
+    p.add_argument("--task", required=True, help="place, lift or pour")
     p.add_argument("--png", type=Path, default=None, help="write start / grasp / end frames to this PNG")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
@@ -219,6 +260,11 @@ def _add_trial(sub) -> None:
 def cmd_demos(args) -> tuple[dict, str]:
     from benchmarks.learning_pipeline import generate_demos
 
+    if args.variants is not None and args.variants < 1:
+        raise InputError(
+            f"--variants must be >= 1 (shape variants 0..N-1 of each category); got {args.variants}"
+        )
+    output_file(args.out, "--out")
     variants = range(args.variants) if args.variants is not None else (0,)
     n = generate_demos(
         args.protocol, args.objects, args.subjects, args.trials, args.seed, args.out, variants=variants
@@ -250,7 +296,8 @@ def _add_demos(sub) -> None:
 def cmd_learn(args) -> tuple[dict, str]:
     from benchmarks.learning_pipeline import learn
 
-    kb, models = learn(args.demos, args.out, seed=args.seed, sensor=args.sensor)
+    output_file(args.out, "--out")
+    kb, models = learn(args.demos, args.out, seed=args.seed, sensor=args.sensor, progress=progress)
     doc = {
         "out": str(args.out),
         "objects": [
@@ -384,6 +431,7 @@ def _add_plan(sub) -> None:
 def cmd_demo(args) -> tuple[dict, str]:
     from benchmarks.demo import run_demo
 
+    output_dir(args.out, "--out")
     res = run_demo(args.out, seed=args.seed, hand=args.hand, progress=progress)
 
     def yn(v) -> str:
@@ -482,7 +530,6 @@ def cmd_bench(args) -> tuple[dict, str]:
 def _add_bench(sub) -> None:
     p = sub.add_parser(
         "bench", help="compare planners over object sets, tasks and hands in MuJoCo",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )  # fmt: skip
     p.add_argument("--objects", default="daily", help="comma-separated sets: 'daily' or mesh folders")
     p.add_argument("--only", default=None, help="comma-separated object names to keep from the sets")
@@ -511,11 +558,53 @@ def _add_bench(sub) -> None:
 COMMANDS = [_add_demo, _add_perceive, _add_demos, _add_learn, _add_plan, _add_trial, _add_bench]
 
 
+class _Help(argparse.HelpFormatter):
+    """Shows an option's default where it has one and its help does not already say it."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" not in text
+            and default is not None
+            and default is not False
+            and default != argparse.SUPPRESS
+            and action.option_strings
+            and action.nargs != 0
+        ):
+            text += f" (default: {default})"
+        return text
+
+
+_COMMON_HELP = {
+    "seed": "seed of everything random in the command (same seed, same output)",
+    "json": "print one JSON document on stdout instead of the text summary",
+}
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("geongrasp")
+    except PackageNotFoundError:  # pragma: no cover - a checkout without install
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="geongrasp", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = _Parser(
+        prog="geongrasp", description=__doc__.split("\n\n")[0],
+        epilog="Run 'geongrasp COMMAND -h' for a command's options.",
+    )  # fmt: skip
+    parser.add_argument("--version", action="version", version=f"geongrasp {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for add in COMMANDS:
         add(sub)
+    for p in sub.choices.values():
+        p.formatter_class = _Help
+        for action in p._actions:
+            if action.dest in _COMMON_HELP and not action.help:
+                action.help = _COMMON_HELP[action.dest]
     return parser
 
 
@@ -536,6 +625,9 @@ def main(argv: list[str] | None = None) -> int:
     except _UsageError as exc:
         print(f"{exc}", file=sys.stderr)
         return 2
+    if args.command is None:  # no subcommand: what there is
+        parser.print_help()
+        return 0
     shown = warnings.showwarning
     if not os.environ.get("GEONGRASP_DEBUG"):
         _one_line_warnings(args.command)

@@ -132,15 +132,25 @@ def learn(
     seed: int = 0,
     alpha: float = 1.0,
     sensor: str = LEARN_SENSOR,
+    progress=None,
 ):
-    """Learn a knowledge base from a demonstrations file and write it (if ``out_kb_path``).
+    """Learn a knowledge base from a demonstrations file and write it (if ``out_kb_path``);
+    ``progress(message)``, when given, hears of each object perceived.
 
     Returns:
         (KnowledgeBase, {object key: ObjectModel}) — the models are what the learner perceived.
     """
     demos = read_demonstrations(demos_path)
-    keys = dict.fromkeys(d.object for d in demos)
-    models = {ref.key: perceive_ref(ref, seed=seed, sensor=sensor) for ref in keys}
+    keys = list(dict.fromkeys(d.object for d in demos))
+    if progress:
+        progress(f"read {len(demos)} demonstrations of {len(keys)} object(s); perceiving them")
+    models = {}
+    for i, ref in enumerate(keys):
+        models[ref.key] = perceive_ref(ref, seed=seed, sensor=sensor)
+        if progress:
+            progress(f"  [{i + 1}/{len(keys)}] {ref.key}: {models[ref.key].k} part(s)")
+    if progress:
+        progress("learning the tables")
     kb = learn_knowledge(demos, models, alpha=alpha)
     if out_kb_path is not None:
         kb.save(out_kb_path)

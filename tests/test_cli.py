@@ -109,3 +109,87 @@ def test_warnings_are_one_line(tmp_path, capsys):
     warns = [line for line in err.splitlines() if "warning" in line]
     assert warns and all(line.startswith("geongrasp perceive: warning: ") for line in warns)
     assert "check_mesh" not in err and "Warning:" not in err  # no source line, no category name
+
+
+# --- what a new user meets (issue "The benchmark command ...": the command-line list) ---------------
+
+
+def test_no_arguments_lists_the_subcommands_and_version_exists(capsys):
+    code, out, err = run([], capsys)
+    assert code == 0 and err == ""
+    for name in ("demo", "perceive", "demos", "learn", "plan", "trial", "bench"):
+        assert f"    {name}" in out
+    assert "``" not in out  # no reStructuredText in the description
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0 and capsys.readouterr().out.startswith("geongrasp ")
+
+
+@pytest.mark.parametrize("command", ["demo", "perceive", "demos", "learn", "plan", "trial", "bench"])
+def test_help_explains_seed_and_json_and_shows_defaults(command, capsys):
+    with pytest.raises(SystemExit):
+        main([command, "-h"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "--json print one JSON document" in out
+    if "--seed" in out:
+        seed_help = out.split("--seed SEED", 2)[-1].split(" --")[0]
+        assert "seed" in seed_help and "(default: 0)" in seed_help, seed_help
+
+
+def test_output_paths_are_checked_before_the_work(tmp_path, capsys):
+    a_file = tmp_path / "afile"
+    a_file.write_text("x")
+    demos = tmp_path / "d.jsonl"
+    for argv, needle in [
+        (["learn", str(demos), "--out", str(a_file / "kb.json")], "is a file, not a folder"),
+        (["demo", "--out", str(a_file)], "is a file; give a folder"),
+        (["demos", "--objects", "mug", "--out", str(tmp_path)], "is a folder; give a file path"),
+        (
+            [
+                "trial",
+                "--object",
+                "sponge",
+                "--task",
+                "lift",
+                "--grasp",
+                "0 0 0.03 0 0.707107 0.707107 0",
+                "--png",
+                str(a_file / "t.png"),
+            ],
+            "is a file, not a folder",
+        ),  # fmt: skip
+    ]:
+        t0 = __import__("time").perf_counter()
+        code, out, err = run(argv, capsys)
+        assert code == 2 and needle in err and len(err.strip().splitlines()) == 1, (argv, err)
+        assert __import__("time").perf_counter() - t0 < 5.0, "refused before the work"
+    # a missing parent folder is made
+    deep = tmp_path / "new" / "deeper" / "d.jsonl"
+    code, out, err = run(
+        ["demos", "--objects", "mug", "--trials", "1", "--subjects", "1", "--out", str(deep)], capsys
+    )
+    assert code == 0 and deep.is_file(), err
+
+
+def test_demos_with_no_variants_and_learn_from_a_device_are_refused(tmp_path, capsys):
+    code, out, err = run(["demos", "--variants", "0", "--out", str(tmp_path / "d.jsonl")], capsys)
+    assert code == 2 and "--variants must be >= 1" in err and not (tmp_path / "d.jsonl").exists()
+    code, out, err = run(["learn", "/dev/null", "--out", str(tmp_path / "kb.json")], capsys)
+    assert code == 2 and "not a regular file" in err and "no such" not in err
+
+
+def test_unreadable_inputs_read_plainly(tmp_path, capsys):
+    text = tmp_path / "t.npy"
+    text.write_text("0 0 0\n1 1 1\n")
+    code, out, err = run(["perceive", "--points", str(text)], capsys)
+    assert code == 2 and "not a numpy array" in err and "pickle" not in err
+    empty = tmp_path / "e.npy"
+    np.save(empty, np.zeros((0, 3)))
+    code, out, err = run(["perceive", "--points", str(empty)], capsys)
+    assert code == 2 and "at least 30 distinct points" in err  # the same words as too few points
+    for argv in (["plan", "--object", "mug", "--task", "juggle"],
+                 ["trial", "--object", "mug", "--task", "juggle", "--grasp", "0 0 0 1 0 0 0"]):  # fmt: skip
+        code, out, err = run(argv, capsys)
+        assert code == 2 and "unknown task 'juggle'; accepted: place, lift, pour" in err
+    code, out, err = run(["trial", "--object", "mug", "--task", "lift", "--grasp", "0 0 nan 1 0 0 0"], capsys)
+    assert code == 2 and "7 finite numbers" in err and "(7,)" not in err

@@ -337,8 +337,14 @@ def read_demonstrations(path: str | Path) -> list[Demonstration]:
         DemonstrationError: missing file, bad JSON or a schema violation, naming the line and field.
     """
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise DemonstrationError(f"no such demonstrations file: {p}")
+    if not p.is_file():
+        if p.is_dir():
+            raise DemonstrationError(f"{p} is a folder, not a demonstrations file")
+        raise DemonstrationError(
+            f"{p} is not a regular file (a device or a pipe): give a demonstrations file"
+        )
     demos = []
     for i, line in enumerate(_read_text(p, f"{SCHEMA} JSON Lines").split("\n"), start=1):
         if not line.strip():
@@ -373,8 +379,10 @@ def read_rig_csv(path: str | Path) -> list[Demonstration]:
         DemonstrationError: missing columns or non-numeric values, naming the row and column.
     """
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise DemonstrationError(f"no such CSV file: {p}")
+    if not p.is_file():
+        raise DemonstrationError(f"{p} is not a regular file: give the rig's CSV export")
     cols = rig_csv_columns()
     groups: dict[tuple, list[list[float]]] = {}
     reader = csv.DictReader(io.StringIO(_read_text(p, "the rig's CSV export"), newline=""))

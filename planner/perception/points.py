@@ -59,7 +59,9 @@ def as_points(points, *, min_points: int = 10, name: str = "points") -> np.ndarr
         PointCloudError: wrong shape, too few (distinct) points, NaN/inf, or collinear points.
         UnitsError: extent over ``MAX_EXTENT_M`` (looks like millimetres).
     """
-    arr = as_coordinates(points, name=name)
+    arr = as_coordinates(points, name=name, allow_empty=True)
+    if arr.shape[0] == 0:
+        raise PointCloudError(f"{name} is empty; at least {min_points} distinct points are needed")
     if _n_distinct(arr[: 8 * min_points]) >= min_points:  # enough among the first rows: no full count
         n_distinct = min_points
     else:
@@ -117,6 +119,13 @@ def read_points(path: str | Path) -> np.ndarray:
             )
     except FileFormatError:
         raise
+    except ValueError as exc:
+        if suffix == ".npy" and "pickle" in str(exc):  # numpy's advice to unpickle is not for a cloud
+            raise FileFormatError(
+                f"{p}: cannot read point cloud: not a numpy array of numbers (save an (N, 3) float array "
+                "with numpy.save)"
+            ) from None
+        raise FileFormatError(f"{p}: cannot read point cloud ({exc})") from None
     except Exception as exc:  # numpy/trimesh raise many types on corrupt files
         raise FileFormatError(f"{p}: cannot read point cloud ({type(exc).__name__}: {exc})") from None
     return np.asarray(arr, dtype=np.float64)
