@@ -98,7 +98,8 @@ def jaw_mesh_contacts(
     for k, side in enumerate((-1.0, 1.0)):
         origins = pose[:3] + side * half * rot[:, 0] + face
         dirs = np.broadcast_to(-side * rot[:, 0], origins.shape)
-        hits, ray, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):  # rays parallel to a slab
+            hits, ray, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
         if not len(ray):
             continue
         travel = np.linalg.norm(hits - origins[ray], axis=1)

@@ -45,6 +45,19 @@ _LAZY = {
 }
 
 
+def _register_envs() -> None:
+    """Register the Gymnasium environments (``sim.env``; the module loads on the first ``make``)."""
+    try:
+        import gymnasium
+    except ImportError:  # pragma: no cover - gymnasium is a dependency
+        return
+    if "geongrasp/GraspRegion-v0" not in gymnasium.registry:
+        gymnasium.register(id="geongrasp/GraspRegion-v0", entry_point="sim.env:GraspRegionEnv")
+
+
+_register_envs()
+
+
 def __getattr__(name: str):
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)

@@ -1,0 +1,200 @@
+"""The grasp-region environment measured: episodes per second, vectorised speed-up, and the random,
+MAP and learned policies' task-correct rates on unseen objects with a learning curve.
+
+    MUJOCO_GL=egl python -m benchmarks.bench_env [--train 160] [--eval-every 40] [--seed 0]
+        [--out bench_env] [--json]
+
+Speed: a random policy for ``--speed-episodes`` episodes in one env (one core), then the same number
+in a Gymnasium ``AsyncVectorEnv`` of 2 envs; episodes/s of each and the ratio. Policies: the bandit
+(``benchmarks.policies.BanditPolicy``) learns on the built-in categories' variants 0 and 1 (the
+episodes' objects and tasks drawn by the env from the training seed) and is evaluated greedily, every
+``--eval-every`` episodes, on the unseen variant 2 of every category x every task (fixed seeds, the
+same episodes for every policy); the MAP policy (the shipped knowledge base, learned on variants 0 and
+1) and the random policy are evaluated on the same episodes. Writes ``learning_curve.png`` (the
+bandit's rate against training episodes, MAP and random as lines), ``bandit.json`` and the per-episode
+results of the final evaluation to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _eval_episodes(env, policy, cases) -> list[dict]:
+    """Run ``policy`` on the fixed test cases (seed, object, task): returns one record each."""
+    out = []
+    for seed, _name, _task in cases:
+        obs, info = env.reset(seed=seed)
+        action = policy.act(obs, info, env)
+        _, reward, _, _, step = env.step(action)
+        out.append({"seed": seed, "object": info["object"], "task": info["task"], "action": action,
+                    "reward": reward, "reason": step.get("reason")})  # fmt: skip
+    return out
+
+
+def _test_cases(env_kwargs, n: int, seed: int):
+    """Seeds whose reset draws every (object, task) of the test set once (searched from ``seed``)."""
+    from gymnasium.utils.seeding import np_random
+
+    from sim.env import GraspRegionEnv
+
+    env = GraspRegionEnv(**env_kwargs)
+    want = {(o.name, t) for o in env._objects for t in env.tasks}
+    found, s = {}, seed
+    rng = np.random.default_rng(seed)
+    while len(found) < min(n, len(want)) and s < seed + 20000:
+        g, _ = np_random(s)  # the generator reset(seed=s) draws the object and task from
+        key = (
+            env._objects[int(g.integers(len(env._objects)))].name,
+            env.tasks[int(g.integers(len(env.tasks)))],
+        )
+        if key in want and key not in found:
+            found[key] = s
+        s += int(rng.integers(1, 3))
+    env.close()
+    return sorted((v, k[0], k[1]) for k, v in found.items())
+
+
+def speed(episodes: int, seed: int) -> dict:
+    import gymnasium
+
+    import sim  # noqa: F401
+    from sim.env import ENV_ID
+
+    env = gymnasium.make(ENV_ID)
+    rng = np.random.default_rng(seed)
+    obs, info = env.reset(seed=seed)  # warm-up: compiled kernels, first scene
+    env.step(int(rng.choice(np.flatnonzero(info["action_mask"]))))
+    t0 = time.perf_counter()
+    for i in range(episodes):
+        obs, info = env.reset(seed=seed + 1 + i)
+        env.step(int(rng.choice(np.flatnonzero(info["action_mask"]))))
+    one = episodes / (time.perf_counter() - t0)
+    env.close()
+    from gymnasium.vector import AutoresetMode
+
+    vec = gymnasium.make_vec(
+        ENV_ID,
+        num_envs=2,
+        vectorization_mode="async",
+        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
+    )
+    obs, info = vec.reset(seed=seed)
+    masks = info["action_mask"]
+    vec.step(np.array([rng.choice(np.flatnonzero(m)) for m in masks]))
+    done, t0 = 0, time.perf_counter()
+    obs, info = vec.reset(seed=seed + 1000)
+    while done < episodes:
+        actions = np.array([rng.choice(np.flatnonzero(m)) for m in info["action_mask"]])
+        obs, _, _, _, info = vec.step(actions)  # same-step autoreset: the next episodes start here
+        done += 2
+    two = done / (time.perf_counter() - t0)
+    vec.close()
+    return {
+        "episodes_per_s_1": round(one, 3),
+        "episodes_per_s_vec2": round(two, 3),
+        "speedup": round(two / one, 3),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--train", type=int, default=160, help="training episodes of the bandit")
+    ap.add_argument("--eval-every", type=int, default=40)
+    ap.add_argument("--speed-episodes", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=Path("bench_env"))
+    ap.add_argument("--no-speed", action="store_true")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    from benchmarks.cli import DEFAULT_KB
+    from benchmarks.policies import BanditPolicy, MapPolicy, RandomPolicy
+    from sim.env import GraspRegionEnv
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    doc: dict = {}
+    if not args.no_speed:
+        doc["speed"] = speed(args.speed_episodes, args.seed)
+        print(f"speed: {doc['speed']}", file=sys.stderr)
+    test_kw = dict(variants=(2,))
+    cases = _test_cases(test_kw, 10_000, args.seed + 100_000)
+    test_env = GraspRegionEnv(**test_kw)
+    rates = {}
+    for pol in (RandomPolicy(args.seed), MapPolicy(DEFAULT_KB)):
+        res = _eval_episodes(test_env, pol, cases)
+        rates[pol.name] = float(np.mean([r["reward"] for r in res]))
+        doc[f"{pol.name}_episodes"] = res
+        print(
+            f"{pol.name}: task-correct {rates[pol.name]:.3f} over {len(res)} test episodes", file=sys.stderr
+        )
+    train_env = GraspRegionEnv(variants=(0, 1))
+    bandit = BanditPolicy(len(train_env.tasks))
+    curve = [(0, float(np.mean([r["reward"] for r in _eval_episodes(test_env, bandit, cases)])))]
+    obs, info = train_env.reset(seed=args.seed)
+    for ep in range(1, args.train + 1):
+        action = bandit.act(obs, info, train_env, explore=True)
+        _, reward, _, _, _ = train_env.step(action)
+        bandit.update(obs, action, reward)
+        obs, info = train_env.reset()
+        if ep % args.eval_every == 0 or ep == args.train:
+            res = _eval_episodes(test_env, bandit, cases)
+            curve.append((ep, float(np.mean([r["reward"] for r in res]))))
+            print(f"bandit after {ep} episodes: task-correct {curve[-1][1]:.3f}", file=sys.stderr)
+    doc["bandit_episodes"] = res
+    doc["curve"] = curve
+    doc["rates"] = {**rates, "bandit": curve[-1][1]}
+    doc["test_episodes"] = len(cases)
+    bandit.save(args.out / "bandit.json")
+    _plot(args.out / "learning_curve.png", curve, rates, len(cases))
+    (args.out / "results.json").write_text(json.dumps(doc, indent=1))
+    # where the bandit and MAP disagree in outcome, per object and task
+    by = {}
+    for m, b in zip(doc["map_episodes"], doc["bandit_episodes"], strict=True):
+        if m["reward"] != b["reward"]:
+            by.setdefault("bandit_better" if b["reward"] > m["reward"] else "map_better", []).append(
+                f"{m['object']}/{m['task']}"
+            )
+    doc["differences"] = by
+    if args.json:
+        print(json.dumps({k: v for k, v in doc.items() if not k.endswith("_episodes")}))
+    else:
+        s = doc.get("speed")
+        if s:
+            print(f"episodes/s: {s['episodes_per_s_1']:.2f} one env, {s['episodes_per_s_vec2']:.2f} async x2 "
+                  f"(x{s['speedup']:.2f})")  # fmt: skip
+        print(f"task-correct on {len(cases)} unseen (object, task) episodes: random {rates['random']:.3f}, "
+              f"MAP {rates['map']:.3f}, bandit after {args.train} {curve[-1][1]:.3f}")  # fmt: skip
+        print(f"bandit better on: {', '.join(by.get('bandit_better', [])) or '-'}")
+        print(f"MAP better on: {', '.join(by.get('map_better', [])) or '-'}")
+    return 0
+
+
+def _plot(path: Path, curve, rates, n: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    x, y = zip(*curve, strict=True)
+    ax.plot(x, y, "o-", label="bandit (learned from outcomes)")
+    ax.axhline(rates["map"], color="tab:green", ls="--", label=f"MAP (knowledge base) {rates['map']:.2f}")
+    ax.axhline(rates["random"], color="tab:red", ls=":", label=f"random {rates['random']:.2f}")
+    ax.set_xlabel("training episodes (variants 0, 1)")
+    ax.set_ylabel(f"task-correct, {n} unseen episodes")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,102 @@
+"""The Gymnasium environment: Gymnasium's own checker, seeded rollouts repeated (also vectorised),
+pickling, closing twice, and bad options or actions refused."""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sim  # noqa: F401  (registers the environment)
+from planner.errors import InputError
+from sim.env import ENV_ID, MAX_PARTS, GraspRegionEnv
+
+SMALL = dict(categories=("sponge", "mug"), tasks=("lift", "pour"))
+
+
+def _rollout(env, seed):
+    obs, info = env.reset(seed=seed)
+    action = int(np.flatnonzero(info["action_mask"])[0])
+    obs2, reward, terminated, truncated, info2 = env.step(action)
+    return obs, info["object"], info["task"], action, reward, terminated, truncated, info2["trial"]
+
+
+def test_gymnasium_checker_passes_without_warnings():
+    # the checker samples actions without the mask: an action on a missing part ends the episode
+    env = gymnasium.make(ENV_ID, **SMALL, invalid_action="end").unwrapped
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env)
+    assert [str(w.message) for w in caught] == []
+    env.close()
+    env.close()  # twice is fine
+
+
+def test_a_seeded_rollout_repeats_and_the_env_pickles():
+    env = GraspRegionEnv(**SMALL)
+    a, b = _rollout(env, 3), _rollout(env, 3)
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[1:7] == b[1:7] and a[7] == b[7]  # the whole trial, as JSON, repeats
+    assert a[5] is True and a[6] is False and a[4] in (0.0, 1.0)
+    copy = pickle.loads(pickle.dumps(env))
+    c = _rollout(copy, 3)
+    np.testing.assert_array_equal(a[0], c[0])
+    assert a[1:7] == c[1:7]
+    env.close()
+
+
+def test_observation_and_mask_describe_the_parts():
+    env = GraspRegionEnv(**SMALL)
+    obs, info = env.reset(seed=1)
+    assert env.observation_space.contains(obs)
+    k = len(info["parts"])
+    assert 1 <= k <= MAX_PARTS
+    assert info["action_mask"].dtype == np.int8 and info["action_mask"].sum() == 3 * k
+    task_hot = obs[-len(env.tasks) :]
+    assert task_hot.sum() == 1.0 and env.tasks[int(np.argmax(task_hot))] == info["task"]
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_vector_env_repeats_the_single_env(mode):
+    single = GraspRegionEnv(**SMALL)
+    want = [_rollout(single, s) for s in (5, 6)]
+    vec = gymnasium.make_vec(ENV_ID, num_envs=2, vectorization_mode=mode, **SMALL)
+    obs, info = vec.reset(seed=[5, 6])
+    np.testing.assert_array_equal(obs, np.stack([w[0] for w in want]))
+    _, reward, terminated, _, step = vec.step(np.array([w[3] for w in want]))
+    assert reward.tolist() == [w[4] for w in want] and terminated.all()
+    assert list(step["trial"]) == [w[7] for w in want]
+    vec.close()
+
+
+def test_bad_options_and_masked_actions_are_refused():
+    for kw, needle in [
+        (dict(objects="nowhere"), "not 'daily' and not a folder"),
+        (dict(tasks=("juggle",)), "unknown task 'juggle'"),
+        (dict(hand="claw"), "unknown hand 'claw'"),
+        (dict(categories=("teapot",)), "unknown category 'teapot'"),
+        (dict(render_mode="human"), "render_mode"),
+    ]:
+        with pytest.raises(InputError, match=needle):
+            GraspRegionEnv(**kw)
+    env = GraspRegionEnv(**SMALL)
+    with pytest.raises(InputError, match="before reset"):
+        env.step(0)
+    obs, info = env.reset(seed=0)
+    masked = np.flatnonzero(info["action_mask"] == 0)
+    if len(masked):
+        with pytest.raises(InputError, match="outside the mask"):
+            env.step(int(masked[0]))
+    with pytest.raises(InputError, match="outside the mask"):
+        env.step(99)
+
+
+def test_rgb_array_render():
+    env = GraspRegionEnv(**SMALL, render_mode="rgb_array")
+    env.reset(seed=0)
+    img = env.render()
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3 and img.std() > 0
