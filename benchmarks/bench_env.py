@@ -111,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("bench_env"))
     ap.add_argument("--no-speed", action="store_true")
+    ap.add_argument("--speed-only", action="store_true", help="only the episodes/s figures")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -123,6 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_speed:
         doc["speed"] = speed(args.speed_episodes, args.seed)
         print(f"speed: {doc['speed']}", file=sys.stderr)
+        if args.speed_only:
+            s = doc["speed"]
+            print(f"episodes/s: {s['episodes_per_s_1']:.2f} one env, {s['episodes_per_s_vec2']:.2f} async x2 "
+                  f"(x{s['speedup']:.2f})")  # fmt: skip
+            return 0
     test_kw = dict(variants=(2,))
     cases = _test_cases(test_kw, 10_000, args.seed + 100_000)
     test_env = GraspRegionEnv(**test_kw)

@@ -154,3 +154,11 @@ def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and message in err[0], err
     assert not (tmp_path / "o" / "trials.jsonl").exists()
+
+
+def test_a_trial_past_its_timeout_is_recorded_and_the_run_goes_on(tmp_path):
+    settings = BenchSettings(**{**SMALL, "trials": 1, "only": ("sponge_v2",), "timeout_s": 1e-3})
+    doc = run_bench(settings, tmp_path / "t", progress=False, pictures=False)
+    rows, _ = read_trials(tmp_path / "t" / "trials.jsonl")
+    assert len(rows) == 1 and rows[0]["error"].startswith("timeout")
+    assert rows[0]["lifted"] is False and doc["errors"][0]["trial"] == rows[0]["trial"]

@@ -14,12 +14,18 @@ ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 
 
-def test_python_example_runs(monkeypatch, capsys):
-    (block,) = re.findall(r"```python\n(.*?)```", README, flags=re.S)
+BLOCKS = re.findall(r"```python\n(.*?)```", README, flags=re.S)
+
+
+def test_python_examples_run(monkeypatch, capsys):
+    assert len(BLOCKS) == 2  # the planner and the Gymnasium environment
     monkeypatch.chdir(ROOT)
-    exec(compile(block, "README.md", "exec"), {})
+    exec(compile(BLOCKS[0], "README.md", "exec"), {})
     printed = capsys.readouterr().out.split("\n")
     assert printed[1].split()[0] in ("True", "False")  # trial.lifted
+    exec(compile(BLOCKS[1], "README.md", "exec"), {})
+    reward, success = capsys.readouterr().out.split()[:2]
+    assert reward in ("0.0", "1.0") and success in ("True", "False")
 
 
 @pytest.mark.parametrize("line", [ln for ln in README.splitlines() if ln.lstrip().startswith("geongrasp ")])
