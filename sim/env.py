@@ -88,6 +88,8 @@ class GraspRegionEnv(gymnasium.Env):
         render_mode: None or ``rgb_array`` (the scene after the step, or at rest after ``reset``).
         invalid_action: ``raise`` (InputError) or ``end`` (reward 0, flagged in ``info``) for an action
             outside the mask.
+        disturbance: also run the trial's disturbance test (not part of the reward; off by default,
+            it doubles a step's time).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -104,6 +106,7 @@ class GraspRegionEnv(gymnasium.Env):
         n_points: int = 3000,
         render_mode: str | None = None,
         invalid_action: str = "raise",
+        disturbance: bool = False,
     ):
         from benchmarks.object_sets import daily_objects, mesh_folder
         from sim.hands import HANDS, load_hand
@@ -121,6 +124,7 @@ class GraspRegionEnv(gymnasium.Env):
         if invalid_action not in ("raise", "end"):
             raise InputError(f"invalid_action must be 'raise' or 'end'; got {invalid_action!r}")
         self.invalid_action = invalid_action
+        self.disturbance = bool(disturbance)
         if render_mode not in (None, "rgb_array"):
             raise InputError(f"render_mode must be None or 'rgb_array'; got {render_mode!r}")
         if objects == "daily":
@@ -222,7 +226,7 @@ class GraspRegionEnv(gymnasium.Env):
     def step(self, action):
         from benchmarks.runner import _task_part
         from planner.grasping.plan import synthesize
-        from sim.executor import run_trial
+        from sim.executor import TrialSettings, run_trial
 
         if self._model is None:
             raise InputError("step() before reset()")
@@ -250,7 +254,10 @@ class GraspRegionEnv(gymnasium.Env):
         if grasps and grasps[0].grasp_type == _grasp_types()[gtype]:
             g = grasps[0]
             exec_seed = int(self.np_random.integers(2**31))
-            trial = run_trial(None, None, g.pose, self._task, exec_seed, scene=self._scene(self._object))
+            settings = TrialSettings(disturbance=self.disturbance)
+            trial = run_trial(
+                None, None, g.pose, self._task, exec_seed, scene=self._scene(self._object), settings=settings
+            )
             if self._object.parts_known:
                 on_part, _ = _task_part(self._object, self._ctx_like(), self._task, g.pose)
             reward = 1.0 if trial.task_success and (on_part is None or on_part) else 0.0
