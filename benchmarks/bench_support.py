@@ -1,0 +1,132 @@
+"""Do the fitted superquadrics claim surface that is not there? Three figures per part on real meshes.
+
+    OMP_NUM_THREADS=1 python -m benchmarks.bench_support [--objects ../shared/objects/object_sim]
+        [--sensors laser,inhand] [--seeds 3] [--json]
+
+For every mesh, sensor and seed, the object is scanned (5,000 points) and perceived; each part's
+superquadric surface is sampled (2,000 area-uniform points) and measured against the cloud:
+
+* *overshoot*: how far the surface reaches beyond the bounding box of the object's own points (mm, the
+  largest over the samples);
+* *outside*: the fraction of the samples more than 1 cm outside the convex hull of the points;
+* *unsupported*: the fraction of the samples farther than 1 cm from every point.
+
+A cloud is *supported* when every part has overshoot <= 10 mm, outside <= 5 % and unsupported <= 40 %
+(loose on purpose: a closed superquadric over an open cup leaves its lid unsupported). Prints per
+sensor the fraction of clouds supported (targets of issue "Perception, second pass": >= 95 % laser,
+>= 90 % in-hand) and, for each object, its worst part over the seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks import OBJECT_SIM
+
+OVERSHOOT_MM, OUTSIDE, UNSUPPORTED = 10.0, 0.05, 0.40
+FAR = 0.01  # 1 cm
+
+
+def part_figures(sq, points: np.ndarray, hull_eq: np.ndarray, tree, rng) -> dict:
+    """The three figures of one superquadric against the object's points (module doc)."""
+    s = sq.sample_surface(2000, rng)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    beyond = np.maximum(np.maximum(lo - s, s - hi), 0.0)
+    overshoot = float(np.linalg.norm(beyond, axis=1).max())
+    outside = float(np.mean((s @ hull_eq[:, :3].T + hull_eq[:, 3]).max(axis=1) > FAR))
+    unsupported = float(np.mean(tree.query(s)[0] > FAR))
+    return {
+        "overshoot_mm": round(1e3 * overshoot, 1),
+        "outside": round(outside, 3),
+        "unsupported": round(unsupported, 3),
+    }
+
+
+def is_supported(f: dict) -> bool:
+    return f["overshoot_mm"] <= OVERSHOOT_MM and f["outside"] <= OUTSIDE and f["unsupported"] <= UNSUPPORTED
+
+
+def _badness(f: dict) -> float:
+    return max(f["overshoot_mm"] / OVERSHOOT_MM, f["outside"] / OUTSIDE, f["unsupported"] / UNSUPPORTED)
+
+
+def run(folder: Path, sensors, seeds, n_points: int = 5000, log=None) -> dict:
+    from scipy.spatial import ConvexHull, cKDTree
+
+    from benchmarks.object_sets import mesh_folder
+    from planner.perception.perceive import perceive
+    from sim.sensors import SENSORS
+
+    objects = mesh_folder(folder)
+    rows = []
+    for obj in objects:
+        for sensor in sensors:
+            for seed in seeds:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    pts = SENSORS[sensor](obj.source, n_points, rng=seed).points
+                    model = perceive(pts, rng=seed)
+                hull, tree = ConvexHull(pts), cKDTree(pts)
+                rng = np.random.default_rng(seed)
+                parts = [
+                    {
+                        "part": p.index,
+                        "primitive": p.primitive,
+                        **part_figures(p.superquadric, pts, hull.equations, tree, rng),
+                    }  # fmt: skip
+                    for p in model.parts
+                ]
+                rows.append({"object": obj.name, "sensor": sensor, "seed": seed, "parts": parts,
+                             "supported": all(is_supported(f) for f in parts)})  # fmt: skip
+            if log:
+                ok = [r["supported"] for r in rows if r["object"] == obj.name and r["sensor"] == sensor]
+                log(f"{obj.name:16s} {sensor:7s} supported {sum(ok)}/{len(ok)}")
+    summary = {}
+    for sensor in sensors:
+        rs = [r for r in rows if r["sensor"] == sensor]
+        summary[sensor] = {
+            "clouds": len(rs),
+            "supported": round(float(np.mean([r["supported"] for r in rs])), 4),
+        }
+    return {"summary": summary, "rows": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--objects", type=Path, default=OBJECT_SIM)
+    ap.add_argument("--sensors", default="laser,inhand")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    sensors = [s for s in args.sensors.split(",") if s]
+    doc = run(args.objects, sensors, range(args.seeds), log=lambda m: print(m, file=sys.stderr, flush=True))
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    for sensor, s in doc["summary"].items():
+        print(f"{sensor}: {s['supported']:.3f} of {s['clouds']} clouds supported")
+    print("worst part of each object (over seeds), the unsupported ones:")
+    for sensor in sensors:
+        worst: dict = {}
+        for r in doc["rows"]:
+            if r["sensor"] != sensor:
+                continue
+            for f in r["parts"]:
+                if r["object"] not in worst or _badness(f) > _badness(worst[r["object"]]):
+                    worst[r["object"]] = {**f, "seed": r["seed"]}
+        for name, f in sorted(worst.items(), key=lambda kv: -_badness(kv[1])):
+            if not is_supported(f):
+                print(f"  {sensor:7s} {name:16s} seed {f['seed']} part {f['part']} {f['primitive']:<16} "
+                      f"overshoot {f['overshoot_mm']:6.1f} mm  outside {100 * f['outside']:5.1f} %  "
+                      f"unsupported {100 * f['unsupported']:5.1f} %")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,21 @@
+"""The support figures: a fit that matches its points claims nothing; one twice as long does."""
+
+import numpy as np
+from scipy.spatial import ConvexHull, cKDTree
+
+from benchmarks.bench_support import is_supported, part_figures
+from planner.perception.superquadric import Superquadric
+
+
+def test_a_matching_fit_is_supported_and_a_long_one_is_not():
+    rng = np.random.default_rng(0)
+    true = Superquadric([0.02, 0.03, 0.05], [0.2, 0.2], np.eye(3), [0.0, 0.0, 0.05])
+    pts = true.sample_surface(5000, rng)
+    hull, tree = ConvexHull(pts), cKDTree(pts)
+    same = part_figures(true, pts, hull.equations, tree, rng)
+    assert same["overshoot_mm"] < 1.0 and same["outside"] == 0.0 and same["unsupported"] < 0.01
+    assert is_supported(same)
+    long = Superquadric([0.02, 0.03, 0.10], [0.2, 0.2], np.eye(3), [0.0, 0.0, 0.05])
+    f = part_figures(long, pts, hull.equations, tree, rng)
+    assert 45.0 < f["overshoot_mm"] < 55.0  # 50 mm past the points at each end
+    assert f["outside"] > 0.3 and f["unsupported"] > 0.3 and not is_supported(f)
