@@ -41,7 +41,8 @@ def test_plan_picks_the_handle_of_unseen_mugs_to_pour(kb_path, tmp_path, capsys)
         assert code == 0, err
         doc = json.loads(out)
         assert {"task", "posterior", "map_part"} <= set(doc)
-        assert pytest.approx(sum(e["probability"] for e in doc["posterior"])) == 1.0
+        # each probability is printed to 6 decimals: their sum is 1 to the rounding of up to 3 parts
+        assert sum(e["probability"] for e in doc["posterior"]) == pytest.approx(1.0, abs=5e-6)
         model = perceive(cloud.points, rng=0)  # the plan command's own seed: the same segmentation
         sem = segment_semantics([p.point_indices for p in model.parts], cloud.labels, obj.part_names)
         hits.append(sem[doc["map_part"]] == "handle")

@@ -110,3 +110,19 @@ def test_the_held_out_jug_s_handle_fits_as_a_bent_cylinder():
     model = planner.perceive(points, rng=0)
     assert model.parts[1].primitive == "bent_cylinder", [p.primitive for p in model.parts]
     assert max(model.parts[1].superquadric.scale) < 0.08
+
+
+def test_a_fit_reaching_past_its_points_is_cut_to_their_reach():
+    from planner.perception.perceive import REACH_MARGIN, _within_reach
+    from planner.perception.superquadric import Superquadric
+
+    rng = np.random.default_rng(0)
+    true = Superquadric([0.01, 0.01, 0.05], [0.2, 0.2], np.eye(3), [0.0, 0.0, 0.05])
+    pts = true.sample_surface(3000, rng)
+    # the same box reaching 60 mm further down than its points, its centre moved off their middle
+    off = Superquadric([0.01, 0.01, 0.08], [0.2, 0.2], np.eye(3), [0.0, 0.0, 0.02])
+    cut = _within_reach(off, pts)
+    np.testing.assert_allclose(cut.scale[2], 0.05 + REACH_MARGIN, atol=1e-3)
+    np.testing.assert_allclose(cut.translation, [0.0, 0.0, 0.05], atol=1e-3)
+    np.testing.assert_allclose(cut.scale[:2], off.scale[:2])  # the axes within reach stay
+    assert _within_reach(true, pts) is true  # a fit within its points' reach is left as it is

@@ -21,6 +21,33 @@ MIN_POINTS = 30
 MIN_PART_POINTS = 12
 
 
+#: A fitted semi-axis may reach this far past the part's farthest point along it (m): noise and the
+#: round shoulders between points.
+REACH_MARGIN = 0.004
+
+
+def _within_reach(sq, points: np.ndarray):
+    """The superquadric cut to its points' reach: along each of its axes, where the surface reaches
+    more than :data:`REACH_MARGIN` past the part's points on either side, the semi-axis becomes half
+    the points' span (plus the margin) and the centre moves to the span's middle. A fit may not claim
+    surface past its points (an off-centre box over a handle's points reached 130 mm beyond them).
+    Undeformed superquadrics only: a bend or a taper ties the axes together."""
+    from dataclasses import replace
+
+    if sq.is_deformed:
+        return sq
+    q = sq.to_canonical(points)
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    scale = np.asarray(sq.scale, dtype=float)
+    over = (scale - hi > REACH_MARGIN) | (-scale - lo < -REACH_MARGIN)
+    if not over.any():
+        return sq
+    mid = np.where(over, 0.5 * (lo + hi), 0.0)
+    new_scale = np.where(over, np.minimum(scale, 0.5 * (hi - lo) + REACH_MARGIN), scale)
+    rot = np.asarray(sq.rotation, dtype=float)
+    return replace(sq, scale=new_scale, translation=np.asarray(sq.translation, dtype=float) + rot @ mid)
+
+
 def perceive(
     points,
     *,
@@ -88,7 +115,7 @@ def perceive(
         deform=[part_deformation(new, deform) for new in range(len(ids))],
         validated=True,
     )
-    fits = [res.superquadric for res in results]
+    fits = [_within_reach(res.superquadric, p) for res, p in zip(results, fit_points, strict=True)]
     fit_errors = [res.median_abs_distance for res in results]
     timings["fit"] = 1000 * (time.perf_counter() - t2)
 
