@@ -433,18 +433,27 @@ def run_bench(
     if progress and todo:
         from tqdm import tqdm
 
+        # a bar on a terminal; off one (a CI log) a line at every tenth of the run instead
         bar = tqdm(total=len(specs), initial=len(specs) - len(todo), file=sys.stderr, unit="trial",
-                   desc="bench", dynamic_ncols=True)  # fmt: skip
+                   desc="bench", dynamic_ncols=True, disable=None)  # fmt: skip
     writer = _Writer(trials_path)
     ok = [sum(bool(r.get("task_success")) for r in done_rows), len(done_rows)]
+
+    every = max(1, len(specs) // 10)
+    t_start = time.perf_counter()
 
     def on_row(row: dict) -> None:
         writer.write(row)
         ok[0] += bool(row.get("task_success"))
         ok[1] += 1
-        if bar is not None:
+        if bar is not None and not bar.disable:
             bar.set_postfix_str(f"task success {ok[0] / ok[1]:.2f}")
             bar.update(1)
+        elif progress and (ok[1] % every == 0 or ok[1] == len(specs)):
+            ran = ok[1] - len(done_rows)
+            rate = ran / max(time.perf_counter() - t_start, 1e-9)
+            eta = (len(specs) - ok[1]) / max(rate, 1e-9)
+            log(f"bench: {ok[1]}/{len(specs)} trials, task success {ok[0] / ok[1]:.2f}, ETA {eta:.0f} s")
 
     try:
         _execute(todo, settings, workers, backend, on_row)
