@@ -39,6 +39,7 @@ import json
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -226,7 +227,8 @@ def run_one(spec: TrialSpec, settings: BenchSettings) -> dict:
         "set": spec.set, "object": spec.object, "task": spec.task, "hand": spec.hand, "planner": spec.planner,
         "seed": spec.index, "trial": spec.key, "index": spec.index,
     }  # fmt: skip
-    use_alarm = hasattr(signal, "SIGALRM")
+    # the timeout is a SIGALRM, which only the main thread can take (a thread-pool runner would skip it)
+    use_alarm = hasattr(signal, "SIGALRM") and threading.current_thread() is threading.main_thread()
     try:
         if use_alarm:
             old = signal.signal(signal.SIGALRM, _on_alarm)
