@@ -126,7 +126,7 @@ def test_a_killed_run_resumes_to_the_same_trials(small_run, tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     n_before = len(read_trials(trials)[0])
-    assert 1 <= n_before <= 4
+    assert 1 <= n_before < 4, "the kill lands mid-run"
     assert main(["bench", *cmd[cmd.index("--objects") :], "--resume"]) == 0
     rows, _ = read_trials(trials)
     assert len(rows) == 4 and len({r["trial"] for r in rows}) == 4
