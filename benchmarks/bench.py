@@ -197,8 +197,8 @@ def _warm_up(ctx) -> None:
 
 def _object(set_name: str, name: str):
     key = ("set", set_name)
-    if key not in _STATE:
-        _STATE[key] = {o.name: o for o in _objects_of(set_name)}  # a trial names its object: no filter
+    if name not in _STATE.get(key, {}):  # a trial names its object: the whole set, no filter
+        _STATE[key] = {o.name: o for o in _objects_of(set_name)}
     return _STATE[key][name]
 
 
@@ -412,6 +412,8 @@ def run_bench(
                 + (f" named {', '.join(settings.only)}" if settings.only else "")
             )
         objects[s] = objs
+        # read once: the trials of this process and of forked workers find them here
+        _STATE[("set", s)] = {**_STATE.get(("set", s), {}), **{o.name: o for o in objs}}
     for h in settings.hands:  # a hand the planners cannot plan for fails here, not in every trial
         from planner.errors import HandModelError
         from sim.hands import load_hand

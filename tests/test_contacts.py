@@ -199,6 +199,11 @@ def test_same_seed_same_pairs_bit_for_bit():
 def test_bad_widths_and_friction_are_refused(kw):
     with pytest.raises(InputError, match="min_width < max_width|mu must be a positive"):
         antipodal_pairs(SHAPES["sphere"], 10, np.random.default_rng(0), **kw)
+    from planner.grasping.contacts import cloud_pairs
+
+    pts = SHAPES["sphere"].sample_surface(200, np.random.default_rng(0))
+    with pytest.raises(InputError, match="min_width < max_width|mu must be a positive"):
+        cloud_pairs(pts, pts, 10, np.random.default_rng(0), **kw)
 
 
 # --- pairs read off the points --------------------------------------------------------------------

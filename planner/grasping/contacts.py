@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from planner.errors import InputError
 
@@ -144,10 +145,7 @@ def antipodal_pairs(
     Returns:
         The kept :class:`ContactPairs` (possibly none).
     """
-    if not (np.isfinite(max_width) and max_width > 0 and 0 <= min_width < max_width):
-        raise InputError(f"widths must satisfy 0 <= min_width < max_width; got {min_width}, {max_width}")
-    if not (np.isfinite(mu) and mu > 0):
-        raise InputError(f"mu must be a positive friction coefficient; got {mu}")
+    _check_pair_limits(max_width, min_width, mu)
     p = sq.sample_surface(int(n_samples), rng)
     n_p = sq.normals(p)
     t, found = first_exit(sq, p, -n_p, max_width * 1.05)
@@ -160,6 +158,13 @@ def antipodal_pairs(
     keep = (w >= min_width) & (w <= max_width) & (angles.max(axis=1) <= np.arctan(mu))
     keep &= pairs.axis @ generic >= 0.0
     return pairs.select(keep)
+
+
+def _check_pair_limits(max_width: float, min_width: float, mu: float) -> None:
+    if not (np.isfinite(max_width) and max_width > 0 and 0 <= min_width < max_width):
+        raise InputError(f"widths must satisfy 0 <= min_width < max_width; got {min_width}, {max_width}")
+    if not (np.isfinite(mu) and mu > 0):
+        raise InputError(f"mu must be a positive friction coefficient; got {mu}")
 
 
 def jaw_contacts(sq, centers, axes, max_width: float, *, steps: int = 40) -> tuple[ContactPairs, np.ndarray]:
@@ -200,8 +205,6 @@ def point_normals(points: np.ndarray, k: int = 12, *, at=None, tree=None) -> tup
     neighbours of each point (of the cloud, or of ``at`` (M, 3)); and (M,) their surface variation
     (least eigenvalue over the sum: 0 on a plane, 1/3 for isotropic scatter; high at edges and in
     noise). ``tree``: a ``cKDTree`` of the points, if one is at hand."""
-    from scipy.spatial import cKDTree
-
     pts = np.asarray(points, dtype=np.float64)
     k = int(min(k, len(pts)))
     tree = cKDTree(pts) if tree is None else tree
@@ -255,12 +258,11 @@ def cloud_pairs(
         max_variation: samples whose neighbourhood's surface variation is above this (edges, corners,
             noise: their normals are not a surface's) are not used.
     """
+    _check_pair_limits(max_width, min_width, mu)
     pts = np.asarray(points, dtype=np.float64)
     part = np.asarray(part_points, dtype=np.float64)
     if len(part) == 0 or len(pts) < 3:
         return ContactPairs(*(np.zeros((0, 3)) for _ in range(4)))
-    from scipy.spatial import cKDTree
-
     tree = cKDTree(pts)
     picks = rng.choice(len(part), size=min(int(n_samples), len(part)), replace=False)
     p = part[picks]
@@ -281,7 +283,7 @@ def cloud_pairs(
             ahead, behind = _crossings(ti[ti > 0], gap), _crossings(-ti[ti < 0], gap)
             odd_ahead, odd_behind = len(ahead) % 2 == 1, len(behind) % 2 == 1
             if odd_ahead == odd_behind:
-                continue  # the parities disagree: the line leaves the cloud through a gap
+                continue  # both sides odd or both even: the line slips through a gap in the cloud
             d, first = (nc[i], ahead) if odd_ahead else (-nc[i], behind)
             w = float(first[0])
             if not (min_width <= w <= max_width):
