@@ -149,8 +149,6 @@ class GraspRegionEnv(gymnasium.Env):
         self._scenes: dict = {}
         self._protocol = None
         self._model = self._object = self._task = None
-        self._last = None
-        self._closed = False
 
     # --- helpers ---------------------------------------------------------------------------------------
 
@@ -213,7 +211,6 @@ class GraspRegionEnv(gymnasium.Env):
         self._task = self.tasks[int(rng.integers(len(self.tasks)))]
         points = sense(self._object.source, self.sensor, self.n_points, int(rng.integers(2**31)))
         self._model = perceive(points, rng=np.random.default_rng(int(rng.integers(2**31))))
-        self._last = None
         obs, parts = self._observation()
         info = {
             "object": self._object.name,
@@ -261,7 +258,6 @@ class GraspRegionEnv(gymnasium.Env):
             if self._object.parts_known:
                 on_part, _ = _task_part(self._object, self._ctx_like(), self._task, g.pose)
             reward = 1.0 if trial.task_success and (on_part is None or on_part) else 0.0
-            self._last = g
         reason = "" if g is not None else (attempt.reason or f"no {_grasp_types()[gtype]} grasp on this part")
         info = self._step_info(part, _grasp_types()[gtype], g, reason, trial, on_part, False)
         info["is_success"] = reward == 1.0
@@ -304,7 +300,6 @@ class GraspRegionEnv(gymnasium.Env):
 
     def close(self):
         self._scenes.clear()
-        self._closed = True
 
     def __getstate__(self) -> dict:
         # compiled MuJoCo scenes and the hand model are rebuilt where the copy lands
