@@ -256,17 +256,20 @@ def depth_camera(
     frames = render_depth(source, poses, width=width, height=height, fovy=fovy, table=table)
     if not (frames.part >= 0).any():
         raise InputError("no camera sees the object: check the camera poses (cameras look along their -z)")
-    points, labels = _back_project(frames, noise, rng)
-    return PointCloud(points=points, labels=labels if face_labels is not None else None, sensor="depth")
+    points, labels, origins = _back_project(frames, noise, rng)
+    return PointCloud(
+        points=points, labels=labels if face_labels is not None else None, sensor="depth", origins=origins
+    )
 
 
 def _back_project(frames: DepthFrames, noise: DepthNoise | None, rng: np.random.Generator):
-    """Object-frame points (N, 3) and part labels (N,) of every object pixel, with noise."""
+    """Object-frame points (N, 3), part labels (N,) and camera centres (N, 3) of every object pixel,
+    with noise."""
     _, height, width = frames.depth.shape
     rows, cols = np.mgrid[0:height, 0:width]
     u = (cols + 0.5 - width / 2.0) / frames.focal_px  # right, per metre of depth
     w = (height / 2.0 - rows - 0.5) / frames.focal_px  # up, per metre of depth
-    out_points, out_labels = [], []
+    out_points, out_labels, out_origins = [], [], []
     for depth, part, pose in zip(frames.depth, frames.part, frames.poses, strict=True):
         seen = part >= 0
         z = depth[seen].astype(np.float64)
@@ -282,7 +285,12 @@ def _back_project(frames: DepthFrames, noise: DepthNoise | None, rng: np.random.
         cam = np.column_stack([x, y, -z])
         out_points.append(cam @ pose[:3, :3].T + pose[:3, 3])
         out_labels.append(part[seen])
-    return np.concatenate(out_points), np.concatenate(out_labels).astype(np.int64)
+        out_origins.append(np.broadcast_to(pose[:3, 3], (len(z), 3)))
+    return (
+        np.concatenate(out_points),
+        np.concatenate(out_labels).astype(np.int64),
+        np.concatenate(out_origins).astype(np.float64),
+    )
 
 
 def _build_model(mesh, face_labels, poses, width, height, fovy, table) -> mujoco.MjModel:

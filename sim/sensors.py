@@ -42,11 +42,14 @@ class PointCloud:
         labels: (N,) int64 part index into ``DailyObject.parts`` of the surface point each sample was
             taken from, or None when the source had no parts (a plain mesh).
         sensor: name of the sensor model that produced it.
+        origins: (N, 3) float64 position of the sensor that saw each point (a depth camera's centre),
+            metres, object frame; None when the sensor has no single viewpoint per point.
     """
 
     points: np.ndarray
     labels: np.ndarray | None
     sensor: str
+    origins: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.points)

@@ -370,6 +370,7 @@ def plan(
     mu: float | None = None,
     options: SynthesisOptions = SynthesisOptions(),
     rank: RankOptions = RankOptions(),
+    origins=None,
 ) -> GraspPlan:
     """Plan grasps for a task on an object seen as points.
 
@@ -384,6 +385,8 @@ def plan(
         support_z: height of the support plane, m (default: the lowest point of the cloud).
         mu: friction coefficient for the quality (default: the gripper's pad friction).
         options, rank: synthesis and ranking settings.
+        origins: the sensor position of each point, (N, 3) or (3,) (a depth camera's centre; see
+            ``planner.perceive``), or None.
 
     Returns:
         The :class:`GraspPlan`; poses are in the frame of ``points``.
@@ -404,7 +407,7 @@ def plan(
     perceive_rng, synth_rng = gen.spawn(2)
     t0 = time.perf_counter()
     if model is None:
-        model = perceive(points, rng=perceive_rng)
+        model = perceive(points, rng=perceive_rng, origins=origins)
     t1 = time.perf_counter()
     posterior = part_posterior(model, task, kb)
     t2 = time.perf_counter()

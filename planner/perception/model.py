@@ -96,6 +96,7 @@ class ObjectModel:
         k: number of parts.
         segmentation: name of the segmentation mode used.
         timings_ms: wall time per stage, milliseconds.
+        origins: (N, 3) the sensor position that saw each point (``perceive(..., origins=)``), or None.
     """
 
     parts: list[Part]
@@ -104,6 +105,7 @@ class ObjectModel:
     grid: object
     segmentation: str
     timings_ms: dict = field(default_factory=dict)
+    origins: np.ndarray | None = None
 
     @property
     def k(self) -> int:

@@ -57,6 +57,7 @@ def perceive(
     sigma: float = 0.003,
     resolution: float = 0.005,
     deform: str | None = None,
+    origins=None,
 ) -> ObjectModel:
     """Perceive an object: occupancy grid (§3.1), parts (§3.2), a superquadric and primitive per part (§3.3).
 
@@ -72,6 +73,10 @@ def perceive(
             "none" on the largest, so that handles can come out bent (the paper's bent cylinder)
             while the body's fit stays cheap; a part whose score test warrants a deformation costs
             ~10 ms more.
+        origins: where the sensor was when it saw the points (a depth camera's centre): (N, 3), one per
+            point, or (3,) for all; metres, the frame of ``points``. The space between a sensor and
+            each of its points was seen empty, and a fit may not put surface there (see
+            :func:`_free_space_cut`). None (laser, in-hand, unknown): no such evidence.
 
     Returns:
         The :class:`ObjectModel`, parts ordered by point count, largest first.
@@ -80,6 +85,7 @@ def perceive(
         PointCloudError, UnitsError: the cloud is not usable (see ``as_points``).
     """
     pts = as_points(points, min_points=MIN_POINTS)
+    origins = as_origins(origins, len(pts))
     gen = np.random.default_rng(rng)
     seg_rng, fit_rng = gen.spawn(2)
     timings = {}
@@ -135,8 +141,37 @@ def perceive(
     ]
     timings["total"] = 1000 * (time.perf_counter() - t0)
     return ObjectModel(
-        parts=parts, labels=relabel, points=pts, grid=grid, segmentation=seg.mode, timings_ms=timings
+        parts=parts,
+        labels=relabel,
+        points=pts,
+        grid=grid,
+        segmentation=seg.mode,
+        timings_ms=timings,
+        origins=origins,
     )
+
+
+def as_origins(origins, n: int) -> np.ndarray | None:
+    """``origins`` (None, (3,) or (n, 3)) as an (n, 3) float64 array, or None.
+
+    Raises:
+        PointCloudError: another shape, or NaN/inf.
+    """
+    if origins is None:
+        return None
+    from planner.errors import PointCloudError
+
+    try:
+        arr = np.asarray(origins, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PointCloudError("origins must be numeric: (3,) or (N, 3) sensor positions, metres") from None
+    if arr.shape == (3,):
+        arr = np.broadcast_to(arr, (n, 3))
+    if arr.shape != (n, 3):
+        raise PointCloudError(f"origins must have shape (3,) or ({n}, 3), one per point; got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise PointCloudError("origins has NaN or inf coordinates")
+    return np.ascontiguousarray(arr)
 
 
 def _outside(points: np.ndarray, body) -> np.ndarray:
