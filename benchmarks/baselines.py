@@ -40,6 +40,7 @@ class PlanningCase:
         task: place, lift or pour. spec: the gripper. knowledge: a ``planner.KnowledgeBase``.
         points: (N, 3) the sensed cloud, mesh frame, m.
         mesh: the true mesh (only the ``antipodal-mesh`` baseline looks at it).
+        origins: (N, 3) the sensor centre of each point (a depth camera's), or None.
     """
 
     task: str
@@ -47,6 +48,7 @@ class PlanningCase:
     knowledge: object
     points: np.ndarray
     mesh: trimesh.Trimesh
+    origins: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -80,7 +82,9 @@ class PlannerOutput:
 
 def _geongrasp(case: PlanningCase, rng: np.random.Generator, top_k: int) -> PlannerOutput:
     t0 = time.perf_counter()
-    result = plan(case.points, case.task, case.knowledge, case.spec, rng=rng, top_k=top_k)
+    result = plan(
+        case.points, case.task, case.knowledge, case.spec, rng=rng, top_k=top_k, origins=case.origins
+    )
     ms = 1e3 * (time.perf_counter() - t0)
     grasps = tuple(
         PlannedGrasp(g.pose, g.epsilon, g.score, g.grasp_type, g.part, g.contacts) for g in result.grasps

@@ -63,7 +63,8 @@ class BenchSettings:
     Attributes:
         objects: object sets (``daily`` or mesh folders). tasks, hands, planners: names.
         trials: trial indices per (object, task, hand, planner). seed: the run's seed.
-        sensor, n_points: how objects are seen. kb: knowledge base path (None: the shipped one).
+        sensor, n_points: how objects are seen; views: depth cameras on the orbit (``depth`` only).
+        kb: knowledge base path (None: the shipped one).
         timeout_s: a trial running longer is recorded as an error.
         only: keep only the objects of these names (empty: all of each set).
     """
@@ -79,6 +80,7 @@ class BenchSettings:
     kb: str | None = None
     timeout_s: float = 300.0
     only: tuple[str, ...] = ()
+    views: int = 1
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -93,9 +95,9 @@ class BenchSettings:
 
     def validate(self) -> None:
         from benchmarks.baselines import PLANNERS
+        from benchmarks.cli import sensor_names
         from planner.learning.demonstrations import TASKS
         from sim.hands import HANDS
-        from sim.sensors import SENSORS
 
         def check(kind, names, known):
             if not names:
@@ -107,7 +109,15 @@ class BenchSettings:
         check("task", self.tasks, TASKS)
         check("hand", self.hands, HANDS)
         check("planner", self.planners, tuple(PLANNERS))
-        check("sensor", (self.sensor,), tuple(SENSORS))
+        check("sensor", (self.sensor,), sensor_names())
+        if isinstance(self.views, bool) or not isinstance(self.views, int) or self.views < 1:
+            raise BenchError(
+                f"--views must be an integer >= 1 (depth cameras on the orbit); got {self.views!r}"
+            )
+        if self.views != 1 and self.sensor != "depth":
+            raise BenchError(
+                f"--views is the number of depth cameras: it needs --sensor depth (got {self.sensor})"
+            )
         if not self.objects:
             raise BenchError("no object set given")
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
@@ -170,12 +180,12 @@ def _on_alarm(signum, frame):  # pragma: no cover - runs in a signal handler
 
 
 def _context(settings: BenchSettings, hand: str):
-    key = ("ctx", hand, settings.seed, settings.sensor, settings.n_points, settings.kb)
+    key = ("ctx", hand, settings.seed, settings.sensor, settings.n_points, settings.views, settings.kb)
     if key not in _STATE:
         from benchmarks.bench_grasp import context
 
         ctx = context(hand, settings.seed, settings.sensor, settings.kb)
-        ctx.n_points = settings.n_points
+        ctx.n_points, ctx.views = settings.n_points, settings.views
         _warm_up(ctx)
         _STATE[key] = ctx
     return _STATE[key]
@@ -558,7 +568,9 @@ def write_summary(out: Path, doc: dict, rows, settings: BenchSettings, objects, 
         "",
         f"{len(rows)} trials: objects {', '.join(settings.objects)}; tasks {', '.join(settings.tasks)}; "
         f"hands {', '.join(settings.hands)}; planners {', '.join(settings.planners)}; {settings.trials} "
-        f"trial(s) each; seed {settings.seed}; sensor {settings.sensor}. Rates with 95 % Wilson intervals; "
+        f"trial(s) each; seed {settings.seed}; sensor {settings.sensor}"
+        + (f" ({settings.views} views)" if settings.sensor == "depth" else "")
+        + ". Rates with 95 % Wilson intervals; "
         "task-correct only where the object's parts are known (built-in objects).",
         "",
         "## By planner, task and hand",
@@ -641,7 +653,7 @@ def _grasp_pictures(out: Path, settings: BenchSettings, objects, log) -> list[tu
     import matplotlib.pyplot as plt
 
     from benchmarks.figures import draw_plan
-    from benchmarks.runner import _cloud, key_seed, trial_key
+    from benchmarks.runner import _sensed, key_seed, trial_key
     from planner.grasping.plan import plan
 
     folder = out / "grasps"
@@ -652,9 +664,10 @@ def _grasp_pictures(out: Path, settings: BenchSettings, objects, log) -> list[tu
     for s in settings.objects:
         for obj in objects[s]:
             try:
-                points = _cloud(obj, ctx, 0)
+                cloud = _sensed(obj, ctx, 0)
+                points = cloud.points
                 rng = key_seed(ctx.run_seed, trial_key(obj.name, task, ctx.hand.name, "geongrasp", 0))
-                result = plan(points, task, ctx.knowledge, ctx.spec, rng=rng, top_k=1)
+                result = plan(points, task, ctx.knowledge, ctx.spec, rng=rng, top_k=1, origins=cloud.origins)
                 fig = plt.figure(figsize=(4, 4))
                 ax = fig.add_subplot(projection="3d")
                 g = result.grasps[0] if result.grasps else None

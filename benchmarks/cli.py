@@ -15,6 +15,7 @@ import json
 import os
 import sys
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -109,10 +110,28 @@ def _add_source_args(p: argparse.ArgumentParser, *, required: bool = True) -> No
     src.add_argument(
         "--object", help="built-in object: a daily category, e.g. mug, or a variant, e.g. mug_v3 (or mug/3)"
     )
+    src.add_argument(
+        "--depth", type=Path, action="append",
+        help="depth image: 16-bit PNG (depth_scale units, mm by default) or .npy (metres); with --camera. "
+        "Repeat both for several views whose camera files have poses in one frame",
+    )  # fmt: skip
+    p.add_argument(
+        "--camera", type=Path, action="append", help="camera JSON of a --depth image (K, size, pose)"
+    )
+    p.add_argument(
+        "--box", default=None,
+        help="with --depth: keep the points in this box 'x0 y0 z0 x1 y1 z1' (m, the camera pose's frame) "
+        "instead of the largest cluster above the table",
+    )  # fmt: skip
     p.add_argument("--sensor", default="laser", help="sensor for --mesh/--object: laser, inhand or depth")
     p.add_argument(
         "--n-points", type=int, default=5000, help="points to sample with the sensor (default 5000)"
     )
+    p.add_argument(
+        "--views", type=int, default=None,
+        help="depth cameras on an orbit for --sensor depth, the first at an azimuth drawn from --seed "
+        "(default 1)",
+    )  # fmt: skip
 
 
 def parse_object_name(name: str):
@@ -124,7 +143,10 @@ def parse_object_name(name: str):
 
 
 def load_source(args) -> tuple[object | None, np.ndarray | None]:
-    """Resolve --mesh / --object / --points to (mesh-like source or None, points or None)."""
+    """Resolve --mesh / --object / --points to (mesh-like source or None, points or None); None, None
+    for --depth (see :func:`source_cloud`)."""
+    if getattr(args, "depth", None) is not None:
+        return None, None
     if args.points is not None:
         from planner.perception.points import read_points
 
@@ -136,26 +158,148 @@ def load_source(args) -> tuple[object | None, np.ndarray | None]:
     return load_mesh(args.mesh), None
 
 
-def sense(source, sensor: str, n_points: int, seed: int) -> np.ndarray:
-    """Sample a point cloud of ``source`` (a DailyObject or a trimesh) with the named sensor."""
+def sensor_names() -> tuple[str, ...]:
+    """The simulated sensors: ``sim.sensors.SENSORS`` and the depth camera."""
+    from sim.sensors import SENSORS
+
+    return (*SENSORS, "depth")
+
+
+def depth_views(seed: int) -> tuple[float, np.random.Generator]:
+    """The first orbit camera's azimuth (degrees) drawn from ``seed``, and the generator of the noise."""
+    rng = np.random.default_rng(seed)
+    return float(rng.uniform(0.0, 360.0)), rng
+
+
+def check_views(views, sensor: str) -> int:
+    """``views`` (None: 1) as an int; InputError below 1, or other than 1 for a sensor without views."""
+    if views is None:
+        return 1
+    if isinstance(views, bool) or not isinstance(views, (int, np.integer)) or views < 1:
+        raise InputError(f"--views must be an integer >= 1 (depth cameras on the orbit); got {views!r}")
+    if sensor != "depth" and views != 1:
+        raise InputError(f"--views is the number of depth cameras: it needs --sensor depth (got {sensor})")
+    return int(views)
+
+
+def sense_cloud(source, sensor: str, n_points: int, seed: int, views: int = 1):
+    """A ``sim.sensors.PointCloud`` of ``source`` (a DailyObject or a trimesh) seen by the named sensor
+    (``views`` depth cameras on the orbit, the first at an azimuth drawn from ``seed``); its
+    ``origins`` are the camera centres (None for the other sensors)."""
     if n_points < 1:
         raise InputError(f"--n-points must be positive; got {n_points}")
+    names = sensor_names()
+    if sensor not in names:
+        raise InputError(f"unknown sensor {sensor!r}; choose from {', '.join(sorted(names))}")
+    views = check_views(views, sensor)
     if sensor == "depth":
         from sim.camera import depth_camera
 
-        return depth_camera(source, rng=seed).points
+        azimuth, rng = depth_views(seed)
+        return depth_camera(source, views=views, azimuth=azimuth, rng=rng)
     from sim.sensors import SENSORS
 
-    if sensor not in SENSORS:
-        raise InputError(f"unknown sensor {sensor!r}; choose from {', '.join(sorted(SENSORS) + ['depth'])}")
-    return SENSORS[sensor](source, n_points, rng=seed).points
+    return SENSORS[sensor](source, n_points, rng=seed)
+
+
+def sense(source, sensor: str, n_points: int, seed: int, views: int = 1) -> np.ndarray:
+    """The (N, 3) points of :func:`sense_cloud`."""
+    return sense_cloud(source, sensor, n_points, seed, views).points
+
+
+@dataclass(frozen=True, eq=False)
+class Cloud:
+    """What a command perceives: points (N, 3) m; origins (N, 3) the sensor centre of each point, or
+    None; depth: the ``planner.perception.depth.DepthCloud`` of a --depth source (its frame and
+    table), else None."""
+
+    points: np.ndarray
+    origins: np.ndarray | None = None
+    depth: object = None
+
+    @property
+    def support_z(self) -> float | None:
+        return None if self.depth is None else self.depth.support_z
+
+
+def _parse_box(text: str) -> np.ndarray:
+    try:
+        values = np.array([float(f) for f in text.replace(",", " ").split()])
+    except ValueError:
+        values = np.zeros(0)
+    if values.shape != (6,) or not np.isfinite(values).all():
+        raise InputError(f"--box must be 6 numbers 'x0 y0 z0 x1 y1 z1' (metres); got {text!r}")
+    return values.reshape(2, 3)
+
+
+def source_cloud(args) -> tuple[object | None, Cloud]:
+    """The source (a mesh-like object, or None for --points / --depth) and the cloud to perceive."""
+    depth, cameras = getattr(args, "depth", None), getattr(args, "camera", None)
+    if depth is None and (cameras or getattr(args, "box", None) is not None):
+        raise InputError("--camera and --box go with --depth FILE (a depth image)")
+    if depth is not None:
+        if args.views is not None:
+            raise InputError("--views is for the simulated depth camera (--sensor depth), not --depth images")
+        if not cameras:
+            raise InputError(
+                "--depth needs --camera FILE: the camera's intrinsics (JSON with width, height and K); "
+                "see the README's 'Depth images'"
+            )
+        from planner.perception.depth import load_depth_cloud
+
+        box = None if args.box is None else _parse_box(args.box)
+        dc = load_depth_cloud(depth, cameras, rng=args.seed, box=box)
+        return None, Cloud(dc.points, dc.origins, dc)
+    source, points = load_source(args)
+    if points is not None:
+        if args.views is not None:
+            raise InputError(
+                "--views is for the simulated depth camera (--sensor depth with --mesh/--object)"
+            )
+        return None, Cloud(points)
+    cloud = sense_cloud(source, args.sensor, args.n_points, args.seed, args.views)
+    return source, Cloud(cloud.points, cloud.origins)
 
 
 def source_points(args) -> np.ndarray:
-    source, points = load_source(args)
-    if points is None:
-        points = sense(source, args.sensor, args.n_points, args.seed)
-    return points
+    return source_cloud(args)[1].points
+
+
+def _superquadric_doc(sq, transform: np.ndarray) -> dict:
+    from dataclasses import replace
+
+    return replace(
+        sq,
+        rotation=transform[:3, :3] @ sq.rotation,
+        translation=transform[:3, :3] @ sq.translation + transform[:3, 3],
+    ).to_dict()
+
+
+def _frame_doc(cloud: Cloud) -> dict | None:
+    """What a --depth source did: readings, table, object, and the frame of the results."""
+    dc = cloud.depth
+    if dc is None:
+        return None
+    return {
+        "readings": dc.readings, "table_points": dc.table_points, "object_points": len(dc.points),
+        "levelled": dc.levelled, "transform": dc.transform.tolist(),
+        "plane": {"normal": dc.plane.normal.tolist(), "offset": dc.plane.offset},
+    }  # fmt: skip
+
+
+def _depth_text(cloud: Cloud) -> list[str]:
+    dc = cloud.depth
+    if dc is None:
+        return []
+    where = (
+        "the table is not level in the input frame: perceived levelled, results mapped back to it"
+        if dc.levelled
+        else "results in the camera pose's frame"
+    )
+    return [
+        f"depth: {dc.readings} readings, {dc.table_points} on the table removed, {len(dc.points)} object "
+        f"points; {where}"
+    ]
 
 
 # --------------------------------------------------------------------------------------- commands
@@ -164,10 +308,15 @@ def source_points(args) -> np.ndarray:
 def cmd_perceive(args) -> tuple[dict, str]:
     from planner.perception.perceive import perceive
 
-    points = source_points(args)
-    model = perceive(points, rng=args.seed, segmentation=args.segmentation)
+    _, cloud = source_cloud(args)
+    model = perceive(cloud.points, rng=args.seed, segmentation=args.segmentation, origins=cloud.origins)
     doc = model.to_dict()
-    lines = [f"{model.k} part(s), segmentation {model.segmentation}, {model.timings_ms['total']:.0f} ms"]
+    if cloud.depth is not None:
+        doc["depth"] = _frame_doc(cloud)
+        for entry, part in zip(doc["parts"], model.parts, strict=True):
+            entry["superquadric"] = _superquadric_doc(part.superquadric, cloud.depth.transform)
+    lines = _depth_text(cloud)
+    lines.append(f"{model.k} part(s), segmentation {model.segmentation}, {model.timings_ms['total']:.0f} ms")
     for part in model.parts:
         sq = part.superquadric
         lines.append(
@@ -377,7 +526,7 @@ def cmd_plan(args) -> tuple[dict, str]:
         raise InputError(f"unknown task {args.task!r}; accepted: {', '.join(TASKS)}")
     if args.top < 1:
         raise InputError(f"--top must be >= 1; got {args.top}")
-    if args.validate and args.points is not None:
+    if args.validate and (args.points is not None or args.depth is not None):
         raise InputError(
             "--validate executes the grasps in MuJoCo and needs the object: give --mesh or --object"
         )
@@ -388,12 +537,16 @@ def cmd_plan(args) -> tuple[dict, str]:
         )
     hand = load_hand(args.hand)
     spec = hand.gripper_spec()
-    source, points = load_source(args)
-    if points is None:
-        points = sense(source, args.sensor, args.n_points, args.seed)
-    result = plan(points, args.task, kb, spec, rng=args.seed, top_k=args.top)
+    source, cloud = source_cloud(args)
+    result = plan(
+        cloud.points, args.task, kb, spec, rng=args.seed, top_k=args.top, origins=cloud.origins,
+        support_z=cloud.support_z,
+    )  # fmt: skip
     doc = result.to_dict()
     doc["hand"] = hand.name
+    if cloud.depth is not None:
+        doc["depth"] = _frame_doc(cloud)
+        _grasps_to_input(doc, cloud.depth.transform)
     if args.validate:
         from sim.executor import run_trial
         from sim.scene import build_scene
@@ -406,7 +559,19 @@ def cmd_plan(args) -> tuple[dict, str]:
                 trial = run_trial(None, None, g.pose, args.task, args.seed, scene=scene)
                 doc["validation"].append(trial.to_dict())
                 progress(f"  grasp #{i + 1}: lifted={trial.lifted} task_success={trial.task_success}")
-    return doc, _plan_text(doc, args, hand.name)
+    return doc, "\n".join([*_depth_text(cloud), _plan_text(doc, args, hand.name)])
+
+
+def _grasps_to_input(doc: dict, transform: np.ndarray) -> None:
+    """Map a plan document's grasps (pose, contacts, normals) from the perception frame to the input's."""
+    from planner.perception.depth import transform_points, transform_poses
+
+    if np.allclose(transform, np.eye(4)):
+        return
+    for g in doc["grasps"]:
+        g["pose"] = np.round(transform_poses(np.asarray(g["pose"]), transform), 6).tolist()
+        g["contacts"] = np.round(transform_points(np.asarray(g["contacts"]), transform), 6).tolist()
+        g["normals"] = np.round(np.asarray(g["normals"]) @ transform[:3, :3].T, 6).tolist()
 
 
 def _add_plan(sub) -> None:
@@ -426,6 +591,47 @@ def _add_plan(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_plan)
+
+
+def cmd_camera(args) -> tuple[dict, str]:
+    from sim.camera import KINECT_NOISE, write_depth_images
+
+    views = check_views(args.views, "depth")
+    output_dir(args.out, "--out")
+    source, _ = load_source(args)
+    azimuth, rng = depth_views(args.seed)
+    noise = None if args.exact else KINECT_NOISE
+    files = write_depth_images(
+        args.out, source, views=views, width=args.width, height=args.height, azimuth=azimuth, noise=noise,
+        rng=rng,
+    )  # fmt: skip
+    doc = {"views": [{"depth": str(d), "camera": str(c)} for d, c in files], "out": str(args.out)}
+    lines = [f"wrote {d} and {c}" for d, c in files]
+    flags = " ".join(f"--depth {d} --camera {c}" for d, c in files)
+    lines.append(f"next: geongrasp perceive {flags}")
+    return doc, "\n".join(lines)
+
+
+def _add_camera(sub) -> None:
+    p = sub.add_parser(
+        "camera",
+        help="write what a simulated depth camera sees of an object on a table: 16-bit PNG (mm), camera JSON",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--mesh", type=Path, help="object mesh (OBJ/STL/PLY/GLB, metres)")
+    src.add_argument("--object", help="built-in object, e.g. mug or mug_v3 (or mug/3)")
+    p.set_defaults(points=None)
+    p.add_argument("--out", type=Path, required=True, help="folder for depth_V.png and camera_V.json")
+    p.add_argument(
+        "--views", type=int, default=None,
+        help="cameras on an orbit, the first at an azimuth drawn from --seed (default 1)",
+    )  # fmt: skip
+    p.add_argument("--width", type=int, default=320, help="image width, pixels")
+    p.add_argument("--height", type=int, default=240, help="image height, pixels")
+    p.add_argument("--exact", action="store_true", help="no sensor noise (Kinect v1 axial noise by default)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_camera)
 
 
 def cmd_demo(args) -> tuple[dict, str]:
@@ -481,7 +687,7 @@ def cmd_bench(args) -> tuple[dict, str]:
         objects=_names(args.objects), tasks=_names(args.tasks), hands=_names(args.hands),
         planners=_names(args.planners), trials=args.trials, seed=args.seed, sensor=args.sensor,
         n_points=args.n_points, kb=None if args.kb is None else str(args.kb), timeout_s=args.timeout,
-        only=_names(args.only or ""),
+        only=_names(args.only or ""), views=1 if args.views is None else args.views,
     )  # fmt: skip
     doc = run_bench(
         settings, args.out, workers=args.workers, backend=args.backend, resume=args.resume,
@@ -540,6 +746,10 @@ def _add_bench(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="the run's seed (every trial's seed derives from it)")
     p.add_argument("--sensor", default="laser", help="simulated sensor: laser, inhand or depth")
     p.add_argument("--n-points", type=int, default=5000, help="points per sensor cloud")
+    p.add_argument(
+        "--views", type=int, default=None,
+        help="depth cameras on the orbit with --sensor depth, the first at a seeded azimuth (default 1)",
+    )  # fmt: skip
     p.add_argument("--kb", type=Path, default=None, help="knowledge base (default: the shipped one)")
     p.add_argument("--workers", type=int, default=1, help="trials run at once")
     p.add_argument("--backend", default="process", choices=["process", "ray"], help="where trials run")
@@ -555,7 +765,7 @@ def _add_bench(sub) -> None:
     p.set_defaults(func=cmd_bench)
 
 
-COMMANDS = [_add_demo, _add_perceive, _add_demos, _add_learn, _add_plan, _add_trial, _add_bench]
+COMMANDS = [_add_demo, _add_perceive, _add_demos, _add_learn, _add_plan, _add_trial, _add_camera, _add_bench]
 
 
 class _Help(argparse.HelpFormatter):

@@ -42,7 +42,8 @@ class RunContext:
     Attributes:
         hand: the ``sim.hands.Hand``; spec: its gripper spec. knowledge: the knowledge base.
         protocol: the demonstration protocol (which part is preferred per task).
-        sensor, n_points: how objects are seen. run_seed: the run's seed.
+        sensor, n_points: how objects are seen; views: depth cameras (``depth`` only).
+        run_seed: the run's seed.
         scenes: cache of built scenes per object name.
     """
 
@@ -52,6 +53,7 @@ class RunContext:
     protocol: object
     sensor: str = "laser"
     n_points: int = 5000
+    views: int = 1
     run_seed: int = 0
     scenes: dict = field(default_factory=dict)
 
@@ -63,11 +65,16 @@ class RunContext:
         return self.scenes[obj.name]
 
 
-def _cloud(obj: BenchObject, ctx: RunContext, seed: int) -> np.ndarray:
-    from benchmarks.cli import sense
+def _sensed(obj: BenchObject, ctx: RunContext, seed: int):
+    """The trial's ``sim.sensors.PointCloud`` (points and, from a depth camera, their origins)."""
+    from benchmarks.cli import sense_cloud
 
     rng = key_seed(ctx.run_seed, "cloud", obj.name, seed)
-    return sense(obj.source, ctx.sensor, ctx.n_points, int(rng.integers(2**31)))
+    return sense_cloud(obj.source, ctx.sensor, ctx.n_points, int(rng.integers(2**31)), ctx.views)
+
+
+def _cloud(obj: BenchObject, ctx: RunContext, seed: int) -> np.ndarray:
+    return _sensed(obj, ctx, seed).points
 
 
 def jaw_mesh_contacts(
@@ -140,8 +147,9 @@ def run_trial_row(
         "object": obj.name, "task": task, "hand": ctx.hand.name, "planner": planner, "seed": int(seed),
         "trial": trial_key(obj.name, task, ctx.hand.name, planner, seed),
     }  # fmt: skip
-    points = _cloud(obj, ctx, seed)
-    case = PlanningCase(task, ctx.spec, ctx.knowledge, points, obj.mesh)
+    cloud = _sensed(obj, ctx, seed)
+    points = cloud.points
+    case = PlanningCase(task, ctx.spec, ctx.knowledge, points, obj.mesh, cloud.origins)
     out = get_planner(planner)(case, key_seed(ctx.run_seed, row["trial"]), 1)
     if on_plan is not None:
         on_plan(out, points)

@@ -49,6 +49,8 @@ __all__ = [
     "GraspPlan",
     "Grasp",
     "epsilon_quality",
+    "CameraInfo",
+    "load_depth_cloud",
 ]
 
 # Heavier modules load on first use so that `import planner` stays cheap.
@@ -71,6 +73,8 @@ _LAZY = {
     "GraspPlan": "planner.grasping.plan",
     "Grasp": "planner.grasping.plan",
     "epsilon_quality": "planner.grasping.quality",
+    "CameraInfo": "planner.perception.depth",
+    "load_depth_cloud": "planner.perception.depth",
 }
 
 

@@ -19,11 +19,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from collections.abc import Sequence  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from planner.errors import InputError, MeshError, SimulationError  # noqa: E402
+from planner.perception.depth import CameraInfo, write_depth_png  # noqa: E402
 from sim.sensors import PointCloud, as_rng, scan_surface  # noqa: E402
 
 __all__ = [
@@ -34,6 +36,9 @@ __all__ = [
     "orbit_poses",
     "render_depth",
     "depth_camera",
+    "camera_info",
+    "depth_images",
+    "write_depth_images",
 ]
 
 #: Clipping planes of the depth render, metres.
@@ -73,7 +78,8 @@ class DepthFrames:
     """Noise-free depth renders of an object.
 
     Attributes:
-        depth: (V, H, W) float32 depth along each camera's optical axis, metres (NaN off the object).
+        depth: (V, H, W) float32 depth along each camera's optical axis, metres (NaN off the object,
+            or off the object and the table when rendered with ``keep_table``).
         part: (V, H, W) int, index of the part seen at each pixel (-1 for background and table).
         poses: (V, 4, 4) camera-to-object transforms (OpenGL convention: the camera looks along its
             -z axis, +y is image up), metres.
@@ -149,6 +155,7 @@ def render_depth(
     height: int = 240,
     fovy: float = 45.0,
     table: bool = True,
+    keep_table: bool = False,
 ) -> DepthFrames:
     """Render noise-free depth and part-id images of an object from the given camera poses.
 
@@ -157,7 +164,9 @@ def render_depth(
         poses: (V, 4, 4) camera-to-object transforms (see :func:`look_at`).
         width, height: image size, pixels.
         fovy: vertical field of view, degrees.
-        table: put a table plane under the object (it occludes the bottom; its pixels are dropped).
+        table: put a table plane under the object (it occludes the bottom).
+        keep_table: keep the table's depth (as a real camera sees it); by default its pixels are NaN
+            like the background. The table's pixels have part -1 either way.
 
     Raises:
         SimulationError: offscreen rendering is unavailable (set ``MUJOCO_GL=egl``).
@@ -193,9 +202,12 @@ def render_depth(
             renderer.disable_segmentation_rendering()
             is_geom = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] >= 0)
             part[v] = np.where(is_geom, part_of_geom[np.clip(seg[..., 0], 0, None)], -1)
+            if keep_table:
+                depth[v][~is_geom] = np.nan
     finally:
         renderer.close()
-    depth[part < 0] = np.nan
+    if not keep_table:
+        depth[part < 0] = np.nan
     focal = 0.5 * height / np.tan(np.deg2rad(fovy) / 2.0)
     return DepthFrames(depth=depth, part=part, poses=poses, focal_px=float(focal))
 
@@ -239,20 +251,7 @@ def depth_camera(
     """
     rng = as_rng(rng)
     mesh, face_labels = scan_surface(source)
-    if isinstance(views, (int, np.integer)) and not isinstance(views, bool):
-        if views < 1:
-            raise InputError(f"views must be >= 1 or a (V, 4, 4) array of camera poses; got {views}")
-        if not 0.0 < distance <= 10.0:
-            raise InputError(f"distance must be in (0, 10] metres; got {distance}")
-        poses = orbit_poses(
-            int(views),
-            mesh.bounds.mean(axis=0),
-            distance=distance,
-            elevation=elevation,
-            azimuth=azimuth,
-        )
-    else:
-        poses = _check_poses(views)
+    poses = _view_poses(mesh, views, distance, elevation, azimuth)
     frames = render_depth(source, poses, width=width, height=height, fovy=fovy, table=table)
     if not (frames.part >= 0).any():
         raise InputError("no camera sees the object: check the camera poses (cameras look along their -z)")
@@ -260,6 +259,107 @@ def depth_camera(
     return PointCloud(
         points=points, labels=labels if face_labels is not None else None, sensor="depth", origins=origins
     )
+
+
+def _view_poses(mesh, views, distance: float, elevation: float, azimuth: float) -> np.ndarray:
+    """(V, 4, 4) camera-to-object poses: ``views`` cameras on the orbit about the mesh's bounding-box
+    centre, or the explicit poses given."""
+    if isinstance(views, (int, np.integer)) and not isinstance(views, bool):
+        if views < 1:
+            raise InputError(f"views must be >= 1 or a (V, 4, 4) array of camera poses; got {views}")
+        if not 0.0 < distance <= 10.0:
+            raise InputError(f"distance must be in (0, 10] metres; got {distance}")
+        return orbit_poses(
+            int(views), mesh.bounds.mean(axis=0), distance=distance, elevation=elevation, azimuth=azimuth
+        )
+    return _check_poses(views)
+
+
+def camera_info(frames: DepthFrames, *, depth_scale: float = 0.001) -> list[CameraInfo]:
+    """Each view's camera as an RGB-D driver describes it: intrinsics in pixels (OpenCV: the top-left
+    pixel's centre at (0, 0)) and the pose camera-to-object in the OpenCV convention (x right, y down,
+    z forward)."""
+    _, height, width = frames.depth.shape
+    out = []
+    for pose in frames.poses:
+        cv = pose.copy()
+        cv[:3, :3] = pose[:3, :3] @ np.diag([1.0, -1.0, -1.0])
+        out.append(
+            CameraInfo(
+                width=width,
+                height=height,
+                fx=frames.focal_px,
+                fy=frames.focal_px,
+                cx=width / 2.0 - 0.5,
+                cy=height / 2.0 - 0.5,
+                depth_scale=depth_scale,
+                pose=cv,
+                convention="opencv",
+            )  # fmt: skip
+        )
+    return out
+
+
+def depth_images(
+    source,
+    *,
+    views: int | Sequence[np.ndarray] | np.ndarray = 1,
+    width: int = 320,
+    height: int = 240,
+    fovy: float = 45.0,
+    distance: float = 0.6,
+    elevation: float = 30.0,
+    azimuth: float = 0.0,
+    noise: DepthNoise | None = KINECT_NOISE,
+    rng,
+) -> tuple[np.ndarray, list[CameraInfo]]:
+    """What a depth camera's driver gives of an object standing on a table: depth images with the table
+    in them, and each camera's intrinsics and pose.
+
+    The arguments are :func:`depth_camera`'s. A depth image holds only depth, so of the noise model
+    only the axial part (and the disparity quantisation) applies, per pixel.
+
+    Returns:
+        depth (V, height, width) float64 metres along each optical axis, NaN where nothing was hit;
+        and the cameras (:func:`camera_info`), poses in the object frame.
+    """
+    rng = as_rng(rng)
+    mesh, _ = scan_surface(source)
+    poses = _view_poses(mesh, views, distance, elevation, azimuth)
+    frames = render_depth(source, poses, width=width, height=height, fovy=fovy, table=True, keep_table=True)
+    depth = frames.depth.astype(np.float64)
+    if noise is not None:
+        seen = np.isfinite(depth)
+        z = depth[seen]
+        z = z + rng.normal(size=z.shape) * noise.axial_sigma(z)
+        if noise.disparity_step_per_m > 0:
+            step = noise.disparity_step_per_m
+            z = 1.0 / (np.round(1.0 / (z * step)) * step)
+        depth[seen] = z
+    return depth, camera_info(frames)
+
+
+def write_depth_images(folder, source, *, rng, **options) -> list[tuple[Path, Path]]:
+    """Write :func:`depth_images` as a driver would: per view ``depth_V.png`` (16-bit, millimetres,
+    0 = no reading) and ``camera_V.json`` (:meth:`planner.perception.depth.CameraInfo.to_json`).
+
+    Args:
+        folder: where to write (made if missing).
+        source, rng, options: as :func:`depth_images`.
+
+    Returns:
+        (png, json) paths per view.
+    """
+    depth, cameras = depth_images(source, rng=rng, **options)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for v, (image, cam) in enumerate(zip(depth, cameras, strict=True)):
+        png = write_depth_png(folder / f"depth_{v}.png", image, cam.depth_scale)
+        meta = folder / f"camera_{v}.json"
+        meta.write_text(cam.to_json())
+        out.append((png, meta))
+    return out
 
 
 def _back_project(frames: DepthFrames, noise: DepthNoise | None, rng: np.random.Generator):
