@@ -41,6 +41,7 @@ class PlanningCase:
         points: (N, 3) the sensed cloud, mesh frame, m.
         mesh: the true mesh (only the ``antipodal-mesh`` baseline looks at it).
         origins: (N, 3) the sensor centre of each point (a depth camera's), or None.
+        support_z: the table's height when the sensor saw it (a depth camera), or None.
     """
 
     task: str
@@ -49,6 +50,7 @@ class PlanningCase:
     points: np.ndarray
     mesh: trimesh.Trimesh
     origins: np.ndarray | None = None
+    support_z: float | None = None
 
 
 @dataclass(frozen=True)
@@ -83,7 +85,8 @@ class PlannerOutput:
 def _geongrasp(case: PlanningCase, rng: np.random.Generator, top_k: int) -> PlannerOutput:
     t0 = time.perf_counter()
     result = plan(
-        case.points, case.task, case.knowledge, case.spec, rng=rng, top_k=top_k, origins=case.origins
+        case.points, case.task, case.knowledge, case.spec, rng=rng, top_k=top_k, origins=case.origins,
+        support_z=case.support_z,
     )
     ms = 1e3 * (time.perf_counter() - t0)
     grasps = tuple(

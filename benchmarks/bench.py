@@ -667,7 +667,10 @@ def _grasp_pictures(out: Path, settings: BenchSettings, objects, log) -> list[tu
                 cloud = _sensed(obj, ctx, 0)
                 points = cloud.points
                 rng = key_seed(ctx.run_seed, trial_key(obj.name, task, ctx.hand.name, "geongrasp", 0))
-                result = plan(points, task, ctx.knowledge, ctx.spec, rng=rng, top_k=1, origins=cloud.origins)
+                result = plan(
+                    points, task, ctx.knowledge, ctx.spec, rng=rng, top_k=1, origins=cloud.origins,
+                    support_z=cloud.support_z,
+                )  # fmt: skip
                 fig = plt.figure(figsize=(4, 4))
                 ax = fig.add_subplot(projection="3d")
                 g = result.grasps[0] if result.grasps else None

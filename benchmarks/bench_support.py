@@ -1,15 +1,19 @@
 """Do the fitted superquadrics claim surface that is not there? Three figures per part on real meshes.
 
     OMP_NUM_THREADS=1 python -m benchmarks.bench_support [--objects ../shared/objects/object_sim]
-        [--sensors laser,inhand] [--seeds 3] [--json]
+        [--sensors laser,inhand,depth1,depth2] [--seeds 3] [--against points|truth] [--json]
 
-For every mesh, sensor and seed, the object is scanned (5,000 points) and perceived; each part's
-superquadric surface is sampled (2,000 area-uniform points) and measured against the cloud:
+For every mesh, sensor and seed, the object is scanned (5,000 points; ``depthV``: V depth cameras on
+an orbit at 30 degrees elevation, the first at an azimuth drawn from the seed, the object on a table)
+and perceived; each part's superquadric surface is sampled (2,000 area-uniform points) and measured
+against a reference: the cloud itself (``--against points``, issue "Perception, second pass") or the
+true mesh (``--against truth``, issue "Perception from depth cameras": its bounds, its convex hull and
+50,000 points of its surface):
 
-* *overshoot*: how far the surface reaches beyond the bounding box of the object's own points (mm, the
+* *overshoot*: how far the surface reaches beyond the bounding box of the reference (mm, the
   largest over the samples);
-* *outside*: the fraction of the samples more than 1 cm outside the convex hull of the points;
-* *unsupported*: the fraction of the samples farther than 1 cm from every point.
+* *outside*: the fraction of the samples more than 1 cm outside the convex hull of the reference;
+* *unsupported*: the fraction of the samples farther than 1 cm from every reference point.
 
 A cloud is *supported* when every part has overshoot <= 10 mm, outside <= 5 % and unsupported <= 40 %
 (loose on purpose: a closed superquadric over an open cup leaves its lid unsupported). Prints per
@@ -56,29 +60,62 @@ def _badness(f: dict) -> float:
     return max(f["overshoot_mm"] / OVERSHOOT_MM, f["outside"] / OUTSIDE, f["unsupported"] / UNSUPPORTED)
 
 
-def run(folder: Path, sensors, seeds, n_points: int = 5000, log=None) -> dict:
+def scan(source, sensor: str, seed: int, n_points: int = 5000):
+    """The cloud of ``source`` seen by ``sensor`` ("laser", "inhand" or "depthV") with ``seed``."""
+    from sim.sensors import SENSORS
+
+    if sensor.startswith("depth"):
+        from sim.camera import depth_camera
+
+        views = int(sensor[5:] or 1)
+        azimuth = float(np.random.default_rng(seed).uniform(0.0, 360.0))
+        return depth_camera(source, views=views, azimuth=azimuth, rng=seed)
+    return SENSORS[sensor](source, n_points, rng=seed)
+
+
+def _check_sensor(sensor: str) -> str:
+    from sim.sensors import SENSORS
+
+    if sensor in SENSORS or (
+        sensor.startswith("depth") and (sensor[5:] or "1").isdigit() and int(sensor[5:] or 1) >= 1
+    ):
+        return sensor
+    raise SystemExit(f"unknown sensor {sensor!r}: laser, inhand or depthV (V >= 1 views)")
+
+
+def run(folder: Path, sensors, seeds, n_points: int = 5000, log=None, against: str = "points") -> dict:
     from scipy.spatial import ConvexHull, cKDTree
 
     from benchmarks.object_sets import mesh_folder
     from planner.perception.perceive import perceive
-    from sim.sensors import SENSORS
 
     objects = mesh_folder(folder)
     rows = []
     for obj in objects:
+        truth = None
+        if against == "truth":
+            import trimesh
+
+            mesh = obj.source
+            ref = trimesh.sample.sample_surface(mesh, 50_000, seed=0)[0]
+            truth = (mesh.vertices, ConvexHull(mesh.vertices).equations, cKDTree(ref))
         for sensor in sensors:
             for seed in seeds:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    pts = SENSORS[sensor](obj.source, n_points, rng=seed).points
-                    model = perceive(pts, rng=seed)
-                hull, tree = ConvexHull(pts), cKDTree(pts)
+                    cloud = scan(obj.source, sensor, seed, n_points)
+                    pts = cloud.points
+                    model = perceive(pts, rng=seed, origins=cloud.origins, support_z=cloud.support_z)
+                if truth is None:
+                    ref_pts, hull_eq, tree = pts, ConvexHull(pts).equations, cKDTree(pts)
+                else:
+                    ref_pts, hull_eq, tree = truth
                 rng = np.random.default_rng(seed)
                 parts = [
                     {
                         "part": p.index,
                         "primitive": p.primitive,
-                        **part_figures(p.superquadric, pts, hull.equations, tree, rng),
+                        **part_figures(p.superquadric, ref_pts, hull_eq, tree, rng),
                     }  # fmt: skip
                     for p in model.parts
                 ]
@@ -102,15 +139,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--objects", type=Path, default=OBJECT_SIM)
     ap.add_argument("--sensors", default="laser,inhand")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--against", choices=("points", "truth"), default="points")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    sensors = [s for s in args.sensors.split(",") if s]
-    doc = run(args.objects, sensors, range(args.seeds), log=lambda m: print(m, file=sys.stderr, flush=True))
+    sensors = [_check_sensor(s) for s in args.sensors.split(",") if s]
+    doc = run(
+        args.objects,
+        sensors,
+        range(args.seeds),
+        log=lambda m: print(m, file=sys.stderr, flush=True),
+        against=args.against,
+    )
     if args.json:
         print(json.dumps(doc))
         return 0
     for sensor, s in doc["summary"].items():
-        print(f"{sensor}: {s['supported']:.3f} of {s['clouds']} clouds supported")
+        print(f"{sensor}: {s['supported']:.3f} of {s['clouds']} clouds supported (against {args.against})")
     print("worst part of each object (over seeds), the unsupported ones:")
     for sensor in sensors:
         worst: dict = {}

@@ -216,10 +216,12 @@ class Cloud:
     points: np.ndarray
     origins: np.ndarray | None = None
     depth: object = None
+    table_z: float | None = None
 
     @property
     def support_z(self) -> float | None:
-        return None if self.depth is None else self.depth.support_z
+        """The table's height: a depth image's plane, or the simulated camera's table."""
+        return self.table_z if self.depth is None else self.depth.support_z
 
 
 def _parse_box(text: str) -> np.ndarray:
@@ -258,7 +260,7 @@ def source_cloud(args) -> tuple[object | None, Cloud]:
             )
         return None, Cloud(points)
     cloud = sense_cloud(source, args.sensor, args.n_points, args.seed, args.views)
-    return source, Cloud(cloud.points, cloud.origins)
+    return source, Cloud(cloud.points, cloud.origins, table_z=cloud.support_z)
 
 
 def source_points(args) -> np.ndarray:
@@ -309,7 +311,13 @@ def cmd_perceive(args) -> tuple[dict, str]:
     from planner.perception.perceive import perceive
 
     _, cloud = source_cloud(args)
-    model = perceive(cloud.points, rng=args.seed, segmentation=args.segmentation, origins=cloud.origins)
+    model = perceive(
+        cloud.points,
+        rng=args.seed,
+        segmentation=args.segmentation,
+        origins=cloud.origins,
+        support_z=cloud.support_z,
+    )
     doc = model.to_dict()
     if cloud.depth is not None:
         doc["depth"] = _frame_doc(cloud)

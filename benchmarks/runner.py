@@ -149,7 +149,7 @@ def run_trial_row(
     }  # fmt: skip
     cloud = _sensed(obj, ctx, seed)
     points = cloud.points
-    case = PlanningCase(task, ctx.spec, ctx.knowledge, points, obj.mesh, cloud.origins)
+    case = PlanningCase(task, ctx.spec, ctx.knowledge, points, obj.mesh, cloud.origins, cloud.support_z)
     out = get_planner(planner)(case, key_seed(ctx.run_seed, row["trial"]), 1)
     if on_plan is not None:
         on_plan(out, points)

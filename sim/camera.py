@@ -257,7 +257,11 @@ def depth_camera(
         raise InputError("no camera sees the object: check the camera poses (cameras look along their -z)")
     points, labels, origins = _back_project(frames, noise, rng)
     return PointCloud(
-        points=points, labels=labels if face_labels is not None else None, sensor="depth", origins=origins
+        points=points,
+        labels=labels if face_labels is not None else None,
+        sensor="depth",
+        origins=origins,
+        support_z=float(mesh.bounds[0, 2]) if table else None,
     )
 
 

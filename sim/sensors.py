@@ -44,12 +44,15 @@ class PointCloud:
         sensor: name of the sensor model that produced it.
         origins: (N, 3) float64 position of the sensor that saw each point (a depth camera's centre),
             metres, object frame; None when the sensor has no single viewpoint per point.
+        support_z: height of the table the object stands on when the sensor saw one (a depth camera
+            sees the table around the object, as a real one does: ``perceive(..., support_z=)``).
     """
 
     points: np.ndarray
     labels: np.ndarray | None
     sensor: str
     origins: np.ndarray | None = None
+    support_z: float | None = None
 
     def __len__(self) -> int:
         return len(self.points)

@@ -64,7 +64,8 @@ class SynthesisOptions:
         from_points: where a part's superquadric gives no grasp, look for contact pairs on its points.
         contact_support: a contact farther than this from every observed point of the object is on a
             surface the superquadric claims and nothing showed (a fit reaching past the points): its
-            pair is dropped.
+            pair is dropped; with sensor origins (depth cameras) only where a camera saw through it,
+            since the back of a one-view object is unseen and a grasp's far contact lies there.
     """
 
     n_samples: int = 400

@@ -237,12 +237,19 @@ def _superquadric_pairs(model: ObjectModel, part_index: int, spec: GripperSpec, 
         return None, "every antipodal pair on this part has a contact inside another part of the object"
     tree = cKDTree(model.points)
     seen = np.max([tree.query(pairs.p)[0], tree.query(pairs.q)[0]], axis=0) <= options.contact_support
+    if model.origins is not None:
+        # cameras leave the back of an object unseen: a contact there is where the fit closes the
+        # shape, and stands unless a camera saw through it (planner.perception.evidence)
+        from planner.perception.evidence import Evidence
+
+        evidence = Evidence(model.points, model.origins)
+        seen |= (evidence.violation(pairs.p) == 0.0) & (evidence.violation(pairs.q) == 0.0)
     pairs = pairs.select(seen)
     if len(pairs) == 0:
         return None, (
             "every antipodal pair on this part has a contact more than "
             f"{1e3 * options.contact_support:.0f} mm from the points (the fitted surface reaches where "
-            "nothing was seen)"
+            "nothing was seen)" + (" or where a camera saw through it" if model.origins is not None else "")
         )
     return pairs, None
 
@@ -407,7 +414,7 @@ def plan(
     perceive_rng, synth_rng = gen.spawn(2)
     t0 = time.perf_counter()
     if model is None:
-        model = perceive(points, rng=perceive_rng, origins=origins)
+        model = perceive(points, rng=perceive_rng, origins=origins, support_z=support_z)
     t1 = time.perf_counter()
     posterior = part_posterior(model, task, kb)
     t2 = time.perf_counter()

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from planner.perception.evidence import Evidence, hold_to_evidence
 from planner.perception.fitting import _fit_many
 from planner.perception.model import ObjectModel, Part
 from planner.perception.occupancy import OccupancyGrid
@@ -58,6 +59,7 @@ def perceive(
     resolution: float = 0.005,
     deform: str | None = None,
     origins=None,
+    support_z: float | None = None,
 ) -> ObjectModel:
     """Perceive an object: occupancy grid (§3.1), parts (§3.2), a superquadric and primitive per part (§3.3).
 
@@ -76,7 +78,9 @@ def perceive(
         origins: where the sensor was when it saw the points (a depth camera's centre): (N, 3), one per
             point, or (3,) for all; metres, the frame of ``points``. The space between a sensor and
             each of its points was seen empty, and a fit may not put surface there (see
-            :func:`_free_space_cut`). None (laser, in-hand, unknown): no such evidence.
+            :mod:`planner.perception.evidence`). None (laser, in-hand, unknown): no such evidence.
+        support_z: height of the table under the object, m, when known (a depth image's plane); by
+            default a little below the lowest point. With ``origins``, no fit reaches below it.
 
     Returns:
         The :class:`ObjectModel`, parts ordered by point count, largest first.
@@ -122,6 +126,11 @@ def perceive(
         validated=True,
     )
     fits = [_within_reach(res.superquadric, p) for res, p in zip(results, fit_points, strict=True)]
+    evidence = Evidence(pts, origins, support_z=support_z)
+    fits = [
+        hold_to_evidence(sq, p, evidence, r)
+        for sq, p, r in zip(fits, fit_points, fit_rng.spawn(len(fits)), strict=True)
+    ]
     fit_errors = [res.median_abs_distance for res in results]
     timings["fit"] = 1000 * (time.perf_counter() - t2)
 

@@ -1,0 +1,99 @@
+"""The second side of the fit: surface the sensor saw through, or outside a full scan, is contradicted."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from planner.perception.evidence import MAX_CONTRADICTED, Evidence, hold_to_evidence
+from planner.perception.perceive import perceive
+from planner.perception.superquadric import Superquadric
+
+HALF = 0.04  # an 80 mm cube standing on the table (z from 0 to 80 mm)
+ORIGIN = np.array([0.45, 0.25, 0.35])  # a camera up and to one side: it sees three faces
+
+
+def _seen_cube(rng, n=4000, noise=0.001):
+    """Points of the faces of the cube that face ORIGIN (a convex box: exactly what a camera sees)."""
+    box = trimesh.creation.box(extents=[2 * HALF] * 3)
+    box.apply_translation([0.0, 0.0, HALF])
+    pts, faces = trimesh.sample.sample_surface(box, 4 * n, seed=int(rng.integers(1 << 31)))
+    facing = np.einsum("ij,ij->i", box.face_normals[faces], ORIGIN - pts) > 0
+    pts = pts[facing][:n]
+    return pts + rng.normal(scale=noise, size=pts.shape)
+
+
+def _true_cube():
+    return Superquadric([HALF] * 3, [0.1, 0.1], np.eye(3), [0.0, 0.0, HALF])
+
+
+def test_surface_in_front_of_what_a_camera_saw_or_beside_it_is_contradicted_and_behind_it_is_not():
+    pts = _seen_cube(np.random.default_rng(0))
+    ev = Evidence(pts, np.broadcast_to(ORIGIN, pts.shape))
+    top = np.array([0.0, 0.0, 2 * HALF])
+    probes = np.array(
+        [
+            top + [0.0, 0.0, 0.03],  # 30 mm above the seen top face: the camera saw through it
+            [0.0, 0.0, HALF],  # the cube's centre: behind the faces, never seen
+            [-HALF, -HALF, HALF],  # the hidden back edge: 57 mm from any point, but unseen
+            [0.0, -0.12, HALF],  # beside the cube, outside its silhouette
+            [0.0, 0.0, -0.03],  # under the table
+        ]
+    )
+    v = ev.violation(probes)
+    assert v[0] > 0.0 and v[3] > 0.0 and v[4] > 0.0
+    assert v[1] == 0.0 and v[2] == 0.0
+    assert ev.contradicted(_true_cube()) <= MAX_CONTRADICTED
+
+
+def test_a_fit_through_two_seen_faces_is_refitted_to_the_cube():
+    rng = np.random.default_rng(1)
+    pts = _seen_cube(rng)
+    ev = Evidence(pts, np.broadcast_to(ORIGIN, pts.shape))
+    # what the one-sided fit made of a seen cube: a box turned 45 degrees (a diamond section) whose
+    # corner sits in the seen corner and whose body reaches in front of the seen faces
+    turn = np.array(
+        [[np.cos(np.pi / 4), -np.sin(np.pi / 4), 0], [np.sin(np.pi / 4), np.cos(np.pi / 4), 0], [0, 0, 1]]
+    )
+    bad = Superquadric([0.06, 0.06, 0.05], [0.1, 1.0], turn, [0.03, 0.02, 0.05])
+    assert ev.contradicted(bad) > 0.2
+    held = hold_to_evidence(bad, pts, ev, np.random.default_rng(0))
+    assert ev.contradicted(held) <= MAX_CONTRADICTED
+    s = held.sample_surface(2000, np.random.default_rng(0))
+    beyond = np.maximum(np.maximum([-HALF, -HALF, 0.0] - s, s - [HALF, HALF, 2 * HALF]), 0.0)
+    assert np.linalg.norm(beyond, axis=1).max() < 0.010  # within 10 mm of the true cube's bounds
+
+
+def test_without_origins_a_fit_leaving_the_hull_of_a_full_scan_is_contradicted():
+    rng = np.random.default_rng(2)
+    true = Superquadric([0.02, 0.03, 0.05], [0.5, 0.5], np.eye(3), [0.0, 0.0, 0.05])
+    pts = true.sample_surface(3000, rng) + rng.normal(scale=0.001, size=(3000, 3))
+    ev = Evidence(pts)
+    assert ev.contradicted(true) <= MAX_CONTRADICTED
+    long = Superquadric([0.02, 0.03, 0.09], [0.5, 0.5], np.eye(3), [0.0, 0.0, 0.05])
+    assert ev.contradicted(long) > 0.3
+    held = hold_to_evidence(long, pts, ev, np.random.default_rng(0))
+    assert abs(held.scale[2] - 0.05) < 0.006 and ev.contradicted(held) <= MAX_CONTRADICTED
+    assert hold_to_evidence(true, pts, ev, np.random.default_rng(0)) is true  # nothing to hold
+
+
+def test_perceive_with_origins_holds_a_one_view_cube_and_is_seeded():
+    rng = np.random.default_rng(3)
+    pts = _seen_cube(rng)
+    a = perceive(pts, rng=0, origins=ORIGIN)
+    b = perceive(pts, rng=0, origins=ORIGIN)
+    for p, q in zip(a.parts, b.parts, strict=True):
+        np.testing.assert_allclose(p.superquadric.scale, q.superquadric.scale, atol=1e-9)
+    big = max(a.parts, key=lambda p: len(p.points)).superquadric
+    s = big.sample_surface(2000, np.random.default_rng(0))
+    beyond = np.maximum(np.maximum([-HALF, -HALF, 0.0] - s, s - [HALF, HALF, 2 * HALF]), 0.0)
+    assert np.linalg.norm(beyond, axis=1).max() < 0.010
+
+
+def test_origins_of_the_wrong_shape_are_refused():
+    from planner.errors import PointCloudError
+
+    pts = _seen_cube(np.random.default_rng(4), n=500)
+    with pytest.raises(PointCloudError, match="origins"):
+        perceive(pts, origins=np.zeros((10, 3)))
+    with pytest.raises(PointCloudError, match="NaN"):
+        perceive(pts, origins=[np.nan, 0.0, 0.0])
