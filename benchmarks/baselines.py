@@ -85,7 +85,13 @@ class PlannerOutput:
 def _geongrasp(case: PlanningCase, rng: np.random.Generator, top_k: int) -> PlannerOutput:
     t0 = time.perf_counter()
     result = plan(
-        case.points, case.task, case.knowledge, case.spec, rng=rng, top_k=top_k, origins=case.origins,
+        case.points,
+        case.task,
+        case.knowledge,
+        case.spec,
+        rng=rng,
+        top_k=top_k,
+        origins=case.origins,
         support_z=case.support_z,
     )
     ms = 1e3 * (time.perf_counter() - t0)
