@@ -1,6 +1,6 @@
 """Speed of whole perception (grid + segmentation + fits) on 5,000-point clouds of the daily set.
 
-    python -m benchmarks.bench_perception [--repeats 5] [--n-points 5000] [--sensor S] [--deform M]
+    python -m benchmarks.bench_perception [--repeats 5] [--n-points 5000] [--sensor S|depth] [--deform M]
         [--fit-passes 5] [--json]
 
 Prints per object the median wall time of ``planner.perceive`` over repeats and its stages, its median
@@ -48,12 +48,20 @@ def run(
 ) -> dict:
     rows = []
     for obj in object_set("daily"):
-        cloud = SENSORS[sensor](obj, n_points, rng=seed)
-        perceive(cloud.points, rng=seed, deform=deform)  # warm-up: imports, caches
+        if sensor == "depth":  # one Kinect-like view, its free space used (issue 15's one-view figure)
+            from sim.camera import depth_camera
+
+            cloud = depth_camera(
+                obj, views=1, azimuth=float(np.random.default_rng(seed).uniform(0, 360)), rng=seed
+            )
+        else:
+            cloud = SENSORS[sensor](obj, n_points, rng=seed)
+        kw = {"origins": cloud.origins, "support_z": cloud.support_z}
+        perceive(cloud.points, rng=seed, deform=deform, **kw)  # warm-up: imports, caches
         times, cpu, stages = [], [], []
         for r in range(repeats):
             t0, c0 = time.perf_counter(), time.process_time()
-            model = perceive(cloud.points, rng=seed + r, deform=deform)
+            model = perceive(cloud.points, rng=seed + r, deform=deform, **kw)
             times.append(1000 * (time.perf_counter() - t0))
             cpu.append(1000 * (time.process_time() - c0))
             stages.append(model.timings_ms)
@@ -90,7 +98,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--n-points", type=int, default=5000)
-    ap.add_argument("--sensor", default="laser", choices=sorted(SENSORS))
+    ap.add_argument("--sensor", default="laser", choices=sorted(SENSORS) + ["depth"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--deform", default=None, choices=["none", "taper", "bend", "auto"])
     ap.add_argument("--fit-passes", type=int, default=5, help="passes of the steady fit timing (0: off)")
@@ -100,10 +108,10 @@ def main() -> None:
     if args.json:
         print(json.dumps(res))
         return
-    print(
-        f"perceive on {res['n_points']} {res['sensor']} points, deform {res['deform']}, "
-        f"median of {res['repeats']} runs"
-    )
+    seen = f"{res['n_points']} {res['sensor']} points"
+    if res["sensor"] == "depth":
+        seen = "one depth view (320 x 240) of each object"
+    print(f"perceive on {seen}, deform {res['deform']}, median of {res['repeats']} runs")
     print(
         f"{'object':<16}{'k':>3}{'true':>5}{'total ms':>10}{'cpu ms':>8}{'grid':>8}{'seg':>8}{'fit':>8}"
         f"{'fit min':>9}"

@@ -97,3 +97,39 @@ def test_origins_of_the_wrong_shape_are_refused():
         perceive(pts, origins=np.zeros((10, 3)))
     with pytest.raises(PointCloudError, match="NaN"):
         perceive(pts, origins=[np.nan, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("with_views", [True, False])
+def test_the_refits_analytic_jacobian_matches_finite_differences(monkeypatch, with_views):
+    import scipy.optimize
+    from scipy.optimize._numdiff import approx_derivative
+
+    checked = []
+    real = scipy.optimize.least_squares
+
+    def spy(fun, x0, jac=None, **kw):
+        if callable(jac):
+            x = x0 + 0.01 * np.random.default_rng(len(checked)).normal(size=len(x0))
+            analytic, numeric = jac(x), approx_derivative(fun, x, method="3-point")
+            scale = np.maximum(np.linalg.norm(numeric, axis=0), 1e-9)
+            # rotation columns: the Jacobian is the one at the current rotation (the rotation vector's
+            # own Jacobian, 1 + O(|w|), left out): 2 % at |w| ~ 0.02
+            # the others to 1 %: the violation is piecewise (nearest point, hull facet), and central
+            # differences straddle a kink now and then
+            tol = np.full(len(x0), 0.01)
+            tol[5:8] = 0.02
+            assert np.all(np.linalg.norm(analytic - numeric, axis=0) / scale < tol)
+            checked.append(True)
+        return real(fun, x0, jac=jac, **kw)
+
+    monkeypatch.setattr(scipy.optimize, "least_squares", spy)
+    pts = _seen_cube(np.random.default_rng(5))
+    ev = Evidence(pts, np.broadcast_to(ORIGIN, pts.shape) if with_views else None)
+    turn = np.array([[np.cos(0.7), -np.sin(0.7), 0], [np.sin(0.7), np.cos(0.7), 0], [0, 0, 1]])
+    hold_to_evidence(
+        Superquadric([0.06, 0.05, 0.05], [0.4, 0.7], turn, [0.03, 0.02, 0.05]),
+        pts,
+        ev,
+        np.random.default_rng(0),
+    )
+    assert checked  # the plain refits ran with the analytic Jacobian

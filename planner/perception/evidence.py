@@ -14,11 +14,13 @@ Otherwise it is *contradicted*:
   or met none (``s`` is outside the object's silhouette in that view: the ray went on to the table or
   the background), or ``s`` is below the support plane (objects rest on a table at their lowest
   point). Surface that no camera saw through (behind what they saw) is not contradicted: partial
-  views leave the back open, and the fit may close it. This is the free space of the paper's
-  probabilistic map (log-odds along each ray), read off each camera's range image;
+  views leave the back open, and the fit may close it (a size term keeps it from growing into the
+  unseen side for nothing). This is the free space of the paper's probabilistic map (the cells each
+  ray crossed before its reading), read off each camera's own points;
 * without origins (a laser or in-hand scan, all around): when ``s`` is more than ``tolerance``
-  outside the convex hull of the object's points (a fit may not leave the object), or (weighted
-  less) farther than ``tolerance`` from every point.
+  outside the convex hull of the object's points (a fit may not leave the object); surface farther
+  than ``tolerance`` from every point is *unsupported*, allowed up to :data:`MAX_UNSUPPORTED` of a
+  fit and weighted less in a refit.
 
 What a camera saw along the ray through ``s`` is read off its own points: their rays in a gnomonic
 (pinhole) image about the mean viewing direction; the nearest range among the few rays within three
@@ -32,11 +34,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
+from planner.perception._batch import _Batch, _residual
+
 __all__ = ["Evidence", "hold_to_evidence", "TOLERANCE"]
 
 #: How far surface may lie from the points that support it, or in front of what a camera saw, m.
 TOLERANCE = 0.006
-#: How far below the lowest point (the table) surface may reach, m: the noise, no more (with the
+#: How far below the table (``support_z``) surface may reach, m: the noise, no more (with the
 #: tolerance above, a fit's unseen bottom sagged 4-7 mm through the table, and grasps with it).
 _TABLE_TOLERANCE = 0.002
 #: Share of a fit's surface (by area) that may be contradicted before it is refitted.
@@ -90,10 +94,6 @@ def _view(points: np.ndarray, origin: np.ndarray) -> _View:
     return _View(origin, axes, tree, np.linalg.norm(d, axis=1), _REACH * max(spacing, 1e-9))
 
 
-#: Points the hull of a full scan is built from.
-_HULL_POINTS = 1500
-
-
 class Evidence:
     """What the cloud says about where surface may be (module docstring).
 
@@ -129,39 +129,69 @@ class Evidence:
                     self.views.append(_view(own, keys[k]))
         if not self.views:
             try:
-                # the hull of at most 1,500 of the points: within a millimetre of the whole cloud's,
-                # with a fraction of its facets (each query is tested against every facet)
-                pick = np.random.default_rng(0).permutation(len(self.points))[:_HULL_POINTS]
-                self.hull_eq = ConvexHull(self.points[pick]).equations
+                self.hull_eq = ConvexHull(self.points).equations
+                self._hull_t = np.ascontiguousarray(self.hull_eq.T)
             except Exception:  # flat or degenerate cloud: no hull test
                 self.hull_eq = None
 
-    def violation(self, s: np.ndarray) -> np.ndarray:
-        """(N,) metres: how far surface at each point ``s`` (N, 3) is from being allowed (0: allowed)."""
-        hard, unsupported = self._violations(s)
-        return hard + _UNSUPPORTED_WEIGHT * unsupported
+    def violation(self, s: np.ndarray, own: cKDTree | None = None) -> np.ndarray:
+        """(N,) metres: how far surface at each point ``s`` (N, 3) is from being allowed (0: allowed).
+        ``own``: a tree of one part's points, which alone then support a full scan's surface (a part's
+        refit is not to envelop the other parts' points to be "supported")."""
+        return self.violation_gradient(s, own)[0]
 
-    def _violations(self, s: np.ndarray):
+    def violation_gradient(self, s: np.ndarray, own: cKDTree | None = None):
+        """:meth:`violation` (N,) and its gradient with respect to ``s`` (N, 3) (the nearest point,
+        the camera's verdict and the hull's facet held fixed: piecewise, as the violation is)."""
+        (hard, g_hard), (soft, g_soft) = self._violations(s, own, gradient=True)
+        return hard + _UNSUPPORTED_WEIGHT * soft, g_hard + _UNSUPPORTED_WEIGHT * g_soft
+
+    def _violations(self, s: np.ndarray, own: cKDTree | None = None, gradient: bool = False):
         """(N,) metres each: contradicted (seen through, under the table, outside a full scan's hull)
-        and, for a full scan, merely unsupported (farther than the tolerance from every point)."""
-        near = self.tree.query(s)[0]
-        excess = np.maximum(near - self.tolerance, 0.0)
+        and, for a full scan, merely unsupported (farther than the tolerance from every point, or
+        from every point of ``own``); with ``gradient``, each as (value, d value / d s (N, 3))."""
+        zeros = np.zeros(len(s))
+
+        def distance_term(tree, points):
+            near, idx = tree.query(s)
+            excess = np.maximum(near - self.tolerance, 0.0)
+            if not gradient:
+                return excess, None
+            d = s - points[np.minimum(idx, len(points) - 1)]
+            g = np.where((excess > 0.0)[:, None], d / np.maximum(near, 1e-12)[:, None], 0.0)
+            return excess, g
+
+        def out(value, grad):
+            return (value, grad) if gradient else value
+
+        excess, g_excess = distance_term(self.tree, self.points)
         if self.views:
             seen = np.zeros(len(s), dtype=bool)
             for view in self.views:
                 seen |= view.sees_through(s, self.tolerance)
             below = np.maximum(self.support_z - _TABLE_TOLERANCE - s[:, 2], 0.0)
-            return np.where(seen, excess, 0.0) + below, np.zeros(len(s))
+            hard = np.where(seen, excess, 0.0) + below
+            g = None
+            if gradient:
+                g = np.where(seen[:, None], g_excess, 0.0)
+                g[:, 2] -= below > 0.0
+            return out(hard, g), out(zeros, np.zeros_like(s) if gradient else None)
+        if own is not None:
+            excess, g_excess = distance_term(own, own.data)
         if self.hull_eq is None:
-            return np.zeros(len(s)), excess
-        out = (s @ self.hull_eq[:, :3].T + self.hull_eq[:, 3]).max(axis=1)
-        return np.maximum(out - self.tolerance, 0.0), excess
+            return out(zeros, np.zeros_like(s) if gradient else None), out(excess, g_excess)
+        # one homogeneous product: ``s @ n.T + d`` broadcast the add 13x slower than the product
+        dist = np.column_stack([s, np.ones(len(s))]) @ self._hull_t
+        facet = dist.argmax(axis=1)
+        hard = np.maximum(dist[np.arange(len(s)), facet] - self.tolerance, 0.0)
+        g = np.where((hard > 0.0)[:, None], self.hull_eq[facet, :3], 0.0) if gradient else None
+        return out(hard, g), out(excess, g_excess)
 
-    def contradicted(self, sq, n_eta: int = 16, n_omega: int = 32) -> float:
+    def contradicted(self, sq, n_eta: int = 12, n_omega: int = 24) -> float:
         """Share of the surface of ``sq`` (by area) the data contradict (the hard violations)."""
         return self.shares(sq, n_eta, n_omega)[0]
 
-    def shares(self, sq, n_eta: int = 16, n_omega: int = 32) -> tuple[float, float]:
+    def shares(self, sq, n_eta: int = 12, n_omega: int = 24) -> tuple[float, float]:
         """Shares of the surface of ``sq`` (by area) contradicted and (full scans) unsupported."""
         s, area = _surface(sq, n_eta, n_omega)
         hard, soft = self._violations(s)
@@ -208,19 +238,23 @@ def _vertex_areas(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
 _DATA_POINTS = 400
 #: Scale of the robust (soft L1) loss on the point term, m: the fit's noise.
 _DATA_SCALE = 0.003
-#: Weight of the refit's size term (the sum of the semi-axes, m). Under the robust loss it pulls with
-#: 25 x 3 mm of cost per metre of semi-axes: little against a face of points (400 of them resist a
-#: shift of a millimetre with their residuals), and all there is on a side no camera saw, where a fit
-#: otherwise grows to whatever the evidence allows (a visible arc read as part of a fat section, an
-#: unseen bottom down to the table). Measured on one-view clouds of real meshes: 1 left most such
-#: fits 15-30 mm too deep, 50 began to flatten round objects behind their visible half.
-_SIZE_WEIGHT = 25.0
+#: Weight of the refit's size term (the sum of the semi-axes, m; with views only). Under the robust
+#: loss it pulls with 8 x 3 mm of cost per metre of semi-axes: all there is on a side no camera saw,
+#: where a fit otherwise grows to whatever the evidence allows (a visible arc read as part of a fat
+#: section, an unseen bottom down to the table), and enough to shrink a one-view sphere, whose visible
+#: half a boxier, smaller superquadric also fits, when too strong. Chosen on two benchmarks, one view
+#: (``bench_support --against truth``, ``bench_grasp --sensor depth``, real meshes): 25 held 0.907 of
+#: the clouds and lifted 0.600 (starts then compared with the size term); 8 held 0.899 and lifted
+#: 0.705; 3 lifted 0.695.
+_SIZE_WEIGHT = 8.0
 #: A refit that does not hold must bring the worse share down to this fraction of the fit's.
 _MIN_GAIN = 0.75
 #: Mesh of the refit's surface term (rows in latitude, longitude).
 _MESH = (12, 24)
-#: Most steps of one refit (each a finite-difference Jacobian, 11 or 15 evaluations).
+#: Most evaluations of one refit (a plain superquadric's Jacobian is analytic).
 _MAX_EVALUATIONS = 40
+#: The same with the taper free: its Jacobian is by finite differences, 13 evaluations a step.
+_MAX_TAPERED_EVALUATIONS = 15
 #: Shape exponents the refit may use: no pinched (> 1) shapes where the data contradicted a fit.
 _SHAPE_BOUNDS = (0.1, 1.0)
 
@@ -237,8 +271,8 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     The refit's residuals (``scipy.optimize.least_squares``, soft-L1 at 3 mm): each of up to
     :data:`_DATA_POINTS` part points' radial distance to the surface; each vertex of a 12 x 24 mesh
     of the surface, its :meth:`Evidence.violation` weighted by the square root of its share of the
-    area (the term grows with the contradicted area, not with the mesh); and the size term
-    (:data:`_SIZE_WEIGHT`). Shape exponents are bounded to (0.1, 1): a diamond or pinched section
+    area (the term grows with the contradicted area, not with the mesh); and, with views, the size
+    term (:data:`_SIZE_WEIGHT`). Shape exponents are bounded to (0.1, 1): a diamond or pinched section
     only ever came out of data that also fit a box. The refit replaces ``sq`` when the data
     contradict it less (with views) or when it holds or takes a quarter off the worse of the two
     shares (a full scan: not a reshuffle of a fit no superquadric could make hold).
@@ -252,6 +286,11 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     pts = part_points
     if len(pts) > _DATA_POINTS:
         pts = pts[rng.choice(len(pts), _DATA_POINTS, replace=False)]
+
+    # the size term only where sides went unseen: over a full scan it shrank sparse but seen regions
+    # (an in-hand mug's body 19 mm shorter, its open rim's lid the less unsupported)
+    size_weight = _SIZE_WEIGHT if evidence.views else 0.0
+    own = None if evidence.views else cKDTree(part_points)
 
     def refit(base, taper: bool):
         """The refit from ``base``; ``taper`` frees the taper (always free on a tapered or bent base,
@@ -283,8 +322,41 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
                 s = build(x)
             except Exception:  # a step out of the superquadric's domain
                 return np.full(len(pts) + len(eta) + 1, 1.0)
-            v = evidence.violation(s.surface_points(eta, omega)) * weight
-            return np.concatenate([s.radial_distance(pts), v, [_SIZE_WEIGHT * float(np.sum(s.scale))]])
+            v = evidence.violation(s.surface_points(eta, omega), own) * weight
+            return np.concatenate([s.radial_distance(pts), v, [size_weight * float(np.sum(s.scale))]])
+
+        def jacobian(x):
+            """Analytic, for a plain superquadric (rows: the points' radial distances by
+            ``_batch``'s Jacobian, the vertices' violations through their gradient, the size)."""
+            try:
+                s = build(x)
+            except Exception:
+                return np.zeros((len(pts) + len(eta) + 1, len(x)))
+            rot, scale = s.rotation, s.scale
+            b = _Batch(scale[None], s.shape[None], rot[None], s.translation[None], np.ones(1), np.ones(1))
+            _, jd = _residual(pts, b, jacobian=True)
+            jd = jd[0]
+            jd[:, 0:3] *= scale  # log scale
+            jd[:, 5:8] = jd[:, 5:8] @ rot.T  # the local rotation vector -> the global one of x
+            c = s._canonical_surface(eta, omega)
+            y = c @ rot.T
+            _, g = evidence.violation_gradient(y + s.translation, own)
+            g *= weight[:, None]
+            gr = g @ rot  # the gradient in the superquadric's axes
+            jv = np.empty((len(eta), 11))
+            jv[:, 0:3] = gr * c
+            jv[:, 3] = np.sum(gr * c * np.column_stack([log_cos_eta, log_cos_eta, log_sin_eta]), axis=1)
+            jv[:, 4] = gr[:, 0] * c[:, 0] * log_cos_omega + gr[:, 1] * c[:, 1] * log_sin_omega
+            jv[:, 5:8] = np.cross(y, g)
+            jv[:, 8:11] = g
+            js = np.zeros((1, 11))
+            js[0, 0:3] = size_weight * scale
+            return np.vstack([jd, jv, js])
+
+        log_cos_eta = np.log(np.maximum(np.abs(np.cos(eta)), 1e-12))
+        log_sin_eta = np.log(np.maximum(np.abs(np.sin(eta)), 1e-12))
+        log_cos_omega = np.log(np.maximum(np.abs(np.cos(omega)), 1e-12))
+        log_sin_omega = np.log(np.maximum(np.abs(np.sin(omega)), 1e-12))
 
         x0 = [*np.log(base.scale), *np.clip(base.shape, *_SHAPE_BOUNDS), 0.0, 0.0, 0.0, *base.translation]
         lo = [-np.inf] * 3 + [_SHAPE_BOUNDS[0]] * 2 + [-np.inf] * 6
@@ -298,18 +370,23 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
         res = least_squares(
             residuals,
             np.asarray(x0, dtype=float),
+            jac="2-point" if taper else jacobian,
             bounds=(lo, hi),
             loss="soft_l1",
             f_scale=_DATA_SCALE,
-            max_nfev=_MAX_EVALUATIONS,
+            max_nfev=_MAX_TAPERED_EVALUATIONS if taper else _MAX_EVALUATIONS,
             ftol=1e-4,
             xtol=1e-4,
         )
-        return build(res.x), res.cost
+        # compared across starts without the size term: it is a prior for the unseen side, not a
+        # judge between fits (a one-view sphere's refit from the half-deep box of its points came
+        # out a third smaller, and won on size alone)
+        z = (res.fun[:-1] / _DATA_SCALE) ** 2
+        return build(res.x), float(_DATA_SCALE**2 * np.sum(np.sqrt(1.0 + z) - 1.0))
 
     best, best_cost = refit(sq, taper=False)
     # from the tight, table-aligned box too: when the fit's own refit does not hold, and with views,
-    # whose unseen back the fit's refit may reach far into (the box's then costs less)
+    # whose unseen back the fit's refit may reach far into
     if evidence.views or not evidence.holds(best):
         cand, cost = refit(_aligned_box(part_points), taper=False)
         if cost < best_cost:
