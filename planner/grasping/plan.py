@@ -242,7 +242,7 @@ def _superquadric_pairs(model: ObjectModel, part_index: int, spec: GripperSpec, 
         # shape, and stands unless a camera saw through it (planner.perception.evidence)
         from planner.perception.evidence import Evidence
 
-        evidence = Evidence(model.points, model.origins)
+        evidence = model.evidence or Evidence(model.points, model.origins)
         seen |= (evidence.violation(pairs.p) == 0.0) & (evidence.violation(pairs.q) == 0.0)
     pairs = pairs.select(seen)
     if len(pairs) == 0:

@@ -97,6 +97,8 @@ class ObjectModel:
         segmentation: name of the segmentation mode used.
         timings_ms: wall time per stage, milliseconds.
         origins: (N, 3) the sensor position that saw each point (``perceive(..., origins=)``), or None.
+        evidence: the ``planner.perception.evidence.Evidence`` the fits were held to (synthesis reads
+            it for where a contact may stand), or None.
     """
 
     parts: list[Part]
@@ -106,6 +108,7 @@ class ObjectModel:
     segmentation: str
     timings_ms: dict = field(default_factory=dict)
     origins: np.ndarray | None = None
+    evidence: object = None
 
     @property
     def k(self) -> int:

@@ -157,6 +157,7 @@ def perceive(
         segmentation=seg.mode,
         timings_ms=timings,
         origins=origins,
+        evidence=evidence,
     )
 
 
