@@ -288,7 +288,7 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
         pts = pts[rng.choice(len(pts), _DATA_POINTS, replace=False)]
 
     # the size term only where sides went unseen: over a full scan it shrank sparse but seen regions
-    # (an in-hand mug's body 19 mm shorter, its open rim's lid the less unsupported)
+    # (an in-hand mug's body 18 mm shorter, its open rim's lid the less unsupported)
     size_weight = _SIZE_WEIGHT if evidence.views else 0.0
     own = None if evidence.views else cKDTree(part_points)
 
