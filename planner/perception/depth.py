@@ -305,24 +305,33 @@ def _number(v, key: str, name: str) -> float:
     return x
 
 
+def _matrix(value, n: int, key: str, name: str) -> np.ndarray:
+    """``value`` as an (n, n) float matrix: nested rows or n * n numbers row-major.
+
+    Raises:
+        FileFormatError: not numbers, or another shape.
+    """
+    try:
+        mat = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FileFormatError(
+            f"{name}: {key} must be a {n}x{n} matrix of numbers (nested rows or {n * n} numbers)"
+        ) from None
+    if mat.size != n * n or mat.ndim not in (1, 2) or (mat.ndim == 2 and mat.shape != (n, n)):
+        raise FileFormatError(
+            f"{name}: {key} must be a {n}x{n} matrix (nested rows or {n * n} numbers row-major); "
+            f"got shape {mat.shape}"
+        )
+    return mat.reshape(n, n)
+
+
 def _intrinsics(doc: dict, name: str) -> tuple[float, float, float, float]:
     key = "K" if "K" in doc else ("k" if "k" in doc else None)
     if key is not None:
         k = doc[key]
         if isinstance(k, dict) and "data" in k:  # OpenCV FileStorage style {"rows", "cols", "data"}
             k = k["data"]
-        try:
-            mat = np.asarray(k, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise FileFormatError(
-                f"{name}: {key} must be a 3x3 matrix of numbers (nested rows or 9 numbers)"
-            ) from None
-        if mat.size != 9 or mat.ndim not in (1, 2) or (mat.ndim == 2 and mat.shape != (3, 3)):
-            raise FileFormatError(
-                f"{name}: {key} must be a 3x3 matrix (nested rows or 9 numbers row-major); "
-                f"got shape {mat.shape}"
-            )
-        mat = mat.reshape(3, 3)
+        mat = _matrix(k, 3, key, name)
         if not np.isfinite(mat).all():
             raise FileFormatError(f"{name}: {key} has NaN or inf entries")
         if not np.allclose(mat[2], [0.0, 0.0, 1.0]) or mat[1, 0] != 0.0:
@@ -347,17 +356,7 @@ def _intrinsics(doc: dict, name: str) -> tuple[float, float, float, float]:
 
 
 def _pose(value, name: str) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise FileFormatError(
-            f"{name}: pose must be a 4x4 matrix of numbers (nested rows or 16 numbers)"
-        ) from None
-    if arr.size != 16 or arr.ndim not in (1, 2) or (arr.ndim == 2 and arr.shape != (4, 4)):
-        raise FileFormatError(
-            f"{name}: pose must be a 4x4 matrix (nested rows or 16 numbers); got shape {arr.shape}"
-        )
-    arr = arr.reshape(4, 4)
+    arr = _matrix(value, 4, "pose", name)
     rot = arr[:3, :3]
     if (
         not np.isfinite(arr).all()
