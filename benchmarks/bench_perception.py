@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from benchmarks.cli import sense_cloud
 from planner.perception.fitting import _fit_points
 from planner.perception.perceive import part_deformation, perceive
 from sim.objects import object_set
@@ -48,14 +49,7 @@ def run(
 ) -> dict:
     rows = []
     for obj in object_set("daily"):
-        if sensor == "depth":  # one Kinect-like view, its free space used (issue 15's one-view figure)
-            from sim.camera import depth_camera
-
-            cloud = depth_camera(
-                obj, views=1, azimuth=float(np.random.default_rng(seed).uniform(0, 360)), rng=seed
-            )
-        else:
-            cloud = SENSORS[sensor](obj, n_points, rng=seed)
+        cloud = sense_cloud(obj, sensor, n_points, seed)  # "depth": one Kinect-like view, 320 x 240
         kw = {"origins": cloud.origins, "support_z": cloud.support_z}
         perceive(cloud.points, rng=seed, deform=deform, **kw)  # warm-up: imports, caches
         times, cpu, stages = [], [], []

@@ -61,16 +61,13 @@ def _badness(f: dict) -> float:
 
 
 def scan(source, sensor: str, seed: int, n_points: int = 5000):
-    """The cloud of ``source`` seen by ``sensor`` ("laser", "inhand" or "depthV") with ``seed``."""
-    from sim.sensors import SENSORS
+    """The cloud of ``source`` seen by ``sensor`` ("laser", "inhand" or "depthV") with ``seed``: the
+    command line's own sensing (``benchmarks.cli.sense_cloud``), V depth cameras for "depthV"."""
+    from benchmarks.cli import sense_cloud
 
     if sensor.startswith("depth"):
-        from sim.camera import depth_camera
-
-        views = int(sensor[5:] or 1)
-        azimuth = float(np.random.default_rng(seed).uniform(0.0, 360.0))
-        return depth_camera(source, views=views, azimuth=azimuth, rng=seed)
-    return SENSORS[sensor](source, n_points, rng=seed)
+        return sense_cloud(source, "depth", n_points, seed, int(sensor[5:] or 1))
+    return sense_cloud(source, sensor, n_points, seed)
 
 
 def _check_sensor(sensor: str) -> str:

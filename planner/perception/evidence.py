@@ -243,7 +243,7 @@ _DATA_SCALE = 0.003
 #: where a fit otherwise grows to whatever the evidence allows (a visible arc read as part of a fat
 #: section, an unseen bottom down to the table), and enough to shrink a one-view sphere, whose visible
 #: half a boxier, smaller superquadric also fits, when too strong. Chosen on two benchmarks, one view
-#: (``bench_support --against truth``, ``bench_grasp --sensor depth``, real meshes): 25 held 0.907 of
+#: (``bench_support --against truth`` as first seeded, ``bench_grasp --sensor depth``): 25 held 0.907 of
 #: the clouds and lifted 0.600 (starts then compared with the size term); 8 held 0.899 and lifted
 #: 0.705; 3 lifted 0.695.
 _SIZE_WEIGHT = 8.0
