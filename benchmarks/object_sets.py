@@ -69,12 +69,17 @@ def daily_objects(
 
 
 def mesh_folder(folder: str | Path) -> list[BenchObject]:
-    """Every mesh of a folder (``NAME/NAME.ext`` or flat ``NAME.ext``), sorted by name.
+    """Every mesh of a folder (``NAME/NAME.ext`` or flat ``NAME.ext``), sorted by name, each tilted
+    into the stable resting pose nearest to its file's when it would not rest as modelled
+    (``sim.objects.rest_rotation``; as the built-in objects are): the simulation drops it onto the
+    table, and one sensed in a pose it cannot hold tips over before the hand arrives.
 
     Raises:
         InputError: the folder does not exist or holds no mesh.
     """
     from sim.meshes import load_mesh
+    from sim.objects import rest_rotation
+    from sim.part_meshes import transformed
 
     root = Path(folder)
     if not root.is_dir():
@@ -98,6 +103,9 @@ def mesh_folder(folder: str | Path) -> list[BenchObject]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # repairs are reported by `geongrasp perceive --mesh`
             mesh = load_mesh(f)
+            rot = rest_rotation([mesh])
+        if rot is not None:
+            mesh = transformed(mesh, rot)
         out.append(BenchObject(name, mesh, mesh))
     return out
 

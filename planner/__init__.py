@@ -33,6 +33,7 @@ __all__ = [
     "PartDescriptor",
     "Superquadric",
     "fit_superquadric",
+    "FitOptions",
     "perceive",
     "OccupancyGrid",
     "segment",
@@ -57,6 +58,7 @@ __all__ = [
 _LAZY = {
     "Superquadric": "planner.perception.superquadric",
     "fit_superquadric": "planner.perception.fitting",
+    "FitOptions": "planner.perception.fitting",
     "perceive": "planner.perception.perceive",
     "OccupancyGrid": "planner.perception.occupancy",
     "segment": "planner.perception.segmentation",

@@ -506,23 +506,35 @@ def _at_rest(parts: list[tuple[str, trimesh.Trimesh]]) -> list[tuple[str, trimes
 
     A simulated scene drops the object onto the table in its modelled pose; one that is not at rest
     there (a ladle modelled with its handle in the air) tips over before the hand arrives, away from
-    where the sensors saw it. The resting poses are those of the parts' convex hull about their
-    volume-weighted centre of mass (trimesh's quasi-static stable poses); the nearest is the one whose
-    up direction is closest to +z, and the tilt onto it turns about a horizontal axis (no yaw).
+    where the sensors saw it. See :func:`rest_rotation`.
     """
-    meshes = [m for _, m in parts]
+    rot = rest_rotation([m for _, m in parts])
+    if rot is None:
+        return parts
+    return [(name, transformed(m, rot)) for name, m in parts]
+
+
+def rest_rotation(meshes: Sequence[trimesh.Trimesh]) -> np.ndarray | None:
+    """The (3, 3) tilt that puts meshes (one object's parts) into the stable resting pose nearest to
+    their modelled one, or None when they rest as modelled (within :data:`_REST_TILT_DEG`).
+
+    The resting poses are those of the parts' convex hull about their volume-weighted centre of mass
+    (trimesh's quasi-static stable poses; a mesh that does not close is weighed as its hull); the
+    nearest is the one whose up direction is closest to +z, and the tilt onto it turns about a
+    horizontal axis (no yaw).
+    """
     hull = trimesh.convex.convex_hull(np.vstack([m.vertices for m in meshes]))
-    vols = np.array([abs(m.volume) for m in meshes])
-    com = (vols[:, None] * np.array([m.center_mass for m in meshes])).sum(axis=0) / vols.sum()
+    solid = [m if m.is_watertight else m.convex_hull for m in meshes]
+    vols = np.array([abs(m.volume) for m in solid])
+    com = (vols[:, None] * np.array([m.center_mass for m in solid])).sum(axis=0) / max(vols.sum(), 1e-18)
     transforms, _ = hull.compute_stable_poses(center_mass=com, n_samples=1, threshold=0.0)
     ups = np.array([t[:3, :3].T @ [0.0, 0.0, 1.0] for t in transforms])  # modelled-frame up of each pose
     up = ups[np.argmax(ups[:, 2])]
     tilt = float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0))))
     if tilt <= _REST_TILT_DEG:
-        return parts
+        return None
     axis = np.cross(up, [0.0, 0.0, 1.0])
-    rot = trimesh.transformations.rotation_matrix(np.radians(tilt), axis / np.linalg.norm(axis))
-    return [(name, transformed(m, rot[:3, :3])) for name, m in parts]
+    return trimesh.transformations.rotation_matrix(np.radians(tilt), axis / np.linalg.norm(axis))[:3, :3]
 
 
 def parse_object_name(name: str) -> tuple[str, int]:

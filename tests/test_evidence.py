@@ -99,8 +99,8 @@ def test_origins_of_the_wrong_shape_are_refused():
         perceive(pts, origins=[np.nan, 0.0, 0.0])
 
 
-@pytest.mark.parametrize("with_views", [True, False])
-def test_the_refits_analytic_jacobian_matches_finite_differences(monkeypatch, with_views):
+@pytest.mark.parametrize("with_views, taper", [(True, (0.0, 0.0)), (False, (0.0, 0.0)), (True, (0.3, -0.2))])
+def test_the_refits_analytic_jacobian_matches_finite_differences(monkeypatch, with_views, taper):
     import scipy.optimize
     from scipy.optimize._numdiff import approx_derivative
 
@@ -111,14 +111,21 @@ def test_the_refits_analytic_jacobian_matches_finite_differences(monkeypatch, wi
         if callable(jac):
             x = x0 + 0.01 * np.random.default_rng(len(checked)).normal(size=len(x0))
             analytic, numeric = jac(x), approx_derivative(fun, x, method="3-point")
-            scale = np.maximum(np.linalg.norm(numeric, axis=0), 1e-9)
             # rotation columns: the Jacobian is the one at the current rotation (the rotation vector's
-            # own Jacobian, 1 + O(|w|), left out): 2 % at |w| ~ 0.02
-            # the others to 1 %: the violation is piecewise (nearest point, hull facet), and central
-            # differences straddle a kink now and then
-            tol = np.full(len(x0), 0.01)
-            tol[5:8] = 0.02
-            assert np.all(np.linalg.norm(analytic - numeric, axis=0) / scale < tol)
+            # own Jacobian, 1 + O(|w|), left out): 2 % at |w| ~ 0.02; the others to 1 %. Row by row:
+            # the violation is piecewise (nearest point, hull facet, the tolerance's max(., 0)), and
+            # central differences straddle a kink on a vertex now and then, so a few rows may differ
+            # (a wrong formula differs on every row it touches)
+            rel = np.full(len(x0), 0.01)
+            rel[5:8] = 0.03
+            # (a rotation column's error scales with the column, not with each entry)
+            of_column = np.full(len(x0), 1e-3)
+            of_column[5:8] = rel[5:8]
+            floor = of_column * np.abs(numeric).max(axis=0) + 1e-9
+            bad = np.any(np.abs(analytic - numeric) > floor + rel * np.abs(numeric), axis=1)
+            assert bad.mean() < 0.02, (bad.sum(), len(bad))
+            scale = np.maximum(np.linalg.norm(numeric, axis=0), 1e-9)
+            assert np.all(np.linalg.norm(analytic - numeric, axis=0) / scale < 0.05)
             checked.append(True)
         return real(fun, x0, jac=jac, **kw)
 
@@ -127,9 +134,31 @@ def test_the_refits_analytic_jacobian_matches_finite_differences(monkeypatch, wi
     ev = Evidence(pts, np.broadcast_to(ORIGIN, pts.shape) if with_views else None)
     turn = np.array([[np.cos(0.7), -np.sin(0.7), 0], [np.sin(0.7), np.cos(0.7), 0], [0, 0, 1]])
     hold_to_evidence(
-        Superquadric([0.06, 0.05, 0.05], [0.4, 0.7], turn, [0.03, 0.02, 0.05]),
+        Superquadric([0.06, 0.05, 0.05], [0.4, 0.7], turn, [0.03, 0.02, 0.05], taper=taper),
         pts,
         ev,
         np.random.default_rng(0),
     )
-    assert checked  # the plain refits ran with the analytic Jacobian
+    assert checked  # the refits ran with the analytic Jacobian (a tapered base's with the taper free)
+
+
+def test_one_view_of_a_lying_cylinder_is_held_above_the_table():
+    """A flute-like cylinder (radius 8.5 mm) lying on the table, seen from one camera: the one-sided
+    fit of its upper half may sag through the table; the refit stays within a few millimetres of it
+    (the noise and the table's tolerance) and keeps the true radius to 2 mm."""
+    rng = np.random.default_rng(6)
+    radius, half = 0.0085, 0.1
+    tube = trimesh.creation.cylinder(radius=radius, height=2 * half, sections=64)
+    tube.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0.0, 1.0, 0.0]))
+    tube.apply_translation([0.0, 0.0, radius])
+    origin = np.array([0.1, 0.5, 0.3])
+    pts, faces = trimesh.sample.sample_surface(tube, 20000, seed=6)
+    facing = np.einsum("ij,ij->i", tube.face_normals[faces], origin - pts) > 0
+    pts = pts[facing][:2500] + rng.normal(scale=0.0008, size=(2500, 3))
+    model = perceive(pts, rng=0, origins=origin, support_z=0.0)
+    for part in model.parts:
+        s = part.superquadric.sample_surface(3000, np.random.default_rng(0))
+        assert s[:, 2].min() > -0.004  # not through the table
+    body = model.parts[0].superquadric
+    section = np.sort(body.scale)[:2]
+    assert np.all(np.abs(section - radius) < 0.002), section

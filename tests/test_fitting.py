@@ -245,23 +245,28 @@ def test_residual_jacobians_match_finite_differences(which, shape):
         np.testing.assert_allclose(jac[..., k], (plus - minus) / (2 * h), rtol=1e-4, atol=1e-6)
 
 
-def test_validated_entry_point_has_the_public_defaults_and_fit():
-    """``perceive`` skips re-validating its parts through ``_fit_points``: same options, same fit."""
-    import inspect
-
+def test_validated_entry_point_gives_the_public_fit_and_options_are_checked():
+    """``perceive`` skips re-validating its parts through ``_fit_points``: the same fit. Options are
+    one ``FitOptions``, by name or whole; a bad one is refused with its name."""
+    from planner import FitOptions
     from planner.perception.fitting import _fit_points
 
-    public = inspect.signature(fit_superquadric_result).parameters
-    inner = inspect.signature(_fit_points).parameters
-    assert {k: v.default for k, v in public.items() if k != "points"} == {
-        k: v.default for k, v in inner.items() if k != "pts"
-    }
     rng = np.random.default_rng(31)
     sq = random_superquadric(rng)
     pts = sq.sample_surface(600, rng) + rng.normal(0, 0.001, (600, 3))
     a, b = fit_superquadric_result(pts, rng=2), _fit_points(pts, rng=2)
     assert a.superquadric.to_dict() == b.superquadric.to_dict()
     assert a.median_abs_distance == b.median_abs_distance
+    c = fit_superquadric_result(pts, rng=2, options=FitOptions(keep=1, subsample=200))  # the defaults
+    assert c.superquadric.to_dict() == a.superquadric.to_dict()
+    d = fit_superquadric_result(pts, rng=2, options=FitOptions(deform="taper"), deform="none")  # by name wins
+    assert d.superquadric.to_dict() == a.superquadric.to_dict()
+    for bad in (dict(deform="twist"), dict(keep=0), dict(subsample=2.5), dict(min_scale=-1.0)):
+        field = next(iter(bad))
+        with pytest.raises(InputError, match=field if field != "deform" else "deform"):
+            fit_superquadric_result(pts, **bad)
+    with pytest.raises(TypeError):
+        fit_superquadric_result(pts, search_iteration=3)  # a misspelt option
 
 
 @pytest.mark.parametrize("thickness, flat", [(0.0, True), (0.0012, True), (0.002, False), (0.01, False)])

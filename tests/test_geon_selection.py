@@ -159,10 +159,10 @@ def test_ranking_fits_draw_nothing_of_their_own():
     its twins' points and its final points are then all of them)."""
     from planner.perception.geon_selection import _FIT_OPTIONS, FIT_POINTS
 
-    assert FIT_POINTS <= int(1.5 * _FIT_OPTIONS["subsample"])
+    assert FIT_POINTS <= int(1.5 * _FIT_OPTIONS.subsample) and _FIT_OPTIONS.max_points == FIT_POINTS
     rng = np.random.default_rng(41)
     p = _box(rng, FIT_POINTS, [0.03, 0.02, 0.01])
     gen = np.random.default_rng(5)
     state = gen.bit_generator.state
-    fit_superquadric_result(p, rng=gen, max_points=FIT_POINTS, **_FIT_OPTIONS)
+    fit_superquadric_result(p, rng=gen, options=_FIT_OPTIONS)
     assert gen.bit_generator.state == state

@@ -250,3 +250,31 @@ def test_bad_object_names(name, needle):
 
     with pytest.raises(InputError, match=needle):
         parse_object_name(name)
+
+
+def test_a_mesh_that_would_tip_over_is_rested_and_one_at_rest_is_kept(tmp_path):
+    """``rest_rotation``: a box standing on one edge (tilted 30 degrees) tips onto a face, the nearest
+    resting pose; a box on its face, or tilted within the tolerance, is left as modelled. A mesh
+    folder's objects are rested the same way (the simulation drops them onto the table)."""
+    from benchmarks.object_sets import mesh_folder
+    from sim.objects import rest_rotation
+    from sim.part_meshes import transformed
+
+    box = trimesh.creation.box(extents=[0.08, 0.05, 0.03])
+    assert rest_rotation([box]) is None
+    tilt = trimesh.transformations.rotation_matrix(np.radians(30.0), [1.0, 0.0, 0.0])[:3, :3]
+    tipped = transformed(box, tilt)
+    rot = rest_rotation([tipped])
+    assert rot is not None
+    rested = transformed(tipped, rot)
+    # back on a face: the box's extents along the world axes again (up to which face is down)
+    ext = np.sort(rested.bounds[1] - rested.bounds[0])
+    np.testing.assert_allclose(ext, [0.03, 0.05, 0.08], atol=1e-6)
+    small = trimesh.transformations.rotation_matrix(np.radians(5.0), [1.0, 0.0, 0.0])[:3, :3]
+    assert rest_rotation([transformed(box, small)]) is None
+    (tmp_path / "tipped").mkdir()
+    tipped.export(tmp_path / "tipped" / "tipped.stl")
+    (obj,) = mesh_folder(tmp_path)
+    np.testing.assert_allclose(
+        np.sort(obj.mesh.bounds[1] - obj.mesh.bounds[0]), [0.03, 0.05, 0.08], atol=1e-6
+    )

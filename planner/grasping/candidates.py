@@ -49,7 +49,12 @@ class SynthesisOptions:
         width_margin: room left on each side at the widest opening: widths up to
             ``max_opening - 2 width_margin`` are accepted.
         clearance: free space kept between the hand and the object beside the contacts.
-        table_clearance: how far above the support plane every box of the hand must stay.
+        table_clearance: how far above the support plane every box of the hand must stay. 0: the
+            fingertips may graze the table, as a parallel gripper's do when it pinches a flat object
+            off it (a lying flute, a knife, a toothbrush: 12-17 mm tall, their contacts 6-8 mm up).
+            Chosen on ``bench_grasp`` over the real meshes, lift, one depth view and laser: 3, 1 and
+            0 mm lifted 0.743 / 0.857, 0.781 / 0.876 and 0.800 / 0.886. (The lowest point of a laser
+            cloud, the default support, lies 2-3 mm below the true table: its noise.)
         backoff: how far back along the approach the open hand's path is checked (the executor's
             pre-grasp distance).
         max_points_in_hand: points tolerated inside the hand's boxes (sensor outliers).
@@ -72,7 +77,7 @@ class SynthesisOptions:
     n_approaches: int = 12
     width_margin: float = 0.004
     clearance: float = 0.003
-    table_clearance: float = 0.003
+    table_clearance: float = 0.0
     backoff: float = 0.06
     max_points_in_hand: int = 2
     top_deg: float = 45.0

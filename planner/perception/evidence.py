@@ -22,9 +22,10 @@ Otherwise it is *contradicted*:
   than ``tolerance`` from every point is *unsupported*, allowed up to :data:`MAX_UNSUPPORTED` of a
   fit and weighted less in a refit.
 
-What a camera saw along the ray through ``s`` is read off its own points: their rays in a gnomonic
-(pinhole) image about the mean viewing direction; the nearest range among the few rays within three
-median ray spacings of the query's (none: the ray passed beside the object).
+What a camera saw along the ray through ``s`` is read off its own points: a range image of their rays
+in a gnomonic (pinhole) image about the mean viewing direction, cells one median ray spacing wide,
+each holding the nearest range among the rays in it and its 8 neighbours (else within three cells;
+else none: the ray passed beside the object).
 """
 
 from __future__ import annotations
@@ -32,9 +33,12 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import ConvexHull, cKDTree
 
-from planner.perception._batch import _Batch, _residual
+from planner.perception._deformed import _residual as _deformed_residual
+from planner.perception._deformed import _State
+from planner.perception.superquadric import Superquadric
 
 __all__ = ["Evidence", "hold_to_evidence", "TOLERANCE"]
 
@@ -55,11 +59,13 @@ _UNSUPPORTED_WEIGHT = 0.25
 
 @dataclass(frozen=True)
 class _View:
+    """What one camera saw, as a range image about its mean viewing direction."""
+
     origin: np.ndarray  # (3,)
     axes: np.ndarray  # (3, 3) rows u, v, w (w: the mean viewing direction)
-    tree: cKDTree  # over the points' image-plane coordinates
-    ranges: np.ndarray  # (M,) each point's range
-    reach: float  # image-plane radius within which a point's ray stands for a query's
+    corner: np.ndarray  # (2,) image-plane coordinates of cell (0, 0)'s corner
+    cell: float  # image-plane size of a cell: the median spacing of the rays
+    ranges: np.ndarray  # (H, W) the range a ray through each cell met first (inf: none within reach)
 
     def project(self, s: np.ndarray):
         d = s - self.origin
@@ -70,14 +76,20 @@ class _View:
         """(N,) bool: this camera's ray through each point met nothing within ``tolerance`` of it
         (or nothing at all: the point is outside the silhouette)."""
         xy, rng = self.project(s)
-        _, idx = self.tree.query(xy, k=_RAYS, distance_upper_bound=self.reach)
-        padded = np.append(self.ranges, np.inf)
-        return rng < padded[idx].min(axis=1) - tolerance
+        ij = np.floor((xy - self.corner) / self.cell).astype(np.int64)
+        h, w = self.ranges.shape
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < h) & (ij[:, 1] >= 0) & (ij[:, 1] < w)
+        met = np.full(len(s), np.inf)
+        met[inside] = self.ranges[ij[inside, 0], ij[inside, 1]]
+        return rng < met - tolerance
 
 
-#: Nearest rays of a view read for a query, and their reach in median ray spacings: the range a
-#: camera saw along a query's ray is the nearest among them (none within reach: the background).
-_RAYS, _REACH = 6, 3.0
+#: The range a camera saw along a query's ray: the nearest of its points' rays in the query's cell and
+#: the 8 around it (cells of one median ray spacing), else within :data:`_REACH` spacings (a gap in
+#: the image), else none (the ray passed beside the object: the background).
+_REACH = 3
+#: Most cells of a view's range image along a side (a cloud with far outliers gets coarser cells).
+_MAX_CELLS = 1024
 
 
 def _view(points: np.ndarray, origin: np.ndarray) -> _View:
@@ -89,9 +101,18 @@ def _view(points: np.ndarray, origin: np.ndarray) -> _View:
     axes = np.array([u, np.cross(w, u), w])
     c = d @ axes.T
     xy = c[:, :2] / c[:, 2:3]
-    tree = cKDTree(xy)
-    spacing = float(np.median(tree.query(xy, k=2)[0][:, 1]))
-    return _View(origin, axes, tree, np.linalg.norm(d, axis=1), _REACH * max(spacing, 1e-9))
+    spacing = float(np.median(cKDTree(xy).query(xy, k=2)[0][:, 1]))
+    extent = float(np.max(xy.max(axis=0) - xy.min(axis=0)))
+    cell = max(spacing, extent / (_MAX_CELLS - 2 * _REACH - 2), 1e-9)
+    corner = xy.min(axis=0) - (_REACH + 1) * cell
+    ij = np.floor((xy - corner) / cell).astype(np.int64)
+    image = np.full(tuple(ij.max(axis=0) + _REACH + 2), np.inf)
+    np.minimum.at(image, (ij[:, 0], ij[:, 1]), np.linalg.norm(d, axis=1))
+    near = ndimage.minimum_filter(image, size=3, mode="constant", cval=np.inf)
+    di, dj = np.mgrid[-_REACH : _REACH + 1, -_REACH : _REACH + 1]
+    disk = di**2 + dj**2 <= _REACH**2
+    far = ndimage.minimum_filter(image, footprint=disk, mode="constant", cval=np.inf)
+    return _View(origin, axes, corner, cell, np.where(np.isfinite(near), near, far))
 
 
 class Evidence:
@@ -152,32 +173,41 @@ class Evidence:
         from every point of ``own``); with ``gradient``, each as (value, d value / d s (N, 3))."""
         zeros = np.zeros(len(s))
 
-        def distance_term(tree, points):
-            near, idx = tree.query(s)
-            excess = np.maximum(near - self.tolerance, 0.0)
+        def distance_term(tree, points, at=None):
+            """Excess over the tolerance of the distance to the nearest point (of ``at``'s rows only,
+            0 elsewhere: a camera's verdict leaves most surface out of the question)."""
+            q = s if at is None else s[at]
+            near, idx = tree.query(q)
+            excess_at = np.maximum(near - self.tolerance, 0.0)
+            excess = excess_at if at is None else np.zeros(len(s))
+            if at is not None:
+                excess[at] = excess_at
             if not gradient:
                 return excess, None
-            d = s - points[np.minimum(idx, len(points) - 1)]
-            g = np.where((excess > 0.0)[:, None], d / np.maximum(near, 1e-12)[:, None], 0.0)
+            d = q - points[np.minimum(idx, len(points) - 1)]
+            g_at = np.where((excess_at > 0.0)[:, None], d / np.maximum(near, 1e-12)[:, None], 0.0)
+            if at is None:
+                return excess, g_at
+            g = np.zeros_like(s)
+            g[at] = g_at
             return excess, g
 
         def out(value, grad):
             return (value, grad) if gradient else value
 
-        excess, g_excess = distance_term(self.tree, self.points)
         if self.views:
             seen = np.zeros(len(s), dtype=bool)
             for view in self.views:
                 seen |= view.sees_through(s, self.tolerance)
+            hard, g = distance_term(self.tree, self.points, np.flatnonzero(seen))
             below = np.maximum(self.support_z - _TABLE_TOLERANCE - s[:, 2], 0.0)
-            hard = np.where(seen, excess, 0.0) + below
-            g = None
+            hard = hard + below
             if gradient:
-                g = np.where(seen[:, None], g_excess, 0.0)
                 g[:, 2] -= below > 0.0
             return out(hard, g), out(zeros, np.zeros_like(s) if gradient else None)
-        if own is not None:
-            excess, g_excess = distance_term(own, own.data)
+        excess, g_excess = (
+            distance_term(self.tree, self.points) if own is None else distance_term(own, own.data)
+        )
         if self.hull_eq is None:
             return out(zeros, np.zeros_like(s) if gradient else None), out(excess, g_excess)
         # one homogeneous product: ``s @ n.T + d`` broadcast the add 13x slower than the product
@@ -234,6 +264,14 @@ def _vertex_areas(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return per_vertex
 
 
+#: Weight of the refit's surface term against its point term. What a camera saw through, the table
+#: and the outside of a full scan's hull are hard evidence; at 1 the points of one view pulled a lying
+#: flute's section 6 mm through the table, and every grasp with it. Chosen on ``bench_support``: with
+#: views (``--sensors depth1,depth2 --against truth``) 1, 3, 10 and 30 held 0.853 / 0.915,
+#: 0.884 / 0.954, 0.930 / 0.961 and 0.830 / 0.891 of the one- and two-view clouds; full scans
+#: (laser, in-hand, against the points) 1, 3 and 10 held 0.938 / 0.954, 0.954 / 0.961 and
+#: 0.954 / 0.977.
+_VIOLATION_WEIGHT = 10.0
 #: Most data points the refit's point term uses.
 _DATA_POINTS = 400
 #: Scale of the robust (soft L1) loss on the point term, m: the fit's noise.
@@ -251,10 +289,10 @@ _SIZE_WEIGHT = 8.0
 _MIN_GAIN = 0.75
 #: Mesh of the refit's surface term (rows in latitude, longitude).
 _MESH = (12, 24)
-#: Most evaluations of one refit (a plain superquadric's Jacobian is analytic).
+#: Most evaluations of one refit (a plain or tapered superquadric's Jacobian is analytic).
 _MAX_EVALUATIONS = 40
-#: The same with the taper free: its Jacobian is by finite differences, 13 evaluations a step.
-_MAX_TAPERED_EVALUATIONS = 15
+#: The same for a bent one: its Jacobian is by finite differences, 15 evaluations a step.
+_MAX_BENT_EVALUATIONS = 15
 #: Shape exponents the refit may use: no pinched (> 1) shapes where the data contradicted a fit.
 _SHAPE_BOUNDS = (0.1, 1.0)
 
@@ -271,7 +309,8 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     The refit's residuals (``scipy.optimize.least_squares``, soft-L1 at 3 mm): each of up to
     :data:`_DATA_POINTS` part points' radial distance to the surface; each vertex of a 12 x 24 mesh
     of the surface, its :meth:`Evidence.violation` weighted by the square root of its share of the
-    area (the term grows with the contradicted area, not with the mesh); and, with views, the size
+    area (the term grows with the contradicted area, not with the mesh) and by
+    :data:`_VIOLATION_WEIGHT`; and, with views, the size
     term (:data:`_SIZE_WEIGHT`). Shape exponents are bounded to (0.1, 1): a diamond or pinched section
     only ever came out of data that also fit a box. The refit replaces ``sq`` when the data
     contradict it less (with views) or when it holds or takes a quarter off the worse of the two
@@ -293,23 +332,22 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     own = None if evidence.views else cKDTree(part_points)
 
     def refit(base, taper: bool):
-        """The refit from ``base``; ``taper`` frees the taper (always free on a tapered or bent base,
-        whose bend is refitted too)."""
+        """The refit from ``base``; ``taper`` frees the taper (always free on a tapered or bent base;
+        a bent one's bend is refitted too)."""
         deformed = base.is_deformed
         taper = taper or deformed
+        bent = abs(float(base.bend[0])) >= 1e-9  # its Jacobian by finite differences
 
         def build(x):
-            kw = dict(
-                scale=np.exp(x[0:3]),
-                shape=x[3:5],
-                rotation=Rotation.from_rotvec(x[5:8]).as_matrix() @ base.rotation,
-                translation=x[8:11],
+            """The superquadric of parameters x (unchecked: the bounds keep it valid)."""
+            return Superquadric._unchecked(
+                np.exp(x[0:3]),
+                x[3:5],
+                Rotation.from_rotvec(x[5:8]).as_matrix() @ base.rotation,
+                x[8:11],
+                x[11:13] if taper else base.taper,
+                x[13:15] if bent else base.bend,
             )
-            if taper:
-                kw["taper"] = x[11:13]
-            if deformed:
-                kw["bend"] = x[13:15]
-            return replace(base, **kw)
 
         # the surface at the base's mesh parameters, each vertex weighted by its share of the base's
         # area: a smooth function of x (the mesh's own arc-length angles are not, and cost 4x)
@@ -318,40 +356,44 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
         weight /= np.sqrt(np.mean(weight**2))
 
         def residuals(x):
-            try:
-                s = build(x)
-            except Exception:  # a step out of the superquadric's domain
-                return np.full(len(pts) + len(eta) + 1, 1.0)
-            v = evidence.violation(s.surface_points(eta, omega), own) * weight
+            s = build(x)
+            v = evidence.violation(s.surface_points(eta, omega), own) * weight * _VIOLATION_WEIGHT
             return np.concatenate([s.radial_distance(pts), v, [size_weight * float(np.sum(s.scale))]])
 
         def jacobian(x):
-            """Analytic, for a plain superquadric (rows: the points' radial distances by
-            ``_batch``'s Jacobian, the vertices' violations through their gradient, the size)."""
-            try:
-                s = build(x)
-            except Exception:
-                return np.zeros((len(pts) + len(eta) + 1, len(x)))
+            """Analytic, for a plain or tapered superquadric (rows: the points' radial distances by
+            ``_deformed``'s Jacobian, the vertices' violations through their gradient, the size)."""
+            s = build(x)
             rot, scale = s.rotation, s.scale
-            b = _Batch(scale[None], s.shape[None], rot[None], s.translation[None], np.ones(1), np.ones(1))
-            _, jd = _residual(pts, b, jacobian=True)
-            jd = jd[0]
+            st = _State(scale, s.shape, rot, s.translation, s.taper)
+            _, jd, _ = _deformed_residual(pts, st, "taper")
             jd[:, 0:3] *= scale  # log scale
             jd[:, 5:8] = jd[:, 5:8] @ rot.T  # the local rotation vector -> the global one of x
+            kx, ky = s.taper
             c = s._canonical_surface(eta, omega)
-            y = c @ rot.T
+            sz = c[:, 2] / scale[2]  # spow(sin eta, e1): the taper's factor, free of a3
+            fx, fy = 1.0 + kx * sz, 1.0 + ky * sz
+            ct = np.column_stack([c[:, 0] * fx, c[:, 1] * fy, c[:, 2]])  # tapered
+            y = ct @ rot.T
             _, g = evidence.violation_gradient(y + s.translation, own)
-            g *= weight[:, None]
+            g *= (weight * _VIOLATION_WEIGHT)[:, None]
             gr = g @ rot  # the gradient in the superquadric's axes
-            jv = np.empty((len(eta), 11))
-            jv[:, 0:3] = gr * c
-            jv[:, 3] = np.sum(gr * c * np.column_stack([log_cos_eta, log_cos_eta, log_sin_eta]), axis=1)
-            jv[:, 4] = gr[:, 0] * c[:, 0] * log_cos_omega + gr[:, 1] * c[:, 1] * log_sin_omega
+            jv = np.empty((len(eta), 13))
+            jv[:, 0:3] = gr * ct  # d / d log a: each axis scales its own coordinate (a3's: z only)
+            jv[:, 3] = (
+                gr[:, 0] * (ct[:, 0] * log_cos_eta + c[:, 0] * kx * sz * log_sin_eta)
+                + gr[:, 1] * (ct[:, 1] * log_cos_eta + c[:, 1] * ky * sz * log_sin_eta)
+                + gr[:, 2] * ct[:, 2] * log_sin_eta
+            )
+            jv[:, 4] = gr[:, 0] * ct[:, 0] * log_cos_omega + gr[:, 1] * ct[:, 1] * log_sin_omega
             jv[:, 5:8] = np.cross(y, g)
             jv[:, 8:11] = g
-            js = np.zeros((1, 11))
+            jv[:, 11] = gr[:, 0] * c[:, 0] * sz
+            jv[:, 12] = gr[:, 1] * c[:, 1] * sz
+            js = np.zeros((1, 13))
             js[0, 0:3] = size_weight * scale
-            return np.vstack([jd, jv, js])
+            n = len(x)
+            return np.vstack([jd[:, :n], jv[:, :n], js[:, :n]])
 
         log_cos_eta = np.log(np.maximum(np.abs(np.cos(eta)), 1e-12))
         log_sin_eta = np.log(np.maximum(np.abs(np.sin(eta)), 1e-12))
@@ -364,17 +406,17 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
         if taper:
             x0 += list(np.clip(base.taper, -0.99, 0.99))
             lo, hi = lo + [-1.0, -1.0], hi + [1.0, 1.0]
-        if deformed:
+        if bent:
             x0 += list(base.bend)
             lo, hi = lo + [-np.inf, -np.inf], hi + [np.inf, np.inf]
         res = least_squares(
             residuals,
             np.asarray(x0, dtype=float),
-            jac="2-point" if taper else jacobian,
+            jac="2-point" if bent else jacobian,
             bounds=(lo, hi),
             loss="soft_l1",
             f_scale=_DATA_SCALE,
-            max_nfev=_MAX_TAPERED_EVALUATIONS if taper else _MAX_EVALUATIONS,
+            max_nfev=_MAX_BENT_EVALUATIONS if bent else _MAX_EVALUATIONS,
             ftol=1e-4,
             xtol=1e-4,
         )
@@ -382,7 +424,7 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
         # judge between fits (a one-view sphere's refit from the half-deep box of its points came
         # out a third smaller, and won on size alone)
         z = (res.fun[:-1] / _DATA_SCALE) ** 2
-        return build(res.x), float(_DATA_SCALE**2 * np.sum(np.sqrt(1.0 + z) - 1.0))
+        return replace(build(res.x)), float(_DATA_SCALE**2 * np.sum(np.sqrt(1.0 + z) - 1.0))
 
     best, best_cost = refit(sq, taper=False)
     # from the tight, table-aligned box too: when the fit's own refit does not hold, and with views,
@@ -406,8 +448,6 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
 
 def _aligned_box(points: np.ndarray):
     """A box over ``points`` with z up and the smallest-area rectangle of their footprint (a start)."""
-    from planner.perception.superquadric import Superquadric
-
     xy = points[:, :2] - points[:, :2].mean(axis=0)
     best = None
     for a in np.deg2rad(np.arange(0.0, 90.0, 5.0)):

@@ -67,6 +67,7 @@ from planner.perception.points import as_points
 from planner.perception.superquadric import Superquadric, surface_distance
 
 __all__ = [
+    "FitOptions",
     "SuperquadricFit",
     "fit_superquadric",
     "fit_superquadric_result",
@@ -339,7 +340,8 @@ def _permuted(b: _Batch, shift: int) -> _Batch:
 
 
 def fit_superquadric(points, *, rng: np.random.Generator | int | None = None, **options) -> Superquadric:
-    """Fit a superquadric to points; see :func:`fit_superquadric_result` for the options.
+    """Fit a superquadric to points; ``options``: :class:`FitOptions`' fields by name, or
+    ``options=FitOptions(...)`` (see :func:`fit_superquadric_result`).
 
     Args:
         points: (N, 3) metres, at least 10 distinct, not collinear.
@@ -354,28 +356,12 @@ def fit_superquadric(points, *, rng: np.random.Generator | int | None = None, **
     return fit_superquadric_result(points, rng=rng, **options).superquadric
 
 
-def fit_superquadric_result(
-    points,
-    *,
-    rng: np.random.Generator | int | None = None,
-    deform: str = "none",
-    outliers: bool = True,
-    subsample: int = 200,
-    search_iterations: int = 9,
-    keep: int = 1,
-    refine_iterations: int = 6,
-    euclidean_iterations: int = 3,
-    noise_bias: bool = True,
-    max_points: int = 2000,
-    min_scale: float = 1e-3,
-    trim_unseen: bool = True,
-) -> SuperquadricFit:
-    """Fit a superquadric to points and report the fit's quality.
+@dataclass(frozen=True)
+class FitOptions:
+    """The options of a superquadric fit, stated once (``fit_superquadric(..., **options)`` takes
+    them by name).
 
-    Args:
-        points: (N, 3) metres, at least 10 distinct, not collinear. A coplanar cloud fits as a flat
-            box whose third semi-axis is ``min_scale``.
-        rng: generator or seed for the subsample used to rank hypotheses (default seed 0).
+    Attributes:
         deform: "none" (default), "taper", "bend", or "auto" (the modes a score test at the
             undeformed fit supports are fitted, and the Bayesian information criterion picks among
             them and "none").
@@ -397,61 +383,109 @@ def fit_superquadric_result(
             long), refit it with that length cut to the points' reach, and keep that fit if it
             explains the points about as well (see ``_shorter_if_unseen``).
 
+    Raises:
+        InputError: an unknown ``deform``, a count below 1 (``keep``, ``subsample``, ``max_points``,
+            ``search_iterations``) or below 0 (the other iteration counts), or a ``min_scale`` that
+            is not a positive number of metres.
+    """
+
+    deform: str = "none"
+    outliers: bool = True
+    subsample: int = 200
+    search_iterations: int = 9
+    keep: int = 1
+    refine_iterations: int = 6
+    euclidean_iterations: int = 3
+    noise_bias: bool = True
+    max_points: int = 2000
+    min_scale: float = 1e-3
+    trim_unseen: bool = True
+
+    def __post_init__(self) -> None:
+        if self.deform not in DEFORM_MODES:
+            raise InputError(f"deform must be one of {DEFORM_MODES}; got {self.deform!r}")
+        for name, low in (
+            ("subsample", 1),
+            ("search_iterations", 1),
+            ("keep", 1),
+            ("max_points", 1),
+            ("refine_iterations", 0),
+            ("euclidean_iterations", 0),
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise InputError(f"fit option {name} must be an integer >= {low}; got {value!r}")
+        if not (np.isfinite(self.min_scale) and self.min_scale > 0):
+            raise InputError(
+                f"fit option min_scale must be a positive length in metres; got {self.min_scale!r}"
+            )
+
+
+def _fit_options(options: FitOptions | None, overrides: dict) -> FitOptions:
+    """``options`` (default: the defaults) with ``overrides`` by name (TypeError for an unknown one)."""
+    base = FitOptions() if options is None else options
+    return replace(base, **overrides) if overrides else base
+
+
+def fit_superquadric_result(
+    points, *, rng: np.random.Generator | int | None = None, options: FitOptions | None = None, **overrides
+) -> SuperquadricFit:
+    """Fit a superquadric to points and report the fit's quality.
+
+    Args:
+        points: (N, 3) metres, at least 10 distinct, not collinear. A coplanar cloud fits as a flat
+            box whose third semi-axis is ``min_scale``.
+        rng: generator or seed for the subsample used to rank hypotheses (default seed 0).
+        options: a :class:`FitOptions` (default: its defaults); ``overrides``: any of its fields by
+            name, over ``options``.
+
     Returns:
         A :class:`SuperquadricFit`.
 
     Raises:
-        PointCloudError, UnitsError: bad points. InputError: unknown ``deform``.
+        PointCloudError, UnitsError: bad points. InputError: a bad option (see :class:`FitOptions`).
+        TypeError: an unknown option name.
     """
-    return _fit_points(
-        as_points(points),
-        rng=rng,
-        deform=deform,
-        outliers=outliers,
-        subsample=subsample,
-        search_iterations=search_iterations,
-        keep=keep,
-        refine_iterations=refine_iterations,
-        euclidean_iterations=euclidean_iterations,
-        noise_bias=noise_bias,
-        max_points=max_points,
-        min_scale=min_scale,
-        trim_unseen=trim_unseen,
-    )
+    return _fit_points(as_points(points), rng=rng, options=_fit_options(options, overrides))
 
 
 def _fit_points(
     pts: np.ndarray,
     *,
     rng: np.random.Generator | int | None = None,
-    deform: str = "none",
-    outliers: bool = True,
-    subsample: int = 200,
-    search_iterations: int = 9,
-    keep: int = 1,
-    refine_iterations: int = 6,
-    euclidean_iterations: int = 3,
-    noise_bias: bool = True,
-    max_points: int = 2000,
-    min_scale: float = 1e-3,
-    trim_unseen: bool = True,
+    options: FitOptions | None = None,
+    **overrides,
 ) -> SuperquadricFit:
-    """:func:`fit_superquadric_result` (same options and defaults) of points (N, 3) float64 that
-    ``as_points`` has already accepted, or a part of such a cloud (as in ``perceive``): validating
-    again would cost ~2 ms a fit on 5,000 points."""
-    if deform not in DEFORM_MODES:
-        raise InputError(f"deform must be one of {DEFORM_MODES}; got {deform!r}")
+    """:func:`fit_superquadric_result` of points (N, 3) float64 that ``as_points`` has already
+    accepted, or a part of such a cloud (as in ``perceive``): validating again would cost ~2 ms a fit
+    on 5,000 points."""
+    o = _fit_options(options, overrides)
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(0 if rng is None else rng)
-    flat = _flat_box(pts, min_scale)
+    flat = _flat_box(pts, o.min_scale)
     if flat is not None:
         return _report(flat, np.ones(len(pts)), surface_distance(pts, flat, resolution=64), "none")
 
-    cloud = _prepare(pts, gen, subsample, max_points, min_scale)
+    cloud = _prepare(pts, gen, o.subsample, o.max_points, o.min_scale)
     (core,) = _fit_core(
-        [cloud], outliers, search_iterations, keep, refine_iterations, euclidean_iterations, noise_bias
+        [cloud],
+        o.outliers,
+        o.search_iterations,
+        o.keep,
+        o.refine_iterations,
+        o.euclidean_iterations,
+        o.noise_bias,
     )
     return _finish(
-        pts, cloud, core, gen, deform, outliers, min_scale, euclidean_iterations, noise_bias, trim_unseen
+        pts,
+        cloud,
+        core,
+        gen,
+        o.deform,
+        o.outliers,
+        o.min_scale,
+        o.euclidean_iterations,
+        o.noise_bias,
+        o.trim_unseen,
     )
 
 
@@ -459,41 +493,33 @@ def _fit_many(
     clouds: list[np.ndarray],
     *,
     rng: np.random.Generator | int | None | list[np.random.Generator],
-    deform: str | list[str] = "none",
-    max_points: int = 2000,
-    trim_unseen: bool = True,
+    deform: str | list[str] | None = None,
+    options: FitOptions | None = None,
     validated: bool = False,
-    **options,
+    **overrides,
 ) -> list[SuperquadricFit | None]:
     """:func:`fit_superquadric_result` of several clouds (each (N, 3) float64), side by side where they
     can be (one LM over all their hypotheses: the search and twins of clouds whose subsamples have the
     same sizes, the final fits of those whose final points do): each result is the one a fit of that
     cloud alone would give, with the same generator (``rng``: one a cloud, or one shared in the clouds'
     order, then with ``deform="none"`` only: a deformation fit draws after every cloud's subsamples) and
-    ``deform`` (one, or one a cloud). None for a cloud that ``as_points`` refuses; ``validated``:
-    the clouds are parts of a cloud ``as_points`` accepted and are taken as they are (see
-    :func:`_fit_points`)."""
-    unknown = set(options) - _FIT_OPTION_NAMES
-    if unknown:
-        raise TypeError(f"_fit_many() got unexpected options {sorted(unknown)}")
+    ``deform`` (one, or one a cloud; default the options'). None for a cloud that ``as_points``
+    refuses; ``validated``: the clouds are parts of a cloud ``as_points`` accepted and are taken as
+    they are (see :func:`_fit_points`)."""
+    o = _fit_options(options, overrides)
     n = len(clouds)
     if not isinstance(rng, list) and not isinstance(rng, np.random.Generator):
         rng = np.random.default_rng(0 if rng is None else rng)
     gens = rng if isinstance(rng, list) else [rng] * n
-    modes = deform if isinstance(deform, list) else [deform] * n
+    modes = deform if isinstance(deform, list) else [o.deform if deform is None else deform] * n
+    per_cloud = [replace(o, deform=m) for m in modes]  # each checked
     if not isinstance(rng, list) and any(m != "none" for m in modes):
         raise InputError("deformation fits of several clouds need one generator a cloud")
-    for m in modes:
-        if m not in DEFORM_MODES:
-            raise InputError(f"deform must be one of {DEFORM_MODES}; got {m!r}")
-    subsample = options.get("subsample", 200)
-    min_scale = options.get("min_scale", 1e-3)
-    outliers = options.get("outliers", True)
     iterations = {
-        k: options.get(k, d) for k, d in (("search_iterations", 9), ("keep", 1), ("refine_iterations", 6))
+        "search_iterations": o.search_iterations,
+        "keep": o.keep,
+        "refine_iterations": o.refine_iterations,
     }
-    euclidean_iterations = options.get("euclidean_iterations", 3)
-    noise_bias = options.get("noise_bias", True)
     out: list = [None] * n
     ready = []  # (index, points, cloud)
     for i, pts in enumerate(clouds):
@@ -502,22 +528,22 @@ def _fit_many(
                 pts = as_points(pts)
             except ValueError:
                 continue
-        flat = _flat_box(pts, min_scale)
+        flat = _flat_box(pts, o.min_scale)
         if flat is not None:
             out[i] = _report(flat, np.ones(len(pts)), surface_distance(pts, flat, resolution=64), "none")
             continue
-        ready.append((i, pts, _prepare(pts, gens[i], subsample, max_points, min_scale)))
+        ready.append((i, pts, _prepare(pts, gens[i], o.subsample, o.max_points, o.min_scale)))
     contenders = {}
     for group in _same_sizes(ready, lambda c: (len(c.sub), len(c.mid))):
-        ranked = _rank([c for _, _, c in group], outliers, **iterations)
+        ranked = _rank([c for _, _, c in group], o.outliers, **iterations)
         contenders.update({i: b for (i, _, _), b in zip(group, ranked, strict=True)})
     for group in _same_sizes(ready, lambda c: len(c.final)):
         cores = _final(
             [c for _, _, c in group],
             [contenders[i] for i, _, _ in group],
-            outliers,
-            euclidean_iterations,
-            noise_bias,
+            o.outliers,
+            o.euclidean_iterations,
+            o.noise_bias,
         )
         for (i, pts, cloud), core in zip(group, cores, strict=True):
             out[i] = _finish(
@@ -525,30 +551,14 @@ def _fit_many(
                 cloud,
                 core,
                 gens[i],
-                modes[i],
-                outliers,
-                min_scale,
-                euclidean_iterations,
-                noise_bias,
-                trim_unseen,
+                per_cloud[i].deform,
+                o.outliers,
+                o.min_scale,
+                o.euclidean_iterations,
+                o.noise_bias,
+                o.trim_unseen,
             )
     return out
-
-
-#: The fit options ``_fit_many`` passes on (those of ``_fit_points`` but the generator, the deformation,
-#: ``max_points`` and ``trim_unseen``, which it takes itself).
-_FIT_OPTION_NAMES = frozenset(
-    {
-        "outliers",
-        "subsample",
-        "search_iterations",
-        "keep",
-        "refine_iterations",
-        "euclidean_iterations",
-        "noise_bias",
-        "min_scale",
-    }
-)
 
 
 def _same_sizes(ready: list, key) -> list[list]:

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.stats import norm
 
 from planner.perception._quantile import quantile
-from planner.perception.fitting import _fit_many, fit_superquadric_result
+from planner.perception.fitting import FitOptions, _fit_many, fit_superquadric_result
 from planner.perception.superquadric import Superquadric, surface_distance
 
 __all__ = [
@@ -54,13 +54,14 @@ EVAL_POINTS = 300
 #: this many noise sigmas.
 TOLERANCE = 0.5
 #: Short LM schedule: a ranking fit, not the final one.
-_FIT_OPTIONS = dict(
+_FIT_OPTIONS = FitOptions(
     subsample=100,
     search_iterations=6,
     refine_iterations=3,
     euclidean_iterations=1,
     noise_bias=False,
     trim_unseen=False,
+    max_points=FIT_POINTS,
 )
 
 
@@ -89,7 +90,7 @@ class _Fits:
         if group not in self.sq:
             try:
                 self.sq[group] = fit_superquadric_result(
-                    self._subsample(group), rng=self.gen, max_points=FIT_POINTS, **_FIT_OPTIONS
+                    self._subsample(group), rng=self.gen, options=_FIT_OPTIONS
                 ).superquadric
             except ValueError:  # too few or degenerate points: no model, no merge on this evidence
                 self.sq[group] = None
@@ -111,14 +112,12 @@ class _Fits:
                 todo.append(group)
                 clouds.append(self._subsample(group))
         try:
-            fitted = _fit_many(clouds, rng=self.gen, max_points=FIT_POINTS, **_FIT_OPTIONS)
+            fitted = _fit_many(clouds, rng=self.gen, options=_FIT_OPTIONS)
         except ValueError:  # one cloud's fit failed: each alone, as :meth:`fit` would (they draw nothing)
             fitted = []
             for cloud in clouds:
                 try:
-                    fitted.append(
-                        fit_superquadric_result(cloud, rng=self.gen, max_points=FIT_POINTS, **_FIT_OPTIONS)
-                    )
+                    fitted.append(fit_superquadric_result(cloud, rng=self.gen, options=_FIT_OPTIONS))
                 except ValueError:
                     fitted.append(None)
         for group, res in zip(todo, fitted, strict=True):

@@ -100,6 +100,22 @@ class Superquadric:
         ):
             object.__setattr__(self, name, arr)
 
+    @classmethod
+    def _unchecked(cls, scale, shape, rotation, translation, taper, bend) -> Superquadric:
+        """A superquadric of float64 arrays known to be valid, without :meth:`__post_init__`'s checks
+        (an optimiser's inner loop builds hundreds; ``dataclasses.replace`` on the result checks)."""
+        sq = object.__new__(cls)
+        for name, value in (
+            ("scale", scale),
+            ("shape", shape),
+            ("rotation", rotation),
+            ("translation", translation),
+            ("taper", taper),
+            ("bend", bend),
+        ):
+            object.__setattr__(sq, name, value)
+        return sq
+
     # ----------------------------------------------------------------------------------------------
     # Frames and deformations
 
