@@ -53,17 +53,22 @@ def context(hand_name: str, seed: int, sensor: str = "laser", kb=None) -> RunCon
     )  # fmt: skip
 
 
+#: Room on each side at the widest opening that defines the objects that fit the gripper: the set's
+#: own, fixed (4 mm, the planner's first default), so that tuning the planner's margin does not change
+#: which objects are benchmarked.
+SET_MARGIN = 0.004
+
+
 def fits_gripper(obj: BenchObject, ctx: RunContext) -> bool:
-    """The object has an antipodal pair (on its true mesh) within the gripper's opening, with margins,
+    """The object has an antipodal pair (on its true mesh) within the gripper's opening, with margins
+    (:data:`SET_MARGIN`),
     whose normals are within 10 deg of the line between them: parallel pads touch a smooth surface
     where its normal is along the closing line (a sphere only across its diameter), so the friction
     cone's chords narrower than the object do not count."""
     from benchmarks.baselines import antipodal_mesh_pairs
-    from planner.grasping.candidates import SynthesisOptions
 
-    opts = SynthesisOptions()
     pairs = antipodal_mesh_pairs(
-        obj.mesh, 2000, np.random.default_rng(0), max_width=ctx.spec.max_opening - 2 * opts.width_margin,
+        obj.mesh, 2000, np.random.default_rng(0), max_width=ctx.spec.max_opening - 2 * SET_MARGIN,
         min_width=0.002, mu=float(np.tan(np.deg2rad(10.0))),
     )  # fmt: skip
     return len(pairs) > 0

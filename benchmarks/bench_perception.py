@@ -1,4 +1,5 @@
-"""Speed of whole perception (grid + segmentation + fits) on 5,000-point clouds of the daily set.
+"""Speed of whole perception (segmentation and fits; the grid is fused on first use) on 5,000-point
+clouds of the daily set.
 
     python -m benchmarks.bench_perception [--repeats 5] [--n-points 5000] [--sensor S|depth] [--deform M]
         [--fit-passes 5] [--json]
@@ -67,10 +68,7 @@ def run(
                 "ms": float(np.median(times)),
                 "cpu_ms": float(np.median(cpu)),
                 "fit_min_ms": fit_min_ms(model, fit_passes, deform) if fit_passes > 0 else float("nan"),
-                **{
-                    f"{s}_ms": float(np.median([st[s] for st in stages]))
-                    for s in ("grid", "segmentation", "fit")
-                },
+                **{f"{s}_ms": float(np.median([st[s] for st in stages])) for s in ("segmentation", "fit")},
             }
         )
     return {
@@ -106,13 +104,10 @@ def main() -> None:
     if res["sensor"] == "depth":
         seen = "one depth view (320 x 240) of each object"
     print(f"perceive on {seen}, deform {res['deform']}, median of {res['repeats']} runs")
-    print(
-        f"{'object':<16}{'k':>3}{'true':>5}{'total ms':>10}{'cpu ms':>8}{'grid':>8}{'seg':>8}{'fit':>8}"
-        f"{'fit min':>9}"
-    )
+    print(f"{'object':<16}{'k':>3}{'true':>5}{'total ms':>10}{'cpu ms':>8}{'seg':>8}{'fit':>8}{'fit min':>9}")
     for r in res["rows"]:
         print(
-            f"{r['object']:<16}{r['k']:>3}{r['true_k']:>5}{r['ms']:>10.1f}{r['cpu_ms']:>8.1f}{r['grid_ms']:>8.1f}"
+            f"{r['object']:<16}{r['k']:>3}{r['true_k']:>5}{r['ms']:>10.1f}{r['cpu_ms']:>8.1f}"
             f"{r['segmentation_ms']:>8.1f}{r['fit_ms']:>8.1f}{r['fit_min_ms']:>9.1f}"
         )
     print(

@@ -84,7 +84,10 @@ class GraspRegionEnv(gymnasium.Env):
             knowledge base never saw.
         categories: the built-in categories kept (None: all); ``exclude``: categories left out (a
             held-out split: train without them, test on them).
-        tasks: tasks drawn. hand: the Menagerie hand (a two-pad gripper). sensor, n_points: the scan.
+        tasks: tasks drawn. hand: the Menagerie hand (a two-pad gripper). sensor, n_points: the scan
+            (``laser`` or ``inhand``, ``n_points`` points; or ``depth``: ``views`` Kinect-like cameras
+            on the orbit, the first at an azimuth drawn each episode, whose free space and table
+            perception and synthesis use, as ``plan`` does).
         render_mode: None or ``rgb_array`` (the scene after the step, or at rest after ``reset``).
         invalid_action: ``raise`` (InputError) or ``end`` (reward 0, flagged in ``info``) for an action
             outside the mask.
@@ -104,14 +107,15 @@ class GraspRegionEnv(gymnasium.Env):
         hand: str = "robotiq_2f85",
         sensor: str = "laser",
         n_points: int = 3000,
+        views: int = 1,
         render_mode: str | None = None,
         invalid_action: str = "raise",
         disturbance: bool = False,
     ):
+        from benchmarks.cli import sensor_names
         from benchmarks.object_sets import daily_objects, mesh_folder
         from sim.hands import HANDS, load_hand
         from sim.objects import CATEGORIES
-        from sim.sensors import SENSORS
 
         tasks = tuple(_tasks() if tasks is None else tasks)
         bad = [t for t in tasks if t not in _tasks()]
@@ -119,8 +123,14 @@ class GraspRegionEnv(gymnasium.Env):
             raise InputError(f"unknown task {bad[0] if bad else None!r}; accepted: {', '.join(_tasks())}")
         if hand not in HANDS:
             raise InputError(f"unknown hand {hand!r}; accepted: {', '.join(HANDS)}")
-        if sensor not in SENSORS:
-            raise InputError(f"unknown sensor {sensor!r}; accepted: {', '.join(SENSORS)}")
+        if sensor not in sensor_names():
+            raise InputError(f"unknown sensor {sensor!r}; accepted: {', '.join(sorted(sensor_names()))}")
+        if isinstance(views, bool) or not isinstance(views, (int, np.integer)) or views < 1:
+            raise InputError(f"views must be an integer >= 1 (depth cameras on the orbit); got {views!r}")
+        if sensor != "depth" and views != 1:
+            raise InputError(f"views is the number of depth cameras: it needs sensor='depth', not {sensor!r}")
+        self.views = int(views)
+        self._support_z = None
         if invalid_action not in ("raise", "end"):
             raise InputError(f"invalid_action must be 'raise' or 'end'; got {invalid_action!r}")
         self.invalid_action = invalid_action
@@ -202,15 +212,22 @@ class GraspRegionEnv(gymnasium.Env):
     # --- the Gymnasium API ------------------------------------------------------------------------------
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        from benchmarks.cli import sense
+        from benchmarks.cli import sense_cloud
         from planner.perception.perceive import perceive
 
         super().reset(seed=seed)
         rng = self.np_random
         self._object = self._objects[int(rng.integers(len(self._objects)))]
         self._task = self.tasks[int(rng.integers(len(self.tasks)))]
-        points = sense(self._object.source, self.sensor, self.n_points, int(rng.integers(2**31)))
-        self._model = perceive(points, rng=np.random.default_rng(int(rng.integers(2**31))))
+        seed = int(rng.integers(2**31))
+        cloud = sense_cloud(self._object.source, self.sensor, self.n_points, seed, self.views)
+        self._support_z = cloud.support_z
+        self._model = perceive(
+            cloud.points,
+            rng=np.random.default_rng(int(rng.integers(2**31))),
+            origins=cloud.origins,
+            support_z=cloud.support_z,
+        )
         obs, parts = self._observation()
         info = {
             "object": self._object.name,
@@ -246,7 +263,9 @@ class GraspRegionEnv(gymnasium.Env):
         only = np.zeros(len(_grasp_types()))
         only[gtype] = 1.0
         synth_rng = np.random.default_rng(int(self.np_random.integers(2**31)))
-        grasps, attempt = synthesize(self._model, part, self.gripper, only, synth_rng, top_k=1)
+        grasps, attempt = synthesize(
+            self._model, part, self.gripper, only, synth_rng, support_z=self._support_z, top_k=1
+        )
         reward, trial, on_part, g = 0.0, None, None, None
         if grasps and grasps[0].grasp_type == _grasp_types()[gtype]:
             g = grasps[0]

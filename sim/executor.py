@@ -51,6 +51,7 @@ import mujoco
 import numpy as np
 
 from planner.errors import InputError
+from planner.learning.demonstrations import TASKS
 from sim.disturbance import Disturbance, pose_change, push_test
 from sim.poses import (
     axis_angle_quat,
@@ -77,7 +78,7 @@ __all__ = [
     "validate_pose",
 ]
 
-TASKS: tuple[str, ...] = ("lift", "pour", "place")
+# TASKS (re-exported): the tasks' one definition, planner.learning.demonstrations'.
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,5 @@
-"""Batched superquadric kernels: the fast helpers give numpy's exact values, the shared-work paths
-give the same residuals, Jacobians and fits as the plain ones."""
+"""Batched superquadric kernels: the fast helpers give numpy's values (to rounding), the shared-work
+paths give the same residuals, Jacobians and fits as the plain ones."""
 
 from __future__ import annotations
 
@@ -28,9 +28,13 @@ def test_helpers_give_numpys_exact_values():
     rng = np.random.default_rng(0)
     u, v = rng.normal(size=(2, 5, 7, 3))
     u[0, 0] = [0.0, -0.0, 1e-200]
-    np.testing.assert_array_equal(B._sum3(u * u), (u * u).sum(axis=-1))
-    np.testing.assert_array_equal(B._cross(u, v, out=np.empty_like(u)), np.cross(u, v))
+    # helper vs numpy function: the same formula, but numpy may sum or multiply in another order (or
+    # another SIMD path) on another CPU; a sum of three squares is good to a few ulp (rtol 1e-14), a
+    # cross product of O(1) vectors to a few ulp of its O(1) terms (atol 1e-14)
+    np.testing.assert_allclose(B._sum3(u * u), (u * u).sum(axis=-1), rtol=1e-14, atol=0)
+    np.testing.assert_allclose(B._cross(u, v, out=np.empty_like(u)), np.cross(u, v), rtol=1e-14, atol=1e-14)
     x = np.array([-2.0, 0.5, 3.0, np.nan, -np.inf])
+    # exact on any machine: a clip selects x or a bound (no rounding), NaN kept as NaN
     np.testing.assert_array_equal(B._clip(x, -1.0, 1.0), np.clip(x, -1.0, 1.0))
 
 
@@ -121,9 +125,11 @@ def test_deferred_jacobian_rows_are_the_jacobians_rows(which):
     residual = B._residual if which == "radial" else B._euclidean_residual
     r, jac = residual(p, b, jacobian=True)
     r_d, rows = residual(p, b, jacobian="deferred")
-    np.testing.assert_array_equal(r_d, r)
-    np.testing.assert_array_equal(rows(), jac)
-    np.testing.assert_array_equal(rows(np.array([1, 3])), jac[[1, 3]])
+    np.testing.assert_array_equal(r_d, r)  # the same call on the same arrays: exact
+    np.testing.assert_array_equal(rows(), jac)  # (the eager Jacobian is this very call)
+    # the rows of two hypotheses computed on their own (arrays of another shape through matmul/BLAS)
+    # vs cut from the whole Jacobian: the same formula, equal to a few ulp of its O(1) entries
+    np.testing.assert_allclose(rows(np.array([1, 3])), jac[[1, 3]], rtol=1e-12, atol=1e-12)
 
 
 def test_lm_that_skips_unused_jacobians_is_the_same_lm(monkeypatch):
@@ -147,10 +153,13 @@ def test_lm_that_skips_unused_jacobians_is_the_same_lm(monkeypatch):
 
     lazy = _lm(p, b, model, iterations=5, scale_bounds=(1e-3, 10.0))
     full = _lm(p, b, model, iterations=5, scale_bounds=(1e-3, 10.0), residual=eager)
+    # lazy rows (a sub-batch's Jacobian) vs rows cut from the eager one: a few ulp apart on another
+    # CPU, which five LM steps carry to ~1e-13 here (measured with the Jacobian perturbed by 2 ulp);
+    # rtol 1e-9 / atol 1e-11 (normalised units, NLLs ~200) still catches a wrong row or a skipped step
     for x, y in zip(lazy[1:], full[1:], strict=True):
-        np.testing.assert_array_equal(x, y)
-    np.testing.assert_array_equal(lazy[0].scale, full[0].scale)
-    np.testing.assert_array_equal(lazy[0].rotation, full[0].rotation)
+        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(lazy[0].scale, full[0].scale, rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(lazy[0].rotation, full[0].rotation, rtol=1e-9, atol=1e-11)
     assert calls["rows"] <= 4  # five steps, no Jacobian after the last
 
 
@@ -203,7 +212,7 @@ def test_compiled_lm_is_the_numpy_lm(monkeypatch, which, side_by_side):
 def test_compiled_euclidean_lm_from_foot_records(monkeypatch, side_by_side):
     """The compiled Euclidean LM started from the foot records of ``fitting._feet`` (its first system
     built from them, not from new foot points), with its noise model known (no start residuals), takes
-    exactly the steps it takes without them, and the numpy LM's to rounding."""
+    the steps it takes without them, and the numpy LM's, to rounding."""
     from functools import partial
 
     from planner.perception.fitting import _feet
@@ -221,10 +230,14 @@ def test_compiled_euclidean_lm_from_foot_records(monkeypatch, side_by_side):
     assert records.shape == (h, 120, 13)
     plain = _lm(p, b, model, **kw)
     started = _lm(p, b, model, feet=records, **kw)
+    # The records come from another compiled kernel (``euclidean_feet``) than the LM's own foot
+    # points: the same formula, but possibly a few ulp apart on another CPU (vectorised exp/log), and
+    # six LM steps from random starts (accept/reject and the noise model's EM follow the costs) carry
+    # 2 ulp in the records to ~7e-9 here (measured); a wrong record field moves them by 1e-3 and more.
     for x, y in zip(B._fields(plain[0]), B._fields(started[0]), strict=True):
-        np.testing.assert_array_equal(y, x)
+        np.testing.assert_allclose(y, x, rtol=1e-7, atol=1e-8)
     for x, y in zip(plain[1:], started[1:], strict=True):
-        np.testing.assert_array_equal(y, x)
+        np.testing.assert_allclose(y, x, rtol=1e-7, atol=1e-8)
     monkeypatch.setattr(lm_module, "FUSED", False)
     reference = _lm(p, b, model, **kw)
     for x, y in zip(B._fields(reference[0]), B._fields(started[0]), strict=True):

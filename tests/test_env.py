@@ -100,3 +100,23 @@ def test_rgb_array_render():
     env.reset(seed=0)
     img = env.render()
     assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3 and img.std() > 0
+
+
+def test_a_depth_camera_env_perceives_with_its_views_and_table():
+    """``sensor="depth"``: each episode's cloud is what ``views`` cameras see, and perception holds its
+    fits to their free space and the table, as ``plan`` does; views need the depth sensor."""
+    env = gymnasium.make(ENV_ID, **SMALL, sensor="depth", views=2).unwrapped
+    obs, info = env.reset(seed=2)
+    model = env._model
+    assert model.origins is not None and len(model.evidence.views) == 2
+    assert env._support_z is not None and model.evidence.support_z == env._support_z
+    assert env.observation_space.contains(obs)
+    _, _, terminated, _, step_info = env.step(int(np.flatnonzero(info["action_mask"])[0]))
+    assert terminated and isinstance(step_info["is_success"], bool)
+    again = pickle.loads(pickle.dumps(env))
+    assert again.sensor == "depth" and again.views == 2
+    with pytest.raises(InputError, match="views"):
+        gymnasium.make(ENV_ID, **SMALL, views=2)  # laser
+    with pytest.raises(InputError, match="views"):
+        gymnasium.make(ENV_ID, **SMALL, sensor="depth", views=0)
+    env.close()

@@ -372,20 +372,31 @@ def test_a_curved_sheet_is_not_cut_along_its_arc(seed):
     np.testing.assert_array_equal(trimmed.scale, plain.scale)
 
 
+#: A cloud's fit batched with others vs alone: the same steps, but numpy's vectorised parts (noise
+#: model, areas, scores) run on arrays of other shapes, a few ulp apart on another CPU. The LMs and
+#: the twin and deformation choices follow the costs, so ulps grow; clouds perturbed by 2 ulp moved
+#: the fits by at most 1e-12 m in lengths and 6e-11 in shape exponents and rotations (measured).
+#: Lengths (m) to 1e-9, dimensionless parameters to 1e-8 (curvature, 1/m, relative 1e-8): a fit of
+#: another cloud, another generator or other options is off by 1e-5 and more.
+SAME_FIT_M = 1e-9
+SAME_FIT_PARAM = 1e-8
+
+
 def _same_fit(a, b) -> None:
-    for name in ("scale", "shape", "rotation", "translation", "taper", "bend"):
-        np.testing.assert_array_equal(getattr(a.superquadric, name), getattr(b.superquadric, name))
-    assert (a.median_abs_distance, a.inlier_fraction, a.deform) == (
-        b.median_abs_distance,
-        b.inlier_fraction,
-        b.deform,
-    )
+    sa, sb = a.superquadric, b.superquadric
+    for name, atol in (("scale", SAME_FIT_M), ("translation", SAME_FIT_M), ("shape", SAME_FIT_PARAM),
+                       ("rotation", SAME_FIT_PARAM), ("taper", SAME_FIT_PARAM)):  # fmt: skip
+        np.testing.assert_allclose(getattr(sb, name), getattr(sa, name), rtol=0, atol=atol, err_msg=name)
+    np.testing.assert_allclose(sb.bend, sa.bend, rtol=SAME_FIT_PARAM, atol=SAME_FIT_PARAM)
+    assert b.median_abs_distance == pytest.approx(a.median_abs_distance, rel=0, abs=SAME_FIT_M)
+    # a count (weights > 0.5) and a label: exact
+    assert (a.inlier_fraction, a.deform) == (b.inlier_fraction, b.deform)
 
 
 def test_clouds_fitted_side_by_side_get_the_fits_they_get_alone():
     """``_fit_many`` runs one LM over the hypotheses of several clouds: each cloud's fit, deformed or
-    not, equals its own fit with the same generator, whatever it is batched with (clouds of other
-    sizes are fitted in their own batches)."""
+    not, is its own fit with the same generator (to rounding: ``_same_fit``), whatever it is batched
+    with (clouds of other sizes are fitted in their own batches)."""
     from planner.perception.fitting import _fit_many, _fit_points
 
     rng = np.random.default_rng(30)
@@ -445,8 +456,8 @@ def test_compiled_foot_points_and_noise_bias_are_the_numpy_ones(monkeypatch):
 
 
 def test_compiled_neighbour_distances_are_the_k_d_trees():
-    """The dense subsample's k-th neighbour distances (compiled, a grid search): the same values as
-    the k-d tree's, on small and large clouds, flat and elongated ones, with duplicates, and with fewer
+    """The dense subsample's k-th neighbour distances (compiled, a grid search): the k-d tree's values
+    (to rounding), on small and large clouds, flat and elongated ones, with duplicates, and with fewer
     points than neighbours asked for."""
     from scipy.spatial import cKDTree
 
@@ -462,14 +473,17 @@ def test_compiled_neighbour_distances_are_the_k_d_trees():
             p[:, 2] = 0.0  # flat
         pool = p[rng.choice(n, min(n, 300), replace=False)]
         expected = cKDTree(p).query(pool, k=7)[0][:, -1]
-        np.testing.assert_array_equal(kth_neighbour_distance(pool, p, 6), expected)
+        # compiled vs scipy: the root of a sum of three squares each, a few ulp apart at most if
+        # summed in another order (duplicates: 0 either way)
+        np.testing.assert_allclose(kth_neighbour_distance(pool, p, 6), expected, rtol=1e-13, atol=0)
     same = np.zeros((4, 3))
+    # fewer points than neighbours: inf by construction
     np.testing.assert_array_equal(kth_neighbour_distance(same, same, 6), np.full(4, np.inf))
 
 
 def test_quantile_is_numpys():
     """``_quantile.quantile`` (numpy's linear quantile without its argument handling) gives
-    ``np.quantile``'s values, bit for bit: several quantiles or one, along an axis or of all values,
+    ``np.quantile``'s values, to rounding: several quantiles or one, along an axis or of all values,
     the ends and ties included."""
     from planner.perception._quantile import quantile
 
@@ -488,4 +502,5 @@ def test_quantile_is_numpys():
         expected = np.quantile(x, qs, axis=axis)
         got = quantile(x, qs, axis=axis)
         assert np.shape(got) == np.shape(expected)
-        np.testing.assert_array_equal(got, expected)
+        # helper vs numpy: the same lerp, written again; a few ulp of the values' magnitude at most
+        np.testing.assert_allclose(got, expected, rtol=1e-14, atol=1e-14 * np.abs(x).max())

@@ -133,8 +133,8 @@ def test_noise_from_fits_still_keeps_a_stick_and_a_ball_apart():
 
 
 def test_fits_of_several_groups_at_once_are_those_of_one_at_a_time():
-    """``_Fits.fit_many`` fits side by side, with the draws and results of :meth:`_Fits.fit` in turn
-    (evaluation subsets drawn where ``error`` would draw them)."""
+    """``_Fits.fit_many`` fits side by side, with the draws and results (to rounding) of
+    :meth:`_Fits.fit` in turn (evaluation subsets drawn where ``error`` would draw them)."""
     from planner.perception.geon_selection import _Fits
 
     rng = np.random.default_rng(40)
@@ -147,10 +147,13 @@ def test_fits_of_several_groups_at_once_are_those_of_one_at_a_time():
             one.error(g, s)
         one.fit(g)
     many.fit_many(groups, evals=[0, 1, 2, 3, None])
+    # batched (``_fit_many``) vs one at a time: the same fits, but numpy's parts run on arrays of other
+    # shapes (a few ulp apart on another CPU), which the LMs carry on: semi-axes to 1e-9 m, rotations
+    # to 1e-8 (as ``test_fitting._same_fit``; another group's fit is off by millimetres)
     for g in groups:
-        np.testing.assert_array_equal(one.sq[g].scale, many.sq[g].scale)
-        np.testing.assert_array_equal(one.sq[g].rotation, many.sq[g].rotation)
-    assert one.gen.integers(1 << 30) == many.gen.integers(1 << 30)
+        np.testing.assert_allclose(many.sq[g].scale, one.sq[g].scale, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(many.sq[g].rotation, one.sq[g].rotation, rtol=0, atol=1e-8)
+    assert one.gen.integers(1 << 30) == many.gen.integers(1 << 30)  # the same draws: exact
 
 
 def test_ranking_fits_draw_nothing_of_their_own():

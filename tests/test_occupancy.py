@@ -168,7 +168,7 @@ def test_bad_parameters_and_forces_raise_typed_errors():
 @pytest.mark.parametrize("spread", [0.02, 0.6])
 def test_dense_and_sorted_summing_give_the_same_grid(monkeypatch, spread):
     """Touched cells are summed by a dense index of their bounding box when it is small, else by a
-    sort: bit for bit the same keys and log-odds (a compact cloud, and one spread over 1.2 m)."""
+    sort: the same keys and log-odds (a compact cloud, and one spread over 1.2 m)."""
     import planner.perception.occupancy as occupancy
 
     rng = np.random.default_rng(11)
@@ -176,8 +176,10 @@ def test_dense_and_sorted_summing_give_the_same_grid(monkeypatch, spread):
     dense = OccupancyGrid.from_points(pts, resolution=RES, sigma=SIGMA)
     monkeypatch.setattr(occupancy, "_DENSE_CELLS_PER_KEY", -(10**9))  # always sort
     sorted_ = OccupancyGrid.from_points(pts, resolution=RES, sigma=SIGMA)
-    np.testing.assert_array_equal(dense._keys, sorted_._keys)
-    np.testing.assert_array_equal(dense._dlogodds, sorted_._dlogodds)
+    np.testing.assert_array_equal(dense._keys, sorted_._keys)  # integer cell keys: exact
+    # compiled dense sums vs numpy's bincount: sums of positive increments, a few ulp apart if added in
+    # another order (relative error below 1e-13 for the few hundred terms of a cell)
+    np.testing.assert_allclose(dense._dlogodds, sorted_._dlogodds, rtol=1e-12, atol=0)
     assert dense.n_cells > 1000
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import planner
-from planner.errors import PointCloudError, UnitsError
+from planner.errors import InputError, PointCloudError, UnitsError
 from planner.perception.primitives import PRIMITIVES
 from sim.objects import make_object
 from sim.sensors import laser
@@ -126,3 +126,38 @@ def test_a_fit_reaching_past_its_points_is_cut_to_their_reach():
     np.testing.assert_allclose(cut.translation, [0.0, 0.0, 0.05], atol=1e-3)
     np.testing.assert_allclose(cut.scale[:2], off.scale[:2])  # the axes within reach stay
     assert _within_reach(true, pts) is true  # a fit within its points' reach is left as it is
+
+
+def test_the_grid_is_fused_on_first_use_and_the_model_pickles():
+    """Nothing in perception reads the occupancy grid, so ``perceive`` defers it: the model's grid,
+    when asked for, is the one built from the cloud then and there; a model pickles either way; bad
+    grid settings are refused at once."""
+    import pickle
+
+    from planner.perception.occupancy import OccupancyGrid
+
+    rng = np.random.default_rng(8)
+    pts = rng.normal(size=(1500, 3)) * [0.04, 0.03, 0.02]
+    model = planner.perceive(pts, rng=0)
+    again = pickle.loads(pickle.dumps(model))
+    eager = OccupancyGrid.from_points(model.points)
+    for m in (model, again):
+        np.testing.assert_array_equal(m.grid.occupied_cells(), eager.occupied_cells())  # integer cells
+        assert m.grid is m.grid  # built once
+    assert "grid" not in model.timings_ms
+    with pytest.raises(InputError, match="sigma"):
+        planner.perceive(pts, sigma=-1.0)
+
+
+def test_rng_none_is_seed_zero():
+    """One rule for the package (``planner.seeding``): None is seed 0; other seeds are other draws."""
+    from planner.seeding import generator
+
+    rng = np.random.default_rng(9)
+    pts = np.vstack([rng.normal(size=(700, 3)) * 0.02, rng.normal(size=(300, 3)) * 0.01 + [0.06, 0, 0]])
+    a, b = planner.perceive(pts), planner.perceive(pts, rng=0)
+    np.testing.assert_array_equal(a.labels, b.labels)  # the same computation, the same seed
+    assert a.parts[0].superquadric.to_dict() == b.parts[0].superquadric.to_dict()
+    for bad in (1.5, -1, True):
+        with pytest.raises(InputError, match="rng"):
+            generator(bad)

@@ -313,8 +313,8 @@ def test_depth_is_the_shorter_way_out_along_the_unoriented_normal():
 
 def test_compiled_neighbour_lists_are_the_k_d_trees():
     """The segmentation's neighbour lists (``_knn``, the surface's normals) come from a compiled grid
-    search: the same indices and distances as ``cKDTree.query`` on real clouds' representatives and
-    on random, flat and elongated clouds."""
+    search: the same indices and (to rounding) distances as ``cKDTree.query`` on real clouds'
+    representatives and on random, flat and elongated clouds."""
     from scipy.spatial import cKDTree
 
     from planner.perception._kernels import knn
@@ -336,14 +336,15 @@ def test_compiled_neighbour_lists_are_the_k_d_trees():
         for k in (1, 9, 10):
             d_ref, i_ref = cKDTree(c).query(c, k=k)
             d, i = knn(np.ascontiguousarray(c), k)
-            np.testing.assert_array_equal(i, i_ref.reshape(len(c), k))
-            np.testing.assert_array_equal(d, d_ref.reshape(len(c), k))
+            np.testing.assert_array_equal(i, i_ref.reshape(len(c), k))  # indices: exact
+            # compiled vs scipy: roots of sums of three squares, a few ulp apart at most (itself: 0)
+            np.testing.assert_allclose(d, d_ref.reshape(len(c), k), rtol=1e-13, atol=0)
 
 
 def test_compiled_kdop_tables_are_the_numpy_ones():
     """The k-DOP tables of the convex merging (projections and ray factors 1 / |cos|, float32) run
-    compiled; on a real cloud's surface representatives they are, bit for bit, the numpy formulas
-    (float64 products rounded to float32), the uncrossed directions' far factor included."""
+    compiled; on a real cloud's surface representatives they are the numpy formulas (float64 products
+    rounded to float32) to a float32 ulp or two, the uncrossed directions' far factor included."""
     from planner.perception._kernels import kdop_tables
     from planner.perception.segmentation import _FAR, _kdop_directions, _surface
     from sim.objects import make_object
@@ -361,15 +362,19 @@ def test_compiled_kdop_tables_are_the_numpy_ones():
         crossed = f4(1.0) / abs_cos
     crossed[abs_cos <= 1e-6] = f4(_FAR)
     proj, inv_cos = kdop_tables(surface.reps, normals, directions, _FAR)
-    np.testing.assert_array_equal(proj, (surface.reps @ directions.T).astype(f4))
-    np.testing.assert_array_equal(inv_cos, crossed)
+    # compiled dot products vs BLAS's (another order, maybe fused on another CPU): a few float64 ulp
+    # apart, which rounding to float32 leaves alone or turns into one float32 ulp (1.2e-7 relative);
+    # rtol 3e-7 (atol 1e-15 m for projections near 0), a wrong direction or sign is off by far more
+    np.testing.assert_allclose(proj, (surface.reps @ directions.T).astype(f4), rtol=3e-7, atol=1e-15)
+    np.testing.assert_allclose(inv_cos, crossed, rtol=3e-7, atol=0)
+    # the far factor is a constant set where |cos| <= 1e-6: exact
     assert (inv_cos[0, :2] == f4(_FAR)).all() and proj.dtype == inv_cos.dtype == f4
 
 
 def test_compiled_merge_cost_is_the_numpy_formula():
-    """``_Pieces.merge_cost`` (compiled) is, bit for bit, the float32 numpy formula it replaced: the
-    probes' depths in the union's k-DOP less their own, the share buried deeper than ``deep`` plus the
-    0.05 tie-breaker, weighted by the pieces' sizes over the smaller one's."""
+    """``_Pieces.merge_cost`` (compiled) is, to float32 rounding, the float32 numpy formula it
+    replaced: the probes' depths in the union's k-DOP less their own, the share buried deeper than
+    ``deep`` plus the 0.05 tie-breaker, weighted by the pieces' sizes over the smaller one's."""
     from planner.perception.segmentation import _depth, _Pieces, _Surface
 
     rng = np.random.default_rng(23)
@@ -393,7 +398,10 @@ def test_compiled_merge_cost_is_the_numpy_formula():
         b_p = numpy_buried(_depth(pieces.probes[p], h) - pieces.own[p]) * n_p
         b_q = numpy_buried(_depth(pieces.probes[q], h) - pieces.own[q]) * n_q
         costs.append(pieces.merge_cost(p, q))
-        assert costs[-1] == (b_p + b_q) / min(n_p, n_q)
+        # compiled vs numpy: float32 depths, and the tie-breaker (<= 0.05) a float32 sum, which in
+        # another order moves by a few float32 ulp, ~1e-8 of costs ~0.1-1 (rel 1e-6); a probe
+        # counted as buried or not moves the cost by 1 / n, ~1e-2 here
+        assert costs[-1] == pytest.approx((b_p + b_q) / min(n_p, n_q), rel=1e-6, abs=1e-9)
     assert max(costs) > 0.0  # random normals: some probes are buried
 
 

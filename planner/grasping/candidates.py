@@ -47,7 +47,12 @@ class SynthesisOptions:
         n_samples: surface samples on the part (each may give an antipodal pair).
         n_approaches: approach directions about each contact line.
         width_margin: room left on each side at the widest opening: widths up to
-            ``max_opening - 2 width_margin`` are accepted.
+            ``max_opening - 2 width_margin`` are accepted. 2 mm (it was 4): an 80 mm torus fits the
+            2F-85's 85 mm. Chosen on ``bench_grasp`` over the real meshes, lift, whose set of objects
+            is fixed by its own 4 mm (``bench_grasp.SET_MARGIN``): 4 / 2 mm lifted 0.876 / 0.905
+            (laser), 0.848 / 0.886 (laser, ``--seed 1``), 0.800 / 0.809 and 0.752 / 0.762 (one depth view,
+            seeds 0 and 1); the daily
+            set, where it was not chosen, 0.980 / 0.950 / 0.879 -> 0.980 / 0.970 / 0.889.
         clearance: free space kept between the hand and the object beside the contacts.
         table_clearance: how far above the support plane every box of the hand must stay. 0: the
             fingertips may graze the table, as a parallel gripper's do when it pinches a flat object
@@ -75,7 +80,7 @@ class SynthesisOptions:
 
     n_samples: int = 400
     n_approaches: int = 12
-    width_margin: float = 0.004
+    width_margin: float = 0.002
     clearance: float = 0.003
     table_clearance: float = 0.0
     backoff: float = 0.06

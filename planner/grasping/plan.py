@@ -33,6 +33,7 @@ from planner.learning.demonstrations import GRASP_TYPES, TASKS
 from planner.learning.inference import PartPosterior, part_posterior
 from planner.learning.knowledge import KnowledgeBase
 from planner.perception.model import ObjectModel, Part
+from planner.seeding import generator
 
 __all__ = ["Grasp", "GraspPlan", "plan", "synthesize", "pose_from_frame"]
 
@@ -386,7 +387,8 @@ def plan(
         task: one of ``place``, ``lift``, ``pour``.
         knowledge: a ``planner.KnowledgeBase`` or the path of one (JSON).
         gripper: the hand (``planner.GripperSpec``).
-        rng: seed or generator (perception, contact sampling and the robustness draws).
+        rng: seed or generator (perception, contact sampling and the robustness draws; None: seed 0,
+            :mod:`planner.seeding`).
         top_k: grasps returned.
         model: an already perceived model of these points (skips perception).
         support_z: height of the support plane, m (default: the lowest point of the cloud).
@@ -410,7 +412,7 @@ def plan(
     if not isinstance(top_k, int | np.integer) or top_k < 1:
         raise InputError(f"top_k must be an integer >= 1; got {top_k!r}")
     kb = _knowledge(knowledge)
-    gen = np.random.default_rng(rng)
+    gen = generator(rng)
     perceive_rng, synth_rng = gen.spawn(2)
     t0 = time.perf_counter()
     if model is None:

@@ -65,6 +65,7 @@ from planner.perception.deformation import _fit_deformation
 from planner.perception.outliers import _ellipsoid_area, _inliers, _OutlierModel
 from planner.perception.points import as_points
 from planner.perception.superquadric import Superquadric, surface_distance
+from planner.seeding import generator
 
 __all__ = [
     "FitOptions",
@@ -435,7 +436,8 @@ def fit_superquadric_result(
     Args:
         points: (N, 3) metres, at least 10 distinct, not collinear. A coplanar cloud fits as a flat
             box whose third semi-axis is ``min_scale``.
-        rng: generator or seed for the subsample used to rank hypotheses (default seed 0).
+        rng: generator or seed for the subsample used to rank hypotheses (None: seed 0,
+            :mod:`planner.seeding`).
         options: a :class:`FitOptions` (default: its defaults); ``overrides``: any of its fields by
             name, over ``options``.
 
@@ -460,7 +462,7 @@ def _fit_points(
     accepted, or a part of such a cloud (as in ``perceive``): validating again would cost ~2 ms a fit
     on 5,000 points."""
     o = _fit_options(options, overrides)
-    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(0 if rng is None else rng)
+    gen = generator(rng)
     flat = _flat_box(pts, o.min_scale)
     if flat is not None:
         return _report(flat, np.ones(len(pts)), surface_distance(pts, flat, resolution=64), "none")
@@ -508,8 +510,8 @@ def _fit_many(
     they are (see :func:`_fit_points`)."""
     o = _fit_options(options, overrides)
     n = len(clouds)
-    if not isinstance(rng, list) and not isinstance(rng, np.random.Generator):
-        rng = np.random.default_rng(0 if rng is None else rng)
+    if not isinstance(rng, list):
+        rng = generator(rng)
     gens = rng if isinstance(rng, list) else [rng] * n
     modes = deform if isinstance(deform, list) else [o.deform if deform is None else deform] * n
     per_cloud = [replace(o, deform=m) for m in modes]  # each checked

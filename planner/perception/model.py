@@ -92,7 +92,9 @@ class ObjectModel:
         parts: the parts, largest first.
         labels: (N,) int, the part index of every input point (-1 for points dropped as outliers).
         points: (N, 3) the input cloud, metres.
-        grid: the ``OccupancyGrid`` built from the cloud.
+        grid: the ``OccupancyGrid`` of the cloud (the paper's map), fused on first use: segmentation and
+            fits work on the points, and only the demonstrations' overlay reads the grid (building it
+            on every call cost 2-5 ms of a 100 ms ``perceive``).
         k: number of parts.
         segmentation: name of the segmentation mode used.
         timings_ms: wall time per stage, milliseconds.
@@ -104,11 +106,18 @@ class ObjectModel:
     parts: list[Part]
     labels: np.ndarray
     points: np.ndarray
-    grid: object
+    _grid: object  # an OccupancyGrid, None, or a zero-argument function that builds one
     segmentation: str
     timings_ms: dict = field(default_factory=dict)
     origins: np.ndarray | None = None
     evidence: object = None
+
+    @property
+    def grid(self):
+        """The ``OccupancyGrid`` (built now if it was deferred), or None."""
+        if callable(self._grid):
+            object.__setattr__(self, "_grid", self._grid())
+        return self._grid
 
     @property
     def k(self) -> int:

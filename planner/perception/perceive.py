@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from functools import partial
 
 import numpy as np
 
@@ -13,6 +14,7 @@ from planner.perception.occupancy import OccupancyGrid
 from planner.perception.points import as_points
 from planner.perception.primitives import classify_primitive, describe_parts
 from planner.perception.segmentation import DEFAULT_MODE, _segment
+from planner.seeding import generator
 
 __all__ = ["perceive", "part_deformation", "MIN_POINTS", "MIN_PART_POINTS"]
 
@@ -65,7 +67,8 @@ def perceive(
 
     Args:
         points: (N, 3) float, metres, any frame with z up (the part descriptors read heights along z).
-        rng: seed or generator for the segmentation restarts and the fits.
+        rng: seed or generator for the segmentation restarts and the fits (None: seed 0, the
+            package's rule, :mod:`planner.seeding`).
         k_max: most parts to look for (the paper: 3).
         segmentation: segmentation mode (``None`` for the default best mode, ``"gmm"`` for the paper's).
         sigma: sensor noise, metres, for the grid's Gaussian sensor model.
@@ -90,19 +93,19 @@ def perceive(
     """
     pts = as_points(points, min_points=MIN_POINTS)
     origins = as_origins(origins, len(pts))
-    gen = np.random.default_rng(rng)
+    gen = generator(rng)
     seg_rng, fit_rng = gen.spawn(2)
     timings = {}
 
     t0 = time.perf_counter()
-    grid = OccupancyGrid.from_points(pts, resolution=resolution, sigma=sigma)
+    # the grid's settings checked now, the points fused on first use (a partial: models pickle)
+    grid = partial(_fused, OccupancyGrid(resolution=resolution, sigma=sigma), pts)
     t1 = time.perf_counter()
     # pts passed as_points above: the stages below take them as they are
     seg = _segment(
         pts, k_max=k_max, mode=DEFAULT_MODE if segmentation is None else segmentation, rng=seg_rng, sigma=None
     )
     t2 = time.perf_counter()
-    timings["grid"] = 1000 * (t1 - t0)
     timings["segmentation"] = 1000 * (t2 - t1)
 
     labels = _fold_small_segments(pts, np.asarray(seg.labels).copy())
@@ -153,12 +156,18 @@ def perceive(
         parts=parts,
         labels=relabel,
         points=pts,
-        grid=grid,
+        _grid=grid,
         segmentation=seg.mode,
         timings_ms=timings,
         origins=origins,
         evidence=evidence,
     )
+
+
+def _fused(grid: OccupancyGrid, points: np.ndarray) -> OccupancyGrid:
+    """``grid`` with ``points`` fused into it (``ObjectModel.grid``, on first use)."""
+    grid.update(points)
+    return grid
 
 
 def as_origins(origins, n: int) -> np.ndarray | None:

@@ -75,6 +75,7 @@ from planner.perception.geon_selection import TOLERANCE, merge_geons, refine_bou
 from planner.perception.points import as_points
 from planner.perception.profiles import STEP_PROPOSE, best_step, waist_cuts
 from planner.perception.superquadric import surface_distance
+from planner.seeding import generator
 
 __all__ = ["Segmentation", "segment", "mdl_score", "MODES", "DEFAULT_MODE"]
 
@@ -159,7 +160,8 @@ def segment(
         points: (N, 3) float, metres.
         k_max: most segments returned (>= 1).
         mode: ``"convex"`` (default, see module docstring) or ``"gmm"`` (the paper's).
-        rng: seed or generator (EM restarts, k-means seeding). Same seed, same labels.
+        rng: seed or generator (EM restarts, k-means seeding; None: seed 0, :mod:`planner.seeding`).
+            Same seed, same labels.
         sigma: sensor noise standard deviation, metres, for the convex mode's thresholds (and its
             smallest voxel); ``None`` (default) estimates it from the cloud (robust spread of the points
             about local planes), which keeps the mode scale-free.
@@ -192,7 +194,7 @@ def _segment(
         raise InputError(f"unknown segmentation mode {mode!r}; accepted: {', '.join(MODES)}")
     if sigma is not None and not (np.isfinite(sigma) and sigma > 0):
         raise InputError(f"sigma must be a positive noise level in metres; got {sigma!r}")
-    gen = np.random.default_rng(rng)
+    gen = generator(rng)
     allowed = {
         "gmm": {"n_init", "max_fit_points"},
         "convex": {"k0", "steps", "junctions", "geon_merge", "geon_split", "geon_refine"},

@@ -30,6 +30,8 @@ __all__ = ["Superquadric", "surface_distance"]
 
 #: Below this curvature (1/m; a radius of 10^9 m) bending is treated as absent.
 _BEND_EPS = 1e-9
+#: The superquadric's fields, in order.
+_FIELDS = ("scale", "shape", "rotation", "translation", "taper", "bend")
 #: Floor of squared normalised coordinates before taking logs (keeps log(0) out).
 _LOG_FLOOR = 1e-300
 
@@ -90,14 +92,7 @@ class Superquadric:
         ):
             raise InputError("Superquadric.rotation must be a (3, 3) proper rotation matrix")
         rotation.setflags(write=False)
-        for name, arr in (
-            ("scale", scale),
-            ("shape", shape),
-            ("rotation", rotation),
-            ("translation", translation),
-            ("taper", taper),
-            ("bend", bend),
-        ):
+        for name, arr in zip(_FIELDS, (scale, shape, rotation, translation, taper, bend), strict=True):
             object.__setattr__(self, name, arr)
 
     @classmethod
@@ -105,14 +100,7 @@ class Superquadric:
         """A superquadric of float64 arrays known to be valid, without :meth:`__post_init__`'s checks
         (an optimiser's inner loop builds hundreds; ``dataclasses.replace`` on the result checks)."""
         sq = object.__new__(cls)
-        for name, value in (
-            ("scale", scale),
-            ("shape", shape),
-            ("rotation", rotation),
-            ("translation", translation),
-            ("taper", taper),
-            ("bend", bend),
-        ):
+        for name, value in zip(_FIELDS, (scale, shape, rotation, translation, taper, bend), strict=True):
             object.__setattr__(sq, name, value)
         return sq
 
