@@ -203,7 +203,7 @@ def test_convex_mode_finds_bottle_necks():
 def test_convex_mode_reports_a_superquadric_per_segment():
     pts, true = hammer(np.random.default_rng(9))
     seg = segment(pts, rng=0)
-    sqs = seg.scores["superquadrics"]
+    sqs = seg.superquadrics
     assert len(sqs) == seg.k and all(sq is not None for sq in sqs)
     for label, sq in enumerate(sqs):  # each one sits on its own segment's points
         own = pts[seg.labels == label]
@@ -527,3 +527,26 @@ def test_the_wall_between_a_handle_s_roots_goes_to_the_body():
     new, moved = _absorb_walls(surface, labels, {0: body, 1: None}, surface.noise)
     assert np.mean(new[wall] == 0) >= 0.8, (np.mean(new[wall] == 0), moved)
     assert np.mean(new[truth == 1] == 1) >= 0.95
+
+
+def test_segmentation_options_are_stated_once_and_checked():
+    """``SegmentationOptions``: by name or whole, the same segmentation; a bad value, an unknown name or
+    another mode's option is refused with its name (not silently ignored)."""
+    from planner import SegmentationOptions
+
+    pts, _ = hammer(np.random.default_rng(10))
+    a = segment(pts, rng=0, k0=12)
+    b = segment(pts, rng=0, options=SegmentationOptions(k0=12))
+    np.testing.assert_array_equal(a.labels, b.labels)  # the same computation
+    for bad, match in (
+        (dict(k0=0), "k0"),
+        (dict(steps="yes"), "steps"),
+        (dict(n_init=2), "n_init"),  # a gmm option in convex mode
+        (dict(options=SegmentationOptions(n_init=5)), "n_init"),
+        (dict(k_zero=3), "k_zero"),
+        (dict(options={"k0": 3}), "SegmentationOptions"),
+    ):
+        with pytest.raises(InputError, match=match):
+            segment(pts, rng=0, **bad)
+    with pytest.raises(InputError, match="k0"):
+        segment(pts, rng=0, mode="gmm", k0=5)

@@ -119,7 +119,7 @@ def perceive(
     # the smaller ones without their points inside the body's quick fit (see _outside).
     part_indices = [np.flatnonzero(relabel == new) for new in range(len(ids))]
     part_points = [pts[idx] for idx in part_indices]
-    quick = seg.scores.get("superquadrics") or []
+    quick = seg.superquadrics or []
     body = quick[ids[0]] if ids and len(quick) > ids[0] else None
     fit_points = [part_points[0]] + [_outside(p, body) for p in part_points[1:]]
     results = _fit_many(

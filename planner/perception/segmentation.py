@@ -62,7 +62,7 @@ Two modes:
 from __future__ import annotations
 
 import heapq
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.stats import chi2
@@ -77,7 +77,7 @@ from planner.perception.profiles import STEP_PROPOSE, best_step, waist_cuts
 from planner.perception.superquadric import surface_distance
 from planner.seeding import generator
 
-__all__ = ["Segmentation", "segment", "mdl_score", "MODES", "DEFAULT_MODE"]
+__all__ = ["Segmentation", "SegmentationOptions", "segment", "mdl_score", "MODES", "DEFAULT_MODE"]
 
 MODES = ("convex", "gmm")
 DEFAULT_MODE = "convex"
@@ -97,15 +97,17 @@ class Segmentation:
             the noise used (``noise_m``, metres) and ``k0``; the
             superquadric tests (see :mod:`planner.perception.geon_selection`): ``geon_splits`` (excess,
             own error) of every step tested, ``geon_merges`` (excess) of every merge,
-            ``border_moves`` (representatives moved), ``wall_moves`` (representatives given to the
-            largest segment as its wall), and ``superquadrics``, the quick fit (a
-            :class:`Superquadric`, or None) of every segment by label, a start for a final fit.
+            ``border_moves`` (representatives moved) and ``wall_moves`` (representatives given to the
+            largest segment as its wall).
+        superquadrics: ``"convex"``: the quick fit (a :class:`Superquadric`, or None) of every
+            segment by label, a start for a final fit (``perceive`` reads it); ``"gmm"``: None.
     """
 
     labels: np.ndarray
     k: int
     mode: str
     scores: dict = field(default_factory=dict)
+    superquadrics: list | None = None
 
 
 def mdl_score(log_likelihood: float, weights, n: int, dim: int = 3) -> float:
@@ -165,11 +167,9 @@ def segment(
         sigma: sensor noise standard deviation, metres, for the convex mode's thresholds (and its
             smallest voxel); ``None`` (default) estimates it from the cloud (robust spread of the points
             about local planes), which keeps the mode scale-free.
-        **options: mode options: ``n_init`` (gmm EM restarts per K, 3), ``max_fit_points`` (gmm: EM on
-            a seeded subsample of this many points, 2000), ``k0`` (convex: over-segments, 18),
-            ``steps`` (convex: apply the cross-section step cue, True), ``junctions`` (convex: re-cut
-            stacked neighbours at a waist, True), ``geon_merge``, ``geon_split``, ``geon_refine``
-            (convex: the superquadric tests, True).
+        **options: the mode's fields of :class:`SegmentationOptions` by name (``n_init``,
+            ``max_fit_points`` for gmm; ``k0``, ``steps``, ``junctions``, ``geon_merge``, ``geon_split``,
+            ``geon_refine`` for convex), or ``options=SegmentationOptions(...)``.
 
     Raises:
         PointCloudError, UnitsError: unusable cloud.
@@ -195,25 +195,91 @@ def _segment(
     if sigma is not None and not (np.isfinite(sigma) and sigma > 0):
         raise InputError(f"sigma must be a positive noise level in metres; got {sigma!r}")
     gen = generator(rng)
-    allowed = {
-        "gmm": {"n_init", "max_fit_points"},
-        "convex": {"k0", "steps", "junctions", "geon_merge", "geon_split", "geon_refine"},
-    }[mode]
-    unknown = set(options) - allowed
+    o = _segmentation_options(options, mode)
+    if mode == "gmm":
+        return _segment_gmm(pts, int(k_max), gen, o.n_init, o.max_fit_points)
+    return _segment_convex(
+        pts,
+        int(k_max),
+        gen,
+        None if sigma is None else float(sigma),
+        k0=o.k0,
+        steps=o.steps,
+        junctions=o.junctions,
+        geon_merge=o.geon_merge,
+        geon_split=o.geon_split,
+        geon_refine=o.geon_refine,
+    )
+
+
+@dataclass(frozen=True)
+class SegmentationOptions:
+    """The options of :func:`segment`, stated once (``segment(..., **options)`` takes them by name).
+
+    Attributes:
+        n_init: ``"gmm"``: EM restarts per K.
+        max_fit_points: ``"gmm"``: EM on a seeded subsample of this many points.
+        k0: ``"convex"``: over-segments.
+        steps: ``"convex"``: apply the cross-section step cue.
+        junctions: ``"convex"``: re-cut stacked neighbours at a waist.
+        geon_merge, geon_split, geon_refine: ``"convex"``: the superquadric tests.
+
+    Raises:
+        InputError: a count below its least (``n_init`` 1, ``max_fit_points`` 10, ``k0`` 1) or a switch
+            that is not True or False.
+    """
+
+    n_init: int = 3
+    max_fit_points: int = 2000
+    k0: int = 18
+    steps: bool = True
+    junctions: bool = True
+    geon_merge: bool = True
+    geon_split: bool = True
+    geon_refine: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "junctions", "geon_merge", "geon_split", "geon_refine"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise InputError(f"option {name} must be True or False; got {getattr(self, name)!r}")
+        for name, low in (("n_init", 1), ("max_fit_points", 10), ("k0", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise InputError(f"option {name} must be an integer >= {low}; got {value!r}")
+
+
+#: The options each mode reads.
+_MODE_OPTIONS = {
+    "gmm": {"n_init", "max_fit_points"},
+    "convex": {"k0", "steps", "junctions", "geon_merge", "geon_split", "geon_refine"},
+}
+
+
+def _segmentation_options(options: dict, mode: str) -> SegmentationOptions:
+    """``options`` by name (or ``options=SegmentationOptions(...)``) for ``mode``: an option of the other
+    mode, or an unknown one, is refused (InputError) rather than silently ignored."""
+    given = dict(options)
+    whole = given.pop("options", None)
+    allowed = _MODE_OPTIONS[mode]
+    unknown = set(given) - allowed
     if unknown:
         raise InputError(
             f"unknown option(s) {sorted(unknown)} for mode {mode!r}; accepted: {sorted(allowed)}"
         )
-    for name in ("steps", "junctions", "geon_merge", "geon_split", "geon_refine"):
-        if name in options and not isinstance(options[name], (bool, np.bool_)):
-            raise InputError(f"option {name} must be True or False; got {options[name]!r}")
-    for name, low in (("n_init", 1), ("max_fit_points", 10), ("k0", 1)):
-        value = options.get(name, low)
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise InputError(f"option {name} must be an integer >= {low}; got {value!r}")
-    if mode == "gmm":
-        return _segment_gmm(pts, int(k_max), gen, **options)
-    return _segment_convex(pts, int(k_max), gen, None if sigma is None else float(sigma), **options)
+    if whole is not None and not isinstance(whole, SegmentationOptions):
+        raise InputError(f"options must be a SegmentationOptions; got {type(whole).__name__}")
+    base = SegmentationOptions() if whole is None else whole
+    default = SegmentationOptions()
+    foreign = sorted(
+        name
+        for other, names in _MODE_OPTIONS.items()
+        if other != mode
+        for name in names
+        if getattr(base, name) != getattr(default, name)
+    )
+    if foreign:
+        raise InputError(f"option(s) {foreign} do not apply to mode {mode!r}; it reads {sorted(allowed)}")
+    return replace(base, **given) if given else base
 
 
 # ---------------------------------------------------------------------------------------------- gmm
@@ -921,10 +987,10 @@ def _segment_convex(
             "junctions": recut,
             "border_moves": moves,
             "wall_moves": walls,
-            "superquadrics": superquadrics,
             "geon_splits": tested,
             "geon_merges": geons,
             "noise_m": sigma,
             "k0": k0,
         },
+        superquadrics=superquadrics,
     )
