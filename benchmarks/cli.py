@@ -362,6 +362,26 @@ def parse_pose(text: str) -> np.ndarray:
     return validate_pose(values)
 
 
+def _rest_note(source) -> str | None:
+    """A note when a mesh would not rest on the table as modelled (the simulation drops it in its file
+    pose, and it tips over before the hand arrives, away from where it was seen), else None. The
+    built-in objects are made at rest."""
+    import trimesh
+
+    from sim.objects import rest_rotation
+
+    if not isinstance(source, trimesh.Trimesh):
+        return None
+    rot = rest_rotation([source])
+    if rot is None:
+        return None
+    tilt = float(np.degrees(np.arccos(np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0))))
+    return (
+        f"note: this mesh does not rest on a table as modelled (its nearest resting pose is {tilt:.0f} deg "
+        "away): in the simulation it tips over before the grasp; give it in a resting pose"
+    )
+
+
 def cmd_trial(args) -> tuple[dict, str]:
     from sim.executor import run_trial
     from sim.hands import load_hand
@@ -376,6 +396,9 @@ def cmd_trial(args) -> tuple[dict, str]:
     source, points = load_source(args)
     if source is None:
         raise InputError("a trial needs an object: give --mesh PATH or --object NAME")
+    note = _rest_note(source)
+    if note:
+        progress(note)
     progress(f"building the scene ({hand.name})")
     scene = build_scene(source, hand)
     if args.png is not None:
@@ -386,6 +409,8 @@ def cmd_trial(args) -> tuple[dict, str]:
     else:
         result = run_trial(None, None, pose, args.task, args.seed, scene=scene)
     doc = result.to_dict()
+    if note:
+        doc["warnings"] = [note]
     text = (
         f"{args.task} with {hand.name}: lifted={result.lifted} task_success={result.task_success} "
         f"slip={result.slip_mm:.2f} mm penetration={result.penetration_mm:.2f} mm "
@@ -560,6 +585,10 @@ def cmd_plan(args) -> tuple[dict, str]:
         from sim.scene import build_scene
 
         doc["validation"] = []
+        note = _rest_note(source)
+        if note:
+            progress(note)
+            doc["warnings"] = [note]
         if result.grasps:
             progress(f"building the scene ({hand.name})")
             scene = build_scene(source, hand)

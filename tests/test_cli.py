@@ -193,3 +193,22 @@ def test_unreadable_inputs_read_plainly(tmp_path, capsys):
         assert code == 2 and "unknown task 'juggle'; accepted: place, lift, pour" in err
     code, out, err = run(["trial", "--object", "mug", "--task", "lift", "--grasp", "0 0 nan 1 0 0 0"], capsys)
     assert code == 2 and "7 finite numbers" in err and "(7,)" not in err
+
+
+def test_a_mesh_that_would_tip_over_is_named_before_the_trial(tmp_path, capsys):
+    """A mesh given in a pose it cannot rest in falls in the simulation before the hand arrives: the
+    trial says so (stderr and the JSON's ``warnings``); a resting mesh gets no such note."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=[0.08, 0.05, 0.03])
+    box.export(tmp_path / "box.stl")
+    box.apply_transform(trimesh.transformations.rotation_matrix(np.radians(30.0), [1.0, 0.0, 0.0]))
+    box.export(tmp_path / "tipped.stl")
+    grasp = "0 0 0.02 0 1 0 0"
+    code, out, err = run(["trial", "--mesh", str(tmp_path / "tipped.stl"), "--grasp", grasp, "--task", "lift",
+                          "--json"], capsys)  # fmt: skip
+    assert code == 0 and "does not rest on a table as modelled" in err
+    assert "30 deg" in err and json.loads(out)["warnings"]
+    code, out, err = run(["trial", "--mesh", str(tmp_path / "box.stl"), "--grasp", grasp, "--task", "lift",
+                          "--json"], capsys)  # fmt: skip
+    assert code == 0 and "rest" not in err and "warnings" not in json.loads(out)
