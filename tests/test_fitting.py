@@ -479,28 +479,3 @@ def test_compiled_neighbour_distances_are_the_k_d_trees():
     same = np.zeros((4, 3))
     # fewer points than neighbours: inf by construction
     np.testing.assert_array_equal(kth_neighbour_distance(same, same, 6), np.full(4, np.inf))
-
-
-def test_quantile_is_numpys():
-    """``_quantile.quantile`` (numpy's linear quantile without its argument handling) gives
-    ``np.quantile``'s values, to rounding: several quantiles or one, along an axis or of all values,
-    the ends and ties included."""
-    from planner.perception._quantile import quantile
-
-    rng = np.random.default_rng(13)
-    for t in range(300):
-        shape = [
-            (int(rng.integers(1, 400)),),
-            (int(rng.integers(1, 300)), 3),
-            (6, int(rng.integers(1, 300)), 3),
-        ]
-        x = rng.normal(size=shape[t % 3]) * 10 ** rng.uniform(-3, 2)
-        if t % 7 == 0:
-            x = np.round(x, 1)
-        axis = [None, 0, 1][t % 3] if t % 5 else None
-        qs = [[0.02, 0.98], [0.01, 0.99], 0.9, [0.0, 1.0], 0.5, [0.1, 0.9, 0.3]][t % 6]
-        expected = np.quantile(x, qs, axis=axis)
-        got = quantile(x, qs, axis=axis)
-        assert np.shape(got) == np.shape(expected)
-        # helper vs numpy: the same lerp, written again; a few ulp of the values' magnitude at most
-        np.testing.assert_allclose(got, expected, rtol=1e-14, atol=1e-14 * np.abs(x).max())

@@ -49,7 +49,6 @@ from planner.perception._deformed import (
     _unbend,
     _untapered,
 )
-from planner.perception._quantile import quantile
 from planner.perception.outliers import _inliers
 from planner.perception.superquadric import Superquadric, surface_distance
 
@@ -185,7 +184,7 @@ def _circle_start(p: np.ndarray) -> _State | None:
     angle = np.arctan2(v - cv, u - cu)
     mean_dir = np.angle(np.mean(np.exp(1j * angle)))
     dev = np.angle(np.exp(1j * (angle - mean_dir)))
-    lo, hi = quantile(dev, [0.01, 0.99])
+    lo, hi = np.quantile(dev, [0.01, 0.99])
     mid, half = mean_dir + 0.5 * (lo + hi), min(0.5 * (hi - lo), 0.95 * np.pi)
     outward = np.cos(mid) * e1 + np.sin(mid) * e2
     tangent = -np.sin(mid) * e1 + np.cos(mid) * e2

@@ -60,7 +60,6 @@ from planner.perception._batch import (
 from planner.perception._kernels import euclidean_feet, kth_neighbour_distance
 from planner.perception._kernels import noise_bias as kernel_noise_bias
 from planner.perception._lm import _contiguous, _kernel_points, _lm
-from planner.perception._quantile import quantile
 from planner.perception.deformation import _fit_deformation
 from planner.perception.outliers import _ellipsoid_area, _inliers, _OutlierModel
 from planner.perception.points import as_points
@@ -223,7 +222,7 @@ def _hypotheses(p: np.ndarray, scale_bounds: tuple[float, float]) -> _Batch:
         rotations += [r, r @ turn]
     rotations = np.array(rotations)
     local = np.einsum("nj,hjk->hnk", p, rotations)
-    lo, hi = quantile(local, [0.02, 0.98], axis=1)
+    lo, hi = np.quantile(local, [0.02, 0.98], axis=1)
     half = np.clip(0.5 * (hi - lo), *scale_bounds)
     mid = np.einsum("hij,hj->hi", rotations, 0.5 * (hi + lo))
     n_eps = len(_EPS_STARTS)
@@ -898,7 +897,7 @@ def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
     if inl.sum() < 10:
         return None
     q = _canonical(p[inl], b)[0]
-    lo, hi = quantile(q, [_REACH_QUANTILE, 1.0 - _REACH_QUANTILE], axis=0)
+    lo, hi = np.quantile(q, [_REACH_QUANTILE, 1.0 - _REACH_QUANTILE], axis=0)
     a = b.scale[0]
     unseen = (hi < _UNSEEN * a) & (lo > -_UNSEEN * a)
     if not unseen.any():
@@ -982,7 +981,7 @@ def _flat_box(pts: np.ndarray, min_scale: float) -> Superquadric | None:
     # The outline: the superellipse of least area that holds 99 % of the points.
     u = np.maximum(np.abs(local[:, :2] - mid_local[:2]) / half, 1e-12)
     eps = np.linspace(EPS_BOUNDS[0], EPS_BOUNDS[1], 39)[:, None]
-    radius = quantile(np.sum(u[None] ** (2.0 / eps[..., None]), axis=2) ** (eps / 2), 0.99, axis=1)
+    radius = np.quantile(np.sum(u[None] ** (2.0 / eps[..., None]), axis=2) ** (eps / 2), 0.99, axis=1)
     area = radius**2 * gamma(1 + eps[:, 0] / 2) ** 2 / gamma(1 + eps[:, 0])
     best_e = int(np.argmin(area))
     e2, half = float(eps[best_e, 0]), half * radius[best_e]

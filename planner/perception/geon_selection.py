@@ -22,7 +22,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import norm
 
-from planner.perception._quantile import quantile
 from planner.perception.fitting import FitOptions, _fit_many, fit_superquadric_result
 from planner.perception.superquadric import Superquadric, surface_distance
 
@@ -141,7 +140,7 @@ class _Fits:
             error = np.inf
         else:
             d = np.abs(surface_distance(self.eval[seg], sq, resolution=None, iterations=3))
-            error = float(quantile(d, QUANTILE))
+            error = float(np.quantile(d, QUANTILE))
             if group == frozenset([seg]):
                 self.own[seg] = d
         self.errors[group, seg] = error

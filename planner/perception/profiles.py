@@ -24,8 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.perception._quantile import quantile
-
 __all__ = ["best_step", "main_axis", "side_axis", "taper_axis", "waist_cuts", "WaistCuts", "STEP_PROPOSE"]
 
 #: Shortest side of a step cut, as a fraction of the segment's length.
@@ -428,8 +426,8 @@ def waist_cuts(
     if np.median(t[upper]) < np.median(t[~upper]):
         axis, t = -axis, -t
     q = _STRETCH_QUANTILE
-    lo_a, hi_a = quantile(t[~upper], [q, 1.0 - q])
-    lo_b, hi_b = quantile(t[upper], [q, 1.0 - q])
+    lo_a, hi_a = np.quantile(t[~upper], [q, 1.0 - q])
+    lo_b, hi_b = np.quantile(t[upper], [q, 1.0 - q])
     if max(np.mean(t[~upper] > lo_b), np.mean(t[upper] < hi_a)) > _STACK_OVERLAP:
         return None  # side by side (a handle along a body), not one after the other
     across = (x - c) - t[:, None] * axis
