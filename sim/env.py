@@ -219,8 +219,8 @@ class GraspRegionEnv(gymnasium.Env):
         rng = self.np_random
         self._object = self._objects[int(rng.integers(len(self._objects)))]
         self._task = self.tasks[int(rng.integers(len(self.tasks)))]
-        seed = int(rng.integers(2**31))
-        cloud = sense_cloud(self._object.source, self.sensor, self.n_points, seed, self.views)
+        scan_seed = int(rng.integers(2**31))
+        cloud = sense_cloud(self._object.source, self.sensor, self.n_points, scan_seed, self.views)
         self._support_z = cloud.support_z
         self._model = perceive(
             cloud.points,

@@ -94,7 +94,7 @@ class ObjectModel:
         points: (N, 3) the input cloud, metres.
         grid: the ``OccupancyGrid`` of the cloud (the paper's map), fused on first use: segmentation and
             fits work on the points, and only the demonstrations' overlay reads the grid (building it
-            on every call cost 2-5 ms of a 100 ms ``perceive``).
+            on every call cost 1-7 ms of a 100 ms ``perceive``: ``bench_perception``'s grid column).
         k: number of parts.
         segmentation: name of the segmentation mode used.
         timings_ms: wall time per stage, milliseconds.

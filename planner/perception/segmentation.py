@@ -284,7 +284,7 @@ def _segmentation_options(options: dict, mode: str) -> SegmentationOptions:
 
 # ---------------------------------------------------------------------------------------------- gmm
 def _segment_gmm(
-    pts: np.ndarray, k_max: int, gen: np.random.Generator, n_init: int = 3, max_fit_points: int = 2000
+    pts: np.ndarray, k_max: int, gen: np.random.Generator, n_init: int, max_fit_points: int
 ) -> Segmentation:
     from sklearn.mixture import GaussianMixture
 
@@ -928,12 +928,13 @@ def _segment_convex(
     k_max: int,
     gen: np.random.Generator,
     sigma: float | None,
-    k0: int = 18,
-    steps: bool = True,
-    junctions: bool = True,
-    geon_merge: bool = True,
-    geon_split: bool = True,
-    geon_refine: bool = True,
+    *,
+    k0: int,
+    steps: bool,
+    junctions: bool,
+    geon_merge: bool,
+    geon_split: bool,
+    geon_refine: bool,
 ) -> Segmentation:
     surface = _surface(pts, sigma, gen)
     sigma = surface.noise if sigma is None else sigma
