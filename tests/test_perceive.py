@@ -142,8 +142,11 @@ def test_the_grid_is_fused_on_first_use_and_the_model_pickles():
     again = pickle.loads(pickle.dumps(model))
     eager = OccupancyGrid.from_points(model.points)
     for m in (model, again):
+        first = m.grid
+        assert m.grid is first  # built once: a second look fuses nothing more
         np.testing.assert_array_equal(m.grid.occupied_cells(), eager.occupied_cells())  # integer cells
-        assert m.grid is m.grid  # built once
+        # the same fusion of the same points (fused twice, the log-odds would double)
+        np.testing.assert_allclose(m.grid.probability(pts[:200]), eager.probability(pts[:200]), rtol=1e-12)
     assert "grid" not in model.timings_ms
     with pytest.raises(InputError, match="sigma"):
         planner.perceive(pts, sigma=-1.0)
@@ -158,6 +161,10 @@ def test_rng_none_is_seed_zero():
     a, b = planner.perceive(pts), planner.perceive(pts, rng=0)
     np.testing.assert_array_equal(a.labels, b.labels)  # the same computation, the same seed
     assert a.parts[0].superquadric.to_dict() == b.parts[0].superquadric.to_dict()
+    # None draws what seed 0 draws (the perceive check above could pass by chance: two seeds may agree)
+    assert generator(None).integers(1 << 62) == np.random.default_rng(0).integers(1 << 62)
+    gen = np.random.default_rng(5)
+    assert generator(gen) is gen
     for bad in (1.5, -1, True):
         with pytest.raises(InputError, match="rng"):
             generator(bad)
