@@ -1,15 +1,15 @@
-"""Batched superquadric kernels: the fast helpers give numpy's values (to rounding), the shared-work
-paths give the same residuals, Jacobians and fits as the plain ones."""
+"""Batched superquadric kernels: the fast helpers give numpy's values (to rounding), and the compiled
+LM, foot points and EM take the steps of their numpy statements in ``tests/oracles.py``."""
 
 from __future__ import annotations
 
 import numpy as np
+import oracles
 import pytest
 from scipy.spatial.transform import Rotation
 
 from planner.perception import _batch as B
-from planner.perception import _lm as lm_module
-from planner.perception._lm import _lm
+from planner.perception._lm import _feet, _lm
 from planner.perception.outliers import _OutlierModel
 
 
@@ -48,48 +48,6 @@ def test_dlogf_dshape_into_a_jacobian_slice_equals_the_plain_call():
     assert np.isnan(jac[..., 5:]).all()  # nothing written outside the slice
 
 
-def test_radial_jacobian_matches_finite_differences():
-    rng = np.random.default_rng(2)
-    b = _random_batch(rng, h=2)
-    p = rng.normal(0, 0.8, (40, 3))
-    _, jac = B._residual(p, b, jacobian=True)
-    step = 1e-6
-    for k in range(11):
-        delta = np.zeros((2, 11))
-        delta[:, k] = step
-        r_p, _ = B._residual(p, B._step(b, delta, (1e-6, 1e6)), jacobian=False)
-        r_m, _ = B._residual(p, B._step(b, -delta, (1e-6, 1e6)), jacobian=False)
-        fd = (r_p - r_m) / (2 * step)
-        np.testing.assert_allclose(jac[..., k], fd, rtol=1e-4, atol=1e-6, err_msg=f"column {k}")
-
-
-def test_shared_foot_points_give_the_same_bias_and_residuals():
-    rng = np.random.default_rng(3)
-    b = _random_batch(rng)
-    p = rng.normal(0, 0.8, (60, 3))
-    feet = B._foot_points(B._canonical(p, b), b, 2)
-    bias = B._noise_bias(p, b)
-    np.testing.assert_array_equal(B._noise_bias(p, b, feet=feet), bias)
-    r0, j0 = B._euclidean_residual(p, b, jacobian=True, bias=bias)
-    r1, j1 = B._euclidean_residual(p, b, jacobian=True, bias=bias, feet=feet)
-    np.testing.assert_array_equal(r0, r1)
-    np.testing.assert_array_equal(j0, j1)
-
-
-def test_lm_started_from_known_residuals_is_the_same_lm():
-    rng = np.random.default_rng(4)
-    b = _random_batch(rng)
-    p = rng.normal(0, 0.8, (80, 3))
-    model = _OutlierModel(box_volume=8.0, surface_area=4.0, sigma_min=2e-3, enabled=True)
-    plain = _lm(p, b, model, iterations=4, scale_bounds=(1e-3, 10.0))
-    known = _lm(
-        p, b, model, iterations=4, scale_bounds=(1e-3, 10.0), initial=B._residual(p, b, jacobian=True)
-    )
-    for x, y in zip(plain[1:], known[1:], strict=True):
-        np.testing.assert_array_equal(x, y)
-    np.testing.assert_array_equal(plain[0].scale, known[0].scale)
-
-
 @pytest.mark.parametrize("h", [1, 5])
 def test_exp_rotation_is_a_rotation(h):
     w = np.random.default_rng(5).normal(size=(h, 3))
@@ -101,9 +59,10 @@ def test_exp_rotation_is_a_rotation(h):
 
 @pytest.mark.parametrize("shape", [(0.35, 1.85), (1.9, 0.3), (0.1, 0.1), (0.5, 1.4)])
 def test_euclidean_residual_never_undershoots_the_true_distance(shape):
-    """Points all around sharp-edged shapes: the distance to the tangent plane at a foot point that has
-    not converged can be centimetres short (an outlier passing for an inlier); the distance to the
-    foot point, a surface point, cannot. The side is that of F (+ outside)."""
+    """Points all around sharp-edged shapes, the (compiled) Euclidean residual of the final fits: the
+    distance to the tangent plane at a foot point that has not converged can be centimetres short (an
+    outlier passing for an inlier); the distance to the foot point, a surface point, cannot. The side
+    is that of F (+ outside)."""
     from planner.perception.superquadric import Superquadric, surface_distance
 
     rng = np.random.default_rng(6)
@@ -111,67 +70,19 @@ def test_euclidean_residual_never_undershoots_the_true_distance(shape):
     sq = Superquadric([0.04, 0.05, 0.03], shape, rot, [0.01, 0.0, -0.02])
     b = B._Batch(sq.scale[None], sq.shape[None], rot[None], sq.translation[None], np.ones(1), np.ones(1))
     p = rng.uniform(-0.08, 0.08, (2000, 3))
-    r, _ = B._euclidean_residual(p, b, jacobian=False)
+    r = _feet(p, b)[0]
     d = surface_distance(p, sq, resolution=256)
     assert np.all(np.abs(r[0]) >= np.abs(d) - 5e-5)  # 0.05 mm: the reference's own error
     np.testing.assert_array_equal(r[0] > 0, sq.inside_outside(p) > 1.0)
 
 
-@pytest.mark.parametrize("which", ["radial", "euclidean"])
-def test_deferred_jacobian_rows_are_the_jacobians_rows(which):
-    rng = np.random.default_rng(7)
-    b = _random_batch(rng, h=5)
-    p = rng.normal(0, 0.8, (60, 3))
-    residual = B._residual if which == "radial" else B._euclidean_residual
-    r, jac = residual(p, b, jacobian=True)
-    r_d, rows = residual(p, b, jacobian="deferred")
-    np.testing.assert_array_equal(r_d, r)  # the same call on the same arrays: exact
-    np.testing.assert_array_equal(rows(), jac)  # (the eager Jacobian is this very call)
-    # the rows of two hypotheses computed on their own (arrays of another shape through matmul/BLAS)
-    # vs cut from the whole Jacobian: the same formula, equal to a few ulp of its O(1) entries
-    np.testing.assert_allclose(rows(np.array([1, 3])), jac[[1, 3]], rtol=1e-12, atol=1e-12)
-
-
-def test_lm_that_skips_unused_jacobians_is_the_same_lm(monkeypatch):
-    """The (numpy) LM evaluates the Jacobian rows of accepted steps only, and none after its last step:
-    the same iterates as when each row is cut from the whole Jacobian."""
-    monkeypatch.setattr(lm_module, "FUSED", False)
-    rng = np.random.default_rng(8)
-    b = _random_batch(rng, h=4)
-    p = rng.normal(0, 0.8, (80, 3))
-    model = _OutlierModel(box_volume=8.0, surface_area=4.0, sigma_min=2e-3, enabled=True)
-    calls = {"rows": 0}
-
-    def eager(p, b, *, jacobian):
-        r, jac = B._residual(p, b, jacobian=True)
-
-        def rows(idx=slice(None)):
-            calls["rows"] += 1
-            return jac[idx]
-
-        return r, (rows if jacobian == "deferred" else jac)
-
-    lazy = _lm(p, b, model, iterations=5, scale_bounds=(1e-3, 10.0))
-    full = _lm(p, b, model, iterations=5, scale_bounds=(1e-3, 10.0), residual=eager)
-    # lazy rows (a sub-batch's Jacobian) vs rows cut from the eager one: a few ulp apart on another
-    # CPU, which five LM steps carry to ~1e-13 here (measured with the Jacobian perturbed by 2 ulp);
-    # rtol 1e-9 / atol 1e-11 (normalised units, NLLs ~200) still catches a wrong row or a skipped step
-    for x, y in zip(lazy[1:], full[1:], strict=True):
-        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-11)
-    np.testing.assert_allclose(lazy[0].scale, full[0].scale, rtol=1e-9, atol=1e-11)
-    np.testing.assert_allclose(lazy[0].rotation, full[0].rotation, rtol=1e-9, atol=1e-11)
-    assert calls["rows"] <= 4  # five steps, no Jacobian after the last
-
-
 @pytest.mark.parametrize("which", ["radial", "euclidean", "euclidean_bias"])
 @pytest.mark.parametrize("side_by_side", [False, True])
-def test_compiled_lm_is_the_numpy_lm(monkeypatch, which, side_by_side):
-    """The compiled LM (``_kernels.lm``) takes the numpy LM's steps: the same iterates, noise model,
-    weights and NLLs to rounding (summed in another order, which eight steps from random starts
-    amplify to ~1e-9), on either residual, one cloud or several side by side (per-row
-    points, owners that stop at different iterations)."""
-    from functools import partial
-
+def test_compiled_lm_is_the_numpy_lm(which, side_by_side):
+    """The compiled LM (``_kernels.lm``) takes the numpy LM's steps (``oracles.batch_lm``): the same
+    iterates, noise model, weights and NLLs to rounding (summed in another order, which eight steps
+    from random starts amplify to ~1e-9), on either residual, one cloud or several side by side
+    (per-row points, owners that stop at different iterations)."""
     rng = np.random.default_rng(11)
     h = 6
     b = _random_batch(rng, h=h)
@@ -188,18 +99,10 @@ def test_compiled_lm_is_the_numpy_lm(monkeypatch, which, side_by_side):
         owner = None
         model = _OutlierModel(box_volume=8.0, surface_area=4.0, sigma_min=2e-3, enabled=True)
         bounds = (1e-3, 10.0)
-    residual = {
-        "radial": B._residual,
-        "euclidean": B._euclidean_residual,
-        "euclidean_bias": partial(B._euclidean_residual, bias=rng.normal(0, 0.01, (h, p.shape[-2]))),
-    }[which]
-    out = {}
-    for fused in (False, True):
-        monkeypatch.setattr(lm_module, "FUSED", fused)
-        out[fused] = _lm(
-            p, b, model, iterations=8, scale_bounds=bounds, residual=residual, tol=1e-6, owner=owner
-        )
-    (b0, nll0, w0, r0), (b1, nll1, w1, r1) = out[False], out[True]
+    bias = {"radial": None, "euclidean": 0.0, "euclidean_bias": rng.normal(0, 0.01, (h, p.shape[-2]))}[which]
+    kw = dict(iterations=8, scale_bounds=bounds, tol=1e-6, bias=bias, owner=owner)
+    b0, nll0, w0, r0 = oracles.batch_lm(p, b, model, **kw)
+    b1, nll1, w1, r1 = _lm(p, b, model, **kw)
     for x, y in zip(B._fields(b0), B._fields(b1), strict=True):
         np.testing.assert_allclose(y, x, rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(nll1, nll0, rtol=1e-6)
@@ -209,14 +112,10 @@ def test_compiled_lm_is_the_numpy_lm(monkeypatch, which, side_by_side):
 
 
 @pytest.mark.parametrize("side_by_side", [False, True])
-def test_compiled_euclidean_lm_from_foot_records(monkeypatch, side_by_side):
-    """The compiled Euclidean LM started from the foot records of ``fitting._feet`` (its first system
+def test_compiled_euclidean_lm_from_foot_records(side_by_side):
+    """The compiled Euclidean LM started from the foot records of ``_lm._feet`` (its first system
     built from them, not from new foot points), with its noise model known (no start residuals), takes
     the steps it takes without them, and the numpy LM's, to rounding."""
-    from functools import partial
-
-    from planner.perception.fitting import _feet
-
     rng = np.random.default_rng(17)
     h = 4
     b = _random_batch(rng, h=h)
@@ -224,8 +123,9 @@ def test_compiled_euclidean_lm_from_foot_records(monkeypatch, side_by_side):
     p = rng.normal(0, 0.8, (h, 120, 3)) if side_by_side else rng.normal(0, 0.8, (120, 3))
     owner = np.repeat(np.arange(2), 2) if side_by_side else None
     model = _OutlierModel(box_volume=8.0, surface_area=4.0, sigma_min=2e-3, enabled=True)
-    residual = partial(B._euclidean_residual, bias=rng.normal(0, 0.01, (h, 120)))
-    kw = dict(iterations=6, scale_bounds=(1e-3, 10.0), residual=residual, tol=1e-6, owner=owner)
+    kw = dict(
+        iterations=6, scale_bounds=(1e-3, 10.0), bias=rng.normal(0, 0.01, (h, 120)), tol=1e-6, owner=owner
+    )
     records = _feet(p, b, records=True)[2]
     assert records.shape == (h, 120, 13)
     plain = _lm(p, b, model, **kw)
@@ -238,8 +138,7 @@ def test_compiled_euclidean_lm_from_foot_records(monkeypatch, side_by_side):
         np.testing.assert_allclose(y, x, rtol=1e-7, atol=1e-8)
     for x, y in zip(plain[1:], started[1:], strict=True):
         np.testing.assert_allclose(y, x, rtol=1e-7, atol=1e-8)
-    monkeypatch.setattr(lm_module, "FUSED", False)
-    reference = _lm(p, b, model, **kw)
+    reference = oracles.batch_lm(p, b, model, **kw)
     for x, y in zip(B._fields(reference[0]), B._fields(started[0]), strict=True):
         np.testing.assert_allclose(y, x, rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(started[3], reference[3], rtol=1e-6, atol=1e-8)
@@ -247,20 +146,19 @@ def test_compiled_euclidean_lm_from_foot_records(monkeypatch, side_by_side):
 
 
 @pytest.mark.parametrize("enabled", [True, False])
-def test_compiled_mixture_em_is_the_numpy_em(monkeypatch, enabled):
+def test_compiled_mixture_em_is_the_numpy_em(enabled):
     """``_OutlierModel.em`` and ``.score`` run compiled (``_kernels.mixture_em``): the numpy rounds'
-    noise model and NLL, to rounding, with per-row areas and volumes."""
+    (``oracles.outlier_em``, ``outlier_score``) noise model and NLL, to rounding, with per-row areas
+    and volumes."""
     rng = np.random.default_rng(12)
     r = np.vstack([rng.normal(0, 0.02, 300), np.r_[rng.normal(0, 0.01, 240), rng.uniform(-1, 1, 60)]])
     model = _OutlierModel(
         box_volume=np.array([8.0, 5.0]), surface_area=np.array([4.0, 3.0]), sigma_min=2e-3, enabled=enabled
     )
-    out = {}
-    for fused in (False, True):
-        monkeypatch.setattr(lm_module, "FUSED", fused)
-        sigma, w0 = model.em(r, np.array([0.05, 0.05]), np.array([0.1, 0.1]), 4)
-        out[fused] = (sigma, w0, model.score(r))
-    for x, y in zip(out[False], out[True], strict=True):
+    start = (np.array([0.05, 0.05]), np.array([0.1, 0.1]))
+    compiled = (*model.em(r, *start, 4), model.score(r))
+    numpy = (*oracles.outlier_em(model, r, *start, 4), oracles.outlier_score(model, r))
+    for x, y in zip(numpy, compiled, strict=True):
         np.testing.assert_allclose(y, x, rtol=1e-10, atol=1e-14)
     if enabled:
-        assert out[True][1][1] > out[True][1][0]  # the second row's uniform tail is seen as outliers
+        assert compiled[1][1] > compiled[1][0]  # the second row's uniform tail is seen as outliers

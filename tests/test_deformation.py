@@ -2,6 +2,7 @@
 score test, the starts, recovery of bent and tapered shapes, and the handles of the built-in objects."""
 
 import numpy as np
+import oracles
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -38,8 +39,8 @@ def test_residual_jacobian_matches_finite_differences(mode):
     for k in range(13):
         step = np.zeros(13)
         step[k] = h
-        plus, _, _ = M._residual(p, M._apply(st, step, mode, (1e-9, 1e9)), mode, jacobian=False)
-        minus, _, _ = M._residual(p, M._apply(st, -step, mode, (1e-9, 1e9)), mode, jacobian=False)
+        plus, _, _ = M._residual(p, oracles.apply_step(st, step, mode, (1e-9, 1e9)), mode, jacobian=False)
+        minus, _, _ = M._residual(p, oracles.apply_step(st, -step, mode, (1e-9, 1e9)), mode, jacobian=False)
         np.testing.assert_allclose(jac[:, k], (plus - minus) / (2 * h), rtol=1e-4, atol=1e-6)
     # the gradient norm is that of the residual in space
     e = np.eye(3) * h
@@ -210,19 +211,13 @@ def test_deformation_fit_reports_the_distances_it_measured():
     np.testing.assert_allclose(d, surface_distance(pts[idx], sq, resolution=None, iterations=3), atol=1e-12)
 
 
-def test_single_rotation_and_spd_solve_match_numpy():
-    """The single-state LM's own small kernels: Rodrigues for one vector, the Cholesky solve."""
+def test_single_rotation_matches_numpy():
+    """The single-state LM's own small kernel: Rodrigues for one vector."""
     from planner.perception._batch import _exp_rotation
 
     rng = np.random.default_rng(4)
     for w in [*rng.normal(size=(5, 3)), np.array([1e-10, 0.0, 0.0]), np.zeros(3)]:
         np.testing.assert_allclose(M._exp_rotation_one(*w), _exp_rotation(w), atol=1e-15)
-    a = rng.normal(size=(13, 13))
-    a = a @ a.T + np.eye(13)
-    b = rng.normal(size=13)
-    np.testing.assert_allclose(M._solve_spd(a, b), np.linalg.solve(a, b), rtol=1e-10)
-    indefinite = np.diag([1.0, -2.0, 3.0])  # not positive definite: solved by LU instead
-    np.testing.assert_allclose(M._solve_spd(indefinite, np.ones(3)), [1.0, -0.5, 1 / 3], rtol=1e-12)
 
 
 def test_bend_derivative_in_curvature_is_continuous_at_tiny_curvature():
@@ -245,13 +240,11 @@ def test_bend_derivative_in_curvature_is_continuous_at_tiny_curvature():
 @pytest.mark.parametrize("mode", ["bend", "strong_bend", "taper"])
 @pytest.mark.parametrize("first_order", [True, False])
 @pytest.mark.parametrize("outliers", [True, False])
-def test_compiled_deformed_lm_takes_the_numpy_steps(mode, first_order, outliers, monkeypatch):
+def test_compiled_deformed_lm_takes_the_numpy_steps(mode, first_order, outliers):
     """The deformation fits' LM runs compiled (``_kernels.deformed_lm``); from a perturbed start on
     noisy points of a deformed shape (some of them outliers) it ends where the numpy LM
-    (``_lm.FUSED`` off) ends, with the same noise model and residuals, to rounding; a zero bend (the
+    (``oracles.deformed_lm``) ends, with the same noise model and residuals, to rounding; a zero bend (the
     unbent limit) too."""
-    from planner.perception import _lm as L
-
     rng = np.random.default_rng(5)
     st = _state(mode)
     mode = "bend" if mode == "strong_bend" else mode
@@ -266,11 +259,9 @@ def test_compiled_deformed_lm_takes_the_numpy_steps(mode, first_order, outliers,
         M._State(st.scale, st.shape, st.rotation, st.centre, unbent if mode == "bend" else st.deform),
     ]
     for start in starts:
-        fits = []
-        for fused in (False, True):
-            monkeypatch.setattr(L, "FUSED", fused)
-            fits.append(M._lm(p, start, noise, mode, (1e-3, 5.0), 10, bias=bias, first_order=first_order))
-        (a, na, ra), (b, nb, rb) = fits
+        kw = dict(bias=bias, first_order=first_order)
+        a, na, ra = oracles.deformed_lm(p, start, noise, mode, (1e-3, 5.0), 10, **kw)
+        b, nb, rb = M._lm(p, start, noise, mode, (1e-3, 5.0), 10, **kw)
         assert not np.allclose(a.scale, start.scale)  # it moved
         for x, y in ((a.scale, b.scale), (a.shape, b.shape), (a.rotation, b.rotation), (a.centre, b.centre)):
             np.testing.assert_allclose(y, x, rtol=1e-7, atol=1e-9)

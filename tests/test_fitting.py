@@ -215,6 +215,8 @@ def test_unknown_deformation_is_refused():
 @pytest.mark.parametrize("which", ["radial", "euclidean"])
 @pytest.mark.parametrize("shape", [(0.5, 1.4), (0.2, 0.9), (1.0, 1.0)])
 def test_residual_jacobians_match_finite_differences(which, shape):
+    import oracles
+
     from planner.perception import _batch as F
 
     rng = np.random.default_rng(109)
@@ -232,16 +234,16 @@ def test_residual_jacobians_match_finite_differences(which, shape):
 
     def fn(b, jacobian):  # closest points converged, so that the residual is smooth in the parameters
         if which == "radial":
-            return F._residual(p, b, jacobian=jacobian)
-        return F._euclidean_residual(p, b, jacobian=jacobian, iterations=10)
+            return oracles.radial_residual(p, b, jacobian=jacobian)
+        return oracles.euclidean_residual(p, b, jacobian=jacobian, iterations=10)
 
     _, jac = fn(batch, True)
     h = 1e-6
     for k in range(11):
         step = np.zeros((1, 11))
         step[:, k] = h
-        plus, _ = fn(F._step(batch, step, (1e-9, 1e9)), False)
-        minus, _ = fn(F._step(batch, -step, (1e-9, 1e9)), False)
+        plus, _ = fn(oracles.step(batch, step, (1e-9, 1e9)), False)
+        minus, _ = fn(oracles.step(batch, -step, (1e-9, 1e9)), False)
         np.testing.assert_allclose(jac[..., k], (plus - minus) / (2 * h), rtol=1e-4, atol=1e-6)
 
 
@@ -426,13 +428,14 @@ def test_clouds_fitted_side_by_side_get_the_fits_they_get_alone():
         _fit_many(clouds, rng=shared, search_iteration=3)  # a misspelt option
 
 
-def test_compiled_foot_points_and_noise_bias_are_the_numpy_ones(monkeypatch):
-    """The compiled Euclidean residuals, foot points and noise bias of the final fit (``_feet``,
-    ``_feet_noise_bias``) are the numpy ones (``_foot_points``, ``_euclidean_residual``,
-    ``_noise_bias``) to rounding, on shared points and on per-hypothesis points."""
-    from planner.perception import _lm as lm_module
-    from planner.perception._batch import _Batch
-    from planner.perception.fitting import _feet, _feet_noise_bias
+def test_compiled_foot_points_and_noise_bias_are_the_numpy_ones():
+    """The compiled Euclidean residuals, foot points and noise bias of the final fit (``_lm._feet``,
+    ``_feet_noise_bias``) are the numpy ones (``oracles.foot_points``, ``euclidean_residual``,
+    ``noise_bias``) to rounding, on shared points and on per-hypothesis points."""
+    import oracles
+
+    from planner.perception._batch import _Batch, _canonical
+    from planner.perception._lm import _feet, _feet_noise_bias
 
     rng = np.random.default_rng(41)
     h = 5
@@ -445,14 +448,13 @@ def test_compiled_foot_points_and_noise_bias_are_the_numpy_ones(monkeypatch):
         np.full(h, 0.1),
     )
     for p in (rng.normal(0, 1.0, (200, 3)), rng.normal(0, 1.0, (h, 200, 3))):
-        out = {}
-        for fused in (False, True):
-            monkeypatch.setattr(lm_module, "FUSED", fused)
-            r, s = _feet(p, b)
-            out[fused] = (r, s, _feet_noise_bias(s, b))
-        for x, y in zip(out[False], out[True], strict=True):
+        r, s = _feet(p, b)
+        compiled = (r, s, _feet_noise_bias(s, b))
+        s_ref = oracles.foot_points(_canonical(p, b), b)[0]
+        numpy = (oracles.euclidean_residual(p, b)[0], s_ref, oracles.noise_bias(s_ref, b))
+        for x, y in zip(numpy, compiled, strict=True):
             np.testing.assert_allclose(y, x, rtol=1e-9, atol=1e-12)
-        assert np.abs(out[True][2]).max() > 0  # curved surfaces: a bias
+        assert np.abs(compiled[2]).max() > 0  # curved surfaces: a bias
 
 
 def test_compiled_neighbour_distances_are_the_k_d_trees():

@@ -8,17 +8,13 @@ local rotation vector (3), centre (3), deformation (2): (kx, ky) or (k, alpha).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg.lapack import dposv as _dposv
 
-from planner.perception import _lm as _lm_module
 from planner.perception._batch import (
     EPS_BOUNDS,
     _Batch,
-    _clip,
     _cross,
     _dlogf_dq,
     _dlogf_dshape,
@@ -225,46 +221,10 @@ def _residual_jacobian(p: np.ndarray, st: _State, mode: str, radial: tuple) -> t
     return jac, np.sqrt(_sum3(grad_d * grad_d))
 
 
-def _apply(st: _State, delta: np.ndarray, mode: str, scale_bounds: tuple[float, float]) -> _State:
-    """The state moved by an LM step (13,), kept feasible."""
-    scale = _clip(st.scale + delta[0:3], *scale_bounds)
-    deform = st.deform + delta[11:13]
-    if mode == "bend":
-        k, alpha = deform
-        if k < 0:  # the same arc, described with a positive curvature
-            k, alpha = -k, alpha + np.pi
-        k = min(k, _MAX_BEND / max(scale[0], scale[1]))
-        deform = np.array([k, math.atan2(math.sin(alpha), math.cos(alpha))])
-    else:
-        deform = _clip(deform, -1.0, 1.0)
-    return _State(
-        scale=scale,
-        shape=_clip(st.shape + delta[3:5], *EPS_BOUNDS),
-        rotation=st.rotation @ _exp_rotation_one(delta[5], delta[6], delta[7]),
-        centre=st.centre + delta[8:11],
-        deform=deform,
-    )
-
-
 #: The rotation matrix (3, 3) of one rotation vector (Rodrigues; ``_batch._exp_rotation`` without the
 #: array machinery, which costs more than the arithmetic for a single vector): compiled, shared with
 #: the compiled LM.
 _exp_rotation_one = exp_rotation_one
-
-
-def _area_of(scale: np.ndarray) -> float:
-    """Surface area of the ellipsoid of semi-axes ``scale`` (3,) (``outliers._ellipsoid_area`` of one)."""
-    p = 1.6075
-    a, b, c = (float(s) ** p for s in scale)
-    return 4.0 * math.pi * ((a * b + a * c + b * c) / 3.0) ** (1.0 / p)
-
-
-def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solution of a x = b for a symmetric positive definite a (the damped normal equations), by
-    Cholesky (LAPACK's dposv: a fraction of ``np.linalg.solve``'s call overhead); LU if a is not
-    positive definite to rounding."""
-    c, x, info = _dposv(a, b)
-    return x if info == 0 else np.linalg.solve(a, b)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -280,22 +240,6 @@ class _Noise:
     box_volume: float
     enabled: bool
 
-    def weights(self, e: np.ndarray, area: float) -> np.ndarray:
-        if not self.enabled:
-            return np.ones_like(e)
-        z = e / self.sigma
-        p_in = np.exp(-0.5 * z * z)
-        p_in *= (1.0 - self.w0) / (math.sqrt(2.0 * math.pi) * self.sigma * area)
-        return p_in / (p_in + self.w0 / self.box_volume)
-
-    def update(self, e: np.ndarray, w: np.ndarray, weighted_sse: float | None = None) -> _Noise:
-        """M-step; ``weighted_sse`` is ``np.sum(w * e**2)`` if the caller has it."""
-        sse = np.sum(w * e**2) if weighted_sse is None else weighted_sse
-        total = float(w.sum())
-        sigma = max(math.sqrt(sse / max(total, 1e-12)), 1e-4)
-        w0 = min(max(1.0 - total / len(w), 1e-3), 0.5) if self.enabled else 0.0
-        return _Noise(sigma, w0, self.box_volume, self.enabled)
-
 
 def _lm(
     p: np.ndarray,
@@ -307,69 +251,15 @@ def _lm(
     tol: float = 1e-4,
     bias: np.ndarray | float = 0.0,
     first_order: bool = True,
-    initial: tuple[np.ndarray, tuple] | None = None,
 ) -> tuple[_State, _Noise, np.ndarray]:
-    """Weighted LM with EM re-weighting; returns the state, the noise model and the final residuals (N,).
+    """Weighted LM with EM re-weighting (``_kernels.deformed_lm``); returns the state, the noise model
+    and the final residuals (N,).
 
     Residuals: first-order Euclidean distances (radial ones over their gradient's norm) if
-    ``first_order``, else radial distances; less ``bias`` (N,), normalised units. ``initial``:
-    :func:`_residual_value` of ``p`` at ``st``, if the caller has it.
-
-    Runs compiled (``_kernels.deformed_lm``: the same steps, to rounding) unless ``_lm.FUSED`` is
-    off; ``initial`` is then not needed."""
-    if _lm_module.FUSED:
-        return _lm_compiled(p, st, noise, mode, scale_bounds, iterations, tol, bias, first_order)
-    grad_bounds = _GRAD_BOUNDS if first_order else (1.0, 1.0)
-    r, radial = _residual_value(p, st, mode) if initial is None else initial
-    jac, gnorm = _residual_jacobian(p, st, mode, radial)
-    lam = 1e-3
-    for it in range(iterations):
-        scale = 1.0 / _clip(gnorm, *grad_bounds)
-        e, je = r * scale - bias, jac * scale[:, None]
-        area = _area_of(st.scale)
-        w = noise.weights(e, area)
-        sse = float(np.dot(w, e * e))
-        noise = noise.update(e, w, sse)
-        cost = sse
-        jw = je * w[:, None]
-        jtj = jw.T @ je
-        diag = jtj.diagonal()
-        diag = np.maximum(diag, 1e-9 * max(float(diag.max()), 1e-30))
-        lhs = jtj.copy()
-        lhs.flat[:: lhs.shape[0] + 1] += lam * diag
-        delta = -_solve_spd(lhs, jw.T @ e)
-        trial = _apply(st, delta, mode, scale_bounds)
-        r_t, radial_t = _residual_value(p, trial, mode)
-        e_t = r_t * scale - bias
-        cost_t = float(np.dot(w, e_t * e_t))
-        if cost_t < cost:
-            st, r = trial, r_t
-            converged = cost - cost_t <= tol * cost
-            # Radial residuals do not need the gradient norm: no Jacobian after the last step.
-            if first_order or not (converged or it == iterations - 1):
-                jac, gnorm = _residual_jacobian(p, trial, mode, radial_t)
-            lam = max(lam * 0.3, 1e-9)
-            if converged:
-                break
-        else:
-            lam *= 10.0
-            if lam > 1e8:
-                break
-    return st, noise, (r / np.clip(gnorm, *grad_bounds) if first_order else r)
-
-
-def _lm_compiled(
-    p: np.ndarray,
-    st: _State,
-    noise: _Noise,
-    mode: str,
-    scale_bounds: tuple[float, float],
-    iterations: int,
-    tol: float,
-    bias: np.ndarray | float,
-    first_order: bool,
-) -> tuple[_State, _Noise, np.ndarray]:
-    """:func:`_lm` by ``_kernels.deformed_lm``."""
+    ``first_order``, else radial distances; less ``bias`` (N,), normalised units. The step is kept
+    feasible (scale and shape within bounds, a bend's curvature positive and below ``_MAX_BEND`` over
+    the cross-section, a taper within [-1, 1]). ``tests/oracles.py`` holds the numpy statement of the
+    same steps."""
     n = len(p)
     fields = [np.array(x, dtype=np.float64, order="C") for x in (st.scale, st.shape, st.rotation, st.centre)]
     deform = np.array(st.deform, dtype=np.float64)

@@ -9,9 +9,9 @@ the few hundred points a hypothesis search uses. Here:
   the weighted normal equations (J^T W J, J^T W r): no (H, N, 11) array is built. The points are
   evaluated once an iteration: the trial step's evaluation also builds the next iteration's system,
   used if the step is accepted; the Euclidean LM's first system can come from the foot records of
-  ``euclidean_feet``. Formulas: those of ``_batch`` (``_residual``, ``_radial_jacobian``,
-  ``_foot_points``, ``_euclidean_residual``, ``_euclidean_jacobian``);
-- ``deformed_lm``: ``_deformed._lm``, the tapered or bent superquadric's LM (13 parameters);
+  ``euclidean_feet``. Formulas: ``tests/oracles.py`` states them in numpy (``radial_residual``,
+  ``foot_points``, ``euclidean_residual``, ``batch_lm``);
+- ``deformed_lm``: the tapered or bent superquadric's LM (13 parameters);
 - ``euclidean_feet``, ``noise_bias``, ``mixture_em``: the final fits' foot points, noise bias and the
   outlier model's EM rounds on fixed residuals;
 - ``kth_neighbour_distance`` (the fits' dense subsample), ``surface_distance_radial``
@@ -20,11 +20,10 @@ the few hundred points a hypothesis search uses. Here:
   tables of the surface sampling), ``axis_mass``, ``block_increments`` and ``dense_block_sums``
   (the occupancy grid's Gaussian masses, log-odds increments and their sums per cell).
 
-Tests hold each to the numpy code: bit for bit where the order of operations is kept (``lloyd``,
-``merge_cost``, ``surface_distance_radial``, ``kth_neighbour_distance``, ``dense_block_sums``), to
-rounding elsewhere (sums in another order; ``axis_mass`` calls libm's erf and erfc where scipy has
-its own, 1-2 ulp; ``block_increments`` takes one log of a product where numpy summed logs; ``lm``,
-``deformed_lm``, ``arc_lengths``). Compiled on first use (about 30 s on this project's machine) and
+Tests hold each to numpy code (``tests/oracles.py`` for the fits; numpy, scipy and scikit-learn
+elsewhere) with stated tolerances: two computations of one formula may differ by a few ulp on another
+CPU (another order of a sum, libm's erf where scipy has its own). Compiled on first use (about 30 s on
+this project's machine) and
 cached on disk (``cache=True``) next to this file.
 """
 
@@ -135,7 +134,7 @@ def _system(
         w_out[k] = w
         cost += w * r * r
         wsum += w
-        # the Jacobian row (as _batch._radial_jacobian)
+        # the Jacobian row (as oracles.radial_residual's)
         c = norm_q * big_e * half_e1
         inv_n = (1.0 - big_e) / max(norm_q, 1e-300)
         s0 = q0 if abs(q0) >= _TINY else _TINY
@@ -409,7 +408,7 @@ def radial_residuals(p, prow, scale, shape, rotation, centre, r):
 
 # --------------------------------------------------------------------------------------------------
 # The (near-)Euclidean residual: distances to approximate closest surface points (``_batch``'s
-# ``_foot_points``, ``_euclidean_residual`` and ``_euclidean_jacobian``, point by point).
+# ``foot_points`` and ``euclidean_residual`` in ``tests/oracles.py``, point by point).
 
 
 @njit(cache=True, nogil=True)
@@ -426,7 +425,7 @@ def _parts(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1):
 
 @njit(cache=True, nogil=True)
 def _foot(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1, e1_e2):
-    """The approximate closest surface point of a canonical point (``_batch._foot_points`` with two
+    """The approximate closest surface point of a canonical point (``oracles.foot_points`` with two
     refinements): (s0, s1, s2, whether the point is outside, and log F's parts at s: lx, ly, lz, la,
     lg, ux, uy, wg, wz)."""
     lx, ly, lz, la, lg, lf, ux, uy, wg, wz = _parts(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1)
@@ -1043,7 +1042,7 @@ def dense_block_sums(rel, size, radius, flat):
 @njit(cache=True, nogil=True)
 def euclidean_feet(p, prow, scale, shape, rotation, centre, r, s, records):
     """Euclidean residuals r (H, N) of a batch (no bias), hypothesis h at p[prow[h]], and the foot
-    points s (H, N, 3) they are measured to, canonical (``_batch._foot_points``, two refinements);
+    points s (H, N, 3) they are measured to, canonical (``oracles.foot_points``, two refinements);
     unless ``records`` is empty, also every point's foot record (H, N, 13): the residual, the foot
     point and log F's parts there, what the Euclidean LM's first system needs (see ``lm``)."""
     keep = records.shape[0] > 0
@@ -1063,7 +1062,7 @@ def euclidean_feet(p, prow, scale, shape, rotation, centre, r, s, records):
 
 @njit(cache=True, nogil=True)
 def noise_bias(s, scale, shape, sigma, step, out):
-    """``_batch._noise_bias`` at canonical foot points s (H, N, 3): sigma^2 / 2 times the divergence of
+    """``oracles.noise_bias`` at canonical foot points s (H, N, 3): sigma^2 / 2 times the divergence of
     the unit normal (forward differences of ``step``), capped at sigma / 2, into out (H, N)."""
     for h in range(s.shape[0]):
         la1, la2, la3, two_e2, two_e1, e2_e1, _half, _e1_e2 = _consts(scale[h], shape[h])
@@ -1227,7 +1226,7 @@ def _deformed_eval(p, scale, shape, rot, centre, deform, bend, r, gnorm, jac):
 
 @njit(cache=True, nogil=True)
 def _area_of(scale):
-    """``_deformed._area_of``: the ellipsoid's surface area (Thomsen's approximation)."""
+    """The ellipsoid's surface area (Thomsen's approximation)."""
     pw = 1.6075
     a, b, c = scale[0] ** pw, scale[1] ** pw, scale[2] ** pw
     return 4.0 * math.pi * ((a * b + a * c + b * c) / 3.0) ** (1.0 / pw)
@@ -1236,7 +1235,7 @@ def _area_of(scale):
 @njit(cache=True, nogil=True)
 def _solve_damped(a, b, out):
     """out = a^-1 b for the damped normal equations a (n, n) (Cholesky; LU if a is not positive
-    definite to rounding, as ``_deformed._solve_spd``)."""
+    definite to rounding)."""
     n = a.shape[0]
     low = np.zeros((n, n))
     for j in range(n):
@@ -1370,7 +1369,7 @@ def deformed_lm(
         for i in range(_N_DEFORMED):
             jtj[i, i] += lam * max(jtj[i, i], floor)
         _solve_damped(jtj, jtr, delta)
-        # the step (``_deformed._apply``), kept feasible
+        # the step (``oracles.apply_step``), kept feasible
         for i in range(3):
             t_scale[i] = min(max(scale[i] - delta[i], scale_lo), scale_hi)
             t_centre[i] = centre[i] - delta[8 + i]

@@ -36,7 +36,6 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from planner.perception._batch import _Batch
-from planner.perception._batch import _noise_bias as _batch_noise_bias
 from planner.perception._deformed import (
     _GRAD_BOUNDS,
     _MAX_BEND,
@@ -49,6 +48,7 @@ from planner.perception._deformed import (
     _unbend,
     _untapered,
 )
+from planner.perception._lm import _feet, _feet_noise_bias
 from planner.perception.outliers import _inliers
 from planner.perception.superquadric import Superquadric, surface_distance
 
@@ -401,10 +401,10 @@ def _start_runs(p, starts, noise, mode, scale_bounds, iterations, start_points: 
     first = max(1, iterations // 3)
     runs = []
     for st in starts:
-        r0, radial = _residual_value(p[:start_points], st, mode)
+        r0, _ = _residual_value(p[:start_points], st, mode)
         sigma = max(float(np.sqrt(np.median(r0**2))) * 1.4826, 1e-3)
         noise_st = replace(noise, sigma=sigma)
-        runs.append(_lm(p[:start_points], st, noise_st, mode, scale_bounds, first, initial=(r0, radial)))
+        runs.append(_lm(p[:start_points], st, noise_st, mode, scale_bounds, first))
     return min(runs, key=_spread)
 
 
@@ -432,7 +432,7 @@ def _noise_bias_of(p: np.ndarray, st: _State, mode: str, sigma: float) -> np.nda
     b = _Batch(
         st.scale[None], st.shape[None], np.eye(3)[None], np.zeros((1, 3)), np.full(1, sigma), np.zeros(1)
     )
-    return _batch_noise_bias(q, b)[0]
+    return _feet_noise_bias(_feet(q, b)[1], b)[0]
 
 
 def _normalisation(pts: np.ndarray) -> tuple[np.ndarray, float]:

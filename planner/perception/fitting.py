@@ -40,26 +40,13 @@ from __future__ import annotations
 
 from copy import copy
 from dataclasses import dataclass, replace
-from functools import partial
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from planner.errors import InputError
-from planner.perception import _lm as _lm_module
-from planner.perception._batch import (
-    EPS_BOUNDS,
-    _Batch,
-    _canonical,
-    _concat,
-    _euclidean_residual,
-    _exp_rotation,
-    _foot_points,
-    _noise_bias,
-)
-from planner.perception._kernels import euclidean_feet, kth_neighbour_distance
-from planner.perception._kernels import noise_bias as kernel_noise_bias
-from planner.perception._lm import _contiguous, _kernel_points, _lm
+from planner.perception._batch import EPS_BOUNDS, _Batch, _canonical, _concat, _exp_rotation
+from planner.perception._kernels import kth_neighbour_distance
+from planner.perception._lm import _feet, _feet_noise_bias, _lm
 from planner.perception.deformation import _fit_deformation
 from planner.perception.outliers import _ellipsoid_area, _inliers, _OutlierModel
 from planner.perception.points import as_points
@@ -198,10 +185,7 @@ def _dense_sample(
     pool = p if len(p) <= int(1.5 * n) else p[rng.choice(len(p), size=int(1.5 * n), replace=False)]
     if len(p) <= 4 * k:
         return pool[:n]
-    if _lm_module.FUSED:  # compiled: a grid search, the k-d tree's distances
-        kth = kth_neighbour_distance(pool, p, k)
-    else:
-        kth = cKDTree(p, balanced_tree=False, compact_nodes=False).query(pool, k=k + 1)[0][:, -1]
+    kth = kth_neighbour_distance(pool, p, k)  # compiled: a grid search, the k-d tree's distances
     keep = pool[kth <= ratio * np.median(kth)]
     return keep[:n] if len(keep) >= min(n, max(10, len(pool) // 4)) else pool[:n]
 
@@ -262,16 +246,7 @@ def _search(
     side by side (``sub`` then (H, N, 3), ``model`` and ``scale_bounds`` per row), else None."""
     owner = np.zeros(len(starts.scale), dtype=np.int64) if owner is None else owner
     short = max(1, iterations // 3)
-    b, nll, _, r, jac = _lm(
-        sub,
-        starts,
-        model,
-        iterations=short,
-        scale_bounds=scale_bounds,
-        tol=1e-4,
-        return_jacobian=True,
-        owner=owner,
-    )
+    b, nll, _, _ = _lm(sub, starts, model, iterations=short, scale_bounds=scale_bounds, tol=1e-4, owner=owner)
     kept = _best_of_each(nll, owner, keep)
     b, nll, _, _ = _lm(
         _rows(sub, kept),
@@ -280,7 +255,6 @@ def _search(
         iterations=iterations - short,
         scale_bounds=_bound_rows(scale_bounds, kept),
         tol=1e-4,
-        initial=None if jac is None else (r[kept], jac[kept]),
         owner=owner[kept],
     )
     best = _best_of_each(nll, owner[kept], 1)
@@ -835,54 +809,15 @@ def _euclidean_fit(
     """
     r, s = feet[0], feet[1]
     records = feet[2] if len(feet) > 2 else None
-    residual = _euclidean_residual
     bias = 0.0
     if noise_bias:  # the bias shares the first residuals' foot points
         noise = copy(b)
         noise.sigma, noise.w0 = model.em(r, b.sigma, b.w0, _SIGMA_EM_ROUNDS)
         bias = _feet_noise_bias(s, noise)
-        residual = partial(_euclidean_residual, bias=bias)
-        r = r - bias
     b, _, w, r = _lm(
-        p,
-        b,
-        model,
-        iterations=iterations,
-        scale_bounds=scale_bounds,
-        residual=residual,
-        owner=owner,
-        feet=records,
+        p, b, model, iterations=iterations, scale_bounds=scale_bounds, bias=bias, owner=owner, feet=records
     )
     return b, w, r, bias
-
-
-def _feet(p: np.ndarray, b: _Batch, records: bool = False) -> tuple[np.ndarray, ...]:
-    """Euclidean residuals (H, N) of points p (N, 3) (or (H, N, 3)) to a batch, no bias, and the foot
-    points (H, N, 3, canonical) they are measured to (``_foot_points`` with two refinements):
-    compiled, or in numpy when ``_lm.FUSED`` is off (the same values, to rounding). With ``records``
-    also the compiled LM's foot records (H, N, 13) (None in numpy), for an LM starting at ``b``."""
-    h = len(b.scale)
-    if not _lm_module.FUSED:
-        feet = _foot_points(_canonical(p, b), b, 2)
-        r = _euclidean_residual(p, b, jacobian=False, feet=feet)[0]
-        return (r, feet[0], None) if records else (r, feet[0])
-    pts, prow = _kernel_points(p, h)
-    r, s = np.empty((h, pts.shape[1])), np.empty((h, pts.shape[1], 3))
-    rec = np.empty((h, pts.shape[1], 13) if records else (0, 0, 13))
-    c = _contiguous(b)
-    euclidean_feet(pts, prow, c.scale, c.shape, c.rotation, c.centre, r, s, rec)
-    return (r, s, rec) if records else (r, s)
-
-
-def _feet_noise_bias(s: np.ndarray, b: _Batch) -> np.ndarray:
-    """``_batch._noise_bias`` (H, N) of a batch at its foot points s (H, N, 3, canonical), compiled
-    unless ``_lm.FUSED`` is off."""
-    if not _lm_module.FUSED:
-        return _noise_bias(None, b, feet=(s,))
-    out = np.empty(s.shape[:2])
-    c = _contiguous(b)
-    kernel_noise_bias(np.ascontiguousarray(s), c.scale, c.shape, c.sigma, 1e-5, out)
-    return out
 
 
 def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):

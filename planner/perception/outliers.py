@@ -47,28 +47,19 @@ class _OutlierModel:
         h = len(r)
         sigma = np.maximum(np.sqrt(np.mean(r**2, axis=1)), self.sigma_min)
         w0 = np.full(h, 0.1 if self.enabled else 0.0)
-        if _compiled():
-            return self._em_compiled(r, sigma, w0, em_iterations)[2]
-        sigma, w0 = self.em(r, sigma, w0, em_iterations)
-        return self.weights(r, sigma, w0)[1]
+        return self._em(r, sigma, w0, em_iterations)[2]
 
     def em(
         self, r: np.ndarray, sigma: np.ndarray, w0: np.ndarray, iterations: int
     ) -> tuple[np.ndarray, np.ndarray]:
         """The noise model (sigma (H,), w0 (H,)) of fixed residuals (H, N) after ``iterations`` EM
         rounds from (sigma, w0)."""
-        if _compiled():
-            return self._em_compiled(r, sigma, w0, iterations)[:2]
-        for _ in range(iterations):
-            w, _ = self.weights(r, sigma, w0, nll=False)
-            sigma, w0 = self.update(r, w)
-        return sigma, w0
+        return self._em(r, sigma, w0, iterations)[:2]
 
-    def _em_compiled(
+    def _em(
         self, r: np.ndarray, sigma: np.ndarray, w0: np.ndarray, iterations: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`em` compiled (``_kernels.mixture_em``; the same rounds, to rounding), and the NLL
-        (H,) at its result."""
+        """:meth:`em` (compiled: ``_kernels.mixture_em``) and the NLL (H,) at its result."""
         from planner.perception._kernels import mixture_em
 
         h = len(r)
@@ -87,23 +78,6 @@ class _OutlierModel:
             nll,
         )
         return sigma, w0, nll
-
-    def update(
-        self, r: np.ndarray, w: np.ndarray, weighted_sse: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """M-step for the noise: sigma (H,) and outlier fraction w0 (H,); ``weighted_sse`` (H,) is
-        ``(w * r**2).sum(axis=1)`` if the caller has it."""
-        sse = (w * r**2).sum(axis=1) if weighted_sse is None else weighted_sse
-        sigma = np.sqrt(sse / np.maximum(w.sum(axis=1), 1e-12))
-        w0 = np.minimum(np.maximum(1.0 - w.mean(axis=1), 1e-3), 0.5) if self.enabled else np.zeros(len(r))
-        return np.maximum(sigma, self.sigma_min), w0
-
-
-def _compiled() -> bool:
-    """Whether the compiled kernels are on (``_lm.FUSED``, the one switch)."""
-    from planner.perception import _lm
-
-    return _lm.FUSED
 
 
 def _column(x):

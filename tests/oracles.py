@@ -1,0 +1,310 @@
+"""Numpy references of the compiled fitting kernels: the test oracles they are held to.
+
+Production runs one path per model, compiled (``planner.perception._kernels``). These are the same
+models written plainly in numpy, array by array, as the tests' independent statement of what the
+kernels compute: the undeformed batch's radial and Euclidean residuals with their analytic Jacobians,
+the foot points and the noise bias, the outlier model's EM rounds, and the two Levenberg-Marquardt
+loops (undeformed batch; one deformed superquadric). ``tests/`` is on the import path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from planner.perception._batch import (
+    EPS_BOUNDS,
+    _Batch,
+    _canonical,
+    _clip,
+    _cross,
+    _dlogf_dq,
+    _dlogf_dshape,
+    _exp_rotation,
+    _log_f,
+    _LogF,
+    _sum3,
+)
+from planner.perception._deformed import (
+    _GRAD_BOUNDS,
+    _MAX_BEND,
+    _exp_rotation_one,
+    _Noise,
+    _residual_jacobian,
+    _residual_value,
+    _State,
+)
+from planner.perception.outliers import _OutlierModel
+
+# --------------------------------------------------------------------------------------------------
+# Undeformed batch: residuals and Jacobians (H hypotheses at once, normalised units)
+
+
+def radial_residual(p: np.ndarray, b: _Batch, *, jacobian: bool = False):
+    """Radial residuals (H, N) of points p (N, 3) (or (H, N, 3)) and, with ``jacobian``, the
+    Jacobian (H, N, 11): d/d scale (3), shape (2), local rotation vector (3), centre (3)."""
+    q = _canonical(p, b)
+    t = _log_f(q, b)
+    e1 = b.shape[:, 0:1]
+    norm_q = np.sqrt(_sum3(q * q))
+    big_e = np.exp(-0.5 * e1 * t.lf)
+    r = norm_q * (1.0 - big_e)
+    if not jacobian:
+        return r, None
+    c = norm_q * big_e * (0.5 * e1)  # dr / d log F
+    g = (1.0 - big_e)[..., None] * q / np.maximum(norm_q, 1e-300)[..., None] + c[..., None] * _dlogf_dq(
+        q, t, b
+    )
+    jac = np.empty(norm_q.shape + (11,))
+    _dlogf_dshape(t, b, out=jac[..., 0:5])
+    jac[..., 0:5] *= c[..., None]
+    jac[..., 3] += 0.5 * norm_q * big_e * t.lf
+    _cross(g, q, out=jac[..., 5:8])
+    jac[..., 8:11] = -(g @ np.swapaxes(b.rotation, 1, 2))
+    return r, jac
+
+
+def _project(x: np.ndarray, b: _Batch) -> tuple[np.ndarray, _LogF]:
+    """Radial projection (H, N, 3) of canonical points onto the surface, and log F's parts there."""
+    s = x * np.exp(-0.5 * b.shape[:, 0:1] * _log_f(x, b).lf)[..., None]
+    return s, _log_f(s, b)
+
+
+def _unit_normal(s: np.ndarray, t: _LogF, b: _Batch) -> tuple[np.ndarray, np.ndarray]:
+    """Unit outward normals (H, N, 3) at canonical points and |grad log F| (H, N, 1)."""
+    grad = _dlogf_dq(s, t, b)
+    gnorm = np.maximum(np.sqrt(_sum3(grad * grad))[..., None], 1e-300)
+    return grad / gnorm, gnorm
+
+
+def foot_points(q: np.ndarray, b: _Batch, iterations: int = 2) -> tuple[np.ndarray, _LogF, np.ndarray]:
+    """Approximate closest surface points (H, N, 3) to canonical points q, log F's parts there, and
+    which points are outside (F > 1): the radial foot point refined by steps to the foot on the
+    tangent plane, each re-projected radially (a step that does not bring it closer is not taken)."""
+    s, _ = _project(q, b)
+    dist = _sum3((q - s) ** 2)
+    outside = _sum3(q * q) > _sum3(s * s)
+    for _ in range(iterations):
+        n, _ = _unit_normal(s, _log_f(s, b), b)
+        s_new, _ = _project(q - _sum3((q - s) * n)[..., None] * n, b)
+        d_new = _sum3((q - s_new) ** 2)
+        better = d_new < dist
+        s = np.where(better[..., None], s_new, s)
+        dist = np.where(better, d_new, dist)
+    return s, _log_f(s, b), outside
+
+
+def euclidean_residual(p: np.ndarray, b: _Batch, *, jacobian: bool = False, bias=0.0, iterations: int = 2):
+    """Signed distances (H, N) of points to their foot points (+ outside, F > 1) less ``bias``, and,
+    with ``jacobian``, the implicit-function Jacobian (H, N, 11): d(log F) / |grad log F|."""
+    q = _canonical(p, b)
+    s, t, outside = foot_points(q, b, iterations)
+    n, gnorm = _unit_normal(s, t, b)
+    r = np.sqrt(_sum3((q - s) ** 2))
+    r = np.where(outside, r, -r) - bias
+    if not jacobian:
+        return r, None
+    jac = np.empty(s.shape[:-1] + (11,))
+    _dlogf_dshape(t, b, out=jac[..., 0:5])
+    jac[..., 0:5] /= gnorm
+    _cross(n, s, out=jac[..., 5:8])
+    jac[..., 8:11] = -(n @ np.swapaxes(b.rotation, 1, 2))
+    return r, jac
+
+
+def noise_bias(s: np.ndarray, b: _Batch, step: float = 1e-5) -> np.ndarray:
+    """sigma^2 / 2 times the divergence of the unit normal (finite differences) at canonical foot
+    points s (H, N, 3), capped at sigma / 2."""
+
+    def unit_normal(x):
+        g = _dlogf_dq(x, _log_f(x, b), b)
+        return g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-300)
+
+    n0 = unit_normal(s)
+    div = np.zeros(s.shape[:-1])
+    for k in range(3):
+        dq = np.zeros(3)
+        dq[k] = step
+        div += (unit_normal(s + dq)[..., k] - n0[..., k]) / step
+    sigma = b.sigma[:, None]
+    return np.clip(0.5 * sigma**2 * div, -0.5 * sigma, 0.5 * sigma)
+
+
+def step(b: _Batch, delta: np.ndarray, scale_bounds) -> _Batch:
+    """The batch moved by LM steps delta (H, 11), kept feasible."""
+    return _Batch(
+        scale=_clip(b.scale + delta[:, 0:3], *scale_bounds),
+        shape=_clip(b.shape + delta[:, 3:5], *EPS_BOUNDS),
+        rotation=b.rotation @ _exp_rotation(delta[:, 5:8]),
+        centre=b.centre + delta[:, 8:11],
+        sigma=b.sigma,
+        w0=b.w0,
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# The outlier model's EM
+
+
+def outlier_update(model: _OutlierModel, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """M-step: sigma (H,) and the outlier fraction w0 (H,) of residuals (H, N) with weights (H, N)."""
+    sigma = np.sqrt((w * r**2).sum(axis=1) / np.maximum(w.sum(axis=1), 1e-12))
+    w0 = np.minimum(np.maximum(1.0 - w.mean(axis=1), 1e-3), 0.5) if model.enabled else np.zeros(len(r))
+    return np.maximum(sigma, model.sigma_min), w0
+
+
+def outlier_em(model: _OutlierModel, r, sigma, w0, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """``iterations`` EM rounds of the noise model of fixed residuals (H, N) from (sigma, w0)."""
+    for _ in range(iterations):
+        w, _ = model.weights(r, sigma, w0, nll=False)
+        sigma, w0 = outlier_update(model, r, w)
+    return sigma, w0
+
+
+def outlier_score(model: _OutlierModel, r: np.ndarray, em_iterations: int = 5) -> np.ndarray:
+    """Mixture NLL (H,) of fixed residuals after ``em_iterations`` EM rounds from their RMS."""
+    sigma = np.maximum(np.sqrt(np.mean(r**2, axis=1)), model.sigma_min)
+    w0 = np.full(len(r), 0.1 if model.enabled else 0.0)
+    sigma, w0 = outlier_em(model, r, sigma, w0, em_iterations)
+    return model.weights(r, sigma, w0)[1]
+
+
+# --------------------------------------------------------------------------------------------------
+# The undeformed batch's LM
+
+
+def batch_lm(
+    p, b: _Batch, model: _OutlierModel, *, iterations, scale_bounds, tol=1e-8, bias=None, owner=None
+):
+    """Weighted LM with EM re-weighting each iteration, all hypotheses at once, on the radial residual
+    (``bias`` None) or the Euclidean one less ``bias``; a cloud's hypotheses (``owner``) stop where
+    they would stop alone. Returns the batch (with its noise model), the NLL (H,), the weights (H, N)
+    and the residuals (H, N): what ``planner.perception._lm._lm`` returns."""
+
+    def residual(x, jacobian):
+        if bias is None:
+            return radial_residual(p, x, jacobian=jacobian)
+        return euclidean_residual(p, x, jacobian=jacobian, bias=bias)
+
+    h = len(b.scale)
+    r, jac = residual(b, True)
+    sigma = np.where(np.isnan(b.sigma), np.maximum(np.sqrt(np.mean(r**2, axis=1)), model.sigma_min), b.sigma)
+    w0 = np.where(np.isnan(b.w0), 0.1, b.w0) if model.enabled else np.zeros(h)
+    owner = np.zeros(h, dtype=np.int64) if owner is None else np.asarray(owner)
+    lam = np.full(h, 1e-3)
+    active = np.ones(h, dtype=bool)  # hypotheses of clouds still iterating
+    for _ in range(iterations):
+        w, _ = model.weights(r, sigma, w0, nll=False)
+        cost = (w * r**2).sum(axis=1)
+        sigma_new, w0_new = outlier_update(model, r, w)
+        sigma, w0 = np.where(active, sigma_new, sigma), np.where(active, w0_new, w0)
+        jw = jac * w[..., None]
+        jtj = np.swapaxes(jw, 1, 2) @ jac
+        jtr = (np.swapaxes(jw, 1, 2) @ r[..., None])[..., 0]
+        diag = np.einsum("hii->hi", jtj)
+        lhs = jtj + (lam[:, None] * np.maximum(diag, 1e-12))[:, :, None] * np.eye(11)
+        trial = step(b, -np.linalg.solve(lhs, jtr[..., None])[..., 0], scale_bounds)
+        r_t, jac_t = residual(trial, True)
+        cost_t = (w * r_t**2).sum(axis=1)
+        ok = (cost_t < cost) & active
+        lam = _clip(np.where(ok, lam * 0.3, lam * 10.0), 1e-9, 1e9)
+        done = (ok & (cost - cost_t <= tol * cost)) | (cost <= 1e-24 * p.shape[-2]) | (lam >= 1e8)
+        finished = np.zeros(h, dtype=bool)
+        for c in np.unique(owner[active]):
+            rows = active & (owner == c)
+            if done[rows].all():
+                finished |= rows
+        b = b.where(ok, trial)
+        r = np.where(ok[:, None], r_t, r)
+        jac = np.where(ok[:, None, None], jac_t, jac)
+        if not (active & ~finished).any():
+            break
+        active &= ~finished
+    w, nll = model.weights(r, sigma, w0)
+    b.sigma, b.w0 = sigma, w0
+    return b, nll, w, r
+
+
+# --------------------------------------------------------------------------------------------------
+# One deformed superquadric's LM
+
+
+def apply_step(st: _State, delta: np.ndarray, mode: str, scale_bounds) -> _State:
+    """The state moved by an LM step (13,), kept feasible."""
+    scale = _clip(st.scale + delta[0:3], *scale_bounds)
+    deform = st.deform + delta[11:13]
+    if mode == "bend":
+        k, alpha = deform
+        if k < 0:  # the same arc, described with a positive curvature
+            k, alpha = -k, alpha + np.pi
+        k = min(k, _MAX_BEND / max(scale[0], scale[1]))
+        deform = np.array([k, math.atan2(math.sin(alpha), math.cos(alpha))])
+    else:
+        deform = _clip(deform, -1.0, 1.0)
+    return _State(
+        scale=scale,
+        shape=_clip(st.shape + delta[3:5], *EPS_BOUNDS),
+        rotation=st.rotation @ _exp_rotation_one(delta[5], delta[6], delta[7]),
+        centre=st.centre + delta[8:11],
+        deform=deform,
+    )
+
+
+def _noise_weights(noise: _Noise, e: np.ndarray, area: float) -> np.ndarray:
+    if not noise.enabled:
+        return np.ones_like(e)
+    p_in = (
+        np.exp(-0.5 * (e / noise.sigma) ** 2)
+        * (1.0 - noise.w0)
+        / (math.sqrt(2.0 * math.pi) * noise.sigma * area)
+    )
+    return p_in / (p_in + noise.w0 / noise.box_volume)
+
+
+def _noise_update(noise: _Noise, e: np.ndarray, w: np.ndarray) -> _Noise:
+    total = float(w.sum())
+    sigma = max(math.sqrt(float(np.sum(w * e**2)) / max(total, 1e-12)), 1e-4)
+    w0 = min(max(1.0 - total / len(w), 1e-3), 0.5) if noise.enabled else 0.0
+    return _Noise(sigma, w0, noise.box_volume, noise.enabled)
+
+
+def _ellipsoid_area(scale: np.ndarray) -> float:
+    a, b, c = (float(s) ** 1.6075 for s in scale)
+    return 4.0 * math.pi * ((a * b + a * c + b * c) / 3.0) ** (1.0 / 1.6075)
+
+
+def deformed_lm(
+    p, st: _State, noise: _Noise, mode, scale_bounds, iterations, tol=1e-4, bias=0.0, first_order=True
+):
+    """Weighted LM with EM re-weighting of one deformed superquadric (``mode`` "bend" or "taper") on
+    first-order Euclidean residuals (radial ones over their gradient's norm) or radial ones, less
+    ``bias``. Returns the state, the noise model and the final residuals (N,): what
+    ``planner.perception._deformed._lm`` returns."""
+    grad_bounds = _GRAD_BOUNDS if first_order else (1.0, 1.0)
+    r, radial = _residual_value(p, st, mode)
+    jac, gnorm = _residual_jacobian(p, st, mode, radial)
+    lam = 1e-3
+    for _ in range(iterations):
+        scale = 1.0 / _clip(gnorm, *grad_bounds)
+        e, je = r * scale - bias, jac * scale[:, None]
+        w = _noise_weights(noise, e, _ellipsoid_area(st.scale))
+        cost = float(np.dot(w, e * e))
+        noise = _noise_update(noise, e, w)
+        jtj = (je * w[:, None]).T @ je
+        diag = np.maximum(jtj.diagonal(), 1e-9 * max(float(jtj.diagonal().max()), 1e-30))
+        delta = -np.linalg.solve(jtj + np.diag(lam * diag), (je * w[:, None]).T @ e)
+        trial = apply_step(st, delta, mode, scale_bounds)
+        r_t, radial_t = _residual_value(p, trial, mode)
+        cost_t = float(np.dot(w, (r_t * scale - bias) ** 2))
+        if cost_t < cost:
+            st, r = trial, r_t
+            jac, gnorm = _residual_jacobian(p, trial, mode, radial_t)
+            lam = max(lam * 0.3, 1e-9)
+            if cost - cost_t <= tol * cost:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e8:
+                break
+    return st, noise, (r / np.clip(gnorm, *grad_bounds) if first_order else r)
