@@ -1,6 +1,7 @@
 """Numpy references of the compiled fitting kernels: the test oracles they are held to.
 
-Production runs one path per model, compiled (``planner.perception._kernels``). These are the same
+Production runs one path per model, compiled (numba: ``_lm_kernels``, ``_deformed_kernels`` and
+``_sq_kernels`` in ``planner.perception``). These are the same
 models written plainly in numpy, array by array, as the tests' independent statement of what the
 kernels compute: the undeformed batch's radial and Euclidean residuals with their analytic Jacobians,
 the foot points and the noise bias, the outlier model's EM rounds, and the two Levenberg-Marquardt

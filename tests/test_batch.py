@@ -79,7 +79,7 @@ def test_euclidean_residual_never_undershoots_the_true_distance(shape):
 @pytest.mark.parametrize("which", ["radial", "euclidean", "euclidean_bias"])
 @pytest.mark.parametrize("side_by_side", [False, True])
 def test_compiled_lm_is_the_numpy_lm(which, side_by_side):
-    """The compiled LM (``_kernels.lm``) takes the numpy LM's steps (``oracles.batch_lm``): the same
+    """The compiled LM (``_lm_kernels.lm``) takes the numpy LM's steps (``oracles.batch_lm``): the same
     iterates, noise model, weights and NLLs to rounding (summed in another order, which eight steps
     from random starts amplify to ~1e-9), on either residual, one cloud or several side by side
     (per-row points, owners that stop at different iterations)."""
@@ -147,7 +147,7 @@ def test_compiled_euclidean_lm_from_foot_records(side_by_side):
 
 @pytest.mark.parametrize("enabled", [True, False])
 def test_compiled_mixture_em_is_the_numpy_em(enabled):
-    """``_OutlierModel.em`` and ``.score`` run compiled (``_kernels.mixture_em``): the numpy rounds'
+    """``_OutlierModel.em`` and ``.score`` run compiled (``outliers.mixture_em``): the numpy rounds'
     (``oracles.outlier_em``, ``outlier_score``) noise model and NLL, to rounding, with per-row areas
     and volumes."""
     rng = np.random.default_rng(12)

@@ -241,7 +241,7 @@ def test_bend_derivative_in_curvature_is_continuous_at_tiny_curvature():
 @pytest.mark.parametrize("first_order", [True, False])
 @pytest.mark.parametrize("outliers", [True, False])
 def test_compiled_deformed_lm_takes_the_numpy_steps(mode, first_order, outliers):
-    """The deformation fits' LM runs compiled (``_kernels.deformed_lm``); from a perturbed start on
+    """The deformation fits' LM runs compiled (``_deformed_kernels.deformed_lm``); from a perturbed start on
     noisy points of a deformed shape (some of them outliers) it ends where the numpy LM
     (``oracles.deformed_lm``) ends, with the same noise model and residuals, to rounding; a zero bend (the
     unbent limit) too."""

@@ -463,7 +463,7 @@ def test_compiled_neighbour_distances_are_the_k_d_trees():
     points than neighbours asked for."""
     from scipy.spatial import cKDTree
 
-    from planner.perception._kernels import kth_neighbour_distance
+    from planner.perception._neighbours import kth_neighbour_distance
 
     rng = np.random.default_rng(12)
     for t in range(40):

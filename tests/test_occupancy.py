@@ -188,7 +188,7 @@ def test_compiled_axis_mass_is_scipys_normal_mass_per_cell(radius, cells_per_sig
     """The compiled per-axis Gaussian mass of the 2 radius + 1 cells around a measurement is the
     difference of scipy's normal CDF at the cell faces (to 1-2 ulp: libm's erf, not scipy's), at the
     home cell's faces too."""
-    from planner.perception._kernels import axis_mass
+    from planner.perception.occupancy import axis_mass
 
     rng = np.random.default_rng(7)
     frac = rng.random((4000, 3))

@@ -276,7 +276,7 @@ def test_bad_input_raises_typed_errors(points, kwargs, error):
 
 # ----------------------------------------------------------------------------- fast internals
 def test_adjacent_pairs_are_the_pairs_meeting_twice():
-    from planner.perception.segmentation import _adjacent_pairs
+    from planner.perception.convexity import _adjacent_pairs
 
     rng = np.random.default_rng(21)
     labels = rng.integers(0, 7, 300)
@@ -293,7 +293,7 @@ def test_adjacent_pairs_are_the_pairs_meeting_twice():
 
 
 def test_depth_is_the_shorter_way_out_along_the_unoriented_normal():
-    from planner.perception.segmentation import _depth, _Surface
+    from planner.perception.convexity import _depth, _Surface
 
     rng = np.random.default_rng(22)
     reps = rng.normal(0, 0.05, (60, 3))
@@ -317,8 +317,8 @@ def test_compiled_neighbour_lists_are_the_k_d_trees():
     representatives and on random, flat and elongated clouds."""
     from scipy.spatial import cKDTree
 
-    from planner.perception._kernels import knn
-    from planner.perception.segmentation import _surface
+    from planner.perception._neighbours import knn
+    from planner.perception.convexity import _surface
     from sim.objects import make_object
     from sim.sensors import SENSORS
 
@@ -345,8 +345,7 @@ def test_compiled_kdop_tables_are_the_numpy_ones():
     """The k-DOP tables of the convex merging (projections and ray factors 1 / |cos|, float32) run
     compiled; on a real cloud's surface representatives they are the numpy formulas (float64 products
     rounded to float32) to a float32 ulp or two, the uncrossed directions' far factor included."""
-    from planner.perception._kernels import kdop_tables
-    from planner.perception.segmentation import _FAR, _kdop_directions, _surface
+    from planner.perception.convexity import _FAR, _kdop_directions, _surface, kdop_tables
     from sim.objects import make_object
     from sim.sensors import SENSORS
 
@@ -375,7 +374,7 @@ def test_compiled_merge_cost_is_the_numpy_formula():
     """``_Pieces.merge_cost`` (compiled) is, to float32 rounding, the float32 numpy formula it
     replaced: the probes' depths in the union's k-DOP less their own, the share buried deeper than
     ``deep`` plus the 0.05 tie-breaker, weighted by the pieces' sizes over the smaller one's."""
-    from planner.perception.segmentation import _depth, _Pieces, _Surface
+    from planner.perception.convexity import _depth, _Pieces, _Surface
 
     rng = np.random.default_rng(23)
     reps = rng.normal(0, 0.05, (400, 3))
@@ -408,7 +407,7 @@ def test_compiled_merge_cost_is_the_numpy_formula():
 def test_kmeans_is_the_numpy_lloyd_with_kmeans_plus_plus_seeding():
     """``_kmeans`` (inlined seeding draws, compiled Lloyd iterations) labels points as the plain numpy
     k-means++ / Lloyd it replaced does, from the same generator."""
-    from planner.perception.segmentation import _compact, _kmeans
+    from planner.perception.convexity import _compact, _kmeans
 
     def reference(x, k, gen, iters=25):
         centres = np.empty((k, x.shape[1]))
@@ -507,8 +506,9 @@ def test_the_wall_between_a_handle_s_roots_goes_to_the_body():
     cue often does: the body's hull, built without it, falls short of it), lies on the body's
     superquadric with its normals along that surface's: it goes back to the body, and the handle
     keeps its own representatives."""
+    from planner.perception.convexity import _surface
     from planner.perception.fitting import fit_superquadric
-    from planner.perception.segmentation import _absorb_walls, _surface
+    from planner.perception.segmentation import _absorb_walls
     from sim.objects import make_object
     from sim.sensors import laser
 

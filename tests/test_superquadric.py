@@ -293,7 +293,7 @@ def test_compiled_arc_length_table_is_the_numpy_one(e):
     """The surface sampling's arc-length table runs compiled (the superellipse's radius by exp and
     log); it is the numpy formula (the radius at every tabulated polar angle by powers, chord
     lengths, cumulative sum) to 1e-13 relative."""
-    from planner.perception._kernels import arc_lengths
+    from planner.perception._sq_kernels import arc_lengths
     from planner.perception.superquadric import _arc_table
 
     for lo, hi in ((-np.pi / 2, np.pi / 2), (-np.pi, np.pi)):

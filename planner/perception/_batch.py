@@ -1,6 +1,6 @@
 """A batch of undeformed superquadric hypotheses in normalised units, and log F's parts and derivatives.
 
-A :class:`_Batch` holds H hypotheses; the fits' LMs run on it compiled (``_kernels``, through
+A :class:`_Batch` holds H hypotheses; the fits' LMs run on it compiled (``_lm_kernels``, through
 ``_lm``). What is here in numpy, log F and its derivatives evaluated in log space (so that far points
 and small exponents do not overflow), serves the deformed model's radial Jacobian (``_deformed``).
 The numpy statement of the batch's residuals, Jacobians and LM, which the compiled kernels are held

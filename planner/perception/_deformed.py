@@ -21,7 +21,8 @@ from planner.perception._batch import (
     _log_f,
     _sum3,
 )
-from planner.perception._kernels import deformed_lm, exp_rotation_one
+from planner.perception._deformed_kernels import deformed_lm
+from planner.perception._sq_kernels import exp_rotation_one
 
 #: Parameters of the undeformed model; each deformation adds two.
 _N_BASE = 11
@@ -252,8 +253,8 @@ def _lm(
     bias: np.ndarray | float = 0.0,
     first_order: bool = True,
 ) -> tuple[_State, _Noise, np.ndarray]:
-    """Weighted LM with EM re-weighting (``_kernels.deformed_lm``); returns the state, the noise model
-    and the final residuals (N,).
+    """Weighted LM with EM re-weighting (compiled: ``_deformed_kernels.deformed_lm``); returns the
+    state, the noise model and the final residuals (N,).
 
     Residuals: first-order Euclidean distances (radial ones over their gradient's norm) if
     ``first_order``, else radial distances; less ``bias`` (N,), normalised units. The step is kept

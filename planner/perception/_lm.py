@@ -1,5 +1,5 @@
 """Weighted Levenberg-Marquardt with EM re-weighting over a batch of undeformed hypotheses, and the
-final fits' foot points and noise bias: compiled (``_kernels``); ``tests/oracles.py`` holds the numpy
+final fits' foot points and noise bias: compiled (``_lm_kernels``); ``tests/oracles.py`` holds the numpy
 statement of the same steps that the tests hold these to."""
 
 from __future__ import annotations
@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from planner.perception._batch import EPS_BOUNDS, _Batch, _fields
-from planner.perception._kernels import euclidean_feet, euclidean_residuals, lm, radial_residuals
-from planner.perception._kernels import noise_bias as kernel_noise_bias
+from planner.perception._lm_kernels import euclidean_feet, euclidean_residuals, lm, radial_residuals
+from planner.perception._lm_kernels import noise_bias as kernel_noise_bias
 from planner.perception.outliers import _OutlierModel
 
 
@@ -24,7 +24,7 @@ def _lm(
     owner: np.ndarray | None = None,
     feet: np.ndarray | None = None,
 ) -> tuple[_Batch, np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted LM with EM re-weighting each iteration, all hypotheses at once (``_kernels.lm``), on
+    """Weighted LM with EM re-weighting each iteration, all hypotheses at once (``_lm_kernels.lm``), on
     the radial residual (``bias`` None) or on the Euclidean one less ``bias`` (a float or (H, N)).
 
     ``scale_bounds``: the (lower, upper) semi-axes, floats or arrays broadcasting against the scales

@@ -45,8 +45,8 @@ import numpy as np
 
 from planner.errors import InputError
 from planner.perception._batch import EPS_BOUNDS, _Batch, _canonical, _concat, _exp_rotation
-from planner.perception._kernels import kth_neighbour_distance
 from planner.perception._lm import _feet, _feet_noise_bias, _lm
+from planner.perception._neighbours import kth_neighbour_distance
 from planner.perception.deformation import _fit_deformation
 from planner.perception.outliers import _ellipsoid_area, _inliers, _OutlierModel
 from planner.perception.points import as_points

@@ -32,10 +32,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from scipy.special import expit, logit
 
 from planner.errors import DemonstrationError, InputError
-from planner.perception._kernels import axis_mass, block_increments, dense_block_sums
 from planner.perception.points import as_coordinates
 
 __all__ = ["OccupancyGrid"]
@@ -285,3 +285,100 @@ class OccupancyGrid:
             f"OccupancyGrid(resolution={self.resolution}, sigma={self.sigma}, n_cells={self.n_cells}, "
             f"n_occupied={self.n_occupied})"
         )
+
+
+# --------------------------------------------------------------------------------------------------
+# Compiled kernels (numba; cached on disk next to this file)
+
+_SQRT1_2 = math.sqrt(0.5)
+
+
+@njit(cache=True, nogil=True)
+def _ndtr(x):
+    """The standard normal CDF, as scipy's ``ndtr`` computes it (erf near 0, erfc in the tails)."""
+    t = x * _SQRT1_2
+    z = abs(t)
+    if z < _SQRT1_2:
+        return 0.5 + 0.5 * math.erf(t)
+    y = 0.5 * math.erfc(z)
+    return 1.0 - y if t > 0.0 else y
+
+
+@njit(cache=True, nogil=True)
+def axis_mass(frac, radius, cells_per_sigma):
+    """Gaussian mass per axis over a block of 2 radius + 1 cells: (N, 3, W) from the measurements'
+    offsets ``frac`` (N, 3) in [0, 1) within their home cells, ``cells_per_sigma`` = resolution /
+    sigma; the mass of cell o is CDF(o + 1 - frac) - CDF(o - frac) (the grid's ``_axis_mass``)."""
+    w = 2 * radius + 1
+    out = np.empty((frac.shape[0], 3, w))
+    for i in range(frac.shape[0]):
+        for a in range(3):
+            f = frac[i, a]
+            lower = _ndtr((-radius - f) * cells_per_sigma)
+            for o in range(w):
+                upper = _ndtr((o - radius + 1 - f) * cells_per_sigma)
+                out[i, a, o] = upper - lower
+                lower = upper
+    return out
+
+
+@njit(cache=True, nogil=True)
+def block_increments(m_axis, inv, n_home, a, b, min_mass):
+    """Log-odds increments of every measurement's block of cells, summed per home cell: m_axis (N, 3,
+    W) the Gaussian mass per axis, inv (N,) each measurement's home cell (of ``n_home``); a cell's
+    mass m = m_x m_y m_z (z fastest) adds log((1 + a m) / (1 + b m)) (0 below ``min_mass``). Returns
+    (n_home * W^3,) sums. The measurements of a home cell multiply their factors (1 + a m),
+    (1 + b m) into one ratio per cell, whose single log is the sum of theirs to rounding (folded into
+    the sum before the products could overflow)."""
+    w = m_axis.shape[2]
+    nb = w * w * w
+    num = np.ones(n_home * nb)
+    den = np.ones(n_home * nb)
+    out = np.zeros(n_home * nb)
+    for i in range(m_axis.shape[0]):
+        base = inv[i] * nb
+        j = 0
+        for x in range(w):
+            mx = m_axis[i, 0, x]
+            for y in range(w):
+                mxy = mx * m_axis[i, 1, y]
+                for z in range(w):
+                    m = mxy * m_axis[i, 2, z]
+                    if m >= min_mass:
+                        c = base + j
+                        num[c] *= a * m + 1.0
+                        den[c] *= b * m + 1.0
+                        if not (1e-150 < num[c] < 1e150 and 1e-150 < den[c] < 1e150):
+                            out[c] += math.log(num[c] / den[c])
+                            num[c] = den[c] = 1.0
+                    j += 1
+    for c in range(n_home * nb):
+        if num[c] != den[c]:
+            out[c] += math.log(num[c] / den[c])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def dense_block_sums(rel, size, radius, flat):
+    """The grid's per-cell sums over a dense index of the blocks' bounding box: rel (H, 3) the home
+    cells relative to the box's corner, size (3,) its cells per axis, ``flat`` (H * W^3,) the blocks'
+    increments (``block_increments``; a cell counts where its increment is > 0). Adds them in input
+    order, as ``np.bincount`` does: returns the sums (prod(size),) and which cells were touched."""
+    s0, s1 = size[1] * size[2], size[2]
+    w = 2 * radius + 1
+    nb = w * w * w
+    sums = np.zeros(size[0] * size[1] * size[2])
+    hit = np.zeros(size[0] * size[1] * size[2], dtype=np.bool_)
+    for h in range(rel.shape[0]):
+        origin = rel[h, 0] * s0 + rel[h, 1] * s1 + rel[h, 2]
+        j = 0
+        for x in range(-radius, radius + 1):
+            for y in range(-radius, radius + 1):
+                for z in range(-radius, radius + 1):
+                    v = flat[h * nb + j]
+                    if v > 0.0:
+                        c = origin + x * s0 + y * s1 + z
+                        sums[c] += v
+                        hit[c] = True
+                    j += 1
+    return sums, hit

@@ -7,9 +7,11 @@ noise (sigma, outlier fraction) by the M-step.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -59,9 +61,7 @@ class _OutlierModel:
     def _em(
         self, r: np.ndarray, sigma: np.ndarray, w0: np.ndarray, iterations: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`em` (compiled: ``_kernels.mixture_em``) and the NLL (H,) at its result."""
-        from planner.perception._kernels import mixture_em
-
+        """:meth:`em` (compiled: :func:`mixture_em`) and the NLL (H,) at its result."""
         h = len(r)
         sigma = np.array(np.broadcast_to(sigma, (h,)), dtype=np.float64)
         w0 = np.array(np.broadcast_to(w0, (h,)), dtype=np.float64)
@@ -98,3 +98,39 @@ def _inliers(weights: np.ndarray) -> np.ndarray:
     noise), and all points count as inliers."""
     inl = weights > 0.5
     return inl if inl.mean() >= 0.5 else np.ones(len(weights), dtype=bool)
+
+
+@njit(cache=True, nogil=True)
+def mixture_em(r, sigma, w0, area, volume, enabled, sigma_min, iterations, nll):
+    """``iterations`` EM rounds of the noise model (sigma (H,), w0 (H,), updated in place) on fixed
+    residuals r (H, N), areas and volumes (H,); then, into nll (H,), the mixture's negative
+    log-likelihood at the result (``_OutlierModel.em`` and ``.weights``, row by row)."""
+    h_count, n = r.shape
+    c = math.sqrt(2.0 * math.pi)
+    for h in range(h_count):
+        s, f = sigma[h], w0[h]
+        for _ in range(iterations):
+            norm_in = (1.0 - f) / (c * s * area[h])
+            p_out = f / volume[h]
+            sse = 0.0
+            wsum = 0.0
+            for k in range(n):
+                z = r[h, k] / s
+                if enabled:
+                    p_in = norm_in * math.exp(-0.5 * z * z)
+                    w = p_in / (p_in + p_out)
+                else:
+                    w = 1.0
+                sse += w * r[h, k] * r[h, k]
+                wsum += w
+            s = max(math.sqrt(sse / max(wsum, 1e-12)), sigma_min)
+            f = min(max(1.0 - wsum / n, 1e-3), 0.5) if enabled else 0.0
+        sigma[h], w0[h] = s, f
+        norm_in = (1.0 - f) / (c * s * area[h])
+        p_out = f / volume[h]
+        total = 0.0
+        for k in range(n):
+            z = r[h, k] / s
+            p_in = norm_in * math.exp(-0.5 * z * z)
+            total -= math.log(p_in + p_out) if enabled else math.log(max(p_in, 1e-300))
+        nll[h] = total

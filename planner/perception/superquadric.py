@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 from scipy.special import beta as beta_fn
 
 from planner.errors import InputError
-from planner.perception._kernels import arc_lengths, surface_distance_radial
+from planner.perception._sq_kernels import arc_lengths, surface_distance_radial
 
 __all__ = ["Superquadric", "surface_distance"]
 

@@ -1,0 +1,270 @@
+"""Compiled (numba) Levenberg-Marquardt of one tapered or bent superquadric (``_deformed._lm``): radial
+residuals of the undeformed superquadric at the untapered or unbent points and their Jacobian in all
+13 parameters (``_deformed._residual``), folded point by point into the damped normal equations.
+``tests/oracles.py`` states the same steps in numpy (``deformed_lm``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from planner.perception._sq_kernels import _TINY, _consts, _point, _rotation_one, _to_canonical
+
+_SQRT_2PI = math.sqrt(2.0 * math.pi)
+#: Parameters of the deformed model: scale (3), shape (2), rotation (3), centre (3), deformation (2).
+_N_DEFORMED = 13
+
+
+@njit(cache=True, nogil=True)
+def _deformed_point(p, k, scale, shape, rot, centre, deform, bend, consts, row):
+    """Radial residual of point k of p (N, 3) of a tapered (``bend`` False: deform = (kx, ky)) or bent
+    (deform = (k, alpha)) superquadric, its Jacobian row (13,) into ``row`` and the norm of its
+    gradient in space."""
+    la1, la2, la3, two_e2, two_e1, e2_e1, half_e1, _e1_e2 = consts
+    d0, d1, d2 = _to_canonical(p, k, rot, centre)
+    a3 = scale[2]
+    kb = deform[0]
+    bent = bend and abs(kb) >= 1e-12
+    cb = sb = 0.0
+    lu = lv = lz = rq = zq = 0.0
+    fx = fy = z_a3 = 0.0
+    if bent:
+        cb, sb = math.cos(deform[1]), math.sin(deform[1])
+        lu, lv, lz = cb * d0 + sb * d1, -sb * d0 + cb * d1, d2
+        big_d = 1.0 - kb * lu
+        h = math.hypot(big_d, kb * lz)
+        rq = (2.0 * lu - kb * (lu * lu + lz * lz)) / (1.0 + h)
+        zq = math.atan2(kb * lz, big_d) / kb
+        q0, q1, q2 = rq * cb + lv * -sb, rq * sb + lv * cb, zq
+    elif bend:
+        q0, q1, q2 = d0, d1, d2
+    else:
+        z_a3 = d2 / a3
+        fx = max(1.0 + z_a3 * deform[0], 1e-6)
+        fy = max(1.0 + z_a3 * deform[1], 1e-6)
+        q0, q1, q2 = d0 / fx, d1 / fy, d2
+    r, norm_q, big_e, lx, ly, lzz, la, lg, lf, ux, uy, wg, wz = _point(
+        q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1
+    )
+    c = norm_q * big_e * half_e1
+    inv_n = (1.0 - big_e) / max(norm_q, 1e-300)
+    inv_e1 = 1.0 / shape[0]
+    s0 = q0 if abs(q0) >= _TINY else _TINY
+    s1 = q1 if abs(q1) >= _TINY else _TINY
+    s2 = q2 if abs(q2) >= _TINY else _TINY
+    g0 = inv_n * q0 + c * (two_e1 * (wg * ux) / s0)
+    g1 = inv_n * q1 + c * (two_e1 * (wg * uy) / s1)
+    g2 = inv_n * q2 + c * (two_e1 * wz / s2)
+    row[0] = c * (-two_e1 * wg * ux / scale[0])
+    row[1] = c * (-two_e1 * wg * uy / scale[1])
+    row[2] = c * (-two_e1 * wz / a3)
+    row[3] = c * (-(wg * lg + wz * lzz) * inv_e1) + 0.5 * norm_q * big_e * lf
+    row[4] = c * (wg * (la - ux * lx - uy * ly) * inv_e1)
+    if bent:  # ``_deformed._bend_gradients``
+        gu, gv, gz = cb * g0 + sb * g1, -sb * g0 + cb * g1, g2
+        big_d, kz = 1.0 - kb * lu, kb * lz
+        h2 = big_d * big_d + kz * kz
+        h = math.sqrt(h2)
+        dr_du, dr_dz, dz_du, dz_dz = big_d / h, -kz / h, kz / h2, big_d / h2
+        ou = gu * dr_du + gz * dz_du
+        oz = gu * dr_dz + gz * dz_dz
+        rho2 = lu * lu + lz * lz
+        dh = (kb * rho2 - lu) / h
+        dr_dk = (-rho2 - rq * dh) / (1.0 + h)
+        if abs(kb) < 1e-6:
+            dz_dk = lu * lz + 2.0 * kb * (lu * lu * lz - lz**3 / 3.0)
+        else:
+            dz_dk = (lz / h2 - zq) / kb
+        row[11] = gu * dr_dk + gz * dz_dk
+        row[12] = gu * lv * (dr_du - 1.0) + gv * (rq - lu) + gz * lv * dz_du
+        e0, e1, e2 = ou * cb + gv * -sb, ou * sb + gv * cb, oz
+    elif bend:
+        row[11] = row[12] = 0.0
+        e0, e1, e2 = g0, g1, g2
+    else:  # ``_deformed._taper_gradients``
+        kx, ky = deform[0], deform[1]
+        gx, gy = g0 * q0 / fx, g1 * q1 / fy
+        e0, e1 = g0 / fx, g1 / fy
+        e2 = g2 - (gx * kx + gy * ky) / a3
+        row[2] += (gx * kx + gy * ky) * z_a3 / a3
+        row[11] = -gx * z_a3
+        row[12] = -gy * z_a3
+    row[5] = e1 * d2 - e2 * d1
+    row[6] = e2 * d0 - e0 * d2
+    row[7] = e0 * d1 - e1 * d0
+    row[8] = -(e0 * rot[0, 0] + e1 * rot[0, 1] + e2 * rot[0, 2])
+    row[9] = -(e0 * rot[1, 0] + e1 * rot[1, 1] + e2 * rot[1, 2])
+    row[10] = -(e0 * rot[2, 0] + e1 * rot[2, 1] + e2 * rot[2, 2])
+    return r, math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+
+
+@njit(cache=True, nogil=True)
+def _deformed_eval(p, scale, shape, rot, centre, deform, bend, r, gnorm, jac):
+    """Residuals r (N,), gradient norms gnorm (N,) and Jacobian rows jac (N, 13) at every point."""
+    consts = _consts(scale, shape)
+    for k in range(p.shape[0]):
+        r[k], gnorm[k] = _deformed_point(p, k, scale, shape, rot, centre, deform, bend, consts, jac[k])
+
+
+@njit(cache=True, nogil=True)
+def _area_of(scale):
+    """The ellipsoid's surface area (Thomsen's approximation)."""
+    pw = 1.6075
+    a, b, c = scale[0] ** pw, scale[1] ** pw, scale[2] ** pw
+    return 4.0 * math.pi * ((a * b + a * c + b * c) / 3.0) ** (1.0 / pw)
+
+
+@njit(cache=True, nogil=True)
+def _solve_damped(a, b, out):
+    """out = a^-1 b for the damped normal equations a (n, n) (Cholesky; LU if a is not positive
+    definite to rounding)."""
+    n = a.shape[0]
+    low = np.zeros((n, n))
+    for j in range(n):
+        s = a[j, j]
+        for m in range(j):
+            s -= low[j, m] * low[j, m]
+        if not s > 0.0:
+            out[:] = np.linalg.solve(a, b)
+            return
+        low[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            t = a[i, j]
+            for m in range(j):
+                t -= low[i, m] * low[j, m]
+            low[i, j] = t / low[j, j]
+    y = np.empty(n)
+    for i in range(n):
+        t = b[i]
+        for m in range(i):
+            t -= low[i, m] * y[m]
+        y[i] = t / low[i, i]
+    for i in range(n - 1, -1, -1):
+        t = y[i]
+        for m in range(i + 1, n):
+            t -= low[m, i] * out[m]
+        out[i] = t / low[i, i]
+
+
+@njit(cache=True, nogil=True)
+def deformed_lm(
+    p,
+    scale,
+    shape,
+    rotation,
+    centre,
+    deform,
+    bend,
+    noise,
+    box_volume,
+    enabled,
+    scale_lo,
+    scale_hi,
+    eps_lo,
+    eps_hi,
+    max_bend,
+    iterations,
+    tol,
+    bias,
+    grad_lo,
+    grad_hi,
+    first_order,
+    out_r,
+):
+    """``_deformed._lm`` compiled: the state (scale (3,), shape (2,), rotation (3, 3), centre (3,),
+    deform (2,)) and the noise model ``noise`` (sigma, w0) are updated in place; the final residuals
+    (first-order or radial, as there) are written into out_r (N,). ``bias`` (N,) is subtracted from
+    the scaled residuals; ``grad_lo``, ``grad_hi`` bound the first-order divisor (1, 1: radial)."""
+    n = p.shape[0]
+    r, gnorm, jac = np.empty(n), np.empty(n), np.empty((n, _N_DEFORMED))
+    r_t, gnorm_t, jac_t = np.empty(n), np.empty(n), np.empty((n, _N_DEFORMED))
+    _deformed_eval(p, scale, shape, rotation, centre, deform, bend, r, gnorm, jac)
+    sc, e, w = np.empty(n), np.empty(n), np.empty(n)
+    jtj = np.empty((_N_DEFORMED, _N_DEFORMED))
+    jtr = np.empty(_N_DEFORMED)
+    delta = np.empty(_N_DEFORMED)
+    je = np.empty(_N_DEFORMED)
+    t_scale, t_shape, t_deform = np.empty(3), np.empty(2), np.empty(2)
+    t_rot, t_centre = np.empty((3, 3)), np.empty(3)
+    lam = 1e-3
+    for _ in range(iterations):
+        sigma, w0 = noise[0], noise[1]
+        area = _area_of(scale)
+        norm_in = (1.0 - w0) / (_SQRT_2PI * sigma * area)
+        p_out = w0 / box_volume
+        sse = 0.0
+        total = 0.0
+        jtj[:, :] = 0.0
+        jtr[:] = 0.0
+        for k in range(n):
+            sc[k] = 1.0 / min(max(gnorm[k], grad_lo), grad_hi)
+            e[k] = r[k] * sc[k] - bias[k]
+            if enabled:
+                z = e[k] / sigma
+                p_in = math.exp(-0.5 * z * z) * norm_in
+                w[k] = p_in / (p_in + p_out)
+            else:
+                w[k] = 1.0
+            sse += w[k] * (e[k] * e[k])
+            total += w[k]
+            for i in range(_N_DEFORMED):
+                je[i] = jac[k, i] * sc[k]
+            for i in range(_N_DEFORMED):
+                wi = je[i] * w[k]
+                jtr[i] += wi * e[k]
+                for j in range(i, _N_DEFORMED):
+                    jtj[i, j] += wi * je[j]
+        noise[0] = max(math.sqrt(sse / max(total, 1e-12)), 1e-4)
+        noise[1] = min(max(1.0 - total / n, 1e-3), 0.5) if enabled else 0.0
+        cost = sse
+        top = 0.0
+        for i in range(_N_DEFORMED):
+            for j in range(i):
+                jtj[i, j] = jtj[j, i]
+            top = max(top, jtj[i, i])
+        floor = 1e-9 * max(top, 1e-30)
+        for i in range(_N_DEFORMED):
+            jtj[i, i] += lam * max(jtj[i, i], floor)
+        _solve_damped(jtj, jtr, delta)
+        # the step (``oracles.apply_step``), kept feasible
+        for i in range(3):
+            t_scale[i] = min(max(scale[i] - delta[i], scale_lo), scale_hi)
+            t_centre[i] = centre[i] - delta[8 + i]
+        for i in range(2):
+            t_shape[i] = min(max(shape[i] - delta[3 + i], eps_lo), eps_hi)
+        d0, d1 = deform[0] - delta[11], deform[1] - delta[12]
+        if bend:
+            if d0 < 0:
+                d0, d1 = -d0, d1 + math.pi
+            d0 = min(d0, max_bend / max(t_scale[0], t_scale[1]))
+            d1 = math.atan2(math.sin(d1), math.cos(d1))
+        else:
+            d0, d1 = min(max(d0, -1.0), 1.0), min(max(d1, -1.0), 1.0)
+        t_deform[0], t_deform[1] = d0, d1
+        _rotation_one(rotation, -delta[5], -delta[6], -delta[7], t_rot)
+        _deformed_eval(p, t_scale, t_shape, t_rot, t_centre, t_deform, bend, r_t, gnorm_t, jac_t)
+        cost_t = 0.0
+        for k in range(n):
+            et = r_t[k] * sc[k] - bias[k]
+            cost_t += w[k] * et * et
+        if cost_t < cost:
+            scale[:] = t_scale
+            shape[:] = t_shape
+            rotation[:, :] = t_rot
+            centre[:] = t_centre
+            deform[:] = t_deform
+            r, r_t = r_t, r
+            gnorm, gnorm_t = gnorm_t, gnorm
+            jac, jac_t = jac_t, jac
+            lam = max(lam * 0.3, 1e-9)
+            if cost - cost_t <= tol * cost:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e8:
+                break
+    for k in range(n):
+        out_r[k] = r[k] / min(max(gnorm[k], grad_lo), grad_hi) if first_order else r[k]
