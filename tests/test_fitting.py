@@ -275,7 +275,7 @@ def test_validated_entry_point_gives_the_public_fit_and_options_are_checked():
 def test_flat_box_decision_at_the_threshold(thickness, flat):
     """The cheap eigenvalue test in front of the SVD only ever rules out clouds well above the
     flatness threshold (spread 1.5 min_scale = 1.5 mm): near it the SVD decides."""
-    from planner.perception.fitting import _flat_box
+    from planner.perception._fit_steps import _flat_box
 
     rng = np.random.default_rng(32)
     pts = np.c_[rng.uniform(-0.05, 0.05, (800, 2)), rng.normal(0, 1.0, 800) * thickness]
@@ -284,7 +284,7 @@ def test_flat_box_decision_at_the_threshold(thickness, flat):
 
 def test_close_twins_are_told_apart_on_all_points():
     """Only a runner-up within the margin of the subsample's best goes on to the all-points decision."""
-    from planner.perception.fitting import _TWIN_MARGIN, _contenders
+    from planner.perception._fit_steps import _TWIN_MARGIN, _contenders
 
     m = _TWIN_MARGIN
     assert list(_contenders(np.array([3.0 + 1.5 * m, 3.0, 3.0 + 0.5 * m, 90.0]))) == [1, 2]
@@ -293,7 +293,7 @@ def test_close_twins_are_told_apart_on_all_points():
 
 
 def test_a_tie_between_twins_goes_to_the_smaller():
-    from planner.perception.fitting import _TIE_NATS, _likelier_or_smaller
+    from planner.perception._fit_steps import _TIE_NATS, _likelier_or_smaller
 
     small, big = [0.02, 0.03, 0.04], [0.03, 0.03, 0.04]
     assert _likelier_or_smaller(np.array([10.0, 10.0 + 0.5 * _TIE_NATS]), np.array([big, small])) == 1
