@@ -601,7 +601,7 @@ def cmd_plan(args) -> tuple[dict, str]:
 
 def _grasps_to_input(doc: dict, transform: np.ndarray) -> None:
     """Map a plan document's grasps (pose, contacts, normals) from the perception frame to the input's."""
-    from planner.perception.depth import transform_points, transform_poses
+    from planner.perception.depth_images import transform_points, transform_poses
 
     if np.allclose(transform, np.eye(4)):
         return

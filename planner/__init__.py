@@ -77,7 +77,7 @@ _LAZY = {
     "GraspPlan": "planner.grasping.plan",
     "Grasp": "planner.grasping.plan",
     "epsilon_quality": "planner.grasping.quality",
-    "CameraInfo": "planner.perception.depth",
+    "CameraInfo": "planner.perception.depth_images",
     "load_depth_cloud": "planner.perception.depth",
 }
 

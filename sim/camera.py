@@ -25,7 +25,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from planner.errors import InputError, MeshError, SimulationError  # noqa: E402
-from planner.perception.depth import CameraInfo, write_depth_png  # noqa: E402
+from planner.perception.depth_images import CameraInfo, write_depth_png  # noqa: E402
 from sim.sensors import PointCloud, as_rng, scan_surface  # noqa: E402
 
 __all__ = [

@@ -12,11 +12,9 @@ from scipy.spatial import cKDTree
 
 from benchmarks.cli import main, sense_cloud
 from planner.errors import FileFormatError, InputError, PointCloudError, UnitsError
-from planner.perception.depth import (
-    PLANE_THRESHOLD_M,
+from planner.perception.depth import PLANE_THRESHOLD_M, crop_object, load_depth_cloud
+from planner.perception.depth_images import (
     camera_from_dict,
-    crop_object,
-    load_depth_cloud,
     read_camera,
     read_depth,
     transform_points,

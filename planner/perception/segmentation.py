@@ -64,14 +64,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.stats import chi2
 
 from planner.errors import InputError
 from planner.perception.convexity import (
     _absorb,
     _adjacent_pairs,
     _compact,
-    _isolated,
     _kmeans,
     _merge_convex,
     _Pieces,
@@ -79,6 +77,7 @@ from planner.perception.convexity import (
     _surface,
 )
 from planner.perception.geon_selection import TOLERANCE, merge_geons, refine_boundaries, union_excess
+from planner.perception.gmm import mdl_score, segment_gmm
 from planner.perception.points import as_points
 from planner.perception.profiles import STEP_PROPOSE, best_step, waist_cuts
 from planner.perception.superquadric import surface_distance
@@ -115,43 +114,6 @@ class Segmentation:
     mode: str
     scores: dict = field(default_factory=dict)
     superquadrics: list | None = None
-
-
-def mdl_score(log_likelihood: float, weights, n: int, dim: int = 3) -> float:
-    """MDL code length (nats) of ``n`` points under a fitted full-covariance Gaussian mixture.
-
-    The two-part code of Figueiredo & Jain (2002, "Unsupervised learning of finite mixture models"),
-    with every component's parameters quantised to the precision its own points support:
-
-        L = -log p(X | theta) + (T / 2) sum_k log(n w_k / 12) + (K / 2) log(n / 12) + K (T + 1) / 2,
-
-    where ``T = dim + dim (dim + 1) / 2`` are the parameters of one component (mean and full
-    covariance; 9 in 3-D), ``w_k`` the mixing weights and ``K`` their number. The first term codes the
-    data given the model, the others code the model: the mean and covariance of component k are
-    estimated from ``n w_k`` points, so they need ``(T/2) log(n w_k)`` nats, and the weights from all
-    ``n``. BIC / 2 = ``-log p + ((K T + K - 1) / 2) log n`` charges every component
-    ``(1/2) log n`` per parameter however few points it explains; this MDL charges a small
-    component less, and so does not reject a small part (a handle) only for being small. A component
-    with fewer than ``T + 1`` points cannot be coded (its parameters are not determined): +inf.
-
-    Args:
-        log_likelihood: total log-likelihood of the points, nats.
-        weights: (K,) mixing weights, summing to 1.
-        n: number of points.
-        dim: dimension of the points.
-    """
-    w = np.asarray(weights, dtype=np.float64)
-    k = len(w)
-    t = dim + dim * (dim + 1) / 2
-    n_k = n * w
-    if np.any(n_k < t + 1):  # fewer points than parameters: the component cannot be coded
-        return float("inf")
-    return float(
-        -log_likelihood
-        + 0.5 * t * np.sum(np.log(n_k / 12.0))
-        + 0.5 * k * np.log(n / 12.0)
-        + 0.5 * k * (t + 1)
-    )
 
 
 def segment(
@@ -204,7 +166,8 @@ def _segment(
     gen = generator(rng)
     o = _segmentation_options(options, mode)
     if mode == "gmm":
-        return _segment_gmm(pts, int(k_max), gen, o.n_init, o.max_fit_points)
+        labels, k, scores = segment_gmm(pts, int(k_max), gen, o.n_init, o.max_fit_points)
+        return Segmentation(labels=labels, k=k, mode="gmm", scores=scores)
     return _segment_convex(
         pts,
         int(k_max),
@@ -287,46 +250,6 @@ def _segmentation_options(options: dict, mode: str) -> SegmentationOptions:
     if foreign:
         raise InputError(f"option(s) {foreign} do not apply to mode {mode!r}; it reads {sorted(allowed)}")
     return replace(base, **given) if given else base
-
-
-# ---------------------------------------------------------------------------------------------- gmm
-def _segment_gmm(
-    pts: np.ndarray, k_max: int, gen: np.random.Generator, n_init: int, max_fit_points: int
-) -> Segmentation:
-    from sklearn.mixture import GaussianMixture
-
-    labels = np.full(len(pts), -1, dtype=np.int64)
-    inl = np.flatnonzero(~_isolated(pts))
-    pts = pts[inl]
-    n = len(pts)
-    fit_idx = gen.choice(n, max_fit_points, replace=False) if n > max_fit_points else np.arange(n)
-    fit_pts = pts[fit_idx]
-    scale = float(np.sqrt(np.mean(np.var(pts, axis=0))))
-    best = None
-    scores = {}
-    for k in range(1, min(k_max, len(fit_pts) // 10) + 1 if len(fit_pts) >= 10 else 2):
-        gm = GaussianMixture(
-            n_components=k,
-            covariance_type="full",
-            n_init=n_init,
-            reg_covar=(1e-3 * scale) ** 2,
-            random_state=int(gen.integers(2**31 - 1)),
-        ).fit(fit_pts)
-        loglik = float(gm.score_samples(pts).sum())
-        resp = gm.predict_proba(pts)
-        score = mdl_score(loglik, resp.mean(axis=0), n)
-        scores[k] = score
-        if best is None or score < best[0]:
-            best = (score, k, gm, resp)
-    _, k, gm, resp = best
-    assigned = np.argmax(resp, axis=1).astype(np.int64)
-    # Outliers: farther from their component than 99.9 % of its own points would be.
-    diff = pts - gm.means_[assigned]
-    d2 = np.einsum("ni,nij,nj->n", diff, gm.precisions_[assigned], diff)
-    assigned[d2 > chi2.ppf(0.999, 3)] = -1
-    labels[inl] = assigned
-    labels, k = _compact(labels)
-    return Segmentation(labels=labels, k=k, mode="gmm", scores={"mdl": scores})
 
 
 # ------------------------------------------------------------------------------------------- convex
