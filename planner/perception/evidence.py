@@ -76,8 +76,10 @@ class _View:
         """(N,) bool: this camera's ray through each point met nothing within ``tolerance`` of it
         (or nothing at all: the point is outside the silhouette)."""
         xy, rng = self.project(s)
-        ij = np.floor((xy - self.corner) / self.cell).astype(np.int64)
         h, w = self.ranges.shape
+        # clipped before the cast: an optimiser's trial surface can lie far beyond int64's range
+        f = np.clip(np.nan_to_num((xy - self.corner) / self.cell, nan=-1.0), -1.0, max(h, w))
+        ij = np.floor(f).astype(np.int64)
         inside = (ij[:, 0] >= 0) & (ij[:, 0] < h) & (ij[:, 1] >= 0) & (ij[:, 1] < w)
         met = np.full(len(s), np.inf)
         met[inside] = self.ranges[ij[inside, 0], ij[inside, 1]]
@@ -316,115 +318,19 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     contradict it less (with views) or when it holds or takes a quarter off the worse of the two
     shares (a full scan: not a reshuffle of a fit no superquadric could make hold).
     """
-    from scipy.optimize import least_squares
-    from scipy.spatial.transform import Rotation
-
     if evidence.holds(sq) and not evidence.views:
         return sq
     before = evidence._badness(sq)
     pts = part_points
     if len(pts) > _DATA_POINTS:
         pts = pts[rng.choice(len(pts), _DATA_POINTS, replace=False)]
-
     # the size term only where sides went unseen: over a full scan it shrank sparse but seen regions
     # (an in-hand mug's body 18 mm shorter, its open rim's lid the less unsupported)
     size_weight = _SIZE_WEIGHT if evidence.views else 0.0
     own = None if evidence.views else cKDTree(part_points)
 
     def refit(base, taper: bool):
-        """The refit from ``base``; ``taper`` frees the taper (always free on a tapered or bent base;
-        a bent one's bend is refitted too)."""
-        deformed = base.is_deformed
-        taper = taper or deformed
-        bent = abs(float(base.bend[0])) >= 1e-9  # its Jacobian by finite differences
-
-        def build(x):
-            """The superquadric of parameters x (unchecked: the bounds keep it valid)."""
-            return Superquadric._unchecked(
-                np.exp(x[0:3]),
-                x[3:5],
-                Rotation.from_rotvec(x[5:8]).as_matrix() @ base.rotation,
-                x[8:11],
-                x[11:13] if taper else base.taper,
-                x[13:15] if bent else base.bend,
-            )
-
-        # the surface at the base's mesh parameters, each vertex weighted by its share of the base's
-        # area: a smooth function of x (the mesh's own arc-length angles are not, and cost 4x)
-        eta, omega = _angles(base, *_MESH)
-        weight = np.sqrt(_surface(base, *_MESH)[1])
-        weight /= np.sqrt(np.mean(weight**2))
-
-        def residuals(x):
-            s = build(x)
-            v = evidence.violation(s.surface_points(eta, omega), own) * weight * _VIOLATION_WEIGHT
-            return np.concatenate([s.radial_distance(pts), v, [size_weight * float(np.sum(s.scale))]])
-
-        def jacobian(x):
-            """Analytic, for a plain or tapered superquadric (rows: the points' radial distances by
-            ``_deformed``'s Jacobian, the vertices' violations through their gradient, the size)."""
-            s = build(x)
-            rot, scale = s.rotation, s.scale
-            st = _State(scale, s.shape, rot, s.translation, s.taper)
-            _, jd, _ = _deformed_residual(pts, st, "taper")
-            jd[:, 0:3] *= scale  # log scale
-            jd[:, 5:8] = jd[:, 5:8] @ rot.T  # the local rotation vector -> the global one of x
-            kx, ky = s.taper
-            c = s._canonical_surface(eta, omega)
-            sz = c[:, 2] / scale[2]  # spow(sin eta, e1): the taper's factor, free of a3
-            fx, fy = 1.0 + kx * sz, 1.0 + ky * sz
-            ct = np.column_stack([c[:, 0] * fx, c[:, 1] * fy, c[:, 2]])  # tapered
-            y = ct @ rot.T
-            _, g = evidence.violation_gradient(y + s.translation, own)
-            g *= (weight * _VIOLATION_WEIGHT)[:, None]
-            gr = g @ rot  # the gradient in the superquadric's axes
-            jv = np.empty((len(eta), 13))
-            jv[:, 0:3] = gr * ct  # d / d log a: each axis scales its own coordinate (a3's: z only)
-            jv[:, 3] = (
-                gr[:, 0] * (ct[:, 0] * log_cos_eta + c[:, 0] * kx * sz * log_sin_eta)
-                + gr[:, 1] * (ct[:, 1] * log_cos_eta + c[:, 1] * ky * sz * log_sin_eta)
-                + gr[:, 2] * ct[:, 2] * log_sin_eta
-            )
-            jv[:, 4] = gr[:, 0] * ct[:, 0] * log_cos_omega + gr[:, 1] * ct[:, 1] * log_sin_omega
-            jv[:, 5:8] = np.cross(y, g)
-            jv[:, 8:11] = g
-            jv[:, 11] = gr[:, 0] * c[:, 0] * sz
-            jv[:, 12] = gr[:, 1] * c[:, 1] * sz
-            js = np.zeros((1, 13))
-            js[0, 0:3] = size_weight * scale
-            n = len(x)
-            return np.vstack([jd[:, :n], jv[:, :n], js[:, :n]])
-
-        log_cos_eta = np.log(np.maximum(np.abs(np.cos(eta)), 1e-12))
-        log_sin_eta = np.log(np.maximum(np.abs(np.sin(eta)), 1e-12))
-        log_cos_omega = np.log(np.maximum(np.abs(np.cos(omega)), 1e-12))
-        log_sin_omega = np.log(np.maximum(np.abs(np.sin(omega)), 1e-12))
-
-        x0 = [*np.log(base.scale), *np.clip(base.shape, *_SHAPE_BOUNDS), 0.0, 0.0, 0.0, *base.translation]
-        lo = [-np.inf] * 3 + [_SHAPE_BOUNDS[0]] * 2 + [-np.inf] * 6
-        hi = [np.inf] * 3 + [_SHAPE_BOUNDS[1]] * 2 + [np.inf] * 6
-        if taper:
-            x0 += list(np.clip(base.taper, -0.99, 0.99))
-            lo, hi = lo + [-1.0, -1.0], hi + [1.0, 1.0]
-        if bent:
-            x0 += list(base.bend)
-            lo, hi = lo + [-np.inf, -np.inf], hi + [np.inf, np.inf]
-        res = least_squares(
-            residuals,
-            np.asarray(x0, dtype=float),
-            jac="2-point" if bent else jacobian,
-            bounds=(lo, hi),
-            loss="soft_l1",
-            f_scale=_DATA_SCALE,
-            max_nfev=_MAX_BENT_EVALUATIONS if bent else _MAX_EVALUATIONS,
-            ftol=1e-4,
-            xtol=1e-4,
-        )
-        # compared across starts without the size term: it is a prior for the unseen side, not a
-        # judge between fits (a one-view sphere's refit from the half-deep box of its points came
-        # out a third smaller, and won on size alone)
-        z = (res.fun[:-1] / _DATA_SCALE) ** 2
-        return replace(build(res.x)), float(_DATA_SCALE**2 * np.sum(np.sqrt(1.0 + z) - 1.0))
+        return _Refit(base, taper, pts, evidence, own, size_weight).run()
 
     best, best_cost = refit(sq, taper=False)
     # from the tight, table-aligned box too: when the fit's own refit does not hold, and with views,
@@ -444,6 +350,113 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     if evidence.views:  # the cameras' evidence is hard: any refit the data contradict less
         return best if after < before else sq
     return best if after <= max(1.0, _MIN_GAIN * before) else sq
+
+
+class _Refit:
+    """One refit of :func:`hold_to_evidence` from ``base``: ``taper`` frees the taper (always free on a
+    tapered or bent base; a bent one's bend is refitted too). Parameters x: log semi-axes (3), shape
+    (2), a rotation vector applied before the base's rotation (3), centre (3), then the taper (2) and
+    the bend (2) where free."""
+
+    def __init__(self, base, taper: bool, pts, evidence: Evidence, own, size_weight: float) -> None:
+        self.base, self.pts, self.evidence, self.own, self.size_weight = base, pts, evidence, own, size_weight
+        self.taper = taper or base.is_deformed
+        self.bent = abs(float(base.bend[0])) >= 1e-9  # its Jacobian by finite differences
+        # the surface at the base's mesh parameters, each vertex weighted by its share of the base's
+        # area: a smooth function of x (the mesh's own arc-length angles are not, and cost 4x)
+        self.eta, self.omega = _angles(base, *_MESH)
+        weight = np.sqrt(_surface(base, *_MESH)[1])
+        self.weight = weight / np.sqrt(np.mean(weight**2))
+        self.log_cos_eta = np.log(np.maximum(np.abs(np.cos(self.eta)), 1e-12))
+        self.log_sin_eta = np.log(np.maximum(np.abs(np.sin(self.eta)), 1e-12))
+        self.log_cos_omega = np.log(np.maximum(np.abs(np.cos(self.omega)), 1e-12))
+        self.log_sin_omega = np.log(np.maximum(np.abs(np.sin(self.omega)), 1e-12))
+
+    def build(self, x):
+        """The superquadric of parameters x (unchecked: the bounds keep it valid)."""
+        from scipy.spatial.transform import Rotation
+
+        base = self.base
+        return Superquadric._unchecked(
+            np.exp(x[0:3]),
+            x[3:5],
+            Rotation.from_rotvec(x[5:8]).as_matrix() @ base.rotation,
+            x[8:11],
+            x[11:13] if self.taper else base.taper,
+            x[13:15] if self.bent else base.bend,
+        )
+
+    def residuals(self, x):
+        s = self.build(x)
+        v = self.evidence.violation(s.surface_points(self.eta, self.omega), self.own)
+        v = v * self.weight * _VIOLATION_WEIGHT
+        return np.concatenate([s.radial_distance(self.pts), v, [self.size_weight * float(np.sum(s.scale))]])
+
+    def jacobian(self, x):
+        """Analytic, for a plain or tapered superquadric (rows: the points' radial distances by
+        ``_deformed``'s Jacobian, the vertices' violations through their gradient, the size)."""
+        s = self.build(x)
+        rot, scale = s.rotation, s.scale
+        st = _State(scale, s.shape, rot, s.translation, s.taper)
+        _, jd, _ = _deformed_residual(self.pts, st, "taper")
+        jd[:, 0:3] *= scale  # log scale
+        jd[:, 5:8] = jd[:, 5:8] @ rot.T  # the local rotation vector -> the global one of x
+        kx, ky = s.taper
+        c = s._canonical_surface(self.eta, self.omega)
+        sz = c[:, 2] / scale[2]  # spow(sin eta, e1): the taper's factor, free of a3
+        fx, fy = 1.0 + kx * sz, 1.0 + ky * sz
+        ct = np.column_stack([c[:, 0] * fx, c[:, 1] * fy, c[:, 2]])  # tapered
+        y = ct @ rot.T
+        _, g = self.evidence.violation_gradient(y + s.translation, self.own)
+        g *= (self.weight * _VIOLATION_WEIGHT)[:, None]
+        gr = g @ rot  # the gradient in the superquadric's axes
+        jv = np.empty((len(self.eta), 13))
+        jv[:, 0:3] = gr * ct  # d / d log a: each axis scales its own coordinate (a3's: z only)
+        jv[:, 3] = (
+            gr[:, 0] * (ct[:, 0] * self.log_cos_eta + c[:, 0] * kx * sz * self.log_sin_eta)
+            + gr[:, 1] * (ct[:, 1] * self.log_cos_eta + c[:, 1] * ky * sz * self.log_sin_eta)
+            + gr[:, 2] * ct[:, 2] * self.log_sin_eta
+        )
+        jv[:, 4] = gr[:, 0] * ct[:, 0] * self.log_cos_omega + gr[:, 1] * ct[:, 1] * self.log_sin_omega
+        jv[:, 5:8] = np.cross(y, g)
+        jv[:, 8:11] = g
+        jv[:, 11] = gr[:, 0] * c[:, 0] * sz
+        jv[:, 12] = gr[:, 1] * c[:, 1] * sz
+        js = np.zeros((1, 13))
+        js[0, 0:3] = self.size_weight * scale
+        n = len(x)
+        return np.vstack([jd[:, :n], jv[:, :n], js[:, :n]])
+
+    def run(self) -> tuple[Superquadric, float]:
+        """The refitted superquadric and its cost without the size term."""
+        from scipy.optimize import least_squares
+
+        base = self.base
+        x0 = [*np.log(base.scale), *np.clip(base.shape, *_SHAPE_BOUNDS), 0.0, 0.0, 0.0, *base.translation]
+        lo = [-np.inf] * 3 + [_SHAPE_BOUNDS[0]] * 2 + [-np.inf] * 6
+        hi = [np.inf] * 3 + [_SHAPE_BOUNDS[1]] * 2 + [np.inf] * 6
+        if self.taper:
+            x0 += list(np.clip(base.taper, -0.99, 0.99))
+            lo, hi = lo + [-1.0, -1.0], hi + [1.0, 1.0]
+        if self.bent:
+            x0 += list(base.bend)
+            lo, hi = lo + [-np.inf, -np.inf], hi + [np.inf, np.inf]
+        res = least_squares(
+            self.residuals,
+            np.asarray(x0, dtype=float),
+            jac="2-point" if self.bent else self.jacobian,
+            bounds=(lo, hi),
+            loss="soft_l1",
+            f_scale=_DATA_SCALE,
+            max_nfev=_MAX_BENT_EVALUATIONS if self.bent else _MAX_EVALUATIONS,
+            ftol=1e-4,
+            xtol=1e-4,
+        )
+        # compared across starts without the size term: it is a prior for the unseen side, not a
+        # judge between fits (a one-view sphere's refit from the half-deep box of its points came
+        # out a third smaller, and won on size alone)
+        z = (res.fun[:-1] / _DATA_SCALE) ** 2
+        return replace(self.build(res.x)), float(_DATA_SCALE**2 * np.sum(np.sqrt(1.0 + z) - 1.0))
 
 
 def _aligned_box(points: np.ndarray):

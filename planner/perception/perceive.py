@@ -108,33 +108,13 @@ def perceive(
     t2 = time.perf_counter()
     timings["segmentation"] = 1000 * (t2 - t1)
 
-    labels = _fold_small_segments(pts, np.asarray(seg.labels).copy())
-    ids = [i for i in np.unique(labels) if i >= 0]
-    ids.sort(key=lambda i: -int(np.sum(labels == i)))
-    relabel = np.full(labels.shape, -1, dtype=np.int64)
-    for new, old in enumerate(ids):
-        relabel[labels == old] = new
-
-    # The parts are fitted side by side (each with its own generator: the same fits as one by one);
-    # the smaller ones without their points inside the body's quick fit (see _outside).
+    relabel, ids = _ordered_parts(pts, seg.labels)
     part_indices = [np.flatnonzero(relabel == new) for new in range(len(ids))]
     part_points = [pts[idx] for idx in part_indices]
+    evidence = Evidence(pts, origins, support_z=support_z)
     quick = seg.superquadrics or []
     body = quick[ids[0]] if ids and len(quick) > ids[0] else None
-    fit_points = [part_points[0]] + [_outside(p, body) for p in part_points[1:]]
-    results = _fit_many(
-        fit_points,
-        rng=fit_rng.spawn(len(ids)),
-        deform=[part_deformation(new, deform) for new in range(len(ids))],
-        validated=True,
-    )
-    fits = [_within_reach(res.superquadric, p) for res, p in zip(results, fit_points, strict=True)]
-    evidence = Evidence(pts, origins, support_z=support_z)
-    fits = [
-        hold_to_evidence(sq, p, evidence, r)
-        for sq, p, r in zip(fits, fit_points, fit_rng.spawn(len(fits)), strict=True)
-    ]
-    fit_errors = [res.median_abs_distance for res in results]
+    fits, fit_errors = _fit_parts(part_points, body, deform, fit_rng, evidence)
     timings["fit"] = 1000 * (time.perf_counter() - t2)
 
     primitives = [classify_primitive(sq) for sq in fits]
@@ -162,6 +142,38 @@ def perceive(
         origins=origins,
         evidence=evidence,
     )
+
+
+def _ordered_parts(pts: np.ndarray, labels) -> tuple[np.ndarray, list[int]]:
+    """Labels (N,) renumbered by point count, largest part 0 (-1 kept), after folding segments too
+    small to fit into their nearest neighbour; and the segmentation's label of each part."""
+    labels = _fold_small_segments(pts, np.asarray(labels).copy())
+    ids = [i for i in np.unique(labels) if i >= 0]
+    ids.sort(key=lambda i: -int(np.sum(labels == i)))
+    relabel = np.full(labels.shape, -1, dtype=np.int64)
+    for new, old in enumerate(ids):
+        relabel[labels == old] = new
+    return relabel, ids
+
+
+def _fit_parts(part_points: list, body, deform: str | None, gen: np.random.Generator, evidence: Evidence):
+    """The superquadrics (each cut to its points' reach and held to the evidence) and fit errors of
+    the parts, largest first. They are fitted side by side, each with its own generator (the same
+    fits as one by one), the smaller ones without their points inside the body's quick fit ``body``
+    (see :func:`_outside`)."""
+    fit_points = [part_points[0]] + [_outside(p, body) for p in part_points[1:]]
+    results = _fit_many(
+        fit_points,
+        rng=gen.spawn(len(part_points)),
+        deform=[part_deformation(new, deform) for new in range(len(part_points))],
+        validated=True,
+    )
+    fits = [_within_reach(res.superquadric, p) for res, p in zip(results, fit_points, strict=True)]
+    fits = [
+        hold_to_evidence(sq, p, evidence, r)
+        for sq, p, r in zip(fits, fit_points, gen.spawn(len(fits)), strict=True)
+    ]
+    return fits, [res.median_abs_distance for res in results]
 
 
 def _fused(grid: OccupancyGrid, points: np.ndarray) -> OccupancyGrid:
