@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.perception.profiles import best_step, main_axis, side_axis, taper_axis, waist_cuts
+from planner.perception.profiles import StepSearch, best_step, main_axis, side_axis, taper_axis, waist_cuts
 
 SIGMA = 0.001
 Z = np.array([0.0, 0.0, 1.0])
@@ -81,8 +81,8 @@ def test_a_step_next_to_a_slope_needs_the_mismatch_at_the_cut(seed):
     """The window lines of a sloping shoulder and a neck cross: their mismatches at the two windows have
     opposite signs, which the plain step test takes for a taper; the mismatch at the cut sees the step."""
     p, n = cone_then_cylinder(np.random.default_rng(seed), 3000)
-    plain, _ = best_step(p, n, SIGMA, axis=Z, centre=np.zeros(3))
-    step, plane = best_step(p, n, SIGMA, axis=Z, centre=np.zeros(3), at_cut=True)
+    plain, _ = best_step(p, n, SIGMA, StepSearch(axis=Z, centre=np.zeros(3)))
+    step, plane = best_step(p, n, SIGMA, StepSearch(axis=Z, centre=np.zeros(3), at_cut=True))
     assert plain < 1.0 < step
     assert plane[2] == pytest.approx(0.04, abs=0.002)
 

@@ -20,11 +20,20 @@ object, so that they do not straddle the next junction. The waist becomes a segm
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-__all__ = ["best_step", "main_axis", "side_axis", "taper_axis", "waist_cuts", "WaistCuts", "STEP_PROPOSE"]
+__all__ = [
+    "best_step",
+    "StepSearch",
+    "main_axis",
+    "side_axis",
+    "taper_axis",
+    "waist_cuts",
+    "WaistCuts",
+    "STEP_PROPOSE",
+]
 
 #: Shortest side of a step cut, as a fraction of the segment's length.
 _STEP_MIN_SIDE = 0.1
@@ -139,19 +148,41 @@ def side_axis(
     return best
 
 
+@dataclass(frozen=True, eq=False)
+class StepSearch:
+    """How :func:`best_step` reads a segment's profile; the defaults: the segment alone, about its
+    own main axis.
+
+    Attributes:
+        axis: (3,) unit axis to use instead of the segment's own main axis.
+        centre: (3,) origin of t instead of the points' mean, metres.
+        min_jump: smallest step, in sigmas.
+        at_cut: measure the step as the mismatch of the two lines at the cut itself, with no test
+            of the window mismatches' signs: a step next to a slope (a neck above a sloping
+            shoulder), where the two lines cross within a window. A steady taper still matches at
+            the cut.
+        place: move the cut to the threshold that best separates the points of the two sides (see
+            ``_place_cut``) instead of the bin edge.
+        side_cos: largest |cos| between a side point's normal and the axis.
+        anchor: an offset along the axis (metres) that falls on a bin edge.
+    """
+
+    axis: np.ndarray | None = None
+    centre: np.ndarray | None = None
+    min_jump: float = 1.0
+    at_cut: bool = False
+    place: bool = False
+    side_cos: float = float(np.sqrt(0.5))
+    anchor: float | None = None
+
+
 def best_step(
     x: np.ndarray,
     normals: np.ndarray,
     sigma: float,
+    search: StepSearch | None = None,
     *,
-    axis: np.ndarray | None = None,
-    centre: np.ndarray | None = None,
-    min_jump: float = 1.0,
-    at_cut: bool = False,
     only: float | None = None,
-    place: bool = False,
-    side_cos: float = np.sqrt(0.5),
-    anchor: float | None = None,
 ) -> tuple[float, tuple | None]:
     """The strongest cross-section step along a segment's main axis.
 
@@ -169,17 +200,7 @@ def best_step(
         x: (M, 3) points of the segment, metres.
         normals: (M, 3) their unit normals (unoriented).
         sigma: noise, metres.
-        axis: (3,) unit axis to use instead of the segment's own main axis.
-        centre: (3,) origin of t instead of the points' mean, metres.
-        min_jump: smallest step, in sigmas.
-        at_cut: measure the step as the mismatch of the two lines at the cut itself, with no test
-            of the window mismatches' signs: a step next to a slope (a neck above a sloping
-            shoulder), where the two lines cross within a window. A steady taper still matches at
-            the cut.
-        place: move the cut to the threshold that best separates the points of the two sides (see
-            ``_place_cut``) instead of the bin edge.
-        side_cos: largest |cos| between a side point's normal and the axis.
-        anchor: an offset along the axis (metres) that falls on a bin edge.
+        search: how to read the profile (:class:`StepSearch`; None: its defaults).
         only: score only cuts within ``_NEAR_BINS`` bins of this offset along the axis (metres).
 
     Returns:
@@ -187,87 +208,109 @@ def best_step(
         the cut plane as (point, unit axis, offset along the axis, rise: the profile after the cut
         minus before it, metres)) — or (0, None) if there is none.
     """
-    return _best_steps(
-        x,
-        normals,
-        sigma,
-        (only,),
-        axis=axis,
-        centre=centre,
-        min_jump=min_jump,
-        at_cut=at_cut,
-        place=place,
-        side_cos=side_cos,
-        anchor=anchor,
-    )[0]
+    return _best_steps(x, normals, sigma, (only,), StepSearch() if search is None else search)[0]
 
 
-def _best_steps(
-    x: np.ndarray,
-    normals: np.ndarray,
-    sigma: float,
-    targets: tuple,
-    *,
-    axis: np.ndarray | None = None,
-    centre: np.ndarray | None = None,
-    min_jump: float = 1.0,
-    at_cut: bool = False,
-    place: bool = False,
-    side_cos: float = np.sqrt(0.5),
-    anchor: float | None = None,
-) -> list[tuple[float, tuple | None]]:
-    """:func:`best_step` for several ``only`` targets at once (None: anywhere), one result each."""
-    none = [(0.0, None)] * len(targets)
-    if len(x) < 40:
-        return none
-    c = x.mean(axis=0) if centre is None else centre
-    axis = main_axis(x - x.mean(axis=0), normals) if axis is None else axis
+@dataclass(frozen=True, eq=False)
+class _Bins:
+    """A segment's side points binned along an axis: offsets t of the side points, their offsets
+    across (the distance from the axis and the two half-widths), the bins (edges at ``lo + k width``)
+    and the candidate cuts (between bins c-1 and c) with each one's windows [lo_b, hi_b)."""
+
+    t: np.ndarray
+    profiles: tuple
+    b: np.ndarray
+    count: np.ndarray
+    centres: np.ndarray
+    width: float
+    cuts: np.ndarray
+    t_cut: np.ndarray
+    lo_b: np.ndarray
+    hi_b: np.ndarray
+
+
+def _bins(x, normals, sigma, c, axis, search: StepSearch) -> tuple[_Bins | None, np.ndarray, np.ndarray]:
+    """The :class:`_Bins` of a segment (None when too few side points or bins), with every point's
+    offset t along the axis and which points are side points."""
     t_all = (x - c) @ axis
-    side = np.abs(normals @ axis) < side_cos
+    side = np.abs(normals @ axis) < search.side_cos
     if side.sum() < 30:
-        return none
+        return None, t_all, side
     t = t_all[side]
     across = (x[side] - c) - t[:, None] * axis
     uv = across @ np.linalg.eigh(across.T @ across)[1][:, 1:]  # the two directions across the axis
     lo, hi = float(t_all.min()), float(t_all.max())
     width = max(sigma, (hi - lo) / 60.0)
-    if anchor is not None:  # a bin edge on the anchor: the same bins whichever way the axis points
-        lo = anchor - np.ceil((anchor - lo) / width) * width
+    if search.anchor is not None:  # a bin edge on the anchor: the same bins whichever way the axis points
+        lo = search.anchor - np.ceil((search.anchor - lo) / width) * width
     n_bins = max(1, int(np.ceil((hi - lo) / width)))
     side_bins = max(3, int(np.ceil(_STEP_MIN_SIDE * n_bins)))
     win_bins = max(side_bins, int(np.ceil(_STEP_WINDOW * n_bins)))
     if n_bins < 2 * side_bins:
-        return none
+        return None, t_all, side
     b = np.minimum(((t - lo) / width).astype(np.int64), n_bins - 1)
-    count = np.bincount(b, minlength=n_bins)
-    centres = lo + (np.arange(n_bins) + 0.5) * width
     cuts = np.arange(side_bins, n_bins - side_bins + 1)  # cut c lies between bins c-1 and c
-    t_cut = lo + cuts * width
+    out = _Bins(
+        t=t,
+        profiles=(np.linalg.norm(across, axis=1), np.abs(uv[:, 0]), np.abs(uv[:, 1])),
+        b=b,
+        count=np.bincount(b, minlength=n_bins),
+        centres=lo + (np.arange(n_bins) + 0.5) * width,
+        width=width,
+        cuts=cuts,
+        t_cut=lo + cuts * width,
+        lo_b=np.maximum(0, cuts - win_bins),
+        hi_b=np.minimum(n_bins, cuts + win_bins),
+    )
+    return out, t_all, side
+
+
+def _profile_steps(bins: _Bins, values: np.ndarray, sigma: float, search: StepSearch):
+    """The step score of every candidate cut (0 where invalid) in one profile, and the side lines
+    (slope, intercept) of both windows at every cut; None when no cut is valid."""
+    prof = _bin_medians(values, bins.b, bins.count)
+    centres, t_cut, lo_b, hi_b = bins.centres, bins.t_cut, bins.lo_b, bins.hi_b
+    (sl, il, el, okl) = _window_lines(centres, prof, bins.count, lo_b, bins.cuts)
+    (sr, ir, er, okr) = _window_lines(centres, prof, bins.count, bins.cuts, hi_b)
+    t_l, t_r = 0.5 * (centres[lo_b] + t_cut), 0.5 * (t_cut + centres[hi_b - 1])
+    jump_lr = (sr * t_r + ir) - (sl * t_r + il)  # right line vs left line, at the right window
+    jump_rl = (sr * t_l + ir) - (sl * t_l + il)  # ... and at the left window
+    if search.at_cut:
+        jump = np.abs((sr * t_cut + ir) - (sl * t_cut + il))
+        same_sign = True
+    else:
+        jump = np.minimum(np.abs(jump_lr), np.abs(jump_rl))
+        same_sign = np.sign(jump_lr) == np.sign(jump_rl)
+    size = np.maximum(sl * t_cut + il, sr * t_cut + ir)
+    valid = okl & okr & same_sign & (jump >= np.maximum(search.min_jump * sigma, _STEP_MIN_RELATIVE * size))
+    if not valid.any():
+        return None
+    return np.where(valid, jump / (_STEP_Z * np.hypot(el, er) + 1e-12), 0.0), (sl, il, sr, ir)
+
+
+def _best_steps(
+    x: np.ndarray, normals: np.ndarray, sigma: float, targets: tuple, search: StepSearch
+) -> list[tuple[float, tuple | None]]:
+    """:func:`best_step` for several ``only`` targets at once (None: anywhere), one result each."""
+    none = [(0.0, None)] * len(targets)
+    if len(x) < 40:
+        return none
+    c = x.mean(axis=0) if search.centre is None else search.centre
+    axis = main_axis(x - x.mean(axis=0), normals) if search.axis is None else search.axis
+    bins, t_all, side = _bins(x, normals, sigma, c, axis, search)
+    if bins is None:
+        return none
+    t_cut, width = bins.t_cut, bins.width
     allowed = [
-        np.ones(len(cuts), bool) if only is None else np.abs(t_cut - only) <= _NEAR_BINS * width
+        np.ones(len(bins.cuts), bool) if only is None else np.abs(t_cut - only) <= _NEAR_BINS * width
         for only in targets
     ]
-    lo_b, hi_b = np.maximum(0, cuts - win_bins), np.minimum(n_bins, cuts + win_bins)
     found = [[0.0, None, 0.0, None] for _ in targets]  # score, cut, rise, lines
-    for values in (np.linalg.norm(across, axis=1), np.abs(uv[:, 0]), np.abs(uv[:, 1])):
-        prof = _bin_medians(values, b, count)
-        left = _window_lines(centres, prof, count, lo_b, cuts)
-        right = _window_lines(centres, prof, count, cuts, hi_b)
-        t_l, t_r = 0.5 * (centres[lo_b] + t_cut), 0.5 * (t_cut + centres[hi_b - 1])
-        (sl, il, el, okl), (sr, ir, er, okr) = left, right
-        jump_lr = (sr * t_r + ir) - (sl * t_r + il)  # right line vs left line, at the right window
-        jump_rl = (sr * t_l + ir) - (sl * t_l + il)  # ... and at the left window
-        if at_cut:
-            jump = np.abs((sr * t_cut + ir) - (sl * t_cut + il))
-            same_sign = True
-        else:
-            jump = np.minimum(np.abs(jump_lr), np.abs(jump_rl))
-            same_sign = np.sign(jump_lr) == np.sign(jump_rl)
-        size = np.maximum(sl * t_cut + il, sr * t_cut + ir)
-        valid = okl & okr & same_sign & (jump >= np.maximum(min_jump * sigma, _STEP_MIN_RELATIVE * size))
-        if not valid.any():
+    for values in bins.profiles:
+        scored = _profile_steps(bins, values, sigma, search)
+        if scored is None:
             continue
-        step = np.where(valid, jump / (_STEP_Z * np.hypot(el, er) + 1e-12), 0.0)
+        step, (sl, il, sr, ir) = scored
         for mask, best in zip(allowed, found, strict=True):
             if not mask.any():
                 continue
@@ -285,8 +328,8 @@ def _best_steps(
         if cut is None:
             out.append((0.0, None))
             continue
-        if place:  # within a few bins: a window's line may straddle the next step
-            cut = _place_cut(t, lines, t_all[~side], cut, rise, _NEAR_BINS * width)
+        if search.place:  # within a few bins: a window's line may straddle the next step
+            cut = _place_cut(bins.t, lines, t_all[~side], cut, rise, _NEAR_BINS * width)
         out.append((score, (c, axis, cut, rise)))
     return out
 
@@ -450,7 +493,7 @@ def waist_cuts(
             np.r_[t, t_ctx[near]],
         )
     region = (t >= lo_r) & (t <= hi_r)
-    options = dict(
+    search = StepSearch(
         axis=axis,
         centre=c,
         min_jump=_JUNCTION_MIN_JUMP,
@@ -460,7 +503,7 @@ def waist_cuts(
         anchor=junction,
     )
     (held, plane_held), (step, plane) = _best_steps(
-        x[region], normals[region], sigma, (junction, None), **options
+        x[region], normals[region], sigma, (junction, None), search
     )
     if held > 1.0 and held >= _JUNCTION_HOLD * step:
         step, plane = held, plane_held
@@ -468,9 +511,9 @@ def waist_cuts(
         return None
     first, first_step, rise = plane[2], step, plane[3]
     piece = region & ((t >= first) if rise < 0 else (t < first))
-    step, plane = best_step(x[piece], normals[piece], sigma, **options)
+    step, plane = best_step(x[piece], normals[piece], sigma, search)
     if step <= 1.0:  # weaker: only a step that both window lines see (not a taper's end) will do
-        step, plane = best_step(x[piece], normals[piece], sigma, **{**options, "at_cut": False})
+        step, plane = best_step(x[piece], normals[piece], sigma, replace(search, at_cut=False))
         if step <= _WAIST_STEP:
             return None
     if np.sign(plane[3]) != -np.sign(rise) or abs(plane[2] - first) < _MIN_WAIST * sigma:
