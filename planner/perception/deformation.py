@@ -231,6 +231,17 @@ def deformation_evidence(
     ]
 
 
+#: Points the deformed LM sees (a random subsample), and its iterations per fit (a third for each
+#: start, the rest for the best).
+_SUBSAMPLE = 500
+_ITERATIONS = 15
+#: Inliers (a random subset) scored by the score test, the support and the BIC.
+_BIC_POINTS = 1000
+#: For "auto", the least predicted relative fall of the residual sum of squares (besides a BIC gain)
+#: for which a mode is fitted: a statistically real but small gain is not worth a fit's time.
+_MIN_RSS_FALL = 0.1
+
+
 def fit_deformation(
     pts: np.ndarray,
     sq0: Superquadric,
@@ -239,11 +250,6 @@ def fit_deformation(
     min_scale: float,
     outliers: bool,
     rng: np.random.Generator,
-    *,
-    subsample: int = 500,
-    iterations: int = 15,
-    bic_points: int = 1000,
-    min_rss_fall: float = 0.1,
 ) -> tuple[Superquadric, str]:
     """Add tapering or bending to an undeformed fit; "auto" keeps what the BIC prefers among the fits
     whose surface the points support about as well as the best one's (of the warranted modes, only
@@ -253,33 +259,16 @@ def fit_deformation(
         pts: (N, 3) metres, the cloud of the undeformed fit.
         sq0: the undeformed fit.
         weights: (N,) its inlier probabilities.
-        deform: "taper", "bend" or "auto" ("auto" fits only the modes the score test supports).
+        deform: "taper", "bend" or "auto" ("auto" fits only the modes the score test supports, see
+            :data:`_MIN_RSS_FALL`).
         min_scale: smallest semi-axis, metres.
         outliers: use the Gaussian-uniform outlier model.
         rng: generator for the subsamples.
-        subsample: points the LM sees.
-        iterations: LM iterations per fit (a third for each start, the rest for the best).
-        bic_points: inliers (a random subset) scored by the score test, the support and the BIC.
-        min_rss_fall: for "auto", the least predicted relative fall of the residual sum of squares
-            (besides a BIC gain) for which a mode is fitted: a statistically real but small gain
-            is not worth a fit's time.
 
     Returns:
         The chosen superquadric (metres) and its mode ("none", "taper" or "bend").
     """
-    sq, mode, _ = _fit_deformation(
-        pts,
-        sq0,
-        weights,
-        deform,
-        min_scale,
-        outliers,
-        rng,
-        subsample=subsample,
-        iterations=iterations,
-        bic_points=bic_points,
-        min_rss_fall=min_rss_fall,
-    )
+    sq, mode, _ = _fit_deformation(pts, sq0, weights, deform, min_scale, outliers, rng)
     return sq, mode
 
 
@@ -291,58 +280,57 @@ def _fit_deformation(
     min_scale: float,
     outliers: bool,
     rng: np.random.Generator,
-    *,
-    subsample: int = 500,
-    iterations: int = 15,
-    bic_points: int = 1000,
-    min_rss_fall: float = 0.1,
 ) -> tuple[Superquadric, str, tuple[np.ndarray, np.ndarray] | None]:
     """:func:`fit_deformation`, and the Euclidean distances (``surface_distance``, 3 iterations) to the
     chosen surface of the points it scored, when it measured them: (indices (M,), distances (M,) m;
     those of the points after normalising and back, the same to rounding)."""
     origin, unit = _normalisation(pts)
     p = (pts - origin) / unit
-    inl = _inliers(weights)
     st0 = _to_state(sq0, origin, unit)
     size = np.maximum(np.ptp(p, axis=0), min_scale / unit)
     scale_bounds = (min_scale / unit, 2.0 * float(size.max()))
-    fit_pts = p[rng.permutation(len(p))[:subsample]]  # shuffled: its head seeds the starts
+    fit_pts = p[rng.permutation(len(p))[:_SUBSAMPLE]]  # shuffled: its head seeds the starts
     noise = _Noise(
         sigma=np.nan, w0=0.1 if outliers else 0.0, box_volume=float(np.prod(size)), enabled=outliers
     )
-    inl_idx = np.flatnonzero(inl)
-    n_inl = len(inl_idx)
-    score_idx = inl_idx if n_inl <= bic_points else inl_idx[rng.choice(n_inl, size=bic_points, replace=False)]
-    score = p[score_idx]
+    inl_idx = np.flatnonzero(_inliers(weights))
+    if len(inl_idx) > _BIC_POINTS:
+        inl_idx = inl_idx[rng.choice(len(inl_idx), size=_BIC_POINTS, replace=False)]
+    score = p[inl_idx]
     evidence = {ev.mode: ev for ev in _evidence(score, np.ones(len(score)), st0)}
     support = _Support(score * unit + origin, rng) if deform == "auto" else None
-    modes = [
-        m for m in FITTED_MODES if deform == m or (deform == "auto" and _warranted(evidence[m], min_rss_fall))
-    ]
+    modes = [m for m in FITTED_MODES if deform == m or (deform == "auto" and _warranted(evidence[m]))]
     circle = _circle_start(score) if deform in ("bend", "auto") else None
     unsupported = {}  # mode -> fraction of its fit's surface without points near it
     if support is not None and "bend" not in modes and circle is not None:
         unsupported["none"] = support.unsupported(sq0)
         if unsupported["none"] > _MAX_UNSUPPORTED:
             modes.append("bend")  # a curved part the undeformed fit spans with surface where there is none
-    fits = {"none": sq0}
     runs = {}
     for mode in modes:
         starts = [_linear_start(st0, evidence[mode])]
         if mode == "bend" and circle is not None:
             starts.append(circle)
-        runs[mode] = _start_runs(fit_pts, starts, noise, mode, scale_bounds, iterations)
+        runs[mode] = _start_runs(fit_pts, starts, noise, mode, scale_bounds, _ITERATIONS)
     if deform == "auto" and len(runs) > 1:  # only the mode whose starts went best is finished
         keep = min(runs, key=lambda m: _spread(runs[m]))
         runs = {keep: runs[keep]}
+    fits = {"none": sq0}
     for mode, run in runs.items():
-        st = _finish(fit_pts, run, mode, scale_bounds, iterations)
+        st = _finish(fit_pts, run, mode, scale_bounds, _ITERATIONS)
         fits[mode] = _to_superquadric(st, mode, origin, unit)
     if deform != "auto":
         return fits[deform], deform, None
     if len(fits) == 1:
         return sq0, "none", None
-    score = score * unit + origin  # pts[score_idx] to rounding
+    return _choose(fits, support, unsupported, score * unit + origin, inl_idx)  # pts[inl_idx] to rounding
+
+
+def _choose(fits: dict, support: _Support, unsupported: dict, score: np.ndarray, score_idx: np.ndarray):
+    """The fit "auto" keeps: the BIC's choice (of the points' Euclidean distances) among the fits whose
+    surface the points support about as well as the best one's (``_SUPPORT_MARGIN``); a surface where
+    there are no points (a slab spanning a C-shaped handle) is ruled out by its support, which the BIC
+    cannot see. Returns what :func:`_fit_deformation` does."""
     n = len(score)
     distances = {}
 
@@ -350,8 +338,6 @@ def _fit_deformation(
         distances[mode] = r = surface_distance(score, fits[mode], resolution=None, iterations=3)
         return n * np.log(max(float(np.mean(r**2)), 1e-30)) + (_N_BASE + (mode != "none") * 2) * np.log(n)
 
-    # The BIC sees the points' distances only; a surface where there are no points (a slab spanning a
-    # C-shaped handle) is ruled out by the support of the fitted surface.
     for mode, sq in fits.items():
         if mode not in unsupported:
             unsupported[mode] = support.unsupported(sq)
@@ -362,8 +348,8 @@ def _fit_deformation(
     return fits[choice], choice, known
 
 
-def _warranted(ev: DeformationEvidence, min_rss_fall: float) -> bool:
-    return ev.bic_gain > 0 and ev.rss_ratio < 1.0 - min_rss_fall
+def _warranted(ev: DeformationEvidence) -> bool:
+    return ev.bic_gain > 0 and ev.rss_ratio < 1.0 - _MIN_RSS_FALL
 
 
 class _Support:

@@ -292,18 +292,7 @@ def _fit_points(
         o.euclidean_iterations,
         o.noise_bias,
     )
-    return _finish(
-        pts,
-        cloud,
-        core,
-        gen,
-        o.deform,
-        o.outliers,
-        o.min_scale,
-        o.euclidean_iterations,
-        o.noise_bias,
-        o.trim_unseen,
-    )
+    return _finish(pts, cloud, core, gen, o)
 
 
 def _fit_many(
@@ -363,18 +352,7 @@ def _fit_many(
             o.noise_bias,
         )
         for (i, pts, cloud), core in zip(group, cores, strict=True):
-            out[i] = _finish(
-                pts,
-                cloud,
-                core,
-                gens[i],
-                per_cloud[i].deform,
-                o.outliers,
-                o.min_scale,
-                o.euclidean_iterations,
-                o.noise_bias,
-                o.trim_unseen,
-            )
+            out[i] = _finish(pts, cloud, core, gens[i], per_cloud[i])
     return out
 
 
@@ -387,25 +365,16 @@ def _same_sizes(ready: list, key) -> list[list]:
 
 
 def _finish(
-    pts: np.ndarray,
-    cloud: _Cloud,
-    core: tuple,
-    gen: np.random.Generator,
-    deform: str,
-    outliers: bool,
-    min_scale: float,
-    euclidean_iterations: int,
-    noise_bias: bool,
-    trim_unseen: bool,
+    pts: np.ndarray, cloud: _Cloud, core: tuple, gen: np.random.Generator, o: FitOptions
 ) -> SuperquadricFit:
     """Step 5 of the module docstring, the weights and distances of every point, the deformation, and
-    the report, from a cloud's :func:`_fit_core` result."""
+    the report, from a cloud's :func:`_fit_core` result, with the cloud's options ``o``."""
     best, w, r, bias, model = core
     p, chosen, final, scale_bounds = cloud.p, cloud.chosen, cloud.final, cloud.bounds
     origin, unit = cloud.origin, cloud.unit
-    if trim_unseen:
+    if o.trim_unseen:
         shorter = _shorter_if_unseen(
-            final, best, w, r + bias, model, scale_bounds, euclidean_iterations, noise_bias
+            final, best, w, r + bias, model, scale_bounds, o.euclidean_iterations, o.noise_bias
         )
         if shorter is not None:
             best, w, r, bias = shorter
@@ -430,8 +399,8 @@ def _finish(
     )
     weights, distances = w[0], r[0] * unit
     fitted = "none"
-    if deform != "none":
-        sq, fitted, known = _fit_deformation(pts, sq, weights, deform, min_scale, outliers, gen)
+    if o.deform != "none":
+        sq, fitted, known = _fit_deformation(pts, sq, weights, o.deform, o.min_scale, o.outliers, gen)
         if fitted != "none":
             distances = _distances(pts, sq, known)
             # Inliers within three robust standard deviations of the deformed surface.

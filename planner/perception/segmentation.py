@@ -168,18 +168,7 @@ def _segment(
     if mode == "gmm":
         labels, k, scores = segment_gmm(pts, int(k_max), gen, o.n_init, o.max_fit_points)
         return Segmentation(labels=labels, k=k, mode="gmm", scores=scores)
-    return _segment_convex(
-        pts,
-        int(k_max),
-        gen,
-        None if sigma is None else float(sigma),
-        k0=o.k0,
-        steps=o.steps,
-        junctions=o.junctions,
-        geon_merge=o.geon_merge,
-        geon_split=o.geon_split,
-        geon_refine=o.geon_refine,
-    )
+    return _segment_convex(pts, int(k_max), gen, None if sigma is None else float(sigma), o)
 
 
 @dataclass(frozen=True)
@@ -498,50 +487,14 @@ def _refine(pieces: _Pieces, k_max: int, min_size: int) -> tuple[_Pieces, list[f
 
 
 def _segment_convex(
-    pts: np.ndarray,
-    k_max: int,
-    gen: np.random.Generator,
-    sigma: float | None,
-    *,
-    k0: int,
-    steps: bool,
-    junctions: bool,
-    geon_merge: bool,
-    geon_split: bool,
-    geon_refine: bool,
+    pts: np.ndarray, k_max: int, gen: np.random.Generator, sigma: float | None, o: SegmentationOptions
 ) -> Segmentation:
+    """The convex mode (module docstring): steps 1-4 (:func:`_convex_pieces`), then the superquadric
+    tests and the profile cues the options switch on (:func:`_geon_steps`)."""
     surface = _surface(pts, sigma, gen)
     sigma = surface.noise if sigma is None else sigma
-    pieces = _Pieces(surface, _kmeans(surface.reps, k0, gen), _DEEP * sigma, gen)
-    min_size = max(5, int(_MIN_PIECE * len(surface.reps)))
-    merges = _merge_convex(pieces, k_max, min_size)
-    refined = []
-    for _ in range(_REFINE_ROUNDS):
-        pieces, costs = _refine(pieces, k_max, min_size)
-        refined.append(costs)
-    rep_labels = _absorb(surface, pieces.labels(), _ABSORB * sigma)
-    geons, fitted = [], {}
-    if geon_merge:
-        rep_labels, geons = _merge_geons(pts, surface, rep_labels, sigma, gen, fits_out=fitted)
-    found, tested = [], []
-    before = rep_labels.copy()
-    if steps:
-        rep_labels, found, tested = _split_steps(
-            pts, surface, rep_labels, k_max, sigma, gen if geon_split else None
-        )
-    recut = []
-    if junctions:
-        rep_labels, recut = _recut_junctions(pts, surface, rep_labels, k_max, sigma)
-    if steps or junctions:  # a segment that lost or gained a point is refitted
-        moved = before != rep_labels
-        changed = set(np.unique(np.concatenate([before[moved], rep_labels[moved]])).tolist())
-        fitted = {c: sq for c, sq in fitted.items() if c not in changed}
-    moves = walls = 0
-    if geon_refine:
-        rep_labels, moves = refine_boundaries(
-            surface.reps, rep_labels, surface.neighbours, sigma, gen, superquadrics=fitted, fits_out=fitted
-        )
-        rep_labels, walls = _absorb_walls(surface, rep_labels, fitted, sigma)
+    rep_labels, scores = _convex_pieces(surface, k_max, sigma, gen, o.k0)
+    rep_labels, fitted = _geon_steps(pts, surface, rep_labels, k_max, sigma, gen, o, scores)
     labels = np.where(surface.inv >= 0, rep_labels[np.maximum(surface.inv, 0)], -1)
     compact, k = _compact(labels)
     # the superquadric fitted to each final segment, where one was (for reuse as a fit's start)
@@ -550,22 +503,55 @@ def _segment_convex(
         idx = np.flatnonzero(labels == c)
         if len(idx) and np.count_nonzero(rep_labels == c) > 0:
             superquadrics[int(compact[idx[0]])] = sq
-    labels = compact
-    return Segmentation(
-        labels=labels,
-        k=k,
-        mode="convex",
-        scores={
-            "merge_costs": merges,
-            "refine_costs": refined,
-            "steps": found,
-            "junctions": recut,
-            "border_moves": moves,
-            "wall_moves": walls,
-            "geon_splits": tested,
-            "geon_merges": geons,
-            "noise_m": sigma,
-            "k0": k0,
-        },
-        superquadrics=superquadrics,
+    scores.update(noise_m=sigma, k0=o.k0)
+    return Segmentation(labels=compact, k=k, mode="convex", scores=scores, superquadrics=superquadrics)
+
+
+def _convex_pieces(surface, k_max: int, sigma: float, gen: np.random.Generator, k0: int):
+    """Steps 2-4: k-means over-segmentation of the representatives, convex merging, re-cutting and
+    merging again, absorption. Returns the representatives' labels and the merges' costs."""
+    pieces = _Pieces(surface, _kmeans(surface.reps, k0, gen), _DEEP * sigma, gen)
+    min_size = max(5, int(_MIN_PIECE * len(surface.reps)))
+    merges = _merge_convex(pieces, k_max, min_size)
+    refined = []
+    for _ in range(_REFINE_ROUNDS):
+        pieces, costs = _refine(pieces, k_max, min_size)
+        refined.append(costs)
+    rep_labels = _absorb(surface, pieces.labels(), _ABSORB * sigma)
+    return rep_labels, {"merge_costs": merges, "refine_costs": refined}
+
+
+def _geon_steps(pts, surface, rep_labels, k_max, sigma, gen, o: SegmentationOptions, scores: dict):
+    """Steps 5-8 as ``o`` switches them on; their diagnostics go into ``scores``. Returns the
+    representatives' labels and the superquadric fitted to each segment that kept its points since."""
+    geons, fitted = [], {}
+    if o.geon_merge:
+        rep_labels, geons = _merge_geons(pts, surface, rep_labels, sigma, gen, fits_out=fitted)
+    found, tested = [], []
+    before = rep_labels.copy()
+    if o.steps:
+        rep_labels, found, tested = _split_steps(
+            pts, surface, rep_labels, k_max, sigma, gen if o.geon_split else None
+        )
+    recut = []
+    if o.junctions:
+        rep_labels, recut = _recut_junctions(pts, surface, rep_labels, k_max, sigma)
+    if o.steps or o.junctions:  # a segment that lost or gained a point is refitted
+        moved = before != rep_labels
+        changed = set(np.unique(np.concatenate([before[moved], rep_labels[moved]])).tolist())
+        fitted = {c: sq for c, sq in fitted.items() if c not in changed}
+    moves = walls = 0
+    if o.geon_refine:
+        rep_labels, moves = refine_boundaries(
+            surface.reps, rep_labels, surface.neighbours, sigma, gen, superquadrics=fitted, fits_out=fitted
+        )
+        rep_labels, walls = _absorb_walls(surface, rep_labels, fitted, sigma)
+    scores.update(
+        steps=found,
+        junctions=recut,
+        border_moves=moves,
+        wall_moves=walls,
+        geon_splits=tested,
+        geon_merges=geons,
     )
+    return rep_labels, fitted
