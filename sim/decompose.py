@@ -5,7 +5,8 @@ MuJoCo collides convex geoms only, so an object enters a scene as a set of conve
 (``assets/hulls/``), then in the user cache, and only then running CoACD (seconds per object with
 :data:`DEFAULT_SETTINGS`). An object made of parts (anything with ``.mesh`` and ``.parts[i].mesh``,
 such as the built-in ``sim.objects`` objects) is decomposed part by part: a convex part is its own
-hull and costs nothing, and the others share the remaining hull budget.
+hull and costs nothing, a part that carries its convex pieces (``.parts[i].hulls``, an open
+container's wall sectors and floor) brings them, and the others share the remaining hull budget.
 """
 
 from __future__ import annotations
@@ -59,7 +60,8 @@ class DecomposeSettings:
     Attributes:
         threshold: concavity threshold, a fraction of the mesh's bounding-box diagonal; smaller gives
             more, tighter hulls and takes longer. Range [0.01, 1].
-        max_convex_hull: most hulls for the whole mesh (or object); CoACD merges down to it.
+        max_convex_hull: most hulls for the whole mesh (or object); CoACD merges down to it. A part's
+            own convex pieces (``.parts[i].hulls``) come on top of it.
         preprocess_mode: ``"auto"`` (remesh only non-manifold input), ``"on"`` or ``"off"``.
         preprocess_resolution: voxel resolution of the manifold preprocessing.
         resolution: surface samples per concavity evaluation.
@@ -166,7 +168,8 @@ def decompose(
         cache_dir: user cache folder.
 
     Returns:
-        List of convex, watertight ``trimesh.Trimesh`` hulls (at most ``settings.max_convex_hull``).
+        List of convex, watertight ``trimesh.Trimesh`` hulls (at most ``settings.max_convex_hull``
+        from CoACD, plus the convex pieces that parts carry).
 
     Raises:
         MeshError: the mesh is empty, has non-finite vertices, or CoACD returns nothing.
@@ -208,7 +211,7 @@ def compute_hulls(source, settings: DecomposeSettings = DEFAULT_SETTINGS) -> lis
     if isinstance(source, trimesh.Trimesh):
         return run_coacd(source, settings)
     if settings.per_part:
-        return _decompose_parts([p.mesh for p in source.parts], settings)
+        return _decompose_parts(list(source.parts), settings)
     return run_coacd(source.mesh, settings)
 
 
@@ -238,17 +241,21 @@ def run_coacd(mesh: trimesh.Trimesh, settings: DecomposeSettings = DEFAULT_SETTI
     return hulls
 
 
-def _decompose_parts(
-    part_meshes: list[trimesh.Trimesh], settings: DecomposeSettings
-) -> list[trimesh.Trimesh]:
-    """Hulls of each part: convex parts are one hull each; the others share the remaining budget."""
-    convex = [_is_convex(m) for m in part_meshes]
-    n_concave = len(part_meshes) - sum(convex)
-    budget = max(1, (settings.max_convex_hull - sum(convex)) // max(n_concave, 1))
+def _decompose_parts(parts: list, settings: DecomposeSettings) -> list[trimesh.Trimesh]:
+    """Hulls of each part (anything with ``.mesh``, optionally ``.hulls``): a part's own convex pieces
+    when it has them, one hull for a convex part; the rest share the remaining budget with the parts
+    that brought pieces (so that a handle gets the share it would get beside a CoACD body)."""
+    given = [getattr(p, "hulls", None) for p in parts]
+    convex = [g is None and _is_convex(p.mesh) for p, g in zip(parts, given, strict=True)]
+    n_shared = len(parts) - sum(convex)
+    budget = max(1, (settings.max_convex_hull - sum(convex)) // max(n_shared, 1))
     part_settings = replace(settings, max_convex_hull=budget, threshold=settings.part_threshold)
     hulls: list[trimesh.Trimesh] = []
-    for m, is_convex in zip(part_meshes, convex, strict=True):
-        hulls.extend([m.convex_hull] if is_convex else run_coacd(m, part_settings))
+    for p, g, is_convex in zip(parts, given, convex, strict=True):
+        if g is not None:
+            hulls.extend(g)
+        else:
+            hulls.extend([p.mesh.convex_hull] if is_convex else run_coacd(p.mesh, part_settings))
     return hulls
 
 

@@ -5,6 +5,11 @@ boxes) in metres, z up (the natural resting pose), with the origin at the centre
 bounding box. Parts overlap, and their boolean union (manifold3d) is the object's single watertight
 mesh; manifold3d's face provenance gives every face of the union the part it came from.
 
+The containers (mug, cup, jug, pan) are open: the body is a thin-walled shell (``wall`` thick, a floor
+``floor`` thick, a rounded rim, the cavity open at the top), and what sinks into its wall (a handle, the
+jug's spout) is cut back to the middle of the wall, so that it holds on without reaching into the
+cavity. The body carries its convex pieces (wall sectors and the floor) for the simulation.
+
 Variant 0 of a category is its canonical shape; variant ``v > 0`` draws every dimension of the
 category's parameter family from a generator seeded stably by ``(category, v)``. Canonical unions are
 shipped in ``assets/objects/`` so that their bytes (and so a content-hash cache key) do not depend on
@@ -30,11 +35,15 @@ from planner.perception.points import as_coordinates
 from sim.assets import ASSETS
 from sim.part_meshes import (
     arc,
+    cavity,
+    difference,
     fillet_profile,
     polyline,
     revolve,
+    revolve_shell,
     rot_y,
     rounded_box,
+    shell_hulls,
     transformed,
     tube,
 )
@@ -75,10 +84,14 @@ class ObjectPart:
     Attributes:
         name: semantic part name: ``"body"``, ``"handle"``, ``"neck"``, ``"cap"``, ``"head"``, ...
         mesh: watertight part mesh, metres, object frame (it overlaps its neighbours).
+        hulls: convex pieces that cover the part, known by construction (an open container's wall
+            sectors and floor, :func:`sim.part_meshes.shell_hulls`), metres, object frame; None when
+            the part is convex or left to CoACD (``sim.decompose``).
     """
 
     name: str
     mesh: trimesh.Trimesh
+    hulls: tuple[trimesh.Trimesh, ...] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,11 +166,29 @@ class DailyObject:
 # --------------------------------------------------------------------------------------------------
 
 _Family = dict[str, tuple[float, float, float]]
+#: What a builder returns per part: (name, mesh) or (name, mesh, its convex pieces).
+_Built = tuple[str, trimesh.Trimesh] | tuple[str, trimesh.Trimesh, list[trimesh.Trimesh]]
 
 
-def _mug(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
+def _attached(part: trimesh.Trimesh, radius: np.ndarray, z: np.ndarray, p: dict) -> trimesh.Trimesh:
+    """A part that sinks into a container's wall, cut back to the middle of the wall: it holds on to
+    the wall without reaching into the cavity (outer profile ``radius``, ``z``; ``p`` has ``wall`` and
+    ``floor``)."""
+    return difference(part, cavity(radius, z, depth=p["wall"] / 2.0, floor=p["floor"]))
+
+
+def _shell(radius: np.ndarray, z: np.ndarray, p: dict) -> tuple[trimesh.Trimesh, list[trimesh.Trimesh]]:
+    """An open container's body of outer profile ``radius``, ``z`` (``p`` has ``wall`` and ``floor``),
+    and its convex pieces."""
+    kw = {"wall": p["wall"], "floor": p["floor"]}
+    return revolve_shell(radius, z, **kw), shell_hulls(radius, z, **kw)
+
+
+def _mug(p: dict) -> list[_Built]:
     r, h = p["radius"], p["height"]
-    body = revolve(*fillet_profile(r, h, 0.004))
+    fr, fz = fillet_profile(r, h, 0.004)
+    radius, z = np.append(fr[:5], r), np.append(fz[:5], h)  # rounded bottom edge; the shell rounds the rim
+    body, pieces = _shell(radius, z, p)
     # C-shaped handle: an arc of a circle in the xz plane whose ends sink into the wall.
     zc = h * p["handle_z"]
     rh = p["handle_span"] / 2.0
@@ -165,7 +196,7 @@ def _mug(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     end = np.arccos(np.clip((r - 0.012 - cx) / rh, -1.0, 1.0))
     path = arc(np.array([cx, 0.0, zc]), rh, -end, end, 28)
     handle = tube(path, p["handle_width"], p["handle_thickness"], np.array([0.0, 1.0, 0.0]))
-    return [("body", body), ("handle", handle)]
+    return [("body", body, pieces), ("handle", _attached(handle, radius, z, p))]
 
 
 _MUG: _Family = {
@@ -176,14 +207,17 @@ _MUG: _Family = {
     "handle_reach": (0.028, 0.022, 0.034),
     "handle_thickness": (0.005, 0.004, 0.006),
     "handle_width": (0.006, 0.0045, 0.0075),
+    # open shell (appended last: the draws of the other dimensions of a variant stay as they were)
+    "wall": (0.0035, 0.003, 0.0045),
+    "floor": (0.005, 0.004, 0.007),
 }
 
 
-def _cup(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
+def _cup(p: dict) -> list[_Built]:
     rb, rt, h = p["radius_bottom"], p["radius_top"], p["height"]
-    z = np.array([0.0, 0.003, h - 0.002, h])
-    radius = np.array([rb - 0.003, rb, rt, rt - 0.002])
-    body = revolve(radius, z)
+    z = np.array([0.0, 0.003, h])
+    radius = np.array([rb - 0.003, rb, rt])
+    body, pieces = _shell(radius, z, p)
     # small ear handle high on the tapered wall
     zc = h * p["handle_z"]
     r_wall = rb + (rt - rb) * zc / h
@@ -193,7 +227,7 @@ def _cup(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     handle = tube(
         arc(np.array([cx, 0.0, zc]), rh, -end, end, 24), 0.005, p["handle_thickness"], np.array([0, 1.0, 0])
     )
-    return [("body", body), ("handle", handle)]
+    return [("body", body, pieces), ("handle", _attached(handle, radius, z, p))]
 
 
 _CUP: _Family = {
@@ -204,6 +238,8 @@ _CUP: _Family = {
     "handle_span": (0.036, 0.030, 0.044),
     "handle_reach": (0.020, 0.016, 0.024),
     "handle_thickness": (0.004, 0.0035, 0.005),
+    "wall": (0.003, 0.0025, 0.0035),
+    "floor": (0.004, 0.0035, 0.006),
 }
 
 
@@ -310,13 +346,12 @@ _LADLE: _Family = {
 }
 
 
-def _jug(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
+def _jug(p: dict) -> list[_Built]:
     r, h = p["radius"], p["height"]
     s = np.linspace(0.0, 1.0, 12)
     radius = r * (1.0 + p["bulge"] * np.sin(np.pi * s) - p["taper"] * s)
     radius[0] -= 0.004
-    radius[-1] -= 0.002
-    body = revolve(radius, h * s)
+    body, pieces = _shell(radius, h * s, p)
     # a D-shaped handle on +x: out from the upper wall, down, back into the lower wall
     r_top = r * (1.0 + p["bulge"] * np.sin(np.pi * 0.85) - p["taper"] * 0.85)
     r_low = r * (1.0 + p["bulge"] * np.sin(np.pi * 0.3) - p["taper"] * 0.3)
@@ -328,11 +363,16 @@ def _jug(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     path = polyline([r_low - 0.010, 0.0, zl], loop[0])[:-1]
     path = np.vstack([path, loop, polyline(loop[-1], [r_top - 0.010, 0.0, zt])[1:]])
     handle = tube(path, p["handle_width"] / 2.0, p["handle_thickness"] / 2.0, np.array([0.0, 1.0, 0.0]))
-    # spout: a flattened lip box tilted up, half sunk into the rim opposite the handle
+    # spout: a flattened lip box tilted up, half sunk into the rim opposite the handle; cut back to the
+    # middle of the wall, it is a lip outside the opening and leaves the opening free
     r_rim = radius[-2]
     spout = rounded_box([p["spout_length"], p["spout_width"], 0.012], 0.004)
     spout = transformed(spout, rot_y(-0.35), translation=(-(r_rim + 0.1 * p["spout_length"]), 0.0, h - 0.008))
-    return [("body", body), ("handle", handle), ("spout", spout)]
+    return [
+        ("body", body, pieces),
+        ("handle", _attached(handle, radius, h * s, p)),
+        ("spout", _attached(spout, radius, h * s, p)),
+    ]
 
 
 _JUG: _Family = {
@@ -345,6 +385,8 @@ _JUG: _Family = {
     "handle_thickness": (0.011, 0.009, 0.013),
     "spout_length": (0.036, 0.028, 0.044),
     "spout_width": (0.030, 0.024, 0.036),
+    "wall": (0.004, 0.0035, 0.005),
+    "floor": (0.006, 0.005, 0.008),
 }
 
 
@@ -371,14 +413,12 @@ _HAMMER: _Family = {
 }
 
 
-def _pan(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
+def _pan(p: dict) -> list[_Built]:
     r, h = p["radius"], p["height"]
     s = np.linspace(0.0, 1.0, 5)
-    radius = np.concatenate([r * p["base"] + (r - r * p["base"]) * s, [r - 0.002]])
-    z = np.concatenate([0.004 + (h - 0.004) * s, [h]])
-    radius = np.concatenate([[r * p["base"] - 0.004], radius])
-    z = np.concatenate([[0.0], z])
-    body = revolve(radius, z)
+    radius = np.concatenate([[r * p["base"] - 0.004], r * p["base"] + (r - r * p["base"]) * s])
+    z = np.concatenate([[0.0], 0.004 + (h - 0.004) * s])
+    body, pieces = _shell(radius, z, p)
     tilt = p["handle_tilt"]
     zh = h - p["handle_thickness"] / 2.0 - 0.002
     start = np.array([r - 0.015, 0.0, zh])
@@ -387,7 +427,7 @@ def _pan(p: dict) -> list[tuple[str, trimesh.Trimesh]]:
     handle = tube(
         path, p["handle_width"] / 2.0, p["handle_thickness"] / 2.0, np.array([0, 1.0, 0]), squareness=0.6
     )
-    return [("body", body), ("handle", handle)]
+    return [("body", body, pieces), ("handle", _attached(handle, radius, z, p))]
 
 
 _PAN: _Family = {
@@ -398,6 +438,8 @@ _PAN: _Family = {
     "handle_tilt": (0.20, 0.10, 0.30),
     "handle_width": (0.022, 0.018, 0.026),
     "handle_thickness": (0.012, 0.010, 0.015),
+    "wall": (0.003, 0.0025, 0.0035),
+    "floor": (0.004, 0.0035, 0.005),
 }
 
 
@@ -485,14 +527,20 @@ def make_object(category: str, variant: int = 0) -> DailyObject:
     if isinstance(variant, bool) or not isinstance(variant, (int, np.integer)) or variant < 0:
         raise InputError(f"variant must be an integer >= 0 (0 = canonical shape); got {variant!r}")
     variant = int(variant)
-    parts = _at_rest(_BUILDERS[category][0](variant_parameters(category, variant)))
-    lo = np.min([m.vertices.min(axis=0) for _, m in parts], axis=0)
-    hi = np.max([m.vertices.max(axis=0) for _, m in parts], axis=0)
+    built = [
+        (item[0], item[1], item[2] if len(item) > 2 else None)
+        for item in _BUILDERS[category][0](variant_parameters(category, variant))
+    ]
+    parts = _at_rest(built)
+    lo = np.min([m.vertices.min(axis=0) for _, m, _ in parts], axis=0)
+    hi = np.max([m.vertices.max(axis=0) for _, m, _ in parts], axis=0)
     centre = (lo + hi) / 2.0
     out = []
-    for name, m in parts:
+    for name, m, hulls in parts:
         v = np.round((m.vertices - centre) / _VERTEX_GRID_M) * _VERTEX_GRID_M
-        out.append(ObjectPart(name=name, mesh=trimesh.Trimesh(v, m.faces, process=False)))
+        if hulls is not None:
+            hulls = tuple(transformed(h, translation=-centre) for h in hulls)
+        out.append(ObjectPart(name=name, mesh=trimesh.Trimesh(v, m.faces, process=False), hulls=hulls))
     return DailyObject(category=category, variant=variant, parts=tuple(out))
 
 
@@ -501,17 +549,21 @@ def make_object(category: str, variant: int = 0) -> DailyObject:
 _REST_TILT_DEG = 10.0
 
 
-def _at_rest(parts: list[tuple[str, trimesh.Trimesh]]) -> list[tuple[str, trimesh.Trimesh]]:
-    """The parts tilted, when needed, into the stable resting pose nearest to the modelled one.
+def _at_rest(parts: list[tuple[str, trimesh.Trimesh, list | None]]) -> list[tuple]:
+    """The parts (name, mesh, convex pieces or None) tilted, when needed, into the stable resting pose
+    nearest to the modelled one.
 
     A simulated scene drops the object onto the table in its modelled pose; one that is not at rest
     there (a ladle modelled with its handle in the air) tips over before the hand arrives, away from
     where the sensors saw it. See :func:`rest_rotation`.
     """
-    rot = rest_rotation([m for _, m in parts])
+    rot = rest_rotation([m for _, m, _ in parts])
     if rot is None:
         return parts
-    return [(name, transformed(m, rot)) for name, m in parts]
+    return [
+        (name, transformed(m, rot), None if hulls is None else [transformed(h, rot) for h in hulls])
+        for name, m, hulls in parts
+    ]
 
 
 def rest_rotation(meshes: Sequence[trimesh.Trimesh]) -> np.ndarray | None:
@@ -623,8 +675,9 @@ def _union_with_labels(meshes: Sequence[trimesh.Trimesh]) -> tuple[trimesh.Trime
 #: Bump when a builder's geometry changes without a change of its canonical parameters.
 _GEOMETRY_VERSION = 1
 #: Categories whose geometry changed since version 1, with their own version (2: the ladle is tilted into
-#: its resting pose by ``_at_rest``); a version bump invalidates only these shipped meshes and hulls.
-_CATEGORY_GEOMETRY_VERSION = {"ladle": 2}
+#: its resting pose by ``_at_rest``; the containers are open thin-walled shells); a version bump
+#: invalidates only these shipped meshes and hulls.
+_CATEGORY_GEOMETRY_VERSION = {"ladle": 2, "mug": 2, "cup": 2, "jug": 2, "pan": 2}
 
 
 def _fingerprint(category: str) -> str:

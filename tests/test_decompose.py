@@ -209,12 +209,16 @@ def test_every_builtin_object_has_shipped_hulls(no_coacd, tmp_path):
     for obj in objects.object_set("daily"):
         hulls = decompose(obj, cache_dir=tmp_path)  # an object and its plain mesh share the key
         same = decompose(obj.mesh, cache_dir=tmp_path)
-        assert len(hulls) == len(same) <= DEFAULT_SETTINGS.max_convex_hull
+        # CoACD's budget, plus the convex pieces an open container's body brings
+        pieces = sum(len(p.hulls) for p in obj.parts if p.hulls is not None)
+        assert len(hulls) == len(same) <= DEFAULT_SETTINGS.max_convex_hull + pieces
         for h in hulls:
             _assert_convex(h)
         st = hull_stats(obj.mesh, hulls)
         assert st["coverage"] > 0.99, obj.name
-        assert st["excess"] < 0.2, obj.name
+        # a thin shell's pieces overfill its small volume more (each reaches up to 2 x 2 mm into the
+        # cavity; test_objects checks that the cavity stays open)
+        assert st["excess"] < (0.4 if pieces else 0.2), obj.name
     assert not any(tmp_path.iterdir()), "shipped hulls must be used, not recomputed into the user cache"
 
 
@@ -239,6 +243,25 @@ def test_per_part_decomposition_uses_one_hull_per_convex_part(no_coacd):
     hulls = dec.compute_hulls(obj, DEFAULT_SETTINGS)
     assert len(hulls) == 2
     assert sum(h.volume for h in hulls) == pytest.approx(sum(p.mesh.volume for p in obj.parts), rel=1e-9)
+
+
+def test_a_part_that_brings_its_convex_pieces_is_not_decomposed(no_coacd):
+    """A part with ``hulls`` (an open container's wall sectors) brings them as they are; a convex part
+    beside it is its own hull; CoACD is not run (``no_coacd`` fails any call)."""
+    obj = _two_part_object()
+    a = trimesh.creation.box(extents=(0.05, 0.05, 0.05))
+    halves = [trimesh.creation.box(extents=(0.025, 0.05, 0.05)) for _ in range(2)]
+    halves[0].apply_translation((-0.0125, 0.0, 0.0))
+    halves[1].apply_translation((0.0125, 0.0, 0.0))
+
+    class Part:
+        def __init__(self, mesh, hulls=None):
+            self.mesh, self.hulls = mesh, hulls
+
+    obj.parts = (Part(a, tuple(halves)), obj.parts[1])
+    hulls = dec.compute_hulls(obj, DEFAULT_SETTINGS)
+    assert len(hulls) == 3
+    assert hulls[0] is halves[0] and hulls[1] is halves[1]
 
 
 def test_object_and_its_plain_mesh_are_cached_apart(no_coacd, tmp_path):

@@ -125,6 +125,76 @@ def test_small_parts_stay_realistic(objects):
         assert 1.0 < cap / neck <= 1.35, "cap similar in radius to the neck"
 
 
+CONTAINERS = ("mug", "cup", "jug", "pan")
+
+
+def _inside_runs(mesh: trimesh.Trimesh, origin: np.ndarray, direction: np.ndarray, s: np.ndarray):
+    """[(first, last)] distances ``s`` (increasing, metres) along a ray where the points are inside."""
+    from sim.decompose import winding_number
+
+    inside = winding_number(mesh, origin + s[:, None] * direction) > 0.5
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], inside.astype(int), [0]])))
+    return [(s[a], s[b - 1]) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def _steps(fine_from: float, to: float, coarse: float = 1e-3, fine: float = 1e-4) -> np.ndarray:
+    """Distances along a ray: ``coarse`` steps up to ``fine_from``, then ``fine`` ones up to ``to``."""
+    return np.concatenate([np.arange(0.0, fine_from, coarse), np.arange(fine_from, to, fine)])
+
+
+@pytest.mark.parametrize("category", CONTAINERS)
+def test_containers_are_open_shells_of_their_wall_and_floor(category, objects):
+    """Rays from the axis out through the wall (away from the handle and spout) meet the solid once,
+    for one wall thickness: the cavity is empty up to the wall; down the axis, the floor is the bottom
+    thickness, and nothing closes the opening above it."""
+    for v in VARIANTS:
+        obj = objects[(category, v)]
+        p = variant_parameters(category, v)
+        body = obj.parts[obj.part_names.index("body")].mesh
+        lo, hi = body.bounds
+        axis = (lo + hi) / 2.0
+        height = hi[2] - lo[2]
+        top = np.array([axis[0], axis[1], hi[2] + 0.01])
+        down = _inside_runs(obj.mesh, top, np.array([0, 0, -1.0]), _steps(height - 0.002, height + 0.02))
+        assert len(down) == 1, (obj.name, down)  # open from above the rim down to the floor
+        assert down[0][1] - down[0][0] == pytest.approx(p["floor"], abs=3e-4), obj.name
+        r_out = np.max(np.linalg.norm(body.vertices[:, :2] - axis[:2], axis=1))
+        for z in np.linspace(lo[2] + p["floor"] + 0.003, hi[2] - p["wall"] - 0.002, 3):
+            for angle in np.radians([45.0, 135.0, 260.0]):
+                direction = np.array([np.cos(angle), np.sin(angle), 0.0])
+                origin = np.array([axis[0], axis[1], z])
+                runs = _inside_runs(obj.mesh, origin, direction, _steps(0.5 * r_out, r_out + 0.003))
+                assert len(runs) == 1, (obj.name, z, np.degrees(angle), runs)
+                start, end = runs[0]
+                assert start > 0.5 * r_out, obj.name  # the cavity reaches out to the wall
+                # the wall along the ray: its thickness, more where the wall slopes (pan: up to 1.1x)
+                assert p["wall"] - 3e-4 <= end - start <= 1.15 * p["wall"] + 3e-4, (obj.name, z, start, end)
+
+
+@pytest.mark.parametrize("category", CONTAINERS)
+def test_a_containers_pieces_cover_its_body_and_leave_the_cavity_open(category, objects):
+    from sim.decompose import _inside_convex, hull_stats
+
+    for v in VARIANTS:
+        obj = objects[(category, v)]
+        p = variant_parameters(category, v)
+        body = obj.parts[obj.part_names.index("body")]
+        assert body.hulls is not None and all(h.is_convex for h in body.hulls), obj.name
+        assert hull_stats(body.mesh, list(body.hulls))["coverage"] > 0.999, obj.name
+        lo, hi = body.mesh.bounds
+        axis = (lo + hi) / 2.0
+        # a cylinder well inside the cavity (clear of the pieces' chords, at most 2 x 2 mm)
+        above_floor = np.array([axis[0], axis[1], lo[2] + p["floor"] + 0.001])
+        r_floor = _inside_runs(body.mesh, above_floor, np.array([1.0, 0, 0]), np.arange(0.0, 0.1, 2e-4))[0][0]
+        rng = np.random.default_rng(v)
+        rho = np.sqrt(rng.random(2000)) * (r_floor - 0.0045)
+        t = rng.uniform(0.0, 2.0 * np.pi, 2000)
+        z = rng.uniform(lo[2] + p["floor"] + 0.0045, hi[2] + 0.005, 2000)
+        pts = np.column_stack([axis[0] + rho * np.cos(t), axis[1] + rho * np.sin(t), z])
+        for hull in body.hulls:
+            assert not _inside_convex(hull, pts).any(), obj.name
+
+
 def test_part_labels_agree_with_brute_force_nearest_part(objects):
     rng = np.random.default_rng(3)
     for category in ("mug", "bottle", "jug", "spray_bottle"):
@@ -171,7 +241,8 @@ def test_variant_zero_is_deterministic_and_variants_differ():
 def test_variant_parameters_are_seeded_stably():
     # golden values: a CRC-32 seed of (category, variant) through PCG64, stable across runs and machines
     assert variant_parameters("mug", 3)["radius"] == pytest.approx(0.0333086173, abs=1e-9)
-    assert make_object("mug", 3).mesh.volume == pytest.approx(3.83811e-4, abs=2e-9)
+    # the open shell (wall and floor drawn after the other dimensions, which keep their draws)
+    assert make_object("mug", 3).mesh.volume == pytest.approx(1.021471e-4, abs=2e-10)
     assert variant_parameters("mug", 3) == variant_parameters("mug", 3)
     assert variant_parameters("mug", 3) != variant_parameters("mug", 4)
     assert variant_parameters("mug", 3) != variant_parameters("cup", 3)

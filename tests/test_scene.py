@@ -155,6 +155,7 @@ def test_daily_object_scene(monkeypatch, tmp_path):
     monkeypatch.setenv("GEONGRASP_CACHE", str(tmp_path))  # any CoACD run caches under tmp
     mug = objects.make_object("mug")
     sc = build_scene(mug, "robotiq_2f85")
-    assert 2 <= sc.n_hulls <= 16
+    # the open body's wall sectors and floor, and the handle's CoACD hulls (at most the settings' 16)
+    assert len(mug.parts[0].hulls) + 1 <= sc.n_hulls <= len(mug.parts[0].hulls) + 16
     lo = mug.mesh.bounds[0, 2]
     assert sc.pose_object_rest[2] == pytest.approx(-lo, abs=2e-3)  # resting by its bounds
