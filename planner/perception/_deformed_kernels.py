@@ -150,34 +150,21 @@ def _solve_damped(a, b, out):
 
 
 @njit(cache=True, nogil=True)
-def deformed_lm(
-    p,
-    scale,
-    shape,
-    rotation,
-    centre,
-    deform,
-    bend,
-    noise,
-    box_volume,
-    enabled,
-    scale_lo,
-    scale_hi,
-    eps_lo,
-    eps_hi,
-    max_bend,
-    iterations,
-    tol,
-    bias,
-    grad_lo,
-    grad_hi,
-    first_order,
-    out_r,
-):
-    """``_deformed._lm`` compiled: the state (scale (3,), shape (2,), rotation (3, 3), centre (3,),
-    deform (2,)) and the noise model ``noise`` (sigma, w0) are updated in place; the final residuals
-    (first-order or radial, as there) are written into out_r (N,). ``bias`` (N,) is subtracted from
-    the scaled residuals; ``grad_lo``, ``grad_hi`` bound the first-order divisor (1, 1: radial)."""
+def deformed_lm(p, state, noise_model, bounds, run, out_r):
+    """``_deformed._lm`` compiled, from small records (tuples):
+
+    - ``state`` (scale (3,), shape (2,), rotation (3, 3), centre (3,), deform (2,), bend): updated in
+      place (``bend``: the deformation is a bend (k, alpha), else a taper (kx, ky));
+    - ``noise_model`` (noise (2,): sigma and w0, updated in place; box_volume; enabled);
+    - ``bounds`` (scale_lo, scale_hi, eps_lo, eps_hi, max_bend);
+    - ``run`` (iterations, tol, bias (N,), grad_lo, grad_hi, first_order): ``bias`` is subtracted from
+      the scaled residuals; ``grad_lo``, ``grad_hi`` bound the first-order divisor (1, 1: radial).
+
+    The final residuals (first-order or radial) are written into out_r (N,)."""
+    scale, shape, rotation, centre, deform, bend = state
+    noise, box_volume, enabled = noise_model
+    scale_lo, scale_hi, eps_lo, eps_hi, max_bend = bounds
+    iterations, tol, bias, grad_lo, grad_hi, first_order = run
     n = p.shape[0]
     r, gnorm, jac = np.empty(n), np.empty(n), np.empty((n, _N_DEFORMED))
     r_t, gnorm_t, jac_t = np.empty(n), np.empty(n), np.empty((n, _N_DEFORMED))

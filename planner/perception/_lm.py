@@ -60,31 +60,24 @@ def _lm(
     out.w0 = np.where(np.isnan(out.w0), 0.1, out.w0) if model.enabled else np.zeros(h)
     lo, hi = (np.broadcast_to(np.asarray(x, dtype=np.float64), (h, 3)).copy() for x in scale_bounds)
     lm(
-        pts,
-        prow,
-        bias is not None,
-        offset,
-        out.scale,
-        out.shape,
-        out.rotation,
-        out.centre,
-        out.sigma,
-        out.w0,
-        np.broadcast_to(np.asarray(model.surface_area, dtype=np.float64), (h,)).copy(),
-        np.broadcast_to(np.asarray(model.box_volume, dtype=np.float64), (h,)).copy(),
-        bool(model.enabled),
-        float(model.sigma_min),
-        int(iterations),
-        lo,
-        hi,
-        float(EPS_BOUNDS[0]),
-        float(EPS_BOUNDS[1]),
-        float(tol),
-        np.zeros(h, dtype=np.int64) if owner is None else np.asarray(owner, dtype=np.int64),
+        (pts, prow),
+        (out.scale, out.shape, out.rotation, out.centre, out.sigma, out.w0),
+        (
+            np.broadcast_to(np.asarray(model.surface_area, dtype=np.float64), (h,)).copy(),
+            np.broadcast_to(np.asarray(model.box_volume, dtype=np.float64), (h,)).copy(),
+            bool(model.enabled),
+            float(model.sigma_min),
+        ),
+        (lo, hi, float(EPS_BOUNDS[0]), float(EPS_BOUNDS[1])),
+        (
+            bias is not None,
+            offset,
+            int(iterations),
+            float(tol),
+            np.zeros(h, dtype=np.int64) if owner is None else np.asarray(owner, dtype=np.int64),
+        ),
         r,
-        np.empty((0, 0, 13))
-        if feet is None or bias is None
-        else np.ascontiguousarray(feet, dtype=np.float64),
+        np.empty((0, 0, 13)) if feet is None or bias is None else np.ascontiguousarray(feet, np.float64),
     )
     w, nll = model.weights(r, out.sigma, out.w0)
     return out, nll, w, r

@@ -183,39 +183,26 @@ def _evaluate(
 
 
 @njit(cache=True, nogil=True)
-def lm(
-    p,
-    prow,
-    euclidean,
-    bias,
-    scale,
-    shape,
-    rotation,
-    centre,
-    sigma,
-    w0,
-    area,
-    volume,
-    enabled,
-    sigma_min,
-    iterations,
-    lo,
-    hi,
-    eps_lo,
-    eps_hi,
-    tol,
-    owner,
-    r,
-    feet,
-):
-    """The weighted LM with EM re-weighting of ``_lm._lm``, compiled, on the radial residual or (if
-    ``euclidean``) on the Euclidean one less ``bias`` (H, N) (not read otherwise): the batch
-    (scale (H, 3), shape (H, 2), rotation (H, 3, 3), centre (H, 3), noise sigma (H,), w0 (H,)) is
-    updated in place; hypothesis h sees the points p[prow[h]] (p: (M, N, 3)); ``lo``, ``hi`` (H, 3)
-    bound the scales; ``owner`` (H,) is the cloud of every hypothesis (all 0: one cloud); ``feet``
-    (H, N, 13): the Euclidean residual's foot records at the start (:func:`euclidean_feet`), which
-    spare the first iteration finding the foot points again, or empty (H = 0).
-    Writes the residuals at the result into r (H, N)."""
+def lm(points, batch, model, bounds, run, r, feet):
+    """The weighted LM with EM re-weighting of ``_lm._lm``, compiled, from small records (tuples):
+
+    - ``points`` (p, prow): hypothesis h sees the points p[prow[h]] (p: (M, N, 3));
+    - ``batch`` (scale (H, 3), shape (H, 2), rotation (H, 3, 3), centre (H, 3), noise sigma (H,),
+      w0 (H,)): updated in place;
+    - ``model`` (area (H,), volume (H,), enabled, sigma_min): the outlier model;
+    - ``bounds`` (lo (H, 3), hi (H, 3), eps_lo, eps_hi): of the scales and the shape exponents;
+    - ``run`` (euclidean, bias (H, N), iterations, tol, owner (H,)): on the radial residual or (if
+      ``euclidean``) on the Euclidean one less ``bias`` (not read otherwise); ``owner`` is the cloud
+      of every hypothesis (all 0: one cloud).
+
+    ``feet`` (H, N, 13): the Euclidean residual's foot records at the start (:func:`euclidean_feet`),
+    which spare the first iteration finding the foot points again, or empty (H = 0). Writes the
+    residuals at the result into r (H, N)."""
+    p, prow = points
+    scale, shape, rotation, centre, sigma, w0 = batch
+    area, volume, enabled, sigma_min = model
+    lo, hi, eps_lo, eps_hi = bounds
+    euclidean, bias, iterations, tol, owner = run
     h_count, n = len(prow), p.shape[1]
     lam = np.full(h_count, 1e-3)
     active = np.ones(h_count, dtype=np.bool_)
