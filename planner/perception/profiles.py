@@ -428,6 +428,33 @@ class WaistCuts:
     scores: tuple[float, float]
 
 
+def _stacked(x: np.ndarray, normals: np.ndarray, upper: np.ndarray):
+    """Two segments (``upper``: the second's points) stacked on one side-surface axis, each wrapping
+    around it: (their mean c, the axis oriented from the first to the second, every point's offset t
+    along it, the first's and the second's stretch (low, high) of t), else None (see
+    :func:`waist_cuts`)."""
+    if min(upper.sum(), len(upper) - upper.sum()) < 20:
+        return None
+    c = x.mean(axis=0)
+    axis = side_axis(normals, _JUNCTION_SIDE, every_start=True)
+    if axis is None:
+        return None  # not a surface of revolution or an extrusion: no profile to read
+    t = (x - c) @ axis
+    if np.median(t[upper]) < np.median(t[~upper]):
+        axis, t = -axis, -t
+    q = _STRETCH_QUANTILE
+    lo_a, hi_a = np.quantile(t[~upper], [q, 1.0 - q])
+    lo_b, hi_b = np.quantile(t[upper], [q, 1.0 - q])
+    if max(np.mean(t[~upper] > lo_b), np.mean(t[upper] < hi_a)) > _STACK_OVERLAP:
+        return None  # side by side (a handle along a body), not one after the other
+    across = (x - c) - t[:, None] * axis
+    across /= np.maximum(np.linalg.norm(across, axis=1, keepdims=True), 1e-12)
+    for part in (~upper, upper):  # each wraps around the axis (a handle or a spout to one side does not)
+        if np.linalg.norm(across[part].mean(axis=0)) > _WRAP:
+            return None
+    return c, axis, t, (lo_a, hi_a), (lo_b, hi_b)
+
+
 def waist_cuts(
     x: np.ndarray,
     normals: np.ndarray,
@@ -459,25 +486,10 @@ def waist_cuts(
     Returns:
         The cuts (the axis oriented from the first segment to the second), or None.
     """
-    if min(upper.sum(), len(upper) - upper.sum()) < 20:
+    stacked = _stacked(x, normals, upper)
+    if stacked is None:
         return None
-    c = x.mean(axis=0)
-    axis = side_axis(normals, _JUNCTION_SIDE, every_start=True)
-    if axis is None:
-        return None  # not a surface of revolution or an extrusion: no profile to read
-    t = (x - c) @ axis
-    if np.median(t[upper]) < np.median(t[~upper]):
-        axis, t = -axis, -t
-    q = _STRETCH_QUANTILE
-    lo_a, hi_a = np.quantile(t[~upper], [q, 1.0 - q])
-    lo_b, hi_b = np.quantile(t[upper], [q, 1.0 - q])
-    if max(np.mean(t[~upper] > lo_b), np.mean(t[upper] < hi_a)) > _STACK_OVERLAP:
-        return None  # side by side (a handle along a body), not one after the other
-    across = (x - c) - t[:, None] * axis
-    across /= np.maximum(np.linalg.norm(across, axis=1, keepdims=True), 1e-12)
-    for part in (~upper, upper):  # each wraps around the axis (a handle or a spout to one side does not)
-        if np.linalg.norm(across[part].mean(axis=0)) > _WRAP:
-            return None
+    c, axis, t, (lo_a, hi_a), (lo_b, hi_b) = stacked
     junction = 0.5 * (hi_a + lo_b)
     reach = min(hi_a - lo_a, hi_b - lo_b)
     if hi_a - lo_a <= hi_b - lo_b:
