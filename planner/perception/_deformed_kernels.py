@@ -11,7 +11,7 @@ import math
 import numpy as np
 from numba import njit
 
-from planner.perception._sq_kernels import _TINY, _consts, _point, _rotation_one, _to_canonical
+from planner.perception._sq_kernels import _consts, _point, _radial_row, _rotation_one, _to_canonical
 
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
 #: Parameters of the deformed model: scale (3), shape (2), rotation (3), centre (3), deformation (2).
@@ -46,23 +46,10 @@ def _deformed_point(p, k, scale, shape, rot, centre, deform, bend, consts, row):
         fx = max(1.0 + z_a3 * deform[0], 1e-6)
         fy = max(1.0 + z_a3 * deform[1], 1e-6)
         q0, q1, q2 = d0 / fx, d1 / fy, d2
-    r, norm_q, big_e, lx, ly, lzz, la, lg, lf, ux, uy, wg, wz = _point(
-        q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1
-    )
-    c = norm_q * big_e * half_e1
-    inv_n = (1.0 - big_e) / max(norm_q, 1e-300)
-    inv_e1 = 1.0 / shape[0]
-    s0 = q0 if abs(q0) >= _TINY else _TINY
-    s1 = q1 if abs(q1) >= _TINY else _TINY
-    s2 = q2 if abs(q2) >= _TINY else _TINY
-    g0 = inv_n * q0 + c * (two_e1 * (wg * ux) / s0)
-    g1 = inv_n * q1 + c * (two_e1 * (wg * uy) / s1)
-    g2 = inv_n * q2 + c * (two_e1 * wz / s2)
-    row[0] = c * (-two_e1 * wg * ux / scale[0])
-    row[1] = c * (-two_e1 * wg * uy / scale[1])
-    row[2] = c * (-two_e1 * wz / a3)
-    row[3] = c * (-(wg * lg + wz * lzz) * inv_e1) + 0.5 * norm_q * big_e * lf
-    row[4] = c * (wg * (la - ux * lx - uy * ly) * inv_e1)
+    pt = _point(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1)
+    inv_a = (1.0 / scale[0], 1.0 / scale[1], 1.0 / a3)
+    g0, g1, g2 = _radial_row(q0, q1, q2, pt, inv_a, 1.0 / shape[0], two_e1, half_e1, row)
+    r = pt[0]
     if bent:  # ``_deformed._bend_gradients``
         gu, gv, gz = cb * g0 + sb * g1, -sb * g0 + cb * g1, g2
         big_d, kz = 1.0 - kb * lu, kb * lz

@@ -19,12 +19,12 @@ import numpy as np
 from numba import njit
 
 from planner.perception._sq_kernels import (
-    _TINY,
     _consts,
     _euclid_point,
     _normal,
     _parts,
     _point,
+    _radial_row,
     _rotation_one,
     _to_canonical,
 )
@@ -74,7 +74,7 @@ def _system(
     e2_e1, half_e1 = e2 / e1, 0.5 * e1
     norm_in = (1.0 - w0) / (_SQRT_2PI * sigma * area)
     p_out = w0 / volume
-    inv_a1, inv_a2, inv_a3, inv_s = 1.0 / a1, 1.0 / a2, 1.0 / a3, 1.0 / sigma
+    inv_a, inv_s = (1.0 / a1, 1.0 / a2, 1.0 / a3), 1.0 / sigma
     jtj[:, :] = 0.0
     jtr[:] = 0.0
     cost_prev = 0.0
@@ -82,29 +82,15 @@ def _system(
     wsum = 0.0
     for k in range(p.shape[0]):
         q0, q1, q2 = _to_canonical(p, k, rot, centre)
-        r, norm_q, big_e, lx, ly, lz, la, lg, lf, ux, uy, wg, wz = _point(
-            q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1
-        )
+        pt = _point(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1)
+        r = pt[0]
         cost_prev += w_prev[k] * r * r
         w = _weight(r, inv_s, norm_in, p_out, enabled)
         r_out[k] = r
         w_out[k] = w
         cost += w * r * r
         wsum += w
-        # the Jacobian row (as oracles.radial_residual's)
-        c = norm_q * big_e * half_e1
-        inv_n = (1.0 - big_e) / max(norm_q, 1e-300)
-        s0 = q0 if abs(q0) >= _TINY else _TINY
-        s1 = q1 if abs(q1) >= _TINY else _TINY
-        s2 = q2 if abs(q2) >= _TINY else _TINY
-        g0 = inv_n * q0 + c * (two_e1 * (wg * ux) / s0)
-        g1 = inv_n * q1 + c * (two_e1 * (wg * uy) / s1)
-        g2 = inv_n * q2 + c * (two_e1 * wz / s2)
-        row[0] = c * (-two_e1 * wg * ux * inv_a1)
-        row[1] = c * (-two_e1 * wg * uy * inv_a2)
-        row[2] = c * (-two_e1 * wz * inv_a3)
-        row[3] = c * (-(wg * lg + wz * lz) * inv_e1) + 0.5 * norm_q * big_e * lf
-        row[4] = c * (wg * (la - ux * lx - uy * ly) * inv_e1)
+        g0, g1, g2 = _radial_row(q0, q1, q2, pt, inv_a, inv_e1, two_e1, half_e1, row)
         row[5] = g1 * q2 - g2 * q1
         row[6] = g2 * q0 - g0 * q2
         row[7] = g0 * q1 - g1 * q0

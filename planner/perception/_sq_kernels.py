@@ -58,6 +58,28 @@ def _point(q0, q1, q2, la1, la2, la3, two_over_e2, two_over_e1, e2_over_e1, half
 
 
 @njit(cache=True, nogil=True)
+def _radial_row(q0, q1, q2, pt, inv_a, inv_e1, two_e1, half_e1, row):
+    """The radial residual's derivatives at a canonical point from its :func:`_point` tuple ``pt``:
+    d/d(a1, a2, a3, e1, e2) into row[0:5] (``inv_a``: the inverse semi-axes), and its gradient with
+    respect to the canonical point, returned (g0, g1, g2) (as ``oracles.radial_residual``)."""
+    _r, norm_q, big_e, lx, ly, lz, la, lg, lf, ux, uy, wg, wz = pt
+    c = norm_q * big_e * half_e1  # dr / d log F
+    inv_n = (1.0 - big_e) / max(norm_q, 1e-300)
+    s0 = q0 if abs(q0) >= _TINY else _TINY
+    s1 = q1 if abs(q1) >= _TINY else _TINY
+    s2 = q2 if abs(q2) >= _TINY else _TINY
+    row[0] = c * (-two_e1 * wg * ux * inv_a[0])
+    row[1] = c * (-two_e1 * wg * uy * inv_a[1])
+    row[2] = c * (-two_e1 * wz * inv_a[2])
+    row[3] = c * (-(wg * lg + wz * lz) * inv_e1) + 0.5 * norm_q * big_e * lf
+    row[4] = c * (wg * (la - ux * lx - uy * ly) * inv_e1)
+    g0 = inv_n * q0 + c * (two_e1 * (wg * ux) / s0)
+    g1 = inv_n * q1 + c * (two_e1 * (wg * uy) / s1)
+    g2 = inv_n * q2 + c * (two_e1 * wz / s2)
+    return g0, g1, g2
+
+
+@njit(cache=True, nogil=True)
 def _to_canonical(p, k, rot, centre):
     """Point k of p (N, 3) in a hypothesis' canonical frame: (p[k] - centre) @ rot."""
     dx, dy, dz = p[k, 0] - centre[0], p[k, 1] - centre[1], p[k, 2] - centre[2]
