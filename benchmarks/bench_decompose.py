@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks import OBJECT_SIM
+from benchmarks import OBJECT_SIM, run_script
 from sim.decompose import (
     ASSETS_HULLS_DIR,
     DEFAULT_SETTINGS,
@@ -215,4 +215,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(run_script(main))

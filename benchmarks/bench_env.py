@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import run_script
+
 
 def _eval_episodes(env, policy, cases) -> list[dict]:
     """Run ``policy`` on the fixed test cases (seed, object, task): returns one record each."""
@@ -203,4 +205,4 @@ def _plot(path: Path, curve, rates, n: int) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main))

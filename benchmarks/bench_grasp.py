@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import run_script
 from benchmarks.object_sets import BenchObject, resolve_set
 from benchmarks.report import auc, format_rate, summarize
 from benchmarks.runner import RunContext, key_seed, run_trial_row
@@ -276,4 +277,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main))

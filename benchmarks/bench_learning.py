@@ -30,6 +30,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from benchmarks import run_script
 from benchmarks.learning_pipeline import object_cloud, perceive_ref
 from planner.learning.demonstrations import GRASP_TYPES, TASKS, ObjectRef
 from planner.learning.inference import part_posterior
@@ -393,4 +394,4 @@ def summarise(runs: list[dict]) -> dict:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(run_script(main))

@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import numpy as np
 
+from benchmarks import run_script
 from benchmarks.cli import sense_cloud
 from planner.perception.fitting import _fit_points
 from planner.perception.perceive import part_deformation, perceive
@@ -86,7 +88,7 @@ def run(
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--n-points", type=int, default=5000)
@@ -95,7 +97,7 @@ def main() -> None:
     ap.add_argument("--deform", default=None, choices=["none", "taper", "bend", "auto"])
     ap.add_argument("--fit-passes", type=int, default=5, help="passes of the steady fit timing (0: off)")
     ap.add_argument("--json", action="store_true")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     res = run(args.repeats, args.n_points, args.sensor, args.seed, args.deform, args.fit_passes)
     if args.json:
         print(json.dumps(res))
@@ -122,4 +124,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

@@ -38,7 +38,7 @@ import numpy as np
 import trimesh
 from scipy.optimize import linear_sum_assignment
 
-from benchmarks import OBJECT_SIM
+from benchmarks import OBJECT_SIM, run_script
 from planner.perception.occupancy import OccupancyGrid
 from planner.perception.segmentation import MODES, segment
 from sim.meshes import load_mesh
@@ -268,4 +268,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

@@ -48,6 +48,7 @@ from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from benchmarks import run_script
 from planner.perception.fitting import fit_superquadric, fit_superquadric_result, pack_params, unpack_params
 from planner.perception.superquadric import Superquadric, surface_distance
 
@@ -313,4 +314,4 @@ def _print_deformed(res: dict) -> None:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(run_script(main))

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks import OBJECT_SIM
+from benchmarks import OBJECT_SIM, run_script
 
 OVERSHOOT_MM, OUTSIDE, UNSUPPORTED = 10.0, 0.05, 0.40
 FAR = 0.01  # 1 cm
@@ -170,4 +170,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main))

@@ -31,7 +31,7 @@ from pathlib import Path
 import mujoco
 import trimesh
 
-from benchmarks import OBJECT_SIM
+from benchmarks import OBJECT_SIM, run_script
 from sim.executor import TASKS, TrialResult, grasp_pose, run_trial
 from sim.scene import CONTACT, Scene, build_scene
 
@@ -334,4 +334,4 @@ def _print(r: dict) -> None:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(run_script(main))

@@ -83,7 +83,7 @@ def mesh_folder(folder: str | Path) -> list[BenchObject]:
 
     root = Path(folder)
     if not root.is_dir():
-        raise InputError(f"object set {folder!r}: not 'daily' and not a folder of meshes")
+        raise InputError(f"object set '{folder}': not 'daily' and not a folder of meshes")
     files = {}
     for path in sorted(root.iterdir()):
         if path.is_dir():

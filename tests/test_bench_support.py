@@ -19,3 +19,12 @@ def test_a_matching_fit_is_supported_and_a_long_one_is_not():
     f = part_figures(long, pts, hull.equations, tree, rng)
     assert 45.0 < f["overshoot_mm"] < 55.0  # 50 mm past the points at each end
     assert f["outside"] > 0.3 and f["unsupported"] > 0.3 and not is_supported(f)
+
+
+def test_a_benchmark_given_a_missing_folder_says_so_in_one_line(tmp_path, capsys):
+    """Benchmark scripts run through ``benchmarks.run_script``: bad input is one line and exit 2."""
+    from benchmarks import bench_support, run_script
+
+    assert run_script(bench_support.main, ["--objects", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bench_support: error: ") and err.count("\n") == 1 and "missing" in err
