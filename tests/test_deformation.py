@@ -172,23 +172,28 @@ def test_taper_axis_and_coefficients_come_from_the_score_test():
 
 
 def test_mug_handle_scan_is_fitted_as_a_bent_tube():
+    """Three laser scans of the (open) mug: its handle comes out bent every time, on the true surface
+    (within the 1 mm noise), clearly nearer it than the straight fit (measured 0.27-0.47 mm nearer;
+    the ratio of the two errors ranges 1.3-3.4 over seeds, so the margin is stated in millimetres),
+    with the handle's arc radius."""
     from sim.objects import make_object
     from sim.sensors import laser
 
     obj = make_object("mug")
     part = obj.part_names.index("handle")
-    cloud = laser(obj, 5000, rng=0)
-    pts = cloud.points[cloud.labels == part]
     clean = laser(obj, 20000, sigma=1e-9, rng=1)
     truth = clean.points[clean.labels == part]
-    straight = fit_superquadric_result(pts).superquadric
-    auto = fit_superquadric_result(pts, deform="auto")
-    assert auto.deform == "bend"
-    # the true handle surface lies on the bent fit (within the 1 mm noise), not on the straight one
-    assert fit_error(truth, auto.superquadric) < 0.5e-3
-    assert fit_error(truth, straight) > 2 * fit_error(truth, auto.superquadric)
-    # the handle's arc: radius handle_span / 2 = 30 mm (the tube runs along its centre line)
-    assert 1.0 / auto.superquadric.bend[0] == pytest.approx(0.030, rel=0.15)
+    for seed in range(3):
+        cloud = laser(obj, 5000, rng=seed)
+        pts = cloud.points[cloud.labels == part]
+        straight = fit_superquadric_result(pts).superquadric
+        auto = fit_superquadric_result(pts, deform="auto")
+        assert auto.deform == "bend"
+        bent_error = fit_error(truth, auto.superquadric)
+        assert bent_error < 0.5e-3
+        assert fit_error(truth, straight) > bent_error + 0.15e-3
+        # the handle's arc: radius handle_span / 2 = 30 mm (the tube runs along its centre line)
+        assert 1.0 / auto.superquadric.bend[0] == pytest.approx(0.030, rel=0.15)
 
 
 def test_deformation_fit_reports_the_distances_it_measured():

@@ -22,7 +22,11 @@ def run(argv, capsys):
 def kb_path(tmp_path_factory):
     d = tmp_path_factory.mktemp("learn")
     demos, kb = d / "demos.jsonl", d / "kb.json"
-    assert main(["demos", "--objects", "mug,pan,hammer", "--out", str(demos), "--json"]) == 0
+    # two shape variants of each, as the shipped knowledge base learns from: one mug's handle alone
+    # comes out a box or a bent cylinder by the scan's luck, and unseen mugs' handles generalise only
+    # from the primitives seen (with variant 0 alone, a box: 0 of 4 unseen mugs poured by the handle)
+    argv = ["demos", "--objects", "mug,pan,hammer", "--variants", "2", "--out", str(demos), "--json"]
+    assert main(argv) == 0
     assert main(["learn", str(demos), "--out", str(kb), "--json"]) == 0
     return kb
 

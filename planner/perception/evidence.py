@@ -387,6 +387,12 @@ class _Refit:
         )
 
     def residuals(self, x):
+        # a trial step far off (a semi-axis e^40) overflows to inf: least_squares then shrinks its trust
+        # region and tries again, which is all an overflow needs (not a warning to the user)
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self._residuals(x)
+
+    def _residuals(self, x):
         s = self.build(x)
         v = self.evidence.violation(s.surface_points(self.eta, self.omega), self.own)
         v = v * self.weight * _VIOLATION_WEIGHT
