@@ -61,6 +61,7 @@ __all__ = [
     "sample_surface",
     "write_assets",
     "ASSET_DIR",
+    "MATERIAL_DENSITY",
 ]
 
 #: Where canonical (variant 0) unions are shipped: ``<category>.npz`` with ``vertices``, ``faces``,
@@ -116,6 +117,13 @@ class DailyObject:
     @property
     def part_names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.parts)
+
+    @property
+    def density(self) -> float | None:
+        """kg/m^3 of its material where it is modelled as it is made (the open thin-walled containers:
+        ceramic, aluminium), else None: the scene's default for a solid standing in for a hollow
+        object (``sim.scene.DEFAULT_DENSITY``)."""
+        return MATERIAL_DENSITY.get(self.category)
 
     @cached_property
     def _union(self) -> tuple[trimesh.Trimesh, np.ndarray]:
@@ -484,6 +492,11 @@ _BUILDERS: dict[str, tuple[Callable[[dict], list], _Family]] = {
     "cup": (_cup, _CUP),
     "spray_bottle": (_spray_bottle, _SPRAY_BOTTLE),
 }
+
+#: Densities (kg/m^3) of the categories modelled as the thin shells they are: a ceramic mug, cup and
+#: jug (2,300), an aluminium pan (2,700). The canonical mug weighs 247 g, the cup 119 g, the jug 676 g
+#: and the pan 343 g (a solid body at the scene's default 500 kg/m^3 stands in for the hollow rest).
+MATERIAL_DENSITY: dict[str, float] = {"mug": 2300.0, "cup": 2300.0, "jug": 2300.0, "pan": 2700.0}
 
 #: Names of the built-in categories.
 CATEGORIES: tuple[str, ...] = tuple(_BUILDERS)

@@ -279,7 +279,7 @@ def build_scene(
     hand: str | Hand = "robotiq_2f85",
     *,
     hulls: list[trimesh.Trimesh] | None = None,
-    density: float = DEFAULT_DENSITY,
+    density: float | None = None,
     mass: float | None = None,
     settings: ContactSettings = CONTACT,
     image_size: tuple[int, int] = (640, 480),
@@ -291,7 +291,9 @@ def build_scene(
         hand: a hand name from ``sim.hands.HANDS`` or a :class:`Hand`.
         hulls: precomputed convex hulls of ``obj`` (skips decomposition; ``obj`` still gives the
             visual mesh and the volume).
-        density: kg/m^3, used when ``mass`` is None; the volume is the mesh's (or the hulls').
+        density: kg/m^3, used when ``mass`` is None; the volume is the mesh's (or the hulls'). None:
+            the object's own ``density`` where it has one (a built-in container's material), else
+            :data:`DEFAULT_DENSITY`.
         mass: object mass in kg (overrides ``density``).
         settings: solver and contact settings.
         image_size: (width, height) of the offscreen buffer, pixels.
@@ -302,6 +304,8 @@ def build_scene(
     """
     hand = load_hand(hand)
     hulls, visual = object_hulls(obj, hulls)
+    if density is None:
+        density = getattr(obj, "density", None) or DEFAULT_DENSITY
     m_obj, com, inertia = _mass_properties(hulls, visual, density, mass)
     spec = mujoco.MjSpec()
     spec.modelname = f"grasp_{hand.name}"

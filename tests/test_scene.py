@@ -159,3 +159,9 @@ def test_daily_object_scene(monkeypatch, tmp_path):
     assert len(mug.parts[0].hulls) + 1 <= sc.n_hulls <= len(mug.parts[0].hulls) + 16
     lo = mug.mesh.bounds[0, 2]
     assert sc.pose_object_rest[2] == pytest.approx(-lo, abs=2e-3)  # resting by its bounds
+    # the shell is made of its material: a ceramic mug of about a quarter of a kilogram, its own volume
+    # times 2,300 kg/m^3 (the scene's default density of 500 would make it a 54 g mug)
+    assert mug.density == objects.MATERIAL_DENSITY["mug"]
+    assert sc.object_mass == pytest.approx(mug.density * mug.mesh.volume, rel=0.02)
+    assert 0.2 < sc.object_mass < 0.3
+    assert objects.make_object("hammer").density is None  # a solid standing in for the hollow rest
