@@ -18,6 +18,7 @@ import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
+import trimesh
 
 from benchmarks.baselines import PlanningCase, get_planner
 from benchmarks.object_sets import BenchObject
@@ -102,11 +103,22 @@ def jaw_mesh_contacts(
     face = (ys[:, None, None] * rot[:, 1] + zs[None, :, None] * rot[:, 2]).reshape(-1, 3)
     ray_z = np.broadcast_to(zs[None, :], (len(ys), len(zs))).reshape(-1)
     out = np.full((2, 3), np.nan)
+    # Only triangles that reach into the box the rays sweep (the grasp frame's |x| <= half, the pads'
+    # width and heights) can be met where a contact counts (travel <= half): the rays are cast on
+    # those alone, the same first hits within the box at a fraction of the cost.
+    local = (mesh.triangles - pose[:3]) @ rot  # (F, 3, 3) in the grasp frame
+    lo, hi = local.min(axis=1), local.max(axis=1)
+    box_lo = np.array([-half, ys[0], zs[0]]) - 1e-6
+    box_hi = np.array([half, ys[-1], zs[-1]]) + 1e-6
+    near = np.flatnonzero(np.all((hi >= box_lo) & (lo <= box_hi), axis=1))
+    if len(near) == 0:
+        return out
+    swept = trimesh.Trimesh(mesh.vertices, mesh.faces[near], process=False)
     for k, side in enumerate((-1.0, 1.0)):
         origins = pose[:3] + side * half * rot[:, 0] + face
         dirs = np.broadcast_to(-side * rot[:, 0], origins.shape)
         with np.errstate(over="ignore", divide="ignore", invalid="ignore"):  # rays parallel to a slab
-            hits, ray, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+            hits, ray, _ = swept.ray.intersects_location(origins, dirs, multiple_hits=False)
         if not len(ray):
             continue
         travel = np.linalg.norm(hits - origins[ray], axis=1)

@@ -1,0 +1,34 @@
+"""The benchmark runner's judge of where a grasp's jaws meet the object."""
+
+import numpy as np
+import trimesh
+
+from benchmarks.runner import jaw_mesh_contacts
+from planner.grasping.gripper import GripperSpec
+from sim.assets import ASSETS
+
+SPEC = GripperSpec.load(ASSETS / "grippers" / "robotiq_2f85.json")
+
+
+def _pose(x, y, z):
+    """A grasp at (x, y, z) approaching straight down (+z of the grasp frame along -z), closing along x."""
+    return np.array([x, y, z, 0.0, 1.0, 0.0, 0.0])  # a half turn about x: approach down, x kept
+
+
+def test_the_jaws_meet_the_faces_of_a_block_between_them():
+    block = trimesh.creation.box([0.04, 0.03, 0.06])
+    # far beside the grasp, a finely meshed ball the rays never reach: its triangles cost nothing
+    ball = trimesh.creation.icosphere(subdivisions=5, radius=0.03)
+    ball.apply_translation([0.0, 0.2, 0.0])
+    mesh = trimesh.util.concatenate([block, ball])
+    contacts = jaw_mesh_contacts(mesh, _pose(0.0, 0.0, 0.02), SPEC)
+    assert np.isfinite(contacts).all()
+    np.testing.assert_allclose(sorted(contacts[:, 0]), [-0.02, 0.02], atol=1e-9)  # on the two x faces
+    assert np.all(np.abs(contacts[:, 1]) <= 0.5 * SPEC.pad_size[1] + 1e-9)
+    # the same contacts without the ball: only what lies in the jaws' sweep counts
+    np.testing.assert_allclose(jaw_mesh_contacts(block, _pose(0.0, 0.0, 0.02), SPEC), contacts, atol=1e-12)
+
+
+def test_jaws_that_close_on_nothing_meet_nothing():
+    block = trimesh.creation.box([0.04, 0.03, 0.06])
+    assert np.isnan(jaw_mesh_contacts(block, _pose(0.0, 0.3, 0.02), SPEC)).all()
