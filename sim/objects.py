@@ -119,7 +119,7 @@ class DailyObject:
         return tuple(p.name for p in self.parts)
 
     @property
-    def density(self) -> float | None:
+    def material_density(self) -> float | None:
         """kg/m^3 of its material where it is modelled as it is made (the open thin-walled containers:
         ceramic, aluminium), else None: the scene's default for a solid standing in for a hollow
         object (``sim.scene.DEFAULT_DENSITY``)."""

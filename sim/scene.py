@@ -292,7 +292,7 @@ def build_scene(
         hulls: precomputed convex hulls of ``obj`` (skips decomposition; ``obj`` still gives the
             visual mesh and the volume).
         density: kg/m^3, used when ``mass`` is None; the volume is the mesh's (or the hulls'). None:
-            the object's own ``density`` where it has one (a built-in container's material), else
+            the object's own ``material_density`` where it has one (a built-in container's material), else
             :data:`DEFAULT_DENSITY`.
         mass: object mass in kg (overrides ``density``).
         settings: solver and contact settings.
@@ -305,7 +305,7 @@ def build_scene(
     hand = load_hand(hand)
     hulls, visual = object_hulls(obj, hulls)
     if density is None:
-        density = getattr(obj, "density", None) or DEFAULT_DENSITY
+        density = getattr(obj, "material_density", None) or DEFAULT_DENSITY  # (a Trimesh's density is 1)
     m_obj, com, inertia = _mass_properties(hulls, visual, density, mass)
     spec = mujoco.MjSpec()
     spec.modelname = f"grasp_{hand.name}"

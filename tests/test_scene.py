@@ -161,7 +161,7 @@ def test_daily_object_scene(monkeypatch, tmp_path):
     assert sc.pose_object_rest[2] == pytest.approx(-lo, abs=2e-3)  # resting by its bounds
     # the shell is made of its material: a ceramic mug of about a quarter of a kilogram, its own volume
     # times 2,300 kg/m^3 (the scene's default density of 500 would make it a 54 g mug)
-    assert mug.density == objects.MATERIAL_DENSITY["mug"]
-    assert sc.object_mass == pytest.approx(mug.density * mug.mesh.volume, rel=0.02)
+    assert mug.material_density == objects.MATERIAL_DENSITY["mug"]
+    assert sc.object_mass == pytest.approx(mug.material_density * mug.mesh.volume, rel=0.02)
     assert 0.2 < sc.object_mass < 0.3
-    assert objects.make_object("hammer").density is None  # a solid standing in for the hollow rest
+    assert objects.make_object("hammer").material_density is None  # a solid standing in for the hollow rest
