@@ -11,7 +11,14 @@ import math
 import numpy as np
 from numba import njit
 
-from planner.perception._sq_kernels import _consts, _point, _radial_row, _rotation_one, _to_canonical
+from planner.perception._sq_kernels import (
+    _consts,
+    _point,
+    _pose_columns,
+    _radial_row,
+    _rotation_one,
+    _to_canonical,
+)
 
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
 #: Parameters of the deformed model: scale (3), shape (2), rotation (3), centre (3), deformation (2).
@@ -79,12 +86,7 @@ def _deformed_point(p, k, scale, shape, rot, centre, deform, bend, consts, row):
         row[2] += (gx * kx + gy * ky) * z_a3 / a3
         row[11] = -gx * z_a3
         row[12] = -gy * z_a3
-    row[5] = e1 * d2 - e2 * d1
-    row[6] = e2 * d0 - e0 * d2
-    row[7] = e0 * d1 - e1 * d0
-    row[8] = -(e0 * rot[0, 0] + e1 * rot[0, 1] + e2 * rot[0, 2])
-    row[9] = -(e0 * rot[1, 0] + e1 * rot[1, 1] + e2 * rot[1, 2])
-    row[10] = -(e0 * rot[2, 0] + e1 * rot[2, 1] + e2 * rot[2, 2])
+    _pose_columns(e0, e1, e2, d0, d1, d2, rot, row)
     return r, math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
 
 

@@ -24,6 +24,7 @@ from planner.perception._sq_kernels import (
     _normal,
     _parts,
     _point,
+    _pose_columns,
     _radial_row,
     _rotation_one,
     _to_canonical,
@@ -91,12 +92,7 @@ def _system(
         cost += w * r * r
         wsum += w
         g0, g1, g2 = _radial_row(q0, q1, q2, pt, inv_a, inv_e1, two_e1, half_e1, row)
-        row[5] = g1 * q2 - g2 * q1
-        row[6] = g2 * q0 - g0 * q2
-        row[7] = g0 * q1 - g1 * q0
-        row[8] = -(g0 * rot[0, 0] + g1 * rot[0, 1] + g2 * rot[0, 2])
-        row[9] = -(g0 * rot[1, 0] + g1 * rot[1, 1] + g2 * rot[1, 2])
-        row[10] = -(g0 * rot[2, 0] + g1 * rot[2, 1] + g2 * rot[2, 2])
+        _pose_columns(g0, g1, g2, q0, q1, q2, rot, row)
         _accumulate(w, r, row, jtj, jtr)
     _symmetrise(jtj)
     return cost_prev, cost, wsum
@@ -381,12 +377,7 @@ def _euclid_system(
         row[2] = (-two_e1 * wz * inv_a3) * inv_g
         row[3] = (-(wg * lg + wz * lz) * inv_e1) * inv_g
         row[4] = (wg * (la - ux * lx - uy * ly) * inv_e1) * inv_g
-        row[5] = n1 * s2 - n2 * s1
-        row[6] = n2 * s0 - n0 * s2
-        row[7] = n0 * s1 - n1 * s0
-        row[8] = -(n0 * rot[0, 0] + n1 * rot[0, 1] + n2 * rot[0, 2])
-        row[9] = -(n0 * rot[1, 0] + n1 * rot[1, 1] + n2 * rot[1, 2])
-        row[10] = -(n0 * rot[2, 0] + n1 * rot[2, 1] + n2 * rot[2, 2])
+        _pose_columns(n0, n1, n2, s0, s1, s2, rot, row)
         _accumulate(w, r, row, jtj, jtr)
     _symmetrise(jtj)
     return cost_prev, cost, wsum

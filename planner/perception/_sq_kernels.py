@@ -80,6 +80,19 @@ def _radial_row(q0, q1, q2, pt, inv_a, inv_e1, two_e1, half_e1, row):
 
 
 @njit(cache=True, nogil=True)
+def _pose_columns(g0, g1, g2, q0, q1, q2, rot, row):
+    """The pose's columns of a residual's Jacobian row, from its gradient g with respect to the
+    canonical point q (the local frame the rotation vector acts in): d/d rotation vector = g x q into
+    row[5:8], d/d centre = -(rot g) into row[8:11]."""
+    row[5] = g1 * q2 - g2 * q1
+    row[6] = g2 * q0 - g0 * q2
+    row[7] = g0 * q1 - g1 * q0
+    row[8] = -(g0 * rot[0, 0] + g1 * rot[0, 1] + g2 * rot[0, 2])
+    row[9] = -(g0 * rot[1, 0] + g1 * rot[1, 1] + g2 * rot[1, 2])
+    row[10] = -(g0 * rot[2, 0] + g1 * rot[2, 1] + g2 * rot[2, 2])
+
+
+@njit(cache=True, nogil=True)
 def _to_canonical(p, k, rot, centre):
     """Point k of p (N, 3) in a hypothesis' canonical frame: (p[k] - centre) @ rot."""
     dx, dy, dz = p[k, 0] - centre[0], p[k, 1] - centre[1], p[k, 2] - centre[2]
