@@ -117,20 +117,7 @@ def perceive(
     fits, fit_errors = _fit_parts(part_points, body, deform, fit_rng, evidence)
     timings["fit"] = 1000 * (time.perf_counter() - t2)
 
-    primitives = [classify_primitive(sq) for sq in fits]
-    descriptors = describe_parts(fits, primitives, part_points)
-    parts = [
-        Part(
-            index=i,
-            points=part_points[i],
-            point_indices=part_indices[i],
-            superquadric=fits[i],
-            primitive=primitives[i],
-            descriptor=descriptors[i],
-            fit_error=fit_errors[i],
-        )
-        for i in range(len(ids))
-    ]
+    parts = _parts(part_points, part_indices, fits, fit_errors)
     timings["total"] = 1000 * (time.perf_counter() - t0)
     return ObjectModel(
         parts=parts,
@@ -142,6 +129,24 @@ def perceive(
         origins=origins,
         evidence=evidence,
     )
+
+
+def _parts(part_points: list, part_indices: list, fits: list, fit_errors: list) -> list[Part]:
+    """The model's parts: each one's points, superquadric, primitive and descriptor."""
+    primitives = [classify_primitive(sq) for sq in fits]
+    descriptors = describe_parts(fits, primitives, part_points)
+    return [
+        Part(
+            index=i,
+            points=part_points[i],
+            point_indices=part_indices[i],
+            superquadric=fits[i],
+            primitive=primitives[i],
+            descriptor=descriptors[i],
+            fit_error=fit_errors[i],
+        )
+        for i in range(len(fits))
+    ]
 
 
 def _ordered_parts(pts: np.ndarray, labels) -> tuple[np.ndarray, list[int]]:

@@ -455,6 +455,28 @@ def _stacked(x: np.ndarray, normals: np.ndarray, upper: np.ndarray):
     return c, axis, t, (lo_a, hi_a), (lo_b, hi_b)
 
 
+def _junction_region(stacked: tuple, x: np.ndarray, normals: np.ndarray, context):
+    """The junction region of two stacked segments (:func:`waist_cuts`): the points (with ``context``'s
+    that fall in it appended), their normals and offsets t along the axis, which of them lie in the
+    region, and the junction's offset."""
+    c, axis, t, (lo_a, hi_a), (lo_b, hi_b) = stacked
+    junction = 0.5 * (hi_a + lo_b)
+    reach = min(hi_a - lo_a, hi_b - lo_b)
+    if hi_a - lo_a <= hi_b - lo_b:
+        lo_r, hi_r = lo_a - 0.5 * reach, junction + reach
+    else:
+        lo_r, hi_r = junction - reach, hi_b + 0.5 * reach
+    if context is not None and len(context[0]):
+        t_ctx = (context[0] - c) @ axis
+        near = (t_ctx >= lo_r) & (t_ctx <= hi_r)
+        x, normals, t = (
+            np.vstack([x, context[0][near]]),
+            np.vstack([normals, context[1][near]]),
+            np.r_[t, t_ctx[near]],
+        )
+    return x, normals, t, (t >= lo_r) & (t <= hi_r), junction
+
+
 def waist_cuts(
     x: np.ndarray,
     normals: np.ndarray,
@@ -489,22 +511,8 @@ def waist_cuts(
     stacked = _stacked(x, normals, upper)
     if stacked is None:
         return None
-    c, axis, t, (lo_a, hi_a), (lo_b, hi_b) = stacked
-    junction = 0.5 * (hi_a + lo_b)
-    reach = min(hi_a - lo_a, hi_b - lo_b)
-    if hi_a - lo_a <= hi_b - lo_b:
-        lo_r, hi_r = lo_a - 0.5 * reach, junction + reach
-    else:
-        lo_r, hi_r = junction - reach, hi_b + 0.5 * reach
-    if context is not None and len(context[0]):
-        t_ctx = (context[0] - c) @ axis
-        near = (t_ctx >= lo_r) & (t_ctx <= hi_r)
-        x, normals, t = (
-            np.vstack([x, context[0][near]]),
-            np.vstack([normals, context[1][near]]),
-            np.r_[t, t_ctx[near]],
-        )
-    region = (t >= lo_r) & (t <= hi_r)
+    c, axis = stacked[0], stacked[1]
+    x, normals, t, region, junction = _junction_region(stacked, x, normals, context)
     search = StepSearch(
         axis=axis,
         centre=c,
