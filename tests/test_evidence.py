@@ -99,8 +99,17 @@ def test_origins_of_the_wrong_shape_are_refused():
         perceive(pts, origins=[np.nan, 0.0, 0.0])
 
 
-@pytest.mark.parametrize("with_views, taper", [(True, (0.0, 0.0)), (False, (0.0, 0.0)), (True, (0.3, -0.2))])
-def test_the_refits_analytic_jacobian_matches_finite_differences(monkeypatch, with_views, taper):
+@pytest.mark.parametrize(
+    "with_views, taper, bend",
+    [
+        (True, (0.0, 0.0), (0.0, 0.0)),
+        (False, (0.0, 0.0), (0.0, 0.0)),
+        (True, (0.3, -0.2), (0.0, 0.0)),
+        (True, (0.0, 0.0), (6.0, 0.7)),  # a bent base: its bend refitted with the rest
+        (False, (0.0, 0.0), (9.0, -2.0)),
+    ],
+)
+def test_the_refits_analytic_jacobian_matches_finite_differences(monkeypatch, with_views, taper, bend):
     import scipy.optimize
     from scipy.optimize._numdiff import approx_derivative
 
@@ -134,12 +143,12 @@ def test_the_refits_analytic_jacobian_matches_finite_differences(monkeypatch, wi
     ev = Evidence(pts, np.broadcast_to(ORIGIN, pts.shape) if with_views else None)
     turn = np.array([[np.cos(0.7), -np.sin(0.7), 0], [np.sin(0.7), np.cos(0.7), 0], [0, 0, 1]])
     hold_to_evidence(
-        Superquadric([0.06, 0.05, 0.05], [0.4, 0.7], turn, [0.03, 0.02, 0.05], taper=taper),
+        Superquadric([0.06, 0.05, 0.05], [0.4, 0.7], turn, [0.03, 0.02, 0.05], taper=taper, bend=bend),
         pts,
         ev,
         np.random.default_rng(0),
     )
-    assert checked  # the refits ran with the analytic Jacobian (a tapered base's with the taper free)
+    assert checked  # the refits ran with the analytic Jacobian (a tapered or bent base's too)
 
 
 def test_one_view_of_a_lying_cylinder_is_held_above_the_table():

@@ -354,14 +354,17 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
 
 class _Refit:
     """One refit of :func:`hold_to_evidence` from ``base``: ``taper`` frees the taper (always free on a
-    tapered or bent base; a bent one's bend is refitted too). Parameters x: log semi-axes (3), shape
-    (2), a rotation vector applied before the base's rotation (3), centre (3), then the taper (2) and
-    the bend (2) where free."""
+    tapered base); a bent base's bend is refitted too. Parameters x: log semi-axes (3), shape (2), a
+    rotation vector applied before the base's rotation (3), centre (3), then the taper (2) and the
+    bend (2) where free."""
 
     def __init__(self, base, taper: bool, pts, evidence: Evidence, own, size_weight: float) -> None:
         self.base, self.pts, self.evidence, self.own, self.size_weight = base, pts, evidence, own, size_weight
-        self.taper = taper or base.is_deformed
-        self.bent = abs(float(base.bend[0])) >= 1e-9  # its Jacobian by finite differences
+        self.bent = abs(float(base.bend[0])) >= 1e-9
+        self.taper = taper or bool(np.any(np.asarray(base.taper) != 0))
+        # analytic Jacobians for a plain, a tapered or a bent superquadric; one both tapered and bent
+        # (no fit makes one) by finite differences
+        self.analytic = not (self.taper and self.bent)
         # the surface at the base's mesh parameters, each vertex weighted by its share of the base's
         # area: a smooth function of x (the mesh's own arc-length angles are not, and cost 4x)
         self.eta, self.omega = _angles(base, *_MESH)
@@ -377,13 +380,14 @@ class _Refit:
         from scipy.spatial.transform import Rotation
 
         base = self.base
+        i = 13 if self.taper else 11
         return Superquadric._unchecked(
             np.exp(x[0:3]),
             x[3:5],
             Rotation.from_rotvec(x[5:8]).as_matrix() @ base.rotation,
             x[8:11],
             x[11:13] if self.taper else base.taper,
-            x[13:15] if self.bent else base.bend,
+            x[i : i + 2] if self.bent else base.bend,
         )
 
     def residuals(self, x):
@@ -399,8 +403,10 @@ class _Refit:
         return np.concatenate([s.radial_distance(self.pts), v, [self.size_weight * float(np.sum(s.scale))]])
 
     def jacobian(self, x):
-        """Analytic, for a plain or tapered superquadric (rows: the points' radial distances by
+        """Analytic, for a plain, tapered or bent superquadric (rows: the points' radial distances by
         ``_deformed``'s Jacobian, the vertices' violations through their gradient, the size)."""
+        if self.bent:
+            return self._bent_jacobian(x)
         s = self.build(x)
         rot, scale = s.rotation, s.scale
         st = _State(scale, s.shape, rot, s.translation, s.taper)
@@ -433,6 +439,63 @@ class _Refit:
         n = len(x)
         return np.vstack([jd[:, :n], jv[:, :n], js[:, :n]])
 
+    def _bent_jacobian(self, x):
+        """:meth:`jacobian` of a bent superquadric (no taper). The surface: canonical points c, in the
+        bending plane's axes l = (r, s, z), bent to r_b = r cos t + (1 - cos t) / k, z_b = sin t / k
+        - r sin t with t = k z, then posed; the violations' gradient is carried back through it."""
+        s = self.build(x)
+        rot, scale = s.rotation, s.scale
+        k, _ = s.bend
+        _, jd, _ = _deformed_residual(self.pts, _State(scale, s.shape, rot, s.translation, s.bend), "bend")
+        jd[:, 0:3] *= scale  # log scale
+        jd[:, 5:8] = jd[:, 5:8] @ rot.T  # the local rotation vector -> the global one of x
+        c = s._canonical_surface(self.eta, self.omega)
+        basis = s._bend_basis()  # rows u, v, z
+        lc = c @ basis.T
+        r, z = lc[:, 0], lc[:, 2]
+        t = k * z
+        cos_t, sin_t = np.cos(t), np.sin(t)
+        one_kr = 1.0 - k * r
+        lb = np.column_stack([r * cos_t + 2.0 * np.sin(0.5 * t) ** 2 / k, lc[:, 1], sin_t / k - r * sin_t])
+        y = (lb @ basis) @ rot.T
+        _, g = self.evidence.violation_gradient(y + s.translation, self.own)
+        g *= (self.weight * _VIOLATION_WEIGHT)[:, None]
+        gb = (g @ rot) @ basis.T  # the gradient in the bent plane's axes (r_b, s, z_b)
+        # ... and through the bend, in the unbent ones (r, s, z), then in the canonical axes
+        gl = np.column_stack(
+            [gb[:, 0] * cos_t - gb[:, 2] * sin_t, gb[:, 1], (gb[:, 0] * sin_t + gb[:, 2] * cos_t) * one_kr]
+        )
+        gc = gl @ basis
+        jv = np.empty((len(self.eta), 13))
+        jv[:, 0:3] = gc * c  # d / d log a
+        jv[:, 3] = (gc[:, 0] * c[:, 0] + gc[:, 1] * c[:, 1]) * self.log_cos_eta + gc[:, 2] * c[
+            :, 2
+        ] * self.log_sin_eta
+        jv[:, 4] = gc[:, 0] * c[:, 0] * self.log_cos_omega + gc[:, 1] * c[:, 1] * self.log_sin_omega
+        jv[:, 5:8] = np.cross(y, g)
+        jv[:, 8:11] = g
+        # d / dk: t's share (z^2 times smooth functions of t, by series near t = 0) and r's
+        small = np.abs(t) < 1e-4
+        safe = np.where(small, 1.0, t)
+        f = np.where(small, 0.5 - t * t / 8.0, np.sin(safe) / safe - (1.0 - np.cos(safe)) / safe**2)
+        h = np.where(small, -t / 3.0, (safe * np.cos(safe) - np.sin(safe)) / safe**2)
+        jv[:, 11] = gb[:, 0] * (z * z * f - r * z * sin_t) + gb[:, 2] * (z * z * h - r * z * cos_t)
+        # d / d alpha: the bending plane turns about z (the basis and, through it, the unbent axes)
+        ca, sa = basis[0, 0], basis[0, 1]
+        d_basis = np.array([[-sa, ca, 0.0], [-ca, -sa, 0.0], [0.0, 0.0, 0.0]])
+        dl = c @ d_basis.T
+        dlb = np.column_stack(
+            [
+                cos_t * dl[:, 0] + sin_t * one_kr * dl[:, 2],
+                dl[:, 1],
+                -sin_t * dl[:, 0] + cos_t * one_kr * dl[:, 2],
+            ]
+        )
+        jv[:, 12] = np.sum(gb * dlb, axis=1) + np.sum((g @ rot) * (lb @ d_basis), axis=1)
+        js = np.zeros((1, 13))
+        js[0, 0:3] = self.size_weight * scale
+        return np.vstack([jd, jv, js])
+
     def run(self) -> tuple[Superquadric, float]:
         """The refitted superquadric and its cost without the size term."""
         from scipy.optimize import least_squares
@@ -450,11 +513,11 @@ class _Refit:
         res = least_squares(
             self.residuals,
             np.asarray(x0, dtype=float),
-            jac="2-point" if self.bent else self.jacobian,
+            jac=self.jacobian if self.analytic else "2-point",
             bounds=(lo, hi),
             loss="soft_l1",
             f_scale=_DATA_SCALE,
-            max_nfev=_MAX_BENT_EVALUATIONS if self.bent else _MAX_EVALUATIONS,
+            max_nfev=_MAX_EVALUATIONS if self.analytic else _MAX_BENT_EVALUATIONS,
             ftol=1e-4,
             xtol=1e-4,
         )
