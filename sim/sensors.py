@@ -1,6 +1,8 @@
 """Sensor models: turn an object (or any mesh) into a noisy point cloud with ground-truth part labels.
 
-``laser`` is a dense, area-uniform scan of the outer surface. ``inhand`` mimics the paper's in-hand
+``laser`` is a dense, area-uniform scan of the whole surface (an open container's inner wall and floor
+too, in proportion to their area: 44 % of the built-in mug's points, more than a scan through its
+opening would see). ``inhand`` mimics the paper's in-hand
 exploration with a magnetic tracker (Faria et al., Fig. 2): a fingertip follows contours of the
 object from the top down in strokes (loops around the main axis at irregular spacing, plus a few
 strokes down the profile), at varying speed and with gaps between strokes, with 3 mm tracker noise.
@@ -131,7 +133,7 @@ def _noisy(points: np.ndarray, sigma: float, rng: np.random.Generator) -> np.nda
 
 
 def laser(source, n_points: int = 5000, *, sigma: float = 0.001, rng) -> PointCloud:
-    """Dense laser scan: area-uniform samples of the outer surface plus isotropic Gaussian noise.
+    """Dense laser scan: area-uniform samples of the whole surface plus isotropic Gaussian noise.
 
     Args:
         source: a :class:`DailyObject` (scans its union mesh, labels every point with its part) or a
