@@ -18,7 +18,6 @@ from planner.perception._batch import (
     EPS_BOUNDS,
     _Batch,
     _canonical,
-    _clip,
     _cross,
     _dlogf_dq,
     _dlogf_dshape,
@@ -135,8 +134,8 @@ def noise_bias(s: np.ndarray, b: _Batch, step: float = 1e-5) -> np.ndarray:
 def step(b: _Batch, delta: np.ndarray, scale_bounds) -> _Batch:
     """The batch moved by LM steps delta (H, 11), kept feasible."""
     return _Batch(
-        scale=_clip(b.scale + delta[:, 0:3], *scale_bounds),
-        shape=_clip(b.shape + delta[:, 3:5], *EPS_BOUNDS),
+        scale=np.clip(b.scale + delta[:, 0:3], *scale_bounds),
+        shape=np.clip(b.shape + delta[:, 3:5], *EPS_BOUNDS),
         rotation=b.rotation @ _exp_rotation(delta[:, 5:8]),
         centre=b.centre + delta[:, 8:11],
         sigma=b.sigma,
@@ -209,7 +208,7 @@ def batch_lm(
         r_t, jac_t = residual(trial, True)
         cost_t = (w * r_t**2).sum(axis=1)
         ok = (cost_t < cost) & active
-        lam = _clip(np.where(ok, lam * 0.3, lam * 10.0), 1e-9, 1e9)
+        lam = np.clip(np.where(ok, lam * 0.3, lam * 10.0), 1e-9, 1e9)
         done = (ok & (cost - cost_t <= tol * cost)) | (cost <= 1e-24 * p.shape[-2]) | (lam >= 1e8)
         finished = np.zeros(h, dtype=bool)
         for c in np.unique(owner[active]):
@@ -233,7 +232,7 @@ def batch_lm(
 
 def apply_step(st: _State, delta: np.ndarray, mode: str, scale_bounds) -> _State:
     """The state moved by an LM step (13,), kept feasible."""
-    scale = _clip(st.scale + delta[0:3], *scale_bounds)
+    scale = np.clip(st.scale + delta[0:3], *scale_bounds)
     deform = st.deform + delta[11:13]
     if mode == "bend":
         k, alpha = deform
@@ -242,10 +241,10 @@ def apply_step(st: _State, delta: np.ndarray, mode: str, scale_bounds) -> _State
         k = min(k, _MAX_BEND / max(scale[0], scale[1]))
         deform = np.array([k, math.atan2(math.sin(alpha), math.cos(alpha))])
     else:
-        deform = _clip(deform, -1.0, 1.0)
+        deform = np.clip(deform, -1.0, 1.0)
     return _State(
         scale=scale,
-        shape=_clip(st.shape + delta[3:5], *EPS_BOUNDS),
+        shape=np.clip(st.shape + delta[3:5], *EPS_BOUNDS),
         rotation=st.rotation @ _exp_rotation_one(delta[5], delta[6], delta[7]),
         centre=st.centre + delta[8:11],
         deform=deform,
@@ -287,7 +286,7 @@ def deformed_lm(
     jac, gnorm = _residual_jacobian(p, st, mode, radial)
     lam = 1e-3
     for _ in range(iterations):
-        scale = 1.0 / _clip(gnorm, *grad_bounds)
+        scale = 1.0 / np.clip(gnorm, *grad_bounds)
         e, je = r * scale - bias, jac * scale[:, None]
         w = _noise_weights(noise, e, _ellipsoid_area(st.scale))
         cost = float(np.dot(w, e * e))

@@ -33,9 +33,6 @@ def test_helpers_give_numpys_exact_values():
     # cross product of O(1) vectors to a few ulp of its O(1) terms (atol 1e-14)
     np.testing.assert_allclose(B._sum3(u * u), (u * u).sum(axis=-1), rtol=1e-14, atol=0)
     np.testing.assert_allclose(B._cross(u, v, out=np.empty_like(u)), np.cross(u, v), rtol=1e-14, atol=1e-14)
-    x = np.array([-2.0, 0.5, 3.0, np.nan, -np.inf])
-    # exact on any machine: a clip selects x or a bound (no rounding), NaN kept as NaN
-    np.testing.assert_array_equal(B._clip(x, -1.0, 1.0), np.clip(x, -1.0, 1.0))
 
 
 def test_dlogf_dshape_into_a_jacobian_slice_equals_the_plain_call():

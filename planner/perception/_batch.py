@@ -136,12 +136,6 @@ def _dlogf_dshape(t: _LogF, b: _Batch, out: np.ndarray | None = None) -> np.ndar
     return out
 
 
-def _clip(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """``np.clip(x, lo, hi)`` (same values, NaN included) without its argument handling, which costs
-    more than the clipping on the optimisers' small arrays."""
-    return np.minimum(np.maximum(x, lo), hi)
-
-
 def _sum3(x: np.ndarray) -> np.ndarray:
     """x[..., 0] + x[..., 1] + x[..., 2] of (..., 3): ``x.sum(axis=-1)`` in the same order, without
     the overhead of a reduction over a short axis."""
