@@ -99,56 +99,96 @@ def test_origins_of_the_wrong_shape_are_refused():
         perceive(pts, origins=[np.nan, 0.0, 0.0])
 
 
-@pytest.mark.parametrize(
-    "with_views, taper, bend",
-    [
-        (True, (0.0, 0.0), (0.0, 0.0)),
-        (False, (0.0, 0.0), (0.0, 0.0)),
-        (True, (0.3, -0.2), (0.0, 0.0)),
-        (True, (0.0, 0.0), (6.0, 0.7)),  # a bent base: its bend refitted with the rest
-        (False, (0.0, 0.0), (9.0, -2.0)),
-    ],
-)
-def test_the_refits_analytic_jacobian_matches_finite_differences(monkeypatch, with_views, taper, bend):
-    import scipy.optimize
-    from scipy.optimize._numdiff import approx_derivative
+def _kernel_residuals(pts, ev, own, state, mode, ang, weight, size_weight=3.0):
+    from planner.perception._refit_kernels import _residuals
 
-    checked = []
-    real = scipy.optimize.least_squares
+    m = len(pts) + ang.shape[1] + 1
+    r, jac = np.empty(m), np.empty((m, 13))
+    _residuals(pts, ang, weight, ev.record(own), state, mode, size_weight, r, jac)
+    return r, jac
 
-    def spy(fun, x0, jac=None, **kw):
-        if callable(jac):
-            x = x0 + 0.01 * np.random.default_rng(len(checked)).normal(size=len(x0))
-            analytic, numeric = jac(x), approx_derivative(fun, x, method="3-point")
-            # rotation columns: the Jacobian is the one at the current rotation (the rotation vector's
-            # own Jacobian, 1 + O(|w|), left out): 2 % at |w| ~ 0.02; the others to 1 %. Row by row:
-            # the violation is piecewise (nearest point, hull facet, the tolerance's max(., 0)), and
-            # central differences straddle a kink on a vertex now and then, so a few rows may differ
-            # (a wrong formula differs on every row it touches)
-            rel = np.full(len(x0), 0.01)
-            rel[5:8] = 0.03
-            # (a rotation column's error scales with the column, not with each entry)
-            of_column = np.full(len(x0), 1e-3)
-            of_column[5:8] = rel[5:8]
-            floor = of_column * np.abs(numeric).max(axis=0) + 1e-9
-            bad = np.any(np.abs(analytic - numeric) > floor + rel * np.abs(numeric), axis=1)
-            assert bad.mean() < 0.02, (bad.sum(), len(bad))
-            scale = np.maximum(np.linalg.norm(numeric, axis=0), 1e-9)
-            assert np.all(np.linalg.norm(analytic - numeric, axis=0) / scale < 0.05)
-            checked.append(True)
-        return real(fun, x0, jac=jac, **kw)
 
-    monkeypatch.setattr(scipy.optimize, "least_squares", spy)
+def _posed(state, x):
+    """The state moved by parameters x (13,): log semi-axes, shape, local rotation vector, centre,
+    deformation (the kernel's columns)."""
+    from scipy.spatial.transform import Rotation
+
+    scale, shape, rot, centre, deform = state
+    return (
+        scale * np.exp(x[0:3]),
+        shape + x[3:5],
+        np.ascontiguousarray(rot @ Rotation.from_rotvec(x[5:8]).as_matrix()),
+        centre + x[8:11],
+        deform + x[11:13],
+    )
+
+
+BASES = [
+    # (with views, taper, bend)
+    (True, (0.0, 0.0), (0.0, 0.0)),
+    (False, (0.0, 0.0), (0.0, 0.0)),
+    (True, (0.3, -0.2), (0.0, 0.0)),
+    (True, (0.0, 0.0), (6.0, 0.7)),  # a bent base: its bend refitted with the rest
+    (False, (0.0, 0.0), (9.0, -2.0)),
+]
+
+
+def _refit_case(with_views, taper, bend):
+    from planner.perception.evidence import _refit_inputs
+
     pts = _seen_cube(np.random.default_rng(5))
     ev = Evidence(pts, np.broadcast_to(ORIGIN, pts.shape) if with_views else None)
     turn = np.array([[np.cos(0.7), -np.sin(0.7), 0], [np.sin(0.7), np.cos(0.7), 0], [0, 0, 1]])
-    hold_to_evidence(
-        Superquadric([0.06, 0.05, 0.05], [0.4, 0.7], turn, [0.03, 0.02, 0.05], taper=taper, bend=bend),
-        pts,
-        ev,
-        np.random.default_rng(0),
-    )
-    assert checked  # the refits ran with the analytic Jacobian (a tapered or bent base's too)
+    base = Superquadric([0.06, 0.05, 0.05], [0.4, 0.7], turn, [0.03, 0.02, 0.05], taper=taper, bend=bend)
+    mode, ang, weight, state = _refit_inputs(base, taper=False)
+    own = None if with_views else pts
+    return pts[::10].copy(), ev, own, base, mode, ang, weight, state
+
+
+@pytest.mark.parametrize("with_views, taper, bend", BASES)
+def test_the_compiled_refit_residuals_are_the_evidence_held_against_the_surface(with_views, taper, bend):
+    """The kernel's residuals, stated again in numpy: the points' radial distances, each mesh
+    vertex's :meth:`Evidence.violation` times its weight, the size term."""
+    from scipy.spatial import cKDTree
+
+    from planner.perception.evidence import _MESH, _angles
+
+    pts, ev, own, base, mode, ang, weight, state = _refit_case(with_views, taper, bend)
+    r, _ = _kernel_residuals(pts, ev, own, state, mode, ang, weight)
+    eta, omega = _angles(base, *_MESH)
+
+    v = ev.violation(base.surface_points(eta, omega), None if own is None else cKDTree(own))
+    expected = np.concatenate([base.radial_distance(pts), weight * v, [3.0 * base.scale.sum()]])
+    assert v.max() > 0.01  # the base reaches where the data contradict it: the term is exercised
+    np.testing.assert_allclose(r, expected, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("with_views, taper, bend", BASES)
+def test_the_compiled_refit_jacobian_matches_finite_differences(with_views, taper, bend):
+    pts, ev, own, base, mode, ang, weight, state = _refit_case(with_views, taper, bend)
+    rng = np.random.default_rng(1)
+    x = 0.01 * rng.normal(size=13)
+    x[11:] = 0.0 if mode == 0 else x[11:]
+    at = _posed(state, x)
+    _, analytic = _kernel_residuals(pts, ev, own, at, mode, ang, weight)
+    n = 11 if mode == 0 else 13
+    numeric = np.empty((len(analytic), n))
+    h = 1e-6
+    for j in range(n):
+        step = np.zeros(13)
+        step[j] = h
+        plus = _kernel_residuals(pts, ev, own, _posed(at, step), mode, ang, weight)[0]
+        minus = _kernel_residuals(pts, ev, own, _posed(at, -step), mode, ang, weight)[0]
+        numeric[:, j] = (plus - minus) / (2 * h)
+    analytic = analytic[:, :n]
+    # row by row: the violation is piecewise (nearest point, hull facet, the tolerance's max(., 0)),
+    # and central differences straddle a kink on a vertex now and then, so a few rows may differ (a
+    # wrong formula differs on every row it touches); to 1 % of the entry or 1e-3 of the column
+    floor = 1e-3 * np.abs(numeric).max(axis=0) + 1e-9
+    bad = np.any(np.abs(analytic - numeric) > floor + 0.01 * np.abs(numeric), axis=1)
+    assert bad.mean() < 0.02, (bad.sum(), len(bad))
+    scale = np.maximum(np.linalg.norm(numeric, axis=0), 1e-9)
+    assert np.all(np.linalg.norm(analytic - numeric, axis=0) / scale < 0.02)
 
 
 def test_one_view_of_a_lying_cylinder_is_held_above_the_table():

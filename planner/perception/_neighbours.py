@@ -54,9 +54,10 @@ def _cell_of(x0, x1, x2, lo, h, dims):
 @njit(cache=True, nogil=True)
 def _nearest(p, grid, x0, x1, x2, best_d, best_i):
     """The len(best_d) nearest points of p to (x0, x1, x2) by a search of the ``_point_grid`` grid's
-    cells in shells around the point's cell, until nothing outside is nearer than the last of them:
-    squared distances ascending into best_d, their indices into best_i (ties: the lower index first;
-    inf and -1 where p has fewer points)."""
+    cells in shells around the point's cell (the nearest cell of the grid for a point outside it),
+    until nothing in the cells not searched is nearer than the last of them: squared distances
+    ascending into best_d, their indices into best_i (ties: the lower index first; inf and -1 where p
+    has fewer points)."""
     lo, h, dims, start, order = grid
     k = len(best_d) - 1
     best_d[:] = np.inf
@@ -66,11 +67,18 @@ def _nearest(p, grid, x0, x1, x2, best_d, best_i):
     c1 = (c // dims[2]) % dims[1]
     c0 = c // (dims[1] * dims[2])
     for r in range(max(dims[0], dims[1], dims[2]) + 1):
-        for i0 in range(max(c0 - r, 0), min(c0 + r, dims[0] - 1) + 1):
-            for i1 in range(max(c1 - r, 0), min(c1 + r, dims[1] - 1) + 1):
-                for i2 in range(max(c2 - r, 0), min(c2 + r, dims[2] - 1) + 1):
-                    if max(abs(i0 - c0), abs(i1 - c1), abs(i2 - c2)) != r:
-                        continue  # an inner cell, searched already
+        lo0, hi0 = max(c0 - r, 0), min(c0 + r, dims[0] - 1)
+        lo1, hi1 = max(c1 - r, 0), min(c1 + r, dims[1] - 1)
+        lo2, hi2 = max(c2 - r, 0), min(c2 + r, dims[2] - 1)
+        for i0 in range(lo0, hi0 + 1):
+            edge0 = abs(i0 - c0) == r
+            for i1 in range(lo1, hi1 + 1):
+                edge = edge0 or abs(i1 - c1) == r
+                # the shell only: every cell of this row on an outer face, else its two ends
+                step = 1 if edge else 2 * r
+                for i2 in range(c2 - r if not edge else lo2, (c2 + r if not edge else hi2) + 1, max(step, 1)):
+                    if i2 < lo2 or i2 > hi2:
+                        continue
                     cell = (i0 * dims[1] + i1) * dims[2] + i2
                     for t in range(start[cell], start[cell + 1]):
                         j = order[t]
@@ -84,16 +92,22 @@ def _nearest(p, grid, x0, x1, x2, best_d, best_i):
                                 m -= 1
                             best_d[m] = d
                             best_i[m] = j
-        # every point outside the searched cube is farther than its faces
-        gap = min(
-            x0 - (lo[0] + (c0 - r) * h),
-            lo[0] + (c0 + r + 1) * h - x0,
-            x1 - (lo[1] + (c1 - r) * h),
-            lo[1] + (c1 + r + 1) * h - x1,
-            x2 - (lo[2] + (c2 - r) * h),
-            lo[2] + (c2 + r + 1) * h - x2,
-        )
-        if gap > 0.0 and best_d[k] < gap * gap:
+        # a point in a cell not searched lies beyond one of the searched block's faces that has grid
+        # cells behind it; the nearest such face bounds its distance (none left: all searched)
+        gap = np.inf
+        if c0 - r > 0:
+            gap = min(gap, max(x0 - (lo[0] + (c0 - r) * h), 0.0))
+        if c0 + r < dims[0] - 1:
+            gap = min(gap, max(lo[0] + (c0 + r + 1) * h - x0, 0.0))
+        if c1 - r > 0:
+            gap = min(gap, max(x1 - (lo[1] + (c1 - r) * h), 0.0))
+        if c1 + r < dims[1] - 1:
+            gap = min(gap, max(lo[1] + (c1 + r + 1) * h - x1, 0.0))
+        if c2 - r > 0:
+            gap = min(gap, max(x2 - (lo[2] + (c2 - r) * h), 0.0))
+        if c2 + r < dims[2] - 1:
+            gap = min(gap, max(lo[2] + (c2 + r + 1) * h - x2, 0.0))
+        if best_d[k] < gap * gap or gap == np.inf:
             return
 
 

@@ -30,15 +30,15 @@ else none: the ray passed beside the object).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, cKDTree
 
-from planner.perception._deformed import _residual as _deformed_residual
-from planner.perception._deformed import _State
-from planner.perception.superquadric import Superquadric
+from planner.perception._neighbours import _point_grid
+from planner.perception._refit_kernels import BEND, PLAIN, TAPER, refit_lm
+from planner.perception.superquadric import Superquadric, _grid_faces
 
 __all__ = ["Evidence", "hold_to_evidence", "TOLERANCE"]
 
@@ -117,6 +117,21 @@ def _view(points: np.ndarray, origin: np.ndarray) -> _View:
     return _View(origin, axes, corner, cell, np.where(np.isfinite(near), near, far))
 
 
+def _views_record(views: list[_View]) -> tuple:
+    """The views stacked for ``_refit_kernels`` (:meth:`Evidence.record`)."""
+    shapes = np.array([v.ranges.shape for v in views], dtype=np.int64).reshape(-1, 2)
+    sizes = shapes.prod(axis=1)
+    return (
+        np.array([v.origin for v in views], dtype=float).reshape(-1, 3),
+        np.array([v.axes for v in views], dtype=float).reshape(-1, 3, 3),
+        np.array([v.corner for v in views], dtype=float).reshape(-1, 2),
+        np.array([v.cell for v in views], dtype=float),
+        shapes,
+        np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64),
+        np.concatenate([v.ranges.ravel() for v in views] + [np.empty(0)]),
+    )
+
+
 class Evidence:
     """What the cloud says about where surface may be (module docstring).
 
@@ -150,12 +165,29 @@ class Evidence:
                 own = self.points[inverse.ravel() == k]
                 if len(own) >= 30:
                     self.views.append(_view(own, keys[k]))
+        self._hull_record = np.empty((4, 0))
         if not self.views:
             try:
                 self.hull_eq = ConvexHull(self.points).equations
-                self._hull_t = np.ascontiguousarray(self.hull_eq.T)
+                self._hull_t = self._hull_record = np.ascontiguousarray(self.hull_eq.T)
             except Exception:  # flat or degenerate cloud: no hull test
                 self.hull_eq = None
+        self._views_record = _views_record(self.views)
+        self._cloud = None
+        self._shares: dict = {}  # id -> (the superquadric, kept alive with its id; its shares)
+
+    def record(self, own: np.ndarray | None = None) -> tuple:
+        """The evidence as ``_refit_kernels`` reads it: (views: origins, axes, corners, cells, image
+        shapes, offsets into the flat ranges, ranges; the cloud: points and their grid; the hull's
+        (4, F) equations, (4, 0) without; the table's height; the tolerance). ``own``: one part's
+        points, which then stand for the cloud (as in :meth:`violation`)."""
+        if own is not None:
+            cloud = (own, _point_grid(own, 2.0))
+        else:
+            if self._cloud is None:
+                self._cloud = (self.points, _point_grid(self.points, 2.0))
+            cloud = self._cloud
+        return self._views_record, cloud, self._hull_record, self.support_z, self.tolerance
 
     def violation(self, s: np.ndarray, own: cKDTree | None = None) -> np.ndarray:
         """(N,) metres: how far surface at each point ``s`` (N, 3) is from being allowed (0: allowed).
@@ -224,7 +256,14 @@ class Evidence:
         return self.shares(sq, n_eta, n_omega)[0]
 
     def shares(self, sq, n_eta: int = 12, n_omega: int = 24) -> tuple[float, float]:
-        """Shares of the surface of ``sq`` (by area) contradicted and (full scans) unsupported."""
+        """Shares of the surface of ``sq`` (by area) contradicted and (full scans) unsupported
+        (remembered for the superquadrics asked about before: a refit asks about each several times)."""
+        key = (id(sq), n_eta, n_omega)
+        if key not in self._shares:
+            self._shares[key] = sq, self._measure(sq, n_eta, n_omega)
+        return self._shares[key][1]
+
+    def _measure(self, sq, n_eta: int, n_omega: int) -> tuple[float, float]:
         s, area = _surface(sq, n_eta, n_omega)
         hard, soft = self._violations(s)
         total = max(float(area.sum()), 1e-18)
@@ -291,10 +330,10 @@ _SIZE_WEIGHT = 8.0
 _MIN_GAIN = 0.75
 #: Mesh of the refit's surface term (rows in latitude, longitude).
 _MESH = (12, 24)
-#: Most evaluations of one refit (a plain or tapered superquadric's Jacobian is analytic).
+#: Most evaluations of one refit (each with its analytic Jacobian).
 _MAX_EVALUATIONS = 40
-#: The same for a bent one: its Jacobian is by finite differences, 15 evaluations a step.
-_MAX_BENT_EVALUATIONS = 15
+#: A refit stops when a step takes less than this share off its cost.
+_TOLERANCE = 1e-4
 #: Shape exponents the refit may use: no pinched (> 1) shapes where the data contradicted a fit.
 _SHAPE_BOUNDS = (0.1, 1.0)
 
@@ -308,7 +347,8 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     by cost kept: from ``sq``; from the table-aligned box of the points (with views, or when the
     first does not hold); with the taper freed, where neither holds (a pyramid, a flaring bowl).
 
-    The refit's residuals (``scipy.optimize.least_squares``, soft-L1 at 3 mm): each of up to
+    The refit's residuals (a compiled Levenberg-Marquardt under the soft-L1 loss at 3 mm,
+    ``_refit_kernels``): each of up to
     :data:`_DATA_POINTS` part points' radial distance to the surface; each vertex of a 12 x 24 mesh
     of the surface, its :meth:`Evidence.violation` weighted by the square root of its share of the
     area (the term grows with the contradicted area, not with the mesh) and by
@@ -318,7 +358,7 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     contradict it less (with views) or when it holds or takes a quarter off the worse of the two
     shares (a full scan: not a reshuffle of a fit no superquadric could make hold).
     """
-    if evidence.holds(sq) and not evidence.views:
+    if not evidence.views and evidence.holds(sq):
         return sq
     before = evidence._badness(sq)
     pts = part_points
@@ -327,10 +367,10 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     # the size term only where sides went unseen: over a full scan it shrank sparse but seen regions
     # (an in-hand mug's body 18 mm shorter, its open rim's lid the less unsupported)
     size_weight = _SIZE_WEIGHT if evidence.views else 0.0
-    own = None if evidence.views else cKDTree(part_points)
+    own = None if evidence.views else np.ascontiguousarray(part_points, dtype=float)
 
     def refit(base, taper: bool):
-        return _Refit(base, taper, pts, evidence, own, size_weight).run()
+        return _refit(base, taper, pts, evidence, own, size_weight)
 
     best, best_cost = refit(sq, taper=False)
     # from the tight, table-aligned box too: when the fit's own refit does not hold, and with views,
@@ -352,180 +392,52 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     return best if after <= max(1.0, _MIN_GAIN * before) else sq
 
 
-class _Refit:
-    """One refit of :func:`hold_to_evidence` from ``base``: ``taper`` frees the taper (always free on a
-    tapered base); a bent base's bend is refitted too. Parameters x: log semi-axes (3), shape (2), a
-    rotation vector applied before the base's rotation (3), centre (3), then the taper (2) and the
-    bend (2) where free."""
+def _refit(base, taper: bool, pts, evidence: Evidence, own, size_weight: float):
+    """One refit of :func:`hold_to_evidence` from ``base`` (``_refit_kernels.refit_lm``): ``taper``
+    frees the taper (always free on a tapered base); a bent base's bend is refitted too. Returns the
+    refitted superquadric and its cost without the size term; a base both tapered and bent (no fit
+    makes one) is returned as it is, at an infinite cost."""
+    inputs = _refit_inputs(base, taper)
+    if inputs is None:
+        return base, np.inf
+    mode, ang, weight, state = inputs
+    run = (size_weight, _DATA_SCALE, *_SHAPE_BOUNDS, _MAX_EVALUATIONS, _TOLERANCE)
+    pts = np.ascontiguousarray(pts, dtype=float)
+    cost = refit_lm(pts, ang, weight, evidence.record(own), state, mode, run)
+    scale, shape, rotation, centre, deform = state
+    sq = Superquadric(
+        scale=scale,
+        shape=shape,
+        rotation=rotation,
+        translation=centre,
+        taper=deform if mode == TAPER else base.taper,
+        bend=deform if mode == BEND else base.bend,
+    )
+    return sq, float(cost)
 
-    def __init__(self, base, taper: bool, pts, evidence: Evidence, own, size_weight: float) -> None:
-        self.base, self.pts, self.evidence, self.own, self.size_weight = base, pts, evidence, own, size_weight
-        self.bent = abs(float(base.bend[0])) >= 1e-9
-        self.taper = taper or bool(np.any(np.asarray(base.taper) != 0))
-        # analytic Jacobians for a plain, a tapered or a bent superquadric; one both tapered and bent
-        # (no fit makes one) by finite differences
-        self.analytic = not (self.taper and self.bent)
-        # the surface at the base's mesh parameters, each vertex weighted by its share of the base's
-        # area: a smooth function of x (the mesh's own arc-length angles are not, and cost 4x)
-        self.eta, self.omega = _angles(base, *_MESH)
-        weight = np.sqrt(_surface(base, *_MESH)[1])
-        self.weight = weight / np.sqrt(np.mean(weight**2))
-        self.log_cos_eta = np.log(np.maximum(np.abs(np.cos(self.eta)), 1e-12))
-        self.log_sin_eta = np.log(np.maximum(np.abs(np.sin(self.eta)), 1e-12))
-        self.log_cos_omega = np.log(np.maximum(np.abs(np.cos(self.omega)), 1e-12))
-        self.log_sin_omega = np.log(np.maximum(np.abs(np.sin(self.omega)), 1e-12))
 
-    def build(self, x):
-        """The superquadric of parameters x (unchecked: the bounds keep it valid)."""
-        from scipy.spatial.transform import Rotation
-
-        base = self.base
-        i = 13 if self.taper else 11
-        return Superquadric._unchecked(
-            np.exp(x[0:3]),
-            x[3:5],
-            Rotation.from_rotvec(x[5:8]).as_matrix() @ base.rotation,
-            x[8:11],
-            x[11:13] if self.taper else base.taper,
-            x[i : i + 2] if self.bent else base.bend,
-        )
-
-    def residuals(self, x):
-        # a trial step far off (a semi-axis e^40) overflows to inf: least_squares then shrinks its trust
-        # region and tries again, which is all an overflow needs (not a warning to the user)
-        with np.errstate(over="ignore", invalid="ignore"):
-            return self._residuals(x)
-
-    def _residuals(self, x):
-        s = self.build(x)
-        v = self.evidence.violation(s.surface_points(self.eta, self.omega), self.own)
-        v = v * self.weight * _VIOLATION_WEIGHT
-        return np.concatenate([s.radial_distance(self.pts), v, [self.size_weight * float(np.sum(s.scale))]])
-
-    def jacobian(self, x):
-        """Analytic, for a plain, tapered or bent superquadric (rows: the points' radial distances by
-        ``_deformed``'s Jacobian, the vertices' violations through their gradient, the size)."""
-        if self.bent:
-            return self._bent_jacobian(x)
-        s = self.build(x)
-        rot, scale = s.rotation, s.scale
-        st = _State(scale, s.shape, rot, s.translation, s.taper)
-        _, jd, _ = _deformed_residual(self.pts, st, "taper")
-        jd[:, 0:3] *= scale  # log scale
-        jd[:, 5:8] = jd[:, 5:8] @ rot.T  # the local rotation vector -> the global one of x
-        kx, ky = s.taper
-        c = s._canonical_surface(self.eta, self.omega)
-        sz = c[:, 2] / scale[2]  # spow(sin eta, e1): the taper's factor, free of a3
-        fx, fy = 1.0 + kx * sz, 1.0 + ky * sz
-        ct = np.column_stack([c[:, 0] * fx, c[:, 1] * fy, c[:, 2]])  # tapered
-        y = ct @ rot.T
-        _, g = self.evidence.violation_gradient(y + s.translation, self.own)
-        g *= (self.weight * _VIOLATION_WEIGHT)[:, None]
-        gr = g @ rot  # the gradient in the superquadric's axes
-        jv = np.empty((len(self.eta), 13))
-        jv[:, 0:3] = gr * ct  # d / d log a: each axis scales its own coordinate (a3's: z only)
-        jv[:, 3] = (
-            gr[:, 0] * (ct[:, 0] * self.log_cos_eta + c[:, 0] * kx * sz * self.log_sin_eta)
-            + gr[:, 1] * (ct[:, 1] * self.log_cos_eta + c[:, 1] * ky * sz * self.log_sin_eta)
-            + gr[:, 2] * ct[:, 2] * self.log_sin_eta
-        )
-        jv[:, 4] = gr[:, 0] * ct[:, 0] * self.log_cos_omega + gr[:, 1] * ct[:, 1] * self.log_sin_omega
-        jv[:, 5:8] = np.cross(y, g)
-        jv[:, 8:11] = g
-        jv[:, 11] = gr[:, 0] * c[:, 0] * sz
-        jv[:, 12] = gr[:, 1] * c[:, 1] * sz
-        js = np.zeros((1, 13))
-        js[0, 0:3] = self.size_weight * scale
-        n = len(x)
-        return np.vstack([jd[:, :n], jv[:, :n], js[:, :n]])
-
-    def _bent_jacobian(self, x):
-        """:meth:`jacobian` of a bent superquadric (no taper). The surface: canonical points c, in the
-        bending plane's axes l = (r, s, z), bent to r_b = r cos t + (1 - cos t) / k, z_b = sin t / k
-        - r sin t with t = k z, then posed; the violations' gradient is carried back through it."""
-        s = self.build(x)
-        rot, scale = s.rotation, s.scale
-        k, _ = s.bend
-        _, jd, _ = _deformed_residual(self.pts, _State(scale, s.shape, rot, s.translation, s.bend), "bend")
-        jd[:, 0:3] *= scale  # log scale
-        jd[:, 5:8] = jd[:, 5:8] @ rot.T  # the local rotation vector -> the global one of x
-        c = s._canonical_surface(self.eta, self.omega)
-        basis = s._bend_basis()  # rows u, v, z
-        lc = c @ basis.T
-        r, z = lc[:, 0], lc[:, 2]
-        t = k * z
-        cos_t, sin_t = np.cos(t), np.sin(t)
-        one_kr = 1.0 - k * r
-        lb = np.column_stack([r * cos_t + 2.0 * np.sin(0.5 * t) ** 2 / k, lc[:, 1], sin_t / k - r * sin_t])
-        y = (lb @ basis) @ rot.T
-        _, g = self.evidence.violation_gradient(y + s.translation, self.own)
-        g *= (self.weight * _VIOLATION_WEIGHT)[:, None]
-        gb = (g @ rot) @ basis.T  # the gradient in the bent plane's axes (r_b, s, z_b)
-        # ... and through the bend, in the unbent ones (r, s, z), then in the canonical axes
-        gl = np.column_stack(
-            [gb[:, 0] * cos_t - gb[:, 2] * sin_t, gb[:, 1], (gb[:, 0] * sin_t + gb[:, 2] * cos_t) * one_kr]
-        )
-        gc = gl @ basis
-        jv = np.empty((len(self.eta), 13))
-        jv[:, 0:3] = gc * c  # d / d log a
-        jv[:, 3] = (gc[:, 0] * c[:, 0] + gc[:, 1] * c[:, 1]) * self.log_cos_eta + gc[:, 2] * c[
-            :, 2
-        ] * self.log_sin_eta
-        jv[:, 4] = gc[:, 0] * c[:, 0] * self.log_cos_omega + gc[:, 1] * c[:, 1] * self.log_sin_omega
-        jv[:, 5:8] = np.cross(y, g)
-        jv[:, 8:11] = g
-        # d / dk: t's share (z^2 times smooth functions of t, by series near t = 0) and r's
-        small = np.abs(t) < 1e-4
-        safe = np.where(small, 1.0, t)
-        f = np.where(small, 0.5 - t * t / 8.0, np.sin(safe) / safe - (1.0 - np.cos(safe)) / safe**2)
-        h = np.where(small, -t / 3.0, (safe * np.cos(safe) - np.sin(safe)) / safe**2)
-        jv[:, 11] = gb[:, 0] * (z * z * f - r * z * sin_t) + gb[:, 2] * (z * z * h - r * z * cos_t)
-        # d / d alpha: the bending plane turns about z (the basis and, through it, the unbent axes)
-        ca, sa = basis[0, 0], basis[0, 1]
-        d_basis = np.array([[-sa, ca, 0.0], [-ca, -sa, 0.0], [0.0, 0.0, 0.0]])
-        dl = c @ d_basis.T
-        dlb = np.column_stack(
-            [
-                cos_t * dl[:, 0] + sin_t * one_kr * dl[:, 2],
-                dl[:, 1],
-                -sin_t * dl[:, 0] + cos_t * one_kr * dl[:, 2],
-            ]
-        )
-        jv[:, 12] = np.sum(gb * dlb, axis=1) + np.sum((g @ rot) * (lb @ d_basis), axis=1)
-        js = np.zeros((1, 13))
-        js[0, 0:3] = self.size_weight * scale
-        return np.vstack([jd, jv, js])
-
-    def run(self) -> tuple[Superquadric, float]:
-        """The refitted superquadric and its cost without the size term."""
-        from scipy.optimize import least_squares
-
-        base = self.base
-        x0 = [*np.log(base.scale), *np.clip(base.shape, *_SHAPE_BOUNDS), 0.0, 0.0, 0.0, *base.translation]
-        lo = [-np.inf] * 3 + [_SHAPE_BOUNDS[0]] * 2 + [-np.inf] * 6
-        hi = [np.inf] * 3 + [_SHAPE_BOUNDS[1]] * 2 + [np.inf] * 6
-        if self.taper:
-            x0 += list(np.clip(base.taper, -0.99, 0.99))
-            lo, hi = lo + [-1.0, -1.0], hi + [1.0, 1.0]
-        if self.bent:
-            x0 += list(base.bend)
-            lo, hi = lo + [-np.inf, -np.inf], hi + [np.inf, np.inf]
-        res = least_squares(
-            self.residuals,
-            np.asarray(x0, dtype=float),
-            jac=self.jacobian if self.analytic else "2-point",
-            bounds=(lo, hi),
-            loss="soft_l1",
-            f_scale=_DATA_SCALE,
-            max_nfev=_MAX_EVALUATIONS if self.analytic else _MAX_BENT_EVALUATIONS,
-            ftol=1e-4,
-            xtol=1e-4,
-        )
-        # compared across starts without the size term: it is a prior for the unseen side, not a
-        # judge between fits (a one-view sphere's refit from the half-deep box of its points came
-        # out a third smaller, and won on size alone)
-        z = (res.fun[:-1] / _DATA_SCALE) ** 2
-        return replace(self.build(res.x)), float(_DATA_SCALE**2 * np.sum(np.sqrt(1.0 + z) - 1.0))
+def _refit_inputs(base, taper: bool):
+    """What ``refit_lm`` starts from at ``base``: (mode, the mesh's angles as the kernel reads them
+    (8, V), the vertices' weights (V,), the state: writable copies of the base's scale, shape,
+    rotation, centre and deformation); None for a base both tapered and bent. The surface term is
+    taken at the base's mesh parameters, each vertex weighted by its share of the base's area: a
+    smooth function of the parameters (the mesh's own arc-length angles are not)."""
+    bent = abs(float(base.bend[0])) >= 1e-9
+    tapered = taper or bool(np.any(np.asarray(base.taper) != 0))
+    if bent and tapered:
+        return None
+    mode = BEND if bent else TAPER if tapered else PLAIN
+    eta, omega = _angles(base, *_MESH)
+    weight = np.sqrt(_vertex_areas(base.surface_points(eta, omega), _grid_faces(*_MESH)))  # base.mesh's
+    weight *= _VIOLATION_WEIGHT / np.sqrt(np.mean(weight**2))
+    trig = np.array([np.cos(eta), np.sin(eta), np.cos(omega), np.sin(omega)])
+    ang = np.ascontiguousarray(np.vstack([trig, np.log(np.maximum(np.abs(trig), 1e-12))]))
+    deform = base.bend if bent else np.clip(base.taper, -0.99, 0.99)
+    state = tuple(  # writable copies: the kernel updates them in place
+        np.array(a, dtype=float)
+        for a in (base.scale, np.clip(base.shape, *_SHAPE_BOUNDS), base.rotation, base.translation, deform)
+    )
+    return mode, ang, weight, state
 
 
 def _aligned_box(points: np.ndarray):
