@@ -18,7 +18,6 @@ import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
-import trimesh
 
 from benchmarks.baselines import PlanningCase, get_planner
 from benchmarks.object_sets import BenchObject
@@ -100,7 +99,7 @@ def jaw_mesh_contacts(
     h = 0.5 * spec.pad_size[2]
     zs = np.arange(centers.min() - h, centers.max() + h + step, step)
     ys = np.linspace(-0.5, 0.5, max(2, int(np.ceil(spec.pad_size[1] / step)) + 1)) * spec.pad_size[1]
-    face = (ys[:, None, None] * rot[:, 1] + zs[None, :, None] * rot[:, 2]).reshape(-1, 3)
+    face_y = np.broadcast_to(ys[:, None], (len(ys), len(zs))).reshape(-1)
     ray_z = np.broadcast_to(zs[None, :], (len(ys), len(zs))).reshape(-1)
     out = np.full((2, 3), np.nan)
     # Only triangles that reach into the box the rays sweep (the grasp frame's |x| <= half, the pads'
@@ -113,23 +112,47 @@ def jaw_mesh_contacts(
     near = np.flatnonzero(np.all((hi >= box_lo) & (lo <= box_hi), axis=1))
     if len(near) == 0:
         return out
-    swept = trimesh.Trimesh(mesh.vertices, mesh.faces[near], process=False)
     for k, side in enumerate((-1.0, 1.0)):
-        origins = pose[:3] + side * half * rot[:, 0] + face
-        dirs = np.broadcast_to(-side * rot[:, 0], origins.shape)
-        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):  # rays parallel to a slab
-            hits, ray, _ = swept.ray.intersects_location(origins, dirs, multiple_hits=False)
-        if not len(ray):
-            continue
-        travel = np.linalg.norm(hits - origins[ray], axis=1)
-        hz = ray_z[ray]
+        # each ray's first hit, cast from the open pad at x = side * half along -side * x
+        hit_x = _first_hits(local[near], ys, zs, side * half, -side)
+        travel = side * (side * half - hit_x)  # inf where a ray meets nothing ahead of it
         for wi, c in zip(widths, centers, strict=True):
-            on_pad = (np.abs(hz - c) <= h) & (travel <= half - 0.5 * wi)
+            on_pad = (np.abs(ray_z - c) <= h) & (travel <= half - 0.5 * wi)
             if on_pad.any():
                 idx = np.flatnonzero(on_pad)
-                out[k] = hits[idx[np.argmin(travel[idx])]]
+                best = idx[np.argmin(travel[idx])]
+                out[k] = pose[:3] + rot @ np.array([hit_x[best], face_y[best], ray_z[best]])
                 break
     return out
+
+
+def _first_hits(tri: np.ndarray, ys: np.ndarray, zs: np.ndarray, x0: float, direction: float) -> np.ndarray:
+    """x (len(ys) * len(zs),) where each ray of the raster (y, z) from ys x zs, cast from x = ``x0``
+    along ``direction`` (+1 or -1) * x, first meets one of the triangles ``tri`` (T, 3, 3) (+-inf:
+    none ahead). All rays are parallel, so each triangle is a 2-D triangle in (y, z) with x
+    interpolated over it: the rays of each y column test the triangles that span it."""
+    ty, tz, tx = tri[:, :, 1], tri[:, :, 2], tri[:, :, 0]
+    # barycentric coordinates in (y, z); triangles seen edge-on (no area in (y, z)) meet no ray
+    d = (ty[:, 1] - ty[:, 0]) * (tz[:, 2] - tz[:, 0]) - (ty[:, 2] - ty[:, 0]) * (tz[:, 1] - tz[:, 0])
+    keep = np.abs(d) > 1e-18
+    ty, tz, tx, d = ty[keep], tz[keep], tx[keep], d[keep]
+    y_lo, y_hi = ty.min(axis=1), ty.max(axis=1)
+    miss = direction * np.inf
+    out = np.full((len(ys), len(zs)), miss)
+    for i, y in enumerate(ys):
+        t = np.flatnonzero((y_lo <= y) & (y <= y_hi))
+        if len(t) == 0:
+            continue
+        dy, dz = y - ty[t, 0, None], zs[None, :] - tz[t, 0, None]  # (T, Z)
+        l1 = (dy * (tz[t, 2] - tz[t, 0])[:, None] - (ty[t, 2] - ty[t, 0])[:, None] * dz) / d[t, None]
+        l2 = ((ty[t, 1] - ty[t, 0])[:, None] * dz - dy * (tz[t, 1] - tz[t, 0])[:, None]) / d[t, None]
+        eps = 1e-12
+        inside = (l1 >= -eps) & (l2 >= -eps) & (l1 + l2 <= 1.0 + eps)
+        x = tx[t, 0, None] + l1 * (tx[t, 1] - tx[t, 0])[:, None] + l2 * (tx[t, 2] - tx[t, 0])[:, None]
+        ahead = inside & (direction * (x - x0) >= 0.0)
+        x = np.where(ahead, x, miss)
+        out[i] = x.min(axis=0) if direction > 0 else x.max(axis=0)
+    return out.reshape(-1)
 
 
 def _task_part(obj: BenchObject, ctx: RunContext, task: str, pose: np.ndarray) -> tuple[bool | None, list]:

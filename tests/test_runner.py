@@ -32,3 +32,30 @@ def test_the_jaws_meet_the_faces_of_a_block_between_them():
 def test_jaws_that_close_on_nothing_meet_nothing():
     block = trimesh.creation.box([0.04, 0.03, 0.06])
     assert np.isnan(jaw_mesh_contacts(block, _pose(0.0, 0.3, 0.02), SPEC)).all()
+
+
+def test_the_raster_first_hits_are_trimeshs_ray_casts():
+    """The jaws' parallel rays, cast in (y, z) over the triangles, meet what trimesh's ray caster meets
+    first, on a mug's mesh from several sides (a ray through an edge shared by two triangles: either)."""
+    from benchmarks.runner import _first_hits
+    from sim.objects import make_object
+
+    mesh = make_object("mug", 0).mesh
+    rng = np.random.default_rng(3)
+    ys, zs = np.linspace(-0.03, 0.03, 13), np.linspace(-0.05, 0.05, 21)
+    met = 0
+    for _ in range(6):
+        rot = trimesh.transformations.random_rotation_matrix(rng.random(3))[:3, :3]
+        local = mesh.triangles @ rot  # the mesh in a frame whose x the rays travel along
+        for x0, direction in ((-0.12, 1.0), (0.12, -1.0)):
+            got = _first_hits(local, ys, zs, x0, direction)
+            yy, zz = np.meshgrid(ys, zs, indexing="ij")
+            origins = np.column_stack([np.full(yy.size, x0), yy.ravel(), zz.ravel()])
+            dirs = np.tile([direction, 0.0, 0.0], (len(origins), 1))
+            turned = trimesh.Trimesh(mesh.vertices @ rot, mesh.faces, process=False)
+            hits, ray, _ = turned.ray.intersects_location(origins, dirs, multiple_hits=False)
+            want = np.full(len(origins), direction * np.inf)
+            want[ray] = hits[:, 0]
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+            met += len(ray)
+    assert met > 500  # the rays met the mug, from every side tried
