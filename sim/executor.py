@@ -103,8 +103,10 @@ class TrialSettings:
         disturb_ramp_max: end of the force ramp, in weights; disturb_ramp_s: its duration, s.
         control_steps: physics steps per control update.
         pose_noise_m, pose_noise_deg, friction_jitter: seed-driven perturbations (see module doc).
-        max_speed: a norm of the joint velocity vector (m/s and rad/s) above this marks the simulation
-            unstable.
+        max_speed: a speed above this marks the simulation unstable: the norm of the hand's joint
+            velocities (m/s and rad/s), or the fastest point of the object (its linear speed plus its
+            angular speed times its reach from its origin, m/s: a light ring spinning at 45 rad/s out
+            of the pads moves at 1 m/s, and is not a simulation gone wrong).
     """
 
     backoff: float = 0.06
@@ -359,6 +361,11 @@ class _Trial:
         self._bind = scene.binding
         self._tol_m, self._tol_rad = s.hold_tol_m, np.deg2rad(s.hold_tol_deg)
         self._speed2 = s.max_speed**2
+        self._od = scene.object_dof
+        geoms = np.flatnonzero(self.m.geom_bodyid == scene.object_body)
+        self._reach = float(
+            max((np.linalg.norm(self.m.geom_pos[g]) + self.m.geom_rbound[g] for g in geoms), default=0.0)
+        )
         # Views into MjData (its buffers do not move) and a matrix that sums squared force components.
         self._mocap_pos = self.d.mocap_pos[scene.mocap]
         self._mocap_quat = self.d.mocap_quat[scene.mocap]
@@ -401,8 +408,14 @@ class _Trial:
             raise _Unstable(f"unstable simulation: MuJoCo failed ({err})") from err
         self.steps += self.k
         qvel = d.qvel
-        if not qvel @ qvel < self._speed2:  # also catches NaN
-            raise _Unstable(f"unstable simulation: joint speeds over {self.s.max_speed} (m/s, rad/s) or NaN")
+        o = qvel[self._od : self._od + 6]
+        lin, ang = o[:3] @ o[:3], o[3:] @ o[3:]
+        fastest = np.sqrt(lin) + np.sqrt(ang) * self._reach
+        if not (qvel @ qvel - lin - ang < self._speed2 and fastest < self.s.max_speed):  # also catches NaN
+            raise _Unstable(
+                f"unstable simulation: the hand's joint speeds or the object's over {self.s.max_speed} "
+                "(m/s, rad/s) or NaN"
+            )
         if d.time < self.steps * self.m.opt.timestep - 1e-9:  # MuJoCo resets the state on bad qacc
             raise _Unstable("unstable simulation: bad accelerations (MuJoCo reset the state)")
         self.qpos[n] = d.qpos

@@ -126,6 +126,21 @@ def test_unstable_simulation_is_recorded_not_raised(box_scene, tmp_path, monkeyp
     assert not r.lifted and not r.task_success
 
 
+def test_a_fast_spin_of_a_small_object_is_not_an_unstable_simulation(box_scene, tmp_path, monkeypatch):
+    """A spin of 60 rad/s (the joint velocity vector's norm over 50) moves the box's points at a few m/s:
+    a light object turning out of the pads, judged by what it does, not an instability. (The box is
+    dropped from 30 cm with the spin: on the table, friction stops a spin within a step.)"""
+    monkeypatch.chdir(tmp_path)
+
+    def spin(name, scene):
+        if name == "start":
+            scene.data.qpos[scene.object_qpos + 2] += 0.3
+            scene.data.qvel[scene.object_dof + 3 : scene.object_dof + 6] = [0.0, 0.0, 60.0]
+
+    r = run_trial(None, None, GRASP["box_top"].pose, "lift", 0, scene=box_scene, on_phase=spin)
+    assert r.error is None
+
+
 def test_bad_inputs_are_refused(box_scene):
     with pytest.raises(InputError, match="accepted"):
         run_trial(None, None, GRASP["box_top"].pose, "throw", scene=box_scene)
