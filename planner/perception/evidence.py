@@ -174,7 +174,9 @@ class Evidence:
                 self.hull_eq = None
         self._views_record = _views_record(self.views)
         self._cloud = None
-        self._shares: dict = {}  # id -> (the superquadric, kept alive with its id; its shares)
+        # id -> (the superquadric, kept alive with its id; its shares, its mesh)
+        self._shares: dict = {}
+        self._meshes: dict = {}
 
     def record(self, own: np.ndarray | None = None) -> tuple:
         """The evidence as ``_refit_kernels`` reads it: (views: origins, axes, corners, cells, image
@@ -263,8 +265,15 @@ class Evidence:
             self._shares[key] = sq, self._measure(sq, n_eta, n_omega)
         return self._shares[key][1]
 
+    def mesh(self, sq, n_eta: int = 12, n_omega: int = 24) -> tuple[np.ndarray, ...]:
+        """:func:`_mesh` of ``sq``, remembered like :meth:`shares` (a refit's base was measured)."""
+        key = (id(sq), n_eta, n_omega)
+        if key not in self._meshes:
+            self._meshes[key] = sq, _mesh(sq, n_eta, n_omega)
+        return self._meshes[key][1]
+
     def _measure(self, sq, n_eta: int, n_omega: int) -> tuple[float, float]:
-        s, area = _surface(sq, n_eta, n_omega)
+        _, _, s, area = self.mesh(sq, n_eta, n_omega)
         hard, soft = self._violations(s)
         total = max(float(area.sum()), 1e-18)
         return float(np.sum(area * (hard > 0.0)) / total), float(np.sum(area * (soft > 0.0)) / total)
@@ -280,10 +289,12 @@ class Evidence:
         return max(hard / MAX_CONTRADICTED, soft / MAX_UNSUPPORTED)
 
 
-def _surface(sq, n_eta: int, n_omega: int):
-    """Vertices (V, 3) of the arc-length mesh of ``sq`` and each one's share of the area (V,)."""
-    verts, faces = sq.mesh(n_eta, n_omega)
-    return verts, _vertex_areas(verts, faces)
+def _mesh(sq, n_eta: int, n_omega: int) -> tuple[np.ndarray, ...]:
+    """The arc-length mesh of ``sq`` (``sq.mesh(n_eta, n_omega)``): its vertices' parameters eta and
+    omega (V,), the vertices (V, 3) and each one's share of the area (V,)."""
+    eta, omega = _angles(sq, n_eta, n_omega)
+    verts = sq.surface_points(eta, omega)
+    return eta, omega, verts, _vertex_areas(verts, _grid_faces(n_eta, n_omega))
 
 
 def _angles(sq, n_eta: int, n_omega: int):
@@ -299,10 +310,7 @@ def _angles(sq, n_eta: int, n_omega: int):
 def _vertex_areas(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     tri = verts[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    per_vertex = np.zeros(len(verts))
-    for k in range(3):
-        np.add.at(per_vertex, faces[:, k], area / 3.0)
-    return per_vertex
+    return np.bincount(faces.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(verts))
 
 
 #: Weight of the refit's surface term against its point term. What a camera saw through, the table
@@ -397,7 +405,7 @@ def _refit(base, taper: bool, pts, evidence: Evidence, own, size_weight: float):
     frees the taper (always free on a tapered base); a bent base's bend is refitted too. Returns the
     refitted superquadric and its cost without the size term; a base both tapered and bent (no fit
     makes one) is returned as it is, at an infinite cost."""
-    inputs = _refit_inputs(base, taper)
+    inputs = _refit_inputs(base, taper, evidence.mesh(base, *_MESH))
     if inputs is None:
         return base, np.inf
     mode, ang, weight, state = inputs
@@ -416,19 +424,20 @@ def _refit(base, taper: bool, pts, evidence: Evidence, own, size_weight: float):
     return sq, float(cost)
 
 
-def _refit_inputs(base, taper: bool):
+def _refit_inputs(base, taper: bool, mesh=None):
     """What ``refit_lm`` starts from at ``base``: (mode, the mesh's angles as the kernel reads them
     (8, V), the vertices' weights (V,), the state: writable copies of the base's scale, shape,
     rotation, centre and deformation); None for a base both tapered and bent. The surface term is
     taken at the base's mesh parameters, each vertex weighted by its share of the base's area: a
-    smooth function of the parameters (the mesh's own arc-length angles are not)."""
+    smooth function of the parameters (the mesh's own arc-length angles are not). ``mesh``: the
+    base's :func:`_mesh` on :data:`_MESH`, when known."""
     bent = abs(float(base.bend[0])) >= 1e-9
     tapered = taper or bool(np.any(np.asarray(base.taper) != 0))
     if bent and tapered:
         return None
     mode = BEND if bent else TAPER if tapered else PLAIN
-    eta, omega = _angles(base, *_MESH)
-    weight = np.sqrt(_vertex_areas(base.surface_points(eta, omega), _grid_faces(*_MESH)))  # base.mesh's
+    eta, omega, _, area = _mesh(base, *_MESH) if mesh is None else mesh
+    weight = np.sqrt(area)
     weight *= _VIOLATION_WEIGHT / np.sqrt(np.mean(weight**2))
     trig = np.array([np.cos(eta), np.sin(eta), np.cos(omega), np.sin(omega)])
     ang = np.ascontiguousarray(np.vstack([trig, np.log(np.maximum(np.abs(trig), 1e-12))]))
