@@ -346,7 +346,7 @@ def best_collision_free(
     opts: SynthesisOptions,
     keep: int,
     *,
-    chunk: int = 512,
+    chunk: int = 128,
 ) -> tuple[np.ndarray, int]:
     """The first ``keep`` collision-free candidates in ``order``, at most one per (pair, approach):
     the pad slides of one (pair, approach) tried in their order of preference.

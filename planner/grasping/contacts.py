@@ -19,8 +19,8 @@ from planner.errors import InputError
 
 __all__ = ["ContactPairs", "antipodal_pairs", "cloud_pairs", "first_exit", "jaw_contacts", "point_normals"]
 
-#: Bisection steps after bracketing: the grid step / 2^20 (~2 nm at 2 mm).
-_BISECT = 20
+#: Bisection steps after bracketing: the grid step / 2^16 (~40 nm at 2.4 mm).
+_BISECT = 16
 #: The search starts this far inside (m): a surface point's own crossing at t = 0 is not its partner.
 _T_START = 2e-4
 
@@ -192,9 +192,17 @@ def jaw_contacts(sq, centers, axes, max_width: float, *, steps: int = 40) -> tup
     idx = np.flatnonzero(hit)
     first = np.argmax(inside[idx], axis=1)
     last = steps - 1 - np.argmax(inside[idx, ::-1], axis=1)
-    ones = np.ones(len(idx), dtype=bool)
-    t_p = _bisect(sq, c[idx], u[idx], t[first - 1], t[first], ~ones)
-    t_q = _bisect(sq, c[idx], u[idx], t[last], t[last + 1], ones)
+    # both jaws' crossings in one bisection (each ray's own: the same as two)
+    n = len(idx)
+    both = _bisect(
+        sq,
+        np.concatenate([c[idx], c[idx]]),
+        np.concatenate([u[idx], u[idx]]),
+        np.concatenate([t[first - 1], t[last]]),
+        np.concatenate([t[first], t[last + 1]]),
+        np.arange(2 * n) >= n,  # the -axis jaw's bracket starts outside, the +axis jaw's inside
+    )
+    t_p, t_q = both[:n], both[n:]
     p = c[idx] + t_p[:, None] * u[idx]
     q = c[idx] + t_q[:, None] * u[idx]
     return ContactPairs(p, q, sq.normals(p), sq.normals(q)), hit
