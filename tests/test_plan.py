@@ -177,3 +177,23 @@ def test_a_ring_lying_flat_is_pinched_across_its_tube_from_its_points():
     notes = [a.note for a in p.attempts if a.note]
     assert any(g.surface == "points" for g in p.grasps) == bool(notes)
     assert p.to_dict()["grasps"][0]["surface"] == p.grasps[0].surface
+
+
+def test_a_one_type_request_gets_that_type_or_says_none_fits(mug_plan):
+    """Grasp-type probabilities with one type at 1 and the others at 0 (the environment's request):
+    every grasp is of that type; where no candidate is, the attempt says so."""
+    from planner.grasping.plan import synthesize
+
+    model = mug_plan.model
+    found = 0
+    for part in range(len(model.parts)):
+        for t, name in enumerate(GRASP_TYPES):
+            only = np.zeros(len(GRASP_TYPES))
+            only[t] = 1.0
+            grasps, attempt = synthesize(model, part, SPEC, only, np.random.default_rng(0), top_k=3)
+            assert all(g.grasp_type == name for g in grasps)
+            if grasps:
+                found += 1
+            else:
+                assert attempt.reason
+    assert found >= 2  # the body's top and side grasps at least

@@ -316,19 +316,23 @@ def _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, supp
     mass = rank.density * float(sum(p.superquadric.volume() for p in model.parts))
     hold_pair = gravity_hold(pairs.p, pairs.q, frame, mass, rank)
     proxy = weight * eps_pair[cand.pair] * hold_pair[cand.pair]
-    # best-first: pad slides of one (pair, approach) are consecutive; the first collision-free wins
+    # best-first: pad slides of one (pair, approach) are consecutive; the first collision-free wins.
+    # Candidates of no type the probabilities allow (weight 0: the environment's one-type request)
+    # are not tested: they could only come last, at score 0.
     order = np.lexsort((np.abs(cand.slide), -proxy, ~preferred))
+    order = order[weight[order] > 0.0]
     points = voxel_thin(model.points, options.voxel, rng)
     sel, n_free = best_collision_free(cand, order, spec, points, options, rank.keep)
     if preferred[sel].any():
         sel = sel[preferred[sel]]
     attempt_counts = (part_index, len(pairs), len(cand), n_free)
     if len(sel) == 0:
-        why = (
-            "every candidate grasp would put the hand through the table"
-            if len(cand) == 0
-            else "every candidate grasp collides with the object"
-        )
+        if len(cand) == 0:
+            why = "every candidate grasp would put the hand through the table"
+        elif len(order) == 0:
+            why = "no candidate grasp is of a type the grasp-type probabilities allow"
+        else:
+            why = "every candidate grasp collides with the object"
         return [], PartAttempt(*attempt_counts, why)
     kept = cand.select(sel)
     if surface == "superquadric":
