@@ -292,10 +292,10 @@ def refit_lm(pts, ang, weight, evidence, state, mode, run):
             for i in range(2):
                 t_deform[i] = min(max(deform[i] - delta[11 + i], -1.0), 1.0)
         elif mode == BEND:  # k >= 0, alpha in (-pi, pi]: one bend, one name
-            k, alpha = deform[0] - delta[11], deform[1] - delta[12]
-            if k < 0.0:
-                k, alpha = -k, alpha + math.pi
-            t_deform[0], t_deform[1] = k, math.atan2(math.sin(alpha), math.cos(alpha))
+            kb, alpha = deform[0] - delta[11], deform[1] - delta[12]
+            if kb < 0.0:
+                kb, alpha = -kb, alpha + math.pi
+            t_deform[0], t_deform[1] = kb, math.atan2(math.sin(alpha), math.cos(alpha))
         else:
             t_deform[:] = deform
         _rotation_one(rot, -delta[5], -delta[6], -delta[7], t_rot)
