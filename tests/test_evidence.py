@@ -211,3 +211,19 @@ def test_one_view_of_a_lying_cylinder_is_held_above_the_table():
     body = model.parts[0].superquadric
     section = np.sort(body.scale)[:2]
     assert np.all(np.abs(section - radius) < 0.002), section
+
+
+def test_remembered_shares_are_only_those_of_the_same_superquadric():
+    """Shares are remembered by a superquadric's id: an entry left under the same id by another object
+    (after a pickle round trip, old ids name nothing) is not reused."""
+    import pickle
+
+    pts = _seen_cube(np.random.default_rng(2))
+    ev = Evidence(pts, np.broadcast_to(ORIGIN, pts.shape))
+    big = Superquadric([0.08, 0.08, 0.08], [0.3, 0.3], np.eye(3), [0.0, 0.0, HALF])
+    true = _true_cube()
+    fresh = Evidence(pts, np.broadcast_to(ORIGIN, pts.shape)).shares(true)
+    ev._shares[(id(true), 12, 24)] = big, ev.shares(big)  # a stale entry under true's id
+    assert ev.shares(true) == fresh != ev.shares(big)
+    again = pickle.loads(pickle.dumps(ev))
+    assert again.shares(true) == fresh

@@ -260,17 +260,11 @@ class Evidence:
     def shares(self, sq, n_eta: int = 12, n_omega: int = 24) -> tuple[float, float]:
         """Shares of the surface of ``sq`` (by area) contradicted and (full scans) unsupported
         (remembered for the superquadrics asked about before: a refit asks about each several times)."""
-        key = (id(sq), n_eta, n_omega)
-        if key not in self._shares:
-            self._shares[key] = sq, self._measure(sq, n_eta, n_omega)
-        return self._shares[key][1]
+        return _remembered(self._shares, sq, (n_eta, n_omega), lambda: self._measure(sq, n_eta, n_omega))
 
     def mesh(self, sq, n_eta: int = 12, n_omega: int = 24) -> tuple[np.ndarray, ...]:
         """:func:`_mesh` of ``sq``, remembered like :meth:`shares` (a refit's base was measured)."""
-        key = (id(sq), n_eta, n_omega)
-        if key not in self._meshes:
-            self._meshes[key] = sq, _mesh(sq, n_eta, n_omega)
-        return self._meshes[key][1]
+        return _remembered(self._meshes, sq, (n_eta, n_omega), lambda: _mesh(sq, n_eta, n_omega))
 
     def _measure(self, sq, n_eta: int, n_omega: int) -> tuple[float, float]:
         _, _, s, area = self.mesh(sq, n_eta, n_omega)
@@ -287,6 +281,17 @@ class Evidence:
     def _badness(self, sq) -> float:
         hard, soft = self.shares(sq)
         return max(hard / MAX_CONTRADICTED, soft / MAX_UNSUPPORTED)
+
+
+def _remembered(memo: dict, sq, args: tuple, compute):
+    """``compute()`` for ``sq`` and ``args``, remembered in ``memo`` by the superquadric's id, which
+    the entry keeps alive; an entry is used only for that very object (after a pickle round trip an
+    old id may name another one)."""
+    key = (id(sq), *args)
+    entry = memo.get(key)
+    if entry is None or entry[0] is not sq:
+        entry = memo[key] = sq, compute()
+    return entry[1]
 
 
 def _mesh(sq, n_eta: int, n_omega: int) -> tuple[np.ndarray, ...]:
