@@ -5,7 +5,8 @@ MAP and learned policies' task-correct rates on unseen objects with a learning c
         [--out bench_env] [--json]
 
 Speed: a random policy for ``--speed-episodes`` episodes in one env (one core), then the same number
-in a Gymnasium ``AsyncVectorEnv`` of 2 envs; episodes/s of each and the ratio. Policies: the bandit
+in a Gymnasium ``AsyncVectorEnv`` of 2 envs, each after :data:`WARMUP` untimed episodes; episodes/s of
+each and the ratio. Policies: the bandit
 (``benchmarks.policies.BanditPolicy``) learns on the built-in categories' variants 0 and 1 (the
 episodes' objects and tasks drawn by the env from the training seed) and is evaluated greedily, every
 ``--eval-every`` episodes, on the unseen variant 2 of every category x every task (fixed seeds, the
@@ -63,6 +64,12 @@ def _test_cases(env_kwargs, n: int, seed: int):
     return sorted((v, k[0], k[1]) for k, v in found.items())
 
 
+#: Episodes (and vector steps) run before the clock starts: the compiled kernels load from their
+#: caches on first use, and a kernel that only some objects need (a refit, a deformation) may first run
+#: several episodes in.
+WARMUP = 5
+
+
 def speed(episodes: int, seed: int) -> dict:
     import gymnasium
 
@@ -71,8 +78,9 @@ def speed(episodes: int, seed: int) -> dict:
 
     env = gymnasium.make(ENV_ID)
     rng = np.random.default_rng(seed)
-    obs, info = env.reset(seed=seed)  # warm-up: compiled kernels, first scene
-    env.step(int(rng.choice(np.flatnonzero(info["action_mask"]))))
+    for i in range(WARMUP):  # compiled kernels are loaded on first use, some only by a few episodes
+        obs, info = env.reset(seed=seed + 100_000 + i)  # not among the timed episodes
+        env.step(int(rng.choice(np.flatnonzero(info["action_mask"]))))
     t0 = time.perf_counter()
     for i in range(episodes):
         obs, info = env.reset(seed=seed + 1 + i)
@@ -88,8 +96,8 @@ def speed(episodes: int, seed: int) -> dict:
         vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
     )
     obs, info = vec.reset(seed=seed)
-    masks = info["action_mask"]
-    vec.step(np.array([rng.choice(np.flatnonzero(m)) for m in masks]))
+    for _ in range(WARMUP):  # each worker process loads its own kernels
+        obs, _, _, _, info = vec.step(np.array([rng.choice(np.flatnonzero(m)) for m in info["action_mask"]]))
     done, t0 = 0, time.perf_counter()
     obs, info = vec.reset(seed=seed + 1000)
     while done < episodes:
