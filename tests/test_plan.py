@@ -197,3 +197,14 @@ def test_a_one_type_request_gets_that_type_or_says_none_fits(mug_plan):
             else:
                 assert attempt.reason
     assert found >= 2  # the body's top and side grasps at least
+
+
+def test_a_sheet_lying_on_the_table_is_a_degenerate_part_with_a_reason_and_no_grasp():
+    """A 100 x 100 mm sheet of points at z = 0: its part is a flat box of the smallest semi-axis (a
+    degenerate superquadric), and the plan says why no grasp fits instead of returning one."""
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-0.05, 0.05, 2000), rng.uniform(-0.05, 0.05, 2000), np.zeros(2000)])
+    p = planner.plan(pts, "lift", DEFAULT_KB, SPEC, rng=0)
+    assert min(p.model.parts[0].superquadric.scale) <= 0.001 + 1e-9
+    assert p.grasps == () and p.grasped_part is None
+    assert "table" in p.reason
