@@ -20,7 +20,7 @@ under ``MINORITY`` of a union's points, the union is modelled by the majority's 
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import norm
+from scipy.special import ndtri  # the normal quantile (scipy.stats costs 0.75 s to import)
 
 from planner.perception.fitting import FitOptions, _fit_many, fit_superquadric_result
 from planner.perception.superquadric import Superquadric, surface_distance
@@ -44,7 +44,7 @@ MINORITY = 0.2
 QUANTILE = 0.9
 #: ... which, for a perfect fit under Gaussian noise, is this many sigmas (1.645 for the 90 % quantile);
 #: a segment's own fit is never credited with less (a fit to few points follows their noise).
-_PERFECT = float(norm.ppf(0.5 + QUANTILE / 2))
+_PERFECT = float(ndtri(0.5 + QUANTILE / 2))
 #: Points a superquadric is fitted to (random subsample).
 FIT_POINTS = 150
 #: Points of a segment its fit errors are measured on (random subsample).

@@ -8,7 +8,7 @@ outliers (-1).
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri  # chi2's quantile by its complement, without scipy.stats' import
 
 from planner.perception.convexity import _compact, _isolated
 
@@ -88,7 +88,7 @@ def segment_gmm(
     # Outliers: farther from their component than 99.9 % of its own points would be.
     diff = pts - gm.means_[assigned]
     d2 = np.einsum("ni,nij,nj->n", diff, gm.precisions_[assigned], diff)
-    assigned[d2 > chi2.ppf(0.999, 3)] = -1
+    assigned[d2 > chdtri(3, 0.001)] = -1
     labels[inl] = assigned
     labels, k = _compact(labels)
     return labels, k, {"mdl": scores}
