@@ -457,14 +457,12 @@ def _refit_inputs(base, taper: bool, mesh=None):
 def _aligned_box(points: np.ndarray):
     """A box over ``points`` with z up and the smallest-area rectangle of their footprint (a start)."""
     xy = points[:, :2] - points[:, :2].mean(axis=0)
-    best = None
-    for a in np.deg2rad(np.arange(0.0, 90.0, 5.0)):
-        r = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-        q = xy @ r
-        ext = q.max(axis=0) - q.min(axis=0)
-        if best is None or ext.prod() < best[0]:
-            best = (ext.prod(), a, q.min(axis=0), q.max(axis=0))
-    _, a, qlo, qhi = best
+    angles = np.deg2rad(np.arange(0.0, 90.0, 5.0))
+    c, s = np.cos(angles), np.sin(angles)
+    qx, qy = xy @ np.stack([c, s]), xy @ np.stack([-s, c])  # (N, angles): the footprint turned
+    lo_x, hi_x, lo_y, hi_y = qx.min(axis=0), qx.max(axis=0), qy.min(axis=0), qy.max(axis=0)
+    i = int(np.argmin((hi_x - lo_x) * (hi_y - lo_y)))  # the first of equal areas
+    a, qlo, qhi = angles[i], np.array([lo_x[i], lo_y[i]]), np.array([hi_x[i], hi_y[i]])
     r2 = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     rot = np.eye(3)
     rot[:2, :2] = r2
