@@ -227,3 +227,20 @@ def test_remembered_shares_are_only_those_of_the_same_superquadric():
     assert ev.shares(true) == fresh != ev.shares(big)
     again = pickle.loads(pickle.dumps(ev))
     assert again.shares(true) == fresh
+
+
+def test_the_sensor_origins_are_grouped_as_numpy_groups_them():
+    """``_rows``: the distinct origins in ``np.unique(axis=0)``'s order and each point's index among
+    them (one camera, several, and rows that differ in one coordinate only)."""
+    from planner.perception.evidence import _rows
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        n = int(rng.integers(1, 50))
+        a = np.round(rng.integers(0, 3, (n, 3)) * 0.5 + (rng.random((n, 3)) < 0.1) * 1e-6, 6)
+        if rng.random() < 0.2:
+            a[:] = a[0]
+        keys, inverse = np.unique(a, axis=0, return_inverse=True)
+        got_keys, got_inverse = _rows(a)
+        np.testing.assert_array_equal(got_keys, keys)
+        np.testing.assert_array_equal(got_inverse, inverse.ravel())

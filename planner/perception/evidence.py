@@ -36,7 +36,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, cKDTree
 
-from planner.perception._neighbours import _point_grid
+from planner.perception._neighbours import _point_grid, knn
 from planner.perception._refit_kernels import BEND, PLAIN, TAPER, refit_lm
 from planner.perception.superquadric import Superquadric, _grid_faces
 
@@ -103,7 +103,7 @@ def _view(points: np.ndarray, origin: np.ndarray) -> _View:
     axes = np.array([u, np.cross(w, u), w])
     c = d @ axes.T
     xy = c[:, :2] / c[:, 2:3]
-    spacing = float(np.median(cKDTree(xy).query(xy, k=2)[0][:, 1]))
+    spacing = float(np.median(knn(np.column_stack([xy, np.zeros(len(xy))]), 2)[0][:, 1]))
     extent = float(np.max(xy.max(axis=0) - xy.min(axis=0)))
     cell = max(spacing, extent / (_MAX_CELLS - 2 * _REACH - 2), 1e-9)
     corner = xy.min(axis=0) - (_REACH + 1) * cell
@@ -115,6 +115,20 @@ def _view(points: np.ndarray, origin: np.ndarray) -> _View:
     disk = di**2 + dj**2 <= _REACH**2
     far = ndimage.minimum_filter(image, footprint=disk, mode="constant", cval=np.inf)
     return _View(origin, axes, corner, cell, np.where(np.isfinite(near), near, far))
+
+
+def _rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct rows of ``a`` (N, 3), sorted as ``np.unique(a, axis=0)`` sorts them, and each row's
+    index among them (N,): a lexicographic sort, a tenth of ``np.unique``'s cost here (one camera: one
+    comparison)."""
+    if len(a) and np.all(a == a[0]):
+        return a[:1].copy(), np.zeros(len(a), dtype=np.int64)
+    order = np.lexsort(a.T[::-1])
+    ordered = a[order]
+    first = np.concatenate([[True], np.any(ordered[1:] != ordered[:-1], axis=1)])
+    inverse = np.empty(len(a), dtype=np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    return ordered[first], inverse
 
 
 def _views_record(views: list[_View]) -> tuple:
@@ -160,9 +174,9 @@ class Evidence:
         self.views: list[_View] = []
         self.hull_eq = None
         if origins is not None:
-            keys, inverse = np.unique(np.round(np.asarray(origins), 6), axis=0, return_inverse=True)
+            keys, inverse = _rows(np.round(np.asarray(origins, dtype=np.float64), 6))
             for k in range(len(keys)):
-                own = self.points[inverse.ravel() == k]
+                own = self.points[inverse == k]
                 if len(own) >= 30:
                     self.views.append(_view(own, keys[k]))
         self._hull_record = np.empty((4, 0))
