@@ -308,3 +308,46 @@ def deformed_lm(
             if lam > 1e8:
                 break
     return st, noise, (r / np.clip(gnorm, *grad_bounds) if first_order else r)
+
+
+# --- the evidence's violations (``planner.perception.evidence``), in numpy ---------------------------
+
+
+def sees_through(view, s: np.ndarray, tolerance: float) -> np.ndarray:
+    """(N,) bool: the camera ``view``'s ray through each point met nothing within ``tolerance`` of it
+    (or nothing at all: the point is outside the silhouette)."""
+    d = s - view.origin
+    c = d @ view.axes.T
+    xy, rng = c[:, :2] / np.maximum(c[:, 2:3], 1e-9), np.linalg.norm(d, axis=1)
+    h, w = view.ranges.shape
+    f = np.clip(np.nan_to_num((xy - view.corner) / view.cell, nan=-1.0), -1.0, max(h, w))
+    ij = np.floor(f).astype(np.int64)
+    inside = (ij[:, 0] >= 0) & (ij[:, 0] < h) & (ij[:, 1] >= 0) & (ij[:, 1] < w)
+    met = np.full(len(s), np.inf)
+    met[inside] = view.ranges[ij[inside, 0], ij[inside, 1]]
+    return rng < met - tolerance
+
+
+def evidence_violations(ev, s: np.ndarray, own: np.ndarray | None = None):
+    """(hard, soft) (N,) of ``Evidence._violations``: with views, the excess over the tolerance of the
+    distance to the nearest point where some camera saw through, plus the depth below the table;
+    without, the excess outside the hull (hard) and the excess over the tolerance of the distance to
+    the nearest point (of ``own``, when given) (soft)."""
+    from scipy.spatial import cKDTree
+
+    from planner.perception.evidence import _TABLE_TOLERANCE
+
+    tol = ev.tolerance
+    if ev.views:
+        seen = np.zeros(len(s), dtype=bool)
+        for view in ev.views:
+            seen |= sees_through(view, s, tol)
+        hard = np.zeros(len(s))
+        if seen.any():
+            hard[seen] = np.maximum(cKDTree(ev.points).query(s[seen])[0] - tol, 0.0)
+        return hard + np.maximum(ev.support_z - _TABLE_TOLERANCE - s[:, 2], 0.0), np.zeros(len(s))
+    soft = np.maximum(cKDTree(ev.points if own is None else own).query(s)[0] - tol, 0.0)
+    if ev.hull_eq is None:
+        return np.zeros(len(s)), soft
+    dist = s @ ev.hull_eq[:, :3].T + ev.hull_eq[:, 3]
+    return np.maximum(dist.max(axis=1) - tol, 0.0), soft

@@ -149,15 +149,14 @@ def _refit_case(with_views, taper, bend):
 def test_the_compiled_refit_residuals_are_the_evidence_held_against_the_surface(with_views, taper, bend):
     """The kernel's residuals, stated again in numpy: the points' radial distances, each mesh
     vertex's :meth:`Evidence.violation` times its weight, the size term."""
-    from scipy.spatial import cKDTree
-
-    from planner.perception.evidence import _MESH, _angles
+    from planner.perception.evidence import _MESH, _UNSUPPORTED_WEIGHT, _angles
+    from tests.oracles import evidence_violations
 
     pts, ev, own, base, mode, ang, weight, state = _refit_case(with_views, taper, bend)
     r, _ = _kernel_residuals(pts, ev, own, state, mode, ang, weight)
     eta, omega = _angles(base, *_MESH)
-
-    v = ev.violation(base.surface_points(eta, omega), None if own is None else cKDTree(own))
+    hard, soft = evidence_violations(ev, base.surface_points(eta, omega), own)
+    v = hard + _UNSUPPORTED_WEIGHT * soft
     expected = np.concatenate([base.radial_distance(pts), weight * v, [3.0 * base.scale.sum()]])
     assert v.max() > 0.01  # the base reaches where the data contradict it: the term is exercised
     np.testing.assert_allclose(r, expected, rtol=1e-9, atol=1e-12)
@@ -244,3 +243,21 @@ def test_the_sensor_origins_are_grouped_as_numpy_groups_them():
         got_keys, got_inverse = _rows(a)
         np.testing.assert_array_equal(got_keys, keys)
         np.testing.assert_array_equal(got_inverse, inverse.ravel())
+
+
+@pytest.mark.parametrize("with_views, with_own", [(True, False), (False, False), (False, True)])
+def test_the_compiled_violations_are_the_numpy_ones(with_views, with_own):
+    """``Evidence._violations`` (compiled) against ``tests/oracles.evidence_violations`` at probes in
+    and around a seen cube: the same nearest points, camera verdicts and hull facets (to rounding)."""
+    from tests.oracles import evidence_violations
+
+    rng = np.random.default_rng(4)
+    pts = _seen_cube(rng)
+    ev = Evidence(pts, np.broadcast_to(ORIGIN, pts.shape) if with_views else None)
+    own = pts[pts[:, 2] > HALF].copy() if with_own else None
+    probes = rng.uniform(-0.1, 0.15, size=(3000, 3))
+    hard, soft = ev._violations(probes, own)
+    want_hard, want_soft = evidence_violations(ev, probes, own)
+    assert (hard > 0).mean() > 0.1 and ((soft > 0).mean() > 0.1 or with_views)  # both terms exercised
+    np.testing.assert_allclose(hard, want_hard, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(soft, want_soft, rtol=0, atol=1e-12)

@@ -170,9 +170,11 @@ def _excess(cloud, s0, s1, s2, tol, best_d, best_i, g, weight):
 
 
 @njit(cache=True, nogil=True)
-def _violation(evidence, s, g, best_d, best_i):
-    """How far surface at s (3,) is from being allowed, m, and its gradient into g (3,) (``Evidence.
-    violation_gradient``): ``evidence`` is (views, cloud, hull (4, F) or (4, 0), support_z, tolerance)."""
+def _violation_parts(evidence, s, g, best_d, best_i):
+    """Surface at s (3,): how far it is contradicted (seen through, below the table, outside a full
+    scan's hull) and merely unsupported (a full scan's: farther than the tolerance from every point),
+    m each; the gradient of their sum as the refit weighs it (hard + ``_UNSUPPORTED_WEIGHT`` soft)
+    into g (3,). ``evidence`` is (views, cloud, hull (4, F) or (4, 0), support_z, tolerance)."""
     views, cloud, hull, support_z, tol = evidence
     g[:] = 0.0
     s0, s1, s2 = s[0], s[1], s[2]
@@ -187,10 +189,10 @@ def _violation(evidence, s, g, best_d, best_i):
         below = max(support_z - _TABLE_TOLERANCE - s2, 0.0)
         if below > 0.0:
             g[2] -= 1.0
-        return hard + below
-    soft = _UNSUPPORTED_WEIGHT * _excess(cloud, s0, s1, s2, tol, best_d, best_i, g, _UNSUPPORTED_WEIGHT)
+        return hard + below, 0.0
+    soft = _excess(cloud, s0, s1, s2, tol, best_d, best_i, g, _UNSUPPORTED_WEIGHT)
     if hull.shape[1] == 0:
-        return soft
+        return 0.0, soft
     best, facet = -np.inf, 0
     for f in range(hull.shape[1]):
         dist = s0 * hull[0, f] + s1 * hull[1, f] + s2 * hull[2, f] + hull[3, f]
@@ -200,7 +202,24 @@ def _violation(evidence, s, g, best_d, best_i):
     if hard > 0.0:
         for i in range(3):
             g[i] += hull[i, facet]
-    return hard + soft
+    return hard, soft
+
+
+@njit(cache=True, nogil=True)
+def _violation(evidence, s, g, best_d, best_i):
+    """What the refit weighs of surface at s (3,): hard + ``_UNSUPPORTED_WEIGHT`` soft
+    (:func:`_violation_parts`), its gradient into g."""
+    hard, soft = _violation_parts(evidence, s, g, best_d, best_i)
+    return hard + _UNSUPPORTED_WEIGHT * soft
+
+
+@njit(cache=True, nogil=True)
+def violations(evidence, s, hard, soft):
+    """:func:`_violation_parts` of every point of s (N, 3) into hard (N,) and soft (N,)."""
+    g = np.empty(3)
+    best_d, best_i = np.empty(1), np.empty(1, dtype=np.int64)
+    for i in range(s.shape[0]):
+        hard[i], soft[i] = _violation_parts(evidence, s[i], g, best_d, best_i)
 
 
 @njit(cache=True, nogil=True)

@@ -34,10 +34,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import ConvexHull, cKDTree
+from scipy.spatial import ConvexHull
 
 from planner.perception._neighbours import _point_grid, knn
-from planner.perception._refit_kernels import BEND, PLAIN, TAPER, refit_lm
+from planner.perception._refit_kernels import BEND, PLAIN, TAPER, refit_lm, violations
 from planner.perception.superquadric import Superquadric, _grid_faces
 
 __all__ = ["Evidence", "hold_to_evidence", "TOLERANCE"]
@@ -66,24 +66,6 @@ class _View:
     corner: np.ndarray  # (2,) image-plane coordinates of cell (0, 0)'s corner
     cell: float  # image-plane size of a cell: the median spacing of the rays
     ranges: np.ndarray  # (H, W) the range a ray through each cell met first (inf: none within reach)
-
-    def project(self, s: np.ndarray):
-        d = s - self.origin
-        c = d @ self.axes.T
-        return c[:, :2] / np.maximum(c[:, 2:3], 1e-9), np.linalg.norm(d, axis=1)
-
-    def sees_through(self, s: np.ndarray, tolerance: float) -> np.ndarray:
-        """(N,) bool: this camera's ray through each point met nothing within ``tolerance`` of it
-        (or nothing at all: the point is outside the silhouette)."""
-        xy, rng = self.project(s)
-        h, w = self.ranges.shape
-        # clipped before the cast: an optimiser's trial surface can lie far beyond int64's range
-        f = np.clip(np.nan_to_num((xy - self.corner) / self.cell, nan=-1.0), -1.0, max(h, w))
-        ij = np.floor(f).astype(np.int64)
-        inside = (ij[:, 0] >= 0) & (ij[:, 0] < h) & (ij[:, 1] >= 0) & (ij[:, 1] < w)
-        met = np.full(len(s), np.inf)
-        met[inside] = self.ranges[ij[inside, 0], ij[inside, 1]]
-        return rng < met - tolerance
 
 
 #: The range a camera saw along a query's ray: the nearest of its points' rays in the query's cell and
@@ -167,7 +149,6 @@ class Evidence:
     ):
         self.points = np.asarray(points, dtype=np.float64)
         self.tolerance = float(tolerance)
-        self.tree = cKDTree(self.points)
         if support_z is None:
             support_z = float(self.points[:, 2].min())
         self.support_z = float(support_z)
@@ -183,7 +164,7 @@ class Evidence:
         if not self.views:
             try:
                 self.hull_eq = ConvexHull(self.points).equations
-                self._hull_t = self._hull_record = np.ascontiguousarray(self.hull_eq.T)
+                self._hull_record = np.ascontiguousarray(self.hull_eq.T)
             except Exception:  # flat or degenerate cloud: no hull test
                 self.hull_eq = None
         self._views_record = _views_record(self.views)
@@ -205,67 +186,25 @@ class Evidence:
             cloud = self._cloud
         return self._views_record, cloud, self._hull_record, self.support_z, self.tolerance
 
-    def violation(self, s: np.ndarray, own: cKDTree | None = None) -> np.ndarray:
-        """(N,) metres: how far surface at each point ``s`` (N, 3) is from being allowed (0: allowed).
-        ``own``: a tree of one part's points, which alone then support a full scan's surface (a part's
-        refit is not to envelop the other parts' points to be "supported")."""
-        return self.violation_gradient(s, own)[0]
+    def violation(self, s: np.ndarray, own: np.ndarray | None = None) -> np.ndarray:
+        """(N,) metres: how far surface at each point ``s`` (N, 3) is from being allowed (0: allowed),
+        as the refit weighs it (contradicted + :data:`_UNSUPPORTED_WEIGHT` unsupported). ``own``: one
+        part's points (M, 3), which alone then support a full scan's surface (a part's refit is not to
+        envelop the other parts' points to be "supported")."""
+        hard, soft = self._violations(s, own)
+        return hard + _UNSUPPORTED_WEIGHT * soft
 
-    def violation_gradient(self, s: np.ndarray, own: cKDTree | None = None):
-        """:meth:`violation` (N,) and its gradient with respect to ``s`` (N, 3) (the nearest point,
-        the camera's verdict and the hull's facet held fixed: piecewise, as the violation is)."""
-        (hard, g_hard), (soft, g_soft) = self._violations(s, own, gradient=True)
-        return hard + _UNSUPPORTED_WEIGHT * soft, g_hard + _UNSUPPORTED_WEIGHT * g_soft
-
-    def _violations(self, s: np.ndarray, own: cKDTree | None = None, gradient: bool = False):
+    def _violations(self, s: np.ndarray, own: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(N,) metres each: contradicted (seen through, under the table, outside a full scan's hull)
         and, for a full scan, merely unsupported (farther than the tolerance from every point, or
-        from every point of ``own``); with ``gradient``, each as (value, d value / d s (N, 3))."""
-        zeros = np.zeros(len(s))
-
-        def distance_term(tree, points, at=None):
-            """Excess over the tolerance of the distance to the nearest point (of ``at``'s rows only,
-            0 elsewhere: a camera's verdict leaves most surface out of the question)."""
-            q = s if at is None else s[at]
-            near, idx = tree.query(q)
-            excess_at = np.maximum(near - self.tolerance, 0.0)
-            excess = excess_at if at is None else np.zeros(len(s))
-            if at is not None:
-                excess[at] = excess_at
-            if not gradient:
-                return excess, None
-            d = q - points[np.minimum(idx, len(points) - 1)]
-            g_at = np.where((excess_at > 0.0)[:, None], d / np.maximum(near, 1e-12)[:, None], 0.0)
-            if at is None:
-                return excess, g_at
-            g = np.zeros_like(s)
-            g[at] = g_at
-            return excess, g
-
-        def out(value, grad):
-            return (value, grad) if gradient else value
-
-        if self.views:
-            seen = np.zeros(len(s), dtype=bool)
-            for view in self.views:
-                seen |= view.sees_through(s, self.tolerance)
-            hard, g = distance_term(self.tree, self.points, np.flatnonzero(seen))
-            below = np.maximum(self.support_z - _TABLE_TOLERANCE - s[:, 2], 0.0)
-            hard = hard + below
-            if gradient:
-                g[:, 2] -= below > 0.0
-            return out(hard, g), out(zeros, np.zeros_like(s) if gradient else None)
-        excess, g_excess = (
-            distance_term(self.tree, self.points) if own is None else distance_term(own, own.data)
-        )
-        if self.hull_eq is None:
-            return out(zeros, np.zeros_like(s) if gradient else None), out(excess, g_excess)
-        # one homogeneous product: ``s @ n.T + d`` broadcast the add 13x slower than the product
-        dist = np.column_stack([s, np.ones(len(s))]) @ self._hull_t
-        facet = dist.argmax(axis=1)
-        hard = np.maximum(dist[np.arange(len(s)), facet] - self.tolerance, 0.0)
-        g = np.where((hard > 0.0)[:, None], self.hull_eq[facet, :3], 0.0) if gradient else None
-        return out(hard, g), out(excess, g_excess)
+        from every point of ``own``), by ``_refit_kernels.violations`` (``tests/oracles.py`` states
+        them in numpy)."""
+        s = np.ascontiguousarray(s, dtype=np.float64).reshape(-1, 3)
+        hard, soft = np.empty(len(s)), np.empty(len(s))
+        if own is not None:
+            own = np.ascontiguousarray(own, dtype=np.float64)
+        violations(self.record(own), s, hard, soft)
+        return hard, soft
 
     def contradicted(self, sq, n_eta: int = 12, n_omega: int = 24) -> float:
         """Share of the surface of ``sq`` (by area) the data contradict (the hard violations)."""
