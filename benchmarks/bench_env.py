@@ -4,9 +4,9 @@ MAP and learned policies' task-correct rates on unseen objects with a learning c
     MUJOCO_GL=egl python -m benchmarks.bench_env [--train 160] [--eval-every 40] [--seed 0]
         [--out bench_env] [--json]
 
-Speed: a random policy for ``--speed-episodes`` episodes in one env (one core), then the same number
-in a Gymnasium ``AsyncVectorEnv`` of 2 envs, each after :data:`WARMUP` untimed episodes; episodes/s of
-each and the ratio. Policies: the bandit
+Speed: a random policy for ``--speed-episodes`` episodes in one env (one core) and as many in a
+Gymnasium ``AsyncVectorEnv`` of 2 envs, in :data:`ROUNDS` alternating blocks after :data:`WARMUP`
+untimed episodes each; the medians of each one's episodes/s and of the blocks' ratios. Policies: the bandit
 (``benchmarks.policies.BanditPolicy``) learns on the built-in categories' variants 0 and 1 (the
 episodes' objects and tasks drawn by the env from the training seed) and is evaluated greedily, every
 ``--eval-every`` episodes, on the unseen variant 2 of every category x every task (fixed seeds, the
@@ -68,10 +68,16 @@ def _test_cases(env_kwargs, n: int, seed: int):
 #: caches on first use, and a kernel that only some objects need (a refit, a deformation) may first run
 #: several episodes in.
 WARMUP = 5
+#: Alternating blocks of the speed measurement (one env, then the vector env, each round).
+ROUNDS = 3
 
 
-def speed(episodes: int, seed: int) -> dict:
+def speed(episodes: int, seed: int, rounds: int = ROUNDS) -> dict:
+    """Episodes/s of one env and of an async vector env of 2, measured in alternating blocks (``rounds``
+    of each, ``episodes`` in all for each), so that a drift of the machine's speed moves both alike:
+    the medians over the blocks, and the median of the blocks' pairwise ratios."""
     import gymnasium
+    from gymnasium.vector import AutoresetMode
 
     import sim  # noqa: F401
     from sim.env import ENV_ID
@@ -81,35 +87,39 @@ def speed(episodes: int, seed: int) -> dict:
     for i in range(WARMUP):  # compiled kernels are loaded on first use, some only by a few episodes
         obs, info = env.reset(seed=seed + 100_000 + i)  # not among the timed episodes
         env.step(int(rng.choice(np.flatnonzero(info["action_mask"]))))
-    t0 = time.perf_counter()
-    for i in range(episodes):
-        obs, info = env.reset(seed=seed + 1 + i)
-        env.step(int(rng.choice(np.flatnonzero(info["action_mask"]))))
-    one = episodes / (time.perf_counter() - t0)
-    env.close()
-    from gymnasium.vector import AutoresetMode
-
     vec = gymnasium.make_vec(
         ENV_ID,
         num_envs=2,
         vectorization_mode="async",
         vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
     )
-    obs, info = vec.reset(seed=seed)
+    _, vinfo = vec.reset(seed=seed)
     for _ in range(WARMUP):  # each worker process loads its own kernels
-        obs, _, _, _, info = vec.step(np.array([rng.choice(np.flatnonzero(m)) for m in info["action_mask"]]))
-    done, t0 = 0, time.perf_counter()
-    obs, info = vec.reset(seed=seed + 1000)
-    while done < episodes:
-        actions = np.array([rng.choice(np.flatnonzero(m)) for m in info["action_mask"]])
-        obs, _, _, _, info = vec.step(actions)  # same-step autoreset: the next episodes start here
-        done += 2
-    two = done / (time.perf_counter() - t0)
+        _, _, _, _, vinfo = vec.step(np.array([rng.choice(np.flatnonzero(m)) for m in vinfo["action_mask"]]))
+    per = max(2, episodes // rounds)
+    ones, twos, next_seed = [], [], seed + 1
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(per):
+            obs, info = env.reset(seed=next_seed)
+            next_seed += 1
+            env.step(int(rng.choice(np.flatnonzero(info["action_mask"]))))
+        ones.append(per / (time.perf_counter() - t0))
+        done, t0 = 0, time.perf_counter()
+        while done < per:
+            actions = np.array([rng.choice(np.flatnonzero(m)) for m in vinfo["action_mask"]])
+            _, _, _, _, vinfo = vec.step(actions)  # same-step autoreset: the next episodes start here
+            done += 2
+        twos.append(done / (time.perf_counter() - t0))
+    env.close()
     vec.close()
+    one, two = float(np.median(ones)), float(np.median(twos))
+    ratio = float(np.median(np.array(twos) / np.array(ones)))
     return {
         "episodes_per_s_1": round(one, 3),
         "episodes_per_s_vec2": round(two, 3),
-        "speedup": round(two / one, 3),
+        "speedup": round(ratio, 3),
+        "rounds": rounds,
     }
 
 
