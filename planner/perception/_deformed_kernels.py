@@ -139,6 +139,23 @@ def _solve_damped(a, b, out):
 
 
 @njit(cache=True, nogil=True)
+def _damped_step(a, b, lam, out):
+    """out = the Levenberg-Marquardt step of the normal equations whose upper triangle ``a`` (n, n)
+    holds: ``a`` mirrored, its diagonal damped by ``lam`` times itself (floored at 1e-9 of its largest)
+    in place, then :func:`_solve_damped` with ``b``."""
+    n = a.shape[0]
+    top = 0.0
+    for i in range(n):
+        for j in range(i):
+            a[i, j] = a[j, i]
+        top = max(top, a[i, i])
+    floor = 1e-9 * max(top, 1e-30)
+    for i in range(n):
+        a[i, i] += lam * max(a[i, i], floor)
+    _solve_damped(a, b, out)
+
+
+@njit(cache=True, nogil=True)
 def deformed_lm(p, state, noise_model, bounds, run, out_r):
     """``_deformed._lm`` compiled, from small records (tuples):
 
@@ -196,15 +213,7 @@ def deformed_lm(p, state, noise_model, bounds, run, out_r):
         noise[0] = max(math.sqrt(sse / max(total, 1e-12)), 1e-4)
         noise[1] = min(max(1.0 - total / n, 1e-3), 0.5) if enabled else 0.0
         cost = sse
-        top = 0.0
-        for i in range(_N_DEFORMED):
-            for j in range(i):
-                jtj[i, j] = jtj[j, i]
-            top = max(top, jtj[i, i])
-        floor = 1e-9 * max(top, 1e-30)
-        for i in range(_N_DEFORMED):
-            jtj[i, i] += lam * max(jtj[i, i], floor)
-        _solve_damped(jtj, jtr, delta)
+        _damped_step(jtj, jtr, lam, delta)
         # the step (``oracles.apply_step``), kept feasible
         for i in range(3):
             t_scale[i] = min(max(scale[i] - delta[i], scale_lo), scale_hi)

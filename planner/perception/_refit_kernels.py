@@ -20,7 +20,7 @@ import math
 import numpy as np
 from numba import njit
 
-from planner.perception._deformed_kernels import _deformed_point, _solve_damped
+from planner.perception._deformed_kernels import _damped_step, _deformed_point
 from planner.perception._neighbours import _nearest
 from planner.perception._sq_kernels import _consts, _rotation_one
 
@@ -293,15 +293,7 @@ def refit_lm(pts, ang, weight, evidence, state, mode, run):
                 b[i] += wi * r[k]
                 for j in range(i, n_free):
                     a[i, j] += wi * jac[k, j]
-        top = 0.0
-        for i in range(n_free):
-            for j in range(i):
-                a[i, j] = a[j, i]
-            top = max(top, a[i, i])
-        floor = 1e-9 * max(top, 1e-30)
-        for i in range(n_free):
-            a[i, i] += lam * max(a[i, i], floor)
-        _solve_damped(a, b, delta)
+        _damped_step(a, b, lam, delta)
         for i in range(3):
             t_scale[i] = scale[i] * math.exp(min(max(-delta[i], -2.0), 2.0))
             t_centre[i] = centre[i] - delta[8 + i]
