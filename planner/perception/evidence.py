@@ -334,9 +334,10 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     # (an in-hand mug's body 18 mm shorter, its open rim's lid the less unsupported)
     size_weight = _SIZE_WEIGHT if evidence.views else 0.0
     own = None if evidence.views else np.ascontiguousarray(part_points, dtype=float)
+    record = evidence.record(own)  # once for every start: with ``own``, it grids the part's points
 
     def refit(base, taper: bool):
-        return _refit(base, taper, pts, evidence, own, size_weight)
+        return _refit(base, taper, pts, evidence, record, size_weight)
 
     best, best_cost = refit(sq, taper=False)
     # from the tight, table-aligned box too: when the fit's own refit does not hold, and with views,
@@ -358,9 +359,10 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     return best if after <= max(1.0, _MIN_GAIN * before) else sq
 
 
-def _refit(base, taper: bool, pts, evidence: Evidence, own, size_weight: float):
+def _refit(base, taper: bool, pts, evidence: Evidence, record: tuple, size_weight: float):
     """One refit of :func:`hold_to_evidence` from ``base`` (``_refit_kernels.refit_lm``): ``taper``
-    frees the taper (always free on a tapered base); a bent base's bend is refitted too. Returns the
+    frees the taper (always free on a tapered base); a bent base's bend is refitted too; ``record``:
+    ``evidence.record(...)`` for the part. Returns the
     refitted superquadric and its cost without the size term; a base both tapered and bent (no fit
     makes one) is returned as it is, at an infinite cost."""
     inputs = _refit_inputs(base, taper, evidence.mesh(base, *_MESH))
@@ -369,7 +371,7 @@ def _refit(base, taper: bool, pts, evidence: Evidence, own, size_weight: float):
     mode, ang, weight, state = inputs
     run = (size_weight, _DATA_SCALE, *_SHAPE_BOUNDS, _MAX_EVALUATIONS, _TOLERANCE)
     pts = np.ascontiguousarray(pts, dtype=float)
-    cost = refit_lm(pts, ang, weight, evidence.record(own), state, mode, run)
+    cost = refit_lm(pts, ang, weight, record, state, mode, run)
     scale, shape, rotation, centre, deform = state
     sq = Superquadric(
         scale=scale,
