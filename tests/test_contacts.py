@@ -259,3 +259,40 @@ def test_cloud_pairs_of_a_box_span_its_faces_and_an_open_sheet_gives_none():
     # a single sheet of points: no line crosses it an odd number of times both ways
     sheet = np.column_stack([rng.uniform(-0.03, 0.03, (2000, 2)), np.zeros(2000)])
     assert len(cloud_pairs(sheet, sheet, 100, np.random.default_rng(4), max_width=MAX_WIDTH)) == 0
+
+
+# --- pinches across a wall below an open rim ------------------------------------------------------
+
+
+def test_rim_pairs_straddle_an_open_cups_wall_and_never_a_solids():
+    """From one camera: on the built-in open cup, pairs whose seen contact is on the cup and whose
+    inner side a camera saw empty (over the rim, into the cavity); on solid boxes of 30-100 mm and a
+    solid cylinder, none (no camera sees inside a solid)."""
+    import trimesh
+
+    from benchmarks.cli import sense_cloud
+    from planner.grasping.contacts import rim_pairs
+    from planner.perception.evidence import Evidence
+    from sim.objects import make_object
+
+    def pairs(obj, seed):
+        c = sense_cloud(obj, "depth", 5000, seed)
+        ev = Evidence(c.points, c.origins, support_z=c.support_z)
+        return rim_pairs(c.points, c.points, c.origins, ev, 400, np.random.default_rng(0), wall=0.006)
+
+    cup = make_object("cup", 0)
+    surface = trimesh.proximity.ProximityQuery(cup.mesh)
+    for seed in (0, 1):
+        pr = pairs(cup, seed)
+        assert len(pr) >= 5
+        np.testing.assert_allclose(pr.width, 0.006, atol=1e-12)
+        np.testing.assert_allclose(pr.normal_q, -pr.normal_p, atol=1e-12)
+        assert np.abs(surface.signed_distance(pr.p)).max() <= 0.003  # the seen contact is on the cup
+        assert np.all(np.abs(pr.normal_p[:, 2]) <= 0.5 + 1e-12)  # across a near-vertical wall
+    solids = [trimesh.creation.box((s, s, s)) for s in (0.03, 0.06, 0.1)] + [
+        trimesh.creation.cylinder(0.03, 0.08)
+    ]
+    for solid in solids:
+        solid.apply_translation([0.0, 0.0, -solid.bounds[0, 2]])
+        for seed in (0, 1, 2):
+            assert len(pairs(solid, seed)) == 0

@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import planner
+from benchmarks import OBJECT_SIM
 from benchmarks.cli import DEFAULT_KB, main
 from planner.errors import InputError, PointCloudError
 from planner.grasping.gripper import GripperSpec
@@ -208,3 +209,39 @@ def test_a_sheet_lying_on_the_table_is_a_degenerate_part_with_a_reason_and_no_gr
     assert min(p.model.parts[0].superquadric.scale) <= 0.001 + 1e-9
     assert p.grasps == () and p.grasped_part is None
     assert "table" in p.reason
+
+
+@pytest.mark.skipif(not OBJECT_SIM.is_dir(), reason="real meshes (../shared/objects/object_sim) absent")
+def test_an_open_bowl_seen_by_one_camera_is_pinched_across_its_wall_below_the_rim():
+    """One view of an open bowl shows each wall from one side only, and the bowl is wider than the
+    2F-85: neither its fit nor its points give a pair. The plan pinches the wall below the rim (its
+    unseen side assumed 6 mm behind the seen one) and the pinch lifts the bowl in MuJoCo."""
+    import trimesh
+
+    from benchmarks.cli import sense_cloud
+    from benchmarks.object_sets import resolve_set
+    from sim.executor import run_trial
+    from sim.hands import load_hand
+    from sim.scene import build_scene
+
+    (bowl,) = [o for o in resolve_set(str(OBJECT_SIM), [2]) if o.name == "bowl"]
+    cloud = sense_cloud(bowl.source, "depth", 5000, 0)
+    p = planner.plan(cloud.points, "lift", DEFAULT_KB, SPEC, rng=0, origins=cloud.origins,
+                     support_z=cloud.support_z, top_k=1)  # fmt: skip
+    assert p.grasps, p.reason
+    g = p.grasps[0]
+    assert g.surface == "rim" and g.width == pytest.approx(0.006)
+    assert "below the rim" in p.attempts[-1].note
+    surface = trimesh.proximity.ProximityQuery(bowl.mesh)
+    # the seen contact on the bowl, the assumed one within the true 4 mm wall's slack, the closing
+    # line's middle in the wall
+    assert np.abs(surface.signed_distance(g.contacts)).min() <= 0.002
+    assert np.abs(surface.signed_distance(g.contacts)).max() <= 0.005
+    assert abs(surface.signed_distance(g.contacts.mean(axis=0)[None])[0]) <= 0.002
+    trial = run_trial(
+        None, None, g.pose, "lift", 0, scene=build_scene(bowl.source, load_hand("robotiq_2f85"))
+    )
+    assert trial.lifted and trial.task_success, trial.to_dict()
+    # without camera origins (a full scan) no wall is assumed
+    laser = planner.plan(cloud.points, "lift", DEFAULT_KB, SPEC, rng=0, support_z=cloud.support_z, top_k=1)
+    assert all(g.surface != "rim" for g in laser.grasps)

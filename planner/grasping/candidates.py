@@ -76,6 +76,10 @@ class SynthesisOptions:
             surface the superquadric claims and nothing showed (a fit reaching past the points): its
             pair is dropped; with sensor origins (depth cameras) only where a camera saw through it,
             since the back of a one-view object is unseen and a grasp's far contact lies there.
+        rim_wall: with sensor origins, where neither the superquadric nor the points give a grasp,
+            pinches across the wall just below the object's top are tried, the wall assumed this thick
+            behind the seen side (:func:`planner.grasping.contacts.rim_pairs`: one view of an open
+            container shows each wall from one side only); 0: not tried.
     """
 
     n_samples: int = 400
@@ -93,11 +97,13 @@ class SynthesisOptions:
     voxel: float = 0.004
     contact_support: float = 0.008
     from_points: bool = True
+    rim_wall: float = 0.006
 
     def __post_init__(self) -> None:
         if self.n_samples < 1 or self.n_approaches < 1 or self.max_points_in_hand < 0:
             raise InputError("n_samples and n_approaches must be >= 1, max_points_in_hand >= 0")
-        for name in ("width_margin", "clearance", "table_clearance", "backoff", "voxel", "contact_support"):
+        lengths = ("width_margin", "clearance", "table_clearance", "backoff", "voxel", "contact_support")
+        for name in (*lengths, "rim_wall"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise InputError(f"SynthesisOptions.{name} must be a finite length >= 0 m; got {v}")

@@ -17,7 +17,10 @@ from scipy.spatial import cKDTree
 
 from planner.errors import InputError
 
-__all__ = ["ContactPairs", "antipodal_pairs", "cloud_pairs", "first_exit", "jaw_contacts", "point_normals"]
+__all__ = [
+    "ContactPairs", "antipodal_pairs", "cloud_pairs", "first_exit", "jaw_contacts", "point_normals",
+    "rim_pairs",
+]  # fmt: skip
 
 #: Bisection steps after bracketing: the grid step / 2^16 (~40 nm at 2.4 mm).
 _BISECT = 16
@@ -306,3 +309,64 @@ def cloud_pairs(
     n_q *= np.where(np.einsum("ij,ij->i", n_q, n_p) < 0, 1.0, -1.0)[:, None]  # outward at q: along -n_p
     pairs = ContactPairs(p, q, n_p, n_q)
     return pairs.select(pairs.cone_angles().max(axis=1) <= np.arctan(mu))
+
+
+def rim_pairs(
+    part_points: np.ndarray,
+    points: np.ndarray,
+    origins: np.ndarray,
+    evidence,
+    n_samples: int,
+    rng: np.random.Generator,
+    *,
+    wall: float,
+    band: tuple[float, float] = (0.005, 0.025),
+    max_tilt: float = np.pi / 6,
+    min_facing: float = 0.3,
+    beyond: tuple[float, ...] = (0.004, 0.008),
+    max_variation: float = 0.05,
+) -> ContactPairs:
+    """Pinches across a thin wall just below an open top rim (a bowl, a cup, a pan), for surfaces
+    whose other side no sensor saw: from one view, every wall of an open container shows one side
+    only (the near wall its outside, the far wall its inside), so :func:`cloud_pairs` finds no partner.
+
+    Each sampled point p of the part lies ``band`` (m below the object's highest point) under the top,
+    where the surface is near vertical (its cloud normal within ``max_tilt`` of horizontal). The
+    normal is oriented towards the camera that saw p (what a camera sees faces it) and must face it
+    (cosine >= ``min_facing``: at grazing views neither the normal nor its side is sure). The wall is
+    assumed ``wall`` thick behind the seen surface: the partner is q = p - wall * n, with the opposite
+    normal, and the pair is kept only where a camera saw through the space just past q (at each of
+    the ``beyond`` distances, m): the inner jaw's room is seen empty, as over an open rim into the
+    cavity, and never inside a solid, whose inside no camera sees.
+
+    Args:
+        part_points: (M, 3) the part's points, m. points, origins: (N, 3) the object's points and the
+            camera centre that saw each, m. evidence: their ``planner.perception.evidence.Evidence``.
+        n_samples: samples drawn (at most the part's points in the band). rng: their generator.
+        wall: the assumed wall thickness, m. band: (top, bottom) depths of the rim band, m.
+        max_tilt: largest tilt of the wall from vertical, rad. max_variation: as for
+            :func:`cloud_pairs`.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    part = np.asarray(part_points, dtype=np.float64)
+    empty = ContactPairs(*(np.zeros((0, 3)) for _ in range(4)))
+    if len(part) == 0 or len(pts) < 3 or not wall > 0.0:
+        return empty
+    depth = float(pts[:, 2].max()) - part[:, 2]
+    cands = np.flatnonzero((depth >= band[0]) & (depth <= band[1]))
+    if len(cands) == 0:
+        return empty
+    tree = cKDTree(pts)
+    p = part[rng.choice(cands, size=min(int(n_samples), len(cands)), replace=False)]
+    n, variation = point_normals(pts, at=p, tree=tree)
+    view = np.broadcast_to(np.asarray(origins, dtype=np.float64), pts.shape)[tree.query(p)[1]] - p
+    view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-12)
+    facing = np.einsum("ij,ij->i", n, view)
+    n *= np.where(facing >= 0.0, 1.0, -1.0)[:, None]
+    keep = (variation <= max_variation) & (np.abs(n[:, 2]) <= np.sin(max_tilt))
+    p, n = p[keep & (np.abs(facing) >= min_facing)], n[keep & (np.abs(facing) >= min_facing)]
+    q = p - wall * n
+    for d in beyond:
+        free = evidence.violation(q - d * n) > 0.0
+        p, n, q = p[free], n[free], q[free]
+    return ContactPairs(p, q, n, -n)

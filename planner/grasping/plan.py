@@ -11,7 +11,7 @@ and the plan says so.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 
 from planner.errors import InputError
 from planner.grasping.candidates import SynthesisOptions, approach_candidates, best_collision_free, voxel_thin
-from planner.grasping.contacts import antipodal_pairs, cloud_pairs, inside_solid
+from planner.grasping.contacts import antipodal_pairs, cloud_pairs, inside_solid, rim_pairs
 from planner.grasping.gripper import GripperSpec
 from planner.grasping.ranking import (
     QualityFrame,
@@ -35,7 +35,7 @@ from planner.learning.knowledge import KnowledgeBase
 from planner.perception.model import ObjectModel, Part
 from planner.seeding import generator
 
-__all__ = ["Grasp", "GraspPlan", "plan", "synthesize", "pose_from_frame"]
+__all__ = ["Grasp", "GraspPlan", "plan", "synthesize", "rim_grasps", "pose_from_frame"]
 
 
 def pose_from_frame(origin: np.ndarray, rotation: np.ndarray) -> np.ndarray:
@@ -62,8 +62,9 @@ class Grasp:
         score: the rank score (``P(type) * robustness * hold``, ``planner.grasping.ranking``).
         grasp_type: top, side or handle. type_probability: P(type | part, task).
         part: index of the part in the plan's object model.
-        surface: where the contacts were found: ``superquadric`` (the part's fit) or ``points`` (the
-            part's points, where its fit gave no grasp).
+        surface: where the contacts were found: ``superquadric`` (the part's fit), ``points`` (the
+            part's points, where its fit gave no grasp) or ``rim`` (across a wall below the object's
+            top, its unseen side assumed ``SynthesisOptions.rim_wall`` behind the seen one).
     """
 
     pose: np.ndarray
@@ -217,6 +218,13 @@ def _clear_of_other_parts(model: ObjectModel, part_index: int, pairs, clearance:
     return keep
 
 
+def _evidence(model: ObjectModel):
+    """What the cameras saw of the model's points (``planner.perception.evidence.Evidence``)."""
+    from planner.perception.evidence import Evidence
+
+    return model.evidence or Evidence(model.points, model.origins)
+
+
 def _superquadric_pairs(model: ObjectModel, part_index: int, spec: GripperSpec, rng, frame, options):
     """Antipodal pairs on the part's superquadric that fit the gripper, lie outside the other parts
     and on surface the points support; (pairs, None) or (None, why not)."""
@@ -241,9 +249,7 @@ def _superquadric_pairs(model: ObjectModel, part_index: int, spec: GripperSpec, 
     if model.origins is not None:
         # cameras leave the back of an object unseen: a contact there is where the fit closes the
         # shape, and stands unless a camera saw through it (planner.perception.evidence)
-        from planner.perception.evidence import Evidence
-
-        evidence = model.evidence or Evidence(model.points, model.origins)
+        evidence = _evidence(model)
         seen |= (evidence.violation(pairs.p) == 0.0) & (evidence.violation(pairs.q) == 0.0)
     pairs = pairs.select(seen)
     if len(pairs) == 0:
@@ -273,8 +279,9 @@ def synthesize(
 
     Contacts come from the part's superquadric; where it gives no grasp (a ring fitted as an
     ellipsoid, a fit that claims surface nothing showed, a thin band), and ``options.from_points``,
-    from the part's points (:func:`planner.grasping.contacts.cloud_pairs`), and the grasps say so
-    (``Grasp.surface``)."""
+    from the part's points (:func:`planner.grasping.contacts.cloud_pairs`); where those give none and
+    cameras saw the points, across an assumed thin wall below the top
+    (:func:`planner.grasping.contacts.rim_pairs`). The grasps say which (``Grasp.surface``)."""
     frame = _quality_frame(model, spec, mu)
     pairs, why = _superquadric_pairs(model, part_index, spec, rng, frame, options)
     grasps, attempt = [], PartAttempt(part_index, 0, 0, 0, why)
@@ -288,15 +295,57 @@ def synthesize(
         model.parts[part_index].points, model.points, options.n_samples, rng,
         max_width=max_width, min_width=max(spec.min_opening, 0.002), mu=frame.mu,
     )  # fmt: skip
-    if len(cpairs) == 0:
-        why = f"{attempt.reason}; from its points: no antipodal pair fits"
-        return [], PartAttempt(*attempt.counts(), why)
-    grasps, cattempt = _ranked(model, part_index, spec, cpairs, type_probabilities, rng, frame, support_z,
-                               top_k, options, rank, "points")  # fmt: skip
+    why, counts = f"{attempt.reason}; from its points: no antipodal pair fits", attempt.counts()
+    if len(cpairs):
+        grasps, cattempt = _ranked(model, part_index, spec, cpairs, type_probabilities, rng, frame, support_z,
+                                   top_k, options, rank, "points")  # fmt: skip
+        if grasps:
+            note = f"superquadric: {attempt.reason}; found on its points"
+            return grasps, PartAttempt(*cattempt.counts(), None, note)
+        why, counts = f"{attempt.reason}; from its points: {cattempt.reason}", cattempt.counts()
+    if model.origins is None or options.rim_wall <= 0.0:
+        return [], PartAttempt(*counts, why)
+    return rim_grasps(
+        model, part_index, spec, type_probabilities, rng, support_z=support_z, mu=mu, top_k=top_k,
+        options=options, rank=rank, why=why, counts=counts,
+    )  # fmt: skip
+
+
+def rim_grasps(
+    model: ObjectModel,
+    part_index: int,
+    spec: GripperSpec,
+    type_probabilities,
+    rng: np.random.Generator,
+    *,
+    support_z: float | None = None,
+    mu: float | None = None,
+    top_k: int = 5,
+    options: SynthesisOptions = SynthesisOptions(),
+    rank: RankOptions = RankOptions(),
+    why: str = "",
+    counts: tuple | None = None,
+) -> tuple[list[Grasp], PartAttempt]:
+    """Grasps across an assumed thin wall below the object's top (:func:`synthesize`'s last resort
+    with camera origins; one view of an open container shows no wall from both sides): the pairs of
+    :func:`planner.grasping.contacts.rim_pairs`, ranked as the others. ``why`` and ``counts``: what
+    the part's earlier attempts said, carried into the attempt."""
+    counts = counts or (part_index, 0, 0, 0)
+    if model.origins is None or options.rim_wall <= 0.0:
+        return [], PartAttempt(*counts, f"{why}; below the rim: no camera origins" if why else None)
+    frame = _quality_frame(model, spec, mu)
+    pts = model.parts[part_index].points
+    rpairs = rim_pairs(pts, model.points, model.origins, _evidence(model), options.n_samples, rng,
+                       wall=options.rim_wall)  # fmt: skip
+    prefix = f"{why}; " if why else ""
+    if len(rpairs) == 0:
+        return [], PartAttempt(*counts, f"{prefix}below the rim: no wall with its inner side seen empty")
+    grasps, rattempt = _ranked(model, part_index, spec, rpairs, type_probabilities, rng, frame, support_z,
+                               top_k, options, rank, "rim")  # fmt: skip
     if grasps:
-        note = f"superquadric: {attempt.reason}; found on its points"
-        return grasps, PartAttempt(*cattempt.counts(), None, note)
-    return [], PartAttempt(*cattempt.counts(), f"{attempt.reason}; from its points: {cattempt.reason}")
+        note = f"{prefix}found across the wall below the rim ({1e3 * options.rim_wall:.0f} mm assumed)"
+        return grasps, PartAttempt(*rattempt.counts(), None, note)
+    return [], PartAttempt(*rattempt.counts(), f"{prefix}below the rim: {rattempt.reason}")
 
 
 def _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, support_z, top_k, options, rank,
@@ -426,14 +475,25 @@ def plan(
     t2 = time.perf_counter()
     grasps: list[Grasp] = []
     attempts = []
-    for part in np.argsort(-posterior.probabilities, kind="stable"):
+    order = [int(p) for p in np.argsort(-posterior.probabilities, kind="stable")]
+    # every part on what was seen first; only then pinches across assumed thin walls below the rim
+    seen_only = replace(options, rim_wall=0.0)
+    for part in order:
         grasps, attempt = synthesize(
-            model, int(part), gripper, posterior.part_grasp_types[int(part)], synth_rng,
-            support_z=support_z, mu=mu, top_k=top_k, options=options, rank=rank,
+            model, part, gripper, posterior.part_grasp_types[part], synth_rng,
+            support_z=support_z, mu=mu, top_k=top_k, options=seen_only, rank=rank,
         )  # fmt: skip
         attempts.append(attempt)
         if grasps:
             break
+    if not grasps and model.origins is not None and options.rim_wall > 0.0:
+        for i, part in enumerate(order):
+            grasps, attempts[i] = rim_grasps(
+                model, part, gripper, posterior.part_grasp_types[part], synth_rng, support_z=support_z, mu=mu,
+                top_k=top_k, options=options, rank=rank, why=attempts[i].reason, counts=attempts[i].counts(),
+            )  # fmt: skip
+            if grasps:
+                break
     t3 = time.perf_counter()
     timings = {
         "perception": 1e3 * (t1 - t0),
