@@ -11,56 +11,135 @@ loops (undeformed batch; one deformed superquadric). ``tests/`` is on the import
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from planner.perception._batch import (
-    EPS_BOUNDS,
-    _Batch,
-    _canonical,
-    _cross,
-    _dlogf_dq,
-    _dlogf_dshape,
-    _exp_rotation,
-    _log_f,
-    _LogF,
-    _sum3,
-)
-from planner.perception._deformed import (
-    _GRAD_BOUNDS,
-    _MAX_BEND,
-    _exp_rotation_one,
-    _Noise,
-    _residual_jacobian,
-    _residual_value,
-    _State,
-)
+from planner.perception._batch import EPS_BOUNDS, _Batch, _canonical
+from planner.perception._deformed import _GRAD_BOUNDS, _MAX_BEND, _Noise, _State
 from planner.perception.outliers import _OutlierModel
+
+
+def _sum3(x: np.ndarray) -> np.ndarray:
+    return x.sum(axis=-1)
+
+
+def _exp_rotation(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3)."""
+    return Rotation.from_rotvec(np.reshape(w, (-1, 3))).as_matrix().reshape(np.shape(w)[:-1] + (3, 3))
+
+
+# --------------------------------------------------------------------------------------------------
+# log F in log space (so that far points and small exponents do not overflow) and its derivatives
+
+
+@dataclass
+class _LogF:
+    """log F and its parts at canonical points (H, N): lx, ly = log (x/a1)^(2/e2), log (y/a2)^(2/e2);
+    lz = log (z/a3)^(2/e1); la = log(e^lx + e^ly); lg = (e2/e1) la; lf = log F = log(e^lg + e^lz);
+    the shares ux = e^(lx - la), uy = e^(ly - la), wg = e^(lg - lf), wz = e^(lz - lf)."""
+
+    lx: np.ndarray
+    ly: np.ndarray
+    lz: np.ndarray
+    la: np.ndarray
+    lg: np.ndarray
+    lf: np.ndarray
+    ux: np.ndarray
+    uy: np.ndarray
+    wg: np.ndarray
+    wz: np.ndarray
+
+
+def _log_sum(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """log(e^x + e^y) and the shares e^x, e^y of the sum, with one exp and one log1p."""
+    t = np.subtract(x, y)  # exp(-|x - y|), in place
+    np.abs(t, out=t)
+    np.negative(t, out=t)
+    np.exp(t, out=t)
+    inv = t + 1.0
+    np.divide(1.0, inv, out=inv)
+    t_inv = t * inv
+    x_big = x >= y
+    total = np.log1p(t)
+    total += np.maximum(x, y)
+    return total, np.where(x_big, inv, t_inv), np.where(x_big, t_inv, inv)
+
+
+def _log_f(q: np.ndarray, b: _Batch) -> _LogF:
+    e1, e2 = b.shape[:, 0:1], b.shape[:, 1:2]
+    lsq = np.abs(q)  # 2 (log |q| - log a), in place: the largest arrays of the kernels
+    np.maximum(lsq, 1e-150, out=lsq)
+    np.log(lsq, out=lsq)
+    lsq -= np.log(b.scale)[:, None, :]
+    lsq *= 2.0
+    lx, ly, lz = lsq[..., 0] / e2, lsq[..., 1] / e2, lsq[..., 2] / e1
+    la, ux, uy = _log_sum(lx, ly)
+    lg = (e2 / e1) * la
+    lf, wg, wz = _log_sum(lg, lz)
+    return _LogF(lx, ly, lz, la, lg, lf, ux, uy, wg, wz)
+
+
+def _dlogf_dq(q: np.ndarray, t: _LogF, b: _Batch) -> np.ndarray:
+    """Gradient of log F with respect to canonical points, (H, N, 3)."""
+    two_e1 = 2.0 / b.shape[:, 0:1]
+    safe = np.where(np.abs(q) < 1e-150, 1e-150, q)
+    share = np.empty(q.shape)
+    np.multiply(t.wg, t.ux, out=share[..., 0])
+    np.multiply(t.wg, t.uy, out=share[..., 1])
+    share[..., 2] = t.wz
+    np.multiply(two_e1[..., None], share, out=share)
+    return np.divide(share, safe, out=share)
+
+
+def _dlogf_dshape(t: _LogF, b: _Batch) -> np.ndarray:
+    """Derivatives of log F with respect to (a1, a2, a3, e1, e2) at fixed canonical points, (H, N, 5)."""
+    a = b.scale[:, None, :]
+    e1 = b.shape[:, 0:1]
+    wg, wz, ux, uy = t.wg, t.wz, t.ux, t.uy
+    minus_two_e1 = -(2.0 / e1)
+    minus_two_e1_wg = minus_two_e1 * wg
+    out = np.empty(wg.shape + (5,))
+    out[..., 0] = minus_two_e1_wg * ux / a[..., 0]
+    out[..., 1] = minus_two_e1_wg * uy / a[..., 1]
+    out[..., 2] = minus_two_e1 * wz / a[..., 2]
+    out[..., 3] = -(wg * t.lg + wz * t.lz) / e1
+    out[..., 4] = wg * (t.la - ux * t.lx - uy * t.ly) / e1
+    return out
+
 
 # --------------------------------------------------------------------------------------------------
 # Undeformed batch: residuals and Jacobians (H hypotheses at once, normalised units)
+
+
+def _radial(q: np.ndarray, b: _Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Radial residuals (H, N) at canonical points q (H, N, 3), their gradient (H, N, 3) with respect
+    to q and d/d(scale, shape) (H, N, 5)."""
+    t = _log_f(q, b)
+    e1 = b.shape[:, 0:1]
+    norm_q = np.sqrt(_sum3(q * q))
+    big_e = np.exp(-0.5 * e1 * t.lf)
+    r = norm_q * (1.0 - big_e)
+    c = norm_q * big_e * (0.5 * e1)  # dr / d log F
+    g = (1.0 - big_e)[..., None] * q / np.maximum(norm_q, 1e-300)[..., None] + c[..., None] * _dlogf_dq(
+        q, t, b
+    )
+    d_shape = _dlogf_dshape(t, b) * c[..., None]
+    d_shape[..., 3] += 0.5 * norm_q * big_e * t.lf
+    return r, g, d_shape
 
 
 def radial_residual(p: np.ndarray, b: _Batch, *, jacobian: bool = False):
     """Radial residuals (H, N) of points p (N, 3) (or (H, N, 3)) and, with ``jacobian``, the
     Jacobian (H, N, 11): d/d scale (3), shape (2), local rotation vector (3), centre (3)."""
     q = _canonical(p, b)
-    t = _log_f(q, b)
-    e1 = b.shape[:, 0:1]
-    norm_q = np.sqrt(_sum3(q * q))
-    big_e = np.exp(-0.5 * e1 * t.lf)
-    r = norm_q * (1.0 - big_e)
+    r, g, d_shape = _radial(q, b)
     if not jacobian:
         return r, None
-    c = norm_q * big_e * (0.5 * e1)  # dr / d log F
-    g = (1.0 - big_e)[..., None] * q / np.maximum(norm_q, 1e-300)[..., None] + c[..., None] * _dlogf_dq(
-        q, t, b
-    )
-    jac = np.empty(norm_q.shape + (11,))
-    _dlogf_dshape(t, b, out=jac[..., 0:5])
-    jac[..., 0:5] *= c[..., None]
-    jac[..., 3] += 0.5 * norm_q * big_e * t.lf
-    _cross(g, q, out=jac[..., 5:8])
+    jac = np.empty(r.shape + (11,))
+    jac[..., 0:5] = d_shape
+    jac[..., 5:8] = np.cross(g, q)
     jac[..., 8:11] = -(g @ np.swapaxes(b.rotation, 1, 2))
     return r, jac
 
@@ -106,9 +185,8 @@ def euclidean_residual(p: np.ndarray, b: _Batch, *, jacobian: bool = False, bias
     if not jacobian:
         return r, None
     jac = np.empty(s.shape[:-1] + (11,))
-    _dlogf_dshape(t, b, out=jac[..., 0:5])
-    jac[..., 0:5] /= gnorm
-    _cross(n, s, out=jac[..., 5:8])
+    jac[..., 0:5] = _dlogf_dshape(t, b) / gnorm
+    jac[..., 5:8] = np.cross(n, s)
     jac[..., 8:11] = -(n @ np.swapaxes(b.rotation, 1, 2))
     return r, jac
 
@@ -227,7 +305,126 @@ def batch_lm(
 
 
 # --------------------------------------------------------------------------------------------------
-# One deformed superquadric's LM
+# One deformed superquadric: inverse deformations, residuals and Jacobian, LM
+
+
+def _bend_basis(alpha: float) -> np.ndarray:
+    """(3, 3) rows u, v, z: u points into the bending plane, v across it."""
+    c, s = np.cos(alpha), np.sin(alpha)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _unbend(d: np.ndarray, k: float, alpha: float):
+    """Unbend (N, 3) points (bend of curvature k toward angle alpha about z). Returns q (N, 3) and
+    what :func:`_bend_gradients` needs (None when not bent): the points in the bending plane's frame
+    (N, 3) (rows u, v, z of ``_bend_basis``), their unbent local coordinates and the basis."""
+    if abs(k) < 1e-12:
+        return d, None
+    basis = _bend_basis(alpha)
+    local = d @ basis.T
+    r_b, z_b = local[:, 0], local[:, 2]
+    big_d = 1.0 - k * r_b
+    h = np.hypot(big_d, k * z_b)
+    q_local = local.copy()
+    q_local[:, 0] = (2.0 * r_b - k * (r_b**2 + z_b**2)) / (1.0 + h)  # (1 - h) / k without cancellation
+    q_local[:, 2] = np.arctan2(k * z_b, big_d) / k
+    return q_local @ basis, (local, q_local, basis)
+
+
+def _bend_gradients(
+    g: np.ndarray, k: float, parts: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """From dr/dq (N, 3) at unbent points: dr/dd (N, 3) at the bent ones (the pull-back through the
+    unbending map) and dr/d(k, alpha) (N, 2), analytic; ``parts`` from :func:`_unbend` (None: no bend).
+
+    In the bending plane's frame (u toward the arc's centre, v across, z along), with D = 1 - k u and
+    h = |(D, k z)|, the unbending map is r = (2u - k(u^2 + z^2)) / (1 + h), z' = atan2(k z, D) / k and
+    leaves v alone; turning the plane by alpha moves a point's local coordinates by (v, -u, 0)."""
+    if parts is None:
+        return g, np.zeros((len(g), 2))
+    local, q_local, basis = parts
+    u, v, z = local[:, 0], local[:, 1], local[:, 2]
+    r, zq = q_local[:, 0], q_local[:, 2]
+    big_d, kz = 1.0 - k * u, k * z
+    h2 = big_d * big_d + kz * kz
+    h = np.sqrt(h2)
+    g_loc = g @ basis.T
+    g0, g1, g2 = g_loc[:, 0], g_loc[:, 1], g_loc[:, 2]
+    # d(r, z')/d(u, z): [[D/h, -kz/h], [kz/h^2, D/h^2]]
+    dr_du, dr_dz, dz_du, dz_dz = big_d / h, -kz / h, kz / h2, big_d / h2
+    out = np.empty_like(g_loc)
+    out[:, 0] = g0 * dr_du + g2 * dz_du
+    out[:, 1] = g1
+    out[:, 2] = g0 * dr_dz + g2 * dz_dz
+    # d/dk at fixed (u, z): dh/dk = (k (u^2 + z^2) - u) / h; r = n / (1 + h) with n = 2u - k(u^2 + z^2);
+    # z' = phi / k with d phi / dk = z / h^2.
+    rho2 = u * u + z * z
+    dh = (k * rho2 - u) / h
+    dr_dk = (-rho2 - r * dh) / (1.0 + h)
+    if abs(k) < 1e-6:  # the difference below cancels: its series, z' = z + k u z + k^2 (u^2 z - z^3 / 3)
+        dz_dk = u * z + 2.0 * k * (u * u * z - z**3 / 3.0)
+    else:
+        dz_dk = (z / h2 - zq) / k
+    d_def = np.empty((len(g), 2))
+    d_def[:, 0] = g0 * dr_dk + g2 * dz_dk
+    # d/dalpha: the local point moves by (v, -u, 0) and the unbent one turns back with the basis.
+    d_def[:, 1] = g0 * v * (dr_du - 1.0) + g1 * (r - u) + g2 * v * dz_du
+    return out @ basis, d_def
+
+
+def _untapered(d: np.ndarray, taper: np.ndarray, a3: float) -> np.ndarray:
+    """Untapered (N, 3) points: q = (x / fx, y / fy, z) with f = max(1 + k z / a3, 1e-6) per axis."""
+    f = np.maximum(1.0 + np.outer(d[:, 2] / a3, taper), 1e-6)  # (N, 2)
+    q = d.copy()
+    q[:, 0:2] /= f
+    return q
+
+
+def _taper_gradients(
+    g: np.ndarray, d: np.ndarray, q: np.ndarray, taper: np.ndarray, a3: float, out: np.ndarray
+) -> np.ndarray:
+    """From dr/dq (N, 3) at untapered points q (N, 3) of tapered ones d (N, 3): dr/dd (N, 3), returned,
+    and, added into the Jacobian rows ``out`` (N, 13), the taper's share of dr/d a3 (column 2) and
+    dr/d(kx, ky) (columns 11, 12). With f = 1 + k z / a3: q = (x / fx, y / fy, z)."""
+    kx, ky = float(taper[0]), float(taper[1])
+    z_a3 = d[:, 2] / a3
+    fx = np.maximum(1.0 + kx * z_a3, 1e-6)
+    fy = np.maximum(1.0 + ky * z_a3, 1e-6)
+    gx, gy = g[:, 0] * q[:, 0] / fx, g[:, 1] * q[:, 1] / fy  # dr/dq times q / f, the common factor
+    grad_d = np.empty_like(g)
+    grad_d[:, 0] = g[:, 0] / fx
+    grad_d[:, 1] = g[:, 1] / fy
+    grad_d[:, 2] = g[:, 2] - (gx * kx + gy * ky) / a3
+    out[:, 2] += (gx * kx + gy * ky) * z_a3 / a3
+    out[:, 11] = -gx * z_a3
+    out[:, 12] = -gy * z_a3
+    return grad_d
+
+
+_EYE, _ORIGIN, _UNKNOWN = np.eye(3)[None], np.zeros((1, 3)), np.full(1, np.nan)
+
+
+def deformed_residual(p: np.ndarray, st: _State, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Radial residuals (N,) of normalised points, d/d parameters (N, 13) [scale (3), shape (2), local
+    rotation vector (3), centre (3), deformation (2)] and the norm of the residual's gradient in
+    space (N,): what ``planner.perception._deformed._residuals`` returns."""
+    d = (p - st.centre) @ st.rotation
+    bent = None
+    if mode == "bend":
+        q, bent = _unbend(d, *st.deform)
+    else:
+        q = _untapered(d, st.deform, st.scale[2])
+    b = _Batch(st.scale[None], st.shape[None], _EYE, _ORIGIN, _UNKNOWN, _UNKNOWN)
+    r, grad_q, d_shape = (x[0] for x in _radial(q[None], b))
+    jac = np.empty((len(p), 13))
+    jac[:, 0:5] = d_shape
+    if mode == "bend":
+        grad_d, jac[:, 11:13] = _bend_gradients(grad_q, float(st.deform[0]), bent)
+    else:
+        grad_d = _taper_gradients(grad_q, d, q, st.deform, float(st.scale[2]), out=jac)
+    jac[:, 5:8] = np.cross(grad_d, d)
+    jac[:, 8:11] = -(grad_d @ st.rotation.T)
+    return r, jac, np.sqrt(_sum3(grad_d * grad_d))
 
 
 def apply_step(st: _State, delta: np.ndarray, mode: str, scale_bounds) -> _State:
@@ -245,7 +442,7 @@ def apply_step(st: _State, delta: np.ndarray, mode: str, scale_bounds) -> _State
     return _State(
         scale=scale,
         shape=np.clip(st.shape + delta[3:5], *EPS_BOUNDS),
-        rotation=st.rotation @ _exp_rotation_one(delta[5], delta[6], delta[7]),
+        rotation=st.rotation @ _exp_rotation(delta[5:8]),
         centre=st.centre + delta[8:11],
         deform=deform,
     )
@@ -282,8 +479,7 @@ def deformed_lm(
     ``bias``. Returns the state, the noise model and the final residuals (N,): what
     ``planner.perception._deformed._lm`` returns."""
     grad_bounds = _GRAD_BOUNDS if first_order else (1.0, 1.0)
-    r, radial = _residual_value(p, st, mode)
-    jac, gnorm = _residual_jacobian(p, st, mode, radial)
+    r, jac, gnorm = deformed_residual(p, st, mode)
     lam = 1e-3
     for _ in range(iterations):
         scale = 1.0 / np.clip(gnorm, *grad_bounds)
@@ -295,11 +491,11 @@ def deformed_lm(
         diag = np.maximum(jtj.diagonal(), 1e-9 * max(float(jtj.diagonal().max()), 1e-30))
         delta = -np.linalg.solve(jtj + np.diag(lam * diag), (je * w[:, None]).T @ e)
         trial = apply_step(st, delta, mode, scale_bounds)
-        r_t, radial_t = _residual_value(p, trial, mode)
+        r_t, jac_t, gnorm_t = deformed_residual(p, trial, mode)
         cost_t = float(np.dot(w, (r_t * scale - bias) ** 2))
         if cost_t < cost:
             st, r = trial, r_t
-            jac, gnorm = _residual_jacobian(p, trial, mode, radial_t)
+            jac, gnorm = jac_t, gnorm_t
             lam = max(lam * 0.3, 1e-9)
             if cost - cost_t <= tol * cost:
                 break

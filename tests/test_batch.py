@@ -1,5 +1,5 @@
-"""Batched superquadric kernels: the fast helpers give numpy's values (to rounding), and the compiled
-LM, foot points and EM take the steps of their numpy statements in ``tests/oracles.py``."""
+"""Batched superquadric kernels: the compiled LM, foot points and EM take the steps of their numpy
+statements in ``tests/oracles.py``."""
 
 from __future__ import annotations
 
@@ -22,36 +22,6 @@ def _random_batch(rng, h=4):
         sigma=np.full(h, 0.05),
         w0=np.full(h, 0.1),
     )
-
-
-def test_helpers_give_numpys_exact_values():
-    rng = np.random.default_rng(0)
-    u, v = rng.normal(size=(2, 5, 7, 3))
-    u[0, 0] = [0.0, -0.0, 1e-200]
-    # helper vs numpy function: the same formula, but numpy may sum or multiply in another order (or
-    # another SIMD path) on another CPU; a sum of three squares is good to a few ulp (rtol 1e-14), a
-    # cross product of O(1) vectors to a few ulp of its O(1) terms (atol 1e-14)
-    np.testing.assert_allclose(B._sum3(u * u), (u * u).sum(axis=-1), rtol=1e-14, atol=0)
-    np.testing.assert_allclose(B._cross(u, v, out=np.empty_like(u)), np.cross(u, v), rtol=1e-14, atol=1e-14)
-
-
-def test_dlogf_dshape_into_a_jacobian_slice_equals_the_plain_call():
-    rng = np.random.default_rng(1)
-    b = _random_batch(rng)
-    t = B._log_f(rng.normal(size=(4, 50, 3)), b)
-    jac = np.full((4, 50, 11), np.nan)
-    B._dlogf_dshape(t, b, out=jac[..., 0:5])
-    np.testing.assert_array_equal(jac[..., 0:5], B._dlogf_dshape(t, b))
-    assert np.isnan(jac[..., 5:]).all()  # nothing written outside the slice
-
-
-@pytest.mark.parametrize("h", [1, 5])
-def test_exp_rotation_is_a_rotation(h):
-    w = np.random.default_rng(5).normal(size=(h, 3))
-    w[0] = 0.0
-    r = B._exp_rotation(w)
-    np.testing.assert_allclose(r @ np.swapaxes(r, 1, 2), np.broadcast_to(np.eye(3), (h, 3, 3)), atol=1e-12)
-    np.testing.assert_allclose(r, Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
 
 
 @pytest.mark.parametrize("shape", [(0.35, 1.85), (1.9, 0.3), (0.1, 0.1), (0.5, 1.4)])

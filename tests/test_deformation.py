@@ -24,8 +24,9 @@ def _state(mode):
     )
 
 
+@pytest.mark.parametrize("residuals", [M._residuals, oracles.deformed_residual], ids=["compiled", "numpy"])
 @pytest.mark.parametrize("mode", ["bend", "strong_bend", "taper"])
-def test_residual_jacobian_matches_finite_differences(mode):
+def test_residual_jacobian_matches_finite_differences(mode, residuals):
     """All 13 columns, the deformation's own closed-form derivatives included; "strong_bend" turns the
     tube's axis by more than 2.5 rad over its length."""
     st = _state(mode)
@@ -33,14 +34,14 @@ def test_residual_jacobian_matches_finite_differences(mode):
     rng = np.random.default_rng(0)
     sq = Superquadric(st.scale, st.shape, st.rotation, st.centre, **{mode: st.deform})
     p = sq.sample_surface(80, rng) + rng.normal(scale=0.05, size=(80, 3))
-    r, jac, gnorm = M._residual(p, st, mode)
+    r, jac, gnorm = residuals(p, st, mode)
     np.testing.assert_allclose(r, sq.radial_distance(p), atol=1e-10)  # the model is superquadric.py's
     h = 1e-6
     for k in range(13):
         step = np.zeros(13)
         step[k] = h
-        plus, _, _ = M._residual(p, oracles.apply_step(st, step, mode, (1e-9, 1e9)), mode, jacobian=False)
-        minus, _, _ = M._residual(p, oracles.apply_step(st, -step, mode, (1e-9, 1e9)), mode, jacobian=False)
+        plus = residuals(p, oracles.apply_step(st, step, mode, (1e-9, 1e9)), mode)[0]
+        minus = residuals(p, oracles.apply_step(st, -step, mode, (1e-9, 1e9)), mode)[0]
         np.testing.assert_allclose(jac[:, k], (plus - minus) / (2 * h), rtol=1e-4, atol=1e-6)
     # the gradient norm is that of the residual in space
     e = np.eye(3) * h
@@ -50,18 +51,19 @@ def test_residual_jacobian_matches_finite_differences(mode):
     np.testing.assert_allclose(gnorm, np.linalg.norm(grad, axis=1), rtol=1e-4)
 
 
-@pytest.mark.parametrize("mode", ["bend", "strong_bend", "taper"])
-def test_jacobian_on_demand_equals_the_residuals_jacobian(mode):
-    """The LM takes the Jacobian of accepted steps only: from the value's parts, it is the same."""
-    st = _state(mode)
-    mode = "bend" if mode == "strong_bend" else mode
+@pytest.mark.parametrize("mode", ["bend", "strong_bend", "taper", "tiny_bend", "unbent"])
+def test_compiled_residuals_are_the_numpy_ones(mode):
+    """The compiled residuals, Jacobian and gradient norms (``_deformed_kernels._deformed_eval``) are
+    the numpy statement's (``oracles.deformed_residual``) to rounding, on both sides of the small
+    curvature's series switch (1e-6) and unbent."""
+    k = {"tiny_bend": 5e-7, "unbent": 0.0}.get(mode)
+    st = _state("bend" if k is not None else mode)
+    if k is not None:
+        st = M._State(st.scale, st.shape, st.rotation, st.centre, np.array([k, 0.4]))
+    mode = "taper" if mode == "taper" else "bend"
     p = np.random.default_rng(1).normal(0, 0.6, (70, 3))
-    r, jac, gnorm = M._residual(p, st, mode)
-    r_value, parts = M._residual_value(p, st, mode)
-    jac_lazy, gnorm_lazy = M._residual_jacobian(p, st, mode, parts)
-    np.testing.assert_array_equal(r_value, r)
-    np.testing.assert_array_equal(jac_lazy, jac)
-    np.testing.assert_array_equal(gnorm_lazy, gnorm)
+    for got, want in zip(M._residuals(p, st, mode), oracles.deformed_residual(p, st, mode), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize("mode", ["bend", "taper"])
@@ -216,13 +218,13 @@ def test_deformation_fit_reports_the_distances_it_measured():
     np.testing.assert_allclose(d, surface_distance(pts[idx], sq, resolution=None, iterations=3), atol=1e-12)
 
 
-def test_single_rotation_matches_numpy():
+def test_single_rotation_matches_scipy():
     """The single-state LM's own small kernel: Rodrigues for one vector."""
-    from planner.perception._batch import _exp_rotation
+    from planner.perception._sq_kernels import exp_rotation_one
 
     rng = np.random.default_rng(4)
     for w in [*rng.normal(size=(5, 3)), np.array([1e-10, 0.0, 0.0]), np.zeros(3)]:
-        np.testing.assert_allclose(M._exp_rotation_one(*w), _exp_rotation(w), atol=1e-15)
+        np.testing.assert_allclose(exp_rotation_one(*w), Rotation.from_rotvec(w).as_matrix(), atol=1e-15)
 
 
 def test_bend_derivative_in_curvature_is_continuous_at_tiny_curvature():
@@ -233,10 +235,10 @@ def test_bend_derivative_in_curvature_is_continuous_at_tiny_curvature():
     g = rng.normal(size=(50, 3))
     rows = {}
     for k in (1e-7, 2e-6, 1e-5):
-        q, parts = M._unbend(d, k, 0.3)
-        rows[k] = M._bend_gradients(g, k, parts)[1][:, 0]
-    u, z = (d @ M._bend_basis(0.3).T)[:, [0, 2]].T
-    g_local = g @ M._bend_basis(0.3).T
+        q, parts = oracles._unbend(d, k, 0.3)
+        rows[k] = oracles._bend_gradients(g, k, parts)[1][:, 0]
+    u, z = (d @ oracles._bend_basis(0.3).T)[:, [0, 2]].T
+    g_local = g @ oracles._bend_basis(0.3).T
     limit = g_local[:, 0] * (-0.5 * z**2) + g_local[:, 2] * u * z
     for k, dk in rows.items():
         np.testing.assert_allclose(dk, limit, atol=20 * k + 1e-9)

@@ -1,7 +1,7 @@
 """Compiled (numba) Levenberg-Marquardt of one tapered or bent superquadric (``_deformed._lm``): radial
 residuals of the undeformed superquadric at the untapered or unbent points and their Jacobian in all
-13 parameters (``_deformed._residual``), folded point by point into the damped normal equations.
-``tests/oracles.py`` states the same steps in numpy (``deformed_lm``).
+13 parameters (``_deformed._residuals``), folded point by point into the damped normal equations.
+``tests/oracles.py`` states the same steps in numpy (``deformed_residual``, ``deformed_lm``).
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def _deformed_point(p, k, scale, shape, rot, centre, deform, bend, consts, row):
     inv_a = (1.0 / scale[0], 1.0 / scale[1], 1.0 / a3)
     g0, g1, g2 = _radial_row(q0, q1, q2, pt, inv_a, 1.0 / shape[0], two_e1, half_e1, row)
     r = pt[0]
-    if bent:  # ``_deformed._bend_gradients``
+    if bent:  # ``oracles._bend_gradients``
         gu, gv, gz = cb * g0 + sb * g1, -sb * g0 + cb * g1, g2
         big_d, kz = 1.0 - kb * lu, kb * lz
         h2 = big_d * big_d + kz * kz
@@ -78,7 +78,7 @@ def _deformed_point(p, k, scale, shape, rot, centre, deform, bend, consts, row):
     elif bend:
         row[11] = row[12] = 0.0
         e0, e1, e2 = g0, g1, g2
-    else:  # ``_deformed._taper_gradients``
+    else:  # ``oracles._taper_gradients``
         kx, ky = deform[0], deform[1]
         gx, gy = g0 * q0 / fx, g1 * q1 / fy
         e0, e1 = g0 / fx, g1 / fy

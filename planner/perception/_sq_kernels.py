@@ -24,7 +24,7 @@ _LOG1P_BELOW = 1e-4
 
 @njit(cache=True, nogil=True)
 def _log_sum(x: float, y: float) -> tuple[float, float, float]:
-    """log(e^x + e^y) and the shares e^x, e^y of the sum (as ``_batch._log_sum``)."""
+    """log(e^x + e^y) and the shares e^x, e^y of the sum (as ``tests/oracles._log_sum``)."""
     t = math.exp(-abs(x - y))
     inv = 1.0 / (t + 1.0)
     total = math.log1p(t) + max(x, y) if t < _LOG1P_BELOW else math.log(t + 1.0) + max(x, y)
@@ -175,7 +175,7 @@ def _euclid_point(p, k, scale, shape, rot, centre, consts):
 
 @njit(cache=True, nogil=True)
 def exp_rotation_one(x, y, z):
-    """The rotation matrix (3, 3) of one rotation vector (Rodrigues); ``_deformed``'s too."""
+    """The rotation matrix (3, 3) of one rotation vector (Rodrigues)."""
     theta = math.sqrt(x * x + y * y + z * z)
     if theta < 1e-8:
         a, b = 1.0, 0.5

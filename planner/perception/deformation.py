@@ -36,18 +36,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from planner.perception._batch import _Batch
-from planner.perception._deformed import (
-    _GRAD_BOUNDS,
-    _MAX_BEND,
-    _N_BASE,
-    _lm,
-    _Noise,
-    _residual_jacobian,
-    _residual_value,
-    _State,
-    _unbend,
-    _untapered,
-)
+from planner.perception._deformed import _GRAD_BOUNDS, _MAX_BEND, _N_BASE, _lm, _Noise, _residuals, _State
 from planner.perception._lm import _feet, _feet_noise_bias
 from planner.perception.outliers import _inliers
 from planner.perception.superquadric import Superquadric, surface_distance
@@ -104,13 +93,12 @@ def _displacements(q: np.ndarray, scale: np.ndarray, mode: str, axis: int) -> np
 
 def _evidence(p: np.ndarray, w: np.ndarray, st: _State) -> list[DeformationEvidence]:
     """Score test of every mode and axis at an undeformed state; the best axis of each mode."""
-    undeformed = replace(st, deform=np.zeros(2))
-    r, radial = _residual_value(p, undeformed, "taper")
-    jac, gnorm = _residual_jacobian(p, undeformed, "taper", radial)
+    r, jac, gnorm = _residuals(p, replace(st, deform=np.zeros(2)), "taper")
     scale = np.sqrt(w) / np.clip(gnorm, *_GRAD_BOUNDS)
     e, base = r * scale, jac[:, :_N_BASE] * scale[:, None]
-    d, rad, _ = radial
-    grad_q, _ = rad.derivatives()  # a zero taper leaves the points as they are: the radial gradient there
+    d = (p - st.centre) @ st.rotation
+    # A zero taper leaves the points as they are; the centre's columns are -(R grad_q).
+    grad_q = -(jac[:, 8:11] @ st.rotation)
     n = float(w.sum())
 
     # Least squares on the undeformed columns once (an orthonormal basis of their span, columns scaled
@@ -387,7 +375,7 @@ def _start_runs(p, starts, noise, mode, scale_bounds, iterations, start_points: 
     first = max(1, iterations // 3)
     runs = []
     for st in starts:
-        r0, _ = _residual_value(p[:start_points], st, mode)
+        r0 = _residuals(p[:start_points], st, mode)[0]
         sigma = max(float(np.sqrt(np.median(r0**2))) * 1.4826, 1e-3)
         noise_st = replace(noise, sigma=sigma)
         runs.append(_lm(p[:start_points], st, noise_st, mode, scale_bounds, first))
@@ -413,8 +401,7 @@ def _noise_bias_of(p: np.ndarray, st: _State, mode: str, sigma: float) -> np.nda
     """Expected signed distance (N,) of noisy points to the true surface, sigma^2 times the mean
     curvature of the undeformed cross-section at their foot points (isotropic noise pushes points out
     of convex surfaces, which plain least squares follows); the bend's own curvature is left out."""
-    d = (p - st.centre) @ st.rotation
-    q = _unbend(d, *st.deform, jacobian=False)[0] if mode == "bend" else _untapered(d, st.deform, st.scale[2])
+    q = Superquadric(st.scale, st.shape, st.rotation, st.centre, **{mode: st.deform}).to_canonical(p)
     b = _Batch(
         st.scale[None], st.shape[None], np.eye(3)[None], np.zeros((1, 3)), np.full(1, sigma), np.zeros(1)
     )

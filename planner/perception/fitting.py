@@ -41,9 +41,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from planner.errors import InputError
-from planner.perception._batch import _exp_rotation
 from planner.perception._fit_steps import (
     _Cloud,
     _final,
@@ -137,13 +137,15 @@ def unpack_params(
     elif deform == "bend":
         extra["bend"] = x[11:13]
     return Superquadric(
-        scale=x[0:3], shape=x[3:5], rotation=base @ _exp_rotation(x[5:8]), translation=x[8:11], **extra
+        scale=x[0:3],
+        shape=x[3:5],
+        rotation=base @ Rotation.from_rotvec(x[5:8]).as_matrix(),
+        translation=x[8:11],
+        **extra,
     )
 
 
 def _log_rotation(r: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
     return Rotation.from_matrix(r).as_rotvec()
 
 
