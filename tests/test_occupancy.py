@@ -183,21 +183,22 @@ def test_dense_and_sorted_summing_give_the_same_grid(monkeypatch, spread):
     assert dense.n_cells > 1000
 
 
-@pytest.mark.parametrize("radius, cells_per_sigma", [(1, RES / SIGMA), (2, 1.0), (3, 0.4)])
-def test_compiled_axis_mass_is_scipys_normal_mass_per_cell(radius, cells_per_sigma):
-    """The compiled per-axis Gaussian mass of the 2 radius + 1 cells around a measurement is the
-    difference of scipy's normal CDF at the cell faces (to 1-2 ulp: libm's erf, not scipy's), at the
-    home cell's faces too."""
-    from planner.perception.occupancy import axis_mass
-
+@pytest.mark.parametrize("resolution, sigma", [(RES, SIGMA), (0.005, 0.005), (0.004, 0.01)])
+def test_axis_mass_is_the_normal_mass_per_cell(resolution, sigma):
+    """The per-axis Gaussian mass of the 2 radius + 1 cells around a measurement: positive, summing to
+    the normal mass between the block's outer faces, and mirrored (cell o at offset f is cell -o at
+    offset 1 - f), at the home cell's faces too."""
+    grid = OccupancyGrid(resolution=resolution, sigma=sigma)
+    radius, cells_per_sigma = grid._radius, resolution / sigma
     rng = np.random.default_rng(7)
     frac = rng.random((4000, 3))
     frac[:3], frac[3:6] = 0.0, 1.0 - 1e-12
-    faces = np.arange(-radius, radius + 2, dtype=np.float64)
-    expected = np.diff(ndtr((faces[None, None, :] - frac[:, :, None]) * cells_per_sigma), axis=2)
-    got = axis_mass(frac, radius, cells_per_sigma)
+    got = grid._axis_mass(frac)
     assert got.shape == (4000, 3, 2 * radius + 1)
-    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)
+    assert (got > 0).all()
+    span = ndtr((radius + 1 - frac) * cells_per_sigma) - ndtr((-radius - frac) * cells_per_sigma)
+    np.testing.assert_allclose(got.sum(axis=2), span, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(grid._axis_mass(1.0 - frac)[..., ::-1], got, rtol=0, atol=1e-12)
 
 
 def test_thousands_of_measurements_of_one_cell_add_up_without_overflow():

@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 from numba import njit
-from scipy.special import expit, logit
+from scipy.special import expit, logit, ndtr
 
 from planner.errors import DemonstrationError, InputError
 from planner.perception.points import as_coordinates
@@ -147,8 +147,10 @@ class OccupancyGrid:
 
     # ---------------------------------------------------------------- measurements
     def _axis_mass(self, frac: np.ndarray) -> np.ndarray:
-        """(N, 3, W) Gaussian mass per axis over the W cells of the block, ``frac`` (N, 3) in [0, 1)."""
-        return axis_mass(np.ascontiguousarray(frac), self._radius, self.resolution / self.sigma)
+        """(N, 3, W) Gaussian mass per axis over the W cells of the block from the measurements' offsets
+        ``frac`` (N, 3) in [0, 1) within their home cells: the normal CDF's differences at the faces."""
+        faces = np.arange(-self._radius, self._radius + 2, dtype=np.float64)
+        return np.diff(ndtr((faces - frac[:, :, None]) * (self.resolution / self.sigma)), axis=2)
 
     def update(self, points) -> None:
         """Fuse one batch of measurements, (N, 3) metres: a log-odds increment per nearby cell.
@@ -289,37 +291,6 @@ class OccupancyGrid:
 
 # --------------------------------------------------------------------------------------------------
 # Compiled kernels (numba; cached on disk next to this file)
-
-_SQRT1_2 = math.sqrt(0.5)
-
-
-@njit(cache=True, nogil=True)
-def _ndtr(x):
-    """The standard normal CDF, as scipy's ``ndtr`` computes it (erf near 0, erfc in the tails)."""
-    t = x * _SQRT1_2
-    z = abs(t)
-    if z < _SQRT1_2:
-        return 0.5 + 0.5 * math.erf(t)
-    y = 0.5 * math.erfc(z)
-    return 1.0 - y if t > 0.0 else y
-
-
-@njit(cache=True, nogil=True)
-def axis_mass(frac, radius, cells_per_sigma):
-    """Gaussian mass per axis over a block of 2 radius + 1 cells: (N, 3, W) from the measurements'
-    offsets ``frac`` (N, 3) in [0, 1) within their home cells, ``cells_per_sigma`` = resolution /
-    sigma; the mass of cell o is CDF(o + 1 - frac) - CDF(o - frac) (the grid's ``_axis_mass``)."""
-    w = 2 * radius + 1
-    out = np.empty((frac.shape[0], 3, w))
-    for i in range(frac.shape[0]):
-        for a in range(3):
-            f = frac[i, a]
-            lower = _ndtr((-radius - f) * cells_per_sigma)
-            for o in range(w):
-                upper = _ndtr((o - radius + 1 - f) * cells_per_sigma)
-                out[i, a, o] = upper - lower
-                lower = upper
-    return out
 
 
 @njit(cache=True, nogil=True)
