@@ -529,7 +529,7 @@ def evidence_violations(ev, s: np.ndarray, own: np.ndarray | None = None):
     distance to the nearest point where some camera saw through, plus the depth below the table;
     without, the excess outside the hull (hard) and the excess over the tolerance of the distance to
     the nearest point (of ``own``, when given) (soft)."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import ConvexHull, cKDTree
 
     from planner.perception.evidence import _TABLE_TOLERANCE
 
@@ -543,7 +543,9 @@ def evidence_violations(ev, s: np.ndarray, own: np.ndarray | None = None):
             hard[seen] = np.maximum(cKDTree(ev.points).query(s[seen])[0] - tol, 0.0)
         return hard + np.maximum(ev.support_z - _TABLE_TOLERANCE - s[:, 2], 0.0), np.zeros(len(s))
     soft = np.maximum(cKDTree(ev.points if own is None else own).query(s)[0] - tol, 0.0)
-    if ev.hull_eq is None:
+    try:
+        hull_eq = ConvexHull(ev.points).equations
+    except Exception:  # flat or degenerate cloud: no hull test
         return np.zeros(len(s)), soft
-    dist = s @ ev.hull_eq[:, :3].T + ev.hull_eq[:, 3]
+    dist = s @ hull_eq[:, :3].T + hull_eq[:, 3]
     return np.maximum(dist.max(axis=1) - tol, 0.0), soft

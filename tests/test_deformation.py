@@ -1,6 +1,8 @@
 """Deformation fits (``deformation`` and its kernels ``_deformed``): the residual's Jacobian, the
 score test, the starts, recovery of bent and tapered shapes, and the handles of the built-in objects."""
 
+from dataclasses import replace
+
 import numpy as np
 import oracles
 import pytest
@@ -10,6 +12,17 @@ from planner.perception import _deformed as M
 from planner.perception import deformation as D
 from planner.perception.fitting import fit_error, fit_superquadric_result
 from planner.perception.superquadric import Superquadric
+
+
+def _score_test(points, sq):
+    """``deformation._evidence`` at an undeformed fit ``sq`` of ``points`` (N, 3) metres, all points
+    weighted 1: one ``DeformationEvidence`` per fitted mode (bend coefficients in 1/m)."""
+    origin, unit = D._normalisation(points)
+    evidence = D._evidence((points - origin) / unit, np.ones(len(points)), D._to_state(sq, origin, unit))
+    return [
+        replace(ev, coefficients=ev.coefficients / unit if ev.mode == "bend" else ev.coefficients)
+        for ev in evidence
+    ]
 
 
 def _state(mode):
@@ -96,7 +109,7 @@ def handle(k=33.0, noise=1e-3, n=500, seed=0):
 def test_score_test_wants_bending_for_a_handle_and_nothing_for_plain_shapes():
     truth, pts = handle()
     res = fit_superquadric_result(pts)
-    ev = {e.mode: e for e in D.deformation_evidence(pts, res.superquadric)}
+    ev = {e.mode: e for e in _score_test(pts, res.superquadric)}
     assert ev["bend"].bic_gain > 0
     rng = np.random.default_rng(2)
     for seed in range(3):
@@ -107,7 +120,7 @@ def test_score_test_wants_bending_for_a_handle_and_nothing_for_plain_shapes():
         )
         cloud = plain.sample_surface(800, rng) + rng.normal(scale=1e-3, size=(800, 3))
         fit = fit_superquadric_result(cloud)
-        gains = [e.bic_gain for e in D.deformation_evidence(cloud, fit.superquadric)]
+        gains = [e.bic_gain for e in _score_test(cloud, fit.superquadric)]
         assert max(gains) < 0
 
 
@@ -165,7 +178,7 @@ def test_taper_axis_and_coefficients_come_from_the_score_test():
     truth = Superquadric([0.03, 0.035, 0.06], [0.4, 1.0], rot, taper=[0.3, -0.25])
     pts = truth.sample_surface(1000, rng) + rng.normal(scale=5e-4, size=(1000, 3))
     straight = fit_superquadric_result(pts).superquadric
-    ev = {e.mode: e for e in D.deformation_evidence(pts, straight)}["taper"]
+    ev = {e.mode: e for e in _score_test(pts, straight)}["taper"]
     assert ev.bic_gain > 0
     assert abs(straight.rotation[:, ev.axis] @ rot[:, 2]) > 0.95  # tapered along the true z
     res = fit_superquadric_result(pts, deform="auto")
@@ -210,8 +223,6 @@ def test_deformation_fit_reports_the_distances_it_measured():
     straight = fit_superquadric_result(pts).superquadric
     w = np.ones(len(pts))
     sq, mode, known = D._fit_deformation(pts, straight, w, "auto", 1e-3, True, np.random.default_rng(0))
-    sq2, mode2 = D.fit_deformation(pts, straight, w, "auto", 1e-3, True, np.random.default_rng(0))
-    assert mode == mode2 and sq.to_dict() == sq2.to_dict()
     assert known is not None
     idx, d = known
     assert len(idx) > 100

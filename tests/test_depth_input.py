@@ -150,11 +150,11 @@ def test_a_camera_without_a_pose_is_levelled_and_mapped_back(shot, tmp_path):
     height = posed.points[:, 2] - posed.support_z
     assert abs(level.points[:, 2].max() - height.max()) < 1e-4
     # the reported transform takes it to the camera frame, the pose to the object frame: the same cloud
-    world = transform_points(level.to_input_points(level.points), pose)
+    world = transform_points(transform_points(level.points, level.transform), pose)
     assert len(world) == len(posed.points)
     assert max(_nn(world, posed.points).max(), _nn(posed.points, world).max()) < 1e-6
-    np.testing.assert_allclose(transform_points(level.to_input_points(level.origins[:1]), pose)[0],
-                               posed.origins[0], atol=1e-9)  # fmt: skip
+    origin = transform_points(transform_points(level.origins[:1], level.transform), pose)[0]
+    np.testing.assert_allclose(origin, posed.origins[0], atol=1e-9)
 
 
 def test_an_opengl_pose_gives_the_same_cloud(shot, tmp_path):

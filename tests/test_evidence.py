@@ -42,7 +42,7 @@ def test_surface_in_front_of_what_a_camera_saw_or_beside_it_is_contradicted_and_
     v = ev.violation(probes)
     assert v[0] > 0.0 and v[3] > 0.0 and v[4] > 0.0
     assert v[1] == 0.0 and v[2] == 0.0
-    assert ev.contradicted(_true_cube()) <= MAX_CONTRADICTED
+    assert ev.shares(_true_cube())[0] <= MAX_CONTRADICTED
 
 
 def test_a_fit_through_two_seen_faces_is_refitted_to_the_cube():
@@ -55,9 +55,9 @@ def test_a_fit_through_two_seen_faces_is_refitted_to_the_cube():
         [[np.cos(np.pi / 4), -np.sin(np.pi / 4), 0], [np.sin(np.pi / 4), np.cos(np.pi / 4), 0], [0, 0, 1]]
     )
     bad = Superquadric([0.06, 0.06, 0.05], [0.1, 1.0], turn, [0.03, 0.02, 0.05])
-    assert ev.contradicted(bad) > 0.2
+    assert ev.shares(bad)[0] > 0.2
     held = hold_to_evidence(bad, pts, ev, np.random.default_rng(0))
-    assert ev.contradicted(held) <= MAX_CONTRADICTED
+    assert ev.shares(held)[0] <= MAX_CONTRADICTED
     s = held.sample_surface(2000, np.random.default_rng(0))
     beyond = np.maximum(np.maximum([-HALF, -HALF, 0.0] - s, s - [HALF, HALF, 2 * HALF]), 0.0)
     assert np.linalg.norm(beyond, axis=1).max() < 0.010  # within 10 mm of the true cube's bounds
@@ -68,11 +68,11 @@ def test_without_origins_a_fit_leaving_the_hull_of_a_full_scan_is_contradicted()
     true = Superquadric([0.02, 0.03, 0.05], [0.5, 0.5], np.eye(3), [0.0, 0.0, 0.05])
     pts = true.sample_surface(3000, rng) + rng.normal(scale=0.001, size=(3000, 3))
     ev = Evidence(pts)
-    assert ev.contradicted(true) <= MAX_CONTRADICTED
+    assert ev.shares(true)[0] <= MAX_CONTRADICTED
     long = Superquadric([0.02, 0.03, 0.09], [0.5, 0.5], np.eye(3), [0.0, 0.0, 0.05])
-    assert ev.contradicted(long) > 0.3
+    assert ev.shares(long)[0] > 0.3
     held = hold_to_evidence(long, pts, ev, np.random.default_rng(0))
-    assert abs(held.scale[2] - 0.05) < 0.006 and ev.contradicted(held) <= MAX_CONTRADICTED
+    assert abs(held.scale[2] - 0.05) < 0.006 and ev.shares(held)[0] <= MAX_CONTRADICTED
     assert hold_to_evidence(true, pts, ev, np.random.default_rng(0)) is true  # nothing to hold
 
 

@@ -6,7 +6,7 @@ import numpy as np
 from shapes import box_surface_points
 
 from planner.perception.fitting import fit_superquadric_result
-from planner.perception.geon_selection import TOLERANCE, fit_noise, merge_geons, union_excess
+from planner.perception.geon_selection import TOLERANCE, _Fits, merge_geons, union_excess
 
 SIGMA = 0.001
 
@@ -113,12 +113,12 @@ def _noisy_halves_of_a_box(rng, noise):
     return p, (p[:, 0] > 0.01).astype(np.int64)
 
 
-def test_fit_noise_reads_the_noise_off_the_segments_fits():
+def test_residual_noise_reads_the_noise_off_the_segments_fits():
     """1.4826 x the median distance to each segment's own fit is the sigma of the noise about it."""
     for noise in (0.001, 0.003):
         for seed in range(2):
             pts, labels = _noisy_halves_of_a_box(np.random.default_rng(seed), noise)
-            got = fit_noise(pts, labels, np.random.default_rng(seed))
+            got = _Fits(pts, labels, np.random.default_rng(seed)).residual_noise()
             assert abs(got / noise - 1.0) < 0.15, (noise, seed, got)
 
 

@@ -62,8 +62,9 @@ def test_repeated_measurements_raise_probability_monotonically_and_cross_the_thr
     assert np.all(np.diff(probs) > 0)
     assert probs[0] < g.p_occupied  # seen once: not enough evidence
     assert probs[-1] > g.p_occupied  # seen many times: occupied
-    assert not OccupancyGrid.from_points(z).is_occupied(z)[0]
-    assert g.is_occupied(z)[0]
+    empty = OccupancyGrid.from_points(z)
+    assert not empty.probability(z)[0] > empty.p_occupied
+    assert g.probability(z)[0] > g.p_occupied
 
 
 def test_far_cells_stay_at_the_prior():
@@ -89,11 +90,11 @@ def test_occupied_cells_lie_on_the_measured_surface():
     rng = np.random.default_rng(2)
     pts = _sphere(rng, 5000, radius=0.05)
     g = OccupancyGrid.from_points(pts)
-    centres = g.occupied_centers()
+    centres = g.cell_centers(g.occupied_cells())
     assert 0 < g.n_occupied == len(centres) < g.n_cells
     r = np.linalg.norm(centres, axis=1)
     assert np.all(np.abs(r - 0.05) < 2.5 * RES)
-    assert g.is_occupied(pts).mean() > 0.9
+    assert (g.probability(pts) > g.p_occupied).mean() > 0.9
 
 
 def test_memory_does_not_grow_with_extent():

@@ -127,8 +127,6 @@ def _kdop_directions(normals: np.ndarray, gen: np.random.Generator) -> np.ndarra
     such a gap stands millimetres proud of the face; facets along the object's own normal clusters
     (a box's faces, a cylinder's caps) fit them exactly.
     """
-    if _NORMAL_DIRECTIONS == 0:
-        return _UNIFORM_DIRECTIONS
     if len(normals) > _DIRECTION_SAMPLE:  # the clusters' centres, not every normal, matter
         normals = normals[gen.choice(len(normals), _DIRECTION_SAMPLE, replace=False)]
     both = np.vstack([normals, -normals])

@@ -1,7 +1,7 @@
 """Tapering and bending fitted onto an undeformed superquadric: a cheap test first, then a fast LM.
 
 The model is that of :mod:`planner.perception.superquadric`: ``p = R bend(taper(q)) + t``, deformed
-about the canonical z axis. Steps of :func:`fit_deformation`, all in normalised units (centred on
+about the canonical z axis. Steps of :func:`_fit_deformation`, all in normalised units (centred on
 the centroid, unit RMS radius):
 
 1. Score test (for ``deform="auto"``): at the undeformed fit, one Gauss-Newton step of the deformed
@@ -41,7 +41,7 @@ from planner.perception._lm import _feet, _feet_noise_bias
 from planner.perception.outliers import _inliers
 from planner.perception.superquadric import Superquadric, surface_distance
 
-__all__ = ["DeformationEvidence", "deformation_evidence", "fit_deformation", "FITTED_MODES"]
+__all__ = ["DeformationEvidence", "FITTED_MODES"]
 
 #: Deformation modes that are fitted (``"auto"`` chooses among them and "none").
 FITTED_MODES = ("taper", "bend")
@@ -195,30 +195,6 @@ def _circle_start(p: np.ndarray) -> _State | None:
 # Public entry points
 
 
-def deformation_evidence(
-    points, sq: Superquadric, weights: np.ndarray | None = None
-) -> list[DeformationEvidence]:
-    """Score test at an undeformed fit: how much each deformation mode would lower the BIC.
-
-    Args:
-        points: (N, 3) metres, the fitted cloud.
-        sq: the undeformed fit (its taper and bend are ignored).
-        weights: (N,) inlier probabilities (default all 1); points with weight <= 0.5 are left out.
-
-    Returns:
-        One :class:`DeformationEvidence` per mode of :data:`FITTED_MODES` (bend coefficients in 1/m).
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    w = np.ones(len(pts)) if weights is None else np.asarray(weights, dtype=np.float64)
-    inl = _inliers(w)
-    origin, unit = _normalisation(pts)
-    evidence = _evidence((pts[inl] - origin) / unit, np.ones(int(inl.sum())), _to_state(sq, origin, unit))
-    return [
-        replace(ev, coefficients=ev.coefficients / unit if ev.mode == "bend" else ev.coefficients)
-        for ev in evidence
-    ]
-
-
 #: Points the deformed LM sees (a random subsample), and its iterations per fit (a third for each
 #: start, the rest for the best).
 _SUBSAMPLE = 500
@@ -230,7 +206,7 @@ _BIC_POINTS = 1000
 _MIN_RSS_FALL = 0.1
 
 
-def fit_deformation(
+def _fit_deformation(
     pts: np.ndarray,
     sq0: Superquadric,
     weights: np.ndarray,
@@ -238,7 +214,7 @@ def fit_deformation(
     min_scale: float,
     outliers: bool,
     rng: np.random.Generator,
-) -> tuple[Superquadric, str]:
+) -> tuple[Superquadric, str, tuple[np.ndarray, np.ndarray] | None]:
     """Add tapering or bending to an undeformed fit; "auto" keeps what the BIC prefers among the fits
     whose surface the points support about as well as the best one's (of the warranted modes, only
     the one whose starts went best is fitted to the end).
@@ -254,24 +230,11 @@ def fit_deformation(
         rng: generator for the subsamples.
 
     Returns:
-        The chosen superquadric (metres) and its mode ("none", "taper" or "bend").
+        The chosen superquadric (metres), its mode ("none", "taper" or "bend") and the Euclidean
+        distances (``surface_distance``, 3 iterations) to the chosen surface of the points it scored,
+        when it measured them: (indices (M,), distances (M,) m; those of the points after normalising
+        and back, the same to rounding), else None.
     """
-    sq, mode, _ = _fit_deformation(pts, sq0, weights, deform, min_scale, outliers, rng)
-    return sq, mode
-
-
-def _fit_deformation(
-    pts: np.ndarray,
-    sq0: Superquadric,
-    weights: np.ndarray,
-    deform: str,
-    min_scale: float,
-    outliers: bool,
-    rng: np.random.Generator,
-) -> tuple[Superquadric, str, tuple[np.ndarray, np.ndarray] | None]:
-    """:func:`fit_deformation`, and the Euclidean distances (``surface_distance``, 3 iterations) to the
-    chosen surface of the points it scored, when it measured them: (indices (M,), distances (M,) m;
-    those of the points after normalising and back, the same to rounding)."""
     origin, unit = _normalisation(pts)
     p = (pts - origin) / unit
     st0 = _to_state(sq0, origin, unit)

@@ -34,7 +34,6 @@ from planner.perception.depth_images import (
     read_camera,
     read_depth,
     transform_points,
-    transform_poses,
 )
 
 __all__ = [
@@ -104,29 +103,6 @@ class DepthCloud:
     support_z: float
     readings: int
     table_points: int
-
-    def to_input_points(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) perception-frame points in the input frame."""
-        return transform_points(points, self.transform)
-
-    def to_input_poses(self, poses: np.ndarray) -> np.ndarray:
-        """(N, 7) or (7,) perception-frame poses (x y z qw qx qy qz) in the input frame."""
-        return transform_poses(poses, self.transform)
-
-
-# --------------------------------------------------------------------------------------------------
-# Rigid transforms
-# --------------------------------------------------------------------------------------------------
-
-
-# --------------------------------------------------------------------------------------------------
-# Reading the camera and the image
-# --------------------------------------------------------------------------------------------------
-
-
-# --------------------------------------------------------------------------------------------------
-# Back-projection, the table, the object
-# --------------------------------------------------------------------------------------------------
 
 
 def remove_support_plane(

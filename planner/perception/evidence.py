@@ -153,7 +153,6 @@ class Evidence:
             support_z = float(self.points[:, 2].min())
         self.support_z = float(support_z)
         self.views: list[_View] = []
-        self.hull_eq = None
         if origins is not None:
             keys, inverse = _rows(np.round(np.asarray(origins, dtype=np.float64), 6))
             for k in range(len(keys)):
@@ -163,10 +162,9 @@ class Evidence:
         self._hull_record = np.empty((4, 0))
         if not self.views:
             try:
-                self.hull_eq = ConvexHull(self.points).equations
-                self._hull_record = np.ascontiguousarray(self.hull_eq.T)
+                self._hull_record = np.ascontiguousarray(ConvexHull(self.points).equations.T)
             except Exception:  # flat or degenerate cloud: no hull test
-                self.hull_eq = None
+                pass
         self._views_record = _views_record(self.views)
         self._cloud = None
         # id -> (the superquadric, kept alive with its id; its shares, its mesh)
@@ -205,10 +203,6 @@ class Evidence:
             own = np.ascontiguousarray(own, dtype=np.float64)
         violations(self.record(own), s, hard, soft)
         return hard, soft
-
-    def contradicted(self, sq, n_eta: int = 12, n_omega: int = 24) -> float:
-        """Share of the surface of ``sq`` (by area) the data contradict (the hard violations)."""
-        return self.shares(sq, n_eta, n_omega)[0]
 
     def shares(self, sq, n_eta: int = 12, n_omega: int = 24) -> tuple[float, float]:
         """Shares of the surface of ``sq`` (by area) contradicted and (full scans) unsupported

@@ -27,7 +27,6 @@ from planner.perception.superquadric import Superquadric, surface_distance
 
 __all__ = [
     "merge_geons",
-    "fit_noise",
     "union_excess",
     "refine_boundaries",
     "MINORITY",
@@ -180,19 +179,6 @@ def union_excess(
     return excess / sigma, max(own) / sigma
 
 
-def fit_noise(points: np.ndarray, labels: np.ndarray, gen: np.random.Generator) -> float:
-    """Noise (metres) read off a quick superquadric fit of every segment: 1.4826 x the median distance of
-    its points (up to ``EVAL_POINTS`` each) to its own fit, pooled; the sigma of Gaussian noise about a
-    fit that is right.
-
-    Args:
-        points: (N, 3) metres.
-        labels: (N,) int segment of every point (>= 0).
-        gen: random generator for the subsamples and fits.
-    """
-    return _Fits(points, np.asarray(labels), gen).residual_noise()
-
-
 def merge_geons(
     points: np.ndarray,
     labels: np.ndarray,
@@ -216,7 +202,7 @@ def merge_geons(
         fits_out: if given, filled with the superquadric fitted to every final segment (by new label;
             None where the fit failed), for reuse.
         noise_from_fits: use the larger of ``sigma`` and the noise read off the segments' own fits
-            (see :func:`fit_noise`): a cloud's local-plane estimate is low where the points are
+            (``_Fits.residual_noise``): a cloud's local-plane estimate is low where the points are
             dense along strokes and sparse between them (in-hand exploration), which makes every
             union look worse than it is.
 

@@ -244,20 +244,12 @@ class OccupancyGrid:
         dl = np.where(found, self._dlogodds[pos] if len(self._keys) else 0.0, 0.0)
         return expit(self._l0 + dl)
 
-    def is_occupied(self, points_or_cells) -> np.ndarray:
-        """(N,) bool, P(occupied) > ``p_occupied`` for the given points or cells."""
-        return self.probability(points_or_cells) > self.p_occupied
-
     def _occupied_mask(self) -> np.ndarray:
         return self._dlogodds > logit(self.p_occupied) - self._l0
 
     def occupied_cells(self) -> np.ndarray:
         """(M, 3) int64 indices of occupied cells, in key order."""
         return self._cells_of(self._keys[self._occupied_mask()])
-
-    def occupied_centers(self) -> np.ndarray:
-        """(M, 3) metres, centres of occupied cells."""
-        return self.cell_centers(self.occupied_cells())
 
     def contact_stats(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cells that hold contacts: centres (M, 3) metres, counts (M,) int, mean force (M,) newtons."""

@@ -256,9 +256,8 @@ _WALL_ANGLE = np.radians(25.0)
 _MIN_PIECE = 0.01
 #: Representatives of a smaller segment within this many sigma of a larger one's k-DOP join it.
 _ABSORB = 1.0
-#: Representatives per finer piece when a segment is re-cut, and rounds of re-cutting (see ``_refine``).
+#: Representatives per finer piece when a segment is re-cut (see ``_refine``).
 _REFINE_SIZE = 20
-_REFINE_ROUNDS = 1
 #: A junction re-cut at a waist keeps at least this share of either segment's representatives on its side.
 _JUNCTION_KEEP = 0.5
 
@@ -513,12 +512,9 @@ def _convex_pieces(surface, k_max: int, sigma: float, gen: np.random.Generator, 
     pieces = _Pieces(surface, _kmeans(surface.reps, k0, gen), _DEEP * sigma, gen)
     min_size = max(5, int(_MIN_PIECE * len(surface.reps)))
     merges = _merge_convex(pieces, k_max, min_size)
-    refined = []
-    for _ in range(_REFINE_ROUNDS):
-        pieces, costs = _refine(pieces, k_max, min_size)
-        refined.append(costs)
+    pieces, refined = _refine(pieces, k_max, min_size)
     rep_labels = _absorb(surface, pieces.labels(), _ABSORB * sigma)
-    return rep_labels, {"merge_costs": merges, "refine_costs": refined}
+    return rep_labels, {"merge_costs": merges, "refine_costs": [refined]}
 
 
 def _geon_steps(pts, surface, rep_labels, k_max, sigma, gen, o: SegmentationOptions, scores: dict):

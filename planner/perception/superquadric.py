@@ -95,15 +95,6 @@ class Superquadric:
         for name, arr in zip(_FIELDS, (scale, shape, rotation, translation, taper, bend), strict=True):
             object.__setattr__(self, name, arr)
 
-    @classmethod
-    def _unchecked(cls, scale, shape, rotation, translation, taper, bend) -> Superquadric:
-        """A superquadric of float64 arrays known to be valid, without :meth:`__post_init__`'s checks
-        (an optimiser's inner loop builds hundreds; ``dataclasses.replace`` on the result checks)."""
-        sq = object.__new__(cls)
-        for name, value in zip(_FIELDS, (scale, shape, rotation, translation, taper, bend), strict=True):
-            object.__setattr__(sq, name, value)
-        return sq
-
     # ----------------------------------------------------------------------------------------------
     # Frames and deformations
 
