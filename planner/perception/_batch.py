@@ -40,6 +40,12 @@ class _Batch:
         )
 
 
+def _normalisation(pts: np.ndarray) -> tuple[np.ndarray, float]:
+    """The normalised units of points (N, 3) metres: their centroid (3,) and RMS radius about it, m."""
+    origin = pts.mean(axis=0)
+    return origin, float(np.sqrt(np.mean(np.sum((pts - origin) ** 2, axis=1))))
+
+
 def _canonical(p: np.ndarray, b: _Batch) -> np.ndarray:
     """Points (N, 3), or each hypothesis' own (H, N, 3), in each hypothesis' canonical frame, (H, N, 3)."""
     return ((p[None] if p.ndim == 2 else p) - b.centre[:, None, :]) @ b.rotation

@@ -9,14 +9,18 @@ from __future__ import annotations
 
 from copy import copy
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from planner.perception._batch import EPS_BOUNDS, _Batch, _canonical, _concat
+from planner.perception._batch import EPS_BOUNDS, _Batch, _canonical, _concat, _normalisation
 from planner.perception._lm import _feet, _feet_noise_bias, _lm
 from planner.perception._neighbours import kth_neighbour_distance
 from planner.perception.outliers import _ellipsoid_area, _OutlierModel
 from planner.perception.superquadric import Superquadric
+
+if TYPE_CHECKING:
+    from planner.perception.fitting import FitOptions
 
 #: Shape exponents the hypotheses start from: round and boxy.
 _EPS_STARTS = ((1.0, 1.0), (0.3, 0.3))
@@ -187,10 +191,10 @@ def _permuted(b: _Batch, shift: int) -> _Batch:
 
 @dataclass
 class _Cloud:
-    """One cloud ready for :func:`_fit_core`, in normalised units (centred on its centroid, unit RMS
-    radius): the points, the dense subsample that ranks the starts, the larger one that tells twins
-    apart, the final fit's points (a random subset of ``max_points`` when there are more: ``chosen``),
-    the scale bounds and the bounding box's volume."""
+    """One cloud ready for :func:`_rank` and :func:`_final`, in normalised units (centred on its
+    centroid, unit RMS radius): the points, the dense subsample that ranks the starts, the larger one
+    that tells twins apart, the final fit's points (a random subset of ``max_points`` when there are
+    more: ``chosen``), the scale bounds and the bounding box's volume."""
 
     p: np.ndarray
     origin: np.ndarray
@@ -203,38 +207,18 @@ class _Cloud:
     box_volume: float
 
 
-def _prepare(
-    pts: np.ndarray, gen: np.random.Generator, subsample: int, max_points: int, min_scale: float
-) -> _Cloud:
-    origin = pts.mean(axis=0)
-    unit = float(np.sqrt(np.mean(np.sum((pts - origin) ** 2, axis=1))))
+def _prepare(pts: np.ndarray, gen: np.random.Generator, o: FitOptions) -> _Cloud:
+    origin, unit = _normalisation(pts)
     p = (pts - origin) / unit
     lo, hi = p.min(axis=0), p.max(axis=0)
-    bounds = (min_scale / unit, 2.0 * float(np.max(hi - lo)))
-    sub = _dense_sample(p, subsample, gen)
-    n_mid = int(1.5 * subsample)
+    bounds = (o.min_scale / unit, 2.0 * float(np.max(hi - lo)))
+    sub = _dense_sample(p, o.subsample, gen)
+    n_mid = int(1.5 * o.subsample)
     mid = p if len(p) <= n_mid else p[gen.choice(len(p), size=n_mid, replace=False)]
-    chosen = None if len(p) <= max_points else gen.choice(len(p), size=max_points, replace=False)
+    chosen = None if len(p) <= o.max_points else gen.choice(len(p), size=o.max_points, replace=False)
     final = p if chosen is None else p[chosen]
     box_volume = float(np.prod(np.maximum(hi - lo, bounds[0])))
     return _Cloud(p, origin, unit, sub, mid, chosen, final, bounds, box_volume)
-
-
-def _fit_core(
-    clouds: list[_Cloud],
-    outliers: bool,
-    search_iterations: int,
-    keep: int,
-    refine_iterations: int,
-    euclidean_iterations: int,
-    noise_bias: bool,
-) -> list[tuple[_Batch, np.ndarray, np.ndarray, np.ndarray | float, _OutlierModel]]:
-    """Steps 2-4 of the module docstring for one cloud, or for several side by side (one LM over all
-    their hypotheses: the per-iteration overhead is shared; their ``sub``, ``mid`` and ``final``
-    must then have the same sizes). Each cloud's result is what it would be alone: see
-    :func:`_final` for what it returns."""
-    contenders = _rank(clouds, outliers, search_iterations, keep, refine_iterations)
-    return _final(clouds, contenders, outliers, euclidean_iterations, noise_bias)
 
 
 def _setup(
@@ -257,33 +241,31 @@ def _points(clouds: list[_Cloud], name: str, owner: np.ndarray) -> np.ndarray:
     )
 
 
-def _rank(
-    clouds: list[_Cloud], outliers: bool, search_iterations: int, keep: int, refine_iterations: int
-) -> list[_Batch]:
+def _rank(clouds: list[_Cloud], o: FitOptions) -> list[_Batch]:
     """Steps 2-3: the search, and the twins refined and ranked; returns every cloud's contenders
     (one or two, best first). The clouds' ``sub`` and ``mid`` must have the same sizes."""
     n = len(clouds)
     starts = [_hypotheses(c.sub, c.bounds) for c in clouds]
     owner = np.repeat(np.arange(n), [len(s.scale) for s in starts])
     area = np.array([float(_ellipsoid_area(s.scale[:1])[0]) for s in starts])
-    model, bounds = _setup(clouds, owner, area, outliers)
+    model, bounds = _setup(clouds, owner, area, o.outliers)
     best, own = _search(
         _points(clouds, "sub", owner),
         starts[0] if n == 1 else _concat(*starts),
         model,
         bounds,
-        search_iterations,
-        keep,
+        o.search_iterations,
+        o.keep,
         owner if n > 1 else None,
     )
     # The best hypothesis and its switched and permuted twins are refined side by side, and told apart
     # by the (near-)Euclidean likelihood: the radial one can prefer the wrong twin of a boxy shape.
     cands = _concat(best, _switched(best), _permuted(best, 1), _permuted(best, 2))
     own = np.tile(own, 4)
-    model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), outliers)
+    model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), o.outliers)
     mid = _points(clouds, "mid", own)
     cands, _, _, _ = _lm(
-        mid, cands, model, iterations=refine_iterations, scale_bounds=bounds, tol=1e-6, owner=own
+        mid, cands, model, iterations=o.refine_iterations, scale_bounds=bounds, tol=1e-6, owner=own
     )
     r_mid = _feet(mid, cands)[0]
     picked = _contenders(model.score(r_mid), own)
@@ -292,11 +274,7 @@ def _rank(
 
 
 def _final(
-    clouds: list[_Cloud],
-    contenders: list[_Batch],
-    outliers: bool,
-    euclidean_iterations: int,
-    noise_bias: bool,
+    clouds: list[_Cloud], contenders: list[_Batch], o: FitOptions
 ) -> list[tuple[_Batch, np.ndarray, np.ndarray, np.ndarray | float, _OutlierModel]]:
     """Step 4 from every cloud's contenders: close twins told apart on the final points, then the
     Euclidean fit. The clouds' ``final`` must have the same sizes.
@@ -308,7 +286,7 @@ def _final(
     best = contenders[0] if n == 1 else _concat(*contenders)
     own = np.repeat(np.arange(n), [len(c.scale) for c in contenders])
     first = np.flatnonzero(np.r_[True, own[1:] != own[:-1]])  # each cloud's likelier contender
-    model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale[first]), outliers)
+    model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale[first]), o.outliers)
     final = _points(clouds, "final", own)
     feet = _feet(final, best, records=True)
     if len(best.scale) > n:  # close twins, told apart by the likelihood of all points
@@ -321,11 +299,11 @@ def _final(
             )
         best, own = best.take(pick), own[pick]
         feet = tuple(None if x is None else x[pick] for x in feet)
-        model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), outliers)
+        model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), o.outliers)
         final = _points(clouds, "final", own)
     area = _ellipsoid_area(best.scale) if n > 1 else np.array([model.surface_area])
     best, w, r, bias = _euclidean_fit(
-        final, best, model, bounds, euclidean_iterations, noise_bias, feet, owner=own
+        final, best, model, bounds, o.euclidean_iterations, o.noise_bias, feet, owner=own
     )
     return [
         (
@@ -333,7 +311,7 @@ def _final(
             w[c : c + 1],
             r[c : c + 1],
             bias if np.ndim(bias) == 0 else bias[c : c + 1],
-            _OutlierModel(clouds[c].box_volume, float(area[c]), 2e-3, outliers),
+            _OutlierModel(clouds[c].box_volume, float(area[c]), 2e-3, o.outliers),
         )
         for c in range(n)
     ]
@@ -393,7 +371,7 @@ def _euclidean_fit(
     return b, w, r, bias
 
 
-def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
+def _shorter_if_unseen(p, b, w, r, model, scale_bounds, o: FitOptions):
     """The fit refitted with its length along an axis cut to the points' reach there, when neither end
     of that axis is anywhere near the points (a tube whose caps were not seen: nothing in the residuals
     bounds its length, and the fit drifts long) and the shorter one explains the points about as well
@@ -429,7 +407,7 @@ def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
         p, start, model, iterations=_SHORTER_RADIAL_ITERATIONS, scale_bounds=bounds, tol=1e-6
     )
     feet = _feet(p, start, records=True)
-    out = _euclidean_fit(p, start, model, bounds, iterations, noise_bias, feet)
+    out = _euclidean_fit(p, start, model, bounds, o.euclidean_iterations, o.noise_bias, feet)
     both = np.vstack([r, out[2] + out[3]])  # both without their noise-bias offsets
     nll_old, nll_new = model.score(both)
     # The score re-estimates the outlier share too: a shorter fit of a curved sheet could stay within

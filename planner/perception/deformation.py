@@ -35,7 +35,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from planner.perception._batch import _Batch
+from planner.perception._batch import _Batch, _normalisation
 from planner.perception._deformed import _GRAD_BOUNDS, _MAX_BEND, _N_BASE, _lm, _Noise, _residuals, _State
 from planner.perception._lm import _feet, _feet_noise_bias
 from planner.perception.outliers import _inliers
@@ -369,11 +369,6 @@ def _noise_bias_of(p: np.ndarray, st: _State, mode: str, sigma: float) -> np.nda
         st.scale[None], st.shape[None], np.eye(3)[None], np.zeros((1, 3)), np.full(1, sigma), np.zeros(1)
     )
     return _feet_noise_bias(_feet(q, b)[1], b)[0]
-
-
-def _normalisation(pts: np.ndarray) -> tuple[np.ndarray, float]:
-    origin = pts.mean(axis=0)
-    return origin, float(np.sqrt(np.mean(np.sum((pts - origin) ** 2, axis=1))))
 
 
 def _to_state(sq: Superquadric, origin: np.ndarray, unit: float) -> _State:

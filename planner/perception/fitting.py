@@ -44,15 +44,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from planner.errors import InputError
-from planner.perception._fit_steps import (
-    _Cloud,
-    _final,
-    _fit_core,
-    _flat_box,
-    _prepare,
-    _rank,
-    _shorter_if_unseen,
-)
+from planner.perception._fit_steps import _Cloud, _final, _flat_box, _prepare, _rank, _shorter_if_unseen
 from planner.perception._lm import _feet
 from planner.perception.deformation import _fit_deformation
 from planner.perception.outliers import _inliers
@@ -105,8 +97,6 @@ def fit_error(points, sq: Superquadric) -> float:
 
 # --------------------------------------------------------------------------------------------------
 # The flat parameter vector, used only at the optimiser boundary.
-
-_N_BASE = 11  # scale (3), shape (2), rotation vector (3), translation (3)
 
 
 def pack_params(
@@ -278,23 +268,7 @@ def _fit_points(
     """:func:`fit_superquadric_result` of points (N, 3) float64 that ``as_points`` has already
     accepted, or a part of such a cloud (as in ``perceive``): validating again would cost ~2 ms a fit
     on 5,000 points."""
-    o = _fit_options(options, overrides)
-    gen = generator(rng)
-    flat = _flat_box(pts, o.min_scale)
-    if flat is not None:
-        return _report(flat, np.ones(len(pts)), surface_distance(pts, flat, resolution=64), "none")
-
-    cloud = _prepare(pts, gen, o.subsample, o.max_points, o.min_scale)
-    (core,) = _fit_core(
-        [cloud],
-        o.outliers,
-        o.search_iterations,
-        o.keep,
-        o.refine_iterations,
-        o.euclidean_iterations,
-        o.noise_bias,
-    )
-    return _finish(pts, cloud, core, gen, o)
+    return _fit_many([pts], rng=[generator(rng)], options=options, validated=True, **overrides)[0]
 
 
 def _fit_many(
@@ -323,11 +297,6 @@ def _fit_many(
     per_cloud = [replace(o, deform=m) for m in modes]  # each checked
     if not isinstance(rng, list) and any(m != "none" for m in modes):
         raise InputError("deformation fits of several clouds need one generator a cloud")
-    iterations = {
-        "search_iterations": o.search_iterations,
-        "keep": o.keep,
-        "refine_iterations": o.refine_iterations,
-    }
     out: list = [None] * n
     ready = []  # (index, points, cloud)
     for i, pts in enumerate(clouds):
@@ -340,19 +309,13 @@ def _fit_many(
         if flat is not None:
             out[i] = _report(flat, np.ones(len(pts)), surface_distance(pts, flat, resolution=64), "none")
             continue
-        ready.append((i, pts, _prepare(pts, gens[i], o.subsample, o.max_points, o.min_scale)))
+        ready.append((i, pts, _prepare(pts, gens[i], o)))
     contenders = {}
     for group in _same_sizes(ready, lambda c: (len(c.sub), len(c.mid))):
-        ranked = _rank([c for _, _, c in group], o.outliers, **iterations)
+        ranked = _rank([c for _, _, c in group], o)
         contenders.update({i: b for (i, _, _), b in zip(group, ranked, strict=True)})
     for group in _same_sizes(ready, lambda c: len(c.final)):
-        cores = _final(
-            [c for _, _, c in group],
-            [contenders[i] for i, _, _ in group],
-            o.outliers,
-            o.euclidean_iterations,
-            o.noise_bias,
-        )
+        cores = _final([c for _, _, c in group], [contenders[i] for i, _, _ in group], o)
         for (i, pts, cloud), core in zip(group, cores, strict=True):
             out[i] = _finish(pts, cloud, core, gens[i], per_cloud[i])
     return out
@@ -370,14 +333,12 @@ def _finish(
     pts: np.ndarray, cloud: _Cloud, core: tuple, gen: np.random.Generator, o: FitOptions
 ) -> SuperquadricFit:
     """Step 5 of the module docstring, the weights and distances of every point, the deformation, and
-    the report, from a cloud's :func:`_fit_core` result, with the cloud's options ``o``."""
+    the report, from a cloud's :func:`_final` result, with the cloud's options ``o``."""
     best, w, r, bias, model = core
     p, chosen, final, scale_bounds = cloud.p, cloud.chosen, cloud.final, cloud.bounds
     origin, unit = cloud.origin, cloud.unit
     if o.trim_unseen:
-        shorter = _shorter_if_unseen(
-            final, best, w, r + bias, model, scale_bounds, o.euclidean_iterations, o.noise_bias
-        )
+        shorter = _shorter_if_unseen(final, best, w, r + bias, model, scale_bounds, o)
         if shorter is not None:
             best, w, r, bias = shorter
     # Weights and distances of every point, without the noise-bias offset (a distance, whatever the
