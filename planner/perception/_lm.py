@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from planner.perception._batch import EPS_BOUNDS, _Batch, _fields
-from planner.perception._lm_kernels import euclidean_feet, euclidean_residuals, lm, radial_residuals
+from planner.perception._lm_kernels import euclidean_feet, lm, residuals
 from planner.perception._lm_kernels import noise_bias as kernel_noise_bias
 from planner.perception.outliers import _OutlierModel
 
@@ -52,10 +52,7 @@ def _lm(
     # again, with the Jacobian), or when no iteration follows.
     unknown = np.isnan(out.sigma)
     if unknown.any() or iterations < 1:
-        if bias is None:
-            radial_residuals(pts, prow, out.scale, out.shape, out.rotation, out.centre, r)
-        else:
-            euclidean_residuals(pts, prow, offset, out.scale, out.shape, out.rotation, out.centre, r)
+        residuals(bias is not None, pts, prow, offset, out.scale, out.shape, out.rotation, out.centre, r)
         out.sigma = np.where(unknown, np.maximum(np.sqrt(np.mean(r**2, axis=1)), model.sigma_min), out.sigma)
     out.w0 = np.where(np.isnan(out.w0), 0.1, out.w0) if model.enabled else np.zeros(h)
     lo, hi = (np.broadcast_to(np.asarray(x, dtype=np.float64), (h, 3)).copy() for x in scale_bounds)

@@ -61,107 +61,88 @@ def _symmetrise(jtj):
 
 
 @njit(cache=True, nogil=True)
-def _system(
-    p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, w_prev, r_out, w_out, jtj, jtr, row
-):
-    """One hypothesis at its points p (N, 3): radial residuals r_out (N,), E-step weights w_out (N,)
-    under (sigma, w0, area, volume; all 1 unless ``enabled``), and the weighted normal equations jtj
-    (11, 11), jtr (11,). Returns the cost under the weights w_prev (N,) (what :func:`_cost` returns;
-    w_prev may be w_out, read before it is written), the weighted cost and the weights' sum."""
-    a1, a2, a3 = scale[0], scale[1], scale[2]
-    la1, la2, la3 = math.log(a1), math.log(a2), math.log(a3)
-    e1, e2 = shape[0], shape[1]
-    two_e1, two_e2, inv_e1 = 2.0 / e1, 2.0 / e2, 1.0 / e1
-    e2_e1, half_e1 = e2 / e1, 0.5 * e1
+def _residual_row(euclidean, p, k, bias, scale, shape, rot, centre, consts, inv, feet, row):
+    """Point k of p (N, 3): its radial residual, or (``euclidean``) its Euclidean one less ``bias[k]``
+    (from its foot record ``feet[k]`` (:func:`euclidean_feet`'s) when ``feet`` is not empty), with its
+    Jacobian row (11,) into ``row``; ``consts``: ``_consts(scale, shape)``, ``inv``: 1 / (a1, a2, a3,
+    e1)."""
+    la1, la2, la3, two_e2, two_e1, e2_e1, half_e1, _e1_e2 = consts
+    inv_a1, inv_a2, inv_a3, inv_e1 = inv
+    if not euclidean:
+        q0, q1, q2 = _to_canonical(p, k, rot, centre)
+        pt = _point(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1)
+        g0, g1, g2 = _radial_row(q0, q1, q2, pt, (inv_a1, inv_a2, inv_a3), inv_e1, two_e1, half_e1, row)
+        _pose_columns(g0, g1, g2, q0, q1, q2, rot, row)
+        return pt[0]
+    if feet.shape[0] > 0:
+        f = feet[k]
+        r = f[0] - bias[k]
+        s0, s1, s2, lx, ly, lz, la, lg = f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]
+        ux, uy, wg, wz = f[9], f[10], f[11], f[12]
+    else:
+        r, foot = _euclid_point(p, k, scale, shape, rot, centre, consts)
+        r -= bias[k]
+        s0, s1, s2, _o, lx, ly, lz, la, lg, ux, uy, wg, wz = foot
+    n0, n1, n2, gnorm = _normal(s0, s1, s2, ux, uy, wg, wz, two_e1)
+    inv_g = 1.0 / gnorm
+    row[0] = (-two_e1 * wg * ux * inv_a1) * inv_g
+    row[1] = (-two_e1 * wg * uy * inv_a2) * inv_g
+    row[2] = (-two_e1 * wz * inv_a3) * inv_g
+    row[3] = (-(wg * lg + wz * lz) * inv_e1) * inv_g
+    row[4] = (wg * (la - ux * lx - uy * ly) * inv_e1) * inv_g
+    _pose_columns(n0, n1, n2, s0, s1, s2, rot, row)
+    return r
+
+
+@njit(cache=True, nogil=True)
+def _system(euclidean, p, bias, hyp, noise, w_prev, r_out, w_out, jtj, jtr, row, feet):
+    """One hypothesis ``hyp`` (scale, shape, rotation, centre) at its points p (N, 3): residuals
+    r_out (N,) (radial, or ``euclidean`` less ``bias`` (N,), see :func:`_residual_row`), E-step
+    weights w_out (N,) under ``noise`` (sigma, w0, area, volume, enabled; all 1 unless enabled), and
+    the weighted normal equations jtj (11, 11), jtr (11,). Returns the cost under the weights w_prev
+    (N,) (what :func:`_cost` returns; w_prev may be w_out, read before it is written), the weighted
+    cost and the weights' sum."""
+    scale, shape, rot, centre = hyp
+    sigma, w0, area, volume, enabled = noise
+    consts = _consts(scale, shape)
+    inv = (1.0 / scale[0], 1.0 / scale[1], 1.0 / scale[2], 1.0 / shape[0])
     norm_in = (1.0 - w0) / (_SQRT_2PI * sigma * area)
     p_out = w0 / volume
-    inv_a, inv_s = (1.0 / a1, 1.0 / a2, 1.0 / a3), 1.0 / sigma
+    inv_s = 1.0 / sigma
     jtj[:, :] = 0.0
     jtr[:] = 0.0
     cost_prev = 0.0
     cost = 0.0
     wsum = 0.0
     for k in range(p.shape[0]):
-        q0, q1, q2 = _to_canonical(p, k, rot, centre)
-        pt = _point(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1)
-        r = pt[0]
+        r = _residual_row(euclidean, p, k, bias, scale, shape, rot, centre, consts, inv, feet, row)
         cost_prev += w_prev[k] * r * r
         w = _weight(r, inv_s, norm_in, p_out, enabled)
         r_out[k] = r
         w_out[k] = w
         cost += w * r * r
         wsum += w
-        g0, g1, g2 = _radial_row(q0, q1, q2, pt, inv_a, inv_e1, two_e1, half_e1, row)
-        _pose_columns(g0, g1, g2, q0, q1, q2, rot, row)
         _accumulate(w, r, row, jtj, jtr)
     _symmetrise(jtj)
     return cost_prev, cost, wsum
 
 
 @njit(cache=True, nogil=True)
-def _cost(p, scale, shape, rot, centre, w, r_out):
-    """Radial residuals r_out (N,) of one hypothesis at its points p (N, 3), and their cost sum(w r^2)
-    under fixed weights w (N,)."""
-    la1, la2, la3 = math.log(scale[0]), math.log(scale[1]), math.log(scale[2])
-    e1, e2 = shape[0], shape[1]
-    two_e1, two_e2, e2_e1, half_e1 = 2.0 / e1, 2.0 / e2, e2 / e1, 0.5 * e1
+def _cost(euclidean, p, bias, scale, shape, rot, centre, w, r_out):
+    """Residuals r_out (N,) of one hypothesis at its points p (N, 3), radial or (``euclidean``)
+    Euclidean less ``bias`` (N,), and their cost sum(w r^2) under fixed weights w (N,)."""
+    consts = _consts(scale, shape)
+    la1, la2, la3, two_e2, two_e1, e2_e1, half_e1, _e1_e2 = consts
     cost = 0.0
     for k in range(p.shape[0]):
-        q0, q1, q2 = _to_canonical(p, k, rot, centre)
-        r = _point(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1)[0]
+        if euclidean:
+            r = _euclid_point(p, k, scale, shape, rot, centre, consts)[0] - bias[k]
+        else:
+            q0, q1, q2 = _to_canonical(p, k, rot, centre)
+            r = _point(q0, q1, q2, la1, la2, la3, two_e2, two_e1, e2_e1, half_e1)[0]
         r_out[k] = r
         cost += w[k] * r * r
     return cost
-
-
-@njit(cache=True, nogil=True)
-def _evaluate(
-    euclidean,
-    p,
-    bias,
-    scale,
-    shape,
-    rot,
-    centre,
-    sigma,
-    w0,
-    area,
-    volume,
-    enabled,
-    w_prev,
-    r_out,
-    w_out,
-    jtj,
-    jtr,
-    row,
-    feet,
-):
-    """:func:`_euclid_system` (``bias`` (N,), ``feet`` (N, 13) or empty) or :func:`_system` (``bias``
-    and ``feet`` not read)."""
-    if euclidean:
-        return _euclid_system(
-            p,
-            bias,
-            scale,
-            shape,
-            rot,
-            centre,
-            sigma,
-            w0,
-            area,
-            volume,
-            enabled,
-            w_prev,
-            r_out,
-            w_out,
-            jtj,
-            jtr,
-            row,
-            feet,
-        )
-    return _system(
-        p, scale, shape, rot, centre, sigma, w0, area, volume, enabled, w_prev, r_out, w_out, jtj, jtr, row
-    )
 
 
 @njit(cache=True, nogil=True)
@@ -220,19 +201,12 @@ def lm(points, batch, model, bounds, run, r, feet):
                 w[h] = w_next[h]
                 cost, wsum = cost_next[h], wsum_next[h]
             else:
-                cost, wsum = _evaluate(
+                cost, wsum = _system(
                     euclidean,
                     pts,
                     bias[h],
-                    scale[h],
-                    shape[h],
-                    rotation[h],
-                    centre[h],
-                    sigma[h],
-                    w0[h],
-                    area[h],
-                    volume[h],
-                    enabled,
+                    (scale[h], shape[h], rotation[h], centre[h]),
+                    (sigma[h], w0[h], area[h], volume[h], enabled),
                     w[h],
                     r[h],
                     w[h],
@@ -253,24 +227,14 @@ def lm(points, batch, model, bounds, run, r, feet):
                 t_shape[i] = min(max(shape[h, i] + delta[3 + i], eps_lo), eps_hi)
             _rotation_one(rotation[h], delta[5], delta[6], delta[7], t_rot)
             if last:  # no iteration follows: the trial's cost alone
-                if euclidean:
-                    cost_t = _euclid_cost(pts, bias[h], t_scale, t_shape, t_rot, t_centre, w[h], r_t)
-                else:
-                    cost_t = _cost(pts, t_scale, t_shape, t_rot, t_centre, w[h], r_t)
+                cost_t = _cost(euclidean, pts, bias[h], t_scale, t_shape, t_rot, t_centre, w[h], r_t)
             else:
-                cost_t, cost_next[h], wsum_next[h] = _evaluate(
+                cost_t, cost_next[h], wsum_next[h] = _system(
                     euclidean,
                     pts,
                     bias[h],
-                    t_scale,
-                    t_shape,
-                    t_rot,
-                    t_centre,
-                    sigma[h],
-                    w0[h],
-                    area[h],
-                    volume[h],
-                    enabled,
+                    (t_scale, t_shape, t_rot, t_centre),
+                    (sigma[h], w0[h], area[h], volume[h], enabled),
                     w[h],
                     r_t,
                     w_next[h],
@@ -310,97 +274,12 @@ def lm(points, batch, model, bounds, run, r, feet):
 
 
 @njit(cache=True, nogil=True)
-def radial_residuals(p, prow, scale, shape, rotation, centre, r):
-    """Radial residuals r (H, N) of a batch, hypothesis h at the points p[prow[h]]."""
+def residuals(euclidean, p, prow, bias, scale, shape, rotation, centre, r):
+    """Residuals r (H, N) of a batch, hypothesis h at the points p[prow[h]]: radial, or (``euclidean``)
+    Euclidean less ``bias`` (H, N) (not read otherwise)."""
     ones = np.ones(p.shape[1])
     for h in range(len(prow)):
-        _cost(p[prow[h]], scale[h], shape[h], rotation[h], centre[h], ones, r[h])
-
-
-@njit(cache=True, nogil=True)
-def _euclid_system(
-    p,
-    bias,
-    scale,
-    shape,
-    rot,
-    centre,
-    sigma,
-    w0,
-    area,
-    volume,
-    enabled,
-    w_prev,
-    r_out,
-    w_out,
-    jtj,
-    jtr,
-    row,
-    feet,
-):
-    """:func:`_system` on the Euclidean residual less ``bias`` (N,); from the points' foot records
-    ``feet`` (N, 13) (:func:`euclidean_feet`'s, at this hypothesis) instead of finding the foot
-    points again, if they are given (else ``feet`` is empty)."""
-    consts = _consts(scale, shape)
-    two_e1 = consts[4]
-    inv_e1 = 1.0 / shape[0]
-    inv_a1, inv_a2, inv_a3 = 1.0 / scale[0], 1.0 / scale[1], 1.0 / scale[2]
-    norm_in = (1.0 - w0) / (_SQRT_2PI * sigma * area)
-    p_out = w0 / volume
-    inv_s = 1.0 / sigma
-    jtj[:, :] = 0.0
-    jtr[:] = 0.0
-    cost_prev = 0.0
-    cost = 0.0
-    wsum = 0.0
-    known = feet.shape[0] > 0
-    for k in range(p.shape[0]):
-        if known:
-            f = feet[k]
-            r = f[0] - bias[k]
-            s0, s1, s2, lx, ly, lz, la, lg = f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]
-            ux, uy, wg, wz = f[9], f[10], f[11], f[12]
-        else:
-            r, foot = _euclid_point(p, k, scale, shape, rot, centre, consts)
-            r -= bias[k]
-            s0, s1, s2, _o, lx, ly, lz, la, lg, ux, uy, wg, wz = foot
-        cost_prev += w_prev[k] * r * r
-        w = _weight(r, inv_s, norm_in, p_out, enabled)
-        r_out[k] = r
-        w_out[k] = w
-        cost += w * r * r
-        wsum += w
-        n0, n1, n2, gnorm = _normal(s0, s1, s2, ux, uy, wg, wz, two_e1)
-        inv_g = 1.0 / gnorm
-        row[0] = (-two_e1 * wg * ux * inv_a1) * inv_g
-        row[1] = (-two_e1 * wg * uy * inv_a2) * inv_g
-        row[2] = (-two_e1 * wz * inv_a3) * inv_g
-        row[3] = (-(wg * lg + wz * lz) * inv_e1) * inv_g
-        row[4] = (wg * (la - ux * lx - uy * ly) * inv_e1) * inv_g
-        _pose_columns(n0, n1, n2, s0, s1, s2, rot, row)
-        _accumulate(w, r, row, jtj, jtr)
-    _symmetrise(jtj)
-    return cost_prev, cost, wsum
-
-
-@njit(cache=True, nogil=True)
-def _euclid_cost(p, bias, scale, shape, rot, centre, w, r_out):
-    """:func:`_cost` on the Euclidean residual less ``bias`` (N,)."""
-    consts = _consts(scale, shape)
-    cost = 0.0
-    for k in range(p.shape[0]):
-        r = _euclid_point(p, k, scale, shape, rot, centre, consts)[0] - bias[k]
-        r_out[k] = r
-        cost += w[k] * r * r
-    return cost
-
-
-@njit(cache=True, nogil=True)
-def euclidean_residuals(p, prow, bias, scale, shape, rotation, centre, r):
-    """Euclidean residuals r (H, N) less ``bias`` (H, N) of a batch, hypothesis h at p[prow[h]]."""
-    ones = np.ones(p.shape[1])
-    for h in range(len(prow)):
-        _euclid_cost(p[prow[h]], bias[h], scale[h], shape[h], rotation[h], centre[h], ones, r[h])
+        _cost(euclidean, p[prow[h]], bias[h], scale[h], shape[h], rotation[h], centre[h], ones, r[h])
 
 
 @njit(cache=True, nogil=True)
