@@ -531,7 +531,7 @@ def evidence_violations(ev, s: np.ndarray, own: np.ndarray | None = None):
     the nearest point (of ``own``, when given) (soft)."""
     from scipy.spatial import ConvexHull, cKDTree
 
-    from planner.perception.evidence import _TABLE_TOLERANCE
+    from planner.perception._refit_kernels import _TABLE_TOLERANCE
 
     tol = ev.tolerance
     if ev.views:

@@ -11,6 +11,7 @@ import math
 import numpy as np
 from numba import njit
 
+from planner.perception._lm_kernels import _SQRT_2PI, _accumulate, _mirror
 from planner.perception._sq_kernels import (
     _consts,
     _point,
@@ -20,7 +21,6 @@ from planner.perception._sq_kernels import (
     _to_canonical,
 )
 
-_SQRT_2PI = math.sqrt(2.0 * math.pi)
 #: Parameters of the deformed model: scale (3), shape (2), rotation (3), centre (3), deformation (2).
 _N_DEFORMED = 13
 
@@ -139,15 +139,36 @@ def _solve_damped(a, b, out):
 
 
 @njit(cache=True, nogil=True)
+def _bend_named(k, alpha):
+    """One name for a bend: curvature k >= 0 and alpha in (-pi, pi] (a negative k is the same arc
+    bent the other way)."""
+    if k < 0.0:
+        k, alpha = -k, alpha + math.pi
+    return k, math.atan2(math.sin(alpha), math.cos(alpha))
+
+
+@njit(cache=True, nogil=True)
+def _take(state, trial):
+    """An accepted LM step: the trial (scale, shape, rotation, centre, deformation) copied into the
+    state's arrays."""
+    scale, shape, rotation, centre, deform = state
+    t_scale, t_shape, t_rot, t_centre, t_deform = trial
+    scale[:] = t_scale
+    shape[:] = t_shape
+    rotation[:, :] = t_rot
+    centre[:] = t_centre
+    deform[:] = t_deform
+
+
+@njit(cache=True, nogil=True)
 def _damped_step(a, b, lam, out):
     """out = the Levenberg-Marquardt step of the normal equations whose upper triangle ``a`` (n, n)
     holds: ``a`` mirrored, its diagonal damped by ``lam`` times itself (floored at 1e-9 of its largest)
     in place, then :func:`_solve_damped` with ``b``."""
     n = a.shape[0]
+    _mirror(a)
     top = 0.0
     for i in range(n):
-        for j in range(i):
-            a[i, j] = a[j, i]
         top = max(top, a[i, i])
     floor = 1e-9 * max(top, 1e-30)
     for i in range(n):
@@ -205,11 +226,7 @@ def deformed_lm(p, state, noise_model, bounds, run, out_r):
             total += w[k]
             for i in range(_N_DEFORMED):
                 je[i] = jac[k, i] * sc[k]
-            for i in range(_N_DEFORMED):
-                wi = je[i] * w[k]
-                jtr[i] += wi * e[k]
-                for j in range(i, _N_DEFORMED):
-                    jtj[i, j] += wi * je[j]
+            _accumulate(w[k], e[k], je, jtj, jtr)
         noise[0] = max(math.sqrt(sse / max(total, 1e-12)), 1e-4)
         noise[1] = min(max(1.0 - total / n, 1e-3), 0.5) if enabled else 0.0
         cost = sse
@@ -222,10 +239,8 @@ def deformed_lm(p, state, noise_model, bounds, run, out_r):
             t_shape[i] = min(max(shape[i] - delta[3 + i], eps_lo), eps_hi)
         d0, d1 = deform[0] - delta[11], deform[1] - delta[12]
         if bend:
-            if d0 < 0:
-                d0, d1 = -d0, d1 + math.pi
+            d0, d1 = _bend_named(d0, d1)
             d0 = min(d0, max_bend / max(t_scale[0], t_scale[1]))
-            d1 = math.atan2(math.sin(d1), math.cos(d1))
         else:
             d0, d1 = min(max(d0, -1.0), 1.0), min(max(d1, -1.0), 1.0)
         t_deform[0], t_deform[1] = d0, d1
@@ -236,11 +251,7 @@ def deformed_lm(p, state, noise_model, bounds, run, out_r):
             et = r_t[k] * sc[k] - bias[k]
             cost_t += w[k] * et * et
         if cost_t < cost:
-            scale[:] = t_scale
-            shape[:] = t_shape
-            rotation[:, :] = t_rot
-            centre[:] = t_centre
-            deform[:] = t_deform
+            _take((scale, shape, rotation, centre, deform), (t_scale, t_shape, t_rot, t_centre, t_deform))
             r, r_t = r_t, r
             gnorm, gnorm_t = gnorm_t, gnorm
             jac, jac_t = jac_t, jac

@@ -45,19 +45,22 @@ def _weight(r, inv_s, norm_in, p_out, enabled):
 
 @njit(cache=True, nogil=True)
 def _accumulate(w, r, row, jtj, jtr):
-    """Add a point's weighted Jacobian row to the normal equations (the upper triangle of jtj)."""
-    for i in range(11):
+    """Add a point's Jacobian row (its first n entries), weighted by w, and residual r to the normal
+    equations jtj (n, n) (the upper triangle), jtr (n,)."""
+    n = jtr.shape[0]
+    for i in range(n):
         wi = w * row[i]
         jtr[i] += wi * r
-        for j in range(i, 11):
+        for j in range(i, n):
             jtj[i, j] += wi * row[j]
 
 
 @njit(cache=True, nogil=True)
-def _symmetrise(jtj):
-    for i in range(11):
+def _mirror(a):
+    """The upper triangle of a (n, n) mirrored into its lower one, in place."""
+    for i in range(a.shape[0]):
         for j in range(i):
-            jtj[i, j] = jtj[j, i]
+            a[i, j] = a[j, i]
 
 
 @njit(cache=True, nogil=True)
@@ -123,7 +126,7 @@ def _system(euclidean, p, bias, hyp, noise, w_prev, r_out, w_out, jtj, jtr, row,
         cost += w * r * r
         wsum += w
         _accumulate(w, r, row, jtj, jtr)
-    _symmetrise(jtj)
+    _mirror(jtj)
     return cost_prev, cost, wsum
 
 

@@ -5,7 +5,7 @@ deformation (2): the taper (kx, ky) or the bend (k, alpha)]:
 
 * the radial distance of each data point (``_deformed_kernels._deformed_point``);
 * at each vertex of a mesh of the surface (fixed parameter angles), how far surface there is from
-  being allowed (:func:`_violation`: seen through by a camera, below the table, outside a full scan's
+  being allowed (:func:`_violation_parts`: seen through by a camera, below the table, outside a full scan's
   hull, unsupported), by its gradient carried through the surface's parametrisation
   (:func:`_surface_point`);
 * a size term (the sum of the semi-axes).
@@ -20,7 +20,8 @@ import math
 import numpy as np
 from numba import njit
 
-from planner.perception._deformed_kernels import _damped_step, _deformed_point
+from planner.perception._deformed_kernels import _bend_named, _damped_step, _deformed_point, _take
+from planner.perception._lm_kernels import _accumulate
 from planner.perception._neighbours import _nearest
 from planner.perception._sq_kernels import _consts, _rotation_one
 
@@ -28,9 +29,11 @@ from planner.perception._sq_kernels import _consts, _rotation_one
 _N = 13
 #: Modes of the deformation: none (the taper's columns dropped), a taper, a bend.
 PLAIN, TAPER, BEND = 0, 1, 2
-#: How far below the table surface may reach before it is contradicted, m (``evidence``'s).
+#: How far below the table (``support_z``) surface may reach, m: the noise, no more (with the
+#: evidence's tolerance, a fit's unseen bottom sagged 4-7 mm through the table, and grasps with it).
 _TABLE_TOLERANCE = 0.002
-#: Weight of unsupported surface of a full scan against contradicted surface (``evidence``'s).
+#: Weight of surface farther than the tolerance from every point inside the hull of a full scan,
+#: against surface outside the hull (1): a closed fit over an open container leaves its lid there.
 _UNSUPPORTED_WEIGHT = 0.25
 
 
@@ -206,14 +209,6 @@ def _violation_parts(evidence, s, g, best_d, best_i):
 
 
 @njit(cache=True, nogil=True)
-def _violation(evidence, s, g, best_d, best_i):
-    """What the refit weighs of surface at s (3,): hard + ``_UNSUPPORTED_WEIGHT`` soft
-    (:func:`_violation_parts`), its gradient into g."""
-    hard, soft = _violation_parts(evidence, s, g, best_d, best_i)
-    return hard + _UNSUPPORTED_WEIGHT * soft
-
-
-@njit(cache=True, nogil=True)
 def violations(evidence, s, hard, soft):
     """:func:`_violation_parts` of every point of s (N, 3) into hard (N,) and soft (N,)."""
     g = np.empty(3)
@@ -240,7 +235,8 @@ def _residuals(pts, ang, weight, evidence, state, mode, size_weight, r, jac):
     for v in range(ang.shape[1]):
         _surface_point(ang, v, scale, shape, rot, centre, deform, mode, s, ds, dc, jb)
         row = n + v
-        r[row] = weight[v] * _violation(evidence, s, g, best_d, best_i)
+        hard, soft = _violation_parts(evidence, s, g, best_d, best_i)
+        r[row] = weight[v] * (hard + _UNSUPPORTED_WEIGHT * soft)
         for j in range(_N):
             jac[row, j] = weight[v] * (g[0] * ds[0, j] + g[1] * ds[1, j] + g[2] * ds[2, j])
     last = n + ang.shape[1]
@@ -287,12 +283,7 @@ def refit_lm(pts, ang, weight, evidence, state, mode, run):
         b[:] = 0.0
         for k in range(m):
             z = r[k] / f_scale
-            w = 1.0 / math.sqrt(1.0 + z * z)
-            for i in range(n_free):
-                wi = w * jac[k, i]
-                b[i] += wi * r[k]
-                for j in range(i, n_free):
-                    a[i, j] += wi * jac[k, j]
+            _accumulate(1.0 / math.sqrt(1.0 + z * z), r[k], jac[k], a, b)
         _damped_step(a, b, lam, delta)
         for i in range(3):
             t_scale[i] = scale[i] * math.exp(min(max(-delta[i], -2.0), 2.0))
@@ -302,11 +293,8 @@ def refit_lm(pts, ang, weight, evidence, state, mode, run):
         if mode == TAPER:
             for i in range(2):
                 t_deform[i] = min(max(deform[i] - delta[11 + i], -1.0), 1.0)
-        elif mode == BEND:  # k >= 0, alpha in (-pi, pi]: one bend, one name
-            kb, alpha = deform[0] - delta[11], deform[1] - delta[12]
-            if kb < 0.0:
-                kb, alpha = -kb, alpha + math.pi
-            t_deform[0], t_deform[1] = kb, math.atan2(math.sin(alpha), math.cos(alpha))
+        elif mode == BEND:
+            t_deform[0], t_deform[1] = _bend_named(deform[0] - delta[11], deform[1] - delta[12])
         else:
             t_deform[:] = deform
         _rotation_one(rot, -delta[5], -delta[6], -delta[7], t_rot)
@@ -314,11 +302,7 @@ def refit_lm(pts, ang, weight, evidence, state, mode, run):
         evaluations += 1
         _, cost_t = _robust_cost(r_t, f_scale)
         if cost_t < cost:
-            scale[:] = t_scale
-            shape[:] = t_shape
-            rot[:, :] = t_rot
-            centre[:] = t_centre
-            deform[:] = t_deform
+            _take(state, trial)
             r, r_t = r_t, r
             jac, jac_t = jac_t, jac
             lam = max(lam * 0.3, 1e-9)

@@ -37,24 +37,18 @@ from scipy import ndimage
 from scipy.spatial import ConvexHull
 
 from planner.perception._neighbours import _point_grid, knn
-from planner.perception._refit_kernels import BEND, PLAIN, TAPER, refit_lm, violations
+from planner.perception._refit_kernels import _UNSUPPORTED_WEIGHT, BEND, PLAIN, TAPER, refit_lm, violations
 from planner.perception.superquadric import Superquadric, _grid_faces
 
 __all__ = ["Evidence", "hold_to_evidence", "TOLERANCE"]
 
 #: How far surface may lie from the points that support it, or in front of what a camera saw, m.
 TOLERANCE = 0.006
-#: How far below the table (``support_z``) surface may reach, m: the noise, no more (with the
-#: tolerance above, a fit's unseen bottom sagged 4-7 mm through the table, and grasps with it).
-_TABLE_TOLERANCE = 0.002
 #: Share of a fit's surface (by area) that may be contradicted before it is refitted.
 MAX_CONTRADICTED = 0.04
 #: Share that may lie farther than the tolerance from every point of a full scan (a closed fit over
 #: an open container leaves its lid unsupported, and that is fine).
 MAX_UNSUPPORTED = 0.30
-#: Weight of surface farther than the tolerance from every point inside the hull of a full scan,
-#: against surface outside the hull (1): a closed fit over an open container leaves its lid there.
-_UNSUPPORTED_WEIGHT = 0.25
 
 
 @dataclass(frozen=True)
