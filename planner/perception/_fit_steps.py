@@ -25,32 +25,27 @@ if TYPE_CHECKING:
 #: Shape exponents the hypotheses start from: round and boxy.
 _EPS_STARTS = ((1.0, 1.0), (0.3, 0.3))
 #: Twins whose subsample NLLs differ by less than this (nats, on about 300 points) are told apart again
-#: by the likelihood of all points (up to ``max_points``): permuted twins of a shape with eps1 ~ eps2
-#: differ by a few nats on the subsample, so its noise decides which one wins.
+#: on all points (up to ``max_points``): permuted twins of a shape with eps1 ~ eps2 differ by a few.
 _TWIN_MARGIN = 5.0
 #: EM rounds that re-estimate the noise sigma of the bias on the first Euclidean distances of the final fit.
 _SIGMA_EM_ROUNDS = 3
-#: Twins whose all-points NLLs differ by less than this (nats: a likelihood ratio under e, "not worth
-#: more than a bare mention") are a tie, which the smaller one wins (Solina and Bajcsy's preference for
-#: the least volume that explains the points): in a half view the points do not see the hidden side.
+#: Twins whose all-points NLLs differ by less than this (nats) are a tie, which the smaller one wins
+#: (the least volume that explains the points): in a half view the points do not see the hidden side.
 _TIE_NATS = 1.0
-#: An axis of a fit is "unseen" when the inliers' reach along it (their ``_REACH_QUANTILE`` and
-#: 1 - ``_REACH_QUANTILE`` quantiles) stays within ``_UNSEEN`` of its semi-axis on both sides: no end
-#: of it is near the points (on a whole surface, or one seen from one side, an end is).
+#: An axis of a fit is "unseen" when the inliers' ``_REACH_QUANTILE`` and 1 - ``_REACH_QUANTILE``
+#: quantiles along it stay within ``_UNSEEN`` of its semi-axis on both sides.
 _REACH_QUANTILE = 0.01
 _UNSEEN = 0.7
-#: The shorter refit of an unseen axis: it starts with flat ends (eps1; the axis relabelled z), its
-#: semi-axis may grow to this much beyond the points' reach, it runs this many radial LM iterations
-#: before the Euclidean ones, and it is kept unless it explains the points worse by more than
-#: ``_SHORTER_TOLERANCE`` nats a point (mixture likelihood; for Gaussian residuals, a residual spread
-#: about 5 % larger): the price of no longer claiming surface where nothing was seen.
+#: The shorter refit of an unseen axis: flat ends (eps1; the axis relabelled z), a semi-axis that may
+#: grow this far beyond the points' reach, this many radial LM iterations before the Euclidean ones;
+#: kept unless it explains the points worse by more than ``_SHORTER_TOLERANCE`` nats a point (for
+#: Gaussian residuals, a spread about 5 % larger) ...
 _FLAT_ENDS = 0.1
 _LENGTH_SLACK = 0.25
 _SHORTER_RADIAL_ITERATIONS = 6
 _SHORTER_TOLERANCE = 0.05
-#: ... and it must keep the inliers: at most this share of the long fit's inlier weight may be lost
-#: (measured: capless tubes lose none, the daily objects' cut parts up to 3 %; cutting a curved sheet
-#: along its arc, which this must refuse, loses 5.5-19 %).
+#: ... or loses more than this share of the long fit's inlier weight (capless tubes lose none; a
+#: curved sheet cut along its arc, which this must refuse, 5.5-19 %).
 _SHORTER_LOSS = 0.04
 
 

@@ -1,32 +1,15 @@
 """Tapering and bending fitted onto an undeformed superquadric: a cheap test first, then a fast LM.
 
 The model is that of :mod:`planner.perception.superquadric`: ``p = R bend(taper(q)) + t``, deformed
-about the canonical z axis. Steps of :func:`_fit_deformation`, all in normalised units (centred on
-the centroid, unit RMS radius):
-
-1. Score test (for ``deform="auto"``): at the undeformed fit, one Gauss-Newton step of the deformed
-   model (the 11 undeformed parameters plus the 2 of the deformation, linearised at no deformation,
-   about each of the three axes) predicts the fall of the residual sum of squares. A mode is fitted
-   only if that fall pays its price in the Bayesian information criterion (2 ln n) and is at least
-   ``min_rss_fall`` (10 %). Bending is also tried when the cloud curves (the circle start below
-   exists) and a fifth of the undeformed fit's surface has no points near it (a slab spanning a
-   C-shaped handle: its residuals are small, so the score test does not see it). A shape that needs
-   no deformation costs about one Jacobian evaluation and a circle fit.
-2. Starts: for bending, the circle through the cloud's principal plane (curvature, arc length,
-   tube radii, bending plane: a handle is a torus arc) and the linearised step of (1); for tapering,
-   the linearised step along the best axis.
-3. LM on a subsample with 13 parameters, the Jacobian analytic (chain rule through the deformation's
-   inverse map, whose own derivatives are closed-form). Each start runs a third of the iterations
-   on first-order Euclidean residuals (radial distances over the norm of their gradient, the divisor
-   frozen within an iteration), which keeps thin tubes in the right basin; the best continues on
-   radial residuals less the noise's curvature bias, which measured more accurate on handles (see
-   the benchmark). Points are weighted by the Gaussian-uniform outlier model. For "auto" with both
-   modes warranted, only the mode whose best start went best (median residual) is continued: the
-   other's second two thirds cost as much again and, on the benchmark's bent and tapered shapes,
-   changed no choice for the worse.
-4. For "auto", the BIC of the points' distances picks between that fit and none, among those whose
-   surface is about as well supported by points as the better supported one's (a slab spanning a
-   C-shaped handle has small residuals and a lot of surface where there are no points).
+about the canonical z axis. :func:`_fit_deformation`, in normalised units: a score test at the
+undeformed fit (one linearised Gauss-Newton step per mode and axis) fits a mode only if its predicted
+fall of the residual sum of squares pays its BIC price and is at least ``_MIN_RSS_FALL``; bending is
+also tried when the cloud curves and much of the undeformed surface has no points near it (a slab
+spanning a C-shaped handle has small residuals). Each start (the linearised step; for a bend also
+the circle through the cloud) runs a third of the LM on first-order Euclidean residuals, which keeps
+thin tubes in the right basin; the best continues on radial residuals less the noise bias. "auto"
+keeps what the BIC prefers among the fits whose surface the points support about as well as the
+best-supported one's.
 """
 
 from __future__ import annotations

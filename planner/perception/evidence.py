@@ -259,26 +259,17 @@ def _vertex_areas(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.bincount(faces.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(verts))
 
 
-#: Weight of the refit's surface term against its point term. What a camera saw through, the table
-#: and the outside of a full scan's hull are hard evidence; at 1 the points of one view pulled a lying
-#: flute's section 6 mm through the table, and every grasp with it. Chosen on ``bench_support``: with
-#: views (``--sensors depth1,depth2 --against truth``) 1, 3, 10 and 30 held 0.853 / 0.915,
-#: 0.884 / 0.954, 0.930 / 0.961 and 0.830 / 0.891 of the one- and two-view clouds; full scans
-#: (laser, in-hand, against the points) 1, 3 and 10 held 0.938 / 0.954, 0.954 / 0.961 and
-#: 0.954 / 0.977.
+#: Weight of the refit's surface term against its point term: what a camera saw through, the table
+#: and the outside of a full scan's hull are hard evidence (at 1 the points of one view pulled a lying
+#: flute's section 6 mm through the table). Chosen on ``bench_support`` (BENCHMARKS.md).
 _VIOLATION_WEIGHT = 10.0
 #: Most data points the refit's point term uses.
 _DATA_POINTS = 400
 #: Scale of the robust (soft L1) loss on the point term, m: the fit's noise.
 _DATA_SCALE = 0.003
-#: Weight of the refit's size term (the sum of the semi-axes, m; with views only). Under the robust
-#: loss it pulls with 8 x 3 mm of cost per metre of semi-axes: all there is on a side no camera saw,
-#: where a fit otherwise grows to whatever the evidence allows (a visible arc read as part of a fat
-#: section, an unseen bottom down to the table), and enough to shrink a one-view sphere, whose visible
-#: half a boxier, smaller superquadric also fits, when too strong. Chosen on two benchmarks, one view
-#: (``bench_support --against truth`` as first seeded, ``bench_grasp --sensor depth``): 25 held 0.907 of
-#: the clouds and lifted 0.600 (starts then compared with the size term); 8 held 0.899 and lifted
-#: 0.705; 3 lifted 0.695.
+#: Weight of the refit's size term (the sum of the semi-axes, m; with views only): all there is on a
+#: side no camera saw, where a fit otherwise grows to whatever the evidence allows; too strong, it
+#: shrinks a one-view sphere. Chosen on ``bench_support`` and ``bench_grasp`` (BENCHMARKS.md).
 _SIZE_WEIGHT = 8.0
 #: A refit that does not hold must bring the worse share down to this fraction of the fit's.
 _MIN_GAIN = 0.75

@@ -1,39 +1,16 @@
 """Fitting a superquadric to points (§3.3): multi-hypothesis Levenberg-Marquardt with an outlier model.
 
-Pipeline of :func:`fit_superquadric_result` (undeformed model, all in normalised units):
-
-1. A flat, coplanar cloud encloses nothing to fit a closed surface to: it becomes a flat box directly.
-2. A subsample of dense points (k-th neighbour distance, which keeps scattered outliers out) gives
-   12 start hypotheses: each principal axis as z, each also turned 45 degrees about z, each boxy and
-   round. All run a few LM iterations together on the signed radial distance (cheap, analytic
-   Jacobian, batched over hypotheses); the best by mixture likelihood runs a few more.
-3. Its "switched" twins (after EMS: eps2 -> 2 - eps2 with a 45 degree turn, which maps squares onto
-   diamonds, and the two relabellings of the axes) are refined beside it on a larger subsample and
-   told apart by the likelihood of their (near-)Euclidean point-to-surface distances; when the two
-   best are close, by that of all points, and in a tie the smaller wins.
-4. The winner is refined on all points (up to ``max_points``) on those Euclidean distances (to
-   closest points by tangent-plane steps from the radial foot point, implicit-function Jacobian),
-   corrected for the outward bias that isotropic noise gives least squares on curved surfaces (with
-   the noise sigma re-estimated on these distances: the bias grows with its square).
-5. When the points reach neither end of one of the fit's axes (a tube seen without its caps: nothing in
-   the residuals bounds its length, and the fit drifts long, to several times the points' extent),
-   it is refitted with that semi-axis cut to the points' reach and flat ends, and the shorter fit is
-   kept unless it explains the points worse by more than 0.05 nats a point (a residual spread ~5 %
-   larger).
-
-Several clouds can be fitted side by side (``_fit_many``: an object's parts in ``perceive``, the
-segments a ranking step compares): one LM runs over all their hypotheses, each cloud's stopping where
-it would stop alone, so that every fit is the one it would get alone; the per-iteration overhead,
-most of a small fit's cost, is shared.
-
+:func:`fit_superquadric_result` runs the steps of ``_fit_steps`` in normalised units: a coplanar
+cloud becomes a flat box (1); 12 start hypotheses are ranked on the radial residual (2); the best
+one's switched and permuted twins are told apart by the Euclidean likelihood (3); the winner is
+refined on Euclidean distances corrected for the noise's outward bias (4); an axis whose ends the
+points do not reach is refitted shorter, and kept if it explains the points about as well (5).
 Every LM iteration re-weights the points by the EM step of a Gaussian-uniform mixture (EMS, Liu et
-al., CVPR 2022): an inlier's residual is Gaussian, an outlier is uniform over the cloud's bounding box.
-Tapering and bending (``deform``) are added afterwards by :mod:`planner.perception.deformation`
-(a score test decides whether a mode is worth fitting; a 13-parameter LM with a semi-analytic
-Jacobian fits it). The steps are in ``_fit_steps``; the LM over hypotheses (compiled) in ``_lm``
-and ``_lm_kernels``, the outlier model in ``outliers``.
+al., CVPR 2022; ``outliers``); the LM is compiled (``_lm``, ``_lm_kernels``). Tapering and bending
+are added afterwards (:mod:`planner.perception.deformation`). ``_fit_many`` fits several clouds side
+by side (one LM over all their hypotheses, sharing its per-iteration overhead), each as alone.
 
-Figures: ``python -m benchmarks.bench_superquadric`` (see its docstring for the protocol).
+Figures: ``python -m benchmarks.bench_superquadric``.
 """
 
 from __future__ import annotations

@@ -184,17 +184,11 @@ def best_step(
     *,
     only: float | None = None,
 ) -> tuple[float, tuple | None]:
-    """The strongest cross-section step along a segment's main axis.
-
-    The segment's points are projected on its main axis (t, see :func:`main_axis`); the side surface
-    (normals within 45 degrees of perpendicular to the axis: end faces and the risers of steps would
-    blur it) gives three cross-section profiles along t, per-bin medians of the distance from the
-    axis and of the two half-widths across it (a knife's blade and handle differ in thickness, a
-    bottle's neck and cap in radius). At a candidate cut, each side's profile over a window is fitted
-    by a line and extrapolated across the cut; the step is the smaller of the two mismatches with the
-    other side, so a steady taper is no step. Both sides must be at least ``_STEP_MIN_SIDE`` of the
-    segment long, and the step at least ``_STEP_MIN_RELATIVE`` of the cross-section and ``min_jump``
-    sigmas.
+    """The strongest cross-section step along a segment's main axis: at each candidate cut, the side
+    surface's profiles (distance from the axis, the two half-widths) on either side are fitted by
+    lines and extrapolated across the cut; the step is the smaller mismatch, so a steady taper is no
+    step (sides at least ``_STEP_MIN_SIDE`` long, steps at least ``_STEP_MIN_RELATIVE`` of the
+    cross-section and ``min_jump`` sigmas).
 
     Args:
         x: (M, 3) points of the segment, metres.

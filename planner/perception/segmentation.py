@@ -2,60 +2,30 @@
 
 Two modes:
 
-* ``"gmm"`` — the paper's: a full-covariance Gaussian mixture fitted by EM on the xyz coordinates for
-  K = 1..k_max (seeded restarts), K chosen by the MDL code length of :func:`mdl_score`; isolated points
-  (k-th neighbour far beyond the typical spacing) and points that no component explains (Mahalanobis
-  distance beyond the 99.9 % chi-square quantile) are outliers (-1). A Gaussian models a volume, so
-  this mode halves big bodies rather than isolating a handle.
+* ``"gmm"`` — the paper's: a full-covariance Gaussian mixture by EM on the xyz coordinates for
+  K = 1..k_max, K chosen by the MDL code length (:func:`mdl_score`); isolated points and points no
+  component explains are outliers (-1). A Gaussian models a volume, so this mode halves big bodies
+  rather than isolating a handle.
 * ``"convex"`` (default) — parts as near-convex pieces meeting at concavities (the minima rule) or at
   steps of the cross-section:
 
-  1. surface: about 800 voxel centroids, each projected on the plane of its nearest centroids (its
-     normal), isolated ones dropped as outliers; the noise is estimated from the input points' spread
-     about those planes, and every threshold below is in units of it (or scale-free);
+  1. surface: about 800 voxel centroids projected on their local planes (normals); the noise is
+     estimated from the points' spread about those planes, and every threshold is in units of it;
   2. over-segmentation of the centroids by k-means (``k0`` pieces);
-  3. greedy merging of adjacent pieces, cheapest first, while the union stays as convex as its pieces:
-     the cost is the share of the pieces' surface that the union's convex hull buries deeper (along
-     the surface normal) than their own hulls do, by more than ``_DEEP`` noise sigmas — the wall
-     behind a handle is buried, two patches of one convex part are not. Hulls are k-DOPs (support
-     functions over a fixed direction set plus the object's normal clusters), so a union's hull is an
-     element-wise maximum. Merging continues past the threshold while there are more than ``k_max``;
-  4. re-cutting of every segment but the largest into finer pieces and merging again (pieces that
-     straddled a junction), then absorption into a larger segment of the representatives of a smaller
-     one that lie on the larger one's hull (the wall under a handle's roots);
-  5. ``geon_merge``: neighbouring segments that one superquadric explains about as well as two are
-     merged (spurious splits of one part: a sponge's strokes, a body cut in two; see
-     :mod:`planner.perception.geon_selection`), in units of the larger of the surface noise estimate
-     and the noise read off the segments' own fits: in-hand strokes, dense along a stroke and sparse
-     between strokes, make the surface estimate low (about half the tracker's 3 mm), and in that unit
-     the pieces of an in-hand box looked like different geons. A small segment (under ``MINORITY``
-     of the union) is compared with the larger one's fit, and merges when that fit explains it as
-     well as it explains the larger one's own points (a fragment's own fit follows its noise);
+  3. greedy merging of adjacent pieces, cheapest first, while the union stays as convex as its
+     pieces: the cost is the share of their surface that the union's hull (a k-DOP) buries deeper
+     than their own hulls do by more than ``_DEEP`` sigmas (the wall behind a handle is buried);
+  4. re-cutting of every segment but the largest and merging again, then absorption of a smaller
+     segment's representatives that lie on a larger one's hull;
+  5. ``geon_merge``: neighbours that one superquadric explains about as well as two are merged
+     (:mod:`planner.perception.geon_selection`);
   6. while fewer than ``k_max`` segments: a cut across a segment's main axis where a cross-section
-     profile (radius, or either half-width) steps, against the linear trend of either side (a bottle's
-     cap, a knife's handle); a steady taper is no step. A step that is not clearly strong
-     (``_STEP_CONFIRM``) is cut only if one superquadric does not explain both sides while one each
-     does (``geon_split``): in-hand strokes give single shapes steps as strong as a cap's. While the
-     object is still one segment, a weaker step (down to ``STEP_PROPOSE``) is a candidate too: a
-     nunchuck's head flows into its body without a concavity or a sharp step, but no single
-     superquadric is both; a box or a remote stays whole.
-     A tapered segment (a cone, a pyramid) is read along its taper axis (see
-     :func:`planner.perception.profiles.taper_axis`), not along a principal direction that cuts it
-     at a slant;
-  7. ``junctions``: two neighbouring segments stacked on one axis (a surface of revolution or an
-     extrusion whose segments occupy disjoint stretches of it, each wrapping around it) are re-cut
-     where the cross-section profile near their junction has a *waist*, a step down into a thinner
-     stretch and a step back out of it: a bottle's neck between shoulder and cap, or a spray bottle's
-     between body and head, which the convexity cue leaves split between its neighbours (see
-     :mod:`planner.perception.profiles`). The waist becomes a segment of its own while fewer than
-     ``k_max``; otherwise it goes to the segment most of it came from, that segment's remnant beyond
-     the waist to its other neighbour;
-  8. ``geon_refine``: border representatives move to the neighbouring segment whose superquadric
-     passes nearer (a handle's roots, a cap's rim); then the representatives of the largest
-     segment's neighbours that lie on its superquadric, their normals along its surface's, go to it
-     (the wall between a handle's roots, which the handle's fit spans).
+     profile steps (:mod:`planner.perception.profiles`; a weak step only if ``geon_split`` finds one
+     superquadric does not explain both sides);
+  7. ``junctions``: a waist between two segments stacked on one axis (a bottle's neck) is re-cut;
+  8. ``geon_refine``: border representatives move to the neighbour whose superquadric passes nearer,
+     and those of the largest segment's neighbours that lie on its superquadric go to it.
 
-  Steps 5-8 fit a few quick superquadrics (about 3 per cloud, ~7 ms each on one core).
   Labels are given to the centroids and passed to their points.
 """
 
