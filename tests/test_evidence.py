@@ -149,12 +149,12 @@ def _refit_case(with_views, taper, bend):
 def test_the_compiled_refit_residuals_are_the_evidence_held_against_the_surface(with_views, taper, bend):
     """The kernel's residuals, stated again in numpy: the points' radial distances, each mesh
     vertex's :meth:`Evidence.violation` times its weight, the size term."""
-    from planner.perception.evidence import _MESH, _UNSUPPORTED_WEIGHT, _angles
+    from planner.perception.evidence import _MESH, _UNSUPPORTED_WEIGHT
     from tests.oracles import evidence_violations
 
     pts, ev, own, base, mode, ang, weight, state = _refit_case(with_views, taper, bend)
     r, _ = _kernel_residuals(pts, ev, own, state, mode, ang, weight)
-    eta, omega = _angles(base, *_MESH)
+    eta, omega = base._mesh_angles(*_MESH)
     hard, soft = evidence_violations(ev, base.surface_points(eta, omega), own)
     v = hard + _UNSUPPORTED_WEIGHT * soft
     expected = np.concatenate([base.radial_distance(pts), weight * v, [3.0 * base.scale.sum()]])

@@ -20,6 +20,7 @@ from planner.perception._sq_kernels import (
     _rotation_one,
     _to_canonical,
 )
+from planner.perception.outliers import _area_of
 
 #: Parameters of the deformed model: scale (3), shape (2), rotation (3), centre (3), deformation (2).
 _N_DEFORMED = 13
@@ -96,14 +97,6 @@ def _deformed_eval(p, scale, shape, rot, centre, deform, bend, r, gnorm, jac):
     consts = _consts(scale, shape)
     for k in range(p.shape[0]):
         r[k], gnorm[k] = _deformed_point(p, k, scale, shape, rot, centre, deform, bend, consts, jac[k])
-
-
-@njit(cache=True, nogil=True)
-def _area_of(scale):
-    """The ellipsoid's surface area (Thomsen's approximation)."""
-    pw = 1.6075
-    a, b, c = scale[0] ** pw, scale[1] ** pw, scale[2] ** pw
-    return 4.0 * math.pi * ((a * b + a * c + b * c) / 3.0) ** (1.0 / pw)
 
 
 @njit(cache=True, nogil=True)

@@ -47,6 +47,8 @@ _SHORTER_TOLERANCE = 0.05
 #: ... or loses more than this share of the long fit's inlier weight (capless tubes lose none; a
 #: curved sheet cut along its arc, which this must refuse, 5.5-19 %).
 _SHORTER_LOSS = 0.04
+#: A turn of 45 degrees about z.
+_TURN_45 = np.array([[np.sqrt(0.5), -np.sqrt(0.5), 0.0], [np.sqrt(0.5), np.sqrt(0.5), 0.0], [0.0, 0.0, 1.0]])
 
 
 def _dense_sample(
@@ -73,12 +75,10 @@ def _hypotheses(p: np.ndarray, scale_bounds: tuple[float, float]) -> _Batch:
     vecs = vecs[:, ::-1]  # largest variance first
     if np.linalg.det(vecs) < 0:
         vecs[:, 2] *= -1
-    c45 = np.sqrt(0.5)
-    turn = np.array([[c45, -c45, 0.0], [c45, c45, 0.0], [0.0, 0.0, 1.0]])
     rotations = []
     for perm in ((1, 2, 0), (2, 0, 1), (0, 1, 2)):  # cyclic: stays right-handed
         r = vecs[:, perm]
-        rotations += [r, r @ turn]
+        rotations += [r, r @ _TURN_45]
     rotations = np.array(rotations)
     local = np.einsum("nj,hjk->hnk", p, rotations)
     lo, hi = np.quantile(local, [0.02, 0.98], axis=1)
@@ -98,13 +98,11 @@ def _hypotheses(p: np.ndarray, scale_bounds: tuple[float, float]) -> _Batch:
 def _switched(b: _Batch) -> _Batch:
     """The "switched" twin of each hypothesis (after EMS): the xy cross-section turned 45 degrees about
     z with eps2 -> 2 - eps2, which maps a square onto a diamond and back; sizes rescaled to match."""
-    c45 = np.sqrt(0.5)
-    turn = np.array([[c45, -c45, 0.0], [c45, c45, 0.0], [0.0, 0.0, 1.0]])
     e2 = b.shape[:, 1]
     radius = 0.5 * (b.scale[:, 0] + b.scale[:, 1]) * 2.0 ** (0.5 * (1.0 - e2))
     scale = np.column_stack([radius, radius, b.scale[:, 2]])
     shape = np.column_stack([b.shape[:, 0], np.clip(2.0 - e2, *EPS_BOUNDS)])
-    return _Batch(scale, shape, b.rotation @ turn, b.centre.copy(), b.sigma.copy(), b.w0.copy())
+    return _Batch(scale, shape, b.rotation @ _TURN_45, b.centre.copy(), b.sigma.copy(), b.w0.copy())
 
 
 def _search(

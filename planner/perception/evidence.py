@@ -38,7 +38,7 @@ from scipy.spatial import ConvexHull
 
 from planner.perception._neighbours import _point_grid, knn
 from planner.perception._refit_kernels import _UNSUPPORTED_WEIGHT, BEND, PLAIN, TAPER, refit_lm, violations
-from planner.perception.superquadric import Superquadric, _grid_faces
+from planner.perception.superquadric import Superquadric, _grid_faces, _triangle_areas
 
 __all__ = ["Evidence", "hold_to_evidence", "TOLERANCE"]
 
@@ -238,25 +238,16 @@ def _remembered(memo: dict, sq, args: tuple, compute):
 def _mesh(sq, n_eta: int, n_omega: int) -> tuple[np.ndarray, ...]:
     """The arc-length mesh of ``sq`` (``sq.mesh(n_eta, n_omega)``): its vertices' parameters eta and
     omega (V,), the vertices (V, 3) and each one's share of the area (V,)."""
-    eta, omega = _angles(sq, n_eta, n_omega)
+    eta, omega = sq._mesh_angles(n_eta, n_omega)
     verts = sq.surface_points(eta, omega)
-    return eta, omega, verts, _vertex_areas(verts, _grid_faces(n_eta, n_omega))
-
-
-def _angles(sq, n_eta: int, n_omega: int):
-    """The (eta, omega) parameters (V,) of the vertices of ``sq.mesh(n_eta, n_omega)``."""
-    a1, a2, a3 = sq.scale
-    e1, e2 = sq.shape
-    eta = sq._arc_length_angles(n_eta, -np.pi / 2, np.pi / 2, e1, 0.5 * (a1 + a2), a3)
-    omega = sq._arc_length_angles(n_omega + 1, -np.pi, np.pi, e2, a1, a2)[:-1]
-    ee, oo = np.meshgrid(eta, omega, indexing="ij")
-    return ee.ravel(), oo.ravel()
-
-
-def _vertex_areas(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    tri = verts[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    return np.bincount(faces.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(verts))
+    faces = _grid_faces(n_eta, n_omega)
+    area = _triangle_areas(verts, faces)
+    return (
+        eta,
+        omega,
+        verts,
+        np.bincount(faces.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(verts)),
+    )
 
 
 #: Weight of the refit's surface term against its point term: what a camera saw through, the table

@@ -85,11 +85,21 @@ def _column(x):
     return x if np.ndim(x) == 0 else np.asarray(x)[:, None]
 
 
-def _ellipsoid_area(scale: np.ndarray) -> np.ndarray:
-    """Surface area of ellipsoids (Knud Thomsen's approximation), (H, 3) -> (H,)."""
-    p = 1.6075
-    ap = scale**p
-    return 4 * np.pi * ((ap[:, 0] * ap[:, 1] + ap[:, 0] * ap[:, 2] + ap[:, 1] * ap[:, 2]) / 3) ** (1 / p)
+@njit(cache=True, nogil=True)
+def _area_of(scale):
+    """Surface area of the ellipsoid of semi-axes ``scale`` (3,) (Knud Thomsen's approximation)."""
+    pw = 1.6075
+    a, b, c = scale[0] ** pw, scale[1] ** pw, scale[2] ** pw
+    return 4.0 * math.pi * ((a * b + a * c + b * c) / 3.0) ** (1.0 / pw)
+
+
+@njit(cache=True, nogil=True)
+def _ellipsoid_area(scale):
+    """:func:`_area_of` of ellipsoids, (H, 3) -> (H,)."""
+    out = np.empty(scale.shape[0])
+    for h in range(scale.shape[0]):
+        out[h] = _area_of(scale[h])
+    return out
 
 
 def _inliers(weights: np.ndarray) -> np.ndarray:

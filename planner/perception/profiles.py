@@ -108,18 +108,7 @@ def taper_axis(centred: np.ndarray, normals: np.ndarray, ratio: float = _SIDE_SU
         ratio: largest spread ratio, as in :func:`side_axis`.
     """
     outward = np.where(np.sum(centred * normals, axis=1) < 0.0, -1.0, 1.0)[:, None] * normals
-    best, best_ratio = None, ratio
-    for axis in np.linalg.eigh(np.cov(outward.T))[1].T:
-        for _ in range(2):
-            side = outward[np.abs(outward @ axis) < np.sqrt(0.5)]
-            if len(side) < 10:
-                break
-            evals, evecs = np.linalg.eigh(np.cov(side.T))
-            axis = evecs[:, 0]
-        else:
-            if evals[0] < best_ratio * evals[1]:
-                best, best_ratio = axis, evals[0] / evals[1]
-    return best
+    return _least_spread_axis(outward, np.linalg.eigh(np.cov(outward.T))[1].T, ratio, lambda x: np.cov(x.T))
 
 
 def side_axis(
@@ -134,13 +123,20 @@ def side_axis(
     face, such as a neck under a shoulder's top, spreads its normals least across the axis).
     """
     starts = np.linalg.eigh(normals.T @ normals)[1].T
+    return _least_spread_axis(normals, starts if every_start else starts[:1], ratio, lambda x: x.T @ x)
+
+
+def _least_spread_axis(dirs: np.ndarray, starts, ratio: float, moments) -> np.ndarray | None:
+    """From each start axis (3,), twice: the direction that ``dirs`` (M, 3) more than 45 degrees from
+    the axis spread least along (the smallest eigenvector of ``moments(those)`` (3, 3)); the result
+    whose spread along it is least against the smaller one across, if under ``ratio``, else None."""
     best, best_ratio = None, ratio
-    for axis in starts if every_start else starts[:1]:
+    for axis in starts:
         for _ in range(2):  # end faces (normals along the axis) would tilt it: fit to the side only
-            side = normals[np.abs(normals @ axis) < np.sqrt(0.5)]
+            side = dirs[np.abs(dirs @ axis) < np.sqrt(0.5)]
             if len(side) < 10:
                 break
-            evals, evecs = np.linalg.eigh(side.T @ side)
+            evals, evecs = np.linalg.eigh(moments(side))
             axis = evecs[:, 0]
         else:
             if evals[0] < best_ratio * evals[1]:

@@ -300,13 +300,17 @@ class Superquadric:
         q = self._canonical_mesh_vertices(n_eta, n_omega)
         return self.from_canonical(q), _grid_faces(n_eta, n_omega)
 
-    def _canonical_mesh_vertices(self, n_eta: int, n_omega: int) -> np.ndarray:
+    def _mesh_angles(self, n_eta: int, n_omega: int) -> tuple[np.ndarray, np.ndarray]:
+        """The (eta, omega) parameters (V,) of the vertices of :meth:`mesh`."""
         a1, a2, a3 = self.scale
         e1, e2 = self.shape
         eta = self._arc_length_angles(n_eta, -np.pi / 2, np.pi / 2, e1, 0.5 * (a1 + a2), a3)
         omega = self._arc_length_angles(n_omega + 1, -np.pi, np.pi, e2, a1, a2)[:-1]
         ee, oo = np.meshgrid(eta, omega, indexing="ij")
-        return self._canonical_surface(ee.ravel(), oo.ravel())
+        return ee.ravel(), oo.ravel()
+
+    def _canonical_mesh_vertices(self, n_eta: int, n_omega: int) -> np.ndarray:
+        return self._canonical_surface(*self._mesh_angles(n_eta, n_omega))
 
     def sample_surface(self, n: int, rng: np.random.Generator, *, resolution: int = 64) -> np.ndarray:
         """Points on the surface, near-uniform by area (not by parameter).
@@ -326,8 +330,7 @@ class Superquadric:
         q_vert = self._canonical_mesh_vertices(n_eta, n_omega)
         faces = _shared_grid_faces(n_eta, n_omega)
         d_vert = self._bend_fwd(self._taper_fwd(q_vert)) if self.is_deformed else q_vert
-        tri = d_vert[faces]
-        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        area = _triangle_areas(d_vert, faces)
         pick = rng.choice(len(faces), size=n, p=area / area.sum())
         u, v = rng.random(n), rng.random(n)
         flip = u + v > 1.0
@@ -417,6 +420,12 @@ def _arc_table(lo: float, hi: float) -> tuple[np.ndarray, ...]:
     for a in out:
         a.flags.writeable = False
     return out
+
+
+def _triangle_areas(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Areas (F,) of the triangles ``faces`` (F, 3) of vertices ``verts`` (V, 3), in their units squared."""
+    tri = verts[faces]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
 
 @lru_cache(maxsize=8)
