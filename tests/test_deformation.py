@@ -1,6 +1,8 @@
 """Deformation fits (``deformation`` and its kernels ``_deformed``): the residual's Jacobian, the
 score test, the starts, recovery of bent and tapered shapes, and the handles of the built-in objects."""
 
+from dataclasses import replace
+
 import numpy as np
 import oracles
 import pytest
@@ -10,6 +12,17 @@ from planner.perception import _deformed as M
 from planner.perception import deformation as D
 from planner.perception.fitting import fit_error, fit_superquadric_result
 from planner.perception.superquadric import Superquadric
+
+
+def _score_test(points, sq):
+    """``deformation._evidence`` at an undeformed fit ``sq`` of ``points`` (N, 3) metres, all points
+    weighted 1: one ``DeformationEvidence`` per fitted mode (bend coefficients in 1/m)."""
+    origin, unit = D._normalisation(points)
+    evidence = D._evidence((points - origin) / unit, np.ones(len(points)), D._to_state(sq, origin, unit))
+    return [
+        replace(ev, coefficients=ev.coefficients / unit if ev.mode == "bend" else ev.coefficients)
+        for ev in evidence
+    ]
 
 
 def _state(mode):
@@ -24,8 +37,9 @@ def _state(mode):
     )
 
 
+@pytest.mark.parametrize("residuals", [M._residuals, oracles.deformed_residual], ids=["compiled", "numpy"])
 @pytest.mark.parametrize("mode", ["bend", "strong_bend", "taper"])
-def test_residual_jacobian_matches_finite_differences(mode):
+def test_residual_jacobian_matches_finite_differences(mode, residuals):
     """All 13 columns, the deformation's own closed-form derivatives included; "strong_bend" turns the
     tube's axis by more than 2.5 rad over its length."""
     st = _state(mode)
@@ -33,14 +47,14 @@ def test_residual_jacobian_matches_finite_differences(mode):
     rng = np.random.default_rng(0)
     sq = Superquadric(st.scale, st.shape, st.rotation, st.centre, **{mode: st.deform})
     p = sq.sample_surface(80, rng) + rng.normal(scale=0.05, size=(80, 3))
-    r, jac, gnorm = M._residual(p, st, mode)
+    r, jac, gnorm = residuals(p, st, mode)
     np.testing.assert_allclose(r, sq.radial_distance(p), atol=1e-10)  # the model is superquadric.py's
     h = 1e-6
     for k in range(13):
         step = np.zeros(13)
         step[k] = h
-        plus, _, _ = M._residual(p, oracles.apply_step(st, step, mode, (1e-9, 1e9)), mode, jacobian=False)
-        minus, _, _ = M._residual(p, oracles.apply_step(st, -step, mode, (1e-9, 1e9)), mode, jacobian=False)
+        plus = residuals(p, oracles.apply_step(st, step, mode, (1e-9, 1e9)), mode)[0]
+        minus = residuals(p, oracles.apply_step(st, -step, mode, (1e-9, 1e9)), mode)[0]
         np.testing.assert_allclose(jac[:, k], (plus - minus) / (2 * h), rtol=1e-4, atol=1e-6)
     # the gradient norm is that of the residual in space
     e = np.eye(3) * h
@@ -50,18 +64,19 @@ def test_residual_jacobian_matches_finite_differences(mode):
     np.testing.assert_allclose(gnorm, np.linalg.norm(grad, axis=1), rtol=1e-4)
 
 
-@pytest.mark.parametrize("mode", ["bend", "strong_bend", "taper"])
-def test_jacobian_on_demand_equals_the_residuals_jacobian(mode):
-    """The LM takes the Jacobian of accepted steps only: from the value's parts, it is the same."""
-    st = _state(mode)
-    mode = "bend" if mode == "strong_bend" else mode
+@pytest.mark.parametrize("mode", ["bend", "strong_bend", "taper", "tiny_bend", "unbent"])
+def test_compiled_residuals_are_the_numpy_ones(mode):
+    """The compiled residuals, Jacobian and gradient norms (``_deformed_kernels._deformed_eval``) are
+    the numpy statement's (``oracles.deformed_residual``) to rounding, on both sides of the small
+    curvature's series switch (1e-6) and unbent."""
+    k = {"tiny_bend": 5e-7, "unbent": 0.0}.get(mode)
+    st = _state("bend" if k is not None else mode)
+    if k is not None:
+        st = M._State(st.scale, st.shape, st.rotation, st.centre, np.array([k, 0.4]))
+    mode = "taper" if mode == "taper" else "bend"
     p = np.random.default_rng(1).normal(0, 0.6, (70, 3))
-    r, jac, gnorm = M._residual(p, st, mode)
-    r_value, parts = M._residual_value(p, st, mode)
-    jac_lazy, gnorm_lazy = M._residual_jacobian(p, st, mode, parts)
-    np.testing.assert_array_equal(r_value, r)
-    np.testing.assert_array_equal(jac_lazy, jac)
-    np.testing.assert_array_equal(gnorm_lazy, gnorm)
+    for got, want in zip(M._residuals(p, st, mode), oracles.deformed_residual(p, st, mode), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize("mode", ["bend", "taper"])
@@ -94,7 +109,7 @@ def handle(k=33.0, noise=1e-3, n=500, seed=0):
 def test_score_test_wants_bending_for_a_handle_and_nothing_for_plain_shapes():
     truth, pts = handle()
     res = fit_superquadric_result(pts)
-    ev = {e.mode: e for e in D.deformation_evidence(pts, res.superquadric)}
+    ev = {e.mode: e for e in _score_test(pts, res.superquadric)}
     assert ev["bend"].bic_gain > 0
     rng = np.random.default_rng(2)
     for seed in range(3):
@@ -105,7 +120,7 @@ def test_score_test_wants_bending_for_a_handle_and_nothing_for_plain_shapes():
         )
         cloud = plain.sample_surface(800, rng) + rng.normal(scale=1e-3, size=(800, 3))
         fit = fit_superquadric_result(cloud)
-        gains = [e.bic_gain for e in D.deformation_evidence(cloud, fit.superquadric)]
+        gains = [e.bic_gain for e in _score_test(cloud, fit.superquadric)]
         assert max(gains) < 0
 
 
@@ -163,7 +178,7 @@ def test_taper_axis_and_coefficients_come_from_the_score_test():
     truth = Superquadric([0.03, 0.035, 0.06], [0.4, 1.0], rot, taper=[0.3, -0.25])
     pts = truth.sample_surface(1000, rng) + rng.normal(scale=5e-4, size=(1000, 3))
     straight = fit_superquadric_result(pts).superquadric
-    ev = {e.mode: e for e in D.deformation_evidence(pts, straight)}["taper"]
+    ev = {e.mode: e for e in _score_test(pts, straight)}["taper"]
     assert ev.bic_gain > 0
     assert abs(straight.rotation[:, ev.axis] @ rot[:, 2]) > 0.95  # tapered along the true z
     res = fit_superquadric_result(pts, deform="auto")
@@ -208,21 +223,19 @@ def test_deformation_fit_reports_the_distances_it_measured():
     straight = fit_superquadric_result(pts).superquadric
     w = np.ones(len(pts))
     sq, mode, known = D._fit_deformation(pts, straight, w, "auto", 1e-3, True, np.random.default_rng(0))
-    sq2, mode2 = D.fit_deformation(pts, straight, w, "auto", 1e-3, True, np.random.default_rng(0))
-    assert mode == mode2 and sq.to_dict() == sq2.to_dict()
     assert known is not None
     idx, d = known
     assert len(idx) > 100
     np.testing.assert_allclose(d, surface_distance(pts[idx], sq, resolution=None, iterations=3), atol=1e-12)
 
 
-def test_single_rotation_matches_numpy():
+def test_single_rotation_matches_scipy():
     """The single-state LM's own small kernel: Rodrigues for one vector."""
-    from planner.perception._batch import _exp_rotation
+    from planner.perception._sq_kernels import exp_rotation_one
 
     rng = np.random.default_rng(4)
     for w in [*rng.normal(size=(5, 3)), np.array([1e-10, 0.0, 0.0]), np.zeros(3)]:
-        np.testing.assert_allclose(M._exp_rotation_one(*w), _exp_rotation(w), atol=1e-15)
+        np.testing.assert_allclose(exp_rotation_one(*w), Rotation.from_rotvec(w).as_matrix(), atol=1e-15)
 
 
 def test_bend_derivative_in_curvature_is_continuous_at_tiny_curvature():
@@ -233,10 +246,10 @@ def test_bend_derivative_in_curvature_is_continuous_at_tiny_curvature():
     g = rng.normal(size=(50, 3))
     rows = {}
     for k in (1e-7, 2e-6, 1e-5):
-        q, parts = M._unbend(d, k, 0.3)
-        rows[k] = M._bend_gradients(g, k, parts)[1][:, 0]
-    u, z = (d @ M._bend_basis(0.3).T)[:, [0, 2]].T
-    g_local = g @ M._bend_basis(0.3).T
+        q, parts = oracles._unbend(d, k, 0.3)
+        rows[k] = oracles._bend_gradients(g, k, parts)[1][:, 0]
+    u, z = (d @ oracles._bend_basis(0.3).T)[:, [0, 2]].T
+    g_local = g @ oracles._bend_basis(0.3).T
     limit = g_local[:, 0] * (-0.5 * z**2) + g_local[:, 2] * u * z
     for k, dk in rows.items():
         np.testing.assert_allclose(dk, limit, atol=20 * k + 1e-9)

@@ -9,45 +9,46 @@ from __future__ import annotations
 
 from copy import copy
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from planner.perception._batch import EPS_BOUNDS, _Batch, _canonical, _concat
+from planner.perception._batch import EPS_BOUNDS, _Batch, _canonical, _concat, _normalisation
 from planner.perception._lm import _feet, _feet_noise_bias, _lm
 from planner.perception._neighbours import kth_neighbour_distance
 from planner.perception.outliers import _ellipsoid_area, _OutlierModel
 from planner.perception.superquadric import Superquadric
 
+if TYPE_CHECKING:
+    from planner.perception.fitting import FitOptions
+
 #: Shape exponents the hypotheses start from: round and boxy.
 _EPS_STARTS = ((1.0, 1.0), (0.3, 0.3))
 #: Twins whose subsample NLLs differ by less than this (nats, on about 300 points) are told apart again
-#: by the likelihood of all points (up to ``max_points``): permuted twins of a shape with eps1 ~ eps2
-#: differ by a few nats on the subsample, so its noise decides which one wins.
+#: on all points (up to ``max_points``): permuted twins of a shape with eps1 ~ eps2 differ by a few.
 _TWIN_MARGIN = 5.0
 #: EM rounds that re-estimate the noise sigma of the bias on the first Euclidean distances of the final fit.
 _SIGMA_EM_ROUNDS = 3
-#: Twins whose all-points NLLs differ by less than this (nats: a likelihood ratio under e, "not worth
-#: more than a bare mention") are a tie, which the smaller one wins (Solina and Bajcsy's preference for
-#: the least volume that explains the points): in a half view the points do not see the hidden side.
+#: Twins whose all-points NLLs differ by less than this (nats) are a tie, which the smaller one wins
+#: (the least volume that explains the points): in a half view the points do not see the hidden side.
 _TIE_NATS = 1.0
-#: An axis of a fit is "unseen" when the inliers' reach along it (their ``_REACH_QUANTILE`` and
-#: 1 - ``_REACH_QUANTILE`` quantiles) stays within ``_UNSEEN`` of its semi-axis on both sides: no end
-#: of it is near the points (on a whole surface, or one seen from one side, an end is).
+#: An axis of a fit is "unseen" when the inliers' ``_REACH_QUANTILE`` and 1 - ``_REACH_QUANTILE``
+#: quantiles along it stay within ``_UNSEEN`` of its semi-axis on both sides.
 _REACH_QUANTILE = 0.01
 _UNSEEN = 0.7
-#: The shorter refit of an unseen axis: it starts with flat ends (eps1; the axis relabelled z), its
-#: semi-axis may grow to this much beyond the points' reach, it runs this many radial LM iterations
-#: before the Euclidean ones, and it is kept unless it explains the points worse by more than
-#: ``_SHORTER_TOLERANCE`` nats a point (mixture likelihood; for Gaussian residuals, a residual spread
-#: about 5 % larger): the price of no longer claiming surface where nothing was seen.
+#: The shorter refit of an unseen axis: flat ends (eps1; the axis relabelled z), a semi-axis that may
+#: grow this far beyond the points' reach, this many radial LM iterations before the Euclidean ones;
+#: kept unless it explains the points worse by more than ``_SHORTER_TOLERANCE`` nats a point (for
+#: Gaussian residuals, a spread about 5 % larger) ...
 _FLAT_ENDS = 0.1
 _LENGTH_SLACK = 0.25
 _SHORTER_RADIAL_ITERATIONS = 6
 _SHORTER_TOLERANCE = 0.05
-#: ... and it must keep the inliers: at most this share of the long fit's inlier weight may be lost
-#: (measured: capless tubes lose none, the daily objects' cut parts up to 3 %; cutting a curved sheet
-#: along its arc, which this must refuse, loses 5.5-19 %).
+#: ... or loses more than this share of the long fit's inlier weight (capless tubes lose none; a
+#: curved sheet cut along its arc, which this must refuse, 5.5-19 %).
 _SHORTER_LOSS = 0.04
+#: A turn of 45 degrees about z.
+_TURN_45 = np.array([[np.sqrt(0.5), -np.sqrt(0.5), 0.0], [np.sqrt(0.5), np.sqrt(0.5), 0.0], [0.0, 0.0, 1.0]])
 
 
 def _dense_sample(
@@ -74,12 +75,10 @@ def _hypotheses(p: np.ndarray, scale_bounds: tuple[float, float]) -> _Batch:
     vecs = vecs[:, ::-1]  # largest variance first
     if np.linalg.det(vecs) < 0:
         vecs[:, 2] *= -1
-    c45 = np.sqrt(0.5)
-    turn = np.array([[c45, -c45, 0.0], [c45, c45, 0.0], [0.0, 0.0, 1.0]])
     rotations = []
     for perm in ((1, 2, 0), (2, 0, 1), (0, 1, 2)):  # cyclic: stays right-handed
         r = vecs[:, perm]
-        rotations += [r, r @ turn]
+        rotations += [r, r @ _TURN_45]
     rotations = np.array(rotations)
     local = np.einsum("nj,hjk->hnk", p, rotations)
     lo, hi = np.quantile(local, [0.02, 0.98], axis=1)
@@ -99,13 +98,11 @@ def _hypotheses(p: np.ndarray, scale_bounds: tuple[float, float]) -> _Batch:
 def _switched(b: _Batch) -> _Batch:
     """The "switched" twin of each hypothesis (after EMS): the xy cross-section turned 45 degrees about
     z with eps2 -> 2 - eps2, which maps a square onto a diamond and back; sizes rescaled to match."""
-    c45 = np.sqrt(0.5)
-    turn = np.array([[c45, -c45, 0.0], [c45, c45, 0.0], [0.0, 0.0, 1.0]])
     e2 = b.shape[:, 1]
     radius = 0.5 * (b.scale[:, 0] + b.scale[:, 1]) * 2.0 ** (0.5 * (1.0 - e2))
     scale = np.column_stack([radius, radius, b.scale[:, 2]])
     shape = np.column_stack([b.shape[:, 0], np.clip(2.0 - e2, *EPS_BOUNDS)])
-    return _Batch(scale, shape, b.rotation @ turn, b.centre.copy(), b.sigma.copy(), b.w0.copy())
+    return _Batch(scale, shape, b.rotation @ _TURN_45, b.centre.copy(), b.sigma.copy(), b.w0.copy())
 
 
 def _search(
@@ -187,10 +184,10 @@ def _permuted(b: _Batch, shift: int) -> _Batch:
 
 @dataclass
 class _Cloud:
-    """One cloud ready for :func:`_fit_core`, in normalised units (centred on its centroid, unit RMS
-    radius): the points, the dense subsample that ranks the starts, the larger one that tells twins
-    apart, the final fit's points (a random subset of ``max_points`` when there are more: ``chosen``),
-    the scale bounds and the bounding box's volume."""
+    """One cloud ready for :func:`_rank` and :func:`_final`, in normalised units (centred on its
+    centroid, unit RMS radius): the points, the dense subsample that ranks the starts, the larger one
+    that tells twins apart, the final fit's points (a random subset of ``max_points`` when there are
+    more: ``chosen``), the scale bounds and the bounding box's volume."""
 
     p: np.ndarray
     origin: np.ndarray
@@ -203,38 +200,18 @@ class _Cloud:
     box_volume: float
 
 
-def _prepare(
-    pts: np.ndarray, gen: np.random.Generator, subsample: int, max_points: int, min_scale: float
-) -> _Cloud:
-    origin = pts.mean(axis=0)
-    unit = float(np.sqrt(np.mean(np.sum((pts - origin) ** 2, axis=1))))
+def _prepare(pts: np.ndarray, gen: np.random.Generator, o: FitOptions) -> _Cloud:
+    origin, unit = _normalisation(pts)
     p = (pts - origin) / unit
     lo, hi = p.min(axis=0), p.max(axis=0)
-    bounds = (min_scale / unit, 2.0 * float(np.max(hi - lo)))
-    sub = _dense_sample(p, subsample, gen)
-    n_mid = int(1.5 * subsample)
+    bounds = (o.min_scale / unit, 2.0 * float(np.max(hi - lo)))
+    sub = _dense_sample(p, o.subsample, gen)
+    n_mid = int(1.5 * o.subsample)
     mid = p if len(p) <= n_mid else p[gen.choice(len(p), size=n_mid, replace=False)]
-    chosen = None if len(p) <= max_points else gen.choice(len(p), size=max_points, replace=False)
+    chosen = None if len(p) <= o.max_points else gen.choice(len(p), size=o.max_points, replace=False)
     final = p if chosen is None else p[chosen]
     box_volume = float(np.prod(np.maximum(hi - lo, bounds[0])))
     return _Cloud(p, origin, unit, sub, mid, chosen, final, bounds, box_volume)
-
-
-def _fit_core(
-    clouds: list[_Cloud],
-    outliers: bool,
-    search_iterations: int,
-    keep: int,
-    refine_iterations: int,
-    euclidean_iterations: int,
-    noise_bias: bool,
-) -> list[tuple[_Batch, np.ndarray, np.ndarray, np.ndarray | float, _OutlierModel]]:
-    """Steps 2-4 of the module docstring for one cloud, or for several side by side (one LM over all
-    their hypotheses: the per-iteration overhead is shared; their ``sub``, ``mid`` and ``final``
-    must then have the same sizes). Each cloud's result is what it would be alone: see
-    :func:`_final` for what it returns."""
-    contenders = _rank(clouds, outliers, search_iterations, keep, refine_iterations)
-    return _final(clouds, contenders, outliers, euclidean_iterations, noise_bias)
 
 
 def _setup(
@@ -257,33 +234,31 @@ def _points(clouds: list[_Cloud], name: str, owner: np.ndarray) -> np.ndarray:
     )
 
 
-def _rank(
-    clouds: list[_Cloud], outliers: bool, search_iterations: int, keep: int, refine_iterations: int
-) -> list[_Batch]:
+def _rank(clouds: list[_Cloud], o: FitOptions) -> list[_Batch]:
     """Steps 2-3: the search, and the twins refined and ranked; returns every cloud's contenders
     (one or two, best first). The clouds' ``sub`` and ``mid`` must have the same sizes."""
     n = len(clouds)
     starts = [_hypotheses(c.sub, c.bounds) for c in clouds]
     owner = np.repeat(np.arange(n), [len(s.scale) for s in starts])
     area = np.array([float(_ellipsoid_area(s.scale[:1])[0]) for s in starts])
-    model, bounds = _setup(clouds, owner, area, outliers)
+    model, bounds = _setup(clouds, owner, area, o.outliers)
     best, own = _search(
         _points(clouds, "sub", owner),
         starts[0] if n == 1 else _concat(*starts),
         model,
         bounds,
-        search_iterations,
-        keep,
+        o.search_iterations,
+        o.keep,
         owner if n > 1 else None,
     )
     # The best hypothesis and its switched and permuted twins are refined side by side, and told apart
     # by the (near-)Euclidean likelihood: the radial one can prefer the wrong twin of a boxy shape.
     cands = _concat(best, _switched(best), _permuted(best, 1), _permuted(best, 2))
     own = np.tile(own, 4)
-    model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), outliers)
+    model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), o.outliers)
     mid = _points(clouds, "mid", own)
     cands, _, _, _ = _lm(
-        mid, cands, model, iterations=refine_iterations, scale_bounds=bounds, tol=1e-6, owner=own
+        mid, cands, model, iterations=o.refine_iterations, scale_bounds=bounds, tol=1e-6, owner=own
     )
     r_mid = _feet(mid, cands)[0]
     picked = _contenders(model.score(r_mid), own)
@@ -292,11 +267,7 @@ def _rank(
 
 
 def _final(
-    clouds: list[_Cloud],
-    contenders: list[_Batch],
-    outliers: bool,
-    euclidean_iterations: int,
-    noise_bias: bool,
+    clouds: list[_Cloud], contenders: list[_Batch], o: FitOptions
 ) -> list[tuple[_Batch, np.ndarray, np.ndarray, np.ndarray | float, _OutlierModel]]:
     """Step 4 from every cloud's contenders: close twins told apart on the final points, then the
     Euclidean fit. The clouds' ``final`` must have the same sizes.
@@ -308,7 +279,7 @@ def _final(
     best = contenders[0] if n == 1 else _concat(*contenders)
     own = np.repeat(np.arange(n), [len(c.scale) for c in contenders])
     first = np.flatnonzero(np.r_[True, own[1:] != own[:-1]])  # each cloud's likelier contender
-    model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale[first]), outliers)
+    model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale[first]), o.outliers)
     final = _points(clouds, "final", own)
     feet = _feet(final, best, records=True)
     if len(best.scale) > n:  # close twins, told apart by the likelihood of all points
@@ -321,11 +292,11 @@ def _final(
             )
         best, own = best.take(pick), own[pick]
         feet = tuple(None if x is None else x[pick] for x in feet)
-        model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), outliers)
+        model, bounds = _setup(clouds, own, _ellipsoid_area(best.scale), o.outliers)
         final = _points(clouds, "final", own)
     area = _ellipsoid_area(best.scale) if n > 1 else np.array([model.surface_area])
     best, w, r, bias = _euclidean_fit(
-        final, best, model, bounds, euclidean_iterations, noise_bias, feet, owner=own
+        final, best, model, bounds, o.euclidean_iterations, o.noise_bias, feet, owner=own
     )
     return [
         (
@@ -333,7 +304,7 @@ def _final(
             w[c : c + 1],
             r[c : c + 1],
             bias if np.ndim(bias) == 0 else bias[c : c + 1],
-            _OutlierModel(clouds[c].box_volume, float(area[c]), 2e-3, outliers),
+            _OutlierModel(clouds[c].box_volume, float(area[c]), 2e-3, o.outliers),
         )
         for c in range(n)
     ]
@@ -393,7 +364,7 @@ def _euclidean_fit(
     return b, w, r, bias
 
 
-def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
+def _shorter_if_unseen(p, b, w, r, model, scale_bounds, o: FitOptions):
     """The fit refitted with its length along an axis cut to the points' reach there, when neither end
     of that axis is anywhere near the points (a tube whose caps were not seen: nothing in the residuals
     bounds its length, and the fit drifts long) and the shorter one explains the points about as well
@@ -429,7 +400,7 @@ def _shorter_if_unseen(p, b, w, r, model, scale_bounds, iterations, noise_bias):
         p, start, model, iterations=_SHORTER_RADIAL_ITERATIONS, scale_bounds=bounds, tol=1e-6
     )
     feet = _feet(p, start, records=True)
-    out = _euclidean_fit(p, start, model, bounds, iterations, noise_bias, feet)
+    out = _euclidean_fit(p, start, model, bounds, o.euclidean_iterations, o.noise_bias, feet)
     both = np.vstack([r, out[2] + out[3]])  # both without their noise-bias offsets
     nll_old, nll_new = model.score(both)
     # The score re-estimates the outlier share too: a shorter fit of a curved sheet could stay within

@@ -1,32 +1,15 @@
 """Tapering and bending fitted onto an undeformed superquadric: a cheap test first, then a fast LM.
 
 The model is that of :mod:`planner.perception.superquadric`: ``p = R bend(taper(q)) + t``, deformed
-about the canonical z axis. Steps of :func:`fit_deformation`, all in normalised units (centred on
-the centroid, unit RMS radius):
-
-1. Score test (for ``deform="auto"``): at the undeformed fit, one Gauss-Newton step of the deformed
-   model (the 11 undeformed parameters plus the 2 of the deformation, linearised at no deformation,
-   about each of the three axes) predicts the fall of the residual sum of squares. A mode is fitted
-   only if that fall pays its price in the Bayesian information criterion (2 ln n) and is at least
-   ``min_rss_fall`` (10 %). Bending is also tried when the cloud curves (the circle start below
-   exists) and a fifth of the undeformed fit's surface has no points near it (a slab spanning a
-   C-shaped handle: its residuals are small, so the score test does not see it). A shape that needs
-   no deformation costs about one Jacobian evaluation and a circle fit.
-2. Starts: for bending, the circle through the cloud's principal plane (curvature, arc length,
-   tube radii, bending plane: a handle is a torus arc) and the linearised step of (1); for tapering,
-   the linearised step along the best axis.
-3. LM on a subsample with 13 parameters, the Jacobian analytic (chain rule through the deformation's
-   inverse map, whose own derivatives are closed-form). Each start runs a third of the iterations
-   on first-order Euclidean residuals (radial distances over the norm of their gradient, the divisor
-   frozen within an iteration), which keeps thin tubes in the right basin; the best continues on
-   radial residuals less the noise's curvature bias, which measured more accurate on handles (see
-   the benchmark). Points are weighted by the Gaussian-uniform outlier model. For "auto" with both
-   modes warranted, only the mode whose best start went best (median residual) is continued: the
-   other's second two thirds cost as much again and, on the benchmark's bent and tapered shapes,
-   changed no choice for the worse.
-4. For "auto", the BIC of the points' distances picks between that fit and none, among those whose
-   surface is about as well supported by points as the better supported one's (a slab spanning a
-   C-shaped handle has small residuals and a lot of surface where there are no points).
+about the canonical z axis. :func:`_fit_deformation`, in normalised units: a score test at the
+undeformed fit (one linearised Gauss-Newton step per mode and axis) fits a mode only if its predicted
+fall of the residual sum of squares pays its BIC price and is at least ``_MIN_RSS_FALL``; bending is
+also tried when the cloud curves and much of the undeformed surface has no points near it (a slab
+spanning a C-shaped handle has small residuals). Each start (the linearised step; for a bend also
+the circle through the cloud) runs a third of the LM on first-order Euclidean residuals, which keeps
+thin tubes in the right basin; the best continues on radial residuals less the noise bias. "auto"
+keeps what the BIC prefers among the fits whose surface the points support about as well as the
+best-supported one's.
 """
 
 from __future__ import annotations
@@ -35,24 +18,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from planner.perception._batch import _Batch
-from planner.perception._deformed import (
-    _GRAD_BOUNDS,
-    _MAX_BEND,
-    _N_BASE,
-    _lm,
-    _Noise,
-    _residual_jacobian,
-    _residual_value,
-    _State,
-    _unbend,
-    _untapered,
-)
+from planner.perception._batch import _Batch, _normalisation
+from planner.perception._deformed import _GRAD_BOUNDS, _MAX_BEND, _N_BASE, _lm, _Noise, _residuals, _State
 from planner.perception._lm import _feet, _feet_noise_bias
 from planner.perception.outliers import _inliers
 from planner.perception.superquadric import Superquadric, surface_distance
 
-__all__ = ["DeformationEvidence", "deformation_evidence", "fit_deformation", "FITTED_MODES"]
+__all__ = ["DeformationEvidence", "FITTED_MODES"]
 
 #: Deformation modes that are fitted (``"auto"`` chooses among them and "none").
 FITTED_MODES = ("taper", "bend")
@@ -104,13 +76,12 @@ def _displacements(q: np.ndarray, scale: np.ndarray, mode: str, axis: int) -> np
 
 def _evidence(p: np.ndarray, w: np.ndarray, st: _State) -> list[DeformationEvidence]:
     """Score test of every mode and axis at an undeformed state; the best axis of each mode."""
-    undeformed = replace(st, deform=np.zeros(2))
-    r, radial = _residual_value(p, undeformed, "taper")
-    jac, gnorm = _residual_jacobian(p, undeformed, "taper", radial)
+    r, jac, gnorm = _residuals(p, replace(st, deform=np.zeros(2)), "taper")
     scale = np.sqrt(w) / np.clip(gnorm, *_GRAD_BOUNDS)
     e, base = r * scale, jac[:, :_N_BASE] * scale[:, None]
-    d, rad, _ = radial
-    grad_q, _ = rad.derivatives()  # a zero taper leaves the points as they are: the radial gradient there
+    d = (p - st.centre) @ st.rotation
+    # A zero taper leaves the points as they are; the centre's columns are -(R grad_q).
+    grad_q = -(jac[:, 8:11] @ st.rotation)
     n = float(w.sum())
 
     # Least squares on the undeformed columns once (an orthonormal basis of their span, columns scaled
@@ -207,30 +178,6 @@ def _circle_start(p: np.ndarray) -> _State | None:
 # Public entry points
 
 
-def deformation_evidence(
-    points, sq: Superquadric, weights: np.ndarray | None = None
-) -> list[DeformationEvidence]:
-    """Score test at an undeformed fit: how much each deformation mode would lower the BIC.
-
-    Args:
-        points: (N, 3) metres, the fitted cloud.
-        sq: the undeformed fit (its taper and bend are ignored).
-        weights: (N,) inlier probabilities (default all 1); points with weight <= 0.5 are left out.
-
-    Returns:
-        One :class:`DeformationEvidence` per mode of :data:`FITTED_MODES` (bend coefficients in 1/m).
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    w = np.ones(len(pts)) if weights is None else np.asarray(weights, dtype=np.float64)
-    inl = _inliers(w)
-    origin, unit = _normalisation(pts)
-    evidence = _evidence((pts[inl] - origin) / unit, np.ones(int(inl.sum())), _to_state(sq, origin, unit))
-    return [
-        replace(ev, coefficients=ev.coefficients / unit if ev.mode == "bend" else ev.coefficients)
-        for ev in evidence
-    ]
-
-
 #: Points the deformed LM sees (a random subsample), and its iterations per fit (a third for each
 #: start, the rest for the best).
 _SUBSAMPLE = 500
@@ -242,7 +189,7 @@ _BIC_POINTS = 1000
 _MIN_RSS_FALL = 0.1
 
 
-def fit_deformation(
+def _fit_deformation(
     pts: np.ndarray,
     sq0: Superquadric,
     weights: np.ndarray,
@@ -250,7 +197,7 @@ def fit_deformation(
     min_scale: float,
     outliers: bool,
     rng: np.random.Generator,
-) -> tuple[Superquadric, str]:
+) -> tuple[Superquadric, str, tuple[np.ndarray, np.ndarray] | None]:
     """Add tapering or bending to an undeformed fit; "auto" keeps what the BIC prefers among the fits
     whose surface the points support about as well as the best one's (of the warranted modes, only
     the one whose starts went best is fitted to the end).
@@ -266,24 +213,11 @@ def fit_deformation(
         rng: generator for the subsamples.
 
     Returns:
-        The chosen superquadric (metres) and its mode ("none", "taper" or "bend").
+        The chosen superquadric (metres), its mode ("none", "taper" or "bend") and the Euclidean
+        distances (``surface_distance``, 3 iterations) to the chosen surface of the points it scored,
+        when it measured them: (indices (M,), distances (M,) m; those of the points after normalising
+        and back, the same to rounding), else None.
     """
-    sq, mode, _ = _fit_deformation(pts, sq0, weights, deform, min_scale, outliers, rng)
-    return sq, mode
-
-
-def _fit_deformation(
-    pts: np.ndarray,
-    sq0: Superquadric,
-    weights: np.ndarray,
-    deform: str,
-    min_scale: float,
-    outliers: bool,
-    rng: np.random.Generator,
-) -> tuple[Superquadric, str, tuple[np.ndarray, np.ndarray] | None]:
-    """:func:`fit_deformation`, and the Euclidean distances (``surface_distance``, 3 iterations) to the
-    chosen surface of the points it scored, when it measured them: (indices (M,), distances (M,) m;
-    those of the points after normalising and back, the same to rounding)."""
     origin, unit = _normalisation(pts)
     p = (pts - origin) / unit
     st0 = _to_state(sq0, origin, unit)
@@ -387,7 +321,7 @@ def _start_runs(p, starts, noise, mode, scale_bounds, iterations, start_points: 
     first = max(1, iterations // 3)
     runs = []
     for st in starts:
-        r0, _ = _residual_value(p[:start_points], st, mode)
+        r0 = _residuals(p[:start_points], st, mode)[0]
         sigma = max(float(np.sqrt(np.median(r0**2))) * 1.4826, 1e-3)
         noise_st = replace(noise, sigma=sigma)
         runs.append(_lm(p[:start_points], st, noise_st, mode, scale_bounds, first))
@@ -413,17 +347,11 @@ def _noise_bias_of(p: np.ndarray, st: _State, mode: str, sigma: float) -> np.nda
     """Expected signed distance (N,) of noisy points to the true surface, sigma^2 times the mean
     curvature of the undeformed cross-section at their foot points (isotropic noise pushes points out
     of convex surfaces, which plain least squares follows); the bend's own curvature is left out."""
-    d = (p - st.centre) @ st.rotation
-    q = _unbend(d, *st.deform, jacobian=False)[0] if mode == "bend" else _untapered(d, st.deform, st.scale[2])
+    q = Superquadric(st.scale, st.shape, st.rotation, st.centre, **{mode: st.deform}).to_canonical(p)
     b = _Batch(
         st.scale[None], st.shape[None], np.eye(3)[None], np.zeros((1, 3)), np.full(1, sigma), np.zeros(1)
     )
     return _feet_noise_bias(_feet(q, b)[1], b)[0]
-
-
-def _normalisation(pts: np.ndarray) -> tuple[np.ndarray, float]:
-    origin = pts.mean(axis=0)
-    return origin, float(np.sqrt(np.mean(np.sum((pts - origin) ** 2, axis=1))))
 
 
 def _to_state(sq: Superquadric, origin: np.ndarray, unit: float) -> _State:

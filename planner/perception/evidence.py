@@ -37,24 +37,18 @@ from scipy import ndimage
 from scipy.spatial import ConvexHull
 
 from planner.perception._neighbours import _point_grid, knn
-from planner.perception._refit_kernels import BEND, PLAIN, TAPER, refit_lm, violations
-from planner.perception.superquadric import Superquadric, _grid_faces
+from planner.perception._refit_kernels import _UNSUPPORTED_WEIGHT, BEND, PLAIN, TAPER, refit_lm, violations
+from planner.perception.superquadric import Superquadric, _grid_faces, _triangle_areas
 
 __all__ = ["Evidence", "hold_to_evidence", "TOLERANCE"]
 
 #: How far surface may lie from the points that support it, or in front of what a camera saw, m.
 TOLERANCE = 0.006
-#: How far below the table (``support_z``) surface may reach, m: the noise, no more (with the
-#: tolerance above, a fit's unseen bottom sagged 4-7 mm through the table, and grasps with it).
-_TABLE_TOLERANCE = 0.002
 #: Share of a fit's surface (by area) that may be contradicted before it is refitted.
 MAX_CONTRADICTED = 0.04
 #: Share that may lie farther than the tolerance from every point of a full scan (a closed fit over
 #: an open container leaves its lid unsupported, and that is fine).
 MAX_UNSUPPORTED = 0.30
-#: Weight of surface farther than the tolerance from every point inside the hull of a full scan,
-#: against surface outside the hull (1): a closed fit over an open container leaves its lid there.
-_UNSUPPORTED_WEIGHT = 0.25
 
 
 @dataclass(frozen=True)
@@ -153,7 +147,6 @@ class Evidence:
             support_z = float(self.points[:, 2].min())
         self.support_z = float(support_z)
         self.views: list[_View] = []
-        self.hull_eq = None
         if origins is not None:
             keys, inverse = _rows(np.round(np.asarray(origins, dtype=np.float64), 6))
             for k in range(len(keys)):
@@ -163,10 +156,9 @@ class Evidence:
         self._hull_record = np.empty((4, 0))
         if not self.views:
             try:
-                self.hull_eq = ConvexHull(self.points).equations
-                self._hull_record = np.ascontiguousarray(self.hull_eq.T)
+                self._hull_record = np.ascontiguousarray(ConvexHull(self.points).equations.T)
             except Exception:  # flat or degenerate cloud: no hull test
-                self.hull_eq = None
+                pass
         self._views_record = _views_record(self.views)
         self._cloud = None
         # id -> (the superquadric, kept alive with its id; its shares, its mesh)
@@ -205,10 +197,6 @@ class Evidence:
             own = np.ascontiguousarray(own, dtype=np.float64)
         violations(self.record(own), s, hard, soft)
         return hard, soft
-
-    def contradicted(self, sq, n_eta: int = 12, n_omega: int = 24) -> float:
-        """Share of the surface of ``sq`` (by area) the data contradict (the hard violations)."""
-        return self.shares(sq, n_eta, n_omega)[0]
 
     def shares(self, sq, n_eta: int = 12, n_omega: int = 24) -> tuple[float, float]:
         """Shares of the surface of ``sq`` (by area) contradicted and (full scans) unsupported
@@ -250,47 +238,29 @@ def _remembered(memo: dict, sq, args: tuple, compute):
 def _mesh(sq, n_eta: int, n_omega: int) -> tuple[np.ndarray, ...]:
     """The arc-length mesh of ``sq`` (``sq.mesh(n_eta, n_omega)``): its vertices' parameters eta and
     omega (V,), the vertices (V, 3) and each one's share of the area (V,)."""
-    eta, omega = _angles(sq, n_eta, n_omega)
+    eta, omega = sq._mesh_angles(n_eta, n_omega)
     verts = sq.surface_points(eta, omega)
-    return eta, omega, verts, _vertex_areas(verts, _grid_faces(n_eta, n_omega))
+    faces = _grid_faces(n_eta, n_omega)
+    area = _triangle_areas(verts, faces)
+    return (
+        eta,
+        omega,
+        verts,
+        np.bincount(faces.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(verts)),
+    )
 
 
-def _angles(sq, n_eta: int, n_omega: int):
-    """The (eta, omega) parameters (V,) of the vertices of ``sq.mesh(n_eta, n_omega)``."""
-    a1, a2, a3 = sq.scale
-    e1, e2 = sq.shape
-    eta = sq._arc_length_angles(n_eta, -np.pi / 2, np.pi / 2, e1, 0.5 * (a1 + a2), a3)
-    omega = sq._arc_length_angles(n_omega + 1, -np.pi, np.pi, e2, a1, a2)[:-1]
-    ee, oo = np.meshgrid(eta, omega, indexing="ij")
-    return ee.ravel(), oo.ravel()
-
-
-def _vertex_areas(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    tri = verts[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    return np.bincount(faces.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(verts))
-
-
-#: Weight of the refit's surface term against its point term. What a camera saw through, the table
-#: and the outside of a full scan's hull are hard evidence; at 1 the points of one view pulled a lying
-#: flute's section 6 mm through the table, and every grasp with it. Chosen on ``bench_support``: with
-#: views (``--sensors depth1,depth2 --against truth``) 1, 3, 10 and 30 held 0.853 / 0.915,
-#: 0.884 / 0.954, 0.930 / 0.961 and 0.830 / 0.891 of the one- and two-view clouds; full scans
-#: (laser, in-hand, against the points) 1, 3 and 10 held 0.938 / 0.954, 0.954 / 0.961 and
-#: 0.954 / 0.977.
+#: Weight of the refit's surface term against its point term: what a camera saw through, the table
+#: and the outside of a full scan's hull are hard evidence (at 1 the points of one view pulled a lying
+#: flute's section 6 mm through the table). Chosen on ``bench_support`` (BENCHMARKS.md).
 _VIOLATION_WEIGHT = 10.0
 #: Most data points the refit's point term uses.
 _DATA_POINTS = 400
 #: Scale of the robust (soft L1) loss on the point term, m: the fit's noise.
 _DATA_SCALE = 0.003
-#: Weight of the refit's size term (the sum of the semi-axes, m; with views only). Under the robust
-#: loss it pulls with 8 x 3 mm of cost per metre of semi-axes: all there is on a side no camera saw,
-#: where a fit otherwise grows to whatever the evidence allows (a visible arc read as part of a fat
-#: section, an unseen bottom down to the table), and enough to shrink a one-view sphere, whose visible
-#: half a boxier, smaller superquadric also fits, when too strong. Chosen on two benchmarks, one view
-#: (``bench_support --against truth`` as first seeded, ``bench_grasp --sensor depth``): 25 held 0.907 of
-#: the clouds and lifted 0.600 (starts then compared with the size term); 8 held 0.899 and lifted
-#: 0.705; 3 lifted 0.695.
+#: Weight of the refit's size term (the sum of the semi-axes, m; with views only): all there is on a
+#: side no camera saw, where a fit otherwise grows to whatever the evidence allows; too strong, it
+#: shrinks a one-view sphere. Chosen on ``bench_support`` and ``bench_grasp`` (BENCHMARKS.md).
 _SIZE_WEIGHT = 8.0
 #: A refit that does not hold must bring the worse share down to this fraction of the fit's.
 _MIN_GAIN = 0.75

@@ -1,39 +1,16 @@
 """Fitting a superquadric to points (§3.3): multi-hypothesis Levenberg-Marquardt with an outlier model.
 
-Pipeline of :func:`fit_superquadric_result` (undeformed model, all in normalised units):
-
-1. A flat, coplanar cloud encloses nothing to fit a closed surface to: it becomes a flat box directly.
-2. A subsample of dense points (k-th neighbour distance, which keeps scattered outliers out) gives
-   12 start hypotheses: each principal axis as z, each also turned 45 degrees about z, each boxy and
-   round. All run a few LM iterations together on the signed radial distance (cheap, analytic
-   Jacobian, batched over hypotheses); the best by mixture likelihood runs a few more.
-3. Its "switched" twins (after EMS: eps2 -> 2 - eps2 with a 45 degree turn, which maps squares onto
-   diamonds, and the two relabellings of the axes) are refined beside it on a larger subsample and
-   told apart by the likelihood of their (near-)Euclidean point-to-surface distances; when the two
-   best are close, by that of all points, and in a tie the smaller wins.
-4. The winner is refined on all points (up to ``max_points``) on those Euclidean distances (to
-   closest points by tangent-plane steps from the radial foot point, implicit-function Jacobian),
-   corrected for the outward bias that isotropic noise gives least squares on curved surfaces (with
-   the noise sigma re-estimated on these distances: the bias grows with its square).
-5. When the points reach neither end of one of the fit's axes (a tube seen without its caps: nothing in
-   the residuals bounds its length, and the fit drifts long, to several times the points' extent),
-   it is refitted with that semi-axis cut to the points' reach and flat ends, and the shorter fit is
-   kept unless it explains the points worse by more than 0.05 nats a point (a residual spread ~5 %
-   larger).
-
-Several clouds can be fitted side by side (``_fit_many``: an object's parts in ``perceive``, the
-segments a ranking step compares): one LM runs over all their hypotheses, each cloud's stopping where
-it would stop alone, so that every fit is the one it would get alone; the per-iteration overhead,
-most of a small fit's cost, is shared.
-
+:func:`fit_superquadric_result` runs the steps of ``_fit_steps`` in normalised units: a coplanar
+cloud becomes a flat box (1); 12 start hypotheses are ranked on the radial residual (2); the best
+one's switched and permuted twins are told apart by the Euclidean likelihood (3); the winner is
+refined on Euclidean distances corrected for the noise's outward bias (4); an axis whose ends the
+points do not reach is refitted shorter, and kept if it explains the points about as well (5).
 Every LM iteration re-weights the points by the EM step of a Gaussian-uniform mixture (EMS, Liu et
-al., CVPR 2022): an inlier's residual is Gaussian, an outlier is uniform over the cloud's bounding box.
-Tapering and bending (``deform``) are added afterwards by :mod:`planner.perception.deformation`
-(a score test decides whether a mode is worth fitting; a 13-parameter LM with a semi-analytic
-Jacobian fits it). The steps are in ``_fit_steps``; the LM over hypotheses (compiled) in ``_lm``
-and ``_lm_kernels``, the outlier model in ``outliers``.
+al., CVPR 2022; ``outliers``); the LM is compiled (``_lm``, ``_lm_kernels``). Tapering and bending
+are added afterwards (:mod:`planner.perception.deformation`). ``_fit_many`` fits several clouds side
+by side (one LM over all their hypotheses, sharing its per-iteration overhead), each as alone.
 
-Figures: ``python -m benchmarks.bench_superquadric`` (see its docstring for the protocol).
+Figures: ``python -m benchmarks.bench_superquadric``.
 """
 
 from __future__ import annotations
@@ -41,18 +18,10 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from planner.errors import InputError
-from planner.perception._batch import _exp_rotation
-from planner.perception._fit_steps import (
-    _Cloud,
-    _final,
-    _fit_core,
-    _flat_box,
-    _prepare,
-    _rank,
-    _shorter_if_unseen,
-)
+from planner.perception._fit_steps import _Cloud, _final, _flat_box, _prepare, _rank, _shorter_if_unseen
 from planner.perception._lm import _feet
 from planner.perception.deformation import _fit_deformation
 from planner.perception.outliers import _inliers
@@ -106,8 +75,6 @@ def fit_error(points, sq: Superquadric) -> float:
 # --------------------------------------------------------------------------------------------------
 # The flat parameter vector, used only at the optimiser boundary.
 
-_N_BASE = 11  # scale (3), shape (2), rotation vector (3), translation (3)
-
 
 def pack_params(
     sq: Superquadric, deform: str = "none", base_rotation: np.ndarray | None = None
@@ -137,13 +104,15 @@ def unpack_params(
     elif deform == "bend":
         extra["bend"] = x[11:13]
     return Superquadric(
-        scale=x[0:3], shape=x[3:5], rotation=base @ _exp_rotation(x[5:8]), translation=x[8:11], **extra
+        scale=x[0:3],
+        shape=x[3:5],
+        rotation=base @ Rotation.from_rotvec(x[5:8]).as_matrix(),
+        translation=x[8:11],
+        **extra,
     )
 
 
 def _log_rotation(r: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
     return Rotation.from_matrix(r).as_rotvec()
 
 
@@ -276,23 +245,7 @@ def _fit_points(
     """:func:`fit_superquadric_result` of points (N, 3) float64 that ``as_points`` has already
     accepted, or a part of such a cloud (as in ``perceive``): validating again would cost ~2 ms a fit
     on 5,000 points."""
-    o = _fit_options(options, overrides)
-    gen = generator(rng)
-    flat = _flat_box(pts, o.min_scale)
-    if flat is not None:
-        return _report(flat, np.ones(len(pts)), surface_distance(pts, flat, resolution=64), "none")
-
-    cloud = _prepare(pts, gen, o.subsample, o.max_points, o.min_scale)
-    (core,) = _fit_core(
-        [cloud],
-        o.outliers,
-        o.search_iterations,
-        o.keep,
-        o.refine_iterations,
-        o.euclidean_iterations,
-        o.noise_bias,
-    )
-    return _finish(pts, cloud, core, gen, o)
+    return _fit_many([pts], rng=[generator(rng)], options=options, validated=True, **overrides)[0]
 
 
 def _fit_many(
@@ -321,11 +274,6 @@ def _fit_many(
     per_cloud = [replace(o, deform=m) for m in modes]  # each checked
     if not isinstance(rng, list) and any(m != "none" for m in modes):
         raise InputError("deformation fits of several clouds need one generator a cloud")
-    iterations = {
-        "search_iterations": o.search_iterations,
-        "keep": o.keep,
-        "refine_iterations": o.refine_iterations,
-    }
     out: list = [None] * n
     ready = []  # (index, points, cloud)
     for i, pts in enumerate(clouds):
@@ -338,19 +286,13 @@ def _fit_many(
         if flat is not None:
             out[i] = _report(flat, np.ones(len(pts)), surface_distance(pts, flat, resolution=64), "none")
             continue
-        ready.append((i, pts, _prepare(pts, gens[i], o.subsample, o.max_points, o.min_scale)))
+        ready.append((i, pts, _prepare(pts, gens[i], o)))
     contenders = {}
     for group in _same_sizes(ready, lambda c: (len(c.sub), len(c.mid))):
-        ranked = _rank([c for _, _, c in group], o.outliers, **iterations)
+        ranked = _rank([c for _, _, c in group], o)
         contenders.update({i: b for (i, _, _), b in zip(group, ranked, strict=True)})
     for group in _same_sizes(ready, lambda c: len(c.final)):
-        cores = _final(
-            [c for _, _, c in group],
-            [contenders[i] for i, _, _ in group],
-            o.outliers,
-            o.euclidean_iterations,
-            o.noise_bias,
-        )
+        cores = _final([c for _, _, c in group], [contenders[i] for i, _, _ in group], o)
         for (i, pts, cloud), core in zip(group, cores, strict=True):
             out[i] = _finish(pts, cloud, core, gens[i], per_cloud[i])
     return out
@@ -368,14 +310,12 @@ def _finish(
     pts: np.ndarray, cloud: _Cloud, core: tuple, gen: np.random.Generator, o: FitOptions
 ) -> SuperquadricFit:
     """Step 5 of the module docstring, the weights and distances of every point, the deformation, and
-    the report, from a cloud's :func:`_fit_core` result, with the cloud's options ``o``."""
+    the report, from a cloud's :func:`_final` result, with the cloud's options ``o``."""
     best, w, r, bias, model = core
     p, chosen, final, scale_bounds = cloud.p, cloud.chosen, cloud.final, cloud.bounds
     origin, unit = cloud.origin, cloud.unit
     if o.trim_unseen:
-        shorter = _shorter_if_unseen(
-            final, best, w, r + bias, model, scale_bounds, o.euclidean_iterations, o.noise_bias
-        )
+        shorter = _shorter_if_unseen(final, best, w, r + bias, model, scale_bounds, o)
         if shorter is not None:
             best, w, r, bias = shorter
     # Weights and distances of every point, without the noise-bias offset (a distance, whatever the

@@ -108,18 +108,7 @@ def taper_axis(centred: np.ndarray, normals: np.ndarray, ratio: float = _SIDE_SU
         ratio: largest spread ratio, as in :func:`side_axis`.
     """
     outward = np.where(np.sum(centred * normals, axis=1) < 0.0, -1.0, 1.0)[:, None] * normals
-    best, best_ratio = None, ratio
-    for axis in np.linalg.eigh(np.cov(outward.T))[1].T:
-        for _ in range(2):
-            side = outward[np.abs(outward @ axis) < np.sqrt(0.5)]
-            if len(side) < 10:
-                break
-            evals, evecs = np.linalg.eigh(np.cov(side.T))
-            axis = evecs[:, 0]
-        else:
-            if evals[0] < best_ratio * evals[1]:
-                best, best_ratio = axis, evals[0] / evals[1]
-    return best
+    return _least_spread_axis(outward, np.linalg.eigh(np.cov(outward.T))[1].T, ratio, lambda x: np.cov(x.T))
 
 
 def side_axis(
@@ -134,13 +123,20 @@ def side_axis(
     face, such as a neck under a shoulder's top, spreads its normals least across the axis).
     """
     starts = np.linalg.eigh(normals.T @ normals)[1].T
+    return _least_spread_axis(normals, starts if every_start else starts[:1], ratio, lambda x: x.T @ x)
+
+
+def _least_spread_axis(dirs: np.ndarray, starts, ratio: float, moments) -> np.ndarray | None:
+    """From each start axis (3,), twice: the direction that ``dirs`` (M, 3) more than 45 degrees from
+    the axis spread least along (the smallest eigenvector of ``moments(those)`` (3, 3)); the result
+    whose spread along it is least against the smaller one across, if under ``ratio``, else None."""
     best, best_ratio = None, ratio
-    for axis in starts if every_start else starts[:1]:
+    for axis in starts:
         for _ in range(2):  # end faces (normals along the axis) would tilt it: fit to the side only
-            side = normals[np.abs(normals @ axis) < np.sqrt(0.5)]
+            side = dirs[np.abs(dirs @ axis) < np.sqrt(0.5)]
             if len(side) < 10:
                 break
-            evals, evecs = np.linalg.eigh(side.T @ side)
+            evals, evecs = np.linalg.eigh(moments(side))
             axis = evecs[:, 0]
         else:
             if evals[0] < best_ratio * evals[1]:
@@ -184,17 +180,11 @@ def best_step(
     *,
     only: float | None = None,
 ) -> tuple[float, tuple | None]:
-    """The strongest cross-section step along a segment's main axis.
-
-    The segment's points are projected on its main axis (t, see :func:`main_axis`); the side surface
-    (normals within 45 degrees of perpendicular to the axis: end faces and the risers of steps would
-    blur it) gives three cross-section profiles along t, per-bin medians of the distance from the
-    axis and of the two half-widths across it (a knife's blade and handle differ in thickness, a
-    bottle's neck and cap in radius). At a candidate cut, each side's profile over a window is fitted
-    by a line and extrapolated across the cut; the step is the smaller of the two mismatches with the
-    other side, so a steady taper is no step. Both sides must be at least ``_STEP_MIN_SIDE`` of the
-    segment long, and the step at least ``_STEP_MIN_RELATIVE`` of the cross-section and ``min_jump``
-    sigmas.
+    """The strongest cross-section step along a segment's main axis: at each candidate cut, the side
+    surface's profiles (distance from the axis, the two half-widths) on either side are fitted by
+    lines and extrapolated across the cut; the step is the smaller mismatch, so a steady taper is no
+    step (sides at least ``_STEP_MIN_SIDE`` long, steps at least ``_STEP_MIN_RELATIVE`` of the
+    cross-section and ``min_jump`` sigmas).
 
     Args:
         x: (M, 3) points of the segment, metres.
