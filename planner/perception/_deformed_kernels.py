@@ -219,7 +219,7 @@ def deformed_lm(p, state, noise_model, bounds, run, out_r):
             total += w[k]
             for i in range(_N_DEFORMED):
                 je[i] = jac[k, i] * sc[k]
-            _accumulate(w[k], e[k], je, jtj, jtr)
+            _accumulate(w[k], e[k], je, jtj, jtr, _N_DEFORMED)
         noise[0] = max(math.sqrt(sse / max(total, 1e-12)), 1e-4)
         noise[1] = min(max(1.0 - total / n, 1e-3), 0.5) if enabled else 0.0
         cost = sse

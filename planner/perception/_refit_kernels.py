@@ -283,7 +283,7 @@ def refit_lm(pts, ang, weight, evidence, state, mode, run):
         b[:] = 0.0
         for k in range(m):
             z = r[k] / f_scale
-            _accumulate(1.0 / math.sqrt(1.0 + z * z), r[k], jac[k], a, b)
+            _accumulate(1.0 / math.sqrt(1.0 + z * z), r[k], jac[k], a, b, len(b))
         _damped_step(a, b, lam, delta)
         for i in range(3):
             t_scale[i] = scale[i] * math.exp(min(max(-delta[i], -2.0), 2.0))
