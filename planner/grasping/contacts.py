@@ -364,7 +364,8 @@ def rim_pairs(
     facing = np.einsum("ij,ij->i", n, view)
     n *= np.where(facing >= 0.0, 1.0, -1.0)[:, None]
     keep = (variation <= max_variation) & (np.abs(n[:, 2]) <= np.sin(max_tilt))
-    p, n = p[keep & (np.abs(facing) >= min_facing)], n[keep & (np.abs(facing) >= min_facing)]
+    keep &= np.abs(facing) >= min_facing
+    p, n = p[keep], n[keep]
     q = p - wall * n
     for d in beyond:
         free = evidence.violation(q - d * n) > 0.0
