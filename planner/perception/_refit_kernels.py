@@ -54,11 +54,11 @@ def _bend_terms(t):
 
 
 @njit(cache=True, nogil=True)
-def _surface_point(ang, v, scale, shape, rot, centre, deform, mode, out, ds, dc, jb):
-    """The posed surface point at the angles of vertex v into ``out`` (3,) and its derivatives with
-    respect to the 13 parameters into ``ds`` (3, 13) (``ang``: rows cos eta, sin eta, cos omega,
-    sin omega, log|cos eta|, log|sin eta|, log|cos omega|, log|sin omega|; ``dc`` (3, 7) and ``jb``
-    (3, 3): scratch)."""
+def _surface_point(ang, v, scale, shape, rot, centre, deform, mode, out, ds, dc, jb, derivatives):
+    """The posed surface point at the angles of vertex v into ``out`` (3,) and, if ``derivatives``,
+    its derivatives with respect to the 13 parameters into ``ds`` (3, 13) (``ang``: rows cos eta,
+    sin eta, cos omega, sin omega, log|cos eta|, log|sin eta|, log|cos omega|, log|sin omega|; ``dc``
+    (3, 7) and ``jb`` (3, 3): scratch)."""
     e1, e2 = shape[0], shape[1]
     ce, se, co, so = ang[0, v], ang[1, v], ang[2, v], ang[3, v]
     lce, lse, lco, lso = ang[4, v], ang[5, v], ang[6, v], ang[7, v]
@@ -119,6 +119,8 @@ def _surface_point(ang, v, scale, shape, rot, centre, deform, mode, out, ds, dc,
         dc[0, 5], dc[1, 6] = c0 * sz, c1 * sz
     for i in range(3):
         out[i] = rot[i, 0] * q0 + rot[i, 1] * q1 + rot[i, 2] * q2 + centre[i]
+    if not derivatives:
+        return
     ds[:, :] = 0.0
     for i in range(3):
         for j in range(5):
@@ -233,10 +235,14 @@ def _residuals(pts, ang, weight, evidence, state, mode, size_weight, r, jac):
     dc, jb = np.empty((3, 7)), np.empty((3, 3))
     best_d, best_i = np.empty(1), np.empty(1, dtype=np.int64)
     for v in range(ang.shape[1]):
-        _surface_point(ang, v, scale, shape, rot, centre, deform, mode, s, ds, dc, jb)
+        _surface_point(ang, v, scale, shape, rot, centre, deform, mode, s, ds, dc, jb, False)
         row = n + v
         hard, soft = _violation_parts(evidence, s, g, best_d, best_i)
         r[row] = weight[v] * (hard + _UNSUPPORTED_WEIGHT * soft)
+        if g[0] == 0.0 and g[1] == 0.0 and g[2] == 0.0:  # allowed surface: a zero row
+            jac[row, :] = 0.0
+            continue
+        _surface_point(ang, v, scale, shape, rot, centre, deform, mode, s, ds, dc, jb, True)
         for j in range(_N):
             jac[row, j] = weight[v] * (g[0] * ds[0, j] + g[1] * ds[1, j] + g[2] * ds[2, j])
     last = n + ang.shape[1]
@@ -276,14 +282,18 @@ def refit_lm(pts, ang, weight, evidence, state, mode, run):
     t_centre, t_deform = np.empty(3), np.empty(2)
     trial = (t_scale, t_shape, t_rot, t_centre, t_deform)
     a, b, delta = np.empty((n_free, n_free)), np.empty(n_free), np.empty(n_free)
+    normal = np.empty((n_free, n_free))  # the undamped normal equations at ``state``
     lam = 1e-3
     evaluations = 1
+    fresh = True
     while evaluations < max_evaluations:
-        a[:, :] = 0.0
-        b[:] = 0.0
-        for k in range(m):
-            z = r[k] / f_scale
-            _accumulate(1.0 / math.sqrt(1.0 + z * z), r[k], jac[k], a, b, len(b))
+        if fresh:  # a rejected step leaves r and jac, and so the normal equations, as they were
+            normal[:, :] = 0.0
+            b[:] = 0.0
+            for k in range(m):
+                z = r[k] / f_scale
+                _accumulate(1.0 / math.sqrt(1.0 + z * z), r[k], jac[k], normal, b, len(b))
+        a[:, :] = normal
         _damped_step(a, b, lam, delta)
         for i in range(3):
             t_scale[i] = scale[i] * math.exp(min(max(-delta[i], -2.0), 2.0))
@@ -301,7 +311,8 @@ def refit_lm(pts, ang, weight, evidence, state, mode, run):
         _residuals(pts, ang, weight, evidence, trial, mode, size_weight, r_t, jac_t)
         evaluations += 1
         _, cost_t = _robust_cost(r_t, f_scale)
-        if cost_t < cost:
+        fresh = cost_t < cost
+        if fresh:
             _take(state, trial)
             r, r_t = r_t, r
             jac, jac_t = jac_t, jac
