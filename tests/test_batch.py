@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from planner.perception import _batch as B
-from planner.perception._lm import _feet, _lm
+from planner.perception._lm import _Euclidean, _feet, _lm
 from planner.perception.outliers import _OutlierModel
 
 
@@ -67,9 +67,9 @@ def test_compiled_lm_is_the_numpy_lm(which, side_by_side):
         model = _OutlierModel(box_volume=8.0, surface_area=4.0, sigma_min=2e-3, enabled=True)
         bounds = (1e-3, 10.0)
     bias = {"radial": None, "euclidean": 0.0, "euclidean_bias": rng.normal(0, 0.01, (h, p.shape[-2]))}[which]
-    kw = dict(iterations=8, scale_bounds=bounds, tol=1e-6, bias=bias, owner=owner)
-    b0, nll0, w0, r0 = oracles.batch_lm(p, b, model, **kw)
-    b1, nll1, w1, r1 = _lm(p, b, model, **kw)
+    kw = dict(iterations=8, scale_bounds=bounds, tol=1e-6, owner=owner)
+    b0, nll0, w0, r0 = oracles.batch_lm(p, b, model, bias=bias, **kw)
+    b1, nll1, w1, r1 = _lm(p, b, model, euclidean=None if bias is None else _Euclidean(bias), **kw)
     for x, y in zip(B._fields(b0), B._fields(b1), strict=True):
         np.testing.assert_allclose(y, x, rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(nll1, nll0, rtol=1e-6)
@@ -90,13 +90,12 @@ def test_compiled_euclidean_lm_from_foot_records(side_by_side):
     p = rng.normal(0, 0.8, (h, 120, 3)) if side_by_side else rng.normal(0, 0.8, (120, 3))
     owner = np.repeat(np.arange(2), 2) if side_by_side else None
     model = _OutlierModel(box_volume=8.0, surface_area=4.0, sigma_min=2e-3, enabled=True)
-    kw = dict(
-        iterations=6, scale_bounds=(1e-3, 10.0), bias=rng.normal(0, 0.01, (h, 120)), tol=1e-6, owner=owner
-    )
+    bias = rng.normal(0, 0.01, (h, 120))
+    kw = dict(iterations=6, scale_bounds=(1e-3, 10.0), tol=1e-6, owner=owner)
     records = _feet(p, b, records=True)[2]
     assert records.shape == (h, 120, 13)
-    plain = _lm(p, b, model, **kw)
-    started = _lm(p, b, model, feet=records, **kw)
+    plain = _lm(p, b, model, euclidean=_Euclidean(bias), **kw)
+    started = _lm(p, b, model, euclidean=_Euclidean(bias, records), **kw)
     # The records come from another compiled kernel (``euclidean_feet``) than the LM's own foot
     # points: the same formula, but possibly a few ulp apart on another CPU (vectorised exp/log), and
     # six LM steps from random starts (accept/reject and the noise model's EM follow the costs) carry
@@ -105,7 +104,7 @@ def test_compiled_euclidean_lm_from_foot_records(side_by_side):
         np.testing.assert_allclose(y, x, rtol=1e-7, atol=1e-8)
     for x, y in zip(plain[1:], started[1:], strict=True):
         np.testing.assert_allclose(y, x, rtol=1e-7, atol=1e-8)
-    reference = oracles.batch_lm(p, b, model, **kw)
+    reference = oracles.batch_lm(p, b, model, bias=bias, **kw)
     for x, y in zip(B._fields(reference[0]), B._fields(started[0]), strict=True):
         np.testing.assert_allclose(y, x, rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(started[3], reference[3], rtol=1e-6, atol=1e-8)

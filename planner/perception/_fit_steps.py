@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from planner.perception._batch import EPS_BOUNDS, _Batch, _canonical, _concat, _normalisation
-from planner.perception._lm import _feet, _feet_noise_bias, _lm
+from planner.perception._lm import _Euclidean, _feet, _feet_noise_bias, _lm
 from planner.perception._neighbours import kth_neighbour_distance
 from planner.perception.outliers import _ellipsoid_area, _OutlierModel
 from planner.perception.superquadric import Superquadric
@@ -358,8 +358,9 @@ def _euclidean_fit(
         noise = copy(b)
         noise.sigma, noise.w0 = model.em(r, b.sigma, b.w0, _SIGMA_EM_ROUNDS)
         bias = _feet_noise_bias(s, noise)
+    residual = _Euclidean(bias, records)
     b, _, w, r = _lm(
-        p, b, model, iterations=iterations, scale_bounds=scale_bounds, bias=bias, owner=owner, feet=records
+        p, b, model, iterations=iterations, scale_bounds=scale_bounds, euclidean=residual, owner=owner
     )
     return b, w, r, bias
 

@@ -4,12 +4,23 @@ statement of the same steps that the tests hold these to."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from planner.perception._batch import EPS_BOUNDS, _Batch, _fields
 from planner.perception._lm_kernels import euclidean_feet, lm, residuals
 from planner.perception._lm_kernels import noise_bias as kernel_noise_bias
 from planner.perception.outliers import _OutlierModel
+
+
+class _Euclidean(NamedTuple):
+    """The Euclidean residual less ``bias`` (a float or (H, N)), for an LM starting at a batch whose
+    foot records ``feet`` (H, N, 13) the caller may already have (from :func:`_feet`; None: the
+    kernel finds them)."""
+
+    bias: np.ndarray | float = 0.0
+    feet: np.ndarray | None = None
 
 
 def _lm(
@@ -20,21 +31,18 @@ def _lm(
     iterations: int,
     scale_bounds: tuple,
     tol: float = 1e-8,
-    bias: np.ndarray | float | None = None,
+    euclidean: _Euclidean | None = None,
     owner: np.ndarray | None = None,
-    feet: np.ndarray | None = None,
 ) -> tuple[_Batch, np.ndarray, np.ndarray, np.ndarray]:
     """Weighted LM with EM re-weighting each iteration, all hypotheses at once (``_lm_kernels.lm``), on
-    the radial residual (``bias`` None) or on the Euclidean one less ``bias`` (a float or (H, N)).
+    the radial residual (``euclidean`` None) or on the Euclidean one.
 
     ``scale_bounds``: the (lower, upper) semi-axes, floats or arrays broadcasting against the scales
     (H, 3) (per row, per axis). The noise model (sigma, w0) starts from the batch's where known (so
     that a later stage does not first take the outliers for inliers), else from the residuals' RMS
     and w0 = 0.1. ``owner`` (H,): the cloud of every hypothesis when several clouds are fitted side by
     side; a cloud's hypotheses stop (and stay as they are) at the iteration where they would stop
-    alone, so that each cloud's result is the one it would get alone. ``feet``: the Euclidean
-    residual's foot records at ``b`` (H, N, 13) from :func:`_feet`, if the caller has them, spare the
-    kernel finding them again.
+    alone, so that each cloud's result is the one it would get alone.
 
     Returns the batch (with its noise model), the mixture NLL (H,), the weights (H, N) and the
     residuals (H, N).
@@ -44,37 +52,28 @@ def _lm(
     n = pts.shape[1]
     out = _Batch(*(np.array(x, dtype=np.float64, order="C") for x in _fields(b)))  # updated in place
     r = np.empty((h, n))
-    if bias is None:
+    if euclidean is None:
         offset = np.zeros((h, 0))
     else:
-        offset = np.array(np.broadcast_to(np.asarray(bias, dtype=np.float64), (h, n)), order="C")
+        offset = np.array(np.broadcast_to(np.asarray(euclidean.bias, dtype=np.float64), (h, n)), order="C")
     # The residuals at the start: for a noise model not yet known (the first iteration evaluates them
     # again, with the Jacobian), or when no iteration follows.
     unknown = np.isnan(out.sigma)
     if unknown.any() or iterations < 1:
-        residuals(bias is not None, pts, prow, offset, out.scale, out.shape, out.rotation, out.centre, r)
+        residuals(euclidean is not None, pts, prow, offset, out.scale, out.shape, out.rotation, out.centre, r)
         out.sigma = np.where(unknown, np.maximum(np.sqrt(np.mean(r**2, axis=1)), model.sigma_min), out.sigma)
     out.w0 = np.where(np.isnan(out.w0), 0.1, out.w0) if model.enabled else np.zeros(h)
     lo, hi = (np.broadcast_to(np.asarray(x, dtype=np.float64), (h, 3)).copy() for x in scale_bounds)
+    owner = np.zeros(h, dtype=np.int64) if owner is None else np.asarray(owner, dtype=np.int64)
+    feet = None if euclidean is None else euclidean.feet
     lm(
         (pts, prow),
         (out.scale, out.shape, out.rotation, out.centre, out.sigma, out.w0),
-        (
-            np.broadcast_to(np.asarray(model.surface_area, dtype=np.float64), (h,)).copy(),
-            np.broadcast_to(np.asarray(model.box_volume, dtype=np.float64), (h,)).copy(),
-            bool(model.enabled),
-            float(model.sigma_min),
-        ),
+        model.kernel_terms(h),
         (lo, hi, float(EPS_BOUNDS[0]), float(EPS_BOUNDS[1])),
-        (
-            bias is not None,
-            offset,
-            int(iterations),
-            float(tol),
-            np.zeros(h, dtype=np.int64) if owner is None else np.asarray(owner, dtype=np.int64),
-        ),
+        (euclidean is not None, offset, int(iterations), float(tol), owner),
         r,
-        np.empty((0, 0, 13)) if feet is None or bias is None else np.ascontiguousarray(feet, np.float64),
+        np.empty((0, 0, 13)) if feet is None else np.ascontiguousarray(feet, np.float64),
     )
     w, nll = model.weights(r, out.sigma, out.w0)
     return out, nll, w, r

@@ -67,17 +67,19 @@ class _OutlierModel:
         w0 = np.array(np.broadcast_to(w0, (h,)), dtype=np.float64)
         nll = np.empty(h)
         mixture_em(
-            np.ascontiguousarray(r, dtype=np.float64),
-            sigma,
-            w0,
+            np.ascontiguousarray(r, dtype=np.float64), sigma, w0, self.kernel_terms(h), int(iterations), nll
+        )
+        return sigma, w0, nll
+
+    def kernel_terms(self, h: int) -> tuple[np.ndarray, np.ndarray, bool, float]:
+        """The model as the compiled kernels take it for H hypotheses: (areas (H,), volumes (H,),
+        enabled, sigma_min)."""
+        return (
             np.array(np.broadcast_to(np.asarray(self.surface_area, dtype=np.float64), (h,))),
             np.array(np.broadcast_to(np.asarray(self.box_volume, dtype=np.float64), (h,))),
             bool(self.enabled),
             float(self.sigma_min),
-            int(iterations),
-            nll,
         )
-        return sigma, w0, nll
 
 
 def _column(x):
@@ -111,10 +113,11 @@ def _inliers(weights: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def mixture_em(r, sigma, w0, area, volume, enabled, sigma_min, iterations, nll):
+def mixture_em(r, sigma, w0, model, iterations, nll):
     """``iterations`` EM rounds of the noise model (sigma (H,), w0 (H,), updated in place) on fixed
-    residuals r (H, N), areas and volumes (H,); then, into nll (H,), the mixture's negative
-    log-likelihood at the result (``_OutlierModel.em`` and ``.weights``, row by row)."""
+    residuals r (H, N) under ``model`` (:meth:`_OutlierModel.kernel_terms`); then, into nll (H,), the
+    mixture's negative log-likelihood at the result (``_OutlierModel.em`` and ``.weights``, row by row)."""
+    area, volume, enabled, sigma_min = model
     h_count, n = r.shape
     c = math.sqrt(2.0 * math.pi)
     for h in range(h_count):
