@@ -21,6 +21,8 @@ _N_BASE = 11
 _MAX_BEND = 0.9
 #: Bounds of the divisor that turns a radial residual into a first-order Euclidean one.
 _GRAD_BOUNDS = (0.05, 20.0)
+#: The LM stops once a step lowers its cost by less than this share of it.
+_TOL = 1e-4
 
 
 @dataclass(frozen=True)
@@ -73,7 +75,6 @@ def _lm(
     mode: str,
     scale_bounds: tuple[float, float],
     iterations: int,
-    tol: float = 1e-4,
     bias: np.ndarray | float = 0.0,
     first_order: bool = True,
 ) -> tuple[_State, _Noise, np.ndarray]:
@@ -83,8 +84,8 @@ def _lm(
     Residuals: first-order Euclidean distances (radial ones over their gradient's norm) if
     ``first_order``, else radial distances; less ``bias`` (N,), normalised units. The step is kept
     feasible (scale and shape within bounds, a bend's curvature positive and below ``_MAX_BEND`` over
-    the cross-section, a taper within [-1, 1]). ``tests/oracles.py`` holds the numpy statement of the
-    same steps."""
+    the cross-section, a taper within [-1, 1]); it stops once an accepted step lowers the cost by less than
+    ``_TOL`` of it. ``tests/oracles.py`` holds the numpy statement of the same steps."""
     n = len(p)
     fields = [np.array(x, dtype=np.float64, order="C") for x in (st.scale, st.shape, st.rotation, st.centre)]
     deform = np.array(st.deform, dtype=np.float64)
@@ -104,7 +105,7 @@ def _lm(
         ),
         (
             int(iterations),
-            float(tol),
+            _TOL,
             np.ascontiguousarray(np.broadcast_to(np.asarray(bias, dtype=np.float64), (n,))),
             float(grad_lo),
             float(grad_hi),
