@@ -249,11 +249,11 @@ class _Pieces:
         """
         # compiled (:func:`merge_cost`): the share of each piece's probes that the union's
         # k-DOP buries ``deep`` deeper than their own (``_depth``), with the small tie-breaker
-        (proj_p, inv_p), (proj_q, inv_q) = self.probes[p], self.probes[q]
-        return merge_cost(
-            proj_p, inv_p, self.own[p], self.support[p], len(self.members[p]),
-            proj_q, inv_q, self.own[q], self.support[q], len(self.members[q]), self._deep32,
-        )  # fmt: skip
+        return merge_cost(self._kernel_piece(p), self._kernel_piece(q), self._deep32)
+
+    def _kernel_piece(self, c: int) -> tuple:
+        """Piece c as :func:`merge_cost` takes it."""
+        return (*self.probes[c], self.own[c], self.support[c], len(self.members[c]))
 
     def merge(self, p: int, q: int) -> None:
         """Merge piece q into piece p."""
@@ -484,9 +484,11 @@ def _buried(proj, inv_cos, own, h, deep, buf):
 
 
 @njit(cache=True, nogil=True)
-def merge_cost(proj_p, inv_p, own_p, support_p, n_p, proj_q, inv_q, own_q, support_q, n_q, deep):
-    """:meth:`_Pieces.merge_cost` of two pieces from their probes (projections, ray factors and
-    own depths, float32), supports (D,) float32, sizes and ``deep`` (float32), in one pass."""
+def merge_cost(piece_p, piece_q, deep):
+    """:meth:`_Pieces.merge_cost` of two pieces, each (its probes' projections, ray factors and own
+    depths, float32; its support (D,) float32; its size), and ``deep`` (float32), in one pass."""
+    proj_p, inv_p, own_p, support_p, n_p = piece_p
+    proj_q, inv_q, own_q, support_q, n_q = piece_q
     h = np.maximum(support_p, support_q)
     buf = np.empty(max(proj_p.shape[0], proj_q.shape[0]), dtype=np.float32)
     buried_p = _buried(proj_p, inv_p, own_p, h, deep, buf) * n_p
