@@ -182,11 +182,25 @@ def _circle_start(p: np.ndarray) -> _State | None:
 #: start, the rest for the best).
 _SUBSAMPLE = 500
 _ITERATIONS = 15
+_FIRST_ITERATIONS = max(1, _ITERATIONS // 3)
 #: Inliers (a random subset) scored by the score test, the support and the BIC.
 _BIC_POINTS = 1000
 #: For "auto", the least predicted relative fall of the residual sum of squares (besides a BIC gain)
 #: for which a mode is fitted: a statistically real but small gain is not worth a fit's time.
 _MIN_RSS_FALL = 0.1
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """A deformed fit's data in normalised units (``_normalisation`` of the cloud): the points the LM
+    sees (a random subsample, shuffled: its head seeds the starts), the noise model it starts from
+    and the semi-axes' bounds; ``origin`` (3,) m and ``unit`` m turn its units back into metres."""
+
+    points: np.ndarray
+    noise: _Noise
+    scale_bounds: tuple[float, float]
+    origin: np.ndarray
+    unit: float
 
 
 def _fit_deformation(
@@ -220,44 +234,59 @@ def _fit_deformation(
     """
     origin, unit = _normalisation(pts)
     p = (pts - origin) / unit
-    st0 = _to_state(sq0, origin, unit)
     size = np.maximum(np.ptp(p, axis=0), min_scale / unit)
-    scale_bounds = (min_scale / unit, 2.0 * float(size.max()))
-    fit_pts = p[rng.permutation(len(p))[:_SUBSAMPLE]]  # shuffled: its head seeds the starts
-    noise = _Noise(
-        sigma=np.nan, w0=0.1 if outliers else 0.0, box_volume=float(np.prod(size)), enabled=outliers
+    problem = _Problem(
+        points=p[rng.permutation(len(p))[:_SUBSAMPLE]],
+        noise=_Noise(np.nan, 0.1 if outliers else 0.0, box_volume=float(np.prod(size)), enabled=outliers),
+        scale_bounds=(min_scale / unit, 2.0 * float(size.max())),
+        origin=origin,
+        unit=unit,
     )
     inl_idx = np.flatnonzero(_inliers(weights))
     if len(inl_idx) > _BIC_POINTS:
         inl_idx = inl_idx[rng.choice(len(inl_idx), size=_BIC_POINTS, replace=False)]
-    score = p[inl_idx]
+    score, st0 = p[inl_idx], _to_state(sq0, origin, unit)
+    scored_m = score * unit + origin  # pts[inl_idx] to rounding
     evidence = {ev.mode: ev for ev in _evidence(score, np.ones(len(score)), st0)}
-    support = _Support(score * unit + origin, rng) if deform == "auto" else None
-    modes = [m for m in FITTED_MODES if deform == m or (deform == "auto" and _warranted(evidence[m]))]
+    support = _Support(scored_m, rng) if deform == "auto" else None
     circle = _circle_start(score) if deform in ("bend", "auto") else None
-    unsupported = {}  # mode -> fraction of its fit's surface without points near it
-    if support is not None and "bend" not in modes and circle is not None:
-        unsupported["none"] = support.unsupported(sq0)
-        if unsupported["none"] > _MAX_UNSUPPORTED:
-            modes.append("bend")  # a curved part the undeformed fit spans with surface where there is none
-    runs = {}
-    for mode in modes:
-        starts = [_linear_start(st0, evidence[mode])]
-        if mode == "bend" and circle is not None:
-            starts.append(circle)
-        runs[mode] = _start_runs(fit_pts, starts, noise, mode, scale_bounds, _ITERATIONS)
-    if deform == "auto" and len(runs) > 1:  # only the mode whose starts went best is finished
-        keep = min(runs, key=lambda m: _spread(runs[m]))
-        runs = {keep: runs[keep]}
-    fits = {"none": sq0}
-    for mode, run in runs.items():
-        st = _finish(fit_pts, run, mode, scale_bounds, _ITERATIONS)
-        fits[mode] = _to_superquadric(st, mode, origin, unit)
+    modes, unsupported = _modes(deform, evidence, support, circle, sq0)
+    circles = {"bend": [circle]} if circle is not None else {}  # a bend's second start
+    starts = {m: [_linear_start(st0, evidence[m]), *circles.get(m, [])] for m in modes}
+    fits = {"none": sq0, **_fitted(problem, starts, deform == "auto")}
     if deform != "auto":
         return fits[deform], deform, None
     if len(fits) == 1:
         return sq0, "none", None
-    return _choose(fits, support, unsupported, score * unit + origin, inl_idx)  # pts[inl_idx] to rounding
+    return _choose(fits, support, unsupported, scored_m, inl_idx)
+
+
+def _modes(
+    deform: str, evidence: dict, support, circle: _State | None, sq0: Superquadric
+) -> tuple[list, dict]:
+    """The modes to fit: ``deform``, or for "auto" those the score test warrants, and "bend" too when
+    the cloud curves (``circle`` is its bent start) and much of the undeformed fit's surface has no
+    points near it; and the unsupported surface fractions measured on the way (mode -> fraction)."""
+    modes = [m for m in FITTED_MODES if deform == m or (deform == "auto" and _warranted(evidence[m]))]
+    unsupported = {}
+    if support is not None and "bend" not in modes and circle is not None:
+        unsupported["none"] = support.unsupported(sq0)
+        if unsupported["none"] > _MAX_UNSUPPORTED:
+            modes.append("bend")  # a curved part the undeformed fit spans with surface where there is none
+    return modes, unsupported
+
+
+def _fitted(problem: _Problem, starts: dict, auto: bool) -> dict:
+    """The fit (metres) of every mode from its starts (mode -> list of ``_State``); with ``auto``, of
+    the mode whose starts went best only."""
+    runs = {mode: _start_runs(problem, states, mode) for mode, states in starts.items()}
+    if auto and len(runs) > 1:
+        keep = min(runs, key=lambda m: _spread(runs[m]))
+        runs = {keep: runs[keep]}
+    return {
+        mode: _to_superquadric(_finish(problem, run, mode), mode, problem.origin, problem.unit)
+        for mode, run in runs.items()
+    }
 
 
 def _choose(fits: dict, support: _Support, unsupported: dict, score: np.ndarray, score_idx: np.ndarray):
@@ -314,17 +343,16 @@ class _Support:
         return float(np.mean(d > self.radius))
 
 
-def _start_runs(p, starts, noise, mode, scale_bounds, iterations, start_points: int = 250) -> tuple:
+def _start_runs(problem: _Problem, starts: list, mode: str, start_points: int = 250) -> tuple:
     """Each start for a third of the iterations on the first ``start_points`` of the (random)
     subsample, first-order residuals; returns the best run (state, noise, residuals) by
     :func:`_spread`."""
-    first = max(1, iterations // 3)
+    p = problem.points[:start_points]
     runs = []
     for st in starts:
-        r0 = _residuals(p[:start_points], st, mode)[0]
-        sigma = max(float(np.sqrt(np.median(r0**2))) * 1.4826, 1e-3)
-        noise_st = replace(noise, sigma=sigma)
-        runs.append(_lm(p[:start_points], st, noise_st, mode, scale_bounds, first))
+        r0 = _residuals(p, st, mode)[0]
+        noise = replace(problem.noise, sigma=max(float(np.sqrt(np.median(r0**2))) * 1.4826, 1e-3))
+        runs.append(_lm(p, st, noise, mode, problem.scale_bounds, _FIRST_ITERATIONS))
     return min(runs, key=_spread)
 
 
@@ -333,14 +361,13 @@ def _spread(run: tuple) -> float:
     return float(np.median(np.abs(run[2])))
 
 
-def _finish(p, run: tuple, mode, scale_bounds, iterations) -> _State:
-    """A start's run (of :func:`_start_runs`) continued for the rest of the iterations on all of ``p``,
-    radial residuals less the noise bias."""
-    first = max(1, iterations // 3)
+def _finish(problem: _Problem, run: tuple, mode: str) -> _State:
+    """A start's run (of :func:`_start_runs`) continued for the rest of the iterations on all the
+    problem's points, radial residuals less the noise bias."""
     st, nz, _ = run
+    p, rest = problem.points, _ITERATIONS - _FIRST_ITERATIONS
     bias = _noise_bias_of(p, st, mode, nz.sigma)
-    st, _, _ = _lm(p, st, nz, mode, scale_bounds, iterations - first, bias=bias, first_order=False)
-    return st
+    return _lm(p, st, nz, mode, problem.scale_bounds, rest, bias=bias, first_order=False)[0]
 
 
 def _noise_bias_of(p: np.ndarray, st: _State, mode: str, sigma: float) -> np.ndarray:
