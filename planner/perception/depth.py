@@ -253,25 +253,7 @@ def load_depth_cloud(
         InputError: images and cameras that do not pair up, or several images without poses.
         PointCloudError: no readings (an image of zeros), nothing above the table, an empty box.
     """
-    depths = [depth_paths] if isinstance(depth_paths, (str, Path)) else list(depth_paths)
-    cams = [camera_paths] if isinstance(camera_paths, (str, Path)) else list(camera_paths)
-    if not depths or len(depths) != len(cams):
-        raise InputError(
-            f"give one camera file per depth image; got {len(depths)} image(s), {len(cams)} camera(s)"
-        )
-    cameras = [read_camera(c) for c in cams]
-    if len(cameras) > 1 and any(c.pose is None for c in cameras):
-        raise InputError('several depth images need a "pose" in every camera file (one world frame)')
-    clouds = [depth_to_points(read_depth(d, c), c) for d, c in zip(depths, cameras, strict=True)]
-    points = np.concatenate([p for p, _ in clouds])
-    origins = np.concatenate([o for _, o in clouds])
-    names = ", ".join(map(str, depths))
-    if len(points) == 0:
-        raise PointCloudError(f"{names}: no depth readings (every pixel is 0 or NaN)")
-    if len(points) < 3:
-        raise PointCloudError(
-            f"{names}: only {len(points)} depth reading(s); a table and an object need more"
-        )
+    points, origins, cameras, names = _readings(depth_paths, camera_paths)
     plane, above = remove_support_plane(points, rng=rng, threshold=threshold, viewpoint=origins.mean(axis=0))
     if not above.any():
         raise PointCloudError(
@@ -287,19 +269,52 @@ def load_depth_cloud(
         raise PointCloudError(
             f"{names}: no point above the support plane lies inside the box {np.asarray(box).tolist()}"
         )
-    obj, obj_origins = points[keep], origins[keep]
     forward = np.mean([c.camera_to_world[:3, 2] for c in cameras], axis=0)
+    return DepthCloud(
+        **_on_the_table(plane, points[keep], origins[keep], forward),
+        plane=plane,
+        readings=len(points),
+        table_points=int(len(points) - above.sum()),
+    )
+
+
+def _readings(depth_paths, camera_paths) -> tuple[np.ndarray, np.ndarray, list, str]:
+    """Every reading of the images (paired in order with their cameras): points (N, 3), their
+    sensor origins (N, 3), the cameras and the images' names (for messages)."""
+    depths = [depth_paths] if isinstance(depth_paths, (str, Path)) else list(depth_paths)
+    cams = [camera_paths] if isinstance(camera_paths, (str, Path)) else list(camera_paths)
+    if not depths or len(depths) != len(cams):
+        raise InputError(
+            f"give one camera file per depth image; got {len(depths)} image(s), {len(cams)} camera(s)"
+        )
+    cameras = [read_camera(c) for c in cams]
+    if len(cameras) > 1 and any(c.pose is None for c in cameras):
+        raise InputError('several depth images need a "pose" in every camera file (one world frame)')
+    clouds = [depth_to_points(read_depth(d, c), c) for d, c in zip(depths, cameras, strict=True)]
+    points = np.concatenate([p for p, _ in clouds])
+    names = ", ".join(map(str, depths))
+    if len(points) == 0:
+        raise PointCloudError(f"{names}: no depth readings (every pixel is 0 or NaN)")
+    if len(points) < 3:
+        raise PointCloudError(
+            f"{names}: only {len(points)} depth reading(s); a table and an object need more"
+        )
+    return points, np.concatenate([o for _, o in clouds]), cameras, names
+
+
+def _on_the_table(plane: Plane, obj: np.ndarray, origins: np.ndarray, forward: np.ndarray) -> dict:
+    """The object's points and origins (N, 3) in the frame perception takes, and that frame: levelled
+    (module doc) when the table's normal is more than ``LEVEL_ANGLE_DEG`` from +z, the cameras
+    looking along ``forward`` (3,); as :class:`DepthCloud`'s fields ``points``, ``origins``,
+    ``transform``, ``levelled`` and ``support_z``."""
     tilt = np.degrees(np.arccos(np.clip(plane.normal[2], -1.0, 1.0)))
     if tilt > LEVEL_ANGLE_DEG:
         frame = _levelling(plane, obj, forward)
         inverse = np.linalg.inv(frame)
-        obj, obj_origins = transform_points(obj, inverse), transform_points(obj_origins, inverse)
-        support_z = 0.0
+        obj, origins, support_z = transform_points(obj, inverse), transform_points(origins, inverse), 0.0
     else:
         frame = np.eye(4)
         centre = obj.mean(axis=0)
         support_z = float(centre[2] - plane.distance(centre[None])[0] / plane.normal[2])
-    return DepthCloud(
-        points=obj, origins=obj_origins, transform=frame, levelled=bool(tilt > LEVEL_ANGLE_DEG), plane=plane,
-        support_z=support_z, readings=len(points), table_points=int(len(points) - above.sum()),
-    )  # fmt: skip
+    levelled = bool(tilt > LEVEL_ANGLE_DEG)
+    return dict(points=obj, origins=origins, transform=frame, levelled=levelled, support_z=support_z)
