@@ -212,6 +212,16 @@ def _depth(probe: tuple[np.ndarray, np.ndarray], h: np.ndarray) -> np.ndarray:
     return slack.min(axis=1)
 
 
+def _merged_pairs(pairs: set[tuple[int, int]], keep: int, gone: int) -> set[tuple[int, int]]:
+    """Neighbouring pairs (a, b), a < b, of segments once segment ``gone`` has joined ``keep``."""
+    out = set()
+    for a, b in pairs:
+        a, b = (keep if a == gone else a), (keep if b == gone else b)
+        if a != b:
+            out.add((min(a, b), max(a, b)))
+    return out
+
+
 class _Pieces:
     """A partition of the representatives into pieces, and their convexity bookkeeping.
 
@@ -262,12 +272,7 @@ class _Pieces:
         del self.probes[q], self.own[q], self.support[q], self.version[q]
         self.version[p] += 1
         self._describe(p, union)
-        adj = set()
-        for a, b in self.adjacent:
-            a, b = (p if a == q else a), (p if b == q else b)
-            if a != b:
-                adj.add((min(a, b), max(a, b)))
-        self.adjacent = adj
+        self.adjacent = _merged_pairs(self.adjacent, p, q)
 
     def neighbours_of(self, c: int) -> list[tuple[int, int]]:
         return [pq for pq in self.adjacent if c in pq]

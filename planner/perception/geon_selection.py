@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import ndtri  # the normal quantile (scipy.stats costs 0.75 s to import)
 
+from planner.perception.convexity import _merged_pairs
 from planner.perception.fitting import FitOptions, _fit_many, fit_superquadric_result
 from planner.perception.superquadric import Superquadric, surface_distance
 
@@ -225,43 +226,37 @@ def merge_geons(
     adjacent = {(min(a, b), max(a, b)) for a, b in adjacent if a != b}
     done = []
     while adjacent:
-        best = None
         if noise_from_fits:  # every segment is measured and fitted: a round's new unions are its only draws
-            fits.fit_many(
-                [
-                    groups[a] | groups[b]
-                    for a, b in sorted(adjacent)
-                    if groups[a] | groups[b] not in fits.sq and not _minority(fits, groups[a], groups[b])
-                ]
-            )
-        for a, b in sorted(adjacent):
-            union = groups[a] | groups[b]
-            minority = _minority(fits, groups[a], groups[b])
-            if union not in fits.sq and minority:
-                na, nb = len(fits.members(groups[a])), len(fits.members(groups[b]))
-                fits.sq[union] = fits.fit(groups[a] if na >= nb else groups[b])  # the majority's fit
-            floor = _PERFECT * sigma
-            if minority:  # a fragment the majority's fit explains as well as the majority itself
-                major = a if len(fits.members(groups[a])) >= len(fits.members(groups[b])) else b
-                floor = max(floor, max(fits.error(union, s) for s in groups[major]))
-            excess = max(
-                max(fits.error(union, s) - max(fits.error(groups[g], s), floor) for s in groups[g])
-                for g in (a, b)
-            )
-            if best is None or excess < best[0]:
-                best = (excess, a, b)
-        excess, a, b = best
+            fits.fit_many([u for u in _unions(fits, groups, adjacent) if u not in fits.sq])
+        # the first pair of the least excess
+        excess, a, b = min((_excess(fits, groups[a], groups[b], sigma), a, b) for a, b in sorted(adjacent))
         if excess > tolerance * sigma:
             break
         done.append(round(float(excess / sigma), 3))
         groups[a] = groups[a] | groups.pop(b)
-        adjacent = {
-            (min(p, q), max(p, q)) for p, q in ((a if p == b else p, a if q == b else q) for p, q in adjacent)
-        }
-        adjacent = {pq for pq in adjacent if pq[0] != pq[1]}
+        adjacent = _merged_pairs(adjacent, a, b)
     if fits_out is not None:
         fits_out.update({g: fits.fit(members) for g, members in groups.items()})
     return {s: g for g, members in groups.items() for s in members}, done
+
+
+def _unions(fits: _Fits, groups: dict, adjacent: set) -> list[frozenset]:
+    """The unions of the neighbouring groups that :func:`_excess` fits (a minority's is not)."""
+    pairs = [(groups[a], groups[b]) for a, b in sorted(adjacent)]
+    return [a | b for a, b in pairs if not _minority(fits, a, b)]
+
+
+def _excess(fits: _Fits, a: frozenset, b: frozenset, sigma: float) -> float:
+    """The larger excess (metres) of the union's fit error over a segment's own, over the segments of
+    groups a and b (own errors floored as :func:`merge_geons` says)."""
+    union = a | b
+    floor = _PERFECT * sigma
+    if _minority(fits, a, b):  # a fragment the majority's fit explains as well as the majority itself
+        major = a if len(fits.members(a)) >= len(fits.members(b)) else b
+        if union not in fits.sq:
+            fits.sq[union] = fits.fit(major)  # the majority's fit
+        floor = max(floor, max(fits.error(union, s) for s in major))
+    return max(max(fits.error(union, s) - max(fits.error(g, s), floor) for s in g) for g in (a, b))
 
 
 def _minority(fits: _Fits, a: frozenset, b: frozenset) -> bool:
@@ -279,8 +274,7 @@ def refine_boundaries(
     *,
     margin: float = 1.0,
     rounds: int = 2,
-    superquadrics: dict | None = None,
-    fits_out: dict | None = None,
+    fitted: dict | None = None,
 ) -> tuple[np.ndarray, int]:
     """Give boundary representatives to the neighbouring segment whose superquadric passes nearer.
 
@@ -297,9 +291,8 @@ def refine_boundaries(
         gen: random generator for the fits' subsamples.
         margin: required improvement, in sigmas.
         rounds: passes over the border.
-        superquadrics: fits already made of some segments (by label), reused instead of refitted.
-        fits_out: if given, filled with the superquadric of every segment (by label; fitted before
-            the border moved).
+        fitted: if given, the fits already made of some segments (by label), reused instead of refitted,
+            and filled with the superquadric of every segment (fitted before the border moved).
 
     Returns:
         (new labels, number of moves).
@@ -308,12 +301,11 @@ def refine_boundaries(
     ids = np.unique(labels)
     if len(ids) < 2:
         return labels, 0
+    fitted = {} if fitted is None else fitted
     fits = _Fits(reps, labels, gen)
-    known = superquadrics or {}
-    fits.fit_many([frozenset([int(s)]) for s in ids if int(s) not in known])
-    sqs = [known[int(s)] if int(s) in known else fits.fit(frozenset([int(s)])) for s in ids]
-    if fits_out is not None:
-        fits_out.update({int(s): sq for s, sq in zip(ids, sqs, strict=True)})
+    fits.fit_many([frozenset([int(s)]) for s in ids if int(s) not in fitted])
+    sqs = [fitted[int(s)] if int(s) in fitted else fits.fit(frozenset([int(s)])) for s in ids]
+    fitted.update(zip(ids.tolist(), sqs, strict=True))
     lut = np.full(int(ids.max()) + 1, -1, dtype=np.int64)
     lut[ids] = np.arange(len(ids))
     dist = np.full((len(reps), len(ids)), np.nan)  # distance of a representative to each segment's fit
@@ -324,22 +316,35 @@ def refine_boundaries(
         border = np.flatnonzero(np.any(nb != own[:, None], axis=1))
         if len(border) == 0:
             break
-        for j, sq in enumerate(sqs):
-            todo = border[np.isnan(dist[border, j])]
-            if len(todo):
-                dist[todo, j] = (
-                    np.inf
-                    if sq is None
-                    else np.abs(surface_distance(reps[todo], sq, resolution=None, iterations=3))
-                )
-        present = np.zeros((len(border), len(ids)), dtype=bool)
-        present[np.repeat(np.arange(len(border)), nb.shape[1]), nb[border].ravel()] = True
-        d = np.where(present, dist[border], np.inf)
-        best = np.argmin(d, axis=1)
-        d_own = dist[border, own[border]]
-        move = (best != own[border]) & (d[np.arange(len(border)), best] < d_own - margin * sigma)
+        _measure(dist, reps, border, sqs)
+        best, move = _nearer(dist[border], nb[border], own[border], margin * sigma)
         if not move.any():
             break
         labels[border[move]] = ids[best[move]]
         moved += int(move.sum())
     return labels, moved
+
+
+def _measure(dist: np.ndarray, reps: np.ndarray, rows: np.ndarray, sqs: list) -> None:
+    """Fill in the distances (R, S) of the representatives ``rows`` to every segment's fit ``sqs``
+    (inf where a fit failed) where not measured yet (NaN)."""
+    for j, sq in enumerate(sqs):
+        todo = rows[np.isnan(dist[rows, j])]
+        if len(todo):
+            dist[todo, j] = (
+                np.inf
+                if sq is None
+                else np.abs(surface_distance(reps[todo], sq, resolution=None, iterations=3))
+            )
+
+
+def _nearer(dist: np.ndarray, nb: np.ndarray, own: np.ndarray, slack: float) -> tuple[np.ndarray, np.ndarray]:
+    """For border representatives with distances (B, S) to the segments' fits, neighbours' segments
+    (B, k) and own segments (B,): the nearest of the neighbours' segments (B,), and whether it is
+    nearer than the own one by more than ``slack`` metres (B,)."""
+    present = np.zeros(dist.shape, dtype=bool)
+    present[np.repeat(np.arange(len(nb)), nb.shape[1]), nb.ravel()] = True
+    d = np.where(present, dist, np.inf)
+    best = np.argmin(d, axis=1)
+    rows = np.arange(len(nb))
+    return best, (best != own) & (d[rows, best] < dist[rows, own] - slack)

@@ -509,7 +509,7 @@ def _geon_steps(pts, surface, rep_labels, k_max, sigma, gen, o: SegmentationOpti
     moves = walls = 0
     if o.geon_refine:
         rep_labels, moves = refine_boundaries(
-            surface.reps, rep_labels, surface.neighbours, sigma, gen, superquadrics=fitted, fits_out=fitted
+            surface.reps, rep_labels, surface.neighbours, sigma, gen, fitted=fitted
         )
         rep_labels, walls = _absorb_walls(surface, rep_labels, fitted, sigma)
     scores.update(
