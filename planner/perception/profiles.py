@@ -512,21 +512,36 @@ def waist_cuts(
         side_cos=_JUNCTION_SIDE_COS,
         anchor=junction,
     )
-    (held, plane_held), (step, plane) = _best_steps(
-        x[region], normals[region], sigma, (junction, None), search
-    )
-    if held > 1.0 and held >= _JUNCTION_HOLD * step:
-        step, plane = held, plane_held
-    if step <= 1.0:
+    first = _first_cut(x[region], normals[region], sigma, search)
+    if first is None:
         return None
-    first, first_step, rise = plane[2], step, plane[3]
-    piece = region & ((t >= first) if rise < 0 else (t < first))
-    step, plane = best_step(x[piece], normals[piece], sigma, search)
+    step_1, (_, _, at_1, rise_1) = first
+    piece = region & ((t >= at_1) if rise_1 < 0 else (t < at_1))  # the side the profile narrows to
+    second = _second_cut(x[piece], normals[piece], sigma, search)
+    if second is None:
+        return None
+    step_2, (_, _, at_2, rise_2) = second
+    if np.sign(rise_2) != -np.sign(rise_1) or abs(at_2 - at_1) < _MIN_WAIST * sigma:
+        return None
+    (lo, s_lo), (hi, s_hi) = sorted([(at_1, round(step_1, 2)), (at_2, round(step_2, 2))])
+    return WaistCuts(c, axis, (lo, hi), (s_lo, s_hi))
+
+
+def _first_cut(x: np.ndarray, normals: np.ndarray, sigma: float, search: StepSearch):
+    """A waist's first cut in the junction region's points (:func:`waist_cuts`): the junction
+    (``search.anchor``) if it is on a step, else the strongest step; (score, plane) or None."""
+    (held, plane_held), (step, plane) = _best_steps(x, normals, sigma, (search.anchor, None), search)
+    if held > 1.0 and held >= _JUNCTION_HOLD * step:
+        return held, plane_held
+    return (step, plane) if step > 1.0 else None
+
+
+def _second_cut(x: np.ndarray, normals: np.ndarray, sigma: float, search: StepSearch):
+    """A waist's second cut, the strongest step on the side its profile narrows to (points x (M, 3));
+    (score, plane) or None."""
+    step, plane = best_step(x, normals, sigma, search)
     if step <= 1.0:  # weaker: only a step that both window lines see (not a taper's end) will do
-        step, plane = best_step(x[piece], normals[piece], sigma, replace(search, at_cut=False))
+        step, plane = best_step(x, normals, sigma, replace(search, at_cut=False))
         if step <= _WAIST_STEP:
             return None
-    if np.sign(plane[3]) != -np.sign(rise) or abs(plane[2] - first) < _MIN_WAIST * sigma:
-        return None
-    (lo, s_lo), (hi, s_hi) = sorted([(first, round(first_step, 2)), (plane[2], round(step, 2))])
-    return WaistCuts(c, axis, (lo, hi), (s_lo, s_hi))
+    return step, plane
