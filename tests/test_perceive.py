@@ -59,6 +59,10 @@ def test_paper_mode_is_available():
     cloud = laser(make_object("bottle"), 3000, rng=1)
     model = planner.perceive(cloud.points, rng=0, segmentation="gmm")
     assert model.segmentation == "gmm" and 1 <= model.k <= 3
+    whole = planner.perceive(cloud.points, rng=0, options=planner.PerceiveOptions(segmentation="gmm"))
+    np.testing.assert_array_equal(whole.labels, model.labels)  # the options by name or whole: one run
+    with pytest.raises(TypeError, match="segmentaton"):
+        planner.perceive(cloud.points, segmentaton="gmm")
 
 
 def test_a_flat_cloud_is_a_flat_box():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, replace
 from functools import partial
 
 import numpy as np
@@ -16,7 +17,7 @@ from planner.perception.primitives import classify_primitive, describe_parts
 from planner.perception.segmentation import DEFAULT_MODE, _segment
 from planner.seeding import generator
 
-__all__ = ["perceive", "part_deformation", "MIN_POINTS", "MIN_PART_POINTS"]
+__all__ = ["perceive", "PerceiveOptions", "part_deformation", "MIN_POINTS", "MIN_PART_POINTS"]
 
 #: Fewest distinct points ``perceive`` accepts.
 MIN_POINTS = 30
@@ -35,8 +36,6 @@ def _within_reach(sq, points: np.ndarray):
     the points' span (plus the margin) and the centre moves to the span's middle. A fit may not claim
     surface past its points (an off-centre box over a handle's points reached 130 mm beyond them).
     Undeformed superquadrics only: a bend or a taper ties the axes together."""
-    from dataclasses import replace
-
     if sq.is_deformed:
         return sq
     q = sq.to_canonical(points)
@@ -51,24 +50,11 @@ def _within_reach(sq, points: np.ndarray):
     return replace(sq, scale=new_scale, translation=np.asarray(sq.translation, dtype=float) + rot @ mid)
 
 
-def perceive(
-    points,
-    *,
-    rng: np.random.Generator | int | None = None,
-    k_max: int = 3,
-    segmentation: str | None = None,
-    sigma: float = 0.003,
-    resolution: float = 0.005,
-    deform: str | None = None,
-    origins=None,
-    support_z: float | None = None,
-) -> ObjectModel:
-    """Perceive an object: occupancy grid (§3.1), parts (§3.2), a superquadric and primitive per part (§3.3).
+@dataclass(frozen=True)
+class PerceiveOptions:
+    """The options of :func:`perceive`, stated once (``perceive(..., **options)`` takes them by name).
 
-    Args:
-        points: (N, 3) float, metres, any frame with z up (the part descriptors read heights along z).
-        rng: seed or generator for the segmentation restarts and the fits (None: seed 0, the
-            package's rule, :mod:`planner.seeding`).
+    Attributes:
         k_max: most parts to look for (the paper: 3).
         segmentation: segmentation mode (``None`` for the default best mode, ``"gmm"`` for the paper's).
         sigma: sensor noise, metres, for the grid's Gaussian sensor model.
@@ -78,57 +64,82 @@ def perceive(
             "none" on the largest, so that handles can come out bent (the paper's bent cylinder)
             while the body's fit stays cheap; a part whose score test warrants a deformation costs
             ~10 ms more.
+    """
+
+    k_max: int = 3
+    segmentation: str | None = None
+    sigma: float = 0.003
+    resolution: float = 0.005
+    deform: str | None = None
+
+
+def perceive(
+    points,
+    *,
+    rng: np.random.Generator | int | None = None,
+    origins=None,
+    support_z: float | None = None,
+    options: PerceiveOptions | None = None,
+    **overrides,
+) -> ObjectModel:
+    """Perceive an object: occupancy grid (§3.1), parts (§3.2), a superquadric and primitive per part (§3.3).
+
+    Args:
+        points: (N, 3) float, metres, any frame with z up (the part descriptors read heights along z).
+        rng: seed or generator for the segmentation restarts and the fits (None: seed 0, the
+            package's rule, :mod:`planner.seeding`).
         origins: where the sensor was when it saw the points (a depth camera's centre): (N, 3), one per
             point, or (3,) for all; metres, the frame of ``points``. The space between a sensor and
             each of its points was seen empty, and a fit may not put surface there (see
             :mod:`planner.perception.evidence`). None (laser, in-hand, unknown): no such evidence.
         support_z: height of the table under the object, m, when known (a depth image's plane); by
             default a little below the lowest point. With ``origins``, no fit reaches below it.
+        options: a :class:`PerceiveOptions` (default: its defaults); ``overrides``: any of its fields
+            by name (``k_max``, ``segmentation``, ``sigma``, ``resolution``, ``deform``), over ``options``.
 
     Returns:
         The :class:`ObjectModel`, parts ordered by point count, largest first.
 
     Raises:
-        PointCloudError, UnitsError: the cloud is not usable (see ``as_points``).
+        PointCloudError, UnitsError: the cloud is not usable (``as_points``). TypeError: an unknown option.
     """
+    o = replace(PerceiveOptions() if options is None else options, **overrides)
     pts = as_points(points, min_points=MIN_POINTS)
     origins = as_origins(origins, len(pts))
-    gen = generator(rng)
-    seg_rng, fit_rng = gen.spawn(2)
-    timings = {}
-
+    seg_rng, fit_rng = generator(rng).spawn(2)
     t0 = time.perf_counter()
     # the grid's settings checked now, the points fused on first use (a partial: models pickle)
-    grid = partial(_fused, OccupancyGrid(resolution=resolution, sigma=sigma), pts)
+    grid = partial(_fused, OccupancyGrid(resolution=o.resolution, sigma=o.sigma), pts)
     t1 = time.perf_counter()
     # pts passed as_points above: the stages below take them as they are
-    seg = _segment(
-        pts, k_max=k_max, mode=DEFAULT_MODE if segmentation is None else segmentation, rng=seg_rng, sigma=None
-    )
+    mode = DEFAULT_MODE if o.segmentation is None else o.segmentation
+    seg = _segment(pts, k_max=o.k_max, mode=mode, rng=seg_rng, sigma=None)
     t2 = time.perf_counter()
-    timings["segmentation"] = 1000 * (t2 - t1)
-
     relabel, ids = _ordered_parts(pts, seg.labels)
     part_indices = [np.flatnonzero(relabel == new) for new in range(len(ids))]
     part_points = [pts[idx] for idx in part_indices]
     evidence = Evidence(pts, origins, support_z=support_z)
-    quick = seg.superquadrics or []
-    body = quick[ids[0]] if ids and len(quick) > ids[0] else None
-    fits, fit_errors = _fit_parts(part_points, body, deform, fit_rng, evidence)
-    timings["fit"] = 1000 * (time.perf_counter() - t2)
-
+    fits, fit_errors = _fit_parts(part_points, _body_fit(seg, ids), o.deform, fit_rng, evidence)
+    t3 = time.perf_counter()
     parts = _parts(part_points, part_indices, fits, fit_errors)
-    timings["total"] = 1000 * (time.perf_counter() - t0)
+    seconds = {"segmentation": t2 - t1, "fit": t3 - t2, "total": time.perf_counter() - t0}
     return ObjectModel(
         parts=parts,
         labels=relabel,
         points=pts,
         _grid=grid,
         segmentation=seg.mode,
-        timings_ms=timings,
+        timings_ms={stage: 1000 * t for stage, t in seconds.items()},
         origins=origins,
         evidence=evidence,
     )
+
+
+def _body_fit(seg, ids: list[int]):
+    """The segmentation's quick superquadric of the largest part (segmentation label ``ids[0]``), or
+    None where it made none."""
+    quick = seg.superquadrics or []
+    return quick[ids[0]] if ids and len(quick) > ids[0] else None
 
 
 def _parts(part_points: list, part_indices: list, fits: list, fit_errors: list) -> list[Part]:
