@@ -8,6 +8,7 @@ from functools import partial
 
 import numpy as np
 
+from planner.perception.convexity import _compact
 from planner.perception.evidence import Evidence, hold_to_evidence
 from planner.perception.fitting import _fit_many
 from planner.perception.model import ObjectModel, Part
@@ -164,12 +165,8 @@ def _ordered_parts(pts: np.ndarray, labels) -> tuple[np.ndarray, list[int]]:
     """Labels (N,) renumbered by point count, largest part 0 (-1 kept), after folding segments too
     small to fit into their nearest neighbour; and the segmentation's label of each part."""
     labels = _fold_small_segments(pts, np.asarray(labels).copy())
-    ids = [i for i in np.unique(labels) if i >= 0]
-    ids.sort(key=lambda i: -int(np.sum(labels == i)))
-    relabel = np.full(labels.shape, -1, dtype=np.int64)
-    for new, old in enumerate(ids):
-        relabel[labels == old] = new
-    return relabel, ids
+    relabel, k = _compact(labels)
+    return relabel, [int(labels[np.argmax(relabel == new)]) for new in range(k)]  # at its first point
 
 
 def _fit_parts(part_points: list, body, deform: str | None, gen: np.random.Generator, evidence: Evidence):
