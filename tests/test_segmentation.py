@@ -210,6 +210,25 @@ def test_convex_mode_reports_a_superquadric_per_segment():
         assert np.median(np.abs(sq.radial_distance(own))) < 5 * SIGMA
 
 
+@pytest.mark.parametrize("offset", [(0.0, 0.0, 0.0), (0.7, 0.2, 0.0), (0.0013, 0.0, 0.0), (0.0, 0.0, 0.3)])
+def test_noiseless_convex_shapes_stay_whole_wherever_they_are(offset):
+    """Points sampled exactly on a mesh (CAD models, simulators without noise) estimate almost no
+    noise; the thresholds then rest on the noise floor of a fifth of a voxel, not on rounding: a box,
+    a flat box and a cylinder stay one part at any placement (before the floor, 2-3 parts, changing
+    with a 1.3 mm shift)."""
+    import trimesh
+
+    meshes = [
+        trimesh.creation.box(extents=[0.06, 0.04, 0.1]),
+        trimesh.creation.box(extents=[0.12, 0.08, 0.02]),
+        trimesh.creation.cylinder(radius=0.03, height=0.12),
+    ]
+    for i, mesh in enumerate(meshes):
+        pts = trimesh.sample.sample_surface(mesh, 3000, seed=i)[0] + np.asarray(offset)
+        seg = segment(pts, rng=0)
+        assert seg.k == 1, (i, np.bincount(seg.labels[seg.labels >= 0]))
+
+
 def test_convex_mode_is_scale_free():
     rng = np.random.default_rng(5)
     pts, _ = mug(rng)

@@ -47,6 +47,11 @@ _PROBES = 48
 _SURFACE_K = 10
 
 
+#: Least noise the thresholds assume, in voxels of the representatives' grid: points sampled exactly
+#: on a mesh estimate almost none, and thresholds of a few sigmas then fall below the representatives'
+#: own placement error at edges (a noiseless box came out in 2-3 parts that changed with a 1.3 mm
+#: shift). Chosen on noiseless samples of boxes, cylinders and real meshes (BENCHMARKS.md).
+_NOISE_FLOOR = 0.2
 #: About this many voxel representatives are segmented (then labels go back to every point).
 _TARGET_REPS = 800
 
@@ -344,15 +349,16 @@ def _surface(pts: np.ndarray, sigma: float | None, gen: np.random.Generator) -> 
     Voxel centroids (about ``_TARGET_REPS``; voxel never below ``sigma``) average the noise of their
     points; a plane through each centroid's ``_SURFACE_K`` nearest centroids gives its normal, and
     the centroid is projected onto it (one moving-least-squares step). The spread of the input points
-    about their centroid's plane (1.4826 x median absolute distance) estimates the noise. Centroids
-    whose k-th neighbour is over ``_SPARSE_FACTOR`` times the median distance away are isolated: their
-    points are outliers.
+    about their centroid's plane (1.4826 x median absolute distance) estimates the noise (at least
+    :data:`_NOISE_FLOOR` voxels). Centroids whose k-th neighbour is over ``_SPARSE_FACTOR`` times the
+    median distance away are isolated: their points are outliers.
     """
     extent = float(np.max(np.ptp(pts, axis=0)))
     voxel = max(sigma or 0.0, extent / 30.0)
     reps, inv = _voxel_reps(pts, voxel)
     if len(reps) > 1.5 * _TARGET_REPS:
-        reps, inv = _voxel_reps(pts, voxel * np.sqrt(len(reps) / _TARGET_REPS))
+        voxel *= np.sqrt(len(reps) / _TARGET_REPS)
+        reps, inv = _voxel_reps(pts, voxel)
     nb = knn(reps, min(_SURFACE_K, len(reps)))[1]
     local = reps[nb]
     centre = local.mean(axis=1)
@@ -360,8 +366,8 @@ def _surface(pts: np.ndarray, sigma: float | None, gen: np.random.Generator) -> 
     normals = np.linalg.eigh(np.einsum("rki,rkj->rij", q, q))[1][:, :, 0]
     reps = reps - np.sum((reps - centre) * normals, axis=1, keepdims=True) * normals
     off_plane = np.sum((pts - reps[inv]) * normals[inv], axis=1)
-    # (floored at a thousandth of the extent, so that noiseless synthetic clouds keep finite thresholds)
-    noise = max(1.4826 * float(np.median(np.abs(off_plane))), 1e-3 * extent)
+    # (floored at a thousandth of the extent and at _NOISE_FLOOR voxels: noiseless clouds)
+    noise = max(1.4826 * float(np.median(np.abs(off_plane))), 1e-3 * extent, _NOISE_FLOOR * voxel)
     near = _knn(reps)
     isolated = _isolated(reps, near)
     if not isolated.any():  # the same representatives: their neighbours are known
