@@ -97,7 +97,8 @@ def check_mesh(mesh: trimesh.Trimesh, *, name: str = "mesh", soup: bool = False)
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if len(faces) == 0 or len(vertices) < 4:
-        raise MeshError(f"{name}: empty mesh ({len(vertices)} vertices, {len(faces)} faces)")
+        what = "empty mesh" if len(faces) == 0 else "no volume: fewer than 4 vertices"
+        raise MeshError(f"{name}: {what} ({len(vertices)} vertices, {len(faces)} faces)")
     if not np.isfinite(vertices).all():
         raise MeshError(f"{name}: {int((~np.isfinite(vertices)).any(axis=1).sum())} vertices are NaN or inf")
     if faces.min() < 0 or faces.max() >= len(vertices):
