@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.perception.profiles import StepSearch, best_step, main_axis, side_axis, taper_axis, waist_cuts
+from planner.perception.junctions import waist_cuts
+from planner.perception.profiles import StepSearch, best_step, main_axis, side_axis, taper_axis
 
 SIGMA = 0.001
 Z = np.array([0.0, 0.0, 1.0])

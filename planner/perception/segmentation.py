@@ -48,8 +48,9 @@ from planner.perception.convexity import (
 )
 from planner.perception.geon_selection import TOLERANCE, merge_geons, refine_boundaries, union_excess
 from planner.perception.gmm import mdl_score, segment_gmm
+from planner.perception.junctions import waist_cuts
 from planner.perception.points import as_points
-from planner.perception.profiles import STEP_PROPOSE, best_step, waist_cuts
+from planner.perception.profiles import STEP_PROPOSE, best_step
 from planner.perception.superquadric import surface_distance
 from planner.seeding import generator
 
@@ -329,7 +330,7 @@ def _recut_junctions(
 ) -> tuple[np.ndarray, list]:
     """Re-cut stacked neighbours where their profile has a waist (a neck split between its neighbours).
 
-    See :func:`planner.perception.profiles.waist_cuts`. While fewer than ``k_max`` segments, the two
+    See :func:`planner.perception.junctions.waist_cuts`. While fewer than ``k_max`` segments, the two
     segments' representatives below the waist go to the first, those above it to the second, and the
     waist becomes a segment of its own. Otherwise the waist goes to the segment most of it comes from
     (a ring of shoulder and lower neck, the upper neck being with the cap), whose remnant beyond the
