@@ -231,7 +231,8 @@ def test_an_open_bowl_seen_by_one_camera_is_pinched_across_its_wall_below_the_ri
     assert p.grasps, p.reason
     g = p.grasps[0]
     assert g.surface == "rim" and g.width == pytest.approx(0.006)
-    assert "below the rim" in p.attempts[-1].note
+    (attempt,) = [a for a in p.attempts if a.part == g.part and a.reason is None]
+    assert "below the rim" in attempt.note
     surface = trimesh.proximity.ProximityQuery(bowl.mesh)
     # the seen contact on the bowl, the assumed one within the true 4 mm wall's slack, the closing
     # line's middle in the wall
