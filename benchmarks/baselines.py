@@ -23,7 +23,13 @@ import numpy as np
 import trimesh
 
 from planner.errors import InputError
-from planner.grasping.candidates import SynthesisOptions, approach_candidates, best_collision_free, voxel_thin
+from planner.grasping.candidates import (
+    SynthesisOptions,
+    approach_candidates,
+    best_collision_free,
+    pregrasp_opening,
+    voxel_thin,
+)
 from planner.grasping.contacts import ContactPairs
 from planner.grasping.gripper import GripperSpec
 from planner.grasping.plan import plan, pose_from_frame
@@ -57,7 +63,7 @@ class PlanningCase:
 class PlannedGrasp:
     """A ranked grasp: pose (7,) in the mesh frame, its epsilon (NaN when not computed), score, grasp
     type and the perceived part it is on (None for planners without parts), and the planned contacts
-    (2, 3) where the planner has them."""
+    (2, 3) where the planner has them, and the pre-grasp opening (m; None: fully open)."""
 
     pose: np.ndarray
     epsilon: float
@@ -65,6 +71,7 @@ class PlannedGrasp:
     grasp_type: str | None = None
     part: int | None = None
     contacts: np.ndarray | None = None
+    opening: float | None = None
 
 
 @dataclass(frozen=True)
@@ -96,7 +103,8 @@ def _geongrasp(case: PlanningCase, rng: np.random.Generator, top_k: int) -> Plan
     )
     ms = 1e3 * (time.perf_counter() - t0)
     grasps = tuple(
-        PlannedGrasp(g.pose, g.epsilon, g.score, g.grasp_type, g.part, g.contacts) for g in result.grasps
+        PlannedGrasp(g.pose, g.epsilon, g.score, g.grasp_type, g.part, g.contacts, g.opening)
+        for g in result.grasps
     )
     details = {
         "timings_ms": result.timings_ms,
@@ -163,8 +171,10 @@ def _antipodal_mesh(case: PlanningCase, rng: np.random.Generator, top_k: int) ->
     if len(sel) == 0:
         return PlannerOutput((), ms, "every antipodal candidate collides with the mesh or the table")
     poses = pose_from_frame(cand.origin[sel], cand.rotation[sel])
+    opening = pregrasp_opening(spec, cand.width[sel], opts)
     grasps = tuple(
-        PlannedGrasp(poses[j], float(eps[cand.pair[i]]), float(eps[cand.pair[i]])) for j, i in enumerate(sel)
+        PlannedGrasp(poses[j], float(eps[cand.pair[i]]), float(eps[cand.pair[i]]), opening=float(opening[j]))
+        for j, i in enumerate(sel)
     )
     return PlannerOutput(grasps, ms)
 

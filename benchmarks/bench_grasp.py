@@ -162,7 +162,9 @@ def run_auc(objects, tasks, seeds, ctx: RunContext, n_exec: int) -> dict:
                 exec_seed = int(key_seed(ctx.run_seed, "exec", obj.name, task, seed).integers(2**31))
                 for rank_i in picks:
                     g = res.grasps[rank_i]
-                    t = run_trial(None, None, g.pose, task, exec_seed, scene=ctx.scene(obj))
+                    t = run_trial(
+                        None, None, g.pose, task, exec_seed, scene=ctx.scene(obj), opening=g.opening
+                    )
                     on_part, _ = _task_part(obj, ctx, task, g.pose)
                     rows.append({
                         "object": obj.name, "task": task, "seed": seed, "rank": int(rank_i),

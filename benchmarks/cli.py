@@ -404,10 +404,12 @@ def cmd_trial(args) -> tuple[dict, str]:
     if args.png is not None:
         from sim.render import render_trial
 
-        result, path = render_trial(None, None, pose, args.task, args.png, seed=args.seed, scene=scene)
+        result, path = render_trial(
+            None, None, pose, args.task, args.png, seed=args.seed, scene=scene, opening=args.opening
+        )
         progress(f"wrote {path}")
     else:
-        result = run_trial(None, None, pose, args.task, args.seed, scene=scene)
+        result = run_trial(None, None, pose, args.task, args.seed, scene=scene, opening=args.opening)
     doc = result.to_dict()
     if note:
         doc["warnings"] = [note]
@@ -434,6 +436,10 @@ def _add_trial(sub) -> None:
     )
     p.add_argument("--task", required=True, help="place, lift or pour")
     p.add_argument("--png", type=Path, default=None, help="write start / grasp / end frames to this PNG")
+    p.add_argument(
+        "--opening", type=float, default=None,
+        help="approach with the pads this far apart, m (a plan's grasp 'opening'); default fully open",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_trial)
@@ -593,7 +599,7 @@ def cmd_plan(args) -> tuple[dict, str]:
             progress(f"building the scene ({hand.name})")
             scene = build_scene(source, hand)
             for i, g in enumerate(result.grasps):
-                trial = run_trial(None, None, g.pose, args.task, args.seed, scene=scene)
+                trial = run_trial(None, None, g.pose, args.task, args.seed, scene=scene, opening=g.opening)
                 doc["validation"].append(trial.to_dict())
                 progress(f"  grasp #{i + 1}: lifted={trial.lifted} task_success={trial.task_success}")
     return doc, "\n".join([*_depth_text(cloud), _plan_text(doc, args, hand.name)])

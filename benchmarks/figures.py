@@ -148,7 +148,7 @@ def plans_figure(path: Path, seed: int = 0) -> Path:
         ax = fig.add_subplot(rows, cols, col + 1, projection="3d")
         label = f"{name}{f' v{variant}' if variant is not None else ' (real)'}, {task}"
         if result.grasps:
-            trial = run_trial(obj, hand, result.grasps[0].pose, task, seed)
+            trial = run_trial(obj, hand, result.grasps[0].pose, task, seed, opening=result.grasps[0].opening)
             g = result.grasps[0]
             label += (
                 f"\n{g.grasp_type} on part {g.part} ({g.surface}), eps {g.epsilon:.3f}"

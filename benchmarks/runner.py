@@ -203,7 +203,7 @@ def run_trial_row(
     g = out.grasps[0]
     exec_seed = int(key_seed(ctx.run_seed, "exec", obj.name, task, ctx.hand.name, seed).integers(2**31))
     t0 = time.perf_counter()
-    trial = run_trial(None, None, g.pose, task, exec_seed, scene=ctx.scene(obj))
+    trial = run_trial(None, None, g.pose, task, exec_seed, scene=ctx.scene(obj), opening=g.opening)
     sim_ms = 1e3 * (time.perf_counter() - t0)
     on_part, contact_parts = _task_part(obj, ctx, task, g.pose)
     row.update(trial.to_dict())

@@ -272,7 +272,14 @@ class GraspRegionEnv(gymnasium.Env):
             exec_seed = int(self.np_random.integers(2**31))
             settings = TrialSettings(disturbance=self.disturbance)
             trial = run_trial(
-                None, None, g.pose, self._task, exec_seed, scene=self._scene(self._object), settings=settings
+                None,
+                None,
+                g.pose,
+                self._task,
+                exec_seed,
+                scene=self._scene(self._object),
+                settings=settings,
+                opening=g.opening,
             )
             if self._object.parts_known:
                 on_part, _ = _task_part(self._object, self._ctx_like(), self._task, g.pose)

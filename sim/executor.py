@@ -659,9 +659,10 @@ def _task_place(tr: _Trial, z0: float) -> bool:
     return ok
 
 
-def _penetration_mm(scene: Scene, pose_base: np.ndarray) -> float:
-    """Deepest hand-object penetration with the open hand teleported to ``pose_base``, mm."""
-    scene.reset(pose_base)
+def _penetration_mm(scene: Scene, pose_base: np.ndarray, ctrl: np.ndarray) -> float:
+    """Deepest hand-object penetration with the hand, in its pre-grasp shape ``ctrl``, teleported to
+    ``pose_base``, mm."""
+    scene.reset(pose_base, ctrl)
     d = scene.data
     n = d.ncon
     if n == 0:
@@ -683,6 +684,7 @@ def run_trial(
     scene: Scene | None = None,
     settings: TrialSettings | None = None,
     on_phase=None,
+    opening: float | None = None,
 ) -> TrialResult:
     """Execute one grasp and judge it.
 
@@ -696,6 +698,9 @@ def run_trial(
         scene: a scene built once for (object, hand) and reused (it is reset here).
         settings: motion and threshold settings (default :class:`TrialSettings`).
         on_phase: optional callback ``f(name, scene)`` called at "start", "grasp" (hand closed) and "end".
+        opening: the pre-grasp opening between the pads, m (``planner.Grasp.opening``): the hand
+            approaches in that shape (``Hand.preshape``); None: fully open. A hand without a measured
+            opening map approaches fully open.
 
     Returns:
         A :class:`TrialResult`; an unstable simulation is reported in ``error``, not raised.
@@ -710,6 +715,13 @@ def run_trial(
     pose = validate_pose(pose_grasp_in_object)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"seed must be an integer >= 0 (same seed, same trial); got {seed!r}")
+    if opening is not None and (
+        isinstance(opening, bool) or not isinstance(opening, int | float | np.number) or not opening > 0
+        or not np.isfinite(opening)
+    ):  # fmt: skip
+        raise InputError(
+            f"opening must be a positive distance in metres or None (fully open); got {opening!r}"
+        )
     s = settings or TrialSettings()
     if scene is None:
         scene = build_scene(obj, hand)
@@ -717,12 +729,13 @@ def run_trial(
     pose = _perturb(pose, rng, s)
     friction = 1.0 + s.friction_jitter * (2.0 * rng.random() - 1.0)
     t0 = time.perf_counter()
+    shape = scene.hand.open() if opening is None else scene.hand.preshape(float(opening))
     pose_base = grasp_to_base_pose(scene, pose)
-    penetration = _penetration_mm(scene, pose_base)
+    penetration = _penetration_mm(scene, pose_base, shape)
     approach_world = quat_to_mat(pose_base[3:]) @ scene.hand.approach_axis
     pregrasp = pose_base.copy()
     pregrasp[:3] -= s.backoff * approach_world
-    scene.reset(pregrasp)
+    scene.reset(pregrasp, shape)
     scene.scale_object_friction(friction)
     budget = _sample_budget(s, scene)
     tr = _Trial(scene, s, budget)

@@ -179,6 +179,39 @@ class Hand(ABC):
     def close(self) -> np.ndarray:
         """(nu,) actuator targets that close the hand (on an object, they squeeze it)."""
 
+    def preshape(self, opening: float) -> np.ndarray:
+        """(nu,) actuator targets that open the pads ``opening`` m apart, the hand's pre-grasp shape for
+        a grasp of a known width; a hand without a measured opening map opens fully."""
+        return self.open()
+
+    def joint_state(self, ctrl: np.ndarray) -> tuple[tuple[str, np.ndarray], ...]:
+        """The hand's joint positions once its fingers have come to rest at ``ctrl``: ((joint name in
+        the hand's model file, qpos), ...), measured on the hand alone without gravity (about 5 ms,
+        then cached; the first call of a hand compiles it, about 15 ms). A scene starts a trial from
+        it so that the hand is already in that shape."""
+        key = (self.name, tuple(float(c) for c in np.asarray(ctrl, dtype=float).ravel()))
+        if key not in _JOINT_STATES:
+            if self.name not in _ALONE:  # the hand compiled alone once (~15 ms), each shape ~5 ms
+                m = self.spec().compile()
+                m.opt.gravity[:] = 0.0
+                _ALONE[self.name] = m, mujoco.MjData(m)
+            m, d = _ALONE[self.name]
+            mujoco.mj_resetData(m, d)
+            d.ctrl[:] = key[1]
+            for _ in range(int(3.0 / m.opt.timestep)):
+                mujoco.mj_step(m, d)
+                if d.time > 0.3 and np.abs(d.qvel).max() < 1e-4:
+                    break
+            widths = {int(mujoco.mjtJoint.mjJNT_FREE): 7, int(mujoco.mjtJoint.mjJNT_BALL): 4}
+            _JOINT_STATES[key] = tuple(
+                (
+                    m.joint(j).name,
+                    d.qpos[m.jnt_qposadr[j] : m.jnt_qposadr[j] + widths.get(int(m.jnt_type[j]), 1)].copy(),
+                )
+                for j in range(m.njnt)
+            )
+        return _JOINT_STATES[key]
+
     def bind(self, model: mujoco.MjModel, prefix: str, base_body: str) -> HandBinding:
         """Resolve the hand's names in a compiled scene whose hand was attached with ``prefix``.
 
@@ -277,11 +310,24 @@ class Robotiq2F85(Hand):
         # Centre of the two pad boxes (pad_box1/pad_box2 defaults of the model).
         return [[0.0, -0.0026, 0.01875]] * 2
 
+    # Opening between the pad faces (m) at ctrl 0, 15, ..., 240, each settled 2 s without gravity
+    # (``Hand.joint_state``); ctrl 255 shuts the pads. A test holds the table to the model.
+    _PRESHAPE_CTRL = np.arange(0.0, 241.0, 15.0)
+    _PRESHAPE_OPENING = 1e-3 * np.array(
+        [85.16, 80.78, 76.24, 71.57, 66.75, 61.82, 56.77, 51.62, 46.37, 41.04, 35.64, 30.17, 24.65, 19.10,
+         13.51, 7.91, 2.30]
+    )  # fmt: skip
+
     def open(self) -> np.ndarray:
         return np.array([0.0])
 
     def close(self) -> np.ndarray:
         return np.array([255.0])
+
+    def preshape(self, opening: float) -> np.ndarray:
+        # the whole ctrl unit at or below the table's value: at most 0.37 mm wider than asked
+        o = np.clip(float(opening), self._PRESHAPE_OPENING[-1], self._PRESHAPE_OPENING[0])
+        return np.array([np.floor(np.interp(o, self._PRESHAPE_OPENING[::-1], self._PRESHAPE_CTRL[::-1]))])
 
 
 class WonikAllegro(Hand):
@@ -329,6 +375,11 @@ class WonikAllegro(Hand):
     def close(self) -> np.ndarray:
         return self._targets(1.0)
 
+
+#: ``Hand.joint_state``'s cache: (hand name, ctrl) -> joint states.
+_JOINT_STATES: dict[tuple[str, tuple[float, ...]], tuple[tuple[str, np.ndarray], ...]] = {}
+#: The hands compiled alone, without gravity, for ``Hand.joint_state``: name -> (model, data).
+_ALONE: dict[str, tuple[mujoco.MjModel, mujoco.MjData]] = {}
 
 _HAND_CLASSES: dict[str, type[Hand]] = {"robotiq_2f85": Robotiq2F85, "wonik_allegro": WonikAllegro}
 HANDS: tuple[str, ...] = tuple(_HAND_CLASSES)

@@ -64,11 +64,13 @@ def render_trial(
     scene: Scene | None = None,
     camera: str = "front",
     size: tuple[int, int] = (480, 360),
+    opening: float | None = None,
 ) -> tuple[TrialResult, Path]:
     """Run a trial and write a PNG of its start, grasp and end frames side by side.
 
     Args:
-        obj, hand, pose_grasp_in_object, task, seed, scene: as for :func:`sim.executor.run_trial`.
+        obj, hand, pose_grasp_in_object, task, seed, scene, opening: as for
+            :func:`sim.executor.run_trial`.
         path: PNG file to write. camera, size: as for :func:`render_scene`.
 
     Returns:
@@ -81,7 +83,9 @@ def render_trial(
     def grab(name: str, sc: Scene) -> None:
         frames[name] = render_scene(sc, camera, size)
 
-    result = run_trial(obj, hand, pose_grasp_in_object, task, seed, scene=scene, on_phase=grab)
+    result = run_trial(
+        obj, hand, pose_grasp_in_object, task, seed, scene=scene, on_phase=grab, opening=opening
+    )
     blank = np.zeros((size[1], size[0], 3), np.uint8)
     strip = [frames.get(k, blank) for k in ("start", "grasp", "end")]
     gap = np.full((size[1], 4, 3), 255, np.uint8)

@@ -195,11 +195,13 @@ class Scene:
         self._friction0 = m.geom_friction.copy()
         self.reset()
 
-    def reset(self, pose_hand_base: np.ndarray | None = None) -> None:
-        """Restore the initial state: object at rest on the table, hand open at ``pose_hand_base``.
+    def reset(self, pose_hand_base: np.ndarray | None = None, ctrl: np.ndarray | None = None) -> None:
+        """Restore the initial state: object at rest on the table, hand at ``pose_hand_base``, open or
+        already at rest in the shape of ``ctrl``.
 
         Args:
             pose_hand_base: (7,) world pose of the hand base; default parked above the table.
+            ctrl: the hand's actuator targets (e.g. ``hand.preshape(opening)``); default ``hand.open()``.
         """
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
@@ -207,7 +209,13 @@ class Scene:
         d.qpos[self.object_qpos : self.object_qpos + 7] = self.pose_object_rest
         pose = pose_hand_base if pose_hand_base is not None else np.array([0, 0, _PARK_HEIGHT, 1, 0, 0, 0.0])
         self.set_hand_pose(pose, teleport=True)
-        self.binding.set_ctrl(d, self.hand.open())
+        if ctrl is None or np.array_equal(ctrl, self.hand.open()):
+            ctrl = self.hand.open()
+        else:
+            for name, qpos in self.hand.joint_state(ctrl):
+                adr = int(m.jnt_qposadr[m.joint(_HAND_PREFIX + name).id])
+                d.qpos[adr : adr + len(qpos)] = qpos
+        self.binding.set_ctrl(d, ctrl)
         mujoco.mj_forward(m, d)
 
     def set_hand_pose(self, pose: np.ndarray, *, teleport: bool = False) -> None:

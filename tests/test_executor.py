@@ -46,6 +46,26 @@ def test_cylinder_side_grasp_lifts_in_every_seed(cylinder_scene, seed):
     assert r.lifted and r.task_success
 
 
+def test_a_hand_preshaped_to_the_grasp_lifts_and_starts_in_that_shape(box_scene):
+    """The box is 50 mm across: the hand approaches with its pads 70 mm apart (ctrl ~45, not 0)."""
+    seen = {}
+
+    def pads(name, sc):
+        if name == "start":
+            seen["ctrl"] = sc.data.ctrl[sc.binding.actuator_ids].copy()
+            a, b = (sc.data.site_xpos[i] for i in sc.binding.site_ids)
+            seen["gap"] = float(np.linalg.norm(a - b))
+
+    r = run_trial(None, None, GRASP["box_top"].pose, "lift", 0, scene=box_scene, on_phase=pads, opening=0.07)
+    assert r.lifted and r.task_success and r.error is None
+    assert seen["ctrl"][0] == box_scene.hand.preshape(0.07)[0] > 30
+    wide = {}
+    run_trial(None, None, GRASP["box_top"].pose, "lift", 0, scene=box_scene, on_phase=lambda n, sc: (
+        wide.setdefault("gap", float(np.linalg.norm(np.subtract(*sc.data.site_xpos[sc.binding.site_ids]))))
+        if n == "start" else None))  # fmt: skip
+    assert wide["gap"] - seen["gap"] == pytest.approx(0.085 - 0.07, abs=1.5e-3)  # pad centres' distance
+
+
 def test_grasp_in_empty_air_fails_early(box_scene):
     ok = run_trial(None, None, GRASP["box_top"].pose, "lift", 0, scene=box_scene)
     r = run_trial(None, None, GRASP["empty_air"].pose, "lift", 0, scene=box_scene)
@@ -167,6 +187,9 @@ def test_bad_inputs_are_refused(box_scene):
     for seed in (-1, None, 1.5):
         with pytest.raises(InputError, match="seed"):
             run_trial(None, None, GRASP["box_top"].pose, "lift", seed, scene=box_scene)
+    for opening in (0.0, -0.01, float("nan"), True, "0.05"):
+        with pytest.raises(InputError, match="opening"):
+            run_trial(None, None, GRASP["box_top"].pose, "lift", 0, scene=box_scene, opening=opening)
 
 
 def test_grasp_pose_axes():

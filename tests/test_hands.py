@@ -8,6 +8,7 @@ import pytest
 
 from planner.errors import HandModelError
 from sim.hands import HANDS, Robotiq2F85, load_hand
+from sim.poses import quat_to_mat
 
 pytestmark = pytest.mark.menagerie
 
@@ -167,3 +168,51 @@ def test_spec_is_fresh_and_gravity_compensated():
     model, _ = _free_hand(hand, gravity=True)
     hand_bodies = [i for i in range(model.nbody) if model.body(i).name.startswith("hand/")]
     np.testing.assert_array_equal(model.body_gravcomp[hand_bodies], 1.0)
+
+
+@pytest.mark.parametrize("opening", [0.075, 0.045, 0.012])
+def test_2f85_preshape_opens_its_pads_as_far_as_asked(opening):
+    """``preshape`` maps an opening to ctrl through a measured table; ``joint_state`` is the shape the
+    fingers rest in. The pads' faces, measured on the model in that shape, are the opening apart (the
+    ctrl is rounded towards open: at most 0.37 mm wider)."""
+    from sim.hand_geometry import _geom_vertices
+
+    hand = load_hand("robotiq_2f85")
+    m = hand.spec().compile()
+    d = mujoco.MjData(m)
+    for name, qpos in hand.joint_state(hand.preshape(opening)):
+        adr = m.jnt_qposadr[m.joint(name).id]
+        d.qpos[adr : adr + len(qpos)] = qpos
+    mujoco.mj_forward(m, d)
+    closing = quat_to_mat(hand.pose_grasp_in_base[3:])[:, 0]
+    faces = []
+    for body in hand.pad_bodies:
+        x = np.vstack([
+            _geom_vertices(m, d, g) for g in range(m.ngeom)
+            if m.geom_bodyid[g] == m.body(body).id and (m.geom_contype[g] or m.geom_conaffinity[g])
+        ]) @ closing  # fmt: skip
+        faces.append(x)
+    left, right = sorted(faces, key=np.mean)
+    gap = float(right.min() - left.max())
+    assert opening - 2e-4 <= gap <= opening + 6e-4
+
+
+def test_a_scene_reset_in_a_preshape_holds_it_and_a_dexterous_hand_opens_fully():
+    import trimesh
+
+    from sim.scene import build_scene
+
+    scene = build_scene(trimesh.creation.box([0.04, 0.04, 0.04]), "robotiq_2f85")
+    scene.reset(None, scene.hand.preshape(0.03))
+    sites = scene.binding.site_ids
+    before = np.linalg.norm(np.subtract(*scene.data.site_xpos[sites]))
+    for _ in range(150):
+        mujoco.mj_step(scene.model, scene.data)
+    after = np.linalg.norm(np.subtract(*scene.data.site_xpos[sites]))
+    assert after == pytest.approx(before, abs=3e-4)
+    scene.reset()
+    assert np.linalg.norm(np.subtract(*scene.data.site_xpos[sites])) - before == pytest.approx(
+        0.055, abs=1.5e-3
+    )
+    allegro = load_hand("wonik_allegro")
+    np.testing.assert_array_equal(allegro.preshape(0.03), allegro.open())

@@ -246,3 +246,34 @@ def test_an_open_bowl_seen_by_one_camera_is_pinched_across_its_wall_below_the_ri
     # without camera origins (a full scan) no wall is assumed
     laser = planner.plan(cloud.points, "lift", DEFAULT_KB, SPEC, rng=0, support_z=cloud.support_z, top_k=1)
     assert all(g.surface != "rim" for g in laser.grasps)
+
+
+def test_the_hand_is_checked_in_its_preshape_and_the_grasps_carry_it(mug_plan):
+    """Points where the fully open pad would be stop a grasp only when the hand approaches fully open;
+    the planned grasps carry the opening the hand approaches with (their width + the margin)."""
+    from planner.grasping.candidates import Candidates, collision_free, pregrasp_opening
+
+    width = 0.03
+    cand = Candidates(
+        origin=np.zeros((1, 3)), rotation=np.eye(3)[None], pair=np.zeros(1, int), angle=np.zeros(1, int),
+        width=np.array([width]), slide=np.zeros(1), types=np.zeros((1, 3), bool),
+    )  # fmt: skip
+    shaped = planner.SynthesisOptions()
+    lo, hi = SPEC.finger_boxes_at(SPEC.max_opening)[0]  # the +x pad, fully open
+    grid = lo + (hi - lo) * np.stack(np.meshgrid(*[np.linspace(0.1, 0.9, 5)] * 3), -1).reshape(-1, 1, 3)
+    # the hand at every opening from the grasp's to the preshape's, swept back along the approach
+    boxes = SPEC.hand_boxes(np.linspace(width, width + shaped.pregrasp_margin, 21)).reshape(-1, 2, 3)
+    boxes[:, 0, 2] -= shaped.backoff
+    clear = ~((boxes[:, 0] <= grid) & (grid <= boxes[:, 1])).all(axis=2).any(axis=1)
+    points = grid[clear, 0]  # where the open pad is and the preshaped hand never is
+    assert len(points) > shaped.max_points_in_hand
+    assert not collision_free(cand, SPEC, points, planner.SynthesisOptions(pregrasp_margin=None))[0]
+    assert collision_free(cand, SPEC, points, shaped)[0]
+    np.testing.assert_allclose(
+        pregrasp_opening(SPEC, [0.03, 0.08], shaped), [0.03 + shaped.pregrasp_margin, SPEC.max_opening]
+    )
+    for g in mug_plan.grasps:
+        assert g.opening == pytest.approx(min(g.width + shaped.pregrasp_margin, SPEC.max_opening), abs=1e-12)
+        assert g.to_dict()["opening"] == pytest.approx(g.opening, abs=1e-6)
+    with pytest.raises(InputError, match="pregrasp_margin"):
+        planner.SynthesisOptions(pregrasp_margin=-0.01)

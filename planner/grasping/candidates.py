@@ -9,10 +9,11 @@ first: away from the table and the palm).
 
 A candidate is dropped when the hand would pass through the object or the table: the *whole*
 perceived object's points (every part, not only the grasped one) inside the hand's boxes at the grasp
-(fingers closed to the width plus a clearance), inside the open hand's boxes swept back along the
-approach by ``backoff`` (the executor's pre-grasp distance), or inside the pads' closing path short of
-the contacts (the pads would meet the object there first); or any of those boxes below the support
-plane. A few points are tolerated (outliers). Everything is vectorised over candidates.
+(fingers closed to the width plus a clearance), inside the hand's boxes in its pre-grasp shape (pads
+``pregrasp_margin`` wider than the grasp, as the executor opens them) swept back along the approach by
+``backoff`` (the executor's pre-grasp distance), or inside the pads' closing path short of the
+contacts (the pads would meet the object there first); or any of those boxes below the support plane.
+A few points are tolerated (outliers). Everything is vectorised over candidates.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ __all__ = [
     "grasp_types_of",
     "voxel_thin",
     "best_collision_free",
+    "pregrasp_opening",
 ]
 
 _UP = np.array([0.0, 0.0, 1.0])
@@ -62,6 +64,15 @@ class SynthesisOptions:
             cloud, the default support, lies 2-3 mm below the true table: its noise.)
         backoff: how far back along the approach the open hand's path is checked (the executor's
             pre-grasp distance).
+        pregrasp_margin: the hand approaches with its pads this much farther apart than the grasp's
+            width (capped at its widest), and closes from there: ``Grasp.opening``, what the executor
+            opens the hand to; None: it approaches fully open. The open hand's path and the pads'
+            closing path are checked at that opening. Fully open, the finger that goes into a ring's
+            hole reached the ring's far side, and near anything beside the part the hand found no
+            room. Too small a margin and the pads land on an object wider than its fit. Chosen on
+            ``bench_grasp`` over the real meshes, lift, one depth view (run seeds 0 / 1): fully
+            open 0.800 / 0.752, margins of 10, 20, 30 and 40 mm 0.686 / -, 0.809 / 0.762,
+            0.829 / 0.809 and 0.819 / 0.800; laser 0.914 fully open, 0.943 at 20 mm, 0.952 at 30.
         max_points_in_hand: points tolerated inside the hand's boxes (sensor outliers).
         top_deg: an approach within this angle of straight down is a top grasp.
         side_deg: an approach within this angle of horizontal is a side grasp.
@@ -88,6 +99,7 @@ class SynthesisOptions:
     clearance: float = 0.003
     table_clearance: float = 0.0
     backoff: float = 0.06
+    pregrasp_margin: float | None = 0.03
     max_points_in_hand: int = 2
     top_deg: float = 45.0
     side_deg: float = 45.0
@@ -107,6 +119,13 @@ class SynthesisOptions:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise InputError(f"SynthesisOptions.{name} must be a finite length >= 0 m; got {v}")
+        m = self.pregrasp_margin
+        if m is not None and (
+            isinstance(m, bool) or not isinstance(m, int | float) or not (np.isfinite(m) and m >= 0)
+        ):
+            raise InputError(
+                f"SynthesisOptions.pregrasp_margin must be a finite length >= 0 m or None; got {m!r}"
+            )
         if not self.pad_slides or any(abs(s) >= 0.5 for s in self.pad_slides):
             raise InputError("SynthesisOptions.pad_slides must be fractions of the pad height in (-0.5, 0.5)")
 
@@ -237,15 +256,24 @@ def approach_candidates(
     return cand.select(above)
 
 
+def pregrasp_opening(spec: GripperSpec, width, opts: SynthesisOptions) -> np.ndarray:
+    """The opening between the pads the hand approaches a grasp of ``width`` with, m (same shape)."""
+    width = np.asarray(width, dtype=np.float64)
+    if opts.pregrasp_margin is None:
+        return np.full(width.shape, spec.max_opening)
+    return np.minimum(width + opts.pregrasp_margin, spec.max_opening)
+
+
 def _hand_box_sets(spec: GripperSpec, width: np.ndarray, opts: SynthesisOptions) -> np.ndarray:
-    """(G, M, 2, 3) the boxes checked for each candidate, grasp frame: the fingers at the grasp, the open
-    hand (palm included) swept back along the approach, and each pad's closing path short of its
-    contact."""
+    """(G, M, 2, 3) the boxes checked for each candidate, grasp frame: the fingers at the grasp, the
+    hand in its pre-grasp shape (palm included) swept back along the approach, and each pad's closing
+    path from there to just short of its contact."""
     n_palm = len(spec.palm_boxes)
     grasp = spec.hand_boxes(width + 2.0 * opts.clearance)[:, :-n_palm]  # the palm is in the sweep
-    sweep = spec.hand_boxes(np.full(len(width), spec.max_opening)).copy()
+    opening = pregrasp_opening(spec, width, opts)
+    sweep = spec.hand_boxes(opening).copy()
     sweep[..., 0, 2] -= opts.backoff
-    pad_open = spec.finger_boxes_at(np.full(len(width), spec.max_opening))[:, 0]
+    pad_open = spec.finger_boxes_at(opening)[:, 0]
     pad_shut = spec.finger_boxes_at(width)[:, 0]
     path = np.stack(
         [np.minimum(pad_open[:, 0], pad_shut[:, 0]), np.maximum(pad_open[:, 1], pad_shut[:, 1])], axis=1

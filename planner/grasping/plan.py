@@ -18,7 +18,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from planner.errors import InputError
-from planner.grasping.candidates import SynthesisOptions, approach_candidates, best_collision_free, voxel_thin
+from planner.grasping.candidates import (
+    SynthesisOptions,
+    approach_candidates,
+    best_collision_free,
+    pregrasp_opening,
+    voxel_thin,
+)
 from planner.grasping.contacts import antipodal_pairs, cloud_pairs, inside_solid, rim_pairs
 from planner.grasping.gripper import GripperSpec
 from planner.grasping.ranking import (
@@ -65,6 +71,9 @@ class Grasp:
         surface: where the contacts were found: ``superquadric`` (the part's fit), ``points`` (the
             part's points, where its fit gave no grasp) or ``rim`` (across a wall below the object's
             top, its unseen side assumed ``SynthesisOptions.rim_wall`` behind the seen one).
+        opening: the pre-grasp opening between the pads, m: the hand approaches in that shape and
+            closes from it (``SynthesisOptions.pregrasp_margin``; the executor's ``opening``); None:
+            fully open.
     """
 
     pose: np.ndarray
@@ -78,6 +87,7 @@ class Grasp:
     type_probability: float
     part: int
     surface: str = "superquadric"
+    opening: float | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -92,6 +102,7 @@ class Grasp:
             "type_probability": round(float(self.type_probability), 6),
             "part": int(self.part),
             "surface": self.surface,
+            "opening": None if self.opening is None else round(float(self.opening), 6),
         }
 
 
@@ -391,6 +402,7 @@ def _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, supp
     score = weight[sel] * robust * hold_pair[kept.pair]
     best = np.argsort(-score, kind="stable")[:top_k]
     poses = pose_from_frame(kept.origin[best], kept.rotation[best])
+    opening = pregrasp_opening(spec, kept.width, options)
     grasps = [
         Grasp(
             pose=poses[j],
@@ -404,6 +416,7 @@ def _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, supp
             type_probability=float(weight[sel][i]),
             part=part_index,
             surface=surface,
+            opening=None if options.pregrasp_margin is None else float(opening[i]),
         )
         for j, i in enumerate(best)
     ]
