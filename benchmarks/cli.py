@@ -534,9 +534,10 @@ def _plan_text(doc: dict, args, hand_name: str) -> str:
             lines.append(f"  contacts read off the part's points ({a['note']})")
     trials = doc.get("validation") or []
     for i, g in enumerate(doc["grasps"]):
+        opening = f" (open {1e3 * g['opening']:.1f})" if g.get("opening") else ""
         line = (
             f"  #{i + 1} {g['grasp_type']:<6} score {g['score']:.4f}  eps {g['epsilon']:.4f}  "
-            f"width {1e3 * g['width']:.1f} mm  pose {_pose_text(g['pose'])}"
+            f"width {1e3 * g['width']:.1f} mm{opening}  pose {_pose_text(g['pose'])}"
         )
         if i < len(trials):
             t = trials[i]
@@ -549,9 +550,11 @@ def _plan_text(doc: dict, args, hand_name: str) -> str:
         if args.mesh is not None
         else (f"--object {args.object}" if args.object is not None else "--mesh YOUR_MESH")
     )
+    best = doc["grasps"][0]
     lines.append(
-        f'next: geongrasp trial {source} --hand {hand_name} --grasp "{_pose_text(doc["grasps"][0]["pose"])}" '
-        f"--task {doc['task']} --png trial.png"
+        f'next: geongrasp trial {source} --hand {hand_name} --grasp "{_pose_text(best["pose"])}" '
+        + (f"--opening {best['opening']:.4f} " if best.get("opening") else "")
+        + f"--task {doc['task']} --png trial.png"
     )
     return "\n".join(lines)
 
