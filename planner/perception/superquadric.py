@@ -41,6 +41,12 @@ def _spow(x: np.ndarray, e: float) -> np.ndarray:
     return np.sign(x) * np.abs(x) ** e
 
 
+_EYE = np.eye(3)
+#: ``np.allclose(R.T @ R, I, atol=1e-6)``'s bound, elementwise (atol + rtol |I|), stated once: a
+#: superquadric is made a few hundred times in a perception, and ``allclose`` was 3/4 of its cost.
+_ORTHO_TOL = 1e-6 + 1e-5 * _EYE
+
+
 def _as_vec(value, n: int, name: str) -> np.ndarray:
     arr = np.array(value, dtype=np.float64).reshape(-1)
     if arr.shape != (n,) or not np.isfinite(arr).all():
@@ -87,7 +93,7 @@ class Superquadric:
         if (
             rotation.shape != (3, 3)
             or not np.isfinite(rotation).all()
-            or not np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-6)
+            or not (np.abs(rotation.T @ rotation - _EYE) <= _ORTHO_TOL).all()
             or np.linalg.det(rotation) < 0
         ):
             raise InputError("Superquadric.rotation must be a (3, 3) proper rotation matrix")
