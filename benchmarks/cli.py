@@ -383,11 +383,12 @@ def _rest_note(source) -> str | None:
 
 
 def cmd_trial(args) -> tuple[dict, str]:
-    from sim.executor import run_trial
+    from sim.executor import run_trial, validate_opening
     from sim.hands import load_hand
     from sim.scene import build_scene
 
     pose = parse_pose(args.grasp)
+    validate_opening(args.opening)
     if args.task not in TASKS:
         raise InputError(f"unknown task {args.task!r}; accepted: {', '.join(TASKS)}")
     if args.png is not None:
@@ -553,7 +554,7 @@ def _plan_text(doc: dict, args, hand_name: str) -> str:
     best = doc["grasps"][0]
     lines.append(
         f'next: geongrasp trial {source} --hand {hand_name} --grasp "{_pose_text(best["pose"])}" '
-        + (f"--opening {best['opening']:.4f} " if best.get("opening") else "")
+        + (f"--opening {best['opening']:.6f} " if best.get("opening") else "")
         + f"--task {doc['task']} --png trial.png"
     )
     return "\n".join(lines)

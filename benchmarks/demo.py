@@ -103,6 +103,7 @@ def run_demo(
                 "disturbance_passed": (r.get("disturbance") or {}).get("passed"),
                 "reason": r["reason"],
                 "pose": r["pose"],
+                "opening": r.get("opening"),
                 "plan_ms": r["plan_ms"],
                 "sim_ms": r["sim_ms"],
             }
@@ -167,6 +168,8 @@ def _pictures(rows, tests, ctx, out_dir: Path, count: int, render_trial) -> list
         obj = by_name[r["object"]]
         exec_seed = int(key_seed(ctx.run_seed, "exec", obj.name, r["task"], ctx.hand.name, 0).integers(2**31))
         path = out_dir / f"grasp_{obj.name}_{r['task']}.png"
-        render_trial(obj.source, ctx.hand, np.array(r["pose"]), r["task"], path, exec_seed)
+        render_trial(
+            obj.source, ctx.hand, np.array(r["pose"]), r["task"], path, exec_seed, opening=r.get("opening")
+        )
         out.append(path)
     return out

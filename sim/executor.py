@@ -76,6 +76,7 @@ __all__ = [
     "grasp_pose",
     "grasp_to_base_pose",
     "validate_pose",
+    "validate_opening",
 ]
 
 # TASKS (re-exported): the tasks' one definition, planner.learning.demonstrations'.
@@ -659,6 +660,24 @@ def _task_place(tr: _Trial, z0: float) -> bool:
     return ok
 
 
+def validate_opening(opening) -> float | None:
+    """A pre-grasp opening (m) as a float, or None (fully open).
+
+    Raises:
+        InputError: not a positive, finite number.
+    """
+    if opening is None:
+        return None
+    if (
+        isinstance(opening, bool) or not isinstance(opening, int | float | np.number) or not opening > 0
+        or not np.isfinite(opening)
+    ):  # fmt: skip
+        raise InputError(
+            f"opening must be a positive distance in metres, or omitted for fully open; got {opening!r}"
+        )
+    return float(opening)
+
+
 def _penetration_mm(scene: Scene, pose_base: np.ndarray, ctrl: np.ndarray) -> float:
     """Deepest hand-object penetration with the hand, in its pre-grasp shape ``ctrl``, teleported to
     ``pose_base``, mm."""
@@ -699,8 +718,8 @@ def run_trial(
         settings: motion and threshold settings (default :class:`TrialSettings`).
         on_phase: optional callback ``f(name, scene)`` called at "start", "grasp" (hand closed) and "end".
         opening: the pre-grasp opening between the pads, m (``planner.Grasp.opening``): the hand
-            approaches in that shape (``Hand.preshape``); None: fully open. A hand without a measured
-            opening map approaches fully open.
+            approaches in that shape (``Hand.preshape``, within the hand's range: wider is fully
+            open); None: fully open. A hand without a measured opening map approaches fully open.
 
     Returns:
         A :class:`TrialResult`; an unstable simulation is reported in ``error``, not raised.
@@ -715,13 +734,7 @@ def run_trial(
     pose = validate_pose(pose_grasp_in_object)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"seed must be an integer >= 0 (same seed, same trial); got {seed!r}")
-    if opening is not None and (
-        isinstance(opening, bool) or not isinstance(opening, int | float | np.number) or not opening > 0
-        or not np.isfinite(opening)
-    ):  # fmt: skip
-        raise InputError(
-            f"opening must be a positive distance in metres or None (fully open); got {opening!r}"
-        )
+    opening = validate_opening(opening)
     s = settings or TrialSettings()
     if scene is None:
         scene = build_scene(obj, hand)
@@ -729,7 +742,7 @@ def run_trial(
     pose = _perturb(pose, rng, s)
     friction = 1.0 + s.friction_jitter * (2.0 * rng.random() - 1.0)
     t0 = time.perf_counter()
-    shape = scene.hand.open() if opening is None else scene.hand.preshape(float(opening))
+    shape = scene.hand.open() if opening is None else scene.hand.preshape(opening)
     pose_base = grasp_to_base_pose(scene, pose)
     penetration = _penetration_mm(scene, pose_base, shape)
     approach_world = quat_to_mat(pose_base[3:]) @ scene.hand.approach_axis

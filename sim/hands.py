@@ -181,7 +181,9 @@ class Hand(ABC):
 
     def preshape(self, opening: float) -> np.ndarray:
         """(nu,) actuator targets that open the pads ``opening`` m apart, the hand's pre-grasp shape for
-        a grasp of a known width; a hand without a measured opening map opens fully."""
+        a grasp of a known width; a hand without a measured opening map opens fully. (A two-pad hand
+        added with a ``GripperSpec`` needs its map: the planner checks its hand at the grasp's
+        ``opening``, or plan it with ``SynthesisOptions(pregrasp_margin=None)``.)"""
         return self.open()
 
     def joint_state(self, ctrl: np.ndarray) -> tuple[tuple[str, np.ndarray], ...]:
@@ -325,7 +327,8 @@ class Robotiq2F85(Hand):
         return np.array([255.0])
 
     def preshape(self, opening: float) -> np.ndarray:
-        # the whole ctrl unit at or below the table's value: at most 0.37 mm wider than asked
+        # the whole ctrl unit at or below the table's value: at most 0.37 mm wider than asked and
+        # than the hand synthesis swept: each pad at most 0.19 mm a side farther out
         o = np.clip(float(opening), self._PRESHAPE_OPENING[-1], self._PRESHAPE_OPENING[0])
         return np.array([np.floor(np.interp(o, self._PRESHAPE_OPENING[::-1], self._PRESHAPE_CTRL[::-1]))])
 

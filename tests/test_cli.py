@@ -90,6 +90,8 @@ def test_trial_command_judges_a_top_grasp_and_an_empty_one(capsys):
         (["--grasp", "0 0 0 1 0 0 x"], "7 numbers"),
         (["--grasp", "0 0 0 0 0 0 0"], "unit length"),
         (["--grasp", "0 0 0 1 0 0 0", "--hand", "no_such_hand"], "no_such_hand"),
+        (["--grasp", "0 0 0 1 0 0 0", "--opening", "-0.01"], "opening"),
+        (["--grasp", "0 0 0 1 0 0 0", "--opening", "nan"], "opening"),
     ],
 )
 def test_trial_bad_input(capsys, argv, needle):

@@ -240,8 +240,9 @@ def test_an_open_bowl_seen_by_one_camera_is_pinched_across_its_wall_below_the_ri
     assert np.abs(surface.signed_distance(g.contacts)).max() <= 0.005
     assert abs(surface.signed_distance(g.contacts.mean(axis=0)[None])[0]) <= 0.002
     trial = run_trial(
-        None, None, g.pose, "lift", 0, scene=build_scene(bowl.source, load_hand("robotiq_2f85"))
-    )
+        None, None, g.pose, "lift", 0, scene=build_scene(bowl.source, load_hand("robotiq_2f85")),
+        opening=g.opening,
+    )  # fmt: skip
     assert trial.lifted and trial.task_success, trial.to_dict()
     # without camera origins (a full scan) no wall is assumed
     laser = planner.plan(cloud.points, "lift", DEFAULT_KB, SPEC, rng=0, support_z=cloud.support_z, top_k=1)

@@ -1,6 +1,7 @@
 """The benchmark runner's judge of where a grasp's jaws meet the object."""
 
 import numpy as np
+import pytest
 import trimesh
 
 from benchmarks.runner import jaw_mesh_contacts
@@ -59,3 +60,27 @@ def test_the_raster_first_hits_are_trimeshs_ray_casts():
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
             met += len(ray)
     assert met > 500  # the rays met the mug, from every side tried
+
+
+@pytest.mark.menagerie
+def test_a_trial_row_executes_and_records_the_planned_opening(monkeypatch):
+    """The benchmark's trial starts in the shape the planner checked, and the row says which."""
+    import sim.executor
+    from benchmarks.bench_grasp import context
+    from benchmarks.object_sets import resolve_set
+    from benchmarks.runner import run_trial_row
+
+    seen = {}
+    real = sim.executor.run_trial
+
+    def spy(*args, **kwargs):
+        seen["opening"] = kwargs.get("opening")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sim.executor, "run_trial", spy)
+    ctx = context("robotiq_2f85", 0)
+    sponge = next(o for o in resolve_set("daily", [2]) if o.name == "sponge_v2")
+    row = run_trial_row(sponge, "lift", "geongrasp", 0, ctx)
+    assert row["pose"] is not None and row["opening"] is not None
+    assert seen["opening"] == row["opening"]
+    assert 0.03 < row["opening"] <= SPEC.max_opening  # a grasp's width + 30 mm, at most fully open

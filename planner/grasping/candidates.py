@@ -121,7 +121,9 @@ class SynthesisOptions:
                 raise InputError(f"SynthesisOptions.{name} must be a finite length >= 0 m; got {v}")
         m = self.pregrasp_margin
         if m is not None and (
-            isinstance(m, bool) or not isinstance(m, int | float) or not (np.isfinite(m) and m >= 0)
+            isinstance(m, bool)
+            or not isinstance(m, int | float | np.integer | np.floating)
+            or not (np.isfinite(m) and m >= 0)
         ):
             raise InputError(
                 f"SynthesisOptions.pregrasp_margin must be a finite length >= 0 m or None; got {m!r}"
