@@ -312,7 +312,7 @@ class Robotiq2F85(Hand):
         # Centre of the two pad boxes (pad_box1/pad_box2 defaults of the model).
         return [[0.0, -0.0026, 0.01875]] * 2
 
-    # Opening between the pad faces (m) at ctrl 0, 15, ..., 240, each settled 2 s without gravity
+    # Opening between the pad faces (m) at ctrl 0, 15, ..., 240, each settled without gravity until still
     # (``Hand.joint_state``); ctrl 255 shuts the pads. A test holds the table to the model.
     _PRESHAPE_CTRL = np.arange(0.0, 241.0, 15.0)
     _PRESHAPE_OPENING = 1e-3 * np.array(
