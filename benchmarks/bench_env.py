@@ -2,7 +2,7 @@
 MAP and learned policies' task-correct rates on unseen objects with a learning curve.
 
     MUJOCO_GL=egl python -m benchmarks.bench_env [--train 160] [--eval-every 40] [--seed 0]
-        [--out bench_env] [--json]
+        [--out out/bench_env] [--json]
 
 Speed: a random policy for ``--speed-episodes`` episodes in one env (one core) and as many in a
 Gymnasium ``AsyncVectorEnv`` of 2 envs, in :data:`ROUNDS` alternating blocks after :data:`WARMUP`
@@ -129,7 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-every", type=int, default=40)
     ap.add_argument("--speed-episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("bench_env"))
+    ap.add_argument(
+        "--out", type=Path, default=Path("out/bench_env"), help="results folder (made if missing)"
+    )
     ap.add_argument("--no-speed", action="store_true")
     ap.add_argument("--speed-only", action="store_true", help="only the episodes/s figures")
     ap.add_argument("--json", action="store_true")
