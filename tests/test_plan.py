@@ -278,3 +278,9 @@ def test_the_hand_is_checked_in_its_preshape_and_the_grasps_carry_it(mug_plan):
         assert g.to_dict()["opening"] == pytest.approx(g.opening, abs=1e-6)
     with pytest.raises(InputError, match="pregrasp_margin"):
         planner.SynthesisOptions(pregrasp_margin=-0.01)
+
+
+def test_without_a_margin_the_grasps_approach_fully_open(mug_points):
+    opts = planner.SynthesisOptions(pregrasp_margin=None)
+    p = planner.plan(mug_points, "pour", DEFAULT_KB, SPEC, rng=0, options=opts, top_k=2)
+    assert p.grasps and all(g.opening == SPEC.max_opening for g in p.grasps)

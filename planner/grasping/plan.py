@@ -72,8 +72,8 @@ class Grasp:
             part's points, where its fit gave no grasp) or ``rim`` (across a wall below the object's
             top, its unseen side assumed ``SynthesisOptions.rim_wall`` behind the seen one).
         opening: the pre-grasp opening between the pads, m: the hand approaches in that shape and
-            closes from it (``SynthesisOptions.pregrasp_margin``; the executor's ``opening``); None:
-            fully open.
+            closes from it (``SynthesisOptions.pregrasp_margin``; the executor's ``opening``); the
+            hand's widest where the margin is None.
     """
 
     pose: np.ndarray
@@ -416,7 +416,7 @@ def _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, supp
             type_probability=float(weight[sel][i]),
             part=part_index,
             surface=surface,
-            opening=None if options.pregrasp_margin is None else float(opening[i]),
+            opening=float(opening[i]),
         )
         for j, i in enumerate(best)
     ]

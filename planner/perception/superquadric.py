@@ -43,7 +43,7 @@ def _spow(x: np.ndarray, e: float) -> np.ndarray:
 
 _EYE = np.eye(3)
 #: ``np.allclose(R.T @ R, I, atol=1e-6)``'s bound, elementwise (atol + rtol |I|), stated once: a
-#: superquadric is made a few hundred times in a perception, and ``allclose`` was 3/4 of its cost.
+#: superquadric is made about 15 times a one-view perception, and ``allclose`` was 3/4 of its cost.
 _ORTHO_TOL = 1e-6 + 1e-5 * _EYE
 
 
