@@ -63,7 +63,8 @@ class PlanningCase:
 class PlannedGrasp:
     """A ranked grasp: pose (7,) in the mesh frame, its epsilon (NaN when not computed), score, grasp
     type and the perceived part it is on (None for planners without parts), and the planned contacts
-    (2, 3) where the planner has them, and the pre-grasp opening (m; None: fully open)."""
+    (2, 3) where the planner has them, the pre-grasp opening (m; None: fully open) and where the
+    contacts were found (``planner.Grasp.surface``; None for the baselines)."""
 
     pose: np.ndarray
     epsilon: float
@@ -72,6 +73,7 @@ class PlannedGrasp:
     part: int | None = None
     contacts: np.ndarray | None = None
     opening: float | None = None
+    surface: str | None = None
 
 
 @dataclass(frozen=True)
@@ -103,7 +105,7 @@ def _geongrasp(case: PlanningCase, rng: np.random.Generator, top_k: int) -> Plan
     )
     ms = 1e3 * (time.perf_counter() - t0)
     grasps = tuple(
-        PlannedGrasp(g.pose, g.epsilon, g.score, g.grasp_type, g.part, g.contacts, g.opening)
+        PlannedGrasp(g.pose, g.epsilon, g.score, g.grasp_type, g.part, g.contacts, g.opening, g.surface)
         for g in result.grasps
     )
     details = {

@@ -532,7 +532,7 @@ def _plan_text(doc: dict, args, hand_name: str) -> str:
     )
     for a in doc.get("attempts", []):
         if a.get("note") and a["part"] == part:
-            lines.append(f"  contacts read off the part's points ({a['note']})")
+            lines.append(f"  contacts not on the part's superquadric: {a['note']}")
     trials = doc.get("validation") or []
     for i, g in enumerate(doc["grasps"]):
         opening = f" (open {1e3 * g['opening']:.1f})" if g.get("opening") else ""

@@ -212,7 +212,8 @@ def run_trial_row(
             "seed": int(seed), "exec_seed": exec_seed, "pose": [float(v) for v in g.pose],
             "opening": None if g.opening is None else float(g.opening),
             "epsilon": None if not np.isfinite(g.epsilon) else float(g.epsilon), "score": float(g.score),
-            "grasp_type": g.grasp_type, "on_task_part": on_part, "contact_parts": contact_parts,
+            "grasp_type": g.grasp_type, "surface": g.surface, "on_task_part": on_part,
+            "contact_parts": contact_parts,
             "task_correct": bool(trial.task_success and on_part) if on_part is not None else None,
             "sim_ms": sim_ms, "no_grasp": False,
         }

@@ -296,3 +296,84 @@ def test_rim_pairs_straddle_an_open_cups_wall_and_never_a_solids():
         solid.apply_translation([0.0, 0.0, -solid.bounds[0, 2]])
         for seed in (0, 1, 2):
             assert len(pairs(solid, seed)) == 0
+
+
+# --- pinches across a ring's tube -----------------------------------------------------------------
+
+#: The test ring: a torus of other radii than the real meshes' (centre circle 35 mm, tube 14 mm),
+#: resting on the table.
+RING_MAJOR, RING_MINOR = 0.035, 0.014
+
+
+def _ring_mesh():
+    import trimesh
+
+    mesh = trimesh.creation.torus(RING_MAJOR, RING_MINOR, major_sections=96, minor_sections=48)
+    mesh.apply_translation([0.0, 0.0, RING_MINOR])
+    return mesh
+
+
+@pytest.mark.parametrize("sensor", ["laser", "inhand", "depth"])
+def test_ring_frame_recovers_a_torus_from_a_full_scan_and_from_one_view(sensor):
+    """A torus the sensors have not met: its ring from a laser scan, an in-hand exploration and one
+    depth view (which shows its top and sides only): the centre circle and the tube to 1.5 mm, the
+    axis within 3 deg of the table's normal, the centre at the tube's middle."""
+    from benchmarks.cli import sense_cloud
+    from planner.grasping.contacts import ring_frame
+
+    mesh = _ring_mesh()
+    for seed in (0, 1):
+        ring = ring_frame(sense_cloud(mesh, sensor, 5000, seed).points)
+        assert ring is not None, (sensor, seed)
+        assert ring.radius == pytest.approx(RING_MAJOR, abs=0.0015)
+        assert ring.tube == pytest.approx(RING_MINOR, abs=0.0015)
+        assert abs(ring.axis[2]) >= np.cos(np.deg2rad(3.0))
+        np.testing.assert_allclose(ring.centre, [0.0, 0.0, RING_MINOR], atol=0.0015)
+        frame = np.vstack([ring.basis, ring.axis])
+        np.testing.assert_allclose(frame @ frame.T, np.eye(3), atol=1e-9)
+
+
+def test_ring_frame_finds_no_ring_in_solids_containers_or_an_arc():
+    """No ring in the built-in containers (open cup, mug, bowl-like pan, jug), in solid boxes,
+    cylinders and a sphere, or in half a torus (an arc does not close around its hole), from a laser
+    scan or one depth view."""
+    import trimesh
+
+    from benchmarks.cli import sense_cloud
+    from planner.grasping.contacts import ring_frame
+    from sim.objects import make_object
+
+    ring = _ring_mesh()
+    half = ring.submesh([np.flatnonzero(ring.triangles_center[:, 0] > 0.0)], append=True)  # open at the cut
+    solids = [trimesh.creation.box((0.06, 0.04, 0.03)), trimesh.creation.cylinder(0.03, 0.02),
+              trimesh.creation.cylinder(0.04, 0.1), trimesh.creation.icosphere(3, 0.03), half]  # fmt: skip
+    for solid in solids:
+        solid.apply_translation([0.0, 0.0, -solid.bounds[0, 2]])
+    objects = [make_object(name, 0) for name in ("cup", "mug", "pan", "jug")] + solids
+    for obj in objects:
+        for sensor in ("laser", "depth"):
+            for seed in (0, 1):
+                assert ring_frame(sense_cloud(obj, sensor, 5000, seed).points) is None, (obj, sensor, seed)
+
+
+def test_ring_pairs_cross_the_tube_with_one_jaw_in_the_hole():
+    """Pairs at the part's azimuths: the inner contact on the hole's wall, the outer on the outside,
+    both on the true torus to 1.5 mm at the tube's widest, normals along the closing line (into the
+    hole at p, away from the axis at q); none when the tube is wider than the opening."""
+    from benchmarks.cli import sense_cloud
+    from planner.grasping.contacts import ring_pairs
+
+    pts = sense_cloud(_ring_mesh(), "depth", 5000, 0).points
+    part = pts[pts[:, 0] > 0.02]  # a piece of the ring: its azimuths only
+    pairs = ring_pairs(part, pts, 100, np.random.default_rng(0), max_width=MAX_WIDTH)
+    assert len(pairs) >= 50
+    rho_p, rho_q = np.hypot(pairs.p[:, 0], pairs.p[:, 1]), np.hypot(pairs.q[:, 0], pairs.q[:, 1])
+    np.testing.assert_allclose(rho_p, RING_MAJOR - RING_MINOR, atol=0.0015)
+    np.testing.assert_allclose(rho_q, RING_MAJOR + RING_MINOR, atol=0.0015)
+    np.testing.assert_allclose(pairs.p[:, 2], RING_MINOR, atol=0.0015)
+    np.testing.assert_allclose(pairs.width, 2 * RING_MINOR, atol=0.003)
+    assert np.all(pairs.p[:, 0] > 0.0)  # on the part's side of the ring
+    np.testing.assert_allclose(pairs.normal_q, -pairs.normal_p, atol=1e-12)
+    np.testing.assert_allclose(pairs.normal_q, pairs.axis, atol=1e-9)  # p -> q points away from the axis
+    assert pairs.cone_angles().max() <= 1e-6
+    assert len(ring_pairs(part, pts, 100, np.random.default_rng(0), max_width=0.02)) == 0

@@ -161,23 +161,26 @@ def test_cli_plan_json_has_the_grasps_in_the_mesh_frame(capsys):
         assert (c > lo - 0.01).all() and (c < hi + 0.01).all()  # on the object, in its own frame
 
 
-def test_a_ring_lying_flat_is_pinched_across_its_tube_from_its_points():
+def test_a_ring_lying_flat_is_pinched_across_its_tube():
     # no superquadric has a hole: the ring's fit is a disc whose only pairs fit across its height
-    # (through the table); the contacts found on the points pinch the 24 mm tube from above
+    # (through the table); the ring the points form is found, and its pinches across the 24 mm tube
+    # from above come first (with rings off, the contacts found on the points do the same)
+    from planner.grasping.candidates import SynthesisOptions
     from tests.test_contacts import _torus_points
 
     major, minor = 0.05, 0.012
     pts = _torus_points(np.random.default_rng(0), 4000, major, minor)
-    p = planner.plan(pts, "lift", DEFAULT_KB, SPEC, rng=0)
-    assert p.grasps, p.reason
-    for g in p.grasps:
-        assert g.surface in ("superquadric", "points")
-        r = np.linalg.norm(g.contacts[:, :2], axis=1)
-        np.testing.assert_allclose(np.hypot(r - major, g.contacts[:, 2] - minor), minor, atol=0.002)
-        assert g.width == pytest.approx(2 * minor, abs=0.003)
-    notes = [a.note for a in p.attempts if a.note]
-    assert any(g.surface == "points" for g in p.grasps) == bool(notes)
-    assert p.to_dict()["grasps"][0]["surface"] == p.grasps[0].surface
+    for rings, surfaces in ((True, ("ring",)), (False, ("superquadric", "points"))):
+        p = planner.plan(pts, "lift", DEFAULT_KB, SPEC, rng=0, options=SynthesisOptions(rings=rings))
+        assert p.grasps, p.reason
+        for g in p.grasps:
+            assert g.surface in surfaces
+            r = np.linalg.norm(g.contacts[:, :2], axis=1)
+            np.testing.assert_allclose(np.hypot(r - major, g.contacts[:, 2] - minor), minor, atol=0.002)
+            assert g.width == pytest.approx(2 * minor, abs=0.003)
+        notes = [a.note for a in p.attempts if a.note]
+        assert any(g.surface != "superquadric" for g in p.grasps) == bool(notes)
+        assert p.to_dict()["grasps"][0]["surface"] == p.grasps[0].surface
 
 
 def test_a_one_type_request_gets_that_type_or_says_none_fits(mug_plan):
@@ -284,3 +287,33 @@ def test_without_a_margin_the_grasps_approach_fully_open(mug_points):
     opts = planner.SynthesisOptions(pregrasp_margin=None)
     p = planner.plan(mug_points, "pour", DEFAULT_KB, SPEC, rng=0, options=opts, top_k=2)
     assert p.grasps and all(g.opening == SPEC.max_opening for g in p.grasps)
+
+
+def test_one_view_of_a_ring_is_pinched_across_its_tube_with_a_jaw_in_the_hole():
+    """A torus the planner has not met (centre circle 35 mm, tube 14 mm), seen by one camera: its
+    superquadrics are a disc over the hole and pieces of the tube. The plan pinches across the tube
+    from above, the contacts on the true torus (to 2 mm), the closing line radial and level; with
+    ``SynthesisOptions(rings=False)`` no grasp is a ring's."""
+    from benchmarks.cli import sense_cloud
+    from tests.test_contacts import RING_MAJOR, RING_MINOR, _ring_mesh
+
+    for seed in (0, 1):
+        cloud = sense_cloud(_ring_mesh(), "depth", 5000, seed)
+        p = planner.plan(cloud.points, "lift", DEFAULT_KB, SPEC, rng=seed, origins=cloud.origins,
+                         support_z=cloud.support_z, top_k=3)  # fmt: skip
+        assert p.grasps, p.reason
+        g = p.grasps[0]
+        assert g.surface == "ring" and g.grasp_type == "top"
+        (attempt,) = [a for a in p.attempts if a.part == g.part and a.reason is None]
+        assert "ring" in attempt.note
+        rho = np.hypot(g.contacts[:, 0], g.contacts[:, 1])
+        dist = np.hypot(rho - RING_MAJOR, g.contacts[:, 2] - RING_MINOR) - RING_MINOR
+        assert np.abs(dist).max() <= 0.002
+        assert rho.min() < RING_MAJOR < rho.max()  # one contact on the hole's wall, one outside
+        axis = (g.contacts[1] - g.contacts[0]) / np.linalg.norm(g.contacts[1] - g.contacts[0])
+        radial = g.contacts.mean(axis=0) * [1.0, 1.0, 0.0]
+        assert abs(axis @ radial) / np.linalg.norm(radial) >= np.cos(np.deg2rad(10.0))
+        off = planner.plan(cloud.points, "lift", DEFAULT_KB, SPEC, rng=seed, origins=cloud.origins,
+                           support_z=cloud.support_z, top_k=3,
+                           options=planner.SynthesisOptions(rings=False))  # fmt: skip
+        assert all(g.surface != "ring" for g in off.grasps)

@@ -91,6 +91,10 @@ class SynthesisOptions:
             pinches across the wall just below the object's top are tried, the wall assumed this thick
             behind the seen side (:func:`planner.grasping.contacts.rim_pairs`: one view of an open
             container shows each wall from one side only); 0: not tried.
+        rings: where the object's points form a ring around a through-hole
+            (:func:`planner.grasping.contacts.ring_frame`), pinches across its tube, one jaw in the hole,
+            are tried before anything else: a ring's superquadrics are a disc over the hole and pieces
+            of the tube, and one camera view shows the tube's inner wall on the far side only.
     """
 
     n_samples: int = 400
@@ -110,6 +114,7 @@ class SynthesisOptions:
     contact_support: float = 0.008
     from_points: bool = True
     rim_wall: float = 0.006
+    rings: bool = True
 
     def __post_init__(self) -> None:
         if self.n_samples < 1 or self.n_approaches < 1 or self.max_points_in_hand < 0:

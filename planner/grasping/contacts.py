@@ -18,8 +18,8 @@ from scipy.spatial import cKDTree
 from planner.errors import InputError
 
 __all__ = [
-    "ContactPairs", "antipodal_pairs", "cloud_pairs", "first_exit", "jaw_contacts", "point_normals",
-    "rim_pairs",
+    "ContactPairs", "RingFrame", "RingTest", "antipodal_pairs", "cloud_pairs", "first_exit", "jaw_contacts",
+    "point_normals", "rim_pairs", "ring_frame", "ring_pairs",
 ]  # fmt: skip
 
 #: Bisection steps after bracketing: the grid step / 2^16 (~40 nm at 2.4 mm).
@@ -371,3 +371,227 @@ def rim_pairs(
         free = evidence.violation(q - d * n) > 0.0
         p, n, q = p[free], n[free], q[free]
     return ContactPairs(p, q, n, -n)
+
+
+@dataclass(frozen=True)
+class RingFrame:
+    """A ring around a through-hole (a torus, a doughnut, an O-ring): the tube's centre circle and its
+    round cross-section, object frame, metres.
+
+    Attributes:
+        centre: (3,) the ring's centre, at the height of the tube's centre.
+        axis: (3,) unit axis of the hole.
+        basis: (2, 3) unit in-plane axes (with ``axis``, a right-handed frame).
+        radius: radius of the tube's centre circle.
+        tube: radius of the tube's cross-section.
+    """
+
+    centre: np.ndarray
+    axis: np.ndarray
+    basis: np.ndarray
+    radius: float
+    tube: float
+
+
+def _circle(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """Least-squares circle through the points (x, y) (the algebraic fit: a partial arc is enough):
+    centre x, centre y, radius."""
+    a = np.column_stack([2.0 * x, 2.0 * y, np.ones(len(x))])
+    (cx, cy, c), *_ = np.linalg.lstsq(a, x * x + y * y, rcond=None)
+    return float(cx), float(cy), float(np.sqrt(max(c + cx * cx + cy * cy, 0.0)))
+
+
+#: Angular sectors about a ring's axis that must each hold points (it closes all around).
+_RING_SECTORS = 12
+#: Most evaluations of the torus fit (the tori took 7-15; a shape far from a ring may wander)
+_TORUS_NFEV = 50
+#: The quick fit before it: points, evaluations, and how far above the noise its median distance may be.
+_QUICK_POINTS, _QUICK_NFEV, _QUICK_SLACK = 300, 15, 1.5
+
+
+def _torus_residuals(x: np.ndarray, pts: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+    """Distance of each point to the surface of the torus x = (centre (3), tilt of the axis towards
+    e1 and e2 (2), centre-circle radius, tube radius), signed (+ outside the tube)."""
+    axis = np.cross(e1, e2) + x[3] * e1 + x[4] * e2
+    axis /= np.linalg.norm(axis)
+    rel = pts - x[:3]
+    h = rel @ axis
+    rho = np.linalg.norm(rel - h[:, None] * axis, axis=1)
+    return np.hypot(rho - x[5], h) - x[6]
+
+
+def _torus_jacobian(x: np.ndarray, pts: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+    """(N, 7) derivatives of :func:`_torus_residuals` in x."""
+    raw = np.cross(e1, e2) + x[3] * e1 + x[4] * e2
+    norm = np.linalg.norm(raw)
+    axis = raw / norm
+    rel = pts - x[:3]
+    h = rel @ axis
+    radial = rel - h[:, None] * axis
+    rho = np.maximum(np.linalg.norm(radial, axis=1), 1e-12)
+    d = np.maximum(np.hypot(rho - x[5], h), 1e-12)
+    a, b = (rho - x[5]) / d, h / d  # d residual / d rho, d residual / d h
+    jac = np.empty((len(pts), 7))
+    jac[:, :3] = -(a / rho)[:, None] * radial - b[:, None] * axis  # the centre
+    for k, e in ((3, e1), (4, e2)):
+        dh = rel @ ((e - (e @ axis) * axis) / norm)  # through the axis
+        jac[:, k] = a * (-h * dh / rho) + b * dh
+    jac[:, 5] = -a
+    jac[:, 6] = -1.0
+    return jac
+
+
+@dataclass(frozen=True)
+class RingTest:
+    """What :func:`ring_frame` asks of points before it calls them a ring (metres; shares of points).
+
+    Attributes:
+        min_hole, min_hole_ratio: the hole's least radius, absolute and as a share of the ring's outer
+            radius (before the fit: the 2nd percentile of the points' distance from the axis against
+            the 98th; after it: the torus's).
+        min_sector_share: the least share of the points in each of the 12 sectors about the axis.
+        max_residual, noise: the worst sector's median distance to the fitted torus may be at most
+            this share of the tube's radius and at most ``noise``.
+        max_edge_shift: the torus's inner and outer edges within this share of the annulus's width of
+            the points' 2nd and 98th percentiles, and the points within as much of its tube along
+            the axis.
+        max_in_hole: the most points in the inner half of the torus's hole (a share).
+        max_points: the most points the torus is fitted to.
+    """
+
+    min_hole: float = 0.004
+    min_hole_ratio: float = 0.2
+    min_sector_share: float = 0.02
+    max_residual: float = 0.25
+    noise: float = 0.004
+    max_edge_shift: float = 0.25
+    max_in_hole: float = 0.002
+    max_points: int = 1200
+
+
+def ring_frame(points: np.ndarray, *, test: RingTest = RingTest(), rng=None) -> RingFrame | None:
+    """The ring the points lie on, or None when they do not close around a through-hole with a round
+    tube (``test``: the limits; ``rng``: the subsample's generator, default seed 0).
+
+    The hole's axis starts as the points' direction of least spread, and the ring's centre as the
+    circle fitted to the points projected on the plane. The points must surround that centre (every
+    sector about it holds some) and leave a hole. A torus is then fitted to a subsample of them
+    (geometric distance, soft-L1 loss: centre, axis, both radii), and they must lie on it all around
+    (in every sector); its hole must be open and empty, and it must be the ring they outline (not a
+    larger one through a patch of them: a cylinder's side is part of a huge torus). One camera view
+    of a ring shows its top and sides, enough for the fit; the wall of an open container is no tube,
+    a bowl or a cup whose inside is seen leaves no hole, a puck's faces cover its would-be hole, and
+    the faces of a box seen about a corner fit no torus all around. ``python -m
+    benchmarks.bench_rings`` runs it over every built-in and real object (BENCHMARKS.md).
+    """
+    from scipy.optimize import least_squares
+
+    pts = np.asarray(points, dtype=np.float64)
+    start = _ring_start(pts, test) if len(pts) >= 30 else None
+    if start is None:
+        return None
+    x, e1, e2, inner, outer = start
+    gen = np.random.default_rng(0) if rng is None else rng
+    order = gen.permutation(len(pts))[: test.max_points]
+    # a quick fit to a few of the points first: most shapes that get this far fit no torus, and
+    # stop here (a cup or a sponge cost 17-68 ms in the full fit)
+    for n, nfev in ((_QUICK_POINTS, _QUICK_NFEV), (len(order), _TORUS_NFEV)):
+        sub = pts[order[:n]]
+        x = least_squares(_torus_residuals, x, jac=_torus_jacobian, args=(sub, e1, e2), loss="soft_l1",
+                          f_scale=0.002, max_nfev=nfev).x  # fmt: skip
+        quick = n < len(order)
+        if quick and (
+            np.median(np.abs(_torus_residuals(x, sub, e1, e2))) > _QUICK_SLACK * test.noise
+            or x[5] - abs(x[6]) < test.min_hole  # no hole: a spindle torus over a cup
+        ):
+            return None
+    return _accepted_ring(x, pts, sub, (e1, e2), (inner, outer), test)
+
+
+def _ring_start(pts: np.ndarray, test: RingTest):
+    """The torus fit's start (x0 of :func:`_torus_residuals`, e1, e2 and the 2nd and 98th percentiles
+    of the points' distance from the axis), or None when the points do not surround a hole."""
+    mean = pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((pts - mean).T))
+    axis, e1 = vecs[:, 0], vecs[:, 2]
+    e2 = np.cross(axis, e1)
+    rel = pts - mean
+    u, v, h = rel @ e1, rel @ e2, rel @ axis
+    cu, cv, _ = _circle(u, v)
+    inner, outer = np.quantile(np.hypot(u - cu, v - cv), [0.02, 0.98])
+    if inner < test.min_hole or inner < test.min_hole_ratio * outer:
+        return None
+    counts = np.bincount(_sectors(u - cu, v - cv), minlength=_RING_SECTORS)
+    if counts.min() < test.min_sector_share * len(pts):
+        return None
+    centre = mean + cu * e1 + cv * e2 + float(np.median(h)) * axis
+    x0 = np.concatenate([centre, [0.0, 0.0, 0.5 * (inner + outer), 0.25 * (outer - inner)]])
+    return x0, e1, e2, float(inner), float(outer)
+
+
+def _accepted_ring(x, pts, sub, plane, edges, test: RingTest) -> RingFrame | None:
+    """The fitted torus x as a :class:`RingFrame` if it passes ``test`` against all the points and the
+    fit's subsample; ``plane``: the start's (e1, e2), ``edges``: its (inner, outer) percentiles."""
+    (e1, e2), (inner, outer) = plane, edges
+    radius, tube = float(x[5]), abs(float(x[6]))
+    axis = np.cross(e1, e2) + x[3] * e1 + x[4] * e2
+    axis /= np.linalg.norm(axis)
+    b1 = e1 - (e1 @ axis) * axis
+    b1 /= np.linalg.norm(b1)
+    b2 = np.cross(axis, b1)
+    # the worst sector's median distance: a torus through a patch of them fits some sectors only
+    rel = sub - x[:3]
+    sector = _sectors(rel @ b1, rel @ b2)
+    dist = np.abs(_torus_residuals(x, sub, e1, e2))
+    residual = max(float(np.median(dist[sector == k])) for k in np.unique(sector))
+    # nothing in the inner half of the hole (a puck's faces fit a fat torus but cover it)
+    in_hole = np.linalg.norm(np.cross(pts - x[:3], axis), axis=1) < 0.5 * (radius - tube)
+    slack = test.max_edge_shift * (outer - inner)
+    height = float(np.quantile(np.abs((pts - x[:3]) @ axis), 0.98))
+    ok = (
+        tube > 0.0
+        and residual <= min(test.max_residual * tube, test.noise)
+        and radius - tube >= max(test.min_hole, test.min_hole_ratio * (radius + tube))
+        and in_hole.sum() <= test.max_in_hole * len(pts)
+        and abs(radius + tube - outer) <= slack
+        and abs(radius - tube - inner) <= slack
+        and height <= tube + slack
+    )
+    return RingFrame(x[:3].copy(), axis, np.array([b1, b2]), radius, tube) if ok else None
+
+
+def _sectors(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Index (N,) of the :data:`_RING_SECTORS` angular sectors that each (u, v) lies in."""
+    sector = ((np.arctan2(v, u) + np.pi) / (2.0 * np.pi) * _RING_SECTORS).astype(np.int64)
+    return np.minimum(sector, _RING_SECTORS - 1)
+
+
+def ring_pairs(
+    part_points: np.ndarray,
+    points: np.ndarray,
+    n_samples: int,
+    rng: np.random.Generator,
+    *,
+    max_width: float,
+    min_width: float = 0.0,
+    frame: RingFrame | None = None,
+) -> ContactPairs:
+    """Pinches across the tube of a ring (:func:`ring_frame` of the object's ``points``, or ``frame``),
+    one jaw in the hole: at the azimuths about the ring's axis of up to ``n_samples`` of the part's
+    points, the pair on the tube's widest circle in the plane through the axis, its normals along the
+    line (pointing into the hole, and away from the axis). For rings whose superquadric is a disc over
+    the hole and whose tube one camera saw from one side only (the near side's inner wall is hidden),
+    so that neither :func:`antipodal_pairs` nor :func:`cloud_pairs` finds the pinch. None where the
+    points are no ring or the tube is not within ``[min_width, max_width]`` across."""
+    empty = ContactPairs(*(np.zeros((0, 3)) for _ in range(4)))
+    ring = ring_frame(points) if frame is None else frame
+    part = np.asarray(part_points, dtype=np.float64)
+    if ring is None or len(part) == 0 or not (min_width <= 2.0 * ring.tube <= max_width):
+        return empty
+    picks = part[rng.choice(len(part), size=min(int(n_samples), len(part)), replace=False)]
+    rel = picks - ring.centre
+    phi = np.unique(np.round(np.arctan2(rel @ ring.basis[1], rel @ ring.basis[0]), 3))
+    out = np.cos(phi)[:, None] * ring.basis[0] + np.sin(phi)[:, None] * ring.basis[1]  # (A, 3)
+    p = ring.centre + (ring.radius - ring.tube) * out
+    q = ring.centre + (ring.radius + ring.tube) * out
+    return ContactPairs(p, q, -out, out.copy())

@@ -25,7 +25,14 @@ from planner.grasping.candidates import (
     pregrasp_opening,
     voxel_thin,
 )
-from planner.grasping.contacts import antipodal_pairs, cloud_pairs, inside_solid, rim_pairs
+from planner.grasping.contacts import (
+    antipodal_pairs,
+    cloud_pairs,
+    inside_solid,
+    rim_pairs,
+    ring_frame,
+    ring_pairs,
+)
 from planner.grasping.gripper import GripperSpec
 from planner.grasping.ranking import (
     QualityFrame,
@@ -69,7 +76,8 @@ class Grasp:
         grasp_type: top, side or handle. type_probability: P(type | part, task).
         part: index of the part in the plan's object model.
         surface: where the contacts were found: ``superquadric`` (the part's fit), ``points`` (the
-            part's points, where its fit gave no grasp) or ``rim`` (across a wall below the object's
+            part's points, where its fit gave no grasp), ``ring`` (across the tube of a ring that the
+            object's points form; tried first on a ring) or ``rim`` (across a wall below the object's
             top, its unseen side assumed ``SynthesisOptions.rim_wall`` behind the seen one).
         opening: the pre-grasp opening between the pads, m: the hand approaches in that shape and
             closes from it (``SynthesisOptions.pregrasp_margin``; the executor's ``opening``); the
@@ -236,6 +244,59 @@ def _evidence(model: ObjectModel):
     return model.evidence or Evidence(model.points, model.origins)
 
 
+def _supported(model: ObjectModel, pairs, options) -> np.ndarray:
+    """(P,) bool: both contacts within ``options.contact_support`` of the points or, with camera
+    origins, where no camera saw through them: cameras leave the back of an object unseen, and a
+    contact there is where a model closes the shape (``planner.perception.evidence``)."""
+    tree = cKDTree(model.points)
+    seen = np.max([tree.query(pairs.p)[0], tree.query(pairs.q)[0]], axis=0) <= options.contact_support
+    if model.origins is not None:
+        evidence = _evidence(model)
+        seen |= (evidence.violation(pairs.p) == 0.0) & (evidence.violation(pairs.q) == 0.0)
+    return seen
+
+
+#: The last model asked about and its ring (:func:`_ring_of`): a plan asks once a part.
+_RING_CACHE: list = []
+
+
+def _ring_of(model: ObjectModel):
+    """:func:`planner.grasping.contacts.ring_frame` of the model's points (remembered for the last
+    model)."""
+    if not _RING_CACHE or _RING_CACHE[0] is not model:
+        _RING_CACHE[:] = [model, ring_frame(model.points)]
+    return _RING_CACHE[1]
+
+
+def _own_generator(rng: np.random.Generator) -> np.random.Generator:
+    """A generator of the ring attempt's own, spawned from ``rng`` without drawing from it: where no
+    ring grasp is found, the rest draws what it drew before (one draw where ``rng`` has no seed
+    sequence to spawn from)."""
+    try:
+        return rng.spawn(1)[0]
+    except (TypeError, ValueError):
+        return np.random.default_rng(int(rng.integers(2**63)))
+
+
+def _ring_pairs(model: ObjectModel, part_index: int, spec: GripperSpec, rng, options, frame):
+    """Pinches across the tube of the ring ``frame`` (:func:`planner.grasping.contacts.ring_pairs`) at
+    the part's azimuths, outside the other parts and on surface the points support; (pairs, None) or
+    (None, why not)."""
+    max_width = spec.max_opening - 2.0 * options.width_margin
+    pairs = ring_pairs(
+        model.parts[part_index].points, model.points, options.n_samples, rng, max_width=max_width,
+        min_width=max(spec.min_opening, 0.002), frame=frame,
+    )  # fmt: skip
+    if len(pairs) == 0:
+        return None, f"its tube is {2e3 * frame.tube:.0f} mm across, outside the gripper's opening"
+    # not held to the other parts' superquadrics: on a ring, they are a disc over the hole and
+    # pieces of the tube, and the jaw in the hole is inside the disc
+    pairs = pairs.select(_supported(model, pairs, options))
+    if len(pairs) == 0:
+        return None, "every pinch across its tube is where a camera saw through"
+    return pairs, None
+
+
 def _superquadric_pairs(model: ObjectModel, part_index: int, spec: GripperSpec, rng, frame, options):
     """Antipodal pairs on the part's superquadric that fit the gripper, lie outside the other parts
     and on surface the points support; (pairs, None) or (None, why not)."""
@@ -255,14 +316,7 @@ def _superquadric_pairs(model: ObjectModel, part_index: int, spec: GripperSpec, 
     pairs = pairs.select(_clear_of_other_parts(model, part_index, pairs, options.clearance))
     if len(pairs) == 0:
         return None, "every antipodal pair on this part has a contact inside another part of the object"
-    tree = cKDTree(model.points)
-    seen = np.max([tree.query(pairs.p)[0], tree.query(pairs.q)[0]], axis=0) <= options.contact_support
-    if model.origins is not None:
-        # cameras leave the back of an object unseen: a contact there is where the fit closes the
-        # shape, and stands unless a camera saw through it (planner.perception.evidence)
-        evidence = _evidence(model)
-        seen |= (evidence.violation(pairs.p) == 0.0) & (evidence.violation(pairs.q) == 0.0)
-    pairs = pairs.select(seen)
+    pairs = pairs.select(_supported(model, pairs, options))
     if len(pairs) == 0:
         return None, (
             "every antipodal pair on this part has a contact more than "
@@ -288,17 +342,38 @@ def synthesize(
     """Grasps on one part of a perceived object, ranked (see the module docs of ``candidates`` and
     ``ranking``); with the attempt's counts and, when there are none, the reason.
 
-    Contacts come from the part's superquadric; where it gives no grasp (a ring fitted as an
-    ellipsoid, a fit that claims surface nothing showed, a thin band), and ``options.from_points``,
-    from the part's points (:func:`planner.grasping.contacts.cloud_pairs`); where those give none and
-    cameras saw the points, across an assumed thin wall below the top
+    Where the object's points form a ring around a through-hole and ``options.rings``, contacts come
+    first from the ring, across its tube (:func:`planner.grasping.contacts.ring_pairs`: a ring's
+    superquadrics are a disc over the hole and pieces of the tube). Then from the part's superquadric;
+    where it gives no grasp (a fit that claims surface nothing showed, a thin band), and
+    ``options.from_points``, from the part's points (:func:`planner.grasping.contacts.cloud_pairs`);
+    where those give none and cameras saw the points, across an assumed thin wall below the top
     (:func:`planner.grasping.contacts.rim_pairs`). The grasps say which (``Grasp.surface``)."""
     frame = _quality_frame(model, spec, mu)
+    ring_why = ""
+    if options.rings and (ring := _ring_of(model)) is not None:
+        ring_rng = _own_generator(rng)
+        rpairs, rwhy = _ring_pairs(model, part_index, spec, ring_rng, options, ring)
+        # a hole too narrow for the finger at the usual margin may take it at a smaller one (the ring's
+        # fit is close: the margin's guard against objects wider than their fits is not needed)
+        margins = [options.pregrasp_margin] if options.pregrasp_margin is None else [
+            options.pregrasp_margin * f for f in (1.0, 0.5, 0.25)
+        ]  # fmt: skip
+        for margin in margins if rpairs is not None else []:
+            grasps, rattempt = _ranked(model, part_index, spec, rpairs, type_probabilities, ring_rng, frame,
+                                       support_z, top_k, replace(options, pregrasp_margin=margin), rank,
+                                       "ring")  # fmt: skip
+            if grasps:
+                return grasps, PartAttempt(*rattempt.counts(), None, "found across a ring's tube")
+            rwhy = rattempt.reason
+        ring_why = f"across a ring's tube: {rwhy}; "
     pairs, why = _superquadric_pairs(model, part_index, spec, rng, frame, options)
-    grasps, attempt = [], PartAttempt(part_index, 0, 0, 0, why)
+    grasps, attempt = [], PartAttempt(part_index, 0, 0, 0, ring_why + (why or ""))
     if pairs is not None:
         grasps, attempt = _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, support_z,
                                   top_k, options, rank, "superquadric")  # fmt: skip
+        if not grasps:
+            attempt = replace(attempt, reason=ring_why + attempt.reason)
     if grasps or not options.from_points:
         return grasps, attempt
     max_width = spec.max_opening - 2.0 * options.width_margin
