@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from planner.errors import InputError
+from planner.perception.deformation import circle_fit
 
 __all__ = [
     "ContactPairs", "RingFrame", "RingTest", "antipodal_pairs", "cloud_pairs", "first_exit", "jaw_contacts",
@@ -393,14 +394,6 @@ class RingFrame:
     tube: float
 
 
-def _circle(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
-    """Least-squares circle through the points (x, y) (the algebraic fit: a partial arc is enough):
-    centre x, centre y, radius."""
-    a = np.column_stack([2.0 * x, 2.0 * y, np.ones(len(x))])
-    (cx, cy, c), *_ = np.linalg.lstsq(a, x * x + y * y, rcond=None)
-    return float(cx), float(cy), float(np.sqrt(max(c + cx * cx + cy * cy, 0.0)))
-
-
 #: Angular sectors about a ring's axis that must each hold points (it closes all around).
 _RING_SECTORS = 12
 #: Most evaluations of the torus fit (the tori took 7-15; a shape far from a ring may wander)
@@ -517,7 +510,7 @@ def _ring_start(pts: np.ndarray, test: RingTest):
     e2 = np.cross(axis, e1)
     rel = pts - mean
     u, v, h = rel @ e1, rel @ e2, rel @ axis
-    cu, cv, _ = _circle(u, v)
+    cu, cv, _ = circle_fit(u, v)
     inner, outer = np.quantile(np.hypot(u - cu, v - cv), [0.02, 0.98])
     if inner < test.min_hole or inner < test.min_hole_ratio * outer:
         return None

@@ -24,7 +24,7 @@ from planner.perception._lm import _feet, _feet_noise_bias
 from planner.perception.outliers import _inliers
 from planner.perception.superquadric import Superquadric, surface_distance
 
-__all__ = ["DeformationEvidence", "FITTED_MODES"]
+__all__ = ["DeformationEvidence", "FITTED_MODES", "circle_fit"]
 
 #: Deformation modes that are fitted (``"auto"`` chooses among them and "none").
 FITTED_MODES = ("taper", "bend")
@@ -138,6 +138,15 @@ def _linear_start(st: _State, ev: DeformationEvidence) -> _State:
     return replace(st, deform=np.array([k, float(np.arctan2(ev.coefficients[1], ev.coefficients[0]))]))
 
 
+def circle_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """Least-squares circle through the points (x, y), the algebraic (Kasa) fit, which a partial arc
+    is enough for: centre x, centre y, radius (a torus arc's start here; a ring's centre in
+    ``planner.grasping.contacts.ring_frame``)."""
+    design = np.column_stack([2 * x, 2 * y, np.ones_like(x)])
+    (cx, cy, c0), *_ = np.linalg.lstsq(design, x**2 + y**2, rcond=None)
+    return float(cx), float(cy), float(np.sqrt(max(c0 + cx**2 + cy**2, 0.0)))
+
+
 def _circle_start(p: np.ndarray) -> _State | None:
     """A bent tube from the circle through the cloud in its principal plane (a torus arc), or None
     when the cloud does not curve (the circle leaves more spread than the main axis does)."""
@@ -145,9 +154,7 @@ def _circle_start(p: np.ndarray) -> _State | None:
     _, vecs = np.linalg.eigh(np.cov((p - centre).T))
     e1, e2, normal = vecs[:, 2], vecs[:, 1], vecs[:, 0]
     u, v, h = (p - centre) @ e1, (p - centre) @ e2, (p - centre) @ normal
-    design = np.column_stack([2 * u, 2 * v, np.ones_like(u)])
-    (cu, cv, c0), *_ = np.linalg.lstsq(design, u**2 + v**2, rcond=None)
-    radius = float(np.sqrt(max(c0 + cu**2 + cv**2, 0.0)))
+    cu, cv, radius = circle_fit(u, v)
     rho = np.hypot(u - cu, v - cv) - radius
     # The circle must explain the cloud better than its main axis does (a rod fits a poor circle).
     if not np.isfinite(radius) or radius <= 0 or np.std(rho) > 0.7 * np.std(v):
