@@ -574,7 +574,7 @@ def ring_pairs(
     points, the pair on the tube's widest circle in the plane through the axis, its normals along the
     line (pointing into the hole, and away from the axis). For rings whose superquadric is a disc over
     the hole and whose tube one camera saw from one side only (the near side's inner wall is hidden),
-    so that neither :func:`antipodal_pairs` nor :func:`cloud_pairs` finds the pinch. None where the
+    so that neither :func:`antipodal_pairs` nor :func:`cloud_pairs` finds the pinch. No pairs where the
     points are no ring or the tube is not within ``[min_width, max_width]`` across."""
     empty = ContactPairs(*(np.zeros((0, 3)) for _ in range(4)))
     ring = ring_frame(points) if frame is None else frame
