@@ -481,3 +481,33 @@ def test_compiled_neighbour_distances_are_the_k_d_trees():
     same = np.zeros((4, 3))
     # fewer points than neighbours: inf by construction
     np.testing.assert_array_equal(kth_neighbour_distance(same, same, 6), np.full(4, np.inf))
+
+
+def test_the_grid_search_finds_the_nearest_point_from_far_away_too():
+    """``_nearest`` (which skips cells farther than the best so far): the k-d tree's nearest point for
+    queries inside the cloud and up to ten times its size away; with ``enough``, any point within
+    that distance where the nearest is, and the nearest where it is not."""
+    from scipy.spatial import cKDTree
+
+    from planner.perception._neighbours import _nearest, _point_grid
+
+    rng = np.random.default_rng(3)
+    for t in range(12):
+        n = int(rng.integers(5, 4000))
+        p = rng.normal(size=(n, 3)) * rng.uniform(0.005, 0.1, 3)
+        if t % 3 == 0:
+            p[:, 2] = 0.0  # flat
+        grid = _point_grid(p, 2.0)
+        span = float(np.ptp(p, axis=0).max())
+        queries = np.vstack([p[:50] + 1e-4, rng.normal(size=(200, 3)) * span * rng.uniform(0.1, 10.0, (200, 1))])
+        d_true, i_true = cKDTree(p).query(queries)
+        best_d, best_i = np.empty(1), np.empty(1, dtype=np.int64)
+        enough = (0.5 * np.median(d_true)) ** 2
+        for q, x in enumerate(queries):
+            _nearest(p, grid, x[0], x[1], x[2], best_d, best_i)
+            np.testing.assert_allclose(np.sqrt(best_d[0]), d_true[q], rtol=1e-12, atol=1e-15)
+            _nearest(p, grid, x[0], x[1], x[2], best_d, best_i, enough)
+            if d_true[q] ** 2 <= enough:
+                assert best_d[0] <= enough and np.isclose(best_d[0], np.sum((p[best_i[0]] - x) ** 2), rtol=1e-12)
+            else:
+                np.testing.assert_allclose(np.sqrt(best_d[0]), d_true[q], rtol=1e-12, atol=1e-15)

@@ -52,12 +52,20 @@ def _cell_of(x0, x1, x2, lo, h, dims):
 
 
 @njit(cache=True, nogil=True)
-def _nearest(p, grid, x0, x1, x2, best_d, best_i):
+def _box_gap(x, corner, h):
+    """Distance from x to the interval [corner, corner + h] (0 inside it)."""
+    return max(corner - x, x - (corner + h), 0.0)
+
+
+@njit(cache=True, nogil=True)
+def _nearest(p, grid, x0, x1, x2, best_d, best_i, enough=-1.0):
     """The len(best_d) nearest points of p to (x0, x1, x2) by a search of the ``_point_grid`` grid's
     cells in shells around the point's cell (the nearest cell of the grid for a point outside it),
     until nothing in the cells not searched is nearer than the last of them: squared distances
     ascending into best_d, their indices into best_i (ties: the lower index first; inf and -1 where p
-    has fewer points)."""
+    has fewer points). A cell (a row of cells) farther than the last of them is not read. With
+    ``enough`` >= 0 the search stops as soon as the last of them is within sqrt(enough): then they
+    are near enough, not necessarily the nearest."""
     lo, h, dims, start, order = grid
     k = len(best_d) - 1
     best_d[:] = np.inf
@@ -72,15 +80,24 @@ def _nearest(p, grid, x0, x1, x2, best_d, best_i):
         lo2, hi2 = max(c2 - r, 0), min(c2 + r, dims[2] - 1)
         for i0 in range(lo0, hi0 + 1):
             edge0 = abs(i0 - c0) == r
+            gap0 = _box_gap(x0, lo[0] + i0 * h, h) ** 2
+            if gap0 > best_d[k]:  # strictly: a point as near may still win its tie by index
+                continue
             for i1 in range(lo1, hi1 + 1):
                 edge = edge0 or abs(i1 - c1) == r
+                gap1 = gap0 + _box_gap(x1, lo[1] + i1 * h, h) ** 2
+                if gap1 > best_d[k]:
+                    continue
                 # the shell only: every cell of this row on an outer face, else its two ends
                 step = 1 if edge else 2 * r
                 for i2 in range(c2 - r if not edge else lo2, (c2 + r if not edge else hi2) + 1, max(step, 1)):
                     if i2 < lo2 or i2 > hi2:
                         continue
                     cell = (i0 * dims[1] + i1) * dims[2] + i2
-                    for t in range(start[cell], start[cell + 1]):
+                    first, last = start[cell], start[cell + 1]
+                    if first == last or gap1 + _box_gap(x2, lo[2] + i2 * h, h) ** 2 > best_d[k]:
+                        continue
+                    for t in range(first, last):
                         j = order[t]
                         d0, d1, d2 = p[j, 0] - x0, p[j, 1] - x1, p[j, 2] - x2
                         d = d0 * d0 + d1 * d1 + d2 * d2
@@ -92,6 +109,8 @@ def _nearest(p, grid, x0, x1, x2, best_d, best_i):
                                 m -= 1
                             best_d[m] = d
                             best_i[m] = j
+                            if best_d[k] <= enough:
+                                return
         # a point in a cell not searched lies beyond one of the searched block's faces that has grid
         # cells behind it; the nearest such face bounds its distance (none left: all searched)
         gap = np.inf

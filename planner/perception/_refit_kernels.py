@@ -160,9 +160,10 @@ def _sees_through(evidence, v, s0, s1, s2):
 @njit(cache=True, nogil=True)
 def _excess(cloud, s0, s1, s2, tol, best_d, best_i, g, weight):
     """Excess over ``tol`` of the distance from s to the nearest point of ``cloud`` (points, grid);
-    its gradient times ``weight`` added into g (3,)."""
+    its gradient times ``weight`` added into g (3,). The search stops at any point within the
+    tolerance (a hair inside it, so that the excess is exactly 0 as for the nearest)."""
     p, grid = cloud
-    _nearest(p, grid, s0, s1, s2, best_d, best_i)
+    _nearest(p, grid, s0, s1, s2, best_d, best_i, (tol * (1.0 - 1e-9)) ** 2)
     near = math.sqrt(best_d[0])
     excess = max(near - tol, 0.0)
     if excess > 0.0:
@@ -272,7 +273,8 @@ def refit_lm(pts, ang, weight, evidence, state, mode, run):
     the shape is kept in bounds, a taper in [-1, 1]. Returns the soft-L1 cost without the size term."""
     size_weight, f_scale, shape_lo, shape_hi, max_evaluations, tol = run
     scale, shape, rot, centre, deform = state
-    m = pts.shape[0] + ang.shape[1] + 1
+    n_points = pts.shape[0]
+    m = n_points + ang.shape[1] + 1
     n_free = 11 if mode == PLAIN else _N
     r, jac = np.empty(m), np.empty((m, _N))
     r_t, jac_t = np.empty(m), np.empty((m, _N))
@@ -291,8 +293,14 @@ def refit_lm(pts, ang, weight, evidence, state, mode, run):
             normal[:, :] = 0.0
             b[:] = 0.0
             for k in range(m):
+                if r[k] == 0.0 and n_points <= k < m - 1:
+                    continue  # a vertex on allowed surface: a zero row
                 z = r[k] / f_scale
-                _accumulate(1.0 / math.sqrt(1.0 + z * z), r[k], jac[k], normal, b, len(b))
+                w = 1.0 / math.sqrt(1.0 + z * z)
+                if n_free == _N:  # sizes the compiler knows: the loops unroll
+                    _accumulate(w, r[k], jac[k], normal, b, _N)
+                else:
+                    _accumulate(w, r[k], jac[k], normal, b, 11)
         a[:, :] = normal
         _damped_step(a, b, lam, delta)
         for i in range(3):
