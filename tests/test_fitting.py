@@ -499,7 +499,8 @@ def test_the_grid_search_finds_the_nearest_point_from_far_away_too():
             p[:, 2] = 0.0  # flat
         grid = _point_grid(p, 2.0)
         span = float(np.ptp(p, axis=0).max())
-        queries = np.vstack([p[:50] + 1e-4, rng.normal(size=(200, 3)) * span * rng.uniform(0.1, 10.0, (200, 1))])
+        far = rng.normal(size=(200, 3)) * span * rng.uniform(0.1, 10.0, (200, 1))
+        queries = np.vstack([p[:50] + 1e-4, far])
         d_true, i_true = cKDTree(p).query(queries)
         best_d, best_i = np.empty(1), np.empty(1, dtype=np.int64)
         enough = (0.5 * np.median(d_true)) ** 2
@@ -508,6 +509,7 @@ def test_the_grid_search_finds_the_nearest_point_from_far_away_too():
             np.testing.assert_allclose(np.sqrt(best_d[0]), d_true[q], rtol=1e-12, atol=1e-15)
             _nearest(p, grid, x[0], x[1], x[2], best_d, best_i, enough)
             if d_true[q] ** 2 <= enough:
-                assert best_d[0] <= enough and np.isclose(best_d[0], np.sum((p[best_i[0]] - x) ** 2), rtol=1e-12)
+                assert best_d[0] <= enough
+                assert np.isclose(best_d[0], np.sum((p[best_i[0]] - x) ** 2), rtol=1e-12)
             else:
                 np.testing.assert_allclose(np.sqrt(best_d[0]), d_true[q], rtol=1e-12, atol=1e-15)
