@@ -1,16 +1,18 @@
 """Which clouds are rings? ``ring_frame`` over every object, three sensors, three seeds.
 
-    OMP_NUM_THREADS=1 python -m benchmarks.bench_rings [--objects daily,../shared/objects/object_sim]
+    OMP_NUM_THREADS=1 python -m benchmarks.bench_rings [--objects daily,../shared/objects/object_sim,rings]
         [--sensors laser,inhand,depth] [--seeds 3] [--ring-prefix torus] [--json]
 
 For each object (the daily set's unseen variants and every mesh of the folders), sensor (a laser
 scan, an in-hand exploration, one depth view on the table) and seed, 5,000 points go through
-``planner.grasping.contacts.ring_frame``, which tells the planner to pinch across a ring's tube. The
-objects whose names start with ``--ring-prefix`` are the rings (the real meshes' three tori); every
-other one found is a false ring. Prints per sensor the rings found and the false rings, and for each
-ring found the error of its centre circle's radius and its tube's radius against the mesh's (lying
-flat: the tube's radius half the height, the centre circle's the mean of the inner and outer edges'
-radii about the vertical axis through the mesh's centre).
+``planner.grasping.contacts.ring_frame``, which tells the planner to pinch across a ring's tube
+(with the table's height where the sensor knows it: one depth view). The objects whose names start
+with ``--ring-prefix`` are the rings (the real meshes' three tori), and so are those of ``--objects
+rings``: tori of other radii, a washer, a flat ring and a roll of tape (``object_sets.made_rings``);
+every other one found is a false ring. Prints per sensor the rings found and the false rings, and
+for each ring found the error of its centre circle's radius and of its section's half width across
+and half height against the mesh's (lying flat: the centre circle's radius the mean of the inner and
+outer edges' radii about the vertical axis through the mesh's centre).
 """
 
 from __future__ import annotations
@@ -24,11 +26,12 @@ import numpy as np
 from benchmarks import run_script
 
 
-def _true_ring(mesh) -> tuple[float, float]:
-    """(centre circle radius, tube radius) of a torus mesh lying flat, m."""
+def _true_ring(mesh) -> tuple[float, float, float]:
+    """(centre circle radius, the section's half width across and half height) of a ring mesh lying
+    flat, m."""
     v = mesh.vertices - mesh.bounding_box.centroid
     rho = np.hypot(v[:, 0], v[:, 1])
-    return 0.5 * float(rho.min() + rho.max()), 0.5 * float(np.ptp(v[:, 2]))
+    return 0.5 * float(rho.min() + rho.max()), 0.5 * float(np.ptp(rho)), 0.5 * float(np.ptp(v[:, 2]))
 
 
 def run(objects: str, sensors: list[str], seeds, ring_prefix: str, log=None) -> dict:
@@ -38,11 +41,12 @@ def run(objects: str, sensors: list[str], seeds, ring_prefix: str, log=None) -> 
 
     rows = []
     for obj in [o for name in objects.split(",") if name for o in resolve_set(name)]:
-        is_ring = obj.name.startswith(ring_prefix)
+        is_ring = obj.name.startswith((ring_prefix, "ring_"))
         truth = _true_ring(obj.mesh) if is_ring else None
         for sensor in sensors:
             for seed in seeds:
-                ring = ring_frame(sense_cloud(obj.source, sensor, 5000, seed).points)
+                cloud = sense_cloud(obj.source, sensor, 5000, seed)  # a depth camera knows the table
+                ring = ring_frame(cloud.points, support_z=cloud.support_z)
                 row = {
                     "object": obj.name,
                     "sensor": sensor,
@@ -53,6 +57,7 @@ def run(objects: str, sensors: list[str], seeds, ring_prefix: str, log=None) -> 
                 if ring is not None and truth is not None:
                     row["radius_err_mm"] = round(1e3 * (ring.radius - truth[0]), 2)
                     row["tube_err_mm"] = round(1e3 * (ring.tube - truth[1]), 2)
+                    row["height_err_mm"] = round(1e3 * (ring.height - truth[2]), 2)
                 rows.append(row)
         if log:
             log(f"{obj.name}: {sum(r['found'] for r in rows if r['object'] == obj.name)} found")
@@ -73,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     from benchmarks import OBJECT_SIM
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--objects", default=f"daily,{OBJECT_SIM}")
+    ap.add_argument("--objects", default=f"daily,{OBJECT_SIM},rings")
     ap.add_argument("--sensors", default="laser,inhand,depth")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--ring-prefix", default="torus")
@@ -90,10 +95,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{s['others']} clouds of other objects")  # fmt: skip
     for r in doc["rows"]:
         if r["found"] and r["ring"]:
-            print(f"  {r['sensor']:7s} {r['object']:14s} seed {r['seed']}  centre circle "
-                  f"{r['radius_err_mm']:+.2f} mm  tube {r['tube_err_mm']:+.2f} mm")  # fmt: skip
+            print(f"  {r['sensor']:7s} {r['object']:16s} seed {r['seed']}  centre circle "
+                  f"{r['radius_err_mm']:+.2f} mm  section across {r['tube_err_mm']:+.2f} mm, "
+                  f"height {r['height_err_mm']:+.2f} mm")  # fmt: skip
         elif r["found"] != r["ring"]:
-            print(f"  {r['sensor']:7s} {r['object']:14s} seed {r['seed']}  "
+            print(f"  {r['sensor']:7s} {r['object']:16s} seed {r['seed']}  "
                   + ("not found" if r["ring"] else "FALSE RING"))  # fmt: skip
     return 0
 

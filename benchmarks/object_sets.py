@@ -83,7 +83,7 @@ def mesh_folder(folder: str | Path) -> list[BenchObject]:
 
     root = Path(folder)
     if not root.is_dir():
-        raise InputError(f"object set '{folder}': not 'daily' and not a folder of meshes")
+        raise InputError(f"object set '{folder}': not 'daily', not 'rings' and not a folder of meshes")
     files = {}
     for path in sorted(root.iterdir()):
         if path.is_dir():
@@ -110,6 +110,28 @@ def mesh_folder(folder: str | Path) -> list[BenchObject]:
     return out
 
 
+#: The ``rings`` set (made here, all lying flat; m): tori of other radii than the real meshes'
+#: (centre circle, tube) and rings of rectangular section (inner radius, outer, height).
+RING_TORI = {"ring_torus_30_7": (0.030, 0.007), "ring_torus_45_11": (0.045, 0.011),
+             "ring_torus_60_16": (0.060, 0.016)}  # fmt: skip
+RING_ANNULI = {"ring_washer": (0.020, 0.040, 0.008), "ring_flat": (0.030, 0.045, 0.012),
+               "ring_tape": (0.038, 0.050, 0.048)}  # fmt: skip
+
+
+def made_rings() -> list[BenchObject]:
+    """The ``rings`` set (:data:`RING_TORI`, :data:`RING_ANNULI`) as benchmark objects resting on the
+    table at z = 0: what a ring the planner has not met looks like, beyond the real meshes' tori."""
+    meshes = {name: trimesh.creation.torus(*radii, major_sections=96, minor_sections=48)
+              for name, radii in RING_TORI.items()}  # fmt: skip
+    for name, (r_in, r_out, height) in RING_ANNULI.items():
+        meshes[name] = trimesh.creation.annulus(r_min=r_in, r_max=r_out, height=height, sections=96)
+    for mesh in meshes.values():
+        mesh.apply_translation([0.0, 0.0, -mesh.bounds[0, 2]])
+    return [BenchObject(name, mesh, mesh) for name, mesh in meshes.items()]
+
+
 def resolve_set(name: str, variants: Sequence[int] = UNSEEN_VARIANTS) -> list[BenchObject]:
-    """``daily`` or a folder of meshes."""
+    """``daily``, ``rings`` (:func:`made_rings`) or a folder of meshes."""
+    if name == "rings":
+        return made_rings()
     return daily_objects(variants) if name == "daily" else mesh_folder(name)

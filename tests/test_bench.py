@@ -136,7 +136,7 @@ def test_a_killed_run_resumes_to_the_same_trials(small_run, tmp_path):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--objects", "nowhere"], "not 'daily' and not a folder"),
+        (["--objects", "nowhere"], "not 'rings' and not a folder"),
         (["--objects", "EMPTY"], "no mesh found"),
         (["--tasks", "juggle"], "unknown task 'juggle'"),
         (["--hands", "claw"], "unknown hand 'claw'"),

@@ -26,8 +26,28 @@ def test_the_ring_is_found_with_its_radii_and_a_box_is_not(tmp_path, capsys):
     for r in doc["rows"]:
         if r["ring"]:  # the mesh's radii, read off its vertices, against the fit's (1.5 mm)
             assert abs(r["radius_err_mm"]) <= 1.5 and abs(r["tube_err_mm"]) <= 1.5
-    major, minor = bench_rings._true_ring(_ring_mesh())
-    assert major == pytest.approx(RING_MAJOR, abs=1e-4) and minor == pytest.approx(RING_MINOR, abs=1e-4)
+    major, across, half_height = bench_rings._true_ring(_ring_mesh())
+    assert major == pytest.approx(RING_MAJOR, abs=1e-4)
+    assert across == pytest.approx(RING_MINOR, abs=1e-4) and half_height == pytest.approx(RING_MINOR, abs=1e-4)
+
+
+def test_the_made_rings_rest_on_the_table_with_the_sections_they_are_named_for():
+    """The ``rings`` set: every ring on the table at z = 0, its section's half width and half height
+    read off its vertices as made (a torus: its tube both ways)."""
+    from benchmarks.object_sets import RING_ANNULI, RING_TORI, resolve_set
+
+    rings = {o.name: o for o in resolve_set("rings")}
+    assert set(rings) == set(RING_TORI) | set(RING_ANNULI)
+    for name, obj in rings.items():
+        assert obj.mesh.bounds[0, 2] == pytest.approx(0.0, abs=1e-12) and obj.mesh.is_watertight
+        major, across, half_height = bench_rings._true_ring(obj.mesh)
+        if name in RING_TORI:
+            want = (RING_TORI[name][0], RING_TORI[name][1], RING_TORI[name][1])
+        else:
+            r_in, r_out, height = RING_ANNULI[name]
+            want = (0.5 * (r_in + r_out), 0.5 * (r_out - r_in), 0.5 * height)
+        # a torus mesh's polygons sit inside its circles by up to 1 - cos(pi / 48) of the tube
+        assert (major, across, half_height) == pytest.approx(want, abs=2e-4), name
 
 
 def test_a_missing_folder_is_one_line(tmp_path, capsys):

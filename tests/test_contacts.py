@@ -353,7 +353,68 @@ def test_ring_frame_finds_no_ring_in_solids_containers_or_an_arc():
     for obj in objects:
         for sensor in ("laser", "depth"):
             for seed in (0, 1):
-                assert ring_frame(sense_cloud(obj, sensor, 5000, seed).points) is None, (obj, sensor, seed)
+                cloud = sense_cloud(obj, sensor, 5000, seed)  # one view knows the table, as the planner
+                assert ring_frame(cloud.points, support_z=cloud.support_z) is None, (obj, sensor, seed)
+
+
+def _annulus(r_in: float, r_out: float, height: float):
+    """A ring with a rectangular section (a washer, a roll of tape), resting on the table."""
+    import trimesh
+
+    mesh = trimesh.creation.annulus(r_min=r_in, r_max=r_out, height=height, sections=96)
+    mesh.apply_translation([0.0, 0.0, -mesh.bounds[0, 2]])
+    return mesh
+
+
+@pytest.mark.parametrize(
+    ("dims", "sensor"),
+    [((0.02, 0.04, 0.008), "laser"), ((0.02, 0.04, 0.008), "depth"), ((0.038, 0.05, 0.048), "depth")],
+    ids=["washer-laser", "washer-one-view", "tape-one-view"],
+)
+def test_ring_frame_fits_a_rectangular_section_a_washer_and_a_roll_of_tape(dims, sensor):
+    """Rings whose section is no circle, which no torus fits: a supertoroid does. A washer (8 mm
+    thick, 20 mm across its section) and a roll of tape (48 mm tall, 12 mm): the centre circle and
+    the height to 1.5 mm, the section squarish, its centre at mid-height to 1.5 mm (one view from
+    above shows a washer's top face; the table tells how far down it goes) and on the axis to 3 mm
+    (one view hides the far wall's outside), and across the section to 2.5 mm (a rounded corner
+    widens it)."""
+    from benchmarks.cli import sense_cloud
+    from planner.grasping.contacts import ring_frame
+
+    r_in, r_out, height = dims
+    mesh = _annulus(r_in, r_out, height)
+    for seed in (0, 1):
+        cloud = sense_cloud(mesh, sensor, 5000, seed)
+        ring = ring_frame(cloud.points, support_z=cloud.support_z)
+        assert ring is not None, seed
+        assert ring.radius == pytest.approx(0.5 * (r_in + r_out), abs=0.0015)
+        assert ring.height == pytest.approx(0.5 * height, abs=0.0015)
+        assert ring.tube == pytest.approx(0.5 * (r_out - r_in), abs=0.0025)
+        assert ring.squareness < 0.6 and ring.lies_flat
+        np.testing.assert_allclose(ring.centre[:2], 0.0, atol=0.003)
+        assert ring.centre[2] == pytest.approx(0.5 * height, abs=0.0015)
+        assert ring.bottom == pytest.approx(0.0, abs=0.0015)
+
+
+def test_the_supertoroid_jacobian_is_its_residuals_derivative():
+    """The analytic Jacobian of the supertoroid's radial distances (and of the row that rests a lying
+    ring on the table) against central differences, for a round and a squarish section."""
+    from planner.grasping.contacts import _supertorus_jacobian, _supertorus_residuals
+
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(300, 3)) * [0.04, 0.04, 0.01]
+    e1, e2 = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    for x in (np.array([0.001, -0.002, 0.003, 0.05, -0.03, 0.035, 0.009, 0.006, 0.6]),
+              np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.03, 0.01, 0.01, 0.95])):  # fmt: skip
+        for support_z in (None, -0.01):
+            args = (pts, e1, e2, support_z, 3.0)
+            numeric = np.empty((len(pts) + (support_z is not None), 9))
+            for k in range(9):
+                step = np.zeros(9)
+                step[k] = 1e-7
+                plus, minus = _supertorus_residuals(x + step, *args), _supertorus_residuals(x - step, *args)
+                numeric[:, k] = (plus - minus) / 2e-7
+            np.testing.assert_allclose(_supertorus_jacobian(x, *args), numeric, rtol=1e-5, atol=1e-6)
 
 
 def test_ring_pairs_cross_the_tube_with_one_jaw_in_the_hole():

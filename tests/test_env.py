@@ -75,7 +75,7 @@ def test_vector_env_repeats_the_single_env(mode):
 
 def test_bad_options_and_masked_actions_are_refused():
     for kw, needle in [
-        (dict(objects="nowhere"), "not 'daily' and not a folder"),
+        (dict(objects="nowhere"), "not 'rings' and not a folder"),
         (dict(tasks=("juggle",)), "unknown task 'juggle'"),
         (dict(hand="claw"), "unknown hand 'claw'"),
         (dict(categories=("teapot",)), "unknown category 'teapot'"),

@@ -317,3 +317,44 @@ def test_one_view_of_a_ring_is_pinched_across_its_tube_with_a_jaw_in_the_hole():
                            support_z=cloud.support_z, top_k=3,
                            options=planner.SynthesisOptions(rings=False))  # fmt: skip
         assert all(g.surface != "ring" for g in off.grasps)
+
+
+def test_one_view_of_a_washer_is_pinched_across_its_flat_section():
+    """A washer (8 mm thick, its section 20 mm across) seen by one camera: no torus fits it (the one
+    that came closest sat 8 mm under the table, its pinches with it), the supertoroid on the table
+    does. The plan pinches across the section from above, one contact on the hole's wall and one
+    outside, both within 2 mm of the washer's edges and between its faces."""
+    from benchmarks.cli import sense_cloud
+    from tests.test_contacts import _annulus
+
+    r_in, r_out, height = 0.02, 0.04, 0.008
+    for seed in (0, 1):
+        cloud = sense_cloud(_annulus(r_in, r_out, height), "depth", 5000, seed)
+        p = planner.plan(cloud.points, "lift", DEFAULT_KB, SPEC, rng=seed, origins=cloud.origins,
+                         support_z=cloud.support_z, top_k=3)  # fmt: skip
+        assert p.grasps, p.reason
+        g = p.grasps[0]
+        assert g.surface == "ring"
+        rho = np.sort(np.hypot(g.contacts[:, 0], g.contacts[:, 1]))
+        np.testing.assert_allclose(rho, [r_in, r_out], atol=0.002)
+        assert np.all((g.contacts[:, 2] > 0.0) & (g.contacts[:, 2] < height))
+
+
+def test_a_flat_ring_rests_its_grasps_on_its_own_bottom_where_the_table_is_unknown():
+    """With no table given, the planner's table is the cloud's lowest point, which laser noise puts
+    about 3 mm under the true one (3 mm under a torus: the planned fingers went into the table). For
+    a ring lying flat, the ring's pinches take its section's lowest point instead (the true table to
+    1 mm), never lower than the cloud's lowest point; a given table is kept."""
+    from benchmarks.cli import sense_cloud
+    from planner.grasping.contacts import ring_frame
+    from planner.grasping.plan import _ring_table
+    from tests.test_contacts import _ring_mesh
+
+    cloud = sense_cloud(_ring_mesh(), "laser", 5000, 0)
+    model = planner.perceive(cloud.points, rng=0)
+    ring = ring_frame(cloud.points)
+    lowest = float(cloud.points[:, 2].min())
+    assert lowest < -0.002  # the noise's tail, under the table at 0
+    table = _ring_table(model, ring, None)
+    assert table == pytest.approx(0.0, abs=0.001) and table >= lowest
+    assert _ring_table(model, ring, 0.004) == 0.004

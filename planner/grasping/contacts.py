@@ -376,15 +376,19 @@ def rim_pairs(
 
 @dataclass(frozen=True)
 class RingFrame:
-    """A ring around a through-hole (a torus, a doughnut, an O-ring): the tube's centre circle and its
-    round cross-section, object frame, metres.
+    """A ring around a through-hole: a supertoroid (Barr's toroidal superquadric), the tube's centre
+    circle swept by a superelliptic section: a torus, a doughnut or an O-ring (round), a washer or a
+    flat ring (a wide, squarish section), a roll of tape (a tall one). Object frame, metres.
 
     Attributes:
-        centre: (3,) the ring's centre, at the height of the tube's centre.
+        centre: (3,) the ring's centre, at the height of the section's centre.
         axis: (3,) unit axis of the hole.
         basis: (2, 3) unit in-plane axes (with ``axis``, a right-handed frame).
         radius: radius of the tube's centre circle.
-        tube: radius of the tube's cross-section.
+        tube: the section's semi-axis across the ring (from the axis outwards): a pinch across the
+            tube is ``2 tube`` wide.
+        height: the section's semi-axis along the axis (``tube`` for a round tube).
+        squareness: the section's exponent, 1 round (an ellipse), towards 0 a rectangle.
     """
 
     centre: np.ndarray
@@ -392,6 +396,22 @@ class RingFrame:
     basis: np.ndarray
     radius: float
     tube: float
+    height: float | None = None
+    squareness: float = 1.0
+
+    def __post_init__(self):
+        if self.height is None:
+            object.__setattr__(self, "height", float(self.tube))
+
+    @property
+    def lies_flat(self) -> bool:
+        """Whether the ring lies flat: its axis within :data:`_LYING_TILT` of vertical (z up)."""
+        return bool(abs(self.axis[2]) >= np.cos(_LYING_TILT))
+
+    @property
+    def bottom(self) -> float:
+        """Height of the lowest point of a flat-lying ring's section: where it rests."""
+        return float(self.centre[2] - self.height * abs(self.axis[2]))
 
 
 #: Angular sectors about a ring's axis that must each hold points (it closes all around).
@@ -413,24 +433,107 @@ def _torus_residuals(x: np.ndarray, pts: np.ndarray, e1: np.ndarray, e2: np.ndar
     return np.hypot(rho - x[5], h) - x[6]
 
 
-def _torus_jacobian(x: np.ndarray, pts: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
-    """(N, 7) derivatives of :func:`_torus_residuals` in x."""
+def _ring_geometry(x: np.ndarray, pts: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> tuple:
+    """What a ring x's Jacobian is made of: the norm of its axis before normalising, the axis, and
+    each point's offset from the centre, height along the axis, offset from the axis and distance
+    from it (at least 1e-12)."""
     raw = np.cross(e1, e2) + x[3] * e1 + x[4] * e2
     norm = np.linalg.norm(raw)
     axis = raw / norm
     rel = pts - x[:3]
     h = rel @ axis
     radial = rel - h[:, None] * axis
-    rho = np.maximum(np.linalg.norm(radial, axis=1), 1e-12)
-    d = np.maximum(np.hypot(rho - x[5], h), 1e-12)
-    a, b = (rho - x[5]) / d, h / d  # d residual / d rho, d residual / d h
-    jac = np.empty((len(pts), 7))
-    jac[:, :3] = -(a / rho)[:, None] * radial - b[:, None] * axis  # the centre
-    for k, e in ((3, e1), (4, e2)):
+    return norm, axis, rel, h, radial, np.maximum(np.linalg.norm(radial, axis=1), 1e-12)
+
+
+def _pose_columns(geom: tuple, plane, d_rho: np.ndarray, d_h: np.ndarray, jac: np.ndarray) -> None:
+    """Columns 0-5 of a ring residual's Jacobian (the centre, the axis's tilt, the centre circle's
+    radius) into ``jac`` from its derivatives in the distance from the axis and the height along it
+    (``geom``: :func:`_ring_geometry`'s; ``plane``: (e1, e2))."""
+    norm, axis, rel, h, radial, rho = geom
+    n = len(rho)
+    jac[:n, :3] = -(d_rho / rho)[:, None] * radial - d_h[:, None] * axis
+    for k, e in ((3, plane[0]), (4, plane[1])):
         dh = rel @ ((e - (e @ axis) * axis) / norm)  # through the axis
-        jac[:, k] = a * (-h * dh / rho) + b * dh
-    jac[:, 5] = -a
+        jac[:n, k] = d_rho * (-h * dh / rho) + d_h * dh
+    jac[:n, 5] = -d_rho
+
+
+def _torus_jacobian(x: np.ndarray, pts: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+    """(N, 7) derivatives of :func:`_torus_residuals` in x."""
+    geom = _ring_geometry(x, pts, e1, e2)
+    h, rho = geom[3], geom[5]
+    d = np.maximum(np.hypot(rho - x[5], h), 1e-12)
+    jac = np.empty((len(pts), 7))
+    _pose_columns(geom, (e1, e2), (rho - x[5]) / d, h / d, jac)
     jac[:, 6] = -1.0
+    return jac
+
+
+#: Bounds of the supertoroid's section exponent: from near a rectangle to an ellipse (not pinched).
+_SQUARENESS = (0.1, 1.0)
+#: Most evaluations of the supertoroid fit that follows the torus's.
+_SECTION_NFEV = 30
+#: Tilt of a ring's axis from vertical, rad, within which it lies on the table (its section's lowest
+#: point on the support plane).
+_LYING_TILT = np.deg2rad(20.0)
+
+
+def _section(x: np.ndarray, pts: np.ndarray, e1: np.ndarray, e2: np.ndarray):
+    """The supertoroid x = (centre (3), tilt of the axis towards e1 and e2 (2), centre-circle radius,
+    the section's semi-axes across and along the axis, its exponent): its axis, and each point's
+    section coordinates (across, along)."""
+    axis = np.cross(e1, e2) + x[3] * e1 + x[4] * e2
+    axis /= np.linalg.norm(axis)
+    rel = pts - x[:3]
+    h = rel @ axis
+    return axis, np.linalg.norm(rel - h[:, None] * axis, axis=1) - x[5], h
+
+
+def _supertorus_residuals(x, pts, e1, e2, support_z=None, weight=0.0):
+    """Radial distance of each point to the supertoroid x's section (as a superquadric's radial
+    distance: the distance along the ray from the section's centre; the geometric distance on a round
+    section), signed (+ outside); with ``support_z``, one more: ``weight`` times the height of the
+    section's lowest point above the table (a ring lying on the table rests on it)."""
+    axis, u, v = _section(x, pts, e1, e2)
+    a, c = max(abs(x[6]), 1e-6), max(abs(x[7]), 1e-6)
+    eps = float(np.clip(x[8], *_SQUARENESS))
+    f = (np.abs(u / a) ** (2.0 / eps) + np.abs(v / c) ** (2.0 / eps)) ** (eps / 2.0)
+    r = np.hypot(u, v) * (1.0 - 1.0 / np.maximum(f, 1e-12))
+    if support_z is None:
+        return r
+    return np.append(r, weight * (x[2] - c * abs(axis[2]) - support_z))
+
+
+def _supertorus_jacobian(x, pts, e1, e2, support_z=None, weight=0.0):
+    """(N (+1), 9) derivatives of :func:`_supertorus_residuals` in x."""
+    geom = _ring_geometry(x, pts, e1, e2)
+    norm, axis, h, rho = geom[0], geom[1], geom[3], geom[5]
+    u, v = rho - x[5], h
+    a, c = max(abs(x[6]), 1e-6), max(abs(x[7]), 1e-6)
+    eps = float(np.clip(x[8], *_SQUARENESS))
+    lu, lv = np.log(np.maximum(np.abs(u) / a, 1e-300)), np.log(np.maximum(np.abs(v) / c, 1e-300))
+    g1, g2 = np.exp((2.0 / eps) * lu), np.exp((2.0 / eps) * lv)
+    big = np.maximum(g1 + g2, 1e-300)
+    f = np.maximum(big ** (eps / 2.0), 1e-12)
+    dist = np.maximum(np.hypot(u, v), 1e-12)
+    df = big ** (eps / 2.0 - 1.0)  # dF/du = df g1 / u, dF/da = -df g1 / a, ...
+    pull = dist / f**2  # dr / dF
+    du = (u / dist) * (1.0 - 1.0 / f) + pull * df * g1 / np.where(u == 0.0, np.inf, u)
+    dv = (v / dist) * (1.0 - 1.0 / f) + pull * df * g2 / np.where(v == 0.0, np.inf, v)
+    n = len(pts)
+    jac = np.zeros((n + (support_z is not None), 9))
+    _pose_columns(geom, (e1, e2), du, dv, jac)
+    jac[:n, 6] = -pull * df * g1 / a * np.sign(x[6] or 1.0)
+    jac[:n, 7] = -pull * df * g2 / c * np.sign(x[7] or 1.0)
+    if _SQUARENESS[0] < x[8] < _SQUARENESS[1]:
+        dbig = -(2.0 / eps**2) * (g1 * lu + g2 * lv)
+        jac[:n, 8] = pull * f * (0.5 * np.log(big) + 0.5 * eps * dbig / big)
+    if support_z is not None:  # weight (z - c |axis_z| - support): through the centre, c and the axis
+        jac[n, 2] = weight
+        jac[n, 7] = -weight * abs(axis[2]) * np.sign(x[7] or 1.0)
+        for k, e in ((3, e1), (4, e2)):
+            jac[n, k] = -weight * c * np.sign(axis[2]) * ((e - (e @ axis) * axis) / norm)[2]
     return jac
 
 
@@ -443,8 +546,9 @@ class RingTest:
             radius (before the fit: the 2nd percentile of the points' distance from the axis against
             the 98th; after it: the torus's).
         min_sector_share: the least share of the points in each of the 12 sectors about the axis.
-        max_residual, noise: the worst sector's median distance to the fitted torus may be at most
-            this share of the tube's radius and at most ``noise``.
+        max_residual, noise: the worst sector's median distance to the fitted ring may be at most
+            this share of its section's mean semi-axis (the geometric mean of the two; the tube's
+            radius for a round one) and at most ``noise``.
         max_edge_shift: the torus's inner and outer edges within this share of the annulus's width of
             the points' 2nd and 98th percentiles, and the points within as much of its tube along
             the axis.
@@ -462,20 +566,25 @@ class RingTest:
     max_points: int = 1200
 
 
-def ring_frame(points: np.ndarray, *, test: RingTest = RingTest(), rng=None) -> RingFrame | None:
-    """The ring the points lie on, or None when they do not close around a through-hole with a round
-    tube (``test``: the limits; ``rng``: the subsample's generator, default seed 0).
+def ring_frame(
+    points: np.ndarray, *, test: RingTest = RingTest(), rng=None, support_z: float | None = None
+) -> RingFrame | None:
+    """The ring the points lie on, or None when they do not close around a through-hole (``test``: the
+    limits; ``rng``: the subsample's generator, default seed 0; ``support_z``: the table's height,
+    when known).
 
     The hole's axis starts as the points' direction of least spread, and the ring's centre as the
     circle fitted to the points projected on the plane. The points must surround that centre (every
     sector about it holds some) and leave a hole. A torus is then fitted to a subsample of them
-    (geometric distance, soft-L1 loss: centre, axis, both radii), and they must lie on it all around
-    (in every sector); its hole must be open and empty, and it must be the ring they outline (not a
-    larger one through a patch of them: a cylinder's side is part of a huge torus). One camera view
-    of a ring shows its top and sides, enough for the fit; the wall of an open container is no tube,
-    a bowl or a cup whose inside is seen leaves no hole, a puck's faces cover its would-be hole, and
-    the faces of a box seen about a corner fit no torus all around. ``python -m
-    benchmarks.bench_rings`` runs it over every built-in and real object (BENCHMARKS.md).
+    (geometric distance, soft-L1 loss: centre, axis, both radii), and from it a supertoroid (the
+    section's two semi-axes and exponent free: a washer, a flat ring, a roll of tape; a ring lying
+    on a known table rests its section on it, which one view from above cannot show). The points
+    must lie on it all around (in every sector); its hole must be open and empty, and it must be the
+    ring they outline (not a larger one through a patch of them: a cylinder's side is part of a huge
+    torus). One camera view of a ring shows its top and sides, enough for the fit; the wall of an
+    open container is no tube, a bowl or a cup whose inside is seen leaves no hole, a puck's faces
+    cover its would-be hole, and the faces of a box seen about a corner fit no torus all around.
+    ``python -m benchmarks.bench_rings`` runs it over every built-in and real object (BENCHMARKS.md).
     """
     from scipy.optimize import least_squares
 
@@ -498,7 +607,39 @@ def ring_frame(points: np.ndarray, *, test: RingTest = RingTest(), rng=None) -> 
             or x[5] - abs(x[6]) < test.min_hole  # no hole: a spindle torus over a cup
         ):
             return None
-    return _accepted_ring(x, pts, sub, (e1, e2), (inner, outer), test)
+    # the torus where it passes (and rests on the table), else the supertoroid from it
+    torus = np.concatenate([x[:6], [abs(x[6]), abs(x[6]), 1.0]])
+    dist = np.abs(_torus_residuals(x, sub, e1, e2))
+    table = support_z if _lying(torus, (e1, e2), support_z) else None
+    ring = _accepted_ring(torus, pts, sub, dist, (e1, e2), (inner, outer), test, table)
+    if ring is not None:
+        return ring
+    x = _fit_section(x, sub, (e1, e2), support_z)
+    dist = np.abs(_supertorus_residuals(x, sub, e1, e2))
+    table = support_z if _lying(x, (e1, e2), support_z) else None
+    return _accepted_ring(x, pts, sub, dist, (e1, e2), (inner, outer), test, table)
+
+
+def _lying(x: np.ndarray, plane, support_z: float | None) -> bool:
+    """Whether the ring x lies on a table at ``support_z`` (known, and its axis within
+    :data:`_LYING_TILT` of vertical)."""
+    axis, _, _ = _section(x, np.zeros((1, 3)), *plane)
+    return support_z is not None and abs(axis[2]) >= np.cos(_LYING_TILT)
+
+
+def _fit_section(x: np.ndarray, sub: np.ndarray, plane, support_z: float | None) -> np.ndarray:
+    """The supertoroid (:func:`_supertorus_residuals`) fitted to ``sub`` from the torus x; where it
+    lies on a known table (:func:`_lying`), its section's lowest point held to the table as strongly
+    as the points together (one view from above shows a flat ring's top, not how far down it goes)."""
+    from scipy.optimize import least_squares
+
+    # from a round section just inside the exponent's bound (at it, its derivative is cut off)
+    x0 = np.concatenate([x[:6], [abs(x[6]), abs(x[6]), 0.95]])
+    table = support_z if _lying(x0, plane, support_z) else None
+    args = (sub, *plane, table, np.sqrt(len(sub)))
+    fit = least_squares(_supertorus_residuals, x0, jac=_supertorus_jacobian, args=args, loss="soft_l1",
+                        f_scale=0.002, max_nfev=_SECTION_NFEV)  # fmt: skip
+    return fit.x
 
 
 def _ring_start(pts: np.ndarray, test: RingTest):
@@ -522,35 +663,38 @@ def _ring_start(pts: np.ndarray, test: RingTest):
     return x0, e1, e2, float(inner), float(outer)
 
 
-def _accepted_ring(x, pts, sub, plane, edges, test: RingTest) -> RingFrame | None:
-    """The fitted torus x as a :class:`RingFrame` if it passes ``test`` against all the points and the
-    fit's subsample; ``plane``: the start's (e1, e2), ``edges``: its (inner, outer) percentiles."""
+def _accepted_ring(x, pts, sub, dist, plane, edges, test: RingTest, support_z=None) -> RingFrame | None:
+    """The fitted supertoroid x as a :class:`RingFrame` if it passes ``test`` against all the points
+    and the fit's subsample (``dist``: their distances to it); ``plane``: the start's (e1, e2),
+    ``edges``: its (inner, outer) percentiles; ``support_z``: the table a lying ring rests on, or
+    None."""
     (e1, e2), (inner, outer) = plane, edges
-    radius, tube = float(x[5]), abs(float(x[6]))
-    axis = np.cross(e1, e2) + x[3] * e1 + x[4] * e2
-    axis /= np.linalg.norm(axis)
+    radius, tube, height = float(x[5]), abs(float(x[6])), abs(float(x[7]))
+    axis, _, _ = _section(x, sub[:1], e1, e2)
     b1 = e1 - (e1 @ axis) * axis
     b1 /= np.linalg.norm(b1)
     b2 = np.cross(axis, b1)
     # the worst sector's median distance: a torus through a patch of them fits some sectors only
     rel = sub - x[:3]
     sector = _sectors(rel @ b1, rel @ b2)
-    dist = np.abs(_torus_residuals(x, sub, e1, e2))
     residual = max(float(np.median(dist[sector == k])) for k in np.unique(sector))
     # nothing in the inner half of the hole (a puck's faces fit a fat torus but cover it)
     in_hole = np.linalg.norm(np.cross(pts - x[:3], axis), axis=1) < 0.5 * (radius - tube)
     slack = test.max_edge_shift * (outer - inner)
-    height = float(np.quantile(np.abs((pts - x[:3]) @ axis), 0.98))
+    extent = float(np.quantile(np.abs((pts - x[:3]) @ axis), 0.98))
     ok = (
-        tube > 0.0
-        and residual <= min(test.max_residual * tube, test.noise)
+        min(tube, height) > 0.0
+        and residual <= min(test.max_residual * np.sqrt(tube * height), test.noise)
         and radius - tube >= max(test.min_hole, test.min_hole_ratio * (radius + tube))
         and in_hole.sum() <= test.max_in_hole * len(pts)
         and abs(radius + tube - outer) <= slack
         and abs(radius - tube - inner) <= slack
-        and height <= tube + slack
+        and extent <= height + slack
+        # resting on the table, not through it or above it
+        and (support_z is None or abs(x[2] - height * abs(axis[2]) - support_z) <= test.noise)
     )
-    return RingFrame(x[:3].copy(), axis, np.array([b1, b2]), radius, tube) if ok else None
+    eps = float(np.clip(x[8], *_SQUARENESS))
+    return RingFrame(x[:3].copy(), axis, np.array([b1, b2]), radius, tube, height, eps) if ok else None
 
 
 def _sectors(u: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -260,12 +260,22 @@ def _supported(model: ObjectModel, pairs, options) -> np.ndarray:
 _RING_CACHE: list = []
 
 
-def _ring_of(model: ObjectModel):
-    """:func:`planner.grasping.contacts.ring_frame` of the model's points (remembered for the last
-    model)."""
-    if not _RING_CACHE or _RING_CACHE[0] is not model:
-        _RING_CACHE[:] = [model, ring_frame(model.points)]
-    return _RING_CACHE[1]
+def _ring_of(model: ObjectModel, support_z: float | None):
+    """:func:`planner.grasping.contacts.ring_frame` of the model's points on a table at ``support_z``
+    (when known; remembered for the last model and table)."""
+    if not _RING_CACHE or _RING_CACHE[0] is not model or _RING_CACHE[1] != support_z:
+        _RING_CACHE[:] = [model, support_z, ring_frame(model.points, support_z=support_z)]
+    return _RING_CACHE[2]
+
+
+def _ring_table(model: ObjectModel, ring, support_z: float | None) -> float | None:
+    """The table under a ring: ``support_z`` where known; else, for a ring that lies flat, its
+    section's lowest point, where it rests (or the cloud's lowest point, if higher). The lowest point
+    alone lies a few noise widths under the table: laser noise put it 3 mm under a torus, and the
+    planned fingers into the table."""
+    if support_z is not None or not ring.lies_flat:
+        return support_z
+    return max(ring.bottom, float(model.points[:, 2].min()))
 
 
 def _own_generator(rng: np.random.Generator) -> np.random.Generator:
@@ -351,7 +361,7 @@ def synthesize(
     (:func:`planner.grasping.contacts.rim_pairs`). The grasps say which (``Grasp.surface``)."""
     frame = _quality_frame(model, spec, mu)
     ring_why = ""
-    if options.rings and (ring := _ring_of(model)) is not None:
+    if options.rings and (ring := _ring_of(model, support_z)) is not None:
         ring_rng = _own_generator(rng)
         rpairs, rwhy = _ring_pairs(model, part_index, spec, ring_rng, options, ring)
         # a hole too narrow for the finger at the usual margin may take it at a smaller one (the ring's
@@ -359,9 +369,10 @@ def synthesize(
         margins = [options.pregrasp_margin] if options.pregrasp_margin is None else [
             options.pregrasp_margin * f for f in (1.0, 0.5, 0.25)
         ]  # fmt: skip
+        table = _ring_table(model, ring, support_z)
         for margin in margins if rpairs is not None else []:
             grasps, rattempt = _ranked(model, part_index, spec, rpairs, type_probabilities, ring_rng, frame,
-                                       support_z, top_k, replace(options, pregrasp_margin=margin), rank,
+                                       table, top_k, replace(options, pregrasp_margin=margin), rank,
                                        "ring")  # fmt: skip
             if grasps:
                 return grasps, PartAttempt(*rattempt.counts(), None, "found across a ring's tube")
