@@ -4,10 +4,11 @@
         --hands robotiq_2f85 --planners geongrasp,antipodal-mesh,centroid-top --trials 3 --seed 0 \\
         --workers 2 --out runs/r1 [--resume] [--backend process|ray]
 
-A run is the product of its objects (each set: ``daily``, the built-in categories' unseen variants, or
-a folder of meshes), tasks, hands, planners and trial indices. Each trial draws its own sensor cloud,
-plan and perturbed execution from the run's seed and the trial's key (``benchmarks.runner``), never
-from the order of execution, so a run gives the same trials whatever its backend and worker count.
+A run is the product of its objects (each set: ``daily``, the built-in categories' unseen variants;
+``rings``, made rings of several sections; or a folder of meshes), tasks, hands, planners and trial
+indices. Each trial draws its own sensor cloud, plan and perturbed execution from the run's seed and
+the trial's key (``benchmarks.runner``), never from the order of execution, so a run gives the same
+trials whatever its backend and worker count.
 
 What a run writes in ``--out``:
 
@@ -61,7 +62,7 @@ class BenchSettings:
     """What defines a run (``run.json``): two runs with equal settings have the same trials.
 
     Attributes:
-        objects: object sets (``daily`` or mesh folders). tasks, hands, planners: names.
+        objects: object sets (``daily``, ``rings`` or mesh folders). tasks, hands, planners: names.
         trials: trial indices per (object, task, hand, planner). seed: the run's seed.
         sensor, n_points: how objects are seen; views: depth cameras on the orbit (``depth`` only).
         kb: knowledge base path (None: the shipped one).

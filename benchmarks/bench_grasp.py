@@ -220,7 +220,7 @@ def run_timing(objects, ctx: RunContext, repeats: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_grasp", description=__doc__.splitlines()[0])
-    ap.add_argument("--objects", default="daily", help="'daily' (unseen variants) or a folder of meshes")
+    ap.add_argument("--objects", default="daily", help="'daily' (unseen variants), 'rings' or a mesh folder")
     ap.add_argument("--variants", default="2", help="variants of the daily categories (default 2: unseen)")
     ap.add_argument("--only", default=None, help="comma-separated object names to keep")
     ap.add_argument("--tasks", default=",".join(TASKS))

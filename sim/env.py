@@ -79,7 +79,8 @@ class GraspRegionEnv(gymnasium.Env):
     """Choose where (which part) and how (which grasp type) to grasp an object for a task.
 
     Args:
-        objects: ``daily`` (the built-in categories) or a folder of meshes.
+        objects: ``daily`` (the built-in categories), ``rings`` (made rings: tori, a washer, a flat
+            ring, a roll of tape) or a folder of meshes.
         variants: the built-in categories' shape variants drawn (``daily``); (2,) are those the shipped
             knowledge base never saw.
         categories: the built-in categories kept (None: all); ``exclude``: categories left out (a
@@ -113,7 +114,7 @@ class GraspRegionEnv(gymnasium.Env):
         disturbance: bool = False,
     ):
         from benchmarks.cli import sensor_names
-        from benchmarks.object_sets import daily_objects, mesh_folder
+        from benchmarks.object_sets import daily_objects, resolve_set
         from sim.hands import HANDS, load_hand
         from sim.objects import CATEGORIES
 
@@ -144,8 +145,8 @@ class GraspRegionEnv(gymnasium.Env):
                 raise InputError(f"unknown category {unknown[0]!r}; built-in: {', '.join(CATEGORIES)}")
             cats = [c for c in cats if c not in set(exclude)]
             self._objects = daily_objects(tuple(variants), cats) if cats else []
-        else:
-            self._objects = mesh_folder(objects)
+        else:  # the made rings or a folder of meshes
+            self._objects = resolve_set(objects)
         if not self._objects:
             raise InputError(f"object set {objects!r} with these options holds no object")
         self.tasks = tasks

@@ -28,7 +28,8 @@ def test_the_ring_is_found_with_its_radii_and_a_box_is_not(tmp_path, capsys):
             assert abs(r["radius_err_mm"]) <= 1.5 and abs(r["tube_err_mm"]) <= 1.5
     major, across, half_height = bench_rings._true_ring(_ring_mesh())
     assert major == pytest.approx(RING_MAJOR, abs=1e-4)
-    assert across == pytest.approx(RING_MINOR, abs=1e-4) and half_height == pytest.approx(RING_MINOR, abs=1e-4)
+    assert across == pytest.approx(RING_MINOR, abs=1e-4)
+    assert half_height == pytest.approx(RING_MINOR, abs=1e-4)
 
 
 def test_the_made_rings_rest_on_the_table_with_the_sections_they_are_named_for():
