@@ -548,11 +548,12 @@ class RingTest:
         min_sector_share: the least share of the points in each of the 12 sectors about the axis.
         max_residual, noise: the worst sector's median distance to the fitted ring may be at most
             this share of its section's mean semi-axis (the geometric mean of the two; the tube's
-            radius for a round one) and at most ``noise``.
-        max_edge_shift: the torus's inner and outer edges within this share of the annulus's width of
-            the points' 2nd and 98th percentiles, and the points within as much of its tube along
-            the axis.
-        max_in_hole: the most points in the inner half of the torus's hole (a share).
+            radius for a round one) and at most ``noise``; a ring lying on a known table must rest
+            on it to within ``noise``.
+        max_edge_shift: the ring's inner and outer edges within this share of the annulus's width of
+            the points' 2nd and 98th percentiles, and the points within as much beyond its section's
+            half height along the axis.
+        max_in_hole: the most points in the inner half of the ring's hole (a share).
         max_points: the most points the torus is fitted to.
     """
 
