@@ -358,3 +358,26 @@ def test_a_flat_ring_rests_its_grasps_on_its_own_bottom_where_the_table_is_unkno
     table = _ring_table(model, ring, None)
     assert table == pytest.approx(0.0, abs=0.001) and table >= lowest
     assert _ring_table(model, ring, 0.004) == 0.004
+
+
+def test_the_cloud_noise_is_told_by_the_best_fitted_part_and_widens_the_clearance():
+    """``cloud_noise``: the sensors' noise (laser 1 mm, in-hand exploration 3 mm) to within a factor of
+    1.6 on a built-in object, from the best-fitted part (a poor fit adds its misfit). The hand's
+    clearance becomes ``noise_clearance`` times it where that is more than ``clearance``, and stays
+    as given otherwise or with ``noise_clearance=0``."""
+    from benchmarks.cli import sense_cloud
+    from planner.grasping.candidates import SynthesisOptions
+    from planner.grasping.plan import _noise_cleared, cloud_noise
+    from sim.objects import make_object
+
+    obj = make_object("bottle", 2)
+    for sensor, sigma in (("laser", 0.001), ("inhand", 0.003)):
+        model = planner.perceive(sense_cloud(obj, sensor, 5000, 0).points, rng=0)
+        noise = cloud_noise(model)
+        assert sigma / 1.6 <= noise <= sigma * 1.6, (sensor, noise)
+        opts = SynthesisOptions()
+        cleared = _noise_cleared(model, opts)
+        assert cleared.clearance == pytest.approx(max(opts.clearance, opts.noise_clearance * noise))
+        off = SynthesisOptions(noise_clearance=0.0)
+        assert _noise_cleared(model, off) == off
+    assert cleared.clearance > opts.clearance  # in-hand: 2.5 x ~3 mm

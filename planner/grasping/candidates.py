@@ -91,6 +91,11 @@ class SynthesisOptions:
             pinches across the wall just below the object's top are tried, the wall assumed this thick
             behind the seen side (:func:`planner.grasping.contacts.rim_pairs`: one view of an open
             container shows each wall from one side only); 0: not tried.
+        noise_clearance: the hand's clearance is at least this many times the cloud's noise (its
+            standard deviation, from the best-fitted part's median distance to its superquadric:
+            ``planner.grasping.plan.cloud_noise``): a noisy cloud's points scatter into the pads'
+            boxes beside every contact (an in-hand exploration's 3 mm noise left 40 of 105 real
+            meshes with no grasp that missed them at 3 mm, 24 at 2 noise widths); 0: off.
         rings: where the object's points form a ring around a through-hole
             (:func:`planner.grasping.contacts.ring_frame`), pinches across its tube, one jaw in the hole,
             are tried before anything else: a ring's superquadrics are a disc over the hole and pieces
@@ -115,11 +120,13 @@ class SynthesisOptions:
     from_points: bool = True
     rim_wall: float = 0.006
     rings: bool = True
+    noise_clearance: float = 2.5
 
     def __post_init__(self) -> None:
         if self.n_samples < 1 or self.n_approaches < 1 or self.max_points_in_hand < 0:
             raise InputError("n_samples and n_approaches must be >= 1, max_points_in_hand >= 0")
-        lengths = ("width_margin", "clearance", "table_clearance", "backoff", "voxel", "contact_support")
+        lengths = ("width_margin", "clearance", "table_clearance", "backoff", "voxel", "contact_support",
+                   "noise_clearance")  # fmt: skip
         for name in (*lengths, "rim_wall"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):

@@ -278,6 +278,29 @@ def _ring_table(model: ObjectModel, ring, support_z: float | None) -> float | No
     return max(ring.bottom, float(model.points[:, 2].min()))
 
 
+#: Parts with fewer points do not tell the cloud's noise (:func:`cloud_noise`).
+_NOISE_MIN_POINTS = 100
+#: The median of |N(0, 1)|: a Gaussian's median absolute value over its standard deviation.
+_HALF_NORMAL_MEDIAN = 0.6745
+
+
+def cloud_noise(model: ObjectModel) -> float:
+    """The standard deviation of the cloud's noise, m, as its best-fitted part tells it: the smallest
+    median distance of a part's points to its superquadric (``Part.fit_error``; parts of at least
+    :data:`_NOISE_MIN_POINTS` points where any has them) over the half-normal's median. The best fit
+    because a poor one adds its misfit (a laser cloud's parts' errors: median 0.99 mm, up to 3.9;
+    their best: median 0.74 mm; an in-hand exploration's 3 mm noise: 2.0 mm)."""
+    sized = [p for p in model.parts if len(p.points) >= _NOISE_MIN_POINTS] or list(model.parts)
+    return min(float(p.fit_error) for p in sized) / _HALF_NORMAL_MEDIAN if sized else 0.0
+
+
+def _noise_cleared(model: ObjectModel, options: SynthesisOptions) -> SynthesisOptions:
+    """``options`` with the clearance raised to ``noise_clearance`` times :func:`cloud_noise` where
+    that is larger."""
+    need = options.noise_clearance * cloud_noise(model)
+    return replace(options, clearance=need) if need > options.clearance else options
+
+
 def _own_generator(rng: np.random.Generator) -> np.random.Generator:
     """A generator of the ring attempt's own, spawned from ``rng`` without drawing from it: where no
     ring grasp is found, the rest draws what it drew before (one draw where ``rng`` has no seed
@@ -358,7 +381,10 @@ def synthesize(
     where it gives no grasp (a fit that claims surface nothing showed, a thin band), and
     ``options.from_points``, from the part's points (:func:`planner.grasping.contacts.cloud_pairs`);
     where those give none and cameras saw the points, across an assumed thin wall below the top
-    (:func:`planner.grasping.contacts.rim_pairs`). The grasps say which (``Grasp.surface``)."""
+    (:func:`planner.grasping.contacts.rim_pairs`). The grasps say which (``Grasp.surface``). The
+    hand keeps a clearance of at least ``options.noise_clearance`` times the cloud's noise
+    (:func:`cloud_noise`)."""
+    options = _noise_cleared(model, options)
     frame = _quality_frame(model, spec, mu)
     ring_why = ""
     if options.rings and (ring := _ring_of(model, support_z)) is not None:
