@@ -94,8 +94,9 @@ class SynthesisOptions:
         noise_clearance: the hand's clearance is at least this many times the cloud's noise (its
             standard deviation, from the best-fitted part's median distance to its superquadric:
             ``planner.grasping.plan.cloud_noise``): a noisy cloud's points scatter into the pads'
-            boxes beside every contact (an in-hand exploration's 3 mm noise left 40 of 105 real
-            meshes with no grasp that missed them at 3 mm, 24 at 2 noise widths); 0: off.
+            boxes beside every contact (an in-hand exploration's 3 mm noise left 40 of 105 real-mesh
+            trials with no grasp that missed them at 3 mm, 22 at 2 noise widths and 19 at 2.5:
+            ``bench_grasp --sensor inhand``); 0: off.
         rings: where the object's points form a ring around a through-hole
             (:func:`planner.grasping.contacts.ring_frame`), pinches across its tube, one jaw in the hole,
             are tried before anything else: a ring's superquadrics are a disc over the hole and pieces
