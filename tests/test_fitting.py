@@ -505,7 +505,7 @@ def test_the_grid_search_finds_the_nearest_point_from_far_away_too():
         best_d, best_i = np.empty(1), np.empty(1, dtype=np.int64)
         enough = (0.5 * np.median(d_true)) ** 2
         for q, x in enumerate(queries):
-            _nearest(p, grid, x[0], x[1], x[2], best_d, best_i)
+            _nearest(p, grid, x[0], x[1], x[2], best_d, best_i, -1.0)
             np.testing.assert_allclose(np.sqrt(best_d[0]), d_true[q], rtol=1e-12, atol=1e-15)
             _nearest(p, grid, x[0], x[1], x[2], best_d, best_i, enough)
             if d_true[q] ** 2 <= enough:

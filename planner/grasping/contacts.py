@@ -406,7 +406,7 @@ class RingFrame:
     @property
     def lies_flat(self) -> bool:
         """Whether the ring lies flat: its axis within :data:`_LYING_TILT` of vertical (z up)."""
-        return bool(abs(self.axis[2]) >= np.cos(_LYING_TILT))
+        return _flat(self.axis)
 
     @property
     def bottom(self) -> float:
@@ -483,11 +483,13 @@ def _section(x: np.ndarray, pts: np.ndarray, e1: np.ndarray, e2: np.ndarray):
     """The supertoroid x = (centre (3), tilt of the axis towards e1 and e2 (2), centre-circle radius,
     the section's semi-axes across and along the axis, its exponent): its axis, and each point's
     section coordinates (across, along)."""
-    axis = np.cross(e1, e2) + x[3] * e1 + x[4] * e2
-    axis /= np.linalg.norm(axis)
-    rel = pts - x[:3]
-    h = rel @ axis
-    return axis, np.linalg.norm(rel - h[:, None] * axis, axis=1) - x[5], h
+    _, axis, _, h, radial, _ = _ring_geometry(x, pts, e1, e2)
+    return axis, np.linalg.norm(radial, axis=1) - x[5], h
+
+
+def _flat(axis: np.ndarray) -> bool:
+    """Whether a ring with this axis lies flat: within :data:`_LYING_TILT` of vertical (z up)."""
+    return bool(abs(axis[2]) >= np.cos(_LYING_TILT))
 
 
 def _supertorus_residuals(x, pts, e1, e2, support_z=None, weight=0.0):
@@ -624,8 +626,7 @@ def ring_frame(
 def _lying(x: np.ndarray, plane, support_z: float | None) -> bool:
     """Whether the ring x lies on a table at ``support_z`` (known, and its axis within
     :data:`_LYING_TILT` of vertical)."""
-    axis, _, _ = _section(x, np.zeros((1, 3)), *plane)
-    return support_z is not None and abs(axis[2]) >= np.cos(_LYING_TILT)
+    return support_z is not None and _flat(_section(x, np.zeros((1, 3)), *plane)[0])
 
 
 def _fit_section(x: np.ndarray, sub: np.ndarray, plane, support_z: float | None) -> np.ndarray:

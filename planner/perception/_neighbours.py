@@ -58,14 +58,15 @@ def _box_gap(x, corner, h):
 
 
 @njit(cache=True, nogil=True)
-def _nearest(p, grid, x0, x1, x2, best_d, best_i, enough=-1.0):
+def _nearest(p, grid, x0, x1, x2, best_d, best_i, enough):
     """The len(best_d) nearest points of p to (x0, x1, x2) by a search of the ``_point_grid`` grid's
     cells in shells around the point's cell (the nearest cell of the grid for a point outside it),
     until nothing in the cells not searched is nearer than the last of them: squared distances
     ascending into best_d, their indices into best_i (ties: the lower index first; inf and -1 where p
     has fewer points). A cell (a row of cells) farther than the last of them is not read. With
     ``enough`` >= 0 the search stops as soon as the last of them is within sqrt(enough): then they
-    are near enough, not necessarily the nearest."""
+    are near enough, not necessarily the nearest; -1: never (no default: numba compiled an omitted
+    argument to a path three times slower in the refit's residuals)."""
     lo, h, dims, start, order = grid
     k = len(best_d) - 1
     best_d[:] = np.inf
@@ -141,7 +142,7 @@ def kth_neighbour_distance(pool, p, k):
     best_d = np.empty(k + 1)
     best_i = np.empty(k + 1, dtype=np.int64)
     for q in range(len(pool)):
-        _nearest(p, grid, pool[q, 0], pool[q, 1], pool[q, 2], best_d, best_i)
+        _nearest(p, grid, pool[q, 0], pool[q, 1], pool[q, 2], best_d, best_i, -1.0)
         out[q] = math.sqrt(best_d[k])
     return out
 
@@ -157,7 +158,7 @@ def knn(p, k):
     best_d = np.empty(k)
     best_i = np.empty(k, dtype=np.int64)
     for q in range(n):
-        _nearest(p, grid, p[q, 0], p[q, 1], p[q, 2], best_d, best_i)
+        _nearest(p, grid, p[q, 0], p[q, 1], p[q, 2], best_d, best_i, -1.0)
         for m in range(k):
             dist[q, m] = math.sqrt(best_d[m])
             idx[q, m] = best_i[m]
