@@ -351,33 +351,85 @@ def test_a_flat_ring_rests_its_grasps_on_its_own_bottom_where_the_table_is_unkno
     from tests.test_contacts import _ring_mesh
 
     cloud = sense_cloud(_ring_mesh(), "laser", 5000, 0)
-    model = planner.perceive(cloud.points, rng=0)
     ring = ring_frame(cloud.points)
     lowest = float(cloud.points[:, 2].min())
     assert lowest < -0.002  # the noise's tail, under the table at 0
-    table = _ring_table(model, ring, None)
+    table = _ring_table(ring, None, lowest)
     assert table == pytest.approx(0.0, abs=0.001) and table >= lowest
-    assert _ring_table(model, ring, 0.004) == 0.004
+    assert _ring_table(ring, 0.004, lowest) == 0.004
 
 
-def test_the_cloud_noise_is_told_by_the_best_fitted_part_and_widens_the_clearance():
+def test_the_cloud_noise_is_told_by_the_best_fitted_part_and_a_noisy_cloud_is_smoothed():
     """``cloud_noise``: the sensors' noise (laser 1 mm, in-hand exploration 3 mm) to within a factor of
-    1.6 on a built-in object, from the best-fitted part (a poor fit adds its misfit). The hand's
-    clearance becomes ``noise_clearance`` times it where that is more than ``clearance``, and stays
-    as given otherwise or with ``noise_clearance=0``."""
+    1.6 on a built-in object, from the best-fitted part (a poor fit adds its misfit). Where
+    ``noise_clearance`` times it is more than ``clearance`` (in-hand), synthesis works on the
+    smoothed points, whose noise is under half the cloud's, with the clearance ``noise_clearance``
+    times that; otherwise (laser, or ``noise_clearance=0``) on the model and options as given."""
     from benchmarks.cli import sense_cloud
     from planner.grasping.candidates import SynthesisOptions
-    from planner.grasping.plan import _noise_cleared, cloud_noise
+    from planner.grasping.plan import _noise_handled, _noise_left, cloud_noise
     from sim.objects import make_object
 
     obj = make_object("bottle", 2)
+    opts, off = SynthesisOptions(), SynthesisOptions(noise_clearance=0.0)
     for sensor, sigma in (("laser", 0.001), ("inhand", 0.003)):
         model = planner.perceive(sense_cloud(obj, sensor, 5000, 0).points, rng=0)
         noise = cloud_noise(model)
         assert sigma / 1.6 <= noise <= sigma * 1.6, (sensor, noise)
-        opts = SynthesisOptions()
-        cleared = _noise_cleared(model, opts)
-        assert cleared.clearance == pytest.approx(max(opts.clearance, opts.noise_clearance * noise))
-        off = SynthesisOptions(noise_clearance=0.0)
-        assert _noise_cleared(model, off) == off
-    assert cleared.clearance > opts.clearance  # in-hand: 2.5 x ~3 mm
+        lowest = float(model.points[:, 2].min())
+        assert _noise_handled(model, off) == (model, off, lowest)
+        handled, cleared, table = _noise_handled(model, opts)
+        if opts.noise_clearance * noise <= opts.clearance:
+            assert sensor == "laser" and (handled, cleared, table) == (model, opts, lowest)
+            continue
+        assert sensor == "inhand"
+        left = _noise_left(handled)
+        assert left < 0.5 * noise, (left, noise)
+        assert cleared.clearance == pytest.approx(max(opts.clearance, opts.noise_clearance * left))
+        # the table: the smoothed points' lowest, no lower than the noisy cloud's
+        assert table == float(handled.points[:, 2].min()) and table >= lowest
+        assert handled.parts is model.parts and handled.points.shape == model.points.shape
+        assert _noise_handled(model, opts)[0] is handled  # remembered for the model
+
+
+def test_smoothing_averages_noise_out_and_leaves_noiseless_points_nearly_where_they_are():
+    """``smoothed_points`` on a 40 mm sphere: 3 mm of noise, area-uniform, falls to under a third
+    (median radial error); points along a few noisy strokes (an in-hand exploration) come to within
+    half; noiseless points move less than 1 mm (the sagitta of a neighbourhood); sigma 0 moves none."""
+    from planner.grasping.candidates import smoothed_points
+
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(5000, 3))
+    sphere = 0.04 * v / np.linalg.norm(v, axis=1)[:, None]
+
+    def err(p):
+        return float(np.median(np.abs(np.linalg.norm(p, axis=1) - 0.04)))
+
+    noisy = sphere + rng.normal(0.0, 0.003, sphere.shape)
+    assert err(smoothed_points(noisy, 0.003)) < err(noisy) / 3.0
+    t = rng.uniform(0.0, 2.0 * np.pi, 5000)  # 5 great circles
+    tilt = rng.uniform(0.0, np.pi, 5)[np.arange(5000) % 5]
+    strokes = 0.04 * np.stack([np.cos(t), np.sin(t) * np.cos(tilt), np.sin(t) * np.sin(tilt)], axis=1)
+    strokes += rng.normal(0.0, 0.003, strokes.shape)
+    assert err(smoothed_points(strokes, 0.003)) < err(strokes) / 2.0
+    assert np.abs(smoothed_points(sphere, 0.001) - sphere).max() < 0.001
+    np.testing.assert_array_equal(smoothed_points(sphere, 0.0), sphere)
+
+
+def test_an_in_hand_sphere_nearly_as_wide_as_the_open_gripper_gets_a_grasp():
+    """An 80 mm sphere on the table, explored in hand (3 mm noise): 2.5 noise widths of clearance on
+    each side of an 80 mm pinch leave no room in the 2F-85's 85 mm, and the raw points fill the pads'
+    boxes. Synthesis reads the smoothed cloud, with the clearance its smaller noise asks for: a lift
+    grasp is planned, its width within the gripper and its contacts on the sphere (to 6 mm)."""
+    import trimesh
+
+    from benchmarks.cli import sense_cloud
+
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.04)
+    mesh.apply_translation([0.0, 0.0, 0.04])
+    cloud = sense_cloud(mesh, "inhand", 5000, 1)
+    p = planner.plan(cloud.points, "lift", DEFAULT_KB, SPEC, rng=1)
+    assert p.grasps, p.reason
+    g = p.grasps[0]
+    assert g.width <= 0.085
+    np.testing.assert_allclose(np.linalg.norm(g.contacts - [0.0, 0.0, 0.04], axis=1), 0.04, atol=0.006)

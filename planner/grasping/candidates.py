@@ -34,6 +34,7 @@ __all__ = [
     "collision_free",
     "grasp_types_of",
     "voxel_thin",
+    "smoothed_points",
     "best_collision_free",
     "pregrasp_opening",
 ]
@@ -91,12 +92,14 @@ class SynthesisOptions:
             pinches across the wall just below the object's top are tried, the wall assumed this thick
             behind the seen side (:func:`planner.grasping.contacts.rim_pairs`: one view of an open
             container shows each wall from one side only); 0: not tried.
-        noise_clearance: the hand's clearance is at least this many times the cloud's noise (its
-            standard deviation, from the best-fitted part's median distance to its superquadric:
-            ``planner.grasping.plan.cloud_noise``): a noisy cloud's points scatter into the pads'
-            boxes beside every contact (an in-hand exploration's 3 mm noise left 40 of 105 real-mesh
-            trials with no grasp that missed them at 3 mm, 22 at 2 noise widths and 19 at 2.5:
-            ``bench_grasp --sensor inhand``); 0: off.
+        noise_clearance: where this many times the cloud's noise (its standard deviation, from the
+            best-fitted part's median distance to its superquadric: ``planner.grasping.plan.cloud_noise``)
+            exceeds ``clearance``, synthesis reads the cloud smoothed (:func:`smoothed_points`), and
+            the hand's clearance is at least this many times the noise left in it; 0: off. A noisy
+            cloud's points scatter into the pads' boxes beside every contact: an in-hand
+            exploration's 3 mm noise left 40 of 105 real-mesh trials with no grasp at a 3 mm
+            clearance, 19 at 2.5 noise widths, 4 with the cloud smoothed (``bench_grasp --sensor
+            inhand``).
         rings: where the object's points form a ring around a through-hole
             (:func:`planner.grasping.contacts.ring_frame`), pinches across its tube, one jaw in the hole,
             are tried before anything else: a ring's superquadrics are a disc over the hole and pieces
@@ -311,6 +314,29 @@ def voxel_thin(points: np.ndarray, voxel: float, rng: np.random.Generator) -> np
         _, first = np.unique(keys, return_index=True)
         points = points[first]
     return points[rng.permutation(len(points))]
+
+
+def smoothed_points(points: np.ndarray, sigma: float, *, k: int = 48, spread: float = 2.0) -> np.ndarray:
+    """``points`` (N, 3) with their noise averaged out: each point moved to the centroid of its ``k``
+    nearest points along the directions in which those spread no more than ``spread`` times the
+    noise ``sigma`` (m) (noise alone), and kept along the directions they span further (the surface).
+
+    An in-hand exploration's points lie along strokes with 3 mm of noise, and a small neighbourhood
+    is a ball of noise: its centroid is on the stroke, so on the surface. A dense scan's neighbourhood
+    is a patch of surface: a point moves along its normal only. With ``sigma`` 0 nothing moves. Bias:
+    a wall thinner than the noise is drawn to its middle."""
+    points = np.asarray(points, dtype=np.float64)
+    if sigma <= 0.0 or len(points) < 4:
+        return points.copy()
+    from scipy.spatial import cKDTree
+
+    _, idx = cKDTree(points).query(points, min(k, len(points)))
+    near = points[idx]  # (N, k, 3)
+    centre = near.mean(axis=1)
+    d = near - centre[:, None]
+    spread2, axes = np.linalg.eigh(np.einsum("nki,nkj->nij", d, d) / idx.shape[1])
+    along = np.einsum("ni,nij->nj", centre - points, axes) * (spread2 < (spread * sigma) ** 2)
+    return points + np.einsum("nij,nj->ni", axes, along)
 
 
 @njit(cache=True, nogil=True)

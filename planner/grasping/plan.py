@@ -23,6 +23,7 @@ from planner.grasping.candidates import (
     approach_candidates,
     best_collision_free,
     pregrasp_opening,
+    smoothed_points,
     voxel_thin,
 )
 from planner.grasping.contacts import (
@@ -46,6 +47,7 @@ from planner.learning.demonstrations import GRASP_TYPES, TASKS
 from planner.learning.inference import PartPosterior, part_posterior
 from planner.learning.knowledge import KnowledgeBase
 from planner.perception.model import ObjectModel, Part
+from planner.perception.superquadric import surface_distance
 from planner.seeding import generator
 
 __all__ = ["Grasp", "GraspPlan", "plan", "synthesize", "rim_grasps", "pose_from_frame"]
@@ -268,14 +270,14 @@ def _ring_of(model: ObjectModel, support_z: float | None):
     return _RING_CACHE[2]
 
 
-def _ring_table(model: ObjectModel, ring, support_z: float | None) -> float | None:
+def _ring_table(ring, support_z: float | None, lowest: float) -> float:
     """The table under a ring: ``support_z`` where known; else, for a ring that lies flat, its
-    section's lowest point, where it rests (or the cloud's lowest point, if higher). The lowest point
-    alone lies a few noise widths under the table: laser noise put it 3 mm under a torus, and the
-    planned fingers into the table."""
-    if support_z is not None or not ring.lies_flat:
+    section's lowest point, where it rests (or the cloud's ``lowest`` point, if higher); else the
+    cloud's lowest point. The lowest point alone lies a few noise widths under the table: laser noise
+    put it 3 mm under a torus, and the planned fingers into the table."""
+    if support_z is not None:
         return support_z
-    return max(ring.bottom, float(model.points[:, 2].min()))
+    return max(ring.bottom, lowest) if ring.lies_flat else lowest
 
 
 #: Parts with fewer points do not tell the cloud's noise (:func:`cloud_noise`).
@@ -294,11 +296,42 @@ def cloud_noise(model: ObjectModel) -> float:
     return min(float(p.fit_error) for p in sized) / _HALF_NORMAL_MEDIAN if sized else 0.0
 
 
-def _noise_cleared(model: ObjectModel, options: SynthesisOptions) -> SynthesisOptions:
-    """``options`` with the clearance raised to ``noise_clearance`` times :func:`cloud_noise` where
-    that is larger."""
-    need = options.noise_clearance * cloud_noise(model)
-    return replace(options, clearance=need) if need > options.clearance else options
+def _noise_handled(
+    model: ObjectModel, options: SynthesisOptions
+) -> tuple[ObjectModel, SynthesisOptions, float]:
+    """The model and options synthesis works with, and the table's height where none is given. Where
+    the cloud is noisy (``noise_clearance`` times :func:`cloud_noise` over ``options.clearance``),
+    the model's points smoothed (:func:`planner.grasping.candidates.smoothed_points`: the hand's
+    collision test, the ring and the contacts' support read them), the clearance raised to
+    ``noise_clearance`` times the noise left in them (:func:`_noise_left`) where that is larger.
+    Otherwise the model and options as given. The table: the lowest of the points synthesis reads
+    (an in-hand exploration's raw lowest point lies a median 6 mm under the table, the smoothed
+    one's 1.3 mm; lowering that by the noise left cost flat objects more than it gained a thin
+    knife, whose smoothed points meet mid-blade). Remembered for the last model (a plan asks once a
+    part)."""
+    if options.noise_clearance * cloud_noise(model) <= options.clearance:
+        return model, options, float(model.points[:, 2].min())
+    if not _SMOOTHED or _SMOOTHED[0] is not model:
+        smooth = replace(model, points=smoothed_points(model.points, cloud_noise(model)))
+        _SMOOTHED[:] = [model, smooth, _noise_left(smooth)]
+    smooth, noise = _SMOOTHED[1], _SMOOTHED[2]
+    need = options.noise_clearance * noise
+    options = replace(options, clearance=need) if need > options.clearance else options
+    return smooth, options, float(smooth.points[:, 2].min())
+
+
+#: The last noisy model asked about, its smoothed twin and the noise left in it (:func:`_noise_handled`).
+_SMOOTHED: list = []
+
+
+def _noise_left(model: ObjectModel) -> float:
+    """:func:`cloud_noise` of a model whose points were smoothed: the smallest median Euclidean
+    distance of a part's (smoothed) points to its superquadric, over the half-normal's median."""
+    sized = [p for p in model.parts if len(p.points) >= _NOISE_MIN_POINTS] or list(model.parts)
+    medians = [
+        np.median(np.abs(surface_distance(model.points[p.point_indices], p.superquadric))) for p in sized
+    ]
+    return float(min(medians)) / _HALF_NORMAL_MEDIAN
 
 
 def _own_generator(rng: np.random.Generator) -> np.random.Generator:
@@ -381,10 +414,12 @@ def synthesize(
     where it gives no grasp (a fit that claims surface nothing showed, a thin band), and
     ``options.from_points``, from the part's points (:func:`planner.grasping.contacts.cloud_pairs`);
     where those give none and cameras saw the points, across an assumed thin wall below the top
-    (:func:`planner.grasping.contacts.rim_pairs`). The grasps say which (``Grasp.surface``). The
-    hand keeps a clearance of at least ``options.noise_clearance`` times the cloud's noise
-    (:func:`cloud_noise`)."""
-    options = _noise_cleared(model, options)
+    (:func:`planner.grasping.contacts.rim_pairs`). The grasps say which (``Grasp.surface``). A
+    noisy cloud (an in-hand exploration's) is smoothed first, and the hand keeps a clearance of at
+    least ``options.noise_clearance`` times the noise left (:func:`_noise_handled`); with no
+    ``support_z``, the table is the lowest point of the cloud it reads."""
+    model, options, lowest = _noise_handled(model, options)
+    table = lowest if support_z is None else support_z
     frame = _quality_frame(model, spec, mu)
     ring_why = ""
     if options.rings and (ring := _ring_of(model, support_z)) is not None:
@@ -395,10 +430,10 @@ def synthesize(
         margins = [options.pregrasp_margin] if options.pregrasp_margin is None else [
             options.pregrasp_margin * f for f in (1.0, 0.5, 0.25)
         ]  # fmt: skip
-        table = _ring_table(model, ring, support_z)
+        on = _ring_table(ring, support_z, lowest)
         for margin in margins if rpairs is not None else []:
             grasps, rattempt = _ranked(model, part_index, spec, rpairs, type_probabilities, ring_rng, frame,
-                                       table, top_k, replace(options, pregrasp_margin=margin), rank,
+                                       on, top_k, replace(options, pregrasp_margin=margin), rank,
                                        "ring")  # fmt: skip
             if grasps:
                 return grasps, PartAttempt(*rattempt.counts(), None, "found across a ring's tube")
@@ -407,7 +442,7 @@ def synthesize(
     pairs, why = _superquadric_pairs(model, part_index, spec, rng, frame, options)
     grasps, attempt = [], PartAttempt(part_index, 0, 0, 0, ring_why + (why or ""))
     if pairs is not None:
-        grasps, attempt = _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, support_z,
+        grasps, attempt = _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, table,
                                   top_k, options, rank, "superquadric")  # fmt: skip
         if not grasps:
             attempt = replace(attempt, reason=ring_why + attempt.reason)
@@ -420,7 +455,7 @@ def synthesize(
     )  # fmt: skip
     why, counts = f"{attempt.reason}; from its points: no antipodal pair fits", attempt.counts()
     if len(cpairs):
-        grasps, cattempt = _ranked(model, part_index, spec, cpairs, type_probabilities, rng, frame, support_z,
+        grasps, cattempt = _ranked(model, part_index, spec, cpairs, type_probabilities, rng, frame, table,
                                    top_k, options, rank, "points")  # fmt: skip
         if grasps:
             note = f"superquadric: {attempt.reason}; found on its points"
@@ -429,7 +464,7 @@ def synthesize(
     if model.origins is None or options.rim_wall <= 0.0:
         return [], PartAttempt(*counts, why)
     return rim_grasps(
-        model, part_index, spec, type_probabilities, rng, support_z=support_z, mu=mu, top_k=top_k,
+        model, part_index, spec, type_probabilities, rng, support_z=table, mu=mu, top_k=top_k,
         options=options, rank=rank, why=why, counts=counts,
     )  # fmt: skip
 
