@@ -4,7 +4,9 @@
         [--sensors laser,inhand,depth] [--seeds 3] [--ring-prefix torus] [--json]
 
 For each object (the daily set's unseen variants and every mesh of the folders), sensor (a laser
-scan, an in-hand exploration, one depth view on the table) and seed, 5,000 points go through
+scan, an in-hand exploration, one depth view on the table) and seed, 5,000 points are perceived,
+and the points synthesis reads of them (``planner.grasping.plan.synthesis_points``: smoothed where
+the cloud is noisy, as an in-hand exploration's is) go through
 ``planner.grasping.contacts.ring_frame``, which tells the planner to pinch across a ring's tube
 (with the table's height where the sensor knows it: one depth view). The objects whose names start
 with ``--ring-prefix`` are the rings (the real meshes' three tori), and so are those of ``--objects
@@ -35,9 +37,11 @@ def _true_ring(mesh) -> tuple[float, float, float]:
 
 
 def run(objects: str, sensors: list[str], seeds, ring_prefix: str, log=None) -> dict:
+    import planner
     from benchmarks.cli import sense_cloud
     from benchmarks.object_sets import resolve_set
     from planner.grasping.contacts import ring_frame
+    from planner.grasping.plan import synthesis_points
 
     rows = []
     for obj in [o for name in objects.split(",") if name for o in resolve_set(name)]:
@@ -46,7 +50,10 @@ def run(objects: str, sensors: list[str], seeds, ring_prefix: str, log=None) -> 
         for sensor in sensors:
             for seed in seeds:
                 cloud = sense_cloud(obj.source, sensor, 5000, seed)  # a depth camera knows the table
-                ring = ring_frame(cloud.points, support_z=cloud.support_z)
+                model = planner.perceive(
+                    cloud.points, rng=seed, origins=cloud.origins, support_z=cloud.support_z
+                )
+                ring = ring_frame(synthesis_points(model), support_z=cloud.support_z)
                 row = {
                     "object": obj.name,
                     "sensor": sensor,

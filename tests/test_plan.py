@@ -367,7 +367,7 @@ def test_the_cloud_noise_is_told_by_the_best_fitted_part_and_a_noisy_cloud_is_sm
     times that; otherwise (laser, or ``noise_clearance=0``) on the model and options as given."""
     from benchmarks.cli import sense_cloud
     from planner.grasping.candidates import SynthesisOptions
-    from planner.grasping.plan import _noise_handled, _noise_left, cloud_noise
+    from planner.grasping.plan import _noise_handled, _noise_left, cloud_noise, synthesis_points
     from sim.objects import make_object
 
     obj = make_object("bottle", 2)
@@ -381,6 +381,7 @@ def test_the_cloud_noise_is_told_by_the_best_fitted_part_and_a_noisy_cloud_is_sm
         handled, cleared, table = _noise_handled(model, opts)
         if opts.noise_clearance * noise <= opts.clearance:
             assert sensor == "laser" and (handled, cleared, table) == (model, opts, lowest)
+            assert synthesis_points(model) is model.points
             continue
         assert sensor == "inhand"
         left = _noise_left(handled)
@@ -390,6 +391,8 @@ def test_the_cloud_noise_is_told_by_the_best_fitted_part_and_a_noisy_cloud_is_sm
         assert table == float(handled.points[:, 2].min()) and table >= lowest
         assert handled.parts is model.parts and handled.points.shape == model.points.shape
         assert _noise_handled(model, opts)[0] is handled  # remembered for the model
+        assert synthesis_points(model) is handled.points
+    assert synthesis_points(model, off) is model.points
 
 
 def test_smoothing_averages_noise_out_and_leaves_noiseless_points_nearly_where_they_are():

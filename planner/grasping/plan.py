@@ -50,7 +50,7 @@ from planner.perception.model import ObjectModel, Part
 from planner.perception.superquadric import surface_distance
 from planner.seeding import generator
 
-__all__ = ["Grasp", "GraspPlan", "plan", "synthesize", "rim_grasps", "pose_from_frame"]
+__all__ = ["Grasp", "GraspPlan", "plan", "synthesize", "rim_grasps", "pose_from_frame", "synthesis_points"]
 
 
 def pose_from_frame(origin: np.ndarray, rotation: np.ndarray) -> np.ndarray:
@@ -318,6 +318,12 @@ def _noise_handled(
     need = options.noise_clearance * noise
     options = replace(options, clearance=need) if need > options.clearance else options
     return smooth, options, float(smooth.points[:, 2].min())
+
+
+def synthesis_points(model: ObjectModel, options: SynthesisOptions | None = None) -> np.ndarray:
+    """(N, 3) the points :func:`synthesize` reads of ``model`` with ``options`` (default: the
+    defaults): the model's own, smoothed where the cloud is noisy (:func:`_noise_handled`)."""
+    return _noise_handled(model, SynthesisOptions() if options is None else options)[0].points
 
 
 #: The last noisy model asked about, its smoothed twin and the noise left in it (:func:`_noise_handled`).
