@@ -333,11 +333,12 @@ _SMOOTHED: list = []
 def _noise_left(model: ObjectModel) -> float:
     """:func:`cloud_noise` of a model whose points were smoothed: the smallest median Euclidean
     distance of a part's (smoothed) points to its superquadric, over the half-normal's median."""
-    sized = [p for p in model.parts if len(p.points) >= _NOISE_MIN_POINTS] or list(model.parts)
+    parts = [p for p in model.parts if len(p.point_indices)]
+    sized = [p for p in parts if len(p.points) >= _NOISE_MIN_POINTS] or parts
     medians = [
         np.median(np.abs(surface_distance(model.points[p.point_indices], p.superquadric))) for p in sized
     ]
-    return float(min(medians)) / _HALF_NORMAL_MEDIAN
+    return float(min(medians, default=0.0)) / _HALF_NORMAL_MEDIAN
 
 
 def _own_generator(rng: np.random.Generator) -> np.random.Generator:
