@@ -438,3 +438,32 @@ def test_ring_pairs_cross_the_tube_with_one_jaw_in_the_hole():
     np.testing.assert_allclose(pairs.normal_q, pairs.axis, atol=1e-9)  # p -> q points away from the axis
     assert pairs.cone_angles().max() <= 1e-6
     assert len(ring_pairs(part, pts, 100, np.random.default_rng(0), max_width=0.02)) == 0
+
+
+def test_ring_pairs_take_a_ring_narrower_than_the_opening_across_its_whole_width_too():
+    """A torus 66 mm across (centre circle 25 mm, tube 8 mm), narrower than the opening: besides the
+    pinches across the tube, pinches across the whole ring (an azimuth and its opposite give one):
+    both contacts on the outer circle to 1.5 mm, opposite each other about the axis, normals along
+    the line and outward; with the opening under 66 mm, the tube's pinches alone."""
+    import trimesh
+
+    from benchmarks.cli import sense_cloud
+    from planner.grasping.contacts import ring_pairs
+
+    major, minor = 0.025, 0.008
+    mesh = trimesh.creation.torus(major, minor, major_sections=96, minor_sections=48)
+    mesh.apply_translation([0.0, 0.0, minor])
+    pts = sense_cloud(mesh, "laser", 5000, 0).points
+    pairs = ring_pairs(pts, pts, 200, np.random.default_rng(0), max_width=MAX_WIDTH)
+    whole = pairs.width > 2.0 * (major - minor) + 0.01
+    tube = ~whole
+    assert whole.sum() >= 20 and whole.sum() <= tube.sum()  # an azimuth and its opposite: one line
+    rho = np.hypot(pairs.p[:, 0], pairs.p[:, 1]), np.hypot(pairs.q[:, 0], pairs.q[:, 1])
+    for r in rho:
+        np.testing.assert_allclose(r[whole], major + minor, atol=0.0015)
+    np.testing.assert_allclose(pairs.width[tube], 2 * minor, atol=0.003)
+    np.testing.assert_allclose((pairs.p + pairs.q)[whole, :2], 0.0, atol=0.003)  # opposite about the axis
+    np.testing.assert_allclose(pairs.normal_q[whole], pairs.axis[whole], atol=1e-9)
+    np.testing.assert_allclose(pairs.normal_p[whole], -pairs.axis[whole], atol=1e-9)
+    narrow = ring_pairs(pts, pts, 200, np.random.default_rng(0), max_width=0.06)
+    assert len(narrow) == tube.sum() and np.all(narrow.width < 0.03)

@@ -715,22 +715,31 @@ def ring_pairs(
     min_width: float = 0.0,
     frame: RingFrame | None = None,
 ) -> ContactPairs:
-    """Pinches across the tube of a ring (:func:`ring_frame` of the object's ``points``, or ``frame``),
-    one jaw in the hole: at the azimuths about the ring's axis of up to ``n_samples`` of the part's
-    points, the pair on the tube's widest circle in the plane through the axis, its normals along the
-    line (pointing into the hole, and away from the axis). For rings whose superquadric is a disc over
-    the hole and whose tube one camera saw from one side only (the near side's inner wall is hidden),
-    so that neither :func:`antipodal_pairs` nor :func:`cloud_pairs` finds the pinch. No pairs where the
-    points are no ring or the tube is not within ``[min_width, max_width]`` across."""
+    """Pinches of a ring (:func:`ring_frame` of the object's ``points``, or ``frame``) at the azimuths
+    about its axis of up to ``n_samples`` of the part's points: across the tube, one jaw in the hole
+    (the pair on the tube's widest circle in the plane through the axis, its normals along the line:
+    into the hole, and away from the axis); and across the whole ring (the outer circle's points at
+    the azimuth and opposite it). For rings whose superquadric is a disc over the hole and whose tube
+    one camera saw from one side only (the near side's inner wall is hidden, and the far side's
+    outer wall too), so that neither :func:`antipodal_pairs` nor :func:`cloud_pairs` finds the pinch.
+    Each kind where its width is within ``[min_width, max_width]``; no pairs where the points are no
+    ring."""
     empty = ContactPairs(*(np.zeros((0, 3)) for _ in range(4)))
     ring = ring_frame(points) if frame is None else frame
     part = np.asarray(part_points, dtype=np.float64)
-    if ring is None or len(part) == 0 or not (min_width <= 2.0 * ring.tube <= max_width):
+    if ring is None or len(part) == 0:
         return empty
     picks = part[rng.choice(len(part), size=min(int(n_samples), len(part)), replace=False)]
     rel = picks - ring.centre
     phi = np.unique(np.round(np.arctan2(rel @ ring.basis[1], rel @ ring.basis[0]), 3))
     out = np.cos(phi)[:, None] * ring.basis[0] + np.sin(phi)[:, None] * ring.basis[1]  # (A, 3)
-    p = ring.centre + (ring.radius - ring.tube) * out
-    q = ring.centre + (ring.radius + ring.tube) * out
-    return ContactPairs(p, q, -out, out.copy())
+    outer = ring.radius + ring.tube
+    kinds = []
+    if min_width <= 2.0 * ring.tube <= max_width:
+        kinds.append((ring.centre + (ring.radius - ring.tube) * out, ring.centre + outer * out, -out, out))
+    if min_width <= 2.0 * outer <= max_width:
+        half = out[np.unique(np.round(np.mod(phi, np.pi), 3), return_index=True)[1]]  # a line once
+        kinds.append((ring.centre - outer * half, ring.centre + outer * half, -half, half))
+    if not kinds:
+        return empty
+    return ContactPairs(*(np.concatenate([k[i] for k in kinds]) for i in range(4)))

@@ -361,12 +361,15 @@ def _ring_pairs(model: ObjectModel, part_index: int, spec: GripperSpec, rng, opt
         min_width=max(spec.min_opening, 0.002), frame=frame,
     )  # fmt: skip
     if len(pairs) == 0:
-        return None, f"its tube is {2e3 * frame.tube:.0f} mm across, outside the gripper's opening"
+        return None, (
+            f"its tube ({2e3 * frame.tube:.0f} mm) and the whole ring "
+            f"({2e3 * (frame.radius + frame.tube):.0f} mm) are outside the gripper's opening"
+        )
     # not held to the other parts' superquadrics: on a ring, they are a disc over the hole and
     # pieces of the tube, and the jaw in the hole is inside the disc
     pairs = pairs.select(_supported(model, pairs, options))
     if len(pairs) == 0:
-        return None, "every pinch across its tube is where a camera saw through"
+        return None, "every pinch of the ring is where a camera saw through"
     return pairs, None
 
 
@@ -443,9 +446,9 @@ def synthesize(
                                        on, top_k, replace(options, pregrasp_margin=margin), rank,
                                        "ring")  # fmt: skip
             if grasps:
-                return grasps, PartAttempt(*rattempt.counts(), None, "found across a ring's tube")
+                return grasps, PartAttempt(*rattempt.counts(), None, "found on a ring")
             rwhy = rattempt.reason
-        ring_why = f"across a ring's tube: {rwhy}; "
+        ring_why = f"on a ring: {rwhy}; "
     pairs, why = _superquadric_pairs(model, part_index, spec, rng, frame, options)
     grasps, attempt = [], PartAttempt(part_index, 0, 0, 0, ring_why + (why or ""))
     if pairs is not None:
