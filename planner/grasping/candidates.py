@@ -101,9 +101,10 @@ class SynthesisOptions:
             clearance, 19 at 2.5 noise widths, 4 with the cloud smoothed (``bench_grasp --sensor
             inhand``).
         rings: where the object's points form a ring around a through-hole
-            (:func:`planner.grasping.contacts.ring_frame`), pinches across its tube, one jaw in the hole,
-            are tried before anything else: a ring's superquadrics are a disc over the hole and pieces
-            of the tube, and one camera view shows the tube's inner wall on the far side only.
+            (:func:`planner.grasping.contacts.ring_frame`), pinches across its tube (one jaw in the
+            hole) and, where it fits the opening, across the whole ring are tried before anything
+            else: a ring's superquadrics are a disc over the hole and pieces of the tube, and one
+            camera view shows the tube's inner wall on the far side only.
     """
 
     n_samples: int = 400

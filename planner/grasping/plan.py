@@ -419,10 +419,11 @@ def synthesize(
     ``ranking``); with the attempt's counts and, when there are none, the reason.
 
     Where the object's points form a ring around a through-hole and ``options.rings``, contacts come
-    first from the ring, across its tube (:func:`planner.grasping.contacts.ring_pairs`: a ring's
-    superquadrics are a disc over the hole and pieces of the tube). Then from the part's superquadric;
-    where it gives no grasp (a fit that claims surface nothing showed, a thin band), and
-    ``options.from_points``, from the part's points (:func:`planner.grasping.contacts.cloud_pairs`);
+    first from the ring, across its tube or the whole ring
+    (:func:`planner.grasping.contacts.ring_pairs`: a ring's superquadrics are a disc over the hole
+    and pieces of the tube). Then from the part's superquadric; where it gives no grasp (a fit that
+    claims surface nothing showed, a thin band), and ``options.from_points``, from the part's points
+    (:func:`planner.grasping.contacts.cloud_pairs`);
     where those give none and cameras saw the points, across an assumed thin wall below the top
     (:func:`planner.grasping.contacts.rim_pairs`). The grasps say which (``Grasp.surface``). A
     noisy cloud (an in-hand exploration's) is smoothed first, and the hand keeps a clearance of at
