@@ -457,7 +457,7 @@ def test_ring_pairs_take_a_ring_narrower_than_the_opening_across_its_whole_width
     pairs = ring_pairs(pts, pts, 200, np.random.default_rng(0), max_width=MAX_WIDTH)
     whole = pairs.width > 2.0 * (major - minor) + 0.01
     tube = ~whole
-    assert whole.sum() >= 20 and whole.sum() <= tube.sum()  # an azimuth and its opposite: one line
+    assert whole.sum() >= 20
     rho = np.hypot(pairs.p[:, 0], pairs.p[:, 1]), np.hypot(pairs.q[:, 0], pairs.q[:, 1])
     for r in rho:
         np.testing.assert_allclose(r[whole], major + minor, atol=0.0015)
@@ -467,3 +467,11 @@ def test_ring_pairs_take_a_ring_narrower_than_the_opening_across_its_whole_width
     np.testing.assert_allclose(pairs.normal_p[whole], -pairs.axis[whole], atol=1e-9)
     narrow = ring_pairs(pts, pts, 200, np.random.default_rng(0), max_width=0.06)
     assert len(narrow) == tube.sum() and np.all(narrow.width < 0.03)
+    # two part points at opposite azimuths: a tube pinch at each, one line across the whole ring
+    from planner.grasping.contacts import RingFrame
+
+    frame = RingFrame(centre=np.array([0.0, 0.0, minor]), axis=np.array([0.0, 0.0, 1.0]),
+                      basis=np.eye(3)[:2], radius=major, tube=minor)  # fmt: skip
+    opposite = np.array([[major, 0.0, minor], [-major, 0.0, minor]])
+    two = ring_pairs(opposite, pts, 2, np.random.default_rng(0), max_width=MAX_WIDTH, frame=frame)
+    assert np.sum(two.width < 0.03) == 2 and np.sum(two.width > 0.06) == 1

@@ -309,10 +309,11 @@ def _noise_handled(
     one's 1.3 mm; lowering that by the noise left cost flat objects more than it gained a thin
     knife, whose smoothed points meet mid-blade). Remembered for the last model (a plan asks once a
     part)."""
-    if options.noise_clearance * cloud_noise(model) <= options.clearance:
+    sigma = cloud_noise(model)
+    if options.noise_clearance * sigma <= options.clearance:
         return model, options, float(model.points[:, 2].min())
     if not _SMOOTHED or _SMOOTHED[0] is not model:
-        smooth = replace(model, points=smoothed_points(model.points, cloud_noise(model)))
+        smooth = replace(model, points=smoothed_points(model.points, sigma))
         _SMOOTHED[:] = [model, smooth, _noise_left(smooth)]
     smooth, noise = _SMOOTHED[1], _SMOOTHED[2]
     need = options.noise_clearance * noise
