@@ -1,8 +1,8 @@
 """Speed of whole perception (segmentation and fits; the grid is fused on first use) on 5,000-point
-clouds of the daily set.
+clouds of the daily set (variant 0 of each category), or of another object set.
 
     python -m benchmarks.bench_perception [--repeats 5] [--n-points 5000] [--sensor S|depth] [--deform M]
-        [--fit-passes 5] [--json]
+        [--fit-passes 5] [--objects daily|rings|FOLDER] [--json]
 
 Prints per object the median wall time of ``planner.perceive`` over repeats and its stages, its median
 process CPU time (one core's work: steadier than wall time on a shared machine), and the medians over
@@ -27,6 +27,7 @@ import numpy as np
 
 from benchmarks import run_script
 from benchmarks.cli import sense_cloud
+from benchmarks.object_sets import resolve_set
 from planner.perception.fitting import _fit_points
 from planner.perception.perceive import part_deformation, perceive
 from sim.objects import object_set
@@ -47,12 +48,20 @@ def fit_min_ms(model, passes: int, deform: str | None = None) -> float:
     return float(total)
 
 
+def _objects(name: str) -> list[tuple[str, object, int | None]]:
+    """(name, what the sensors take, true part count or None) of each object of a set."""
+    if name == "daily":
+        return [(obj.name, obj, len(obj.parts)) for obj in object_set("daily")]
+    return [(o.name, o.source, len(o.part_names) if o.parts_known else None) for o in resolve_set(name)]
+
+
 def run(
-    repeats: int, n_points: int, sensor: str, seed: int, deform: str | None = None, fit_passes: int = 5
-) -> dict:
+    repeats: int, n_points: int, sensor: str, seed: int, deform: str | None = None, fit_passes: int = 5,
+    objects: str = "daily",
+) -> dict:  # fmt: skip
     rows = []
-    for obj in object_set("daily"):
-        cloud = sense_cloud(obj, sensor, n_points, seed)  # "depth": one Kinect-like view, 320 x 240
+    for name, source, true_k in _objects(objects):
+        cloud = sense_cloud(source, sensor, n_points, seed)  # "depth": one Kinect-like view, 320 x 240
         kw = {"origins": cloud.origins, "support_z": cloud.support_z}
         perceive(cloud.points, rng=seed, deform=deform, **kw)  # warm-up: imports, caches
         times, cpu, stages = [], [], []
@@ -64,9 +73,9 @@ def run(
             stages.append(model.timings_ms)
         rows.append(
             {
-                "object": obj.name,
+                "object": name,
                 "k": model.k,
-                "true_k": len(obj.parts),
+                "true_k": true_k,
                 "ms": float(np.median(times)),
                 "cpu_ms": float(np.median(cpu)),
                 "fit_min_ms": fit_min_ms(model, fit_passes, deform) if fit_passes > 0 else float("nan"),
@@ -76,6 +85,7 @@ def run(
     return {
         "n_points": n_points,
         "sensor": sensor,
+        "objects": objects,
         "deform": deform or "default",
         "repeats": repeats,
         "rows": rows,
@@ -96,9 +106,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--deform", default=None, choices=["none", "taper", "bend", "auto"])
     ap.add_argument("--fit-passes", type=int, default=5, help="passes of the steady fit timing (0: off)")
+    ap.add_argument("--objects", default="daily", help="'daily' (variant 0), 'rings' or a mesh folder")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    res = run(args.repeats, args.n_points, args.sensor, args.seed, args.deform, args.fit_passes)
+    res = run(args.repeats, args.n_points, args.sensor, args.seed, args.deform, args.fit_passes, args.objects)
     if args.json:
         print(json.dumps(res))
         return
@@ -108,8 +119,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"perceive on {seen}, deform {res['deform']}, median of {res['repeats']} runs")
     print(f"{'object':<16}{'k':>3}{'true':>5}{'total ms':>10}{'cpu ms':>8}{'seg':>8}{'fit':>8}{'fit min':>9}")
     for r in res["rows"]:
+        true_k = "-" if r["true_k"] is None else r["true_k"]
         print(
-            f"{r['object']:<16}{r['k']:>3}{r['true_k']:>5}{r['ms']:>10.1f}{r['cpu_ms']:>8.1f}"
+            f"{r['object']:<16}{r['k']:>3}{true_k:>5}{r['ms']:>10.1f}{r['cpu_ms']:>8.1f}"
             f"{r['segmentation_ms']:>8.1f}{r['fit_ms']:>8.1f}{r['fit_min_ms']:>9.1f}"
         )
     print(

@@ -5,7 +5,8 @@
 Prints, for the Robotiq 2F-85 on the real mug decomposed by CoACD (<= 16 hulls):
   * trials/s per task, simulated steps/s, and the ratio of trial wall time to the time of the same
     number of raw ``mj_step`` calls on the same scene (the trial's own commands replayed step by step,
-    measured in the same run, interleaved; medians over trials and rounds);
+    measured in the same run, interleaved; medians over trials and rounds), without the disturbance
+    test after the lift, and trials/s with it (as ``geongrasp bench`` runs them);
   * slip during the 2 s hold of a firm grasp of a 100 g object, and how slip and speed change with the
     contact settings (the justification of ``sim.scene.CONTACT``);
   * outcomes of scripted grasps (box top, cylinder side, empty air, a miss) over seeds, and hand-picked
@@ -32,7 +33,7 @@ import mujoco
 import trimesh
 
 from benchmarks import OBJECT_SIM, run_script
-from sim.executor import TASKS, TrialResult, grasp_pose, run_trial
+from sim.executor import TASKS, TrialResult, TrialSettings, grasp_pose, run_trial
 from sim.scene import CONTACT, Scene, build_scene
 
 __all__ = [
@@ -169,32 +170,38 @@ def _replay_raw(scene: Scene, result: TrialResult) -> float:
 
 
 def bench_speed(scene: Scene, grasp: ScriptedGrasp, trials: int, rounds: int) -> dict:
-    """Trials/s, steps/s and trial/raw ratio per task.
+    """Trials/s, steps/s and trial/raw ratio per task, and trials/s with the disturbance test.
 
-    Each trial is paired with a raw replay of its own commands right after it, so both see the same
-    machine load; figures are medians over all trials of all rounds (robust to load bursts on a
-    shared machine), rounds interleave the tasks.
+    Each trial runs without the disturbance test (``TrialSettings.disturbance``) and is paired with a
+    raw replay of its own commands right after it, so both see the same machine load, and then again
+    with the test, as ``geongrasp bench`` runs it (its pushes are simulated steps the replay does not
+    have). Figures are medians over all trials of all rounds (robust to load bursts on a shared
+    machine), rounds interleave the tasks.
     """
+    plain = TrialSettings(disturbance=False)
     for task in TASKS:
         run_trial(None, None, grasp.pose, task, 0, scene=scene)  # warm up
-    rows: dict[str, list[tuple[float, float, int, bool]]] = {task: [] for task in TASKS}
+    rows: dict[str, list[tuple[float, float, int, bool, float]]] = {task: [] for task in TASKS}
     for _ in range(rounds):
         for task in TASKS:
             for seed in range(trials):
                 t0 = time.perf_counter()
-                r = run_trial(None, None, grasp.pose, task, seed, scene=scene)
+                r = run_trial(None, None, grasp.pose, task, seed, scene=scene, settings=plain)
                 wall = time.perf_counter() - t0
-                rows[task].append((wall, _replay_raw(scene, r), r.sim_steps, r.task_success))
+                raw = _replay_raw(scene, r)
+                t0 = time.perf_counter()
+                run_trial(None, None, grasp.pose, task, seed, scene=scene)
+                rows[task].append((wall, raw, r.sim_steps, r.task_success, time.perf_counter() - t0))
     out = {}
     for task, rs in rows.items():
-        walls = [w for w, _, _, _ in rs]
         out[task] = {
-            "trials_per_s": 1.0 / statistics.median(walls),
-            "steps_per_s": statistics.median(n / w for w, _, n, _ in rs),
-            "raw_steps_per_s": statistics.median(n / r for _, r, n, _ in rs),
-            "ratio": statistics.median(w / r for w, r, _, _ in rs),
-            "steps_per_trial": statistics.median(n for _, _, n, _ in rs),
-            "success": sum(ok for *_, ok in rs) / len(rs),
+            "trials_per_s": 1.0 / statistics.median(w for w, *_ in rs),
+            "steps_per_s": statistics.median(n / w for w, _, n, _, _ in rs),
+            "raw_steps_per_s": statistics.median(n / r for _, r, n, _, _ in rs),
+            "ratio": statistics.median(w / r for w, r, _, _, _ in rs),
+            "steps_per_trial": statistics.median(n for _, _, n, _, _ in rs),
+            "success": sum(ok for _, _, _, ok, _ in rs) / len(rs),
+            "trials_per_s_disturbance": 1.0 / statistics.median(d for *_, d in rs),
             "trials": len(rs),
         }
     return out
@@ -204,10 +211,12 @@ def bench_speed(scene: Scene, grasp: ScriptedGrasp, trials: int, rounds: int) ->
 def bench_slip(seeds: int) -> dict:
     """Slip (mm, deg) during the 2 s hold + shake of firm grasps of 100 g objects, per contact setting."""
     variants = {
-        "chosen (elliptic, impratio 10)": CONTACT,
-        "elliptic, impratio 1": replace(CONTACT, impratio=1.0),
-        "pyramidal, impratio 1": replace(CONTACT, cone="pyramidal", impratio=1.0),
-        "elliptic, impratio 10, noslip 4": replace(CONTACT, noslip_iterations=4),
+        "chosen (elliptic, impratio 10, noslip 4)": CONTACT,
+        "chosen without noslip": replace(CONTACT, noslip_iterations=0),
+        "elliptic, impratio 1, no noslip": replace(CONTACT, impratio=1.0, noslip_iterations=0),
+        "pyramidal, impratio 1, no noslip": replace(
+            CONTACT, cone="pyramidal", impratio=1.0, noslip_iterations=0
+        ),
         "chosen without pad torsional friction": replace(CONTACT, pad_condim=3),
     }
     hammer = next(g for g in REAL_GRASPS if g.name == "hammer_handle")
@@ -306,12 +315,14 @@ def main(argv: list[str] | None = None) -> int:
 def _print(r: dict) -> None:
     build = r["scene_build_s_incl_decompose"]
     print(f"2F-85 on {r['object']}: {r['hulls']} hulls; scene built in {build:.2f} s")
-    head = ("task", "trials/s", "steps/s", "raw st/s", "ratio", "steps", "success")
+    print("trials without the disturbance test, and (last column) with it")
+    head = ("task", "trials/s", "steps/s", "raw st/s", "ratio", "steps", "success", "+disturb")
     print(f"{head[0]:6} " + " ".join(f"{h:>9}" for h in head[1:]))
     for task, v in r["speed"].items():
         print(
             f"{task:6} {v['trials_per_s']:9.1f} {v['steps_per_s']:9.0f} {v['raw_steps_per_s']:9.0f} "
-            f"{v['ratio']:9.3f} {v['steps_per_trial']:9.0f} {v['success']:9.2f}"
+            f"{v['ratio']:9.3f} {v['steps_per_trial']:9.0f} {v['success']:9.2f} "
+            f"{v['trials_per_s_disturbance']:9.1f}"
         )
     print("\nslip during the 2 s hold + shake (lift task), 100 g objects: median/max mm, max deg")
     for label, row in r["slip"].items():

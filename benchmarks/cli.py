@@ -429,7 +429,9 @@ def _add_trial(sub) -> None:
     src.add_argument("--mesh", type=Path, help="object mesh (OBJ/STL/PLY/GLB, metres)")
     src.add_argument("--object", help="built-in object, e.g. mug or mug_v3 (or mug/3)")
     p.set_defaults(points=None)
-    p.add_argument("--hand", default="robotiq_2f85", help="Menagerie hand: robotiq_2f85 or wonik_allegro")
+    p.add_argument(
+        "--hand", default="robotiq_2f85", help="Menagerie hand: robotiq_2f85, umi_gripper or wonik_allegro"
+    )
     p.add_argument(
         "--grasp",
         required=True,
@@ -628,7 +630,10 @@ def _add_plan(sub) -> None:
     _add_source_args(p)
     p.add_argument("--task", required=True, help="place, lift or pour")
     p.add_argument("--kb", type=Path, default=None, help="knowledge base JSON (default: the shipped one)")
-    p.add_argument("--hand", default="robotiq_2f85", help="Menagerie hand (default robotiq_2f85)")
+    p.add_argument(
+        "--hand", default="robotiq_2f85",
+        help="two-finger Menagerie hand: robotiq_2f85 (default) or umi_gripper",
+    )  # fmt: skip
     p.add_argument("--top", type=int, default=5, help="grasps to report (default 5)")
     p.add_argument(
         "--validate",
@@ -717,7 +722,10 @@ def _add_demo(sub) -> None:
         default=Path("out/demo"),
         help="folder for demos, knowledge base, report, pictures",
     )
-    p.add_argument("--hand", default="robotiq_2f85", help="Menagerie hand (default robotiq_2f85)")
+    p.add_argument(
+        "--hand", default="robotiq_2f85",
+        help="two-finger Menagerie hand: robotiq_2f85 (default) or umi_gripper",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

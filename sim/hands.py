@@ -28,6 +28,7 @@ __all__ = [
     "Hand",
     "Robotiq2F85",
     "WonikAllegro",
+    "UmiGripper",
     "HandBinding",
     "HANDS",
     "load_hand",
@@ -290,7 +291,32 @@ class Hand(ABC):
         return f"{type(self).__name__}(name={self.name!r})"
 
 
-class Robotiq2F85(Hand):
+class _OneActuatorJaws(Hand):
+    """A parallel-jaw hand driven by one actuator, open at ctrl 0, whose opening is a measured table:
+    ``_PRESHAPE_OPENING`` (m, decreasing) at ``_PRESHAPE_CTRL``."""
+
+    _CLOSED_CTRL: float
+    _PRESHAPE_CTRL: np.ndarray
+    _PRESHAPE_OPENING: np.ndarray
+
+    def open(self) -> np.ndarray:
+        return np.array([0.0])
+
+    def close(self) -> np.ndarray:
+        return np.array([self._CLOSED_CTRL])
+
+    def preshape(self, opening: float) -> np.ndarray:
+        o = np.clip(float(opening), self._PRESHAPE_OPENING[-1], self._PRESHAPE_OPENING[0])
+        return np.array(
+            [self._round_ctrl(np.interp(o, self._PRESHAPE_OPENING[::-1], self._PRESHAPE_CTRL[::-1]))]
+        )
+
+    @staticmethod
+    def _round_ctrl(ctrl: float) -> float:
+        return float(ctrl)
+
+
+class Robotiq2F85(_OneActuatorJaws):
     """Robotiq 2F-85 parallel gripper.
 
     Measured on the Menagerie model (gravity off, ctrl held 2 s): the pads move along base +-x; their
@@ -320,17 +346,13 @@ class Robotiq2F85(Hand):
          13.51, 7.91, 2.30]
     )  # fmt: skip
 
-    def open(self) -> np.ndarray:
-        return np.array([0.0])
+    _CLOSED_CTRL = 255.0
 
-    def close(self) -> np.ndarray:
-        return np.array([255.0])
-
-    def preshape(self, opening: float) -> np.ndarray:
+    @staticmethod
+    def _round_ctrl(ctrl: float) -> float:
         # the whole ctrl unit at or below the table's value: at most 0.37 mm wider than asked and
         # than the hand synthesis swept: each pad at most 0.19 mm a side farther out
-        o = np.clip(float(opening), self._PRESHAPE_OPENING[-1], self._PRESHAPE_OPENING[0])
-        return np.array([np.floor(np.interp(o, self._PRESHAPE_OPENING[::-1], self._PRESHAPE_CTRL[::-1]))])
+        return float(np.floor(ctrl))
 
 
 class WonikAllegro(Hand):
@@ -379,12 +401,74 @@ class WonikAllegro(Hand):
         return self._targets(1.0)
 
 
+class UmiGripper(_OneActuatorJaws):
+    """The UMI gripper (Chi et al., Universal Manipulation Interface): two fingers on a linear rail,
+    moved together by one position actuator on a tendon (each finger's travel, 0 to 50 mm) against a
+    100 N/m spring that opens them.
+
+    The Menagerie file gives the gripper six joints of its own (``gripper_joint_x`` ... ``_rz``) to
+    float it; here the scene moves the hand base, so :meth:`spec` removes them and their actuators.
+    Without them the gripper's body is welded to its parent, and MuJoCo's parent-child contact filter
+    does not apply when that parent is the world (the hand compiled alone): the finger holders are
+    excluded from contact with the body explicitly.
+
+    Measured on the model (gravity off, ctrl held until still): the holder's and the finger's hulls
+    are flush on the inside, flat at x = +-41.7 mm (83.4 mm apart) when open, over y = 45..201 mm (the
+    fingers point along the file's +y) and z = 88..126 mm; the body (base link) reaches y = 67.7 mm,
+    its hull z = 1.5..185.6 mm (the handle). A finger settles at 0.833 x ctrl from open (the actuator's
+    kp 1000 on the half-sum tendon against the spring), so the fingers meet at ctrl 0.05 and squeeze
+    an 80 mm object with about 23 N each, a 20 mm one with about 6 N. Grasp frame: origin midway
+    between the inner faces (y = 123 mm, z = 107 mm), +z along the file's +y, +x the closing direction.
+    """
+
+    name = "umi_gripper"
+    entry = "umi_gripper"
+    max_aperture = 0.083
+    # +z along the file's +y: a -90 deg turn about x (quaternion w, x, y, z)
+    pose_grasp_in_base = np.array([0.0, 0.123, 0.107, np.sqrt(0.5), -np.sqrt(0.5), 0.0, 0.0])
+    pad_bodies = ("left_finger_holder", "right_finger_holder")
+    touch_roots = ("left_finger_holder", "right_finger_holder")
+    min_pads = 2
+    closing_s = 0.6
+    _BODY = "umi_base"  # the name given to the file's unnamed gripper body
+
+    def spec(self) -> mujoco.MjSpec:
+        spec = super().spec()
+        for joint in list(spec.joints):
+            if joint.name.startswith("gripper_joint_"):
+                spec.delete(joint)
+        for actuator in list(spec.actuators):
+            if actuator.name.startswith("gripper_joint_"):
+                spec.delete(actuator)
+        spec.worldbody.first_body().name = self._BODY
+        for pad in self.pad_bodies:
+            spec.add_exclude(bodyname1=self._BODY, bodyname2=pad)
+        return spec
+
+    def _pad_site_offsets(self) -> list[list[float]]:
+        # 3 mm inside each inner face, at the grasp centre (the holders' frames are the file's, 110 mm up)
+        return [[-0.0447, 0.123, -0.003], [0.0447, 0.123, -0.003]]
+
+    # Opening between the inner faces (m) at ctrl 0, 0.005, ..., 0.05, each settled from open without
+    # gravity until still (``Hand.joint_state``). A test holds the table to the model.
+    _PRESHAPE_CTRL = np.linspace(0.0, 0.05, 11)
+    _PRESHAPE_OPENING = 1e-3 * np.array(
+        [83.44, 74.98, 66.99, 58.74, 50.34, 41.94, 33.54, 25.15, 16.75, 8.36, 0.13]
+    )
+
+    _CLOSED_CTRL = 0.05
+
+
 #: ``Hand.joint_state``'s cache: (hand name, ctrl) -> joint states.
 _JOINT_STATES: dict[tuple[str, tuple[float, ...]], tuple[tuple[str, np.ndarray], ...]] = {}
 #: The hands compiled alone, without gravity, for ``Hand.joint_state``: name -> (model, data).
 _ALONE: dict[str, tuple[mujoco.MjModel, mujoco.MjData]] = {}
 
-_HAND_CLASSES: dict[str, type[Hand]] = {"robotiq_2f85": Robotiq2F85, "wonik_allegro": WonikAllegro}
+_HAND_CLASSES: dict[str, type[Hand]] = {
+    "robotiq_2f85": Robotiq2F85,
+    "wonik_allegro": WonikAllegro,
+    "umi_gripper": UmiGripper,
+}
 HANDS: tuple[str, ...] = tuple(_HAND_CLASSES)
 
 

@@ -8,11 +8,13 @@ compensated.
 
 Contact settings (:data:`CONTACT`), chosen by slip measured in ``benchmarks/bench_trial.py`` (2 s hold
 with a +-3 cm, 2 Hz shake, 100 g objects, 5 seeds, max over seeds): elliptic cones with ``impratio``
-10 keep slip to 0.08 mm (box, top grasp), 0.55 mm (mug by its handle) and 0.57 mm (hammer by its
-handle); with ``impratio`` 1 the mug slips 2.1 mm and the hammer 4.7 mm, with pyramidal cones 2.9 mm
-and 7.3 mm. Four noslip iterations bring the hammer to 0.05 mm but cost up to half the speed, so they
-are off. The pads get torsional friction (condim 4, 5 mm): the pinched hammer turns 1.0 deg instead
-of 2.8 deg.
+10 and four noslip iterations keep slip to 0.009 mm (box, top grasp), 0.85 mm (mug by its handle:
+it turns 0.97 deg about the pinch; 0.55 mm and 0.62 deg without noslip) and 0.05 mm (hammer by its
+handle; 0.57 mm without noslip); with ``impratio`` 1 and no noslip the mug slips 2.1 mm and the
+hammer 4.7 mm, with pyramidal cones 2.9 mm and 7.3 mm. Noslip is on because without it held objects
+creep out of the pads over a trial (real meshes, planned grasps: BENCHMARKS.md, "Noslip on"); it
+costs x1.46 the time of a trial without it (one or two iterations cost nearly as much as four). The
+pads get torsional friction (condim 4, 5 mm): without it the pinched hammer turns 6.9 deg, not 0.24.
 """
 
 from __future__ import annotations
@@ -65,7 +67,7 @@ class ContactSettings:
     timestep: float = 0.002
     cone: str = "elliptic"
     impratio: float = 10.0
-    noslip_iterations: int = 0
+    noslip_iterations: int = 4
     object_friction: tuple[float, float, float] = (1.0, 0.01, 0.0001)
     object_condim: int = 4
     pad_condim: int = 4

@@ -251,12 +251,17 @@ def test_hammer_by_its_handle_lifts():
 @pytest.mark.skipif(not OBJECT_SIM.is_dir(), reason="real meshes (../shared/objects/object_sim) absent")
 @pytest.mark.parametrize("grasp", REAL_GRASPS, ids=lambda g: g.name)
 def test_hand_picked_real_grasps(grasp):
+    # Each expected outcome must come out in at least two of three seeds: some of these grasps sit at
+    # the edge of a task (the curved banana, held across its middle, pivots 40-55 deg in the hand while
+    # carried under every contact setting of bench_trial's slip table, and whether one seed's placed
+    # banana comes to rest within the 0.3 s settle flips with the solver's noslip iterations).
     sc = scene_for(grasp.obj)
     for task in TASKS:
-        r = run_trial(None, None, grasp.pose, task, 0, scene=sc)
-        assert r.error is None
+        results = [run_trial(None, None, grasp.pose, task, seed, scene=sc) for seed in range(3)]
+        assert all(r.error is None for r in results)
         if grasp.expect[task] is not None:
-            assert r.task_success == grasp.expect[task], (task, r.phases)
+            hits = sum(r.task_success == grasp.expect[task] for r in results)
+            assert hits >= 2, (task, [r.phases for r in results if r.task_success != grasp.expect[task]])
 
 
 def test_allegro_top_grasp_of_the_box_lifts_with_fingertip_contacts():
@@ -265,6 +270,18 @@ def test_allegro_top_grasp_of_the_box_lifts_with_fingertip_contacts():
     assert r.lifted and r.task_success
     held = r.pad_forces[-1] > 0.2
     assert held.sum() >= 2 and held[3]  # the thumb and at least one finger
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_umi_top_grasp_of_the_box_does_every_task_with_both_fingers(task):
+    """The UMI's fingers reach 78 mm past its grasp centre: a top grasp 42 mm above the box's base
+    (2F-85 grasps sit lower) keeps them off the table; both finger holders carry the box."""
+    sc = scene_for("box", hand="umi_gripper")
+    r = run_trial(None, None, grasp_pose([0, 0, 0.042], [0, 0, -1], [1, 0, 0]), task, 0, scene=sc)
+    assert r.error is None
+    assert r.lifted and r.task_success, r.phases
+    if task != "place":  # a placed box is released
+        assert (r.pad_forces[-1] > 0.2).all()
 
 
 def test_validate_pose_renormalises_rounded_quaternions_only():

@@ -21,18 +21,13 @@ MEASURE_ATOL = 5e-4
 COVER_ATOL = 5e-4
 
 SHIPPED = GRIPPER_SPECS_DIR / "robotiq_2f85.json"
+#: The two-pad hands whose specs are shipped.
+PARALLEL_JAWS = ("robotiq_2f85", "umi_gripper")
 
 
 @pytest.fixture(scope="module")
 def spec() -> GripperSpec:
     return GripperSpec.load(SHIPPED)
-
-
-@pytest.fixture(scope="module")
-def hand():
-    from sim.hands import load_hand
-
-    return load_hand("robotiq_2f85")
 
 
 def small_spec(**changes) -> GripperSpec:
@@ -58,10 +53,15 @@ def small_spec(**changes) -> GripperSpec:
 
 
 @pytest.mark.menagerie
-def test_shipped_2f85_spec_equals_the_one_measured_on_the_menagerie_model(hand, spec):
+@pytest.mark.parametrize("name", PARALLEL_JAWS)
+def test_shipped_spec_equals_the_one_measured_on_the_menagerie_model(name):
+    from sim.hands import load_hand
+
+    hand = load_hand(name)
+    spec = GripperSpec.load(GRIPPER_SPECS_DIR / f"{name}.json")
     measured = hand.gripper_spec(measure=True)
     shipped = hand.gripper_spec()
-    assert shipped.name == measured.name == "robotiq_2f85"
+    assert shipped.name == measured.name == name
     assert measured.openings.shape == shipped.openings.shape
     assert measured.finger_boxes.shape == shipped.finger_boxes.shape
     assert measured.palm_boxes.shape == shipped.palm_boxes.shape
@@ -72,6 +72,18 @@ def test_shipped_2f85_spec_equals_the_one_measured_on_the_menagerie_model(hand, 
         np.testing.assert_array_equal(getattr(shipped, field), getattr(spec, field))  # the file it ships
     assert measured.friction == pytest.approx(shipped.friction, abs=1e-9)
     assert measured.torsional_friction == pytest.approx(shipped.torsional_friction, abs=1e-9)
+
+
+def test_umi_opening_and_fingers_are_the_model_values():
+    # Model (umi_gripper.xml): inner faces at x = +-41.7 mm, each finger travels 0..50 mm of which the
+    # spring leaves 41.7; the holder and finger hulls span y 45..201 mm, the body's front is y 67.7 mm.
+    spec = GripperSpec.load(GRIPPER_SPECS_DIR / "umi_gripper.json")
+    assert spec.max_opening == pytest.approx(0.0834, abs=5e-4)
+    assert spec.min_opening == pytest.approx(0.0, abs=5e-4)
+    np.testing.assert_allclose(spec.pad_size[1:], [0.038, 0.1563], rtol=0, atol=5e-4)
+    np.testing.assert_allclose(spec.pad_z, 0.0, rtol=0, atol=5e-4)  # a rail: the pads do not rise
+    assert spec.finger_length == pytest.approx(0.2013 - 0.0677, abs=1e-3)
+    assert spec.friction == pytest.approx(1.0) and spec.torsional_friction == pytest.approx(0.005)
 
 
 def test_2f85_opening_and_pad_size_are_the_datasheet_and_model_values(spec):
@@ -93,7 +105,7 @@ def test_2f85_opening_and_pad_size_are_the_datasheet_and_model_values(spec):
 
 
 def _collision_vertices_in_grasp_frame(hand, s: float):
-    """(V, 3) collision vertices of the 2F-85 at actuator fraction s (0 open, 1 closed), the pad
+    """(V, 3) collision vertices of the hand at actuator fraction s (0 open, 1 closed), the pad
     vertices of the +x pad, and the opening between the pad faces, grasp frame, metres."""
     from sim.hand_geometry import _geom_vertices, _settle
     from sim.poses import quat_to_mat
@@ -120,8 +132,13 @@ def _collision_vertices_in_grasp_frame(hand, s: float):
 
 
 @pytest.mark.menagerie
+@pytest.mark.parametrize("name", PARALLEL_JAWS)
 @pytest.mark.parametrize("s", [0.23, 0.64])  # between the table's rows
-def test_spec_boxes_cover_the_hand_model_at_the_opening_it_is_at(hand, spec, s):
+def test_spec_boxes_cover_the_hand_model_at_the_opening_it_is_at(name, s):
+    from sim.hands import load_hand
+
+    hand = load_hand(name)
+    spec = GripperSpec.load(GRIPPER_SPECS_DIR / f"{name}.json")
     verts, right_pad, width = _collision_vertices_in_grasp_frame(hand, s)
     assert 0.01 < width < 0.08
     boxes = spec.hand_boxes(width)

@@ -170,18 +170,20 @@ def test_spec_is_fresh_and_gravity_compensated():
     np.testing.assert_array_equal(model.body_gravcomp[hand_bodies], 1.0)
 
 
+@pytest.mark.parametrize("name", ["robotiq_2f85", "umi_gripper"])
 @pytest.mark.parametrize("opening", [0.075, 0.045, 0.012])
-def test_2f85_preshape_opens_its_pads_as_far_as_asked(opening):
+def test_preshape_opens_the_pads_as_far_as_asked(name, opening):
     """``preshape`` maps an opening to ctrl through a measured table; ``joint_state`` is the shape the
     fingers rest in. The pads' faces, measured on the model in that shape, are the opening apart (the
-    ctrl is rounded towards open: at most 0.37 mm wider)."""
+    2F-85's ctrl is rounded towards open: at most 0.37 mm wider; the UMI's joints' friction loss leaves
+    its fingers within 0.2 mm of the table)."""
     from sim.hand_geometry import _geom_vertices
 
-    hand = load_hand("robotiq_2f85")
+    hand = load_hand(name)
     m = hand.spec().compile()
     d = mujoco.MjData(m)
-    for name, qpos in hand.joint_state(hand.preshape(opening)):
-        adr = m.jnt_qposadr[m.joint(name).id]
+    for joint, qpos in hand.joint_state(hand.preshape(opening)):
+        adr = m.jnt_qposadr[m.joint(joint).id]
         d.qpos[adr : adr + len(qpos)] = qpos
     mujoco.mj_forward(m, d)
     closing = quat_to_mat(hand.pose_grasp_in_base[3:])[:, 0]
