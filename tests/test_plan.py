@@ -440,3 +440,41 @@ def test_an_in_hand_sphere_nearly_as_wide_as_the_open_gripper_gets_a_grasp():
     g = p.grasps[0]
     assert g.width <= 0.085
     np.testing.assert_allclose(np.linalg.norm(g.contacts - [0.0, 0.0, 0.04], axis=1), 0.04, atol=0.006)
+
+
+UMI = GripperSpec.load(GRIPPER_SPECS_DIR / "umi_gripper.json")
+
+
+def test_a_long_pad_is_also_tried_with_the_contacts_near_its_tip():
+    from planner.grasping.candidates import pad_slides
+
+    opts = planner.SynthesisOptions()
+    np.testing.assert_array_equal(pad_slides(SPEC, opts), opts.pad_slides)  # 0.4 is 3.75 mm from the tip
+    slides = pad_slides(UMI, opts)
+    assert len(slides) == len(opts.pad_slides) + 1
+    assert (0.5 - slides[-1]) * UMI.pad_size[2] == pytest.approx(opts.tip_margin, abs=1e-12)
+    np.testing.assert_array_equal(pad_slides(UMI, planner.SynthesisOptions(tip_margin=None)), opts.pad_slides)
+    for bad in (0.0, -0.01, True, "4 mm"):
+        with pytest.raises(InputError, match="tip_margin"):
+            planner.SynthesisOptions(tip_margin=bad)
+
+
+def test_the_umi_plans_a_low_bar_on_its_fingertips_and_finds_nothing_without_them():
+    """A 14 mm tall bar: the UMI's pads reach 78 mm past its grasp centre, so only contacts near
+    the fingertips keep the fingers above the table."""
+    import trimesh
+
+    bar = trimesh.creation.box((0.12, 0.03, 0.014))
+    bar.apply_translation([0.0, 0.0, 0.007])
+    points = SENSORS["laser"](bar, 3000, rng=0).points
+    tips = planner.plan(points, "lift", DEFAULT_KB, UMI, rng=0, top_k=3, support_z=0.0)
+    assert tips.grasps, tips.reason
+    for g in tips.grasps:  # the contacts' height along the approach, in the grasp frame
+        frame = Rotation.from_quat(g.pose[3:], scalar_first=True).as_matrix()
+        z = ((np.asarray(g.contacts) - g.pose[:3]) @ frame)[:, 2]
+        assert np.all(z > UMI.pad_center_z(g.width) + 0.45 * UMI.pad_size[2])
+    none = planner.plan(
+        points, "lift", DEFAULT_KB, UMI, rng=0, top_k=3, support_z=0.0,
+        options=planner.SynthesisOptions(tip_margin=None),
+    )  # fmt: skip
+    assert not none.grasps and "table" in none.reason

@@ -37,6 +37,7 @@ __all__ = [
     "smoothed_points",
     "best_collision_free",
     "pregrasp_opening",
+    "pad_slides",
 ]
 
 _UP = np.array([0.0, 0.0, 1.0])
@@ -80,6 +81,10 @@ class SynthesisOptions:
         below_deg: approaches from more than this angle below horizontal are not generated.
         pad_slides: pad placements tried, in order of preference, as fractions of the pad height along
             +z (0: the contacts at the pads' centre; 0.4: a tenth of the pad height from the tips).
+        tip_margin: a pad so long that the last of ``pad_slides`` leaves more than this (m) between
+            the contacts and its tip is also tried with the contacts this far from the tip (a long
+            finger's tip grasp: the UMI's 156 mm pads, whose 0.4 is 16 mm short of the tip; the
+            2F-85's 37.5 mm pads, 3.75 mm, are not); None: ``pad_slides`` alone. See :func:`pad_slides`.
         handle_width_ratio: a grasp on a handle-like part is a handle grasp when its width is at most this
             times the part's middle diameter (it closes across the thin section, not along the part).
         voxel: the object's points are thinned to one per cell of this size for the collision test.
@@ -119,6 +124,7 @@ class SynthesisOptions:
     side_deg: float = 45.0
     below_deg: float = 30.0
     pad_slides: tuple[float, ...] = (0.0, 0.15, -0.15, 0.3, -0.3, 0.4)
+    tip_margin: float | None = 0.004
     handle_width_ratio: float = 1.2
     voxel: float = 0.004
     contact_support: float = 0.008
@@ -147,6 +153,9 @@ class SynthesisOptions:
             )
         if not self.pad_slides or any(abs(s) >= 0.5 for s in self.pad_slides):
             raise InputError("SynthesisOptions.pad_slides must be fractions of the pad height in (-0.5, 0.5)")
+        t = self.tip_margin
+        if t is not None and (isinstance(t, bool) or not isinstance(t, int | float | np.number) or not t > 0):
+            raise InputError(f"SynthesisOptions.tip_margin must be a length > 0 m or None; got {t!r}")
 
 
 @dataclass(frozen=True)
@@ -232,7 +241,8 @@ def approach_candidates(
         part_diameter: twice the part's middle semi-axis, m.
         opts: synthesis settings.
     """
-    n, a_count, s_count = len(pairs), opts.n_approaches, len(opts.pad_slides)
+    slides = pad_slides(spec, opts)
+    n, a_count, s_count = len(pairs), opts.n_approaches, len(slides)
     x = pairs.axis
     a, b = _approach_basis(x)
     theta = 2.0 * np.pi * np.arange(a_count) / a_count
@@ -241,7 +251,6 @@ def approach_candidates(
     rot = np.stack([xx, np.cross(z, xx), z], axis=-1)  # columns x, y = z cross x, z
     width = np.broadcast_to(pairs.width[:, None], (n, a_count))
     pad_z = spec.pad_center_z(width)  # (n, A)
-    slides = np.asarray(opts.pad_slides, dtype=np.float64)
     offset = (
         pad_z[..., None] + slides[None, None, :] * spec.pad_size[2]
     )  # (n, A, S): contacts' z in the frame
@@ -273,6 +282,18 @@ def approach_candidates(
     )  # (n, A)
     above = cand.origin[:, 2] + low[cand.pair, cand.angle] >= support_z + opts.table_clearance
     return cand.select(above)
+
+
+def pad_slides(spec: GripperSpec, opts: SynthesisOptions) -> np.ndarray:
+    """(S,) the pad placements tried, fractions of the pad height along +z in order of preference:
+    ``opts.pad_slides``, then, where the pad is so long that the last of them leaves more than
+    ``opts.tip_margin`` between the contacts and the tip, the contacts ``tip_margin`` from the tip."""
+    slides = [float(v) for v in opts.pad_slides]
+    if opts.tip_margin is not None:
+        tip = 0.5 - float(opts.tip_margin) / float(spec.pad_size[2])
+        if tip > max(slides):
+            slides.append(tip)
+    return np.asarray(slides, dtype=np.float64)
 
 
 def pregrasp_opening(spec: GripperSpec, width, opts: SynthesisOptions) -> np.ndarray:
