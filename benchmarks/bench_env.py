@@ -4,9 +4,10 @@ MAP and learned policies' task-correct rates on unseen objects with a learning c
     MUJOCO_GL=egl python -m benchmarks.bench_env [--train 160] [--eval-every 40] [--seed 0]
         [--out out/bench_env] [--json]
 
-Speed: a random policy for ``--speed-episodes`` episodes in one env (one core) and as many in a
-Gymnasium ``AsyncVectorEnv`` of 2 envs, in :data:`ROUNDS` alternating blocks after :data:`WARMUP`
-untimed episodes each; the medians of each one's episodes/s and of the blocks' ratios. Policies: the bandit
+Speed: a random policy for ``--speed-episodes`` episodes in one env (one core) and the same
+episodes in a Gymnasium ``AsyncVectorEnv`` of 2 envs (:func:`speed`), in :data:`ROUNDS` alternating
+blocks after :data:`WARMUP` untimed episodes each; the medians of each one's episodes/s and of the
+blocks' ratios. Policies: the bandit
 (``benchmarks.policies.BanditPolicy``) learns on the built-in categories' variants 0 and 1 (the
 episodes' objects and tasks drawn by the env from the training seed) and is evaluated greedily, every
 ``--eval-every`` episodes, on the unseen variant 2 of every category x every task (fixed seeds, the
@@ -72,45 +73,68 @@ WARMUP = 5
 ROUNDS = 3
 
 
+def _pick(rng: np.random.Generator, mask) -> int:
+    """A random valid action."""
+    return int(rng.choice(np.flatnonzero(mask)))
+
+
 def speed(episodes: int, seed: int, rounds: int = ROUNDS) -> dict:
-    """Episodes/s of one env and of an async vector env of 2, measured in alternating blocks (``rounds``
-    of each, ``episodes`` in all for each), so that a drift of the machine's speed moves both alike:
-    the medians over the blocks, and the median of the blocks' pairwise ratios."""
+    """Episodes/s of one env and of an async vector env of 2 on the same episodes, measured in
+    alternating blocks (``rounds`` of each, ``episodes`` in all for each).
+
+    Each block's episodes are two seeded sequences: the vector env's reset(seed=s) seeds its envs s and
+    s + 1, and each resets itself after each episode (same-step autoreset) from its own generator; one
+    env runs the sequence of s and then that of s + 1 the same way (reset after each step, the last
+    one's unused as in the vector env), and each sequence's random actions come from a generator of its
+    own seed, so both do the same work (each episode's object, task and reward are checked equal). A
+    drift of the machine's speed moves both alike: the medians over the blocks, and the median of the
+    blocks' pairwise ratios."""
     import gymnasium
     from gymnasium.vector import AutoresetMode
 
     import sim  # noqa: F401
+    from planner.errors import SimulationError
     from sim.env import ENV_ID
 
     env = gymnasium.make(ENV_ID)
     rng = np.random.default_rng(seed)
     for i in range(WARMUP):  # compiled kernels are loaded on first use, some only by a few episodes
         obs, info = env.reset(seed=seed + 100_000 + i)  # not among the timed episodes
-        env.step(int(rng.choice(np.flatnonzero(info["action_mask"]))))
+        env.step(_pick(rng, info["action_mask"]))
     vec = gymnasium.make_vec(
         ENV_ID,
         num_envs=2,
         vectorization_mode="async",
         vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
     )
-    _, vinfo = vec.reset(seed=seed)
+    _, vinfo = vec.reset(seed=seed + 200_000)
     for _ in range(WARMUP):  # each worker process loads its own kernels
-        _, _, _, _, vinfo = vec.step(np.array([rng.choice(np.flatnonzero(m)) for m in vinfo["action_mask"]]))
-    per = max(2, episodes // rounds)
-    ones, twos, next_seed = [], [], seed + 1
-    for _ in range(rounds):
-        t0 = time.perf_counter()
-        for _ in range(per):
-            obs, info = env.reset(seed=next_seed)
-            next_seed += 1
-            env.step(int(rng.choice(np.flatnonzero(info["action_mask"]))))
-        ones.append(per / (time.perf_counter() - t0))
-        done, t0 = 0, time.perf_counter()
-        while done < per:
-            actions = np.array([rng.choice(np.flatnonzero(m)) for m in vinfo["action_mask"]])
-            _, _, _, _, vinfo = vec.step(actions)  # same-step autoreset: the next episodes start here
-            done += 2
-        twos.append(done / (time.perf_counter() - t0))
+        _, _, _, _, vinfo = vec.step(np.array([_pick(rng, m) for m in vinfo["action_mask"]]))
+    per = max(1, episodes // (2 * rounds))  # episodes of each of a block's two sequences
+    ones, twos = [], []
+    for r in range(rounds):
+        s = seed + 1 + 2 * r
+        t0, one_episodes = time.perf_counter(), [[], []]
+        for k in (0, 1):
+            picks = np.random.default_rng(s + k)
+            obs, info = env.reset(seed=s + k)
+            for _ in range(per):  # each episode's step, then the next one's reset, as the vector env does
+                _, reward, _, _, done = env.step(_pick(picks, info["action_mask"]))
+                one_episodes[k].append((done["object"], done["task"], float(reward)))
+                obs, info = env.reset()
+        ones.append(2 * per / (time.perf_counter() - t0))
+        picks = [np.random.default_rng(s), np.random.default_rng(s + 1)]
+        t0, vec_episodes = time.perf_counter(), [[], []]
+        _, vinfo = vec.reset(seed=s)
+        for _ in range(per):  # same-step autoreset: the next episodes start inside each step
+            actions = np.array([_pick(g, m) for g, m in zip(picks, vinfo["action_mask"], strict=True)])
+            _, reward, _, _, vinfo = vec.step(actions)
+            done = vinfo["final_info"]
+            for k in (0, 1):
+                vec_episodes[k].append((str(done["object"][k]), str(done["task"][k]), float(reward[k])))
+        twos.append(2 * per / (time.perf_counter() - t0))
+        if vec_episodes != one_episodes:
+            raise SimulationError("the vector env's episodes differ from the single env's (same seeds)")
     env.close()
     vec.close()
     one, two = float(np.median(ones)), float(np.median(twos))
@@ -120,6 +144,7 @@ def speed(episodes: int, seed: int, rounds: int = ROUNDS) -> dict:
         "episodes_per_s_vec2": round(two, 3),
         "speedup": round(ratio, 3),
         "rounds": rounds,
+        "episodes_per_block": 2 * per,
     }
 
 

@@ -120,3 +120,14 @@ def test_a_depth_camera_env_perceives_with_its_views_and_table():
     with pytest.raises(InputError, match="views"):
         gymnasium.make(ENV_ID, **SMALL, sensor="depth", views=0)
     env.close()
+
+
+def test_the_speed_benchmark_times_the_same_episodes_in_both_envs(monkeypatch):
+    """``bench_env.speed`` runs one env over the episodes its vector env runs (it raises if any
+    episode's object, task or reward differs) and reports both rates and their ratio."""
+    from benchmarks import bench_env
+
+    monkeypatch.setattr(bench_env, "WARMUP", 1)
+    res = bench_env.speed(episodes=4, seed=3, rounds=1)
+    assert res["episodes_per_block"] == 4 and res["rounds"] == 1
+    assert res["episodes_per_s_1"] > 0 and res["episodes_per_s_vec2"] > 0 and res["speedup"] > 0
