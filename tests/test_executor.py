@@ -14,7 +14,7 @@ import pytest
 from benchmarks.bench_trial import OBJECT_SIM, REAL_GRASPS, SCRIPTED, scene_for
 from planner.errors import InputError, SimulationError
 from sim.executor import TASKS, TrialSettings, grasp_pose, run_trial
-from sim.poses import relative_poses
+from sim.poses import quat_to_mat, relative_poses
 from sim.scene import build_scene
 
 pytestmark = pytest.mark.menagerie
@@ -282,6 +282,34 @@ def test_umi_top_grasp_of_the_box_does_every_task_with_both_fingers(task):
     assert r.lifted and r.task_success, r.phases
     if task != "place":  # a placed box is released
         assert (r.pad_forces[-1] > 0.2).all()
+
+
+@pytest.mark.skipif(not OBJECT_SIM.is_dir(), reason="real meshes (../shared/objects/object_sim) absent")
+def test_the_umi_lifts_the_real_knife_on_its_fingertips():
+    """The knife lies 20 mm high: the UMI's plan pinches it with the contacts near the fingertips
+    (``SynthesisOptions.tip_margin``; without them it has no grasp at all), and the grasp lifts it."""
+    import planner
+    from benchmarks.bench_trial import real_mesh
+    from benchmarks.cli import DEFAULT_KB
+    from sim.hands import load_hand
+    from sim.sensors import SENSORS
+
+    hand = load_hand("umi_gripper")
+    spec = hand.gripper_spec()
+    points = SENSORS["laser"](real_mesh("knife"), 5000, rng=0).points
+    plan = planner.plan(points, "lift", DEFAULT_KB, spec, rng=0, top_k=1)
+    assert plan.grasps, plan.reason
+    g = plan.grasps[0]
+    frame = quat_to_mat(g.pose[3:])
+    z = ((np.asarray(g.contacts) - g.pose[:3]) @ frame)[:, 2]
+    assert np.all(z > spec.pad_center_z(g.width) + 0.45 * spec.pad_size[2])  # past the 0.4 slide
+    without = planner.plan(
+        points, "lift", DEFAULT_KB, spec, rng=0, top_k=1, options=planner.SynthesisOptions(tip_margin=None)
+    )
+    assert not without.grasps and "through the table" in without.reason
+    sc = scene_for("knife", hand="umi_gripper")
+    results = [run_trial(None, None, g.pose, "lift", seed, scene=sc, opening=g.opening) for seed in range(2)]
+    assert all(r.lifted and r.task_success for r in results), [r.phases for r in results]
 
 
 def test_validate_pose_renormalises_rounded_quaternions_only():
