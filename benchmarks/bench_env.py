@@ -116,18 +116,18 @@ def speed(episodes: int, seed: int, rounds: int = ROUNDS) -> dict:
         s = seed + 1 + 2 * r
         t0, one_episodes = time.perf_counter(), [[], []]
         for k in (0, 1):
-            picks = np.random.default_rng(s + k)
+            choose = np.random.default_rng(s + k)
             obs, info = env.reset(seed=s + k)
             for _ in range(per):  # each episode's step, then the next one's reset, as the vector env does
-                _, reward, _, _, done = env.step(_pick(picks, info["action_mask"]))
+                _, reward, _, _, done = env.step(_pick(choose, info["action_mask"]))
                 one_episodes[k].append((done["object"], done["task"], float(reward)))
                 obs, info = env.reset()
         ones.append(2 * per / (time.perf_counter() - t0))
-        picks = [np.random.default_rng(s), np.random.default_rng(s + 1)]
+        choosers = [np.random.default_rng(s), np.random.default_rng(s + 1)]
         t0, vec_episodes = time.perf_counter(), [[], []]
         _, vinfo = vec.reset(seed=s)
         for _ in range(per):  # same-step autoreset: the next episodes start inside each step
-            actions = np.array([_pick(g, m) for g, m in zip(picks, vinfo["action_mask"], strict=True)])
+            actions = np.array([_pick(g, m) for g, m in zip(choosers, vinfo["action_mask"], strict=True)])
             _, reward, _, _, vinfo = vec.step(actions)
             done = vinfo["final_info"]
             for k in (0, 1):

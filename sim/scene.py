@@ -13,8 +13,9 @@ it turns 0.97 deg about the pinch; 0.55 mm and 0.62 deg without noslip) and 0.05
 handle; 0.57 mm without noslip); with ``impratio`` 1 and no noslip the mug slips 2.1 mm and the
 hammer 4.7 mm, with pyramidal cones 2.9 mm and 7.3 mm. Noslip is on because without it held objects
 creep out of the pads over a trial (real meshes, planned grasps: BENCHMARKS.md, "Noslip on"); it
-costs x1.46 the time of a trial without it (one or two iterations cost nearly as much as four). The
-pads get torsional friction (condim 4, 5 mm): without it the pinched hammer turns 6.9 deg, not 0.24.
+costs about x1.5 the time of a trial (x1.46 for a whole process of 30 trials, scene included; one or
+two iterations cost nearly as much as four). The pads get torsional friction (condim 4, 5 mm):
+without it the pinched hammer turns 6.9 deg, not 0.24.
 """
 
 from __future__ import annotations
