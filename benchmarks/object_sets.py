@@ -72,7 +72,9 @@ def mesh_folder(folder: str | Path) -> list[BenchObject]:
     """Every mesh of a folder (``NAME/NAME.ext`` or flat ``NAME.ext``), sorted by name, each tilted
     into the stable resting pose nearest to its file's when it would not rest as modelled
     (``sim.objects.rest_rotation``; as the built-in objects are): the simulation drops it onto the
-    table, and one sensed in a pose it cannot hold tips over before the hand arrives.
+    table, and one sensed in a pose it cannot hold tips over before the hand arrives. A mesh whose
+    origin lies outside it (farther from its bounding box's centre than half its largest extent, a scan
+    in its scanner's frame) is first moved so that the centre is the origin.
 
     Raises:
         InputError: the folder does not exist or holds no mesh.
@@ -103,6 +105,9 @@ def mesh_folder(folder: str | Path) -> list[BenchObject]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # repairs are reported by `geongrasp perceive --mesh`
             mesh = load_mesh(f)
+            centre = mesh.bounds.mean(axis=0)
+            if np.linalg.norm(centre) > 0.5 * float(np.ptp(mesh.bounds, axis=0).max()):
+                mesh = transformed(mesh, translation=-centre)  # a scan in its scanner's frame
             rot = rest_rotation([mesh])
         if rot is not None:
             mesh = transformed(mesh, rot)

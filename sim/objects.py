@@ -579,6 +579,31 @@ def _at_rest(parts: list[tuple[str, trimesh.Trimesh, list | None]]) -> list[tupl
     ]
 
 
+#: Most faces of the hull whose stable poses :func:`rest_rotation` finds: trimesh's search takes time
+#: quadratic in them (1.5 s for the 4,800 faces of a real sphere mesh, hours for a 300,000-face scan).
+_REST_HULL_FACES = 6000
+
+
+def _one_per_cell(v: np.ndarray, cells: int) -> np.ndarray:
+    """One point of ``v`` per cell of a grid of ``cells`` over its largest extent: the one farthest from
+    the centroid (a hull through them shrinks least)."""
+    lo, span = v.min(axis=0), float(np.ptp(v, axis=0).max()) or 1.0
+    key = np.floor((v - lo) * (cells / span)).astype(np.int64) @ np.array([1, cells + 1, (cells + 1) ** 2])
+    order = np.lexsort((-np.linalg.norm(v - v.mean(axis=0), axis=1), key))
+    return v[order[np.r_[True, key[order][1:] != key[order][:-1]]]]
+
+
+def _coarse_hull(vertices: np.ndarray) -> trimesh.Trimesh:
+    """The convex hull of ``vertices``; one with more than :data:`_REST_HULL_FACES` faces (a smooth
+    dense scan) is remade through one of its vertices per cell of a grid, coarsened until it has fewer."""
+    hull = trimesh.convex.convex_hull(vertices)
+    cells = 128
+    while len(hull.faces) > _REST_HULL_FACES and cells > 4:
+        cells //= 2
+        hull = trimesh.convex.convex_hull(_one_per_cell(hull.vertices, cells))
+    return hull
+
+
 def rest_rotation(meshes: Sequence[trimesh.Trimesh]) -> np.ndarray | None:
     """The (3, 3) tilt that puts meshes (one object's parts) into the stable resting pose nearest to
     their modelled one, or None when they rest as modelled (within :data:`_REST_TILT_DEG`).
@@ -588,7 +613,7 @@ def rest_rotation(meshes: Sequence[trimesh.Trimesh]) -> np.ndarray | None:
     nearest is the one whose up direction is closest to +z, and the tilt onto it turns about a
     horizontal axis (no yaw).
     """
-    hull = trimesh.convex.convex_hull(np.vstack([m.vertices for m in meshes]))
+    hull = _coarse_hull(np.vstack([m.vertices for m in meshes]))
     solid = [m if m.is_watertight else m.convex_hull for m in meshes]
     vols = np.array([abs(m.volume) for m in solid])
     com = (vols[:, None] * np.array([m.center_mass for m in solid])).sum(axis=0) / max(vols.sum(), 1e-18)

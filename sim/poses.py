@@ -118,7 +118,10 @@ def validate_pose(pose) -> np.ndarray:
     if abs(n - 1.0) > _QUAT_NORM_TOLERANCE:  # rounding is renormalised; anything else is a mistake
         raise InputError(f"the grasp quaternion (w, x, y, z) must be unit length, got norm {n:.4g}")
     if np.abs(p[:3]).max() > 2.0:
-        raise InputError("grasp position is over 2 m from the object origin; geongrasp works in metres")
+        raise InputError(
+            "grasp position is over 2 m from the object origin; geongrasp works in metres, with the "
+            "object near its origin (a mesh far from its own: move it there)"
+        )
     return np.concatenate([p[:3], p[3:] / n])
 
 

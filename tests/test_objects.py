@@ -349,3 +349,40 @@ def test_a_mesh_that_would_tip_over_is_rested_and_one_at_rest_is_kept(tmp_path):
     np.testing.assert_allclose(
         np.sort(obj.mesh.bounds[1] - obj.mesh.bounds[0]), [0.03, 0.05, 0.08], atol=1e-6
     )
+
+
+def test_a_dense_smooth_mesh_is_rested_through_a_coarser_hull():
+    """A scan dense enough that every vertex is on its hull (an 82,000-face ellipsoid) is rested
+    through a hull of at most ``_REST_HULL_FACES`` faces (trimesh's stable poses take time quadratic in
+    the faces: hours for a 300,000-face scan). Tilted 30 degrees about x, it comes back onto its flat
+    side: its shortest axis vertical again, within 2 degrees."""
+    from sim.objects import _REST_HULL_FACES, _coarse_hull, rest_rotation
+    from sim.part_meshes import transformed
+
+    ellipsoid = trimesh.creation.icosphere(subdivisions=6)
+    ellipsoid.apply_scale([0.06, 0.04, 0.02])
+    tilt = trimesh.transformations.rotation_matrix(np.radians(30.0), [1.0, 0.0, 0.0])[:3, :3]
+    tipped = transformed(ellipsoid, tilt)
+    assert len(trimesh.convex.convex_hull(tipped.vertices).faces) > 10 * _REST_HULL_FACES
+    assert len(_coarse_hull(tipped.vertices).faces) <= _REST_HULL_FACES
+    rot = rest_rotation([tipped])
+    assert rot is not None
+    short_axis = rot @ tilt @ [0.0, 0.0, 1.0]
+    assert np.degrees(np.arccos(abs(short_axis[2]))) < 2.0
+
+
+def test_a_mesh_folder_moves_a_mesh_far_from_its_origin_to_it(tmp_path):
+    """A mesh in its scanner's frame, 6 m from its origin, is moved so that its bounding box's centre
+    is the origin (the simulation places grasps relative to the origin); a mesh whose origin is inside
+    it keeps its frame."""
+    from benchmarks.object_sets import mesh_folder
+
+    far = trimesh.creation.cylinder(radius=0.03, height=0.12)
+    far.apply_translation([5.0, 3.0, 2.0])
+    far.export(tmp_path / "far.stl")
+    near = trimesh.creation.box(extents=[0.08, 0.05, 0.03])
+    near.apply_translation([0.01, 0.0, 0.0])
+    near.export(tmp_path / "near.stl")
+    objs = {o.name: o for o in mesh_folder(tmp_path)}
+    np.testing.assert_allclose(objs["far"].mesh.bounds.mean(axis=0), 0.0, atol=1e-9)
+    np.testing.assert_allclose(objs["near"].mesh.bounds, near.bounds, atol=1e-9)
