@@ -310,6 +310,8 @@ def _depth_text(cloud: Cloud) -> list[str]:
 def cmd_perceive(args) -> tuple[dict, str]:
     from planner.perception.perceive import perceive
 
+    if args.png is not None:
+        output_file(args.png, "--png")
     _, cloud = source_cloud(args)
     model = perceive(
         cloud.points,
@@ -319,6 +321,11 @@ def cmd_perceive(args) -> tuple[dict, str]:
         support_z=cloud.support_z,
     )
     doc = model.to_dict()
+    if args.png is not None:
+        from benchmarks.figures import draw_model, save_drawing
+
+        title = f"{model.k} part(s): " + ", ".join(p.primitive for p in model.parts)
+        progress(f"wrote {save_drawing(args.png, draw_model, model, title)}")
     if cloud.depth is not None:
         doc["depth"] = _frame_doc(cloud)
         for entry, part in zip(doc["parts"], model.parts, strict=True):
@@ -342,6 +349,9 @@ def _add_perceive(sub) -> None:
         "--segmentation", default=None, help="segmentation mode (default: the best; 'gmm': the paper's)"
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--png", type=Path, default=None, help="draw the parts' points and superquadrics to this PNG"
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_perceive)
 
@@ -580,6 +590,8 @@ def cmd_plan(args) -> tuple[dict, str]:
         raise InputError(
             f"no knowledge base at {kb}; make one with 'geongrasp learn DEMOS --out KB' and pass --kb"
         )
+    if args.png is not None:
+        output_file(args.png, "--png")
     hand = load_hand(args.hand)
     spec = hand.gripper_spec()
     source, cloud = source_cloud(args)
@@ -589,6 +601,13 @@ def cmd_plan(args) -> tuple[dict, str]:
     )  # fmt: skip
     doc = result.to_dict()
     doc["hand"] = hand.name
+    if args.png is not None:
+        from benchmarks.figures import draw_plan, save_drawing
+
+        head = f"{args.task}: MAP part {result.map_part}" + (
+            f", best grasp {result.grasps[0].grasp_type}" if result.grasps else ", no grasp"
+        )
+        progress(f"wrote {save_drawing(args.png, draw_plan, result, result.model.points, spec, head)}")
     if cloud.depth is not None:
         doc["depth"] = _frame_doc(cloud)
         _grasps_to_input(doc, cloud.depth.transform)
@@ -641,6 +660,10 @@ def _add_plan(sub) -> None:
         help="execute each reported grasp in MuJoCo (needs --mesh or --object)",
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--png", type=Path, default=None,
+        help="draw the parts (the MAP part darker), the best grasp's contacts and the pads to this PNG",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_plan)
 

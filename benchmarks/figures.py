@@ -22,16 +22,56 @@ OBJECTS = ("mug", "bottle", "hammer", "pan", "spray_bottle", "ladle")
 COLOURS = ("tab:orange", "tab:blue", "tab:green")
 
 
-def perception_figure(path: Path, seed: int = 0) -> Path:
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _frame(ax, points: np.ndarray, pad: float = 0.5) -> None:
+    """Equal axes around ``points`` (a cube ``2 pad`` times their largest extent wide), no box."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    mid, r = 0.5 * (lo + hi), pad * float(np.max(hi - lo))
+    ax.set_xlim(mid[0] - r, mid[0] + r)
+    ax.set_ylim(mid[1] - r, mid[1] + r)
+    ax.set_zlim(mid[2] - r, mid[2] + r)
+    ax.set_axis_off()
+
+
+def draw_model(ax, model, title: str = "") -> None:
+    """Draw a ``planner.ObjectModel`` on a 3-D axis: each part's points and its fitted superquadric in
+    the part's colour, the primitive names in the legend."""
+    for part in model.parts:
+        c = COLOURS[part.index % len(COLOURS)]
+        p = part.points[:: max(1, len(part.points) // 1500)]
+        ax.scatter(*p.T, s=0.6, c=c, alpha=0.5, linewidths=0, label=f"{part.index}: {part.primitive}")
+        v, f = part.superquadric.mesh(16, 32)
+        ax.plot_trisurf(*v.T, triangles=f, color=c, alpha=0.18, linewidth=0)
+    ax.legend(loc="lower left", fontsize=6, markerscale=6, frameon=False)
+    ax.set_title(title, fontsize=8)
+    _frame(ax, model.points)
+
+
+def save_drawing(path: Path, draw, *args, size: float = 5.0) -> Path:
+    """One 3-D axis drawn by ``draw(ax, *args)``, saved to ``path`` (PNG)."""
+    plt = _pyplot()
+    fig = plt.figure(figsize=(size, size))
+    draw(fig.add_subplot(1, 1, 1, projection="3d"), *args)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def perception_figure(path: Path, seed: int = 0) -> Path:
     from planner.perception.perceive import perceive
     from sim.objects import make_object
     from sim.sensors import inhand, laser
 
+    plt = _pyplot()
     fig = plt.figure(figsize=(3.2 * len(OBJECTS), 6.4))
     for col, name in enumerate(OBJECTS):
         obj = make_object(name, 0)
@@ -39,20 +79,9 @@ def perception_figure(path: Path, seed: int = 0) -> Path:
             cloud = sensor(obj, 5000, rng=seed)
             model = perceive(cloud.points, rng=seed)
             ax = fig.add_subplot(2, len(OBJECTS), row * len(OBJECTS) + col + 1, projection="3d")
-            for part in model.parts:
-                c = COLOURS[part.index % len(COLOURS)]
-                p = part.points[:: max(1, len(part.points) // 1500)]
-                ax.scatter(*p.T, s=0.6, c=c, alpha=0.5, linewidths=0)
-                v, f = part.superquadric.mesh(16, 32)
-                ax.plot_trisurf(*v.T, triangles=f, color=c, alpha=0.18, linewidth=0)
             names = ", ".join(p.primitive for p in model.parts)
-            ax.set_title(f"{name} ({cloud.sensor})\n{names}", fontsize=8)
-            lo, hi = cloud.points.min(axis=0), cloud.points.max(axis=0)
-            mid, r = 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo))
-            ax.set_xlim(mid[0] - r, mid[0] + r)
-            ax.set_ylim(mid[1] - r, mid[1] + r)
-            ax.set_zlim(mid[2] - r, mid[2] + r)
-            ax.set_axis_off()
+            draw_model(ax, model, f"{name} ({cloud.sensor})\n{names}")
+            ax.get_legend().remove()
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)
@@ -111,20 +140,10 @@ def draw_plan(ax, plan, points, spec, title: str = "") -> None:
         ax.quiver(*start, *(0.04 * approach), color="k", lw=0.8, arrow_length_ratio=0.3)
     ax.legend(loc="lower left", fontsize=6, markerscale=4, frameon=False)
     ax.set_title(title, fontsize=8)
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    mid, r = 0.5 * (lo + hi), 0.55 * float(np.max(hi - lo))
-    ax.set_xlim(mid[0] - r, mid[0] + r)
-    ax.set_ylim(mid[1] - r, mid[1] + r)
-    ax.set_zlim(mid[2] - r, mid[2] + r)
-    ax.set_axis_off()
+    _frame(ax, points, 0.55)
 
 
 def plans_figure(path: Path, seed: int = 0) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from benchmarks.cli import DEFAULT_KB
     from planner.grasping.plan import plan
     from sim.executor import run_trial
@@ -133,6 +152,7 @@ def plans_figure(path: Path, seed: int = 0) -> Path:
     from sim.objects import make_object
     from sim.sensors import laser
 
+    plt = _pyplot()
     hand = load_hand("robotiq_2f85")
     spec = hand.gripper_spec()
     cols = 3

@@ -160,6 +160,8 @@ def test_output_paths_are_checked_before_the_work(tmp_path, capsys):
             ],
             "is a file, not a folder",
         ),  # fmt: skip
+        (["perceive", "--object", "mug", "--png", str(a_file / "p.png")], "is a file, not a folder"),
+        (["plan", "--object", "mug", "--task", "pour", "--png", str(tmp_path)], "is a folder; give a file"),
     ]:
         t0 = __import__("time").perf_counter()
         code, out, err = run(argv, capsys)
@@ -214,3 +216,34 @@ def test_a_mesh_that_would_tip_over_is_named_before_the_trial(tmp_path, capsys):
     code, out, err = run(["trial", "--mesh", str(tmp_path / "box.stl"), "--grasp", grasp, "--task", "lift",
                           "--json"], capsys)  # fmt: skip
     assert code == 0 and "rest" not in err and "warnings" not in json.loads(out)
+
+
+def _colour_fraction(image: np.ndarray, rgb, tol: float = 0.12) -> float:
+    """The fraction of the image's pixels within ``tol`` of ``rgb`` (each channel in [0, 1])."""
+    return float((np.abs(image[..., :3] - np.asarray(rgb)).max(axis=-1) < tol).mean())
+
+
+def test_perceive_and_plan_draw_what_they_found(tmp_path, capsys):
+    """``perceive --png`` draws each part in its colour (the mug: its body orange, its handle blue);
+    ``plan --png`` draws the parts and the best grasp's contacts in red."""
+    import matplotlib.colors
+    import matplotlib.image
+
+    code, out, err = run(["perceive", "--object", "mug", "--png", str(tmp_path / "p.png")], capsys)
+    assert code == 0 and "wrote" in err, err
+    image = matplotlib.image.imread(tmp_path / "p.png")
+    assert image.shape[0] >= 400 and image.shape[1] >= 400
+
+    # the superquadrics are drawn translucent over white: lighter tints of the parts' colours
+    def tint(name):
+        return 0.65 + 0.35 * np.asarray(matplotlib.colors.to_rgb(name))
+
+    assert _colour_fraction(image, tint("tab:orange"), 0.06) > 0.002
+    assert _colour_fraction(image, tint("tab:blue"), 0.06) > 0.002
+    assert _colour_fraction(image, tint("tab:green"), 0.06) < 1e-4  # no third part
+    code, out, err = run(
+        ["plan", "--object", "mug", "--task", "pour", "--png", str(tmp_path / "q.png"), "--json"], capsys
+    )
+    assert code == 0 and json.loads(out)["grasps"], err
+    image = matplotlib.image.imread(tmp_path / "q.png")
+    assert _colour_fraction(image, (1.0, 0.0, 0.0), 0.25) > 1e-4  # the contacts
