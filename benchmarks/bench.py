@@ -151,7 +151,8 @@ def _objects_of(set_name: str, only: Sequence[str] = ()):
     from benchmarks.object_sets import resolve_set
 
     objs = resolve_set(set_name)
-    return [o for o in objs if o.name in only] if only else objs
+    # a built-in category's name keeps its variants (``mug``: mug_v2)
+    return [o for o in objs if o.name in only or o.name.rpartition("_v")[0] in only] if only else objs
 
 
 def trial_specs(settings: BenchSettings, objects: dict[str, list]) -> list[TrialSpec]:
@@ -432,7 +433,7 @@ def run_bench(
         try:
             load_hand(h).gripper_spec()
         except HandModelError as exc:
-            raise BenchError(f"hand {h!r}: {exc}") from None
+            raise BenchError(str(exc)) from None
     specs = trial_specs(settings, objects)
     out.mkdir(parents=True, exist_ok=True)
     trials_path = out / "trials.jsonl"

@@ -816,7 +816,11 @@ def _add_bench(sub) -> None:
         "bench", help="compare planners over object sets, tasks and hands in MuJoCo",
     )  # fmt: skip
     p.add_argument("--objects", default="daily", help="comma-separated sets: daily, rings or mesh folders")
-    p.add_argument("--only", default=None, help="comma-separated object names to keep from the sets")
+    p.add_argument(
+        "--only",
+        default=None,
+        help="comma-separated object names to keep from the sets (a built-in category keeps its variants)",
+    )
     p.add_argument("--tasks", default="lift,pour,place", help="comma-separated tasks")
     p.add_argument("--hands", default="robotiq_2f85", help="comma-separated Menagerie hands")
     p.add_argument("--planners", default="geongrasp,antipodal-mesh,centroid-top", help="comma-separated")

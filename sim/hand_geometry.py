@@ -85,9 +85,12 @@ def measure_gripper_spec(hand, *, samples: int = 15, torsional_friction: float |
         HandModelError: the hand has not two pads, or its fingers are not mirror images in x.
     """
     if len(hand.pad_bodies) != 2:
+        from sim.hands import PLANNED_HANDS
+
         raise HandModelError(
             f"{hand.name}: a gripper spec describes a two-pad (parallel-jaw) hand; this one has "
-            f"{len(hand.pad_bodies)} fingertips"
+            f"{len(hand.pad_bodies)} fingertips (the planner plans for {', '.join(PLANNED_HANDS)}; "
+            "`geongrasp trial` executes any hand)"
         )
     if torsional_friction is None:
         from sim.scene import CONTACT

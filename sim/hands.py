@@ -470,6 +470,8 @@ _HAND_CLASSES: dict[str, type[Hand]] = {
     "umi_gripper": UmiGripper,
 }
 HANDS: tuple[str, ...] = tuple(_HAND_CLASSES)
+#: The hands the planner plans for (two pads: a ``GripperSpec``); the others run in ``geongrasp trial``.
+PLANNED_HANDS: tuple[str, ...] = ("robotiq_2f85", "umi_gripper")
 
 
 def load_hand(name: str | Hand) -> Hand:

@@ -143,6 +143,7 @@ def test_a_killed_run_resumes_to_the_same_trials(small_run, tmp_path):
         (["--planners", "magic"], "unknown planner 'magic'"),
         (["--trials", "0"], "--trials must be"),
         (["--only", "teapot"], "holds no object named teapot"),
+        (["--hands", "wonik_allegro"], "the planner plans for robotiq_2f85, umi_gripper"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path, capsys):
@@ -162,3 +163,11 @@ def test_a_trial_past_its_timeout_is_recorded_and_the_run_goes_on(tmp_path):
     rows, _ = read_trials(tmp_path / "t" / "trials.jsonl")
     assert len(rows) == 1 and rows[0]["error"].startswith("timeout")
     assert rows[0]["lifted"] is False and doc["errors"][0]["trial"] == rows[0]["trial"]
+
+
+def test_only_a_category_keeps_its_variants():
+    """``--only mug`` keeps the daily set's mug (its unseen variant, mug_v2), not only an exact name."""
+    from benchmarks.bench import _objects_of
+
+    assert [o.name for o in _objects_of("daily", ("mug",))] == ["mug_v2"]
+    assert [o.name for o in _objects_of("daily", ("mug_v2", "cup"))] == ["mug_v2", "cup_v2"]

@@ -218,3 +218,20 @@ def test_a_scene_reset_in_a_preshape_holds_it_and_a_dexterous_hand_opens_fully()
     )
     allegro = load_hand("wonik_allegro")
     np.testing.assert_array_equal(allegro.preshape(0.03), allegro.open())
+
+
+def test_the_planned_hands_are_those_with_a_gripper_spec():
+    """``PLANNED_HANDS`` (named in the error a four-finger hand gets from ``plan`` and ``bench``) are
+    exactly the hands whose pads make a ``GripperSpec``."""
+    from planner.errors import HandModelError
+    from sim.hands import HANDS, PLANNED_HANDS, load_hand
+
+    planned = []
+    for name in HANDS:
+        try:
+            load_hand(name).gripper_spec()
+        except HandModelError as exc:
+            assert "the planner plans for" in str(exc)
+        else:
+            planned.append(name)
+    assert tuple(planned) == PLANNED_HANDS
