@@ -3,6 +3,7 @@ MAP and learned policies' task-correct rates on unseen objects with a learning c
 
     MUJOCO_GL=egl python -m benchmarks.bench_env [--train 160] [--eval-every 40] [--seed 0]
         [--out out/bench_env] [--json]
+    MUJOCO_GL=egl python -m benchmarks.bench_env --pose 200     # the continuous GraspPose-v0, random
 
 Speed: a random policy for ``--speed-episodes`` episodes in one env (one core) and the same
 episodes in a Gymnasium ``AsyncVectorEnv`` of 2 envs (:func:`speed`), in :data:`ROUNDS` alternating
@@ -148,6 +149,33 @@ def speed(episodes: int, seed: int, rounds: int = ROUNDS) -> dict:
     }
 
 
+def pose_random(episodes: int, seed: int) -> dict:
+    """Uniformly random actions in ``geongrasp/GraspPose-v0`` on the unseen variants: the task-correct
+    rate, how many actions placed a grasp the hand could take (a trial ran), why the others did not,
+    and episodes/s (one env, one core)."""
+    import gymnasium
+
+    import sim  # noqa: F401
+    from sim.pose_env import POSE_ENV_ID
+
+    env = gymnasium.make(POSE_ENV_ID)
+    env.action_space.seed(seed)
+    rewards, executed, why = [], 0, {}
+    t0 = time.perf_counter()
+    for i in range(episodes):
+        env.reset(seed=seed + i)
+        _, reward, _, _, info = env.step(env.action_space.sample())
+        rewards.append(float(reward))
+        executed += info["trial"] != ""
+        if info["reason"]:
+            why[info["reason"]] = why.get(info["reason"], 0) + 1
+    wall = time.perf_counter() - t0
+    env.close()
+    rate = round(float(np.mean(rewards)), 3)
+    return {"episodes": episodes, "task_correct": rate, "executed": int(executed), "not_executed": why,
+            "episodes_per_s": round(episodes / wall, 2)}  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train", type=int, default=160, help="training episodes of the bandit")
@@ -159,6 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--no-speed", action="store_true")
     ap.add_argument("--speed-only", action="store_true", help="only the episodes/s figures")
+    ap.add_argument(
+        "--pose", type=int, default=0, metavar="N",
+        help="only N episodes of uniformly random actions in the continuous GraspPose-v0",
+    )  # fmt: skip
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -168,6 +200,14 @@ def main(argv: list[str] | None = None) -> int:
 
     args.out.mkdir(parents=True, exist_ok=True)
     doc: dict = {}
+    if args.pose:
+        r = pose_random(args.pose, args.seed)
+        why = sorted(r["not_executed"].items(), key=lambda kv: -kv[1])
+        print(json.dumps(r) if args.json else
+              f"GraspPose-v0, random actions: task-correct {r['task_correct']:.3f} over {r['episodes']} "
+              f"episodes, {r['executed']} executed, {r['episodes_per_s']:.1f} episodes/s; not executed: "
+              + ", ".join(f"{n} {w}" for w, n in why))  # fmt: skip
+        return 0
     if not args.no_speed:
         doc["speed"] = speed(args.speed_episodes, args.seed)
         print(f"speed: {doc['speed']}", file=sys.stderr)

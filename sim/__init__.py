@@ -53,6 +53,8 @@ def _register_envs() -> None:
         return
     if "geongrasp/GraspRegion-v0" not in gymnasium.registry:
         gymnasium.register(id="geongrasp/GraspRegion-v0", entry_point="sim.env:GraspRegionEnv")
+    if "geongrasp/GraspPose-v0" not in gymnasium.registry:
+        gymnasium.register(id="geongrasp/GraspPose-v0", entry_point="sim.pose_env:GraspPoseEnv")
 
 
 _register_envs()

@@ -30,9 +30,10 @@ Reward: 1.0 for task-correct success (the task done with the jaws on the part th
 for the task, on the built-in objects; on meshes, whose parts are unknown, task success), else 0.0; no
 shaping. ``terminated`` is always True after the step. ``info`` has the same keys and types every step
 (vector envs stack them): ``is_success``, ``lifted``, ``task_success``, ``on_task_part`` (1, 0, or -1
-where parts are unknown), ``part``, ``grasp_type``, ``grasp_pose`` (7,) and ``epsilon`` (NaN when no
-grasp of that type fits the part, ``reason`` then says why), ``invalid_action``, and ``trial``: the
-whole ``TrialResult`` as a JSON string.
+where parts are unknown), ``part``, ``grasp_type``, ``grasp_pose`` (7,) and ``epsilon`` (all zeros, not a
+pose, and 0.0 when no grasp of that type fits the part, ``reason`` then says why: no NaN, so that
+equal episodes give equal infos), ``invalid_action``, and ``trial``: the whole ``TrialResult`` as a
+JSON string ("" when none ran).
 """
 
 from __future__ import annotations
@@ -206,7 +207,7 @@ class GraspRegionEnv(gymnasium.Env):
     def action_mask(self) -> np.ndarray:
         """(MAX_PARTS * 3,) int8: 1 where the action's part exists."""
         k = 0 if self._model is None else min(len(self._model.parts), MAX_PARTS)
-        mask = np.zeros(self.action_space.n, dtype=np.int8)
+        mask = np.zeros(MAX_PARTS * len(_grasp_types()), dtype=np.int8)
         mask[: k * len(_grasp_types())] = 1
         return mask
 
@@ -239,9 +240,7 @@ class GraspRegionEnv(gymnasium.Env):
         return obs, info
 
     def step(self, action):
-        from benchmarks.runner import _task_part
         from planner.grasping.plan import synthesize
-        from sim.executor import TrialSettings, run_trial
 
         if self._model is None:
             raise InputError("step() before reset()")
@@ -270,26 +269,30 @@ class GraspRegionEnv(gymnasium.Env):
         reward, trial, on_part, g = 0.0, None, None, None
         if grasps and grasps[0].grasp_type == _grasp_types()[gtype]:
             g = grasps[0]
-            exec_seed = int(self.np_random.integers(2**31))
-            settings = TrialSettings(disturbance=self.disturbance)
-            trial = run_trial(
-                None,
-                None,
-                g.pose,
-                self._task,
-                exec_seed,
-                scene=self._scene(self._object),
-                settings=settings,
-                opening=g.opening,
-            )
-            if self._object.parts_known:
-                on_part, _ = _task_part(self._object, self._ctx_like(), self._task, g.pose)
-            reward = 1.0 if trial.task_success and (on_part is None or on_part) else 0.0
+            reward, trial, on_part = self._execute(g.pose, g.opening)
         reason = "" if g is not None else (attempt.reason or f"no {_grasp_types()[gtype]} grasp on this part")
         info = self._step_info(part, _grasp_types()[gtype], g, reason, trial, on_part, False)
         info["is_success"] = reward == 1.0
         obs, _ = self._observation()
         return obs, reward, True, False, info
+
+    def _execute(self, pose: np.ndarray, opening: float) -> tuple[float, object, bool | None]:
+        """Execute a grasp of the episode's object in MuJoCo (seeded from ``self.np_random``): the
+        reward (1.0 for task-correct success), the ``TrialResult`` and whether the jaws were on the
+        task's part (None where the object's parts are unknown)."""
+        from benchmarks.runner import _task_part
+        from sim.executor import TrialSettings, run_trial
+
+        exec_seed = int(self.np_random.integers(2**31))
+        settings = TrialSettings(disturbance=self.disturbance)
+        scene = self._scene(self._object)
+        trial = run_trial(
+            None, None, pose, self._task, exec_seed, scene=scene, settings=settings, opening=opening
+        )
+        on_part = None
+        if self._object.parts_known:
+            on_part, _ = _task_part(self._object, self._ctx_like(), self._task, pose)
+        return (1.0 if trial.task_success and (on_part is None or on_part) else 0.0), trial, on_part
 
     def _step_info(self, part, gtype, grasp, reason, trial, on_part, invalid) -> dict:
         """The step's info, the same keys and types every step (what vector envs stack)."""
@@ -300,8 +303,8 @@ class GraspRegionEnv(gymnasium.Env):
             "object": self._object.name, "task": self._task, "part": int(part), "grasp_type": gtype,
             "action_mask": self.action_mask(), "invalid_action": bool(invalid), "is_success": False,
             "on_task_part": np.int8(-1 if on_part is None else int(on_part)), "reason": reason,
-            "grasp_pose": np.full(7, np.nan) if grasp is None else np.asarray(grasp.pose, dtype=np.float64),
-            "epsilon": float("nan") if grasp is None else float(grasp.epsilon),
+            "grasp_pose": np.zeros(7) if grasp is None else np.asarray(grasp.pose, dtype=np.float64),
+            "epsilon": 0.0 if grasp is None else float(grasp.epsilon),
             "lifted": bool(t.get("lifted", False)), "task_success": bool(t.get("task_success", False)),
             "trial": json.dumps(t, default=float) if t else "",
         }  # fmt: skip

@@ -25,9 +25,14 @@ def _rollout(env, seed):
     return obs, info["object"], info["task"], action, reward, terminated, truncated, info2["trial"]
 
 
-def test_gymnasium_checker_passes_without_warnings():
-    # the checker samples actions without the mask: an action on a missing part ends the episode
-    env = gymnasium.make(ENV_ID, **SMALL, invalid_action="end").unwrapped
+@pytest.mark.parametrize(
+    ("env_id", "options"),
+    # the checker samples actions without the mask: on GraspRegion-v0, an action on a missing part
+    # ends the episode; every action of the continuous GraspPose-v0 is valid
+    [(ENV_ID, {"invalid_action": "end"}), ("geongrasp/GraspPose-v0", {})],
+)
+def test_gymnasium_checker_passes_without_warnings(env_id, options):
+    env = gymnasium.make(env_id, **SMALL, **options).unwrapped
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env)
