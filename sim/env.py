@@ -161,6 +161,7 @@ class GraspRegionEnv(gymnasium.Env):
         self._scenes: dict = {}
         self._protocol = None
         self._model = self._object = self._task = None
+        self._ran = False
 
     # --- helpers ---------------------------------------------------------------------------------------
 
@@ -218,6 +219,7 @@ class GraspRegionEnv(gymnasium.Env):
         from planner.perception.perceive import perceive
 
         super().reset(seed=seed)
+        self._ran = False  # render() shows the scene at rest until a trial runs
         rng = self.np_random
         self._object = self._objects[int(rng.integers(len(self._objects)))]
         self._task = self.tasks[int(rng.integers(len(self.tasks)))]
@@ -285,6 +287,7 @@ class GraspRegionEnv(gymnasium.Env):
 
         exec_seed = int(self.np_random.integers(2**31))
         settings = TrialSettings(disturbance=self.disturbance)
+        self._ran = True
         scene = self._scene(self._object)
         trial = run_trial(
             None, None, pose, self._task, exec_seed, scene=scene, settings=settings, opening=opening
@@ -326,7 +329,10 @@ class GraspRegionEnv(gymnasium.Env):
 
         if self._object is None:
             raise InputError("render() before reset()")
-        return render_scene(self._scene(self._object))
+        scene = self._scene(self._object)
+        if not self._ran:  # the scene is shared by the object's episodes: it may hold an earlier trial
+            scene.reset()
+        return render_scene(scene)
 
     def close(self):
         self._scenes.clear()

@@ -100,11 +100,18 @@ def test_bad_options_and_masked_actions_are_refused():
         env.step(99)
 
 
-def test_rgb_array_render():
-    env = GraspRegionEnv(**SMALL, render_mode="rgb_array")
+def test_rgb_array_render_shows_the_trial_and_then_the_next_episode_at_rest():
+    """After a step that ran a trial, render() shows its end; after the next reset, the object at rest
+    again (the object's scene is shared by its episodes), as after the first reset."""
+    env = GraspRegionEnv(categories=("sponge",), tasks=("lift",), render_mode="rgb_array")
+    _, info = env.reset(seed=0)
+    rest = env.render().astype(float)
+    assert rest.dtype == float and rest.ndim == 3 and rest.shape[2] == 3 and rest.std() > 0
+    _, _, _, _, step = env.step(int(np.flatnonzero(info["action_mask"])[0]))
+    assert step["trial"], step["reason"]
+    assert np.abs(env.render() - rest).mean() > 1.0  # the hand came down, the object moved
     env.reset(seed=0)
-    img = env.render()
-    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3 and img.std() > 0
+    assert np.abs(env.render() - rest).mean() < 0.5
 
 
 def test_a_depth_camera_env_perceives_with_its_views_and_table():
