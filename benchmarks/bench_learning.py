@@ -5,10 +5,12 @@
 2. Tables against the protocol: the learned P(C | T) (C = semantic part: each perceived segment is
    mapped to the ground-truth part most of its points carry, segment probabilities summed) against the
    protocol's normalised preferences; max abs error per object, 5 subjects x 10 trials per task.
-   Reported for quota sampling (the demonstrator's default) and for iid draws; with contacts given
-   to the nearest segmented point instead of the nearest part surface; and, to separate learning
-   from segmentation, for the same clouds segmented by their ground-truth part labels (contacts by
-   nearest point, which is exact for exact segments, and by part surface).
+   Reported for quota sampling (the demonstrator's default) and for iid draws with contacts given
+   to the part of the nearest segmented point (``tables_quota``, ``tables_iid``); for quota sampling
+   with contacts given to the nearest part surface (``tables_quota_by_surface``: the learner's
+   default, which 2b and 3 use); and, to separate learning from segmentation, for the same clouds
+   segmented by their ground-truth part labels (contacts by nearest point, which is exact for exact
+   segments, and by part surface).
 3. Region accuracy on unknown objects: learn on the training categories' variants 0–1, then for unseen
    variants (2–3) of those and for held-out categories (jug, cup; variants 0–2) perceive a fresh
    sensor cloud, take the MAP segment, map it to the semantic part of most of its points and compare

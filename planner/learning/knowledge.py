@@ -257,7 +257,7 @@ def observe(
     max_distance: float = 0.03,
     normalised: bool = True,
     overlay: bool = False,
-    by_surface: bool = False,
+    by_surface: bool = True,
 ) -> Observation:
     """Contacts of one demonstration assigned to the model's parts, and its grasp-type features.
 
@@ -269,14 +269,15 @@ def observe(
         normalised: divide (D_f, D_c) by the object's mean squared radius.
         overlay: also record the contacts on ``model.grid`` (counts and forces per cell).
         by_surface: assign contacts by their true (Euclidean) distances to the parts' superquadric
-            surfaces (see :func:`~planner.learning.demonstrations.assign_contacts`) instead of the
-            part of the nearest segmented point (the default). The nearest point measured better
-            (``benchmarks/bench_learning.py``, seed 0: the learned tables off the protocol by at most
-            0.225 against 0.272 with perceived segments, 0.046 against 0.050 with exact ones): a
-            small handle's fit is thinner than the fingers' reach around it, and contacts on its
-            inner side lie nearer the body's surface (the held-out cup's handle demonstrations went
-            to the body 14 times in 30 by surface, 6 by nearest point). The radial distance measured
-            worse still (0.108 on the mug with exact segments).
+            surfaces (see :func:`~planner.learning.demonstrations.assign_contacts`; the default) rather
+            than to the part of the nearest segmented point. A handle's contacts lie around it, and on
+            its inner side nearer to points of the body than to points of the handle's thin segment;
+            the handle's superquadric claims them. Measured by ``benchmarks/bench_learning.py``
+            (seeds 0-2, perceived segments): the learned tables off the protocol by at most 0.300 /
+            0.100 / 0.315 against 0.319 / 0.254 / 0.450 by nearest point (the cup's pour, seed 0:
+            0.008 against 0.200); the MAP part the protocol's on 1.000 / 1.000 / 0.926 of the known
+            objects x tasks against 0.889 / 0.926 / 0.926; the unknown objects' region 0.958 / 0.944
+            / 0.917 against 0.944 / 0.944 / 0.917. (An earlier perception measured it the other way.)
     """
     contacts = extract_contacts(demo, force_threshold=force_threshold)
     if overlay and model.grid is not None:
@@ -317,7 +318,7 @@ def learn_knowledge(
     classifier: GraspTypeClassifier | None = None,
     normalised: bool = True,
     overlay: bool = True,
-    by_surface: bool = False,
+    by_surface: bool = True,
 ) -> KnowledgeBase:
     """Build the knowledge base from demonstrations and the perceived model of each object.
 
