@@ -478,3 +478,26 @@ def test_the_umi_plans_a_low_bar_on_its_fingertips_and_finds_nothing_without_the
         options=planner.SynthesisOptions(tip_margin=None),
     )  # fmt: skip
     assert not none.grasps and "table" in none.reason
+
+
+def test_pads_pressing_on_another_part_are_told_apart():
+    """``candidates.pads_touch``: points over a pad's face, just in front of it (another part where
+    the pad closes on this one), are pressed on; points beside the pad, or far in front of it between
+    the contacts, are not."""
+    from planner.grasping.candidates import Candidates, SynthesisOptions, pads_touch
+
+    opts = SynthesisOptions()
+    width = 0.03
+    pad_z = float(SPEC.pad_center_z(width))
+    cand = Candidates(
+        origin=np.zeros((1, 3)), rotation=np.eye(3)[None], pair=np.zeros(1, np.int64),
+        angle=np.zeros(1, np.int64), width=np.array([width]), slide=np.zeros(1), types=np.zeros((1, 3), bool),
+    )  # fmt: skip
+    face = np.array([0.5 * width - 0.002, 0.0, pad_z])  # 2 mm in front of the +x pad's face
+    cluster = face + np.random.default_rng(0).normal(scale=0.0005, size=(10, 3))
+    assert pads_touch(cand, SPEC, cluster, opts, 0.004)[0]
+    assert pads_touch(cand, SPEC, cluster * [-1.0, 1.0, 1.0], opts, 0.004)[0]  # the -x pad
+    assert not pads_touch(cand, SPEC, cluster + [0.0, 0.05, 0.0], opts, 0.004)[0]  # beside the pad
+    assert not pads_touch(cand, SPEC, cluster - [0.01, 0.0, 0.0], opts, 0.004)[0]  # between the contacts
+    assert not pads_touch(cand, SPEC, cluster[:2], opts, 0.004)[0]  # no more than the outliers allowed
+    assert not pads_touch(cand, SPEC, np.zeros((0, 3)), opts, 0.004)[0]

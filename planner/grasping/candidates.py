@@ -435,6 +435,27 @@ def collision_free(
     return counts <= opts.max_points_in_hand
 
 
+def pads_touch(cand: Candidates, spec: GripperSpec, points: np.ndarray, opts: SynthesisOptions,
+               reach: float) -> np.ndarray:  # fmt: skip
+    """(G,) bool: where more than ``opts.max_points_in_hand`` of ``points`` lie over either pad's face
+    (its width and height), from ``reach`` in front of it (toward the other pad) to the clearance
+    behind it: what the pads would press on besides their contacts (given another part's points: a
+    handle held with one pad against the body)."""
+    pad = spec.finger_boxes_at(cand.width)[:, 0].copy()  # (G, 2, 3), the +x pad at the grasp
+    half = 0.5 * cand.width
+    pad[:, 0, 0], pad[:, 1, 0] = half - reach, half + opts.clearance
+    mirror = pad.copy()
+    mirror[:, 0, 0], mirror[:, 1, 0] = -pad[:, 1, 0], -pad[:, 0, 0]
+    boxes = np.ascontiguousarray(np.stack([pad, mirror], axis=1))
+    counts = np.zeros(len(cand), dtype=np.int64)
+    if len(points):
+        _count_inside(
+            np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(cand.origin),
+            np.ascontiguousarray(cand.rotation), boxes, int(opts.max_points_in_hand), counts,
+        )  # fmt: skip
+    return counts > opts.max_points_in_hand
+
+
 def best_collision_free(
     cand: Candidates,
     order: np.ndarray,

@@ -22,6 +22,7 @@ from planner.grasping.candidates import (
     SynthesisOptions,
     approach_candidates,
     best_collision_free,
+    pads_touch,
     pregrasp_opening,
     smoothed_points,
     voxel_thin,
@@ -210,6 +211,10 @@ def _quality_frame(model: ObjectModel, spec: GripperSpec, mu: float | None) -> Q
     )
 
 
+#: How far in front of a pad's face another part's points count as pressed on by the pad, m (see
+#: ``candidates.pads_touch``): of a part's best collision-free grasps, those whose pads press on this
+#: part alone are kept where there are any.
+PAD_REACH = 0.004
 #: A part whose longest semi-axis is at least this times its middle one is elongated (a handle, a shaft).
 ELONGATED = 2.0
 
@@ -544,6 +549,11 @@ def _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, supp
     sel, n_free = best_collision_free(cand, order, spec, points, options, rank.keep)
     if preferred[sel].any():
         sel = sel[preferred[sel]]
+    if len(sel) > 1 and model.k > 1:  # grasps whose pads press on this part alone, where there are any
+        others = model.points[(model.labels >= 0) & (model.labels != part_index)]
+        alone = ~pads_touch(cand.select(sel), spec, others, options, PAD_REACH)
+        if alone.any():
+            sel = sel[alone]
     attempt_counts = (part_index, len(pairs), len(cand), n_free)
     if len(sel) == 0:
         if len(cand) == 0:
