@@ -215,6 +215,7 @@ def _quality_frame(model: ObjectModel, spec: GripperSpec, mu: float | None) -> Q
 #: ``candidates.pads_touch``): of a part's best collision-free grasps, those whose pads press on this
 #: part alone are kept where there are any.
 PAD_REACH = 0.004
+
 #: A part whose longest semi-axis is at least this times its middle one is elongated (a handle, a shaft).
 ELONGATED = 2.0
 
