@@ -71,10 +71,11 @@ def place_grasp(sq, spec, elevation: float, azimuth: float, psi: float):
     from planner.grasping.plan import SynthesisOptions
 
     centre = np.asarray(sq.translation, dtype=float)
+    reach = 4.0 * float(np.max(sq.scale))  # past any point of the superquadric from inside it
     ray = np.array(
         [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
     )
-    out, found = first_exit(sq, centre[None], ray[None], 4.0 * float(np.max(sq.scale)))
+    out, found = first_exit(sq, centre[None], ray[None], reach)
     if not found[0]:  # a bent or tapered part may not hold its own centre
         return None, None, "the part's surface is not found in that direction from its centre"
     s = centre[None] + out[0] * ray[None]
@@ -82,7 +83,6 @@ def place_grasp(sq, spec, elevation: float, azimuth: float, psi: float):
     z = -n  # the approach: from the palm toward the object
     t1 = _tangent(n, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
     x = np.cos(psi) * t1 + np.sin(psi) * np.cross(n, t1)
-    reach = 4.0 * float(np.max(sq.scale))
     thickness, found = first_exit(sq, s - 1e-4 * n, z[None], reach)
     deepest = min(float(thickness[0]) if found[0] else reach, spec.finger_length)
     depths = np.linspace(0.002, max(deepest - 0.002, 0.002), _DEPTHS)
