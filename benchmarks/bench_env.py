@@ -80,18 +80,18 @@ def _pick(rng: np.random.Generator, mask) -> int:
 
 
 def speed(episodes: int, seed: int, rounds: int = ROUNDS) -> dict:
-    """Episodes/s of one env and of an async vector env of 2 on the same episodes, measured in
+    """Episodes/s of one env and of async vector envs of 2 (plain, and with ``prefetch``: each env
+    perceives its next episode in a thread while it waits) on the same episodes, measured in
     alternating blocks (``rounds`` of each, ``episodes`` in all for each).
 
-    Each block's episodes are two seeded sequences: the vector env's reset(seed=s) seeds its envs s and
+    Each block's episodes are two seeded sequences: a vector env's reset(seed=s) seeds its envs s and
     s + 1, and each resets itself after each episode (same-step autoreset) from its own generator; one
     env runs the sequence of s and then that of s + 1 the same way (reset after each step, the last
     one's unused as in the vector env), and each sequence's random actions come from a generator of its
-    own seed, so both do the same work (each episode's object, task and reward are checked equal). A
-    drift of the machine's speed moves both alike: the medians over the blocks, and the median of the
-    blocks' pairwise ratios."""
+    own seed, so all do the same work (each episode's object, task and reward are checked equal). A
+    drift of the machine's speed moves them alike: the medians over the blocks, and the medians of the
+    blocks' ratios to the one env's."""
     import gymnasium
-    from gymnasium.vector import AutoresetMode
 
     import sim  # noqa: F401
     from planner.errors import SimulationError
@@ -102,17 +102,9 @@ def speed(episodes: int, seed: int, rounds: int = ROUNDS) -> dict:
     for i in range(WARMUP):  # compiled kernels are loaded on first use, some only by a few episodes
         obs, info = env.reset(seed=seed + 100_000 + i)  # not among the timed episodes
         env.step(_pick(rng, info["action_mask"]))
-    vec = gymnasium.make_vec(
-        ENV_ID,
-        num_envs=2,
-        vectorization_mode="async",
-        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
-    )
-    _, vinfo = vec.reset(seed=seed + 200_000)
-    for _ in range(WARMUP):  # each worker process loads its own kernels
-        _, _, _, _, vinfo = vec.step(np.array([_pick(rng, m) for m in vinfo["action_mask"]]))
+    vecs = {"vec2": _vector_env(False, seed, rng), "vec2_prefetch": _vector_env(True, seed, rng)}
     per = max(1, episodes // (2 * rounds))  # episodes of each of a block's two sequences
-    ones, twos = [], []
+    rates: dict[str, list[float]] = {"1": [], **{k: [] for k in vecs}}
     for r in range(rounds):
         s = seed + 1 + 2 * r
         t0, one_episodes = time.perf_counter(), [[], []]
@@ -123,30 +115,55 @@ def speed(episodes: int, seed: int, rounds: int = ROUNDS) -> dict:
                 _, reward, _, _, done = env.step(_pick(choose, info["action_mask"]))
                 one_episodes[k].append((done["object"], done["task"], float(reward)))
                 obs, info = env.reset()
-        ones.append(2 * per / (time.perf_counter() - t0))
-        choosers = [np.random.default_rng(s), np.random.default_rng(s + 1)]
-        t0, vec_episodes = time.perf_counter(), [[], []]
-        _, vinfo = vec.reset(seed=s)
-        for _ in range(per):  # same-step autoreset: the next episodes start inside each step
-            actions = np.array([_pick(g, m) for g, m in zip(choosers, vinfo["action_mask"], strict=True)])
-            _, reward, _, _, vinfo = vec.step(actions)
-            done = vinfo["final_info"]
-            for k in (0, 1):
-                vec_episodes[k].append((str(done["object"][k]), str(done["task"][k]), float(reward[k])))
-        twos.append(2 * per / (time.perf_counter() - t0))
-        if vec_episodes != one_episodes:
-            raise SimulationError("the vector env's episodes differ from the single env's (same seeds)")
+        rates["1"].append(2 * per / (time.perf_counter() - t0))
+        for name, vec in vecs.items():
+            rate, vec_episodes = _vector_block(vec, s, per)
+            rates[name].append(rate)
+            if vec_episodes != one_episodes:
+                raise SimulationError(f"the {name} env's episodes differ from the single env's (same seeds)")
     env.close()
-    vec.close()
-    one, two = float(np.median(ones)), float(np.median(twos))
-    ratio = float(np.median(np.array(twos) / np.array(ones)))
-    return {
-        "episodes_per_s_1": round(one, 3),
-        "episodes_per_s_vec2": round(two, 3),
-        "speedup": round(ratio, 3),
-        "rounds": rounds,
-        "episodes_per_block": 2 * per,
-    }
+    for vec in vecs.values():
+        vec.close()
+    out = {f"episodes_per_s_{k}": round(float(np.median(v)), 3) for k, v in rates.items()}
+    for name in vecs:
+        ratio = np.array(rates[name]) / np.array(rates["1"])
+        out["speedup" if name == "vec2" else "speedup_prefetch"] = round(float(np.median(ratio)), 3)
+    return {**out, "rounds": rounds, "episodes_per_block": 2 * per}
+
+
+def _vector_env(prefetch: bool, seed: int, rng: np.random.Generator):
+    """An async vector env of 2 (same-step autoreset), warmed up: each worker loads its own kernels."""
+    import gymnasium
+    from gymnasium.vector import AutoresetMode
+
+    from sim.env import ENV_ID
+
+    vec = gymnasium.make_vec(
+        ENV_ID,
+        num_envs=2,
+        vectorization_mode="async",
+        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
+        prefetch=prefetch,
+    )
+    _, vinfo = vec.reset(seed=seed + 200_000)
+    for _ in range(WARMUP):
+        _, _, _, _, vinfo = vec.step(np.array([_pick(rng, m) for m in vinfo["action_mask"]]))
+    return vec
+
+
+def _vector_block(vec, s: int, per: int) -> tuple[float, list]:
+    """Episodes/s of ``per`` vector steps from reset(seed=s), random actions drawn as the one env's
+    are, and each sub-env's episodes (object, task, reward)."""
+    choosers = [np.random.default_rng(s), np.random.default_rng(s + 1)]
+    t0, episodes = time.perf_counter(), [[], []]
+    _, vinfo = vec.reset(seed=s)
+    for _ in range(per):  # same-step autoreset: the next episodes start inside each step
+        actions = np.array([_pick(g, m) for g, m in zip(choosers, vinfo["action_mask"], strict=True)])
+        _, reward, _, _, vinfo = vec.step(actions)
+        done = vinfo["final_info"]
+        for k in (0, 1):
+            episodes[k].append((str(done["object"][k]), str(done["task"][k]), float(reward[k])))
+    return 2 * per / (time.perf_counter() - t0), episodes
 
 
 def pose_random(episodes: int, seed: int) -> dict:
@@ -214,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.speed_only:
             s = doc["speed"]
             print(f"episodes/s: {s['episodes_per_s_1']:.2f} one env, {s['episodes_per_s_vec2']:.2f} async x2 "
-                  f"(x{s['speedup']:.2f})")  # fmt: skip
+                  f"(x{s['speedup']:.2f}), {s['episodes_per_s_vec2_prefetch']:.2f} async x2 with prefetch "
+                  f"(x{s['speedup_prefetch']:.2f})")  # fmt: skip
             return 0
     test_kw = dict(variants=(2,))
     cases = _test_cases(test_kw, 10_000, args.seed + 100_000)
@@ -261,7 +279,8 @@ def main(argv: list[str] | None = None) -> int:
         s = doc.get("speed")
         if s:
             print(f"episodes/s: {s['episodes_per_s_1']:.2f} one env, {s['episodes_per_s_vec2']:.2f} async x2 "
-                  f"(x{s['speedup']:.2f})")  # fmt: skip
+                  f"(x{s['speedup']:.2f}), {s['episodes_per_s_vec2_prefetch']:.2f} async x2 with prefetch "
+                  f"(x{s['speedup_prefetch']:.2f})")  # fmt: skip
         print(f"task-correct on {len(cases)} unseen (object, task) episodes: random {rates['random']:.3f}, "
               f"MAP {rates['map']:.3f}, bandit after {args.train} {curve[-1][1]:.3f}")  # fmt: skip
         print(f"bandit better on: {', '.join(by.get('bandit_better', [])) or '-'}")

@@ -38,7 +38,9 @@ JSON string ("" when none ran).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import gymnasium
 import numpy as np
@@ -95,6 +97,11 @@ class GraspRegionEnv(gymnasium.Env):
             outside the mask.
         disturbance: also run the trial's disturbance test (not part of the reward; off by default,
             it doubles a step's time).
+        prefetch: perceive the next episode's object in a background thread as soon as ``reset``
+            returns, while the agent acts and the step runs (its draws are taken from
+            ``self.np_random`` then, in the order ``reset`` takes them: the episodes are the same with
+            and without). In a vector env it fills the time a worker waits for the slower one; in one
+            env it overlaps perception with the agent and the step on a second core.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -113,6 +120,7 @@ class GraspRegionEnv(gymnasium.Env):
         render_mode: str | None = None,
         invalid_action: str = "raise",
         disturbance: bool = False,
+        prefetch: bool = False,
     ):
         from benchmarks.cli import sensor_names
         from benchmarks.object_sets import daily_objects, resolve_set
@@ -137,6 +145,11 @@ class GraspRegionEnv(gymnasium.Env):
             raise InputError(f"invalid_action must be 'raise' or 'end'; got {invalid_action!r}")
         self.invalid_action = invalid_action
         self.disturbance = bool(disturbance)
+        if not isinstance(prefetch, (bool, np.bool_)):
+            raise InputError(f"prefetch must be True or False; got {prefetch!r}")
+        self.prefetch = bool(prefetch)
+        self._pending: _Pending | None = None
+        self._step_rng: np.random.Generator | None = None
         if render_mode not in (None, "rgb_array"):
             raise InputError(f"render_mode must be None or 'rgb_array'; got {render_mode!r}")
         if objects == "daily":
@@ -215,23 +228,20 @@ class GraspRegionEnv(gymnasium.Env):
     # --- the Gymnasium API ------------------------------------------------------------------------------
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        from benchmarks.cli import sense_cloud
-        from planner.perception.perceive import perceive
-
         super().reset(seed=seed)
+        if seed is not None:  # a new stream: an episode drawn from the old one is not this one's
+            self._drop_pending()
         self._ran = False  # render() shows the scene at rest until a trial runs
-        rng = self.np_random
-        self._object = self._objects[int(rng.integers(len(self._objects)))]
-        self._task = self.tasks[int(rng.integers(len(self.tasks)))]
-        scan_seed = int(rng.integers(2**31))
-        cloud = sense_cloud(self._object.source, self.sensor, self.n_points, scan_seed, self.views)
-        self._support_z = cloud.support_z
-        self._model = perceive(
-            cloud.points,
-            rng=np.random.default_rng(int(rng.integers(2**31))),
-            origins=cloud.origins,
-            support_z=cloud.support_z,
-        )
+        if self._pending is not None:
+            episode, self._model = self._pending.result()
+            self._pending = None
+        else:
+            episode = self._draw_episode()
+            self._model = _perceive_episode(episode)
+        self._object, self._task, self._support_z = episode.obj, episode.task, episode.cloud.support_z
+        self._step_rng = np.random.default_rng(episode.step_seed)
+        if self.prefetch:
+            self._pending = _Pending(self._draw_episode())
         obs, parts = self._observation()
         info = {
             "object": self._object.name,
@@ -240,6 +250,25 @@ class GraspRegionEnv(gymnasium.Env):
             "action_mask": self.action_mask(),
         }
         return obs, info
+
+    def _draw_episode(self) -> _Episode:
+        """The next episode's draws from ``self.np_random`` (object, task, scan seed, perception seed,
+        step seed, in this order) and its scan (taken here, in the caller's thread)."""
+        from benchmarks.cli import sense_cloud
+
+        rng = self.np_random
+        obj = self._objects[int(rng.integers(len(self._objects)))]
+        task = self.tasks[int(rng.integers(len(self.tasks)))]
+        scan_seed = int(rng.integers(2**31))
+        cloud = sense_cloud(obj.source, self.sensor, self.n_points, scan_seed, self.views)
+        perceive_seed = int(rng.integers(2**31))
+        step_seed = int(rng.integers(2**31))
+        return _Episode(obj, task, cloud, perceive_seed, step_seed)
+
+    def _drop_pending(self) -> None:
+        if self._pending is not None:
+            self._pending.wait()
+            self._pending = None
 
     def step(self, action):
         from planner.grasping.plan import synthesize
@@ -264,7 +293,7 @@ class GraspRegionEnv(gymnasium.Env):
         part, gtype = divmod(a, len(_grasp_types()))
         only = np.zeros(len(_grasp_types()))
         only[gtype] = 1.0
-        synth_rng = np.random.default_rng(int(self.np_random.integers(2**31)))
+        synth_rng = np.random.default_rng(int(self._step_rng.integers(2**31)))
         grasps, attempt = synthesize(
             self._model, part, self.gripper, only, synth_rng, support_z=self._support_z, top_k=1
         )
@@ -279,13 +308,13 @@ class GraspRegionEnv(gymnasium.Env):
         return obs, reward, True, False, info
 
     def _execute(self, pose: np.ndarray, opening: float) -> tuple[float, object, bool | None]:
-        """Execute a grasp of the episode's object in MuJoCo (seeded from ``self.np_random``): the
+        """Execute a grasp of the episode's object in MuJoCo (seeded from the episode's step seed): the
         reward (1.0 for task-correct success), the ``TrialResult`` and whether the jaws were on the
         task's part (None where the object's parts are unknown)."""
         from benchmarks.runner import _task_part
         from sim.executor import TrialSettings, run_trial
 
-        exec_seed = int(self.np_random.integers(2**31))
+        exec_seed = int(self._step_rng.integers(2**31))
         settings = TrialSettings(disturbance=self.disturbance)
         self._ran = True
         scene = self._scene(self._object)
@@ -335,13 +364,17 @@ class GraspRegionEnv(gymnasium.Env):
         return render_scene(scene)
 
     def close(self):
+        self._drop_pending()
         self._scenes.clear()
 
     def __getstate__(self) -> dict:
-        # compiled MuJoCo scenes and the hand model are rebuilt where the copy lands
+        # compiled MuJoCo scenes and the hand model are rebuilt where the copy lands; a next episode
+        # being perceived travels as its result
         state = dict(self.__dict__)
         state["_scenes"] = {}
         state["hand"] = self.hand.name
+        if self._pending is not None:
+            state["_pending"] = _Pending.done(*self._pending.result())
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -349,6 +382,60 @@ class GraspRegionEnv(gymnasium.Env):
 
         self.__dict__.update(state)
         self.hand = load_hand(state["hand"])
+
+
+@dataclass(frozen=True, eq=False)
+class _Episode:
+    """What ``reset`` draws for an episode: the object, the task, its scan and the seeds of its
+    perception and of its step (synthesis and execution)."""
+
+    obj: object
+    task: str
+    cloud: object
+    perceive_seed: int
+    step_seed: int
+
+
+def _perceive_episode(episode: _Episode):
+    from planner.perception.perceive import perceive
+
+    c = episode.cloud
+    rng = np.random.default_rng(episode.perceive_seed)
+    return perceive(c.points, rng=rng, origins=c.origins, support_z=c.support_z)
+
+
+class _Pending:
+    """An episode whose perception runs in a background thread (``prefetch``)."""
+
+    def __init__(self, episode: _Episode | None) -> None:
+        self.episode, self._out, self._error = episode, None, None
+        self._thread = None
+        if episode is not None:
+            self._thread = threading.Thread(target=self._run, name="geongrasp-prefetch", daemon=True)
+            self._thread.start()
+
+    @classmethod
+    def done(cls, episode: _Episode, model) -> _Pending:
+        p = cls(None)
+        p.episode, p._out = episode, model
+        return p
+
+    def _run(self) -> None:
+        try:
+            self._out = _perceive_episode(self.episode)
+        except BaseException as e:  # raised where the result is taken
+            self._error = e
+
+    def wait(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+
+    def result(self):
+        """(the episode, its ``ObjectModel``); re-raises what the perception raised."""
+        self.wait()
+        if self._error is not None:
+            raise self._error
+        return self.episode, self._out
 
 
 def register() -> None:

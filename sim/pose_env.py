@@ -157,7 +157,7 @@ class GraspPoseEnv(GraspRegionEnv):
         if cand is not None:
             gtype = "top" if -cand.rotation[0, 2, 2] >= np.cos(np.radians(45.0)) else "side"
             table = self._support_z if self._support_z is not None else float(self._model.points[:, 2].min())
-            test_rng = np.random.default_rng(int(self.np_random.integers(2**31)))
+            test_rng = np.random.default_rng(int(self._step_rng.integers(2**31)))
             best, reason = first_free(cand, self.gripper, self._model.points, table, test_rng)
             if best >= 0:
                 pose = pose_from_frame(cand.origin[best : best + 1], cand.rotation[best : best + 1])[0]

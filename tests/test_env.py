@@ -29,7 +29,11 @@ def _rollout(env, seed):
     ("env_id", "options"),
     # the checker samples actions without the mask: on GraspRegion-v0, an action on a missing part
     # ends the episode; every action of the continuous GraspPose-v0 is valid
-    [(ENV_ID, {"invalid_action": "end"}), ("geongrasp/GraspPose-v0", {})],
+    [
+        (ENV_ID, {"invalid_action": "end"}),
+        (ENV_ID, {"invalid_action": "end", "prefetch": True}),
+        ("geongrasp/GraspPose-v0", {}),
+    ],  # fmt: skip
 )
 def test_gymnasium_checker_passes_without_warnings(env_id, options):
     env = gymnasium.make(env_id, **SMALL, **options).unwrapped
@@ -76,6 +80,43 @@ def test_vector_env_repeats_the_single_env(mode):
     assert reward.tolist() == [w[4] for w in want] and terminated.all()
     assert list(step["trial"]) == [w[7] for w in want]
     vec.close()
+
+
+def _episodes(env, n, seed):
+    """n episodes after reset(seed=seed), each reset without a seed: (obs, object, task, reward, trial)."""
+    out, (obs, info) = [], env.reset(seed=seed)
+    for _ in range(n):
+        _, reward, _, _, step = env.step(int(np.flatnonzero(info["action_mask"])[-1]))
+        out.append((obs.tolist(), info["object"], info["task"], reward, step["trial"]))
+        obs, info = env.reset()
+    return out
+
+
+def test_prefetching_the_next_episode_changes_no_episode():
+    """With ``prefetch``, the next episode is perceived in a thread while the step runs: the same
+    episodes as without, also after a reseed drops the one being perceived, in a copy made mid-way
+    (the pending episode travels as its result) and in an async vector env."""
+    plain = _episodes(GraspRegionEnv(**SMALL), 3, 11) + _episodes(GraspRegionEnv(**SMALL), 2, 12)
+    env = GraspRegionEnv(**SMALL, prefetch=True)
+    got = _episodes(env, 3, 11)
+    assert env._pending is not None  # the fourth episode was being perceived: reset(seed=) drops it
+    assert got + _episodes(env, 2, 12) == plain
+    env.reset(seed=11)
+    env.step(int(np.flatnonzero(env.action_mask())[-1]))
+    copy = pickle.loads(pickle.dumps(env))  # with the second episode pending
+    for e in (env, copy):
+        obs, info = e.reset()
+        assert (obs.tolist(), info["object"], info["task"]) == plain[1][:3]
+    env.close()
+    env.close()  # twice is fine, with an episode pending or not
+    copy.close()
+    vec = gymnasium.make_vec(ENV_ID, num_envs=2, vectorization_mode="async", prefetch=True, **SMALL)
+    _, info = vec.reset(seed=[11, 12])
+    _, reward, _, _, step = vec.step(np.array([int(np.flatnonzero(m)[-1]) for m in info["action_mask"]]))
+    assert list(step["trial"]) == [plain[0][4], plain[3][4]] and reward.tolist() == [plain[0][3], plain[3][3]]
+    vec.close()
+    with pytest.raises(InputError, match="prefetch must be True or False"):
+        GraspRegionEnv(**SMALL, prefetch="yes")
 
 
 def test_bad_options_and_masked_actions_are_refused():
@@ -135,11 +176,12 @@ def test_a_depth_camera_env_perceives_with_its_views_and_table():
 
 
 def test_the_speed_benchmark_times_the_same_episodes_in_both_envs(monkeypatch):
-    """``bench_env.speed`` runs one env over the episodes its vector env runs (it raises if any
-    episode's object, task or reward differs) and reports both rates and their ratio."""
+    """``bench_env.speed`` runs one env over the episodes its vector envs run (it raises if any
+    episode's object, task or reward differs) and reports the rates and their ratios."""
     from benchmarks import bench_env
 
     monkeypatch.setattr(bench_env, "WARMUP", 1)
     res = bench_env.speed(episodes=4, seed=3, rounds=1)
     assert res["episodes_per_block"] == 4 and res["rounds"] == 1
     assert res["episodes_per_s_1"] > 0 and res["episodes_per_s_vec2"] > 0 and res["speedup"] > 0
+    assert res["episodes_per_s_vec2_prefetch"] > 0 and res["speedup_prefetch"] > 0
