@@ -6,9 +6,9 @@ MAP and learned policies' task-correct rates on unseen objects with a learning c
     MUJOCO_GL=egl python -m benchmarks.bench_env --pose 200     # the continuous GraspPose-v0, random
 
 Speed: a random policy for ``--speed-episodes`` episodes in one env (one core) and the same
-episodes in a Gymnasium ``AsyncVectorEnv`` of 2 envs (:func:`speed`), in :data:`ROUNDS` alternating
-blocks after :data:`WARMUP` untimed episodes each; the medians of each one's episodes/s and of the
-blocks' ratios. Policies: the bandit
+episodes in Gymnasium ``AsyncVectorEnv`` s of 2 envs, plain and with ``prefetch=True``
+(:func:`speed`), in :data:`ROUNDS` alternating blocks after :data:`WARMUP` untimed episodes each;
+the medians of each one's episodes/s and of the blocks' ratios to the one env's. Policies: the bandit
 (``benchmarks.policies.BanditPolicy``) learns on the built-in categories' variants 0 and 1 (the
 episodes' objects and tasks drawn by the env from the training seed) and is evaluated greedily, every
 ``--eval-every`` episodes, on the unseen variant 2 of every category x every task (fixed seeds, the

@@ -233,8 +233,8 @@ class GraspRegionEnv(gymnasium.Env):
             self._drop_pending()
         self._ran = False  # render() shows the scene at rest until a trial runs
         if self._pending is not None:
-            episode, self._model = self._pending.result()
-            self._pending = None
+            pending, self._pending = self._pending, None  # taken even if it failed, as a reset's draws are
+            episode, self._model = pending.result()
         else:
             episode = self._draw_episode()
             self._model = _perceive_episode(episode)

@@ -119,6 +119,28 @@ def test_prefetching_the_next_episode_changes_no_episode():
         GraspRegionEnv(**SMALL, prefetch="yes")
 
 
+def test_a_prefetched_perception_that_fails_raises_in_the_reset_that_needs_it(monkeypatch):
+    import sim.env as env_module
+
+    real, calls = env_module._perceive_episode, []
+
+    def failing_second(episode):
+        calls.append(episode.obj.name)
+        if len(calls) == 2:
+            raise InputError("a cloud the perception refuses")
+        return real(episode)
+
+    monkeypatch.setattr(env_module, "_perceive_episode", failing_second)
+    env = GraspRegionEnv(**SMALL, prefetch=True)
+    obs, info = env.reset(seed=2)  # the first episode; the second is perceived in the thread
+    env.step(int(np.flatnonzero(info["action_mask"])[0]))
+    with pytest.raises(InputError, match="the perception refuses"):
+        env.reset()
+    obs, info = env.reset()  # the next episode, as after a reset that failed without prefetch
+    env.close()  # waits for the fourth episode's perception
+    assert env.observation_space.contains(obs) and len(calls) == 4
+
+
 def test_bad_options_and_masked_actions_are_refused():
     for kw, needle in [
         (dict(objects="nowhere"), "not 'rings' and not a folder"),
