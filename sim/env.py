@@ -374,7 +374,7 @@ class GraspRegionEnv(gymnasium.Env):
         state["_scenes"] = {}
         state["hand"] = self.hand.name
         if self._pending is not None:
-            state["_pending"] = _Pending.done(*self._pending.result())
+            state["_pending"] = self._pending.settled()
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -414,10 +414,12 @@ class _Pending:
             self._thread = threading.Thread(target=self._run, name="geongrasp-prefetch", daemon=True)
             self._thread.start()
 
-    @classmethod
-    def done(cls, episode: _Episode, model) -> _Pending:
-        p = cls(None)
-        p.episode, p._out = episode, model
+    def settled(self) -> _Pending:
+        """This episode once its perception has finished, without the thread (what a pickled copy
+        carries: the model, or the error it raised)."""
+        self.wait()
+        p = _Pending(None)
+        p.episode, p._out, p._error = self.episode, self._out, self._error
         return p
 
     def _run(self) -> None:

@@ -134,8 +134,10 @@ def test_a_prefetched_perception_that_fails_raises_in_the_reset_that_needs_it(mo
     env = GraspRegionEnv(**SMALL, prefetch=True)
     obs, info = env.reset(seed=2)  # the first episode; the second is perceived in the thread
     env.step(int(np.flatnonzero(info["action_mask"])[0]))
-    with pytest.raises(InputError, match="the perception refuses"):
-        env.reset()
+    copy = pickle.loads(pickle.dumps(env))  # the failed perception travels as its error
+    for e in (copy, env):
+        with pytest.raises(InputError, match="the perception refuses"):
+            e.reset()
     obs, info = env.reset()  # the next episode, as after a reset that failed without prefetch
     env.close()  # waits for the fourth episode's perception
     assert env.observation_space.contains(obs) and len(calls) == 4
