@@ -33,7 +33,7 @@ def _rollout(env, seed):
         (ENV_ID, {"invalid_action": "end"}),
         (ENV_ID, {"invalid_action": "end", "prefetch": True}),
         ("geongrasp/GraspPose-v0", {}),
-    ],  # fmt: skip
+    ],
 )
 def test_gymnasium_checker_passes_without_warnings(env_id, options):
     env = gymnasium.make(env_id, **SMALL, **options).unwrapped
