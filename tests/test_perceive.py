@@ -132,6 +132,29 @@ def test_a_fit_reaching_past_its_points_is_cut_to_their_reach():
     assert _within_reach(true, pts) is true  # a fit within its points' reach is left as it is
 
 
+def test_a_near_diamond_section_the_points_do_not_demand_is_rounded():
+    """``_rounded``: a round bar's points (3 mm noise) under a fit whose section is a rounded diamond
+    (eps2 = 1.8) get the round section; a true diamond's points keep theirs, and an exponent under
+    ``ROUND_FROM`` is left as it is."""
+    from planner.perception.evidence import Evidence
+    from planner.perception.perceive import ROUND_FROM, _rounded
+    from planner.perception.superquadric import Superquadric
+
+    rng = np.random.default_rng(0)
+
+    def bar(eps2):
+        return Superquadric([0.015, 0.015, 0.08], [0.1, eps2], np.eye(3), [0.0, 0.0, 0.1])
+
+    round_pts = bar(1.0).sample_surface(2000, rng) + rng.normal(0.0, 0.003, (2000, 3))
+    got = _rounded(bar(1.8), round_pts, Evidence(round_pts, None))
+    np.testing.assert_allclose(got.shape, [0.1, 1.0])
+    np.testing.assert_allclose(got.scale, bar(1.8).scale)  # only the exponent changes
+    assert _rounded(bar(ROUND_FROM - 0.1), round_pts, Evidence(round_pts, None)).shape[1] == ROUND_FROM - 0.1
+    diamond_pts = bar(2.0).sample_surface(2000, rng) + rng.normal(0.0, 0.001, (2000, 3))
+    kept = bar(2.0)
+    assert _rounded(kept, diamond_pts, Evidence(diamond_pts, None)) is kept
+
+
 def test_the_grid_is_fused_on_first_use_and_the_model_pickles():
     """Nothing in perception reads the occupancy grid, so ``perceive`` defers it: the model's grid,
     when asked for, is the one built from the cloud then and there; a model pickles either way; bad

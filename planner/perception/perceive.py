@@ -16,6 +16,7 @@ from planner.perception.occupancy import OccupancyGrid
 from planner.perception.points import as_points
 from planner.perception.primitives import classify_primitive, describe_parts
 from planner.perception.segmentation import DEFAULT_MODE, _segment
+from planner.perception.superquadric import surface_distance
 from planner.seeding import generator
 
 __all__ = ["perceive", "PerceiveOptions", "part_deformation", "MIN_POINTS", "MIN_PART_POINTS"]
@@ -49,6 +50,51 @@ def _within_reach(sq, points: np.ndarray):
     new_scale = np.where(over, np.minimum(scale, 0.5 * (hi - lo) + REACH_MARGIN), scale)
     rot = np.asarray(sq.rotation, dtype=float)
     return replace(sq, scale=new_scale, translation=np.asarray(sq.translation, dtype=float) + rot @ mid)
+
+
+#: A shape exponent from which a section is tried round (1 is round, 2 a diamond, whose antipodal
+#: pairs close at 45 degrees): a lying flute's in-hand fit came out eps1 = 1.81 where its points fit
+#: eps1 = 1 as well, a flat valley of the fit.
+ROUND_FROM = 1.5
+#: A round section replaces a near-diamond one where the part's points' median distance to the surface
+#: grows by at most this factor ...
+ROUND_COST = 1.02
+#: ... and the surface reaches at most this much (m) farther past the points' box in its own axes (a
+#: bunny's body rounded 12.8 mm past its points).
+ROUND_REACH = 0.002
+
+
+def _rounded(sq, points: np.ndarray, evidence: Evidence):
+    """``sq`` with each shape exponent of at least :data:`ROUND_FROM` set to 1 (both, else the one or
+    the other), the first that explains the points as well (:data:`ROUND_COST`), reaches no farther
+    past them (:data:`ROUND_REACH`) and holds to the evidence where ``sq`` did; else ``sq``."""
+    near = np.asarray(sq.shape) >= ROUND_FROM
+    if not near.any():
+        return sq
+    trials = [near] + ([np.array([True, False]), np.array([False, True])] if near.all() else [])
+    cost, reach = _median_distance(points, sq), _reach(points, sq)
+    held = evidence.holds(sq)
+    for which in trials:
+        trial = replace(sq, shape=np.where(which, 1.0, sq.shape))
+        if (
+            _median_distance(points, trial) <= ROUND_COST * cost
+            and (_reach(points, trial) <= reach + ROUND_REACH).all()
+            and (not held or evidence.holds(trial))
+        ):
+            return trial
+    return sq
+
+
+def _median_distance(points: np.ndarray, sq) -> float:
+    return float(np.median(np.abs(surface_distance(points, sq, resolution=None))))
+
+
+def _reach(points: np.ndarray, sq) -> np.ndarray:
+    """(6,) how far (m) the surface reaches past the points' box along each of the superquadric's own
+    axes, on either side."""
+    q = sq.to_canonical(points)
+    v = sq._canonical_mesh_vertices(24, 48)
+    return np.concatenate([v.max(axis=0) - q.max(axis=0), q.min(axis=0) - v.min(axis=0)])
 
 
 @dataclass(frozen=True)
@@ -183,7 +229,7 @@ def _fit_parts(part_points: list, body, deform: str | None, gen: np.random.Gener
     )
     fits = [_within_reach(res.superquadric, p) for res, p in zip(results, fit_points, strict=True)]
     fits = [
-        hold_to_evidence(sq, p, evidence, r)
+        _rounded(hold_to_evidence(sq, p, evidence, r), p, evidence)
         for sq, p, r in zip(fits, fit_points, gen.spawn(len(fits)), strict=True)
     ]
     return fits, [res.median_abs_distance for res in results]
