@@ -155,6 +155,38 @@ def test_a_near_diamond_section_the_points_do_not_demand_is_rounded():
     assert _rounded(kept, diamond_pts, Evidence(diamond_pts, None)) is kept
 
 
+def test_a_part_the_larger_part_s_surface_explains_joins_it():
+    """``_explained_merged``: a patch of a sphere's surface cut off as its own part (its own box fit;
+    its points closer to the sphere than the rest's, as a denser stroke's mean would be) joins the
+    sphere, whose fit is kept; a part off the sphere's surface (a knob 30 mm out) stays."""
+    from planner.perception.perceive import _explained_merged
+    from planner.perception.superquadric import Superquadric
+
+    rng = np.random.default_rng(0)
+    sphere = Superquadric([0.04, 0.04, 0.04], [1.0, 1.0], np.eye(3), [0.0, 0.0, 0.04])
+    surface = sphere.sample_surface(3000, rng)
+    patch = surface[:, 0] > 0.03  # a cap of the sphere
+    surface += rng.normal(0.0, 0.002, (3000, 3)) * np.where(patch, 0.5, 1.0)[:, None]
+    knob_sq = Superquadric([0.01, 0.01, 0.01], [1.0, 1.0], np.eye(3), [0.08, 0.0, 0.04])
+    knob = knob_sq.sample_surface(300, rng) + rng.normal(0.0, 0.002, (300, 3))
+    pts = np.vstack([surface, knob])
+    labels = np.concatenate([np.where(patch, 1, 0), np.full(300, 2)])
+    labels[np.flatnonzero(~patch)[0]] = -1  # an outlier stays one
+    indices = [np.flatnonzero(labels == k) for k in range(3)]
+    patch_sq = Superquadric([0.005, 0.03, 0.03], [0.2, 0.2], np.eye(3), [0.037, 0.0, 0.04])
+    fitted = [sphere, patch_sq, knob_sq]
+    out, out_indices, fits, errors = _explained_merged(pts, labels, indices, fitted, [1, 2, 3])
+    assert len(fits) == 2 and fits[0] is sphere and fits[1] is knob_sq and errors == [1, 3]
+    kept = labels >= 0
+    assert (out[kept] == np.where(labels[kept] == 2, 1, 0)).all() and (out[~kept] == -1).all()
+    np.testing.assert_array_equal(out_indices[0], np.flatnonzero((labels == 0) | (labels == 1)))
+    # the sphere and the knob alone: nothing to merge, returned as given
+    two = np.where(labels == 1, 0, np.where(labels == 2, 1, labels))
+    two_indices = [np.flatnonzero(two == k) for k in range(2)]
+    same = _explained_merged(pts, two, two_indices, [sphere, knob_sq], [1, 3])
+    assert same[0] is two and same[2] == [sphere, knob_sq]
+
+
 def test_the_grid_is_fused_on_first_use_and_the_model_pickles():
     """Nothing in perception reads the occupancy grid, so ``perceive`` defers it: the model's grid,
     when asked for, is the one built from the cloud then and there; a model pickles either way; bad

@@ -85,7 +85,11 @@ def _rounded(sq, points: np.ndarray, evidence: Evidence):
     return sq
 
 
-def _median_distance(points: np.ndarray, sq) -> float:
+def _median_distance(points: np.ndarray, sq, most: int | None = None) -> float:
+    """The median distance (m) of ``points`` to ``sq``'s surface; of at most ``most`` of them, evenly
+    strided, where given."""
+    if most is not None and len(points) > most:
+        points = points[:: -(-len(points) // most)]
     return float(np.median(np.abs(surface_distance(points, sq, resolution=None))))
 
 
@@ -145,7 +149,10 @@ def perceive(
             by name (``k_max``, ``segmentation``, ``sigma``, ``resolution``, ``deform``), over ``options``.
 
     Returns:
-        The :class:`ObjectModel`, parts ordered by point count, largest first.
+        The :class:`ObjectModel`, parts ordered by point count, largest first. After the fits, a
+        section near a diamond that the points do not demand is made round (:func:`_rounded`), and a
+        part whose points a larger part's superquadric explains as well as its own joins it
+        (:func:`_explained_merged`).
 
     Raises:
         PointCloudError, UnitsError: the cloud is not usable (``as_points``). TypeError: an unknown option.
@@ -167,6 +174,8 @@ def perceive(
     part_points = [pts[idx] for idx in part_indices]
     evidence = Evidence(pts, origins, support_z=support_z)
     fits, fit_errors = _fit_parts(part_points, _body_fit(seg, ids), o.deform, fit_rng, evidence)
+    relabel, part_indices, fits, fit_errors = _explained_merged(pts, relabel, part_indices, fits, fit_errors)
+    part_points = [pts[idx] for idx in part_indices]
     t3 = time.perf_counter()
     parts = _parts(part_points, part_indices, fits, fit_errors)
     seconds = {"segmentation": t2 - t1, "fit": t3 - t2, "total": time.perf_counter() - t0}
@@ -180,6 +189,39 @@ def perceive(
         origins=origins,
         evidence=evidence,
     )
+
+
+#: Most points whose distances :func:`_explained_merged` takes the median of (evenly strided).
+MERGE_POINTS = 256
+#: A part joins a larger one whose superquadric explains its points as well as the larger part's own, to
+#: within the sampling error of two medians of :data:`MERGE_POINTS` distances (each's relative standard
+#: error about 0.07 for Gaussian noise): the ratio of the medians at most this.
+EXPLAINED = 1.15
+
+
+def _explained_merged(pts: np.ndarray, labels: np.ndarray, part_indices: list, fits: list, errors: list):
+    """Labels, part indices, fits and fit errors with each part whose points a larger part's
+    superquadric explains (:data:`EXPLAINED`) joined to the part that explains them best, the larger
+    part's fit kept, parts renumbered largest first. Such a part is a piece of the same surface the
+    segmentation cut off (a denser stroke of an in-hand exploration over a sphere came out its own
+    part, and a grasp planned on it closed on the sphere's flank)."""
+    k = len(fits)
+    if k < 2:
+        return labels, part_indices, fits, errors
+    own = [_median_distance(pts[idx], sq, MERGE_POINTS) for idx, sq in zip(part_indices, fits, strict=True)]
+    root = np.arange(k)
+    for i in range(1, k):
+        theirs = pts[part_indices[i]]
+        ratio = [_median_distance(theirs, fits[j], MERGE_POINTS) / max(own[j], 1e-6) for j in range(i)]
+        j = int(np.argmin(ratio))
+        if ratio[j] <= EXPLAINED:
+            root[i] = root[j]  # j < i was settled first: a chain ends at its largest part
+    if (root == np.arange(k)).all():
+        return labels, part_indices, fits, errors
+    merged, k = _compact(np.where(labels >= 0, root[np.maximum(labels, 0)], -1))
+    first = [root[labels[np.argmax(merged == n)]] for n in range(k)]  # each new part's largest old one
+    indices = [np.flatnonzero(merged == n) for n in range(k)]
+    return merged, indices, [fits[j] for j in first], [errors[j] for j in first]
 
 
 def _body_fit(seg, ids: list[int]):
