@@ -149,10 +149,8 @@ def perceive(
             by name (``k_max``, ``segmentation``, ``sigma``, ``resolution``, ``deform``), over ``options``.
 
     Returns:
-        The :class:`ObjectModel`, parts ordered by point count, largest first. After the fits, a
-        section near a diamond that the points do not demand is made round (:func:`_rounded`), and a
-        part whose points a larger part's superquadric explains as well as its own joins it
-        (:func:`_explained_merged`).
+        The :class:`ObjectModel`, parts ordered by point count, largest first (after the fits: round
+        sections the points allow, :func:`_rounded`; parts a larger one explains, merged).
 
     Raises:
         PointCloudError, UnitsError: the cloud is not usable (``as_points``). TypeError: an unknown option.
@@ -175,9 +173,8 @@ def perceive(
     evidence = Evidence(pts, origins, support_z=support_z)
     fits, fit_errors = _fit_parts(part_points, _body_fit(seg, ids), o.deform, fit_rng, evidence)
     relabel, part_indices, fits, fit_errors = _explained_merged(pts, relabel, part_indices, fits, fit_errors)
-    part_points = [pts[idx] for idx in part_indices]
     t3 = time.perf_counter()
-    parts = _parts(part_points, part_indices, fits, fit_errors)
+    parts = _parts(pts, part_indices, fits, fit_errors)
     seconds = {"segmentation": t2 - t1, "fit": t3 - t2, "total": time.perf_counter() - t0}
     return ObjectModel(
         parts=parts,
@@ -231,8 +228,9 @@ def _body_fit(seg, ids: list[int]):
     return quick[ids[0]] if ids and len(quick) > ids[0] else None
 
 
-def _parts(part_points: list, part_indices: list, fits: list, fit_errors: list) -> list[Part]:
-    """The model's parts: each one's points, superquadric, primitive and descriptor."""
+def _parts(pts: np.ndarray, part_indices: list, fits: list, fit_errors: list) -> list[Part]:
+    """The model's parts: each one's points (of ``pts``), superquadric, primitive and descriptor."""
+    part_points = [pts[idx] for idx in part_indices]
     primitives = [classify_primitive(sq) for sq in fits]
     descriptors = describe_parts(fits, primitives, part_points)
     return [
