@@ -205,7 +205,8 @@ def _explained_merged(pts: np.ndarray, labels: np.ndarray, part_indices: list, f
     k = len(fits)
     if k < 2:
         return labels, part_indices, fits, errors
-    own = [_median_distance(pts[idx], sq, MERGE_POINTS) for idx, sq in zip(part_indices, fits, strict=True)]
+    # the larger parts' own medians (the smallest part explains none)
+    own = [_median_distance(pts[part_indices[j]], fits[j], MERGE_POINTS) for j in range(k - 1)]
     root = np.arange(k)
     for i in range(1, k):
         theirs = pts[part_indices[i]]
