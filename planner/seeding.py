@@ -8,7 +8,7 @@ import numpy as np
 
 from planner.errors import InputError
 
-__all__ = ["generator"]
+__all__ = ["generator", "own_generator"]
 
 
 def generator(rng: np.random.Generator | int | None) -> np.random.Generator:
@@ -24,3 +24,13 @@ def generator(rng: np.random.Generator | int | None) -> np.random.Generator:
     if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) and rng >= 0:
         return np.random.default_rng(int(rng))
     raise InputError(f"rng must be a numpy.random.Generator, a non-negative int seed or None; got {rng!r}")
+
+
+def own_generator(rng: np.random.Generator) -> np.random.Generator:
+    """A generator of a step's own, spawned from ``rng`` without drawing from it, so that what
+    ``rng`` draws next does not depend on whether the step ran (one draw where ``rng`` has no seed
+    sequence to spawn from)."""
+    try:
+        return rng.spawn(1)[0]
+    except (TypeError, ValueError):
+        return np.random.default_rng(int(rng.integers(2**63)))

@@ -569,3 +569,40 @@ def test_segmentation_options_are_stated_once_and_checked():
             segment(pts, rng=0, **bad)
     with pytest.raises(InputError, match="k0"):
         segment(pts, rng=0, mode="gmm", k0=5)
+
+
+def frame(rng, n=5000):
+    """A pair of glasses' frame as thin walls meeting at right angles: a front plate (130 x 40 x 5 mm)
+    and two temples (120 x 10 x 5 mm) along y from its ends. Every point lies on the walls' common
+    hull, so the convex merging makes one segment of them."""
+
+    def front(m):
+        return _box(rng, m, [0.065, 0.0025, 0.02]) + [0.0, 0.0625, 0.0]
+
+    def temple(side):
+        def sample(m):
+            p = _box(rng, m, [0.0025, 0.06, 0.005]) + [side * 0.0625, 0.0, 0.012]
+            return p[p[:, 1] < 0.06]  # not inside the front
+
+        return sample
+
+    return _labelled(rng, [(0.13 * 0.04, front), (0.12 * 0.01, temple(-1)), (0.12 * 0.01, temple(1))], n)
+
+
+def test_walls_whose_one_superquadric_claims_empty_surface_are_cut():
+    """A segment whose superquadric leaves most of its surface far from every point (a box over the
+    frame's U, or over an L of the front and a temple) is cut into pieces each supported: the front
+    and the two temples."""
+    tested, ious = 0, []
+    for seed in range(8):
+        pts, true = frame(np.random.default_rng(seed))
+        if segment(pts, rng=seed, support_split=False).k == 3:
+            continue  # the convex merging parted the walls itself
+        tested += 1
+        seg = segment(pts, rng=seed)
+        assert seg.k == 3, seed
+        ious += list(best_ious(true, seg.labels))  # the corners go to either wall
+        (record,) = seg.scores["unsupported"]
+        assert record[1] > 0.55 and max(record[2]) <= 0.4
+    assert tested >= 4
+    assert min(ious) > 0.65 and np.median(ious) > 0.85, ious

@@ -49,7 +49,7 @@ from planner.learning.inference import PartPosterior, part_posterior
 from planner.learning.knowledge import KnowledgeBase
 from planner.perception.model import ObjectModel, Part
 from planner.perception.superquadric import surface_distance
-from planner.seeding import generator
+from planner.seeding import generator, own_generator
 
 __all__ = ["Grasp", "GraspPlan", "plan", "synthesize", "rim_grasps", "pose_from_frame", "synthesis_points"]
 
@@ -348,16 +348,6 @@ def _noise_left(model: ObjectModel) -> float:
     return float(min(medians, default=0.0)) / _HALF_NORMAL_MEDIAN
 
 
-def _own_generator(rng: np.random.Generator) -> np.random.Generator:
-    """A generator of the ring attempt's own, spawned from ``rng`` without drawing from it: where no
-    ring grasp is found, the rest draws what it drew before (one draw where ``rng`` has no seed
-    sequence to spawn from)."""
-    try:
-        return rng.spawn(1)[0]
-    except (TypeError, ValueError):
-        return np.random.default_rng(int(rng.integers(2**63)))
-
-
 def _ring_pairs(model: ObjectModel, part_index: int, spec: GripperSpec, rng, options, frame):
     """Pinches across the tube of the ring ``frame`` (:func:`planner.grasping.contacts.ring_pairs`) at
     the part's azimuths, outside the other parts and on surface the points support; (pairs, None) or
@@ -441,7 +431,7 @@ def synthesize(
     frame = _quality_frame(model, spec, mu)
     ring_why = ""
     if options.rings and (ring := _ring_of(model, support_z)) is not None:
-        ring_rng = _own_generator(rng)
+        ring_rng = own_generator(rng)
         rpairs, rwhy = _ring_pairs(model, part_index, spec, ring_rng, options, ring)
         # a hole too narrow for the finger at the usual margin may take it at a smaller one (the ring's
         # fit is close: the margin's guard against objects wider than their fits is not needed)

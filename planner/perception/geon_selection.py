@@ -29,6 +29,7 @@ from planner.perception.superquadric import Superquadric, surface_distance
 __all__ = [
     "merge_geons",
     "union_excess",
+    "quick_fit",
     "refine_boundaries",
     "MINORITY",
     "FIT_POINTS",
@@ -155,6 +156,16 @@ class _Fits:
             self.error(frozenset([seg]), seg)  # measures the segment's points against its fit
         d = list(self.own.values())
         return 1.4826 * float(np.median(np.concatenate(d))) if d else 0.0
+
+
+def quick_fit(points: np.ndarray, gen: np.random.Generator) -> Superquadric | None:
+    """The ranking fit of the tests here (up to ``FIT_POINTS`` random points), or None where it fails."""
+    if len(points) > FIT_POINTS:
+        points = points[gen.choice(len(points), FIT_POINTS, replace=False)]
+    try:
+        return fit_superquadric_result(points, rng=gen, options=_FIT_OPTIONS).superquadric
+    except ValueError:
+        return None
 
 
 def union_excess(

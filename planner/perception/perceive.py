@@ -165,7 +165,10 @@ def perceive(
     t1 = time.perf_counter()
     # pts passed as_points above: the stages below take them as they are
     mode = DEFAULT_MODE if o.segmentation is None else o.segmentation
-    seg = _segment(pts, k_max=o.k_max, mode=mode, rng=seg_rng, sigma=None)
+    # surface a camera did not see is no surface the points fail to support: the support split
+    # (``segmentation``, step 9) is for full scans
+    views = {"support_split": False} if origins is not None and mode == "convex" else {}
+    seg = _segment(pts, k_max=o.k_max, mode=mode, rng=seg_rng, sigma=None, **views)
     t2 = time.perf_counter()
     relabel, ids = _ordered_parts(pts, seg.labels)
     part_indices = [np.flatnonzero(relabel == new) for new in range(len(ids))]

@@ -24,7 +24,10 @@ Two modes:
      superquadric does not explain both sides);
   7. ``junctions``: a waist between two segments stacked on one axis (a bottle's neck) is re-cut;
   8. ``geon_refine``: border representatives move to the neighbour whose superquadric passes nearer,
-     and those of the largest segment's neighbours that lie on its superquadric go to it.
+     and those of the largest segment's neighbours that lie on its superquadric go to it;
+  9. ``support_split``: while fewer than ``k_max`` segments, a segment whose superquadric leaves most
+     of its surface far from every point (thin walls meeting at angles: a pair of glasses) is cut
+     into pieces each supported (:mod:`planner.perception.support`).
 
   Labels are given to the centroids and passed to their points.
 """
@@ -52,6 +55,7 @@ from planner.perception.junctions import waist_cuts
 from planner.perception.points import as_points
 from planner.perception.profiles import STEP_PROPOSE, best_step
 from planner.perception.superquadric import surface_distance
+from planner.perception.support import split_unsupported
 from planner.seeding import generator
 
 __all__ = ["Segmentation", "SegmentationOptions", "segment", "mdl_score", "MODES", "DEFAULT_MODE"]
@@ -75,7 +79,8 @@ class Segmentation:
             superquadric tests (see :mod:`planner.perception.geon_selection`): ``geon_splits`` (excess,
             own error) of every step tested, ``geon_merges`` (excess) of every merge,
             ``border_moves`` (representatives moved) and ``wall_moves`` (representatives given to the
-            largest segment as its wall).
+            largest segment as its wall); ``unsupported``: (segment, unsupported share, the cut's
+            pieces' shares or None) of every unsupported segment found.
         superquadrics: ``"convex"``: the quick fit (a :class:`Superquadric`, or None) of every
             segment by label, a start for a final fit (``perceive`` reads it); ``"gmm"``: None.
     """
@@ -109,7 +114,7 @@ def segment(
             about local planes), which keeps the mode scale-free.
         **options: the mode's fields of :class:`SegmentationOptions` by name (``n_init``,
             ``max_fit_points`` for gmm; ``k0``, ``steps``, ``junctions``, ``geon_merge``, ``geon_split``,
-            ``geon_refine`` for convex), or ``options=SegmentationOptions(...)``.
+            ``geon_refine``, ``support_split`` for convex), or ``options=SegmentationOptions(...)``.
 
     Raises:
         PointCloudError, UnitsError: unusable cloud.
@@ -153,6 +158,7 @@ class SegmentationOptions:
         steps: ``"convex"``: apply the cross-section step cue.
         junctions: ``"convex"``: re-cut stacked neighbours at a waist.
         geon_merge, geon_split, geon_refine: ``"convex"``: the superquadric tests.
+        support_split: ``"convex"``: cut segments whose superquadric is unsupported.
 
     Raises:
         InputError: a count below its least (``n_init`` 1, ``max_fit_points`` 10, ``k0`` 1) or a switch
@@ -167,9 +173,10 @@ class SegmentationOptions:
     geon_merge: bool = True
     geon_split: bool = True
     geon_refine: bool = True
+    support_split: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("steps", "junctions", "geon_merge", "geon_split", "geon_refine"):
+        for name in ("steps", "junctions", "geon_merge", "geon_split", "geon_refine", "support_split"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise InputError(f"option {name} must be True or False; got {getattr(self, name)!r}")
         for name, low in (("n_init", 1), ("max_fit_points", 10), ("k0", 1)):
@@ -181,7 +188,7 @@ class SegmentationOptions:
 #: The options each mode reads.
 _MODE_OPTIONS = {
     "gmm": {"n_init", "max_fit_points"},
-    "convex": {"k0", "steps", "junctions", "geon_merge", "geon_split", "geon_refine"},
+    "convex": {"k0", "steps", "junctions", "geon_merge", "geon_split", "geon_refine", "support_split"},
 }
 
 
@@ -513,7 +520,14 @@ def _geon_steps(pts, surface, rep_labels, k_max, sigma, gen, o: SegmentationOpti
             surface.reps, rep_labels, surface.neighbours, sigma, gen, fitted=fitted
         )
         rep_labels, walls = _absorb_walls(surface, rep_labels, fitted, sigma)
+    unsupported = []
+    if o.support_split:
+        before = rep_labels.copy()
+        rep_labels, unsupported = split_unsupported(pts, surface, rep_labels, k_max, fitted, gen)
+        cut = {int(s) for s in np.unique(before[before != rep_labels])}
+        fitted = {c: sq for c, sq in fitted.items() if c not in cut}
     scores.update(
+        unsupported=unsupported,
         steps=found,
         junctions=recut,
         border_moves=moves,
