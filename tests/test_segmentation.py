@@ -527,7 +527,7 @@ def test_the_wall_between_a_handle_s_roots_goes_to_the_body():
     keeps its own representatives."""
     from planner.perception.convexity import _surface
     from planner.perception.fitting import fit_superquadric
-    from planner.perception.segmentation import _absorb_walls
+    from planner.perception.geon_selection import absorb_walls
     from sim.objects import make_object
     from sim.sensors import laser
 
@@ -543,7 +543,7 @@ def test_the_wall_between_a_handle_s_roots_goes_to_the_body():
     labels = truth.copy()
     labels[wall] = 1
     body = fit_superquadric(surface.reps[labels == 0], rng=0)  # fitted without the wall
-    new, moved = _absorb_walls(surface, labels, {0: body, 1: None}, surface.noise)
+    new, moved = absorb_walls(surface, labels, {0: body, 1: None}, surface.noise)
     assert np.mean(new[wall] == 0) >= 0.8, (np.mean(new[wall] == 0), moved)
     assert np.mean(new[truth == 1] == 1) >= 0.95
 

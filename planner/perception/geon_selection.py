@@ -11,8 +11,9 @@ the tail quantile sees a part that the superquadric misses over a fraction of it
 
 Used by the "convex" segmentation (see :mod:`planner.perception.segmentation`): to merge
 neighbouring segments (:func:`merge_geons`), to accept a weak cross-section step as a cut
-(:func:`union_excess`), and to move the border between segments to the nearer superquadric
-(:func:`refine_boundaries`). Fits use small random subsamples (``FIT_POINTS``) with a short LM
+(:func:`union_excess`), to move the border between segments to the nearer superquadric
+(:func:`refine_boundaries`), and to give the largest segment the wall its neighbours took
+(:func:`absorb_walls`). Fits use small random subsamples (``FIT_POINTS``) with a short LM
 schedule; errors are measured on up to ``EVAL_POINTS`` points of each segment. When one segment has
 under ``MINORITY`` of a union's points, the union is modelled by the majority's own fit (no new fit).
 """
@@ -22,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import ndtri  # the normal quantile (scipy.stats costs 0.75 s to import)
 
-from planner.perception.convexity import _merged_pairs
+from planner.perception.convexity import _adjacent_pairs, _merged_pairs
 from planner.perception.fitting import FitOptions, _fit_many, fit_superquadric_result
 from planner.perception.superquadric import Superquadric, surface_distance
 
@@ -30,6 +31,7 @@ __all__ = [
     "merge_geons",
     "union_excess",
     "quick_fit",
+    "absorb_walls",
     "refine_boundaries",
     "MINORITY",
     "FIT_POINTS",
@@ -359,3 +361,43 @@ def _nearer(dist: np.ndarray, nb: np.ndarray, own: np.ndarray, slack: float) -> 
     best = np.argmin(d, axis=1)
     rows = np.arange(len(nb))
     return best, (best != own) & (d[rows, best] < dist[rows, own] - slack)
+
+
+#: A neighbour's representative this near the largest segment's fit (sigmas), with its normal within
+#: ``_WALL_ANGLE`` (radians) of that surface's, is the largest segment's wall (see :func:`absorb_walls`).
+_WALL_DISTANCE = 1.5
+_WALL_ANGLE = np.radians(25.0)
+
+
+def absorb_walls(surface, labels: np.ndarray, fitted: dict, sigma: float) -> tuple[np.ndarray, int]:
+    """Give the largest segment the representatives of its neighbours that lie on its superquadric
+    (``surface``: the segmentation's representatives, ``convexity._Surface``; segmentation step 8).
+
+    The wall between a handle's roots often goes with the handle: its hull-based absorption
+    (``convexity._absorb``) misses it, since the body's hull, built without the wall, falls short of it,
+    and the handle's own fit then spans the D that handle and wall make (a slab, not a bent tube), so
+    the border refinement keeps it there too. A representative of a neighbouring segment within
+    ``_WALL_DISTANCE`` sigmas of the largest segment's fit (``fitted``, by label), whose normal is
+    within ``_WALL_ANGLE`` of that surface's, is wall; at most half of a segment moves, as in
+    :func:`convexity._absorb`. Returns the new labels (R,) and the number moved.
+    """
+    labels = labels.copy()
+    ids, counts = np.unique(labels, return_counts=True)
+    big = int(ids[np.argmax(counts)])
+    sq = fitted.get(big)
+    if len(ids) < 2 or sq is None:
+        return labels, 0
+    adjacent = _adjacent_pairs(labels, surface.neighbours)
+    moved = 0
+    for small in (int(i) for i in ids if i != big):
+        if (min(small, big), max(small, big)) not in adjacent:
+            continue
+        idx = np.flatnonzero(labels == small)
+        x = surface.reps[idx]
+        near = np.abs(surface_distance(x, sq, resolution=None, iterations=3)) < _WALL_DISTANCE * sigma
+        along = np.abs(np.sum(sq.normals(x) * surface.normals[idx], axis=1)) > np.cos(_WALL_ANGLE)
+        wall = near & along
+        if 0 < wall.sum() < 0.5 * len(idx):
+            labels[idx[wall]] = big
+            moved += int(wall.sum())
+    return labels, moved

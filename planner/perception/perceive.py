@@ -164,11 +164,7 @@ def perceive(
     grid = partial(_fused, OccupancyGrid(resolution=o.resolution, sigma=o.sigma), pts)
     t1 = time.perf_counter()
     # pts passed as_points above: the stages below take them as they are
-    mode = DEFAULT_MODE if o.segmentation is None else o.segmentation
-    # surface a camera did not see is no surface the points fail to support: the support split
-    # (``segmentation``, step 9) is for full scans
-    views = {"support_split": False} if origins is not None and mode == "convex" else {}
-    seg = _segment(pts, k_max=o.k_max, mode=mode, rng=seg_rng, sigma=None, **views)
+    seg = _segmented(pts, o, origins is not None, seg_rng)
     t2 = time.perf_counter()
     relabel, ids = _ordered_parts(pts, seg.labels)
     part_indices = [np.flatnonzero(relabel == new) for new in range(len(ids))]
@@ -283,6 +279,14 @@ def _fused(grid: OccupancyGrid, points: np.ndarray) -> OccupancyGrid:
     """``grid`` with ``points`` fused into it (``ObjectModel.grid``, on first use)."""
     grid.update(points)
     return grid
+
+
+def _segmented(pts: np.ndarray, o: PerceiveOptions, views: bool, rng: np.random.Generator):
+    """The cloud's segmentation in the options' mode. Surface a camera did not see is no surface the
+    points fail to support: with ``views``, the support split (``segmentation``, step 9) is off."""
+    mode = DEFAULT_MODE if o.segmentation is None else o.segmentation
+    off = {"support_split": False} if views and mode == "convex" else {}
+    return _segment(pts, k_max=o.k_max, mode=mode, rng=rng, sigma=None, **off)
 
 
 def as_origins(origins, n: int) -> np.ndarray | None:

@@ -49,12 +49,17 @@ from planner.perception.convexity import (
     _Surface,
     _surface,
 )
-from planner.perception.geon_selection import TOLERANCE, merge_geons, refine_boundaries, union_excess
+from planner.perception.geon_selection import (
+    TOLERANCE,
+    absorb_walls,
+    merge_geons,
+    refine_boundaries,
+    union_excess,
+)
 from planner.perception.gmm import mdl_score, segment_gmm
 from planner.perception.junctions import waist_cuts
 from planner.perception.points import as_points
 from planner.perception.profiles import STEP_PROPOSE, best_step
-from planner.perception.superquadric import surface_distance
 from planner.perception.support import split_unsupported
 from planner.seeding import generator
 
@@ -226,10 +231,6 @@ _DEEP = 2.5
 #: superquadric test confirms it: in-hand strokes give single boxes, cylinders and spheres steps scored
 #: up to ~1.4 (their uneven density shifts the profile's medians), as strong as real caps' (1.1-1.7).
 _STEP_CONFIRM = 1.5
-#: A neighbour's representative this near the largest segment's fit (sigmas), with its normal within
-#: ``_WALL_ANGLE`` (radians) of that surface's, is the largest segment's wall (see ``_absorb_walls``).
-_WALL_DISTANCE = 1.5
-_WALL_ANGLE = np.radians(25.0)
 #: Pieces with fewer than this fraction of the representatives are fragments: they always merge.
 _MIN_PIECE = 0.01
 #: Representatives of a smaller segment within this many sigma of a larger one's k-DOP join it.
@@ -238,41 +239,6 @@ _ABSORB = 1.0
 _REFINE_SIZE = 20
 #: A junction re-cut at a waist keeps at least this share of either segment's representatives on its side.
 _JUNCTION_KEEP = 0.5
-
-
-def _absorb_walls(
-    surface: _Surface, labels: np.ndarray, fitted: dict, sigma: float
-) -> tuple[np.ndarray, int]:
-    """Give the largest segment the representatives of its neighbours that lie on its superquadric.
-
-    The wall between a handle's roots often goes with the handle: its hull-based absorption
-    (:func:`_absorb`) misses it, since the body's hull, built without the wall, falls short of it,
-    and the handle's own fit then spans the D that handle and wall make (a slab, not a bent tube), so
-    the border refinement keeps it there too. A representative of a neighbouring segment within
-    ``_WALL_DISTANCE`` sigmas of the largest segment's fit (``fitted``, by label), whose normal is
-    within ``_WALL_ANGLE`` of that surface's, is wall; at most half of a segment moves, as in
-    :func:`_absorb`. Returns the new labels (R,) and the number moved.
-    """
-    labels = labels.copy()
-    ids, counts = np.unique(labels, return_counts=True)
-    big = int(ids[np.argmax(counts)])
-    sq = fitted.get(big)
-    if len(ids) < 2 or sq is None:
-        return labels, 0
-    adjacent = _adjacent_pairs(labels, surface.neighbours)
-    moved = 0
-    for small in (int(i) for i in ids if i != big):
-        if (min(small, big), max(small, big)) not in adjacent:
-            continue
-        idx = np.flatnonzero(labels == small)
-        x = surface.reps[idx]
-        near = np.abs(surface_distance(x, sq, resolution=None, iterations=3)) < _WALL_DISTANCE * sigma
-        along = np.abs(np.sum(sq.normals(x) * surface.normals[idx], axis=1)) > np.cos(_WALL_ANGLE)
-        wall = near & along
-        if 0 < wall.sum() < 0.5 * len(idx):
-            labels[idx[wall]] = big
-            moved += int(wall.sum())
-    return labels, moved
 
 
 def _split_steps(
@@ -519,7 +485,7 @@ def _geon_steps(pts, surface, rep_labels, k_max, sigma, gen, o: SegmentationOpti
         rep_labels, moves = refine_boundaries(
             surface.reps, rep_labels, surface.neighbours, sigma, gen, fitted=fitted
         )
-        rep_labels, walls = _absorb_walls(surface, rep_labels, fitted, sigma)
+        rep_labels, walls = absorb_walls(surface, rep_labels, fitted, sigma)
     unsupported = []
     if o.support_split:
         before = rep_labels.copy()
