@@ -227,3 +227,47 @@ def test_rng_none_is_seed_zero():
     for bad in (1.5, -1, True):
         with pytest.raises(InputError, match="rng"):
             generator(bad)
+
+
+def _bracket():
+    """A U bracket of three 4 mm walls (120 x 100 x 60 mm), resting on their edges."""
+    import trimesh
+
+    walls = []
+    for extents, at in (
+        ([0.12, 0.004, 0.06], [0.0, 0.048, 0.03]),
+        ([0.004, 0.096, 0.06], [-0.058, 0.0, 0.03]),
+        ([0.004, 0.096, 0.06], [0.058, 0.0, 0.03]),
+    ):
+        wall = trimesh.creation.box(extents)
+        wall.apply_translation(at)
+        walls.append(wall)
+    return trimesh.util.concatenate(walls)
+
+
+def _worst_unsupported(model) -> float:
+    """The largest share of a part's superquadric surface farther than 1 cm from every point (the
+    figure of ``benchmarks.bench_support``)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(model.points)
+    shares = []
+    for part in model.parts:
+        s = part.superquadric.sample_surface(2000, np.random.default_rng(0))
+        shares.append(float(np.mean(tree.query(s)[0] > 0.01)))
+    return max(shares)
+
+
+def test_a_part_whose_fit_the_points_do_not_support_is_cut(monkeypatch):
+    """One superquadric over a U of walls leaves 45 % of its surface far from every point; the part is
+    cut into walls whose fits are supported. Without the step, the fit stays unsupported."""
+    import planner.perception.perceive as perceive_module
+
+    bracket = _bracket()
+    for seed in range(2):
+        pts = laser(bracket, 5000, rng=seed).points
+        model = planner.perceive(pts, rng=seed)
+        assert len(model.parts) == 3, seed
+        assert _worst_unsupported(model) <= 0.4, seed
+    monkeypatch.setattr(perceive_module, "CUT_UNSUPPORTED", 1.0)
+    assert _worst_unsupported(planner.perceive(pts, rng=seed)) > 0.4

@@ -8,7 +8,7 @@ from functools import partial
 
 import numpy as np
 
-from planner.perception.convexity import _compact
+from planner.perception.convexity import _compact, _surface
 from planner.perception.evidence import Evidence, hold_to_evidence
 from planner.perception.fitting import _fit_many
 from planner.perception.model import ObjectModel, Part
@@ -17,7 +17,8 @@ from planner.perception.points import as_points
 from planner.perception.primitives import classify_primitive, describe_parts
 from planner.perception.segmentation import DEFAULT_MODE, _segment
 from planner.perception.superquadric import surface_distance
-from planner.seeding import generator
+from planner.perception.support import supported_cut
+from planner.seeding import generator, own_generator
 
 __all__ = ["perceive", "PerceiveOptions", "part_deformation", "MIN_POINTS", "MIN_PART_POINTS"]
 
@@ -150,7 +151,8 @@ def perceive(
 
     Returns:
         The :class:`ObjectModel`, parts ordered by point count, largest first (after the fits: round
-        sections the points allow, :func:`_rounded`; parts a larger one explains, merged).
+        sections the points allow, :func:`_rounded`; a full scan's parts whose fits the points do not
+        support, cut, :func:`_cut_unsupported`; parts a larger one explains, merged).
 
     Raises:
         PointCloudError, UnitsError: the cloud is not usable (``as_points``). TypeError: an unknown option.
@@ -171,7 +173,8 @@ def perceive(
     part_points = [pts[idx] for idx in part_indices]
     evidence = Evidence(pts, origins, support_z=support_z)
     fits, fit_errors = _fit_parts(part_points, _body_fit(seg, ids), o.deform, fit_rng, evidence)
-    relabel, part_indices, fits, fit_errors = _explained_merged(pts, relabel, part_indices, fits, fit_errors)
+    cut = _cut_unsupported(pts, relabel, part_indices, fits, fit_errors, evidence, o, own_generator(fit_rng))
+    relabel, part_indices, fits, fit_errors = _explained_merged(pts, *cut)
     t3 = time.perf_counter()
     parts = _parts(pts, part_indices, fits, fit_errors)
     seconds = {"segmentation": t2 - t1, "fit": t3 - t2, "total": time.perf_counter() - t0}
@@ -185,6 +188,59 @@ def perceive(
         origins=origins,
         evidence=evidence,
     )
+
+
+#: A part whose final fit leaves more than this of its surface unsupported (a full scan's evidence) is
+#: cut into pieces each supported, where there is room (the bench's 40 %) ...
+CUT_UNSUPPORTED = 0.4
+#: ... each piece at least this share of the cloud's points (a 20-point patch of an in-hand
+#: cylinder's small part came out as a piece of its own).
+CUT_PIECE = 0.02
+
+
+def _cut_unsupported(pts, labels, part_indices, fits, errors, evidence, o: PerceiveOptions, gen):
+    """Labels, part indices, fits and fit errors with each part whose final fit the points do not
+    support (:data:`CUT_UNSUPPORTED`, full scans only) cut into pieces whose fits they do, while
+    fewer than ``o.k_max`` parts: the segmentation's support split (:mod:`planner.perception.support`)
+    judged on the final fits, which can bend and taper where its quick fits cannot. A cut is kept
+    when every piece's final fit holds to that share; the parts are then renumbered largest first."""
+    if evidence.views:
+        return labels, part_indices, fits, errors
+    parts = list(zip(part_indices, fits, errors, strict=True))
+    for i in range(len(parts)):
+        idx, sq, _ = parts[i]
+        if len(parts) >= o.k_max or evidence.shares(sq)[1] <= CUT_UNSUPPORTED:
+            continue
+        pieces = _supported_pieces(pts, idx, o.k_max - len(parts) + 1, gen)
+        if pieces is None:
+            continue
+        deform = "auto" if o.deform is None else o.deform
+        new_fits, new_errors = _fit_parts([pts[p] for p in pieces], None, deform, gen, evidence)
+        if max(evidence.shares(f)[1] for f in new_fits) > CUT_UNSUPPORTED:
+            continue
+        parts[i] = (pieces[0], new_fits[0], new_errors[0])
+        parts += list(zip(pieces[1:], new_fits[1:], new_errors[1:], strict=True))
+    if len(parts) == len(part_indices):
+        return labels, part_indices, fits, errors
+    parts.sort(key=lambda part: -len(part[0]))
+    labels = np.full(len(pts), -1, dtype=np.int64)
+    for new, (idx, _, _) in enumerate(parts):
+        labels[idx] = new
+    return labels, [p[0] for p in parts], [p[1] for p in parts], [p[2] for p in parts]
+
+
+def _supported_pieces(pts: np.ndarray, idx: np.ndarray, most: int, gen: np.random.Generator):
+    """The part's points (``idx`` of ``pts``) in 2 to ``most`` pieces each supported
+    (:func:`planner.perception.support.supported_cut`), largest first, or None."""
+    surface = _surface(pts[idx], None, gen)
+    kept = surface.inv >= 0
+    cut = supported_cut(pts, pts[idx][kept], surface.inv[kept], surface, most, gen)
+    if cut is None:
+        return None
+    piece = np.zeros(len(idx), dtype=np.int64)  # the part's isolated points go with the first piece
+    piece[kept] = cut[surface.inv[kept]]
+    out = sorted((idx[piece == j] for j in range(int(piece.max()) + 1)), key=len, reverse=True)
+    return out if len(out[-1]) >= max(MIN_PART_POINTS, CUT_PIECE * len(pts)) else None
 
 
 #: Most points whose distances :func:`_explained_merged` takes the median of (evenly strided).

@@ -17,7 +17,9 @@ kept. Where none is, the segment is cut again with its neighbours (the convex me
 wall across and given its end to a neighbour); otherwise it stays whole.
 
 For full scans only: where a camera did not see, a surface without points is no claim the points
-refute, and ``perceive`` switches the step off for clouds with ``origins``.
+refute, and ``perceive`` switches the step off for clouds with ``origins``. ``perceive`` also cuts,
+with :func:`supported_cut`, a part whose *final* fit (which can bend and taper) the points do not
+support: a U of walls whose segment's quick fit looked supported enough.
 
 The step draws from a generator of its own (:func:`planner.seeding.own_generator`): a cloud with no
 unsupported segment is segmented as it was without the step.
@@ -33,7 +35,7 @@ from planner.perception.geon_selection import quick_fit
 from planner.perception.superquadric import Superquadric
 from planner.seeding import own_generator
 
-__all__ = ["UNSUPPORTED", "FAR_EXTENT", "unsupported_share", "box_of", "split_unsupported"]
+__all__ = ["UNSUPPORTED", "FAR_EXTENT", "unsupported_share", "box_of", "split_unsupported", "supported_cut"]
 
 #: A fit with more than this share of its surface far from every point is unsupported (the bench's 40 %) ...
 UNSUPPORTED = 0.4
@@ -161,6 +163,16 @@ def split_unsupported(
                 break
         found.append((seg, round(share, 3), None if cut is None else cut[1]))
     return labels, found
+
+
+def supported_cut(pts: np.ndarray, own_pts, own_inv, surface: _Surface, most: int, gen: np.random.Generator):
+    """The cut of the representatives ``surface`` (of the points ``own_pts``, theirs ``own_inv``) into
+    the fewest pieces, 2 to ``most``, each supported by the cloud ``pts``: the piece of each
+    representative, or None (:func:`split_unsupported`'s cut, for a part whose final fit is
+    unsupported; it draws from a generator of its own)."""
+    support = _Support(pts, surface, own_generator(gen))
+    cut = _supported_cut(own_pts, own_inv, np.arange(len(surface.reps)), surface, most, support)
+    return None if cut is None else cut[0]
 
 
 def _supported_cut(own_pts, own_inv, idx, surface: _Surface, most: int, support: _Support):
