@@ -89,13 +89,10 @@ class _Fits:
         return self.points[idx]
 
     def fit(self, group: frozenset) -> Superquadric | None:
+        """:func:`quick_fit` of the group's points (the same draw as :meth:`_subsample`); None (no
+        merge on this evidence) where the points are too few or degenerate."""
         if group not in self.sq:
-            try:
-                self.sq[group] = fit_superquadric_result(
-                    self._subsample(group), rng=self.gen, options=_FIT_OPTIONS
-                ).superquadric
-            except ValueError:  # too few or degenerate points: no model, no merge on this evidence
-                self.sq[group] = None
+            self.sq[group] = quick_fit(self.points[self.members(group)], self.gen)
         return self.sq[group]
 
     def fit_many(self, groups: list[frozenset], evals: list[int | None] | None = None) -> None:
