@@ -27,6 +27,7 @@ from benchmarks import OBJECT_SIM, run_script
 from sim.decompose import (
     ASSETS_HULLS_DIR,
     DEFAULT_SETTINGS,
+    WHOLE_MESH_SETTINGS,
     compute_hulls,
     decompose,
     hull_stats,
@@ -58,6 +59,8 @@ def _row(set_name: str, name: str, method: str, mesh, source, settings) -> dict:
         "coverage": round(st["coverage"], 4),
         "excess": round(st["excess"], 4),
         "iou": round(st["iou"], 4),
+        "outside_p95_mm": round(1000.0 * st["outside_p95_m"], 2),
+        "outside_max_mm": round(1000.0 * st["outside_max_m"], 2),
         "volume_method": st["method"],
     }
 
@@ -105,7 +108,7 @@ def bench_real(names: list[str] | None = None) -> list[dict]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", MeshRepairWarning)
             mesh = load_mesh(files[0])
-        rows.append(_row("real", folder.name, "whole", mesh, mesh, DEFAULT_SETTINGS))
+        rows.append(_row("real", folder.name, "whole", mesh, mesh, WHOLE_MESH_SETTINGS))
         print(_format(rows[-1]), file=sys.stderr, flush=True)
     return rows
 
@@ -127,6 +130,8 @@ def summarise(rows: list[dict]) -> list[dict]:
                 "median_hulls": float(np.median([r["hulls"] for r in sel])),
                 "max_hulls": max(r["hulls"] for r in sel),
                 "median_iou": round(float(np.median([r["iou"] for r in sel])), 4),
+                "median_outside_p95_mm": round(float(np.median([r["outside_p95_mm"] for r in sel])), 2),
+                "max_outside_p95_mm": max(r["outside_p95_mm"] for r in sel),
                 "min_coverage": round(min(r["coverage"] for r in sel), 4),
                 "median_excess": round(float(np.median([r["excess"] for r in sel])), 4),
             }
@@ -166,7 +171,8 @@ def _format(r: dict) -> str:
         f"(cpu {r['cpu_seconds']:6.2f})  "
         f"{r['hulls']:3d} hulls  "
         f"IoU {r['iou']:.3f}  coverage {r['coverage']:.3f}  excess {r['excess']:.3f}  "
-        f"sum/mesh {r['sum_ratio']:.3f}"
+        f"sum/mesh {r['sum_ratio']:.3f}  "
+        f"outside p95 {r['outside_p95_mm']:.1f} mm (max {r['outside_max_mm']:.1f})"
     )
 
 
@@ -191,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         names = args.objects.split(",") if args.objects else (None if args.all else list(REAL_SUBSET))
         rows += bench_real(names)
     summary = summarise(rows)
-    settings = asdict(DEFAULT_SETTINGS)
+    settings = {"per_part": asdict(DEFAULT_SETTINGS), "whole_mesh": asdict(WHOLE_MESH_SETTINGS)}
     if args.json:
         print(json.dumps({"settings": settings, "rows": rows, "summary": summary}, indent=1))
         return 0
@@ -204,7 +210,9 @@ def main(argv: list[str] | None = None) -> int:
             f"(max {s['max_seconds']:.2f}; cpu median {s['median_cpu_seconds']:.2f}, "
             f"max {s['max_cpu_seconds']:.2f})  "
             f"median {s['median_hulls']:g} hulls (max {s['max_hulls']})  "
-            f"median IoU {s['median_iou']:.3f}  min coverage {s['min_coverage']:.3f}"
+            f"median IoU {s['median_iou']:.3f}  min coverage {s['min_coverage']:.3f}  "
+            f"hull surface outside the mesh, p95: median {s['median_outside_p95_mm']:.1f} mm "
+            f"(max {s['max_outside_p95_mm']:.1f})"
             + (
                 f"  shipped load {s['median_shipped_load_ms']:.2f} ms"
                 if "median_shipped_load_ms" in s

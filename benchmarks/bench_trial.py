@@ -95,7 +95,7 @@ REAL_GRASPS: tuple[ScriptedGrasp, ...] = (
     _g(
         "banana_middle",
         "banana",
-        [0.0, 0.0285, 0.003],
+        [0.0, 0.0285, 0.008],  # 5 mm over its section's middle: at 3 mm, tight hulls drop it 1 in 3
         _DOWN,
         _Y,
         {"lift": True, "pour": None, "place": True},

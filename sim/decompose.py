@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 from planner.errors import InputError, MeshError
 from sim.assets import ASSETS
@@ -30,6 +31,7 @@ from sim.meshes import check_metres
 __all__ = [
     "DecomposeSettings",
     "DEFAULT_SETTINGS",
+    "WHOLE_MESH_SETTINGS",
     "ASSETS_HULLS_DIR",
     "default_cache_dir",
     "mesh_key",
@@ -41,6 +43,7 @@ __all__ = [
     "read_hulls",
     "read_meta",
     "winding_number",
+    "surface_outside",
 ]
 
 #: Hulls shipped with the package (one ``<key>.npz`` per mesh and settings).
@@ -122,6 +125,13 @@ class DecomposeSettings:
 
 
 DEFAULT_SETTINGS = DecomposeSettings()
+#: A mesh decomposed whole (a scan, a CAD file: anything without parts) is cut finer: at
+#: ``DEFAULT_SETTINGS`` (0.1 of the diagonal, 16 hulls) the merged hulls filled what the real objects
+#: leave open, and the trial's object was fatter than the one sensed. Hull surface outside the real
+#: meshes (:func:`surface_outside`), 95th percentile: the bowl's hollow 7.9 mm, the banana's inner
+#: curve 5.9, the mug's handle loop 4.2; at 0.05 and 64 hulls 2.9 / 1.9 / 1.5 mm (BENCHMARKS.md). The
+#: slowest real meshes (the alarm clock, the bowl) then take 35-40 s of CoACD; the slowest took 22.
+WHOLE_MESH_SETTINGS = replace(DEFAULT_SETTINGS, threshold=0.05, max_convex_hull=64)
 
 
 def default_cache_dir() -> Path:
@@ -153,18 +163,20 @@ def mesh_key(
 
 
 def decompose(
-    mesh, settings: DecomposeSettings = DEFAULT_SETTINGS, *, cache_dir: str | Path | None = None
+    mesh, settings: DecomposeSettings | None = None, *, cache_dir: str | Path | None = None
 ) -> list[trimesh.Trimesh]:
     """Convex hulls of a mesh (or of an object made of parts), in the mesh frame, cached.
 
-    Looks for ``<mesh_key(mesh, settings)>.npz`` in :data:`ASSETS_HULLS_DIR` (the built-in objects),
-    then for ``<mesh_key(mesh, settings, method)>.npz`` in ``cache_dir`` (default
-    :func:`default_cache_dir`); on a miss runs CoACD and stores the result there.
+    Looks for ``<mesh_key(mesh, settings)>.npz`` in :data:`ASSETS_HULLS_DIR` (the built-in objects,
+    shipped at ``DEFAULT_SETTINGS``: found from their mesh alone), then for ``<mesh_key(mesh, settings,
+    method)>.npz`` in ``cache_dir`` (default :func:`default_cache_dir`); on a miss runs CoACD and
+    stores the result there.
 
     Args:
         mesh: ``trimesh.Trimesh`` in metres, or an object with ``.mesh`` and ``.parts[i].mesh``
             (decomposed per part when ``settings.per_part``).
-        settings: CoACD parameters.
+        settings: CoACD parameters; None: :data:`WHOLE_MESH_SETTINGS` for a mesh decomposed whole,
+            ``DEFAULT_SETTINGS`` for an object decomposed per part (and for the shipped hulls).
         cache_dir: user cache folder.
 
     Returns:
@@ -181,10 +193,13 @@ def decompose(
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise MeshError(f"decompose needs a non-empty trimesh.Trimesh; got {type(mesh).__name__}")
     check_metres(mesh.vertices)
+    shipped = ASSETS_HULLS_DIR / f"{mesh_key(mesh, settings or DEFAULT_SETTINGS)}.npz"
+    if settings is None:
+        settings = DEFAULT_SETTINGS if obj is not None else WHOLE_MESH_SETTINGS
     method = "per_part" if obj is not None and settings.per_part else "whole"
     user_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     user_path = user_dir / f"{mesh_key(mesh, settings, method)}.npz"
-    for path in (ASSETS_HULLS_DIR / f"{mesh_key(mesh, settings)}.npz", user_path):
+    for path in (shipped, user_path):
         if path.is_file():
             try:
                 return read_hulls(path)
@@ -329,7 +344,8 @@ def hull_stats(
         Dict with ``n_hulls``, ``max_hull_vertices``, ``mesh_volume_m3``, ``hull_volume_sum_m3``,
         ``sum_ratio`` (sum of hull volumes / mesh volume; > 1 from overlaps and filled concavities),
         ``union_volume_m3``, ``coverage`` (|mesh ∩ union| / |mesh|), ``excess`` (|union \\ mesh| /
-        |mesh|), ``iou`` and ``method`` (``"exact"`` or ``"sampled"``).
+        |mesh|), ``iou``, ``method`` (``"exact"`` or ``"sampled"``), and ``outside_p95_m`` and
+        ``outside_max_m``: the hull surface outside the mesh (:func:`surface_outside`).
     """
     if not hulls:
         raise MeshError("hull_stats needs at least one hull")
@@ -355,7 +371,24 @@ def hull_stats(
         iou=inter_vol / max(mesh_vol + union_vol - inter_vol, 1e-15),
         method=method,
     )
+    outside = surface_outside(mesh, hulls, seed=seed)
+    stats.update(outside_p95_m=float(np.percentile(outside, 95)), outside_max_m=float(outside.max()))
     return stats
+
+
+def surface_outside(
+    mesh: trimesh.Trimesh, hulls: list[trimesh.Trimesh], n_samples: int = 4000, seed: int = 0
+) -> np.ndarray:
+    """(n_samples,) how far (m) area-uniform samples of the hulls' surfaces lie outside the mesh: the
+    distance to the nearest of ``25 * n_samples`` samples of the mesh's surface, 0 where that
+    sample's outward face normal puts the hull's sample inside. What a pad meets in the trial that
+    the real object does not have: a filled hollow or concave side shows here and hardly in the IoU."""
+    hs = trimesh.util.concatenate(hulls)
+    s, _ = trimesh.sample.sample_surface(hs, n_samples, seed=seed)
+    dense, face = trimesh.sample.sample_surface(mesh, 25 * n_samples, seed=seed + 1)
+    d, i = cKDTree(dense).query(s)
+    side = np.einsum("ij,ij->i", s - dense[i], mesh.face_normals[face[i]])
+    return np.where(side > 0.0, d, 0.0)
 
 
 def _exact_overlap(mesh: trimesh.Trimesh, hulls: list[trimesh.Trimesh]) -> tuple[float, float, float] | None:

@@ -181,6 +181,18 @@ def test_hull_stats_measure_missing_and_extra_volume():
     assert st["iou"] == pytest.approx(1.0 / (1.0 + st["excess"]), rel=1e-3)
 
 
+def test_surface_outside_finds_a_filled_corner():
+    mesh = _l_shape()
+    # the L's own hull bridges its inner corner with a slanted face from (0.07, 0.01) to (0.01, 0.05)
+    # in x-z; a point u past the post's face (x = 0.01 + u) lies min(u, 0.04 - 2u/3) from the L, at
+    # most 24 mm (u = 24 mm); sampled, a little less
+    out = dec.surface_outside(mesh, [mesh.convex_hull], seed=0)
+    assert 0.0225 < out.max() <= 0.0241
+    # a bar that is part of the L lies on or inside it: within the surface samples' spacing
+    bar_only = [trimesh.creation.box(extents=(0.08, 0.02, 0.02)).apply_translation((0.03, 0.0, 0.0))]
+    assert np.percentile(dec.surface_outside(mesh, bar_only, seed=0), 95) < 0.0015
+
+
 def test_sampled_overlap_agrees_with_exact():
     mesh = _l_shape()
     hulls = [mesh.convex_hull]
@@ -271,3 +283,21 @@ def test_object_and_its_plain_mesh_are_cached_apart(no_coacd, tmp_path):
     # the plain mesh is not served the per-part entry: it would need CoACD (which fails here)
     with pytest.raises(AssertionError, match="must not run"):
         decompose(obj.mesh, cache_dir=tmp_path)
+
+
+def test_a_mesh_decomposed_whole_is_cut_finer_than_an_object_by_parts(monkeypatch, tmp_path):
+    seen = []
+
+    def record(mesh, settings):
+        seen.append(settings)
+        return [mesh.convex_hull]
+
+    monkeypatch.setattr(dec, "run_coacd", record)
+    mesh = _l_shape()
+    decompose(mesh, cache_dir=tmp_path)
+    assert seen == [dec.WHOLE_MESH_SETTINGS]
+    assert (tmp_path / f"{mesh_key(mesh, dec.WHOLE_MESH_SETTINGS, 'whole')}.npz").is_file()
+    assert dec.WHOLE_MESH_SETTINGS.threshold < DEFAULT_SETTINGS.threshold
+    assert dec.WHOLE_MESH_SETTINGS.max_convex_hull > DEFAULT_SETTINGS.max_convex_hull
+    decompose(mesh, DEFAULT_SETTINGS, cache_dir=tmp_path)  # settings given: those
+    assert seen[-1] == DEFAULT_SETTINGS
