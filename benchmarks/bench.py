@@ -17,7 +17,8 @@ What a run writes in ``--out``:
   the runner's row (object, task, hand, planner, seed, lifted, task_success, on_task_part,
   task_correct, part, pose, epsilon, disturbance, plan_ms, sim_ms, error, ...) plus the set, the
   trial index, the versions of mujoco and geongrasp and the contact solver's settings. A trial that
-  raises or runs past ``--timeout`` is recorded with its error and the run goes on. An interrupted
+  raises or runs past ``--timeout`` is recorded with its error and the run goes on (each object's
+  hulls are decomposed first, before any trial, so a mesh's first CoACD run does not count). An interrupted
   run loses at most the trials in flight; ``--resume`` runs only the trials not yet recorded (a torn
   last line, a write cut by a kill, is reported, dropped and its trial run again).
 * ``summary.md``, ``summary.csv``: per planner, task and hand, and per object: lift, task success,
@@ -212,6 +213,27 @@ def _object(set_name: str, name: str):
     if name not in _STATE.get(key, {}):  # a trial names its object: the whole set, no filter
         _STATE[key] = {o.name: o for o in _objects_of(set_name)}
     return _STATE[key][name]
+
+
+def _decompose_first(todo: list[TrialSpec], log: Callable[[str], None]) -> None:
+    """Decompose (and so cache) every object the trials to run need before any trial starts: a mesh's
+    first CoACD run takes seconds to a minute, and inside a trial it counted against ``--timeout``
+    (where a timeout cut it short, before its hulls were cached, every trial of that object would time
+    out in turn). A mesh that does not decompose is left to its trials, which record why."""
+    from sim.decompose import decompose
+
+    seen = set()
+    for spec in todo:
+        if (spec.set, spec.object) in seen:
+            continue
+        seen.add((spec.set, spec.object))
+        t0 = time.perf_counter()
+        try:
+            decompose(_object(spec.set, spec.object).source)
+        except Exception:  # recorded by each of its trials
+            continue
+        if time.perf_counter() - t0 > 2.0:
+            log(f"bench: {spec.object} decomposed in {time.perf_counter() - t0:.0f} s (CoACD; cached)")
 
 
 def _provenance() -> dict:
@@ -471,6 +493,7 @@ def run_bench(
             eta = (len(specs) - ok[1]) / max(rate, 1e-9)
             log(f"bench: {ok[1]}/{len(specs)} trials, task success {ok[0] / ok[1]:.2f}, ETA {eta:.0f} s")
 
+    _decompose_first(todo, log)
     try:
         _execute(todo, settings, workers, backend, on_row)
     finally:

@@ -157,8 +157,13 @@ def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path, capsys):
     assert not (tmp_path / "o" / "trials.jsonl").exists()
 
 
-def test_a_trial_past_its_timeout_is_recorded_and_the_run_goes_on(tmp_path):
-    settings = BenchSettings(**{**SMALL, "trials": 1, "only": ("sponge_v2",), "timeout_s": 1e-3})
+def test_a_trial_past_its_timeout_is_recorded_and_the_run_goes_on(tmp_path, monkeypatch):
+    import benchmarks.runner
+
+    # a trial that hangs (a 1 ms timeout on a real trial passed in the suite but failed run alone:
+    # the trial finished, so where the alarm fell decided it)
+    monkeypatch.setattr(benchmarks.runner, "run_trial_row", lambda *a, **k: time.sleep(30.0))
+    settings = BenchSettings(**{**SMALL, "trials": 1, "only": ("sponge_v2",), "timeout_s": 0.2})
     doc = run_bench(settings, tmp_path / "t", progress=False, pictures=False)
     rows, _ = read_trials(tmp_path / "t" / "trials.jsonl")
     assert len(rows) == 1 and rows[0]["error"].startswith("timeout")
@@ -171,3 +176,26 @@ def test_only_a_category_keeps_its_variants():
 
     assert [o.name for o in _objects_of("daily", ("mug",))] == ["mug_v2"]
     assert [o.name for o in _objects_of("daily", ("mug_v2", "cup"))] == ["mug_v2", "cup_v2"]
+
+
+def test_objects_are_decomposed_before_any_trial_and_outside_its_timeout(tmp_path, monkeypatch):
+    """A mesh's first CoACD run may take longer than a trial's timeout: it runs before the trials."""
+    import benchmarks.bench as bench
+    import sim.decompose
+
+    events = []
+    real, run = sim.decompose.decompose, bench._execute
+
+    def decompose(obj, *args, **kwargs):
+        events.append("hulls")
+        return real(obj, *args, **kwargs)
+
+    def execute(todo, *args):
+        events.append(f"trials {len(todo)}")
+        return run(todo, *args)
+
+    monkeypatch.setattr(sim.decompose, "decompose", decompose)
+    monkeypatch.setattr(bench, "_execute", execute)
+    settings = BenchSettings(**{**SMALL, "trials": 2})
+    run_bench(settings, tmp_path / "d", progress=False, pictures=False, log=lambda m: None)
+    assert events[:3] == ["hulls", "hulls", "trials 4"], events  # one per object, then the trials
