@@ -232,8 +232,9 @@ def _decompose_first(todo: list[TrialSpec], log: Callable[[str], None]) -> None:
             decompose(_object(spec.set, spec.object).source)
         except Exception:  # recorded by each of its trials
             continue
-        if time.perf_counter() - t0 > 2.0:
-            log(f"bench: {spec.object} decomposed in {time.perf_counter() - t0:.0f} s (CoACD; cached)")
+        seconds = time.perf_counter() - t0
+        if seconds > 2.0:  # a first CoACD run, not a cache read
+            log(f"bench: {spec.object} decomposed in {seconds:.0f} s (CoACD; cached)")
 
 
 def _provenance() -> dict:
