@@ -38,6 +38,24 @@ def test_mug_has_a_body_and_a_handle(mug_model):
     assert model.parts[0].descriptor.volume_fraction > 0.7
 
 
+def test_a_parts_fit_error_is_that_of_its_final_superquadric_not_of_the_least_squares_fit(mug_model):
+    """``Part.fit_error`` measures the superquadric the part carries; ``fit_residual`` is the
+    least-squares fit's, before the fit was cut, held to the evidence and rounded. Moved 10 mm off its
+    points across the mug's axis, a part's superquadric reads several mm, whatever its residual says."""
+    from dataclasses import replace
+
+    from planner.perception.superquadric import surface_distance
+
+    body = mug_model[2].parts[0]
+    truth = np.median(np.abs(surface_distance(body.points, body.superquadric, resolution=None)))
+    assert body.fit_error == pytest.approx(truth, rel=0.1, abs=1e-4)  # of at most 1,000 points
+    sq = body.superquadric
+    moved = replace(body, superquadric=replace(sq, translation=sq.translation + [0.010, 0.0, 0.0]))
+    assert moved.fit_residual == body.fit_residual
+    assert body.fit_error < 0.004
+    assert 0.004 < moved.fit_error < 0.011  # a wall point at angle a to the move: 10 mm |cos a|
+
+
 def test_to_dict_has_the_stable_json_names(mug_model):
     doc = mug_model[2].to_dict()
     assert doc["k"] == len(doc["parts"])

@@ -294,12 +294,12 @@ _HALF_NORMAL_MEDIAN = 0.6745
 
 def cloud_noise(model: ObjectModel) -> float:
     """The standard deviation of the cloud's noise, m, as its best-fitted part tells it: the smallest
-    median distance of a part's points to its superquadric (``Part.fit_error``; parts of at least
+    median distance of a part's points to its least-squares fit (``Part.fit_residual``; parts of at least
     :data:`_NOISE_MIN_POINTS` points where any has them) over the half-normal's median. The best fit
     because a poor one adds its misfit (a laser cloud's parts' errors: median 0.99 mm, up to 3.9;
     their best: median 0.74 mm; an in-hand exploration's 3 mm noise: 2.0 mm)."""
     sized = [p for p in model.parts if len(p.points) >= _NOISE_MIN_POINTS] or list(model.parts)
-    return min(float(p.fit_error) for p in sized) / _HALF_NORMAL_MEDIAN if sized else 0.0
+    return min(float(p.fit_residual) for p in sized) / _HALF_NORMAL_MEDIAN if sized else 0.0
 
 
 def _noise_handled(

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
+
+from planner.perception.superquadric import surface_distance
 
 __all__ = ["PartDescriptor", "Part", "ObjectModel"]
 
@@ -66,9 +69,11 @@ class Part:
         superquadric: the fitted ``planner.Superquadric``.
         primitive: primitive class name.
         descriptor: the part's :class:`PartDescriptor`.
-        fit_error: median Euclidean distance of the part's inlier points to its superquadric surface, metres
-            (of the points it was fitted to: a smaller part's points inside the largest part's
-            quick fit are left out of its fit, see ``perceive``).
+        fit_residual: median distance of the points the part was fitted to (its inliers; a smaller
+            part's points inside the largest part's quick fit are left out, see ``perceive``) to the
+            least-squares fit, before that fit was cut to the points' reach, held to the evidence and
+            rounded, metres: the cloud's noise as this part tells it
+            (``planner.grasping.plan.cloud_noise``).
     """
 
     index: int
@@ -77,7 +82,16 @@ class Part:
     superquadric: object
     primitive: str
     descriptor: PartDescriptor
-    fit_error: float
+    fit_residual: float
+
+    @cached_property
+    def fit_error(self) -> float:
+        """Median Euclidean distance of the part's points to its superquadric's surface, metres (of
+        at most 1,000 of them, evenly strided): how well the final superquadric explains them."""
+        pts = self.points[:: -(-len(self.points) // 1000)] if len(self.points) > 1000 else self.points
+        if len(pts) == 0:
+            return float("nan")
+        return float(np.median(np.abs(surface_distance(pts, self.superquadric, resolution=None))))
 
     @property
     def centroid(self) -> np.ndarray:

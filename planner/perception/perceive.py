@@ -297,7 +297,7 @@ def _parts(pts: np.ndarray, part_indices: list, fits: list, fit_errors: list) ->
             superquadric=fits[i],
             primitive=primitives[i],
             descriptor=descriptors[i],
-            fit_error=fit_errors[i],
+            fit_residual=fit_errors[i],
         )
         for i in range(len(fits))
     ]
