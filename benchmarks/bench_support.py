@@ -19,6 +19,11 @@ A cloud is *supported* when every part has overshoot <= 10 mm, outside <= 5 % an
 (loose on purpose: a closed superquadric over an open cup leaves its lid unsupported). Prints per
 sensor the fraction of clouds supported (targets of issue "Perception, second pass": >= 95 % laser,
 >= 90 % in-hand) and, for each object, its worst part over the seeds.
+
+The three figures cannot see a superquadric that shrank onto a patch of its points (it claims no
+surface that is not there), so a fourth is printed beside them, not part of
+*supported*: each part's *fit*, the median distance of its own points to its superquadric
+(``Part.fit_error``), with the parts over :data:`MISFIT_MM`.
 """
 
 from __future__ import annotations
@@ -35,6 +40,8 @@ from benchmarks import OBJECT_SIM, run_script
 
 OVERSHOOT_MM, OUTSIDE, UNSUPPORTED = 10.0, 0.05, 0.40
 FAR = 0.01  # 1 cm
+#: A part whose points lie a median of more than this from its superquadric (mm) is listed as a misfit.
+MISFIT_MM = 5.0
 
 
 def part_figures(sq, points: np.ndarray, hull_eq: np.ndarray, tree, rng) -> dict:
@@ -113,6 +120,7 @@ def run(folder: Path, sensors, seeds, n_points: int = 5000, log=None, against: s
                         "part": p.index,
                         "primitive": p.primitive,
                         **part_figures(p.superquadric, ref_pts, hull_eq, tree, rng),
+                        "fit_mm": round(1e3 * p.fit_error, 2),
                     }  # fmt: skip
                     for p in model.parts
                 ]
@@ -124,9 +132,14 @@ def run(folder: Path, sensors, seeds, n_points: int = 5000, log=None, against: s
     summary = {}
     for sensor in sensors:
         rs = [r for r in rows if r["sensor"] == sensor]
+        fits = np.array([f["fit_mm"] for r in rs for f in r["parts"]])
         summary[sensor] = {
             "clouds": len(rs),
             "supported": round(float(np.mean([r["supported"] for r in rs])), 4),
+            "parts": len(fits),
+            "fit_mm_median": round(float(np.median(fits)), 2),
+            "fit_mm_p90": round(float(np.percentile(fits, 90)), 2),
+            "misfits": int(np.sum(fits > MISFIT_MM)),
         }
     return {"summary": summary, "rows": rows}
 
@@ -151,7 +164,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(doc))
         return 0
     for sensor, s in doc["summary"].items():
-        print(f"{sensor}: {s['supported']:.3f} of {s['clouds']} clouds supported (against {args.against})")
+        print(f"{sensor}: {s['supported']:.3f} of {s['clouds']} clouds supported (against {args.against}); "
+              f"parts' points to their surface: median {s['fit_mm_median']:.2f} mm, "
+              f"p90 {s['fit_mm_p90']:.2f}, "
+              f"{s['misfits']} of {s['parts']} parts over {MISFIT_MM:g} mm")  # fmt: skip
     print("worst part of each object (over seeds), the unsupported ones:")
     for sensor in sensors:
         worst: dict = {}
@@ -166,6 +182,12 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {sensor:7s} {name:16s} seed {f['seed']} part {f['part']} {f['primitive']:<16} "
                       f"overshoot {f['overshoot_mm']:6.1f} mm  outside {100 * f['outside']:5.1f} %  "
                       f"unsupported {100 * f['unsupported']:5.1f} %")  # fmt: skip
+    misfits = [(r, f) for r in doc["rows"] for f in r["parts"] if f["fit_mm"] > MISFIT_MM]
+    if misfits:
+        print(f"parts whose points lie a median of more than {MISFIT_MM:g} mm from their surface:")
+        for r, f in sorted(misfits, key=lambda rf: -rf[1]["fit_mm"]):
+            print(f"  {r['sensor']:7s} {r['object']:16s} seed {r['seed']} part {f['part']} "
+                  f"{f['primitive']:<16} {f['fit_mm']:6.1f} mm")  # fmt: skip
     return 0
 
 

@@ -63,6 +63,25 @@ def test_a_fit_through_two_seen_faces_is_refitted_to_the_cube():
     assert np.linalg.norm(beyond, axis=1).max() < 0.010  # within 10 mm of the true cube's bounds
 
 
+def test_a_tapered_refit_that_leaves_the_points_is_not_taken(monkeypatch):
+    """Where no plain refit holds, a tapered one is taken only while it explains the points about as
+    well: a taper shrunk into the cube's unseen inside holds, but lies some 40 mm from the seen
+    points, and the plain fit, which does not hold, stays."""
+    import planner.perception.evidence as evidence
+
+    rng = np.random.default_rng(1)
+    pts = _seen_cube(rng)
+    ev = Evidence(pts, np.broadcast_to(ORIGIN, pts.shape))
+    plain = Superquadric([HALF, HALF, 1.3 * HALF], [0.1, 0.1], np.eye(3), [0.0, 0.0, 1.3 * HALF])
+    shrunk = Superquadric([0.01] * 3, [0.3, 0.3], np.eye(3), [-0.01, -0.01, HALF], taper=[-0.5, -0.5])
+    assert ev.holds(shrunk) and not ev.holds(plain)
+    monkeypatch.setattr(evidence, "_refit", lambda base, taper, *a: (shrunk if taper else plain, 0.0))
+    assert hold_to_evidence(plain, pts, ev, np.random.default_rng(0)) is plain
+    # the same refit taken once it explains the points: the rule, not the taper, turned it down
+    monkeypatch.setattr(evidence, "_TAPER_MISFIT", (1e3, 1.0))
+    assert hold_to_evidence(plain, pts, ev, np.random.default_rng(0)) is shrunk
+
+
 def test_without_origins_a_fit_leaving_the_hull_of_a_full_scan_is_contradicted():
     rng = np.random.default_rng(2)
     true = Superquadric([0.02, 0.03, 0.05], [0.5, 0.5], np.eye(3), [0.0, 0.0, 0.05])

@@ -38,7 +38,7 @@ from scipy.spatial import ConvexHull
 
 from planner.perception._neighbours import _point_grid, knn
 from planner.perception._refit_kernels import _UNSUPPORTED_WEIGHT, BEND, PLAIN, TAPER, refit_lm, violations
-from planner.perception.superquadric import Superquadric, _grid_faces, _triangle_areas
+from planner.perception.superquadric import Superquadric, _grid_faces, _triangle_areas, surface_distance
 
 __all__ = ["Evidence", "hold_to_evidence", "TOLERANCE"]
 
@@ -272,6 +272,15 @@ _MAX_EVALUATIONS = 40
 _TOLERANCE = 1e-4
 #: Shape exponents the refit may use: no pinched (> 1) shapes where the data contradicted a fit.
 _SHAPE_BOUNDS = (0.1, 1.0)
+#: A tapered refit replaces the plain one only while it explains the points about as well: its median
+#: Euclidean distance to them at most this multiple of the plain one's plus this much, m. The refit's
+#: cost can settle far from the points: its radial residual undercounts the distance to a taper at
+#: its limit (one view of an eyeglasses front: radial median 14 mm, Euclidean 33), and its soft-L1
+#: point term trades points for evidence (a one-view pan: a flat taper 15 mm off its points, which
+#: nothing contradicts). Over the real meshes and the built-in objects (laser, in-hand, one and two
+#: views, seeds 0 and 1: 98 tapered refits taken) the rule turns down four such refits (2.5-15x the
+#: plain refit's distance) and no other.
+_TAPER_MISFIT = (1.5, 0.001)
 
 
 def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.random.Generator):
@@ -319,7 +328,7 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     # and where no plain superquadric holds, a tapered one (a pyramid, a bowl's flaring wall)
     if not evidence.holds(best) and not best.is_deformed:
         cand, _ = refit(best, taper=True)
-        if evidence._badness(cand) < evidence._badness(best):
+        if evidence._badness(cand) < evidence._badness(best) and _explains(cand, best, pts):
             best = cand
     # a refit that holds, or at least takes a quarter off the worst of the two shares; not a
     # reshuffle of a fit no superquadric could make hold (a patch of a face is a slab either way)
@@ -327,6 +336,13 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     if evidence.views:  # the cameras' evidence is hard: any refit the data contradict less
         return best if after < before else sq
     return best if after <= max(1.0, _MIN_GAIN * before) else sq
+
+
+def _explains(cand, base, pts: np.ndarray) -> bool:
+    """Whether ``cand`` explains ``pts`` about as well as ``base`` does (:data:`_TAPER_MISFIT`)."""
+    ratio, extra = _TAPER_MISFIT
+    cand_d, base_d = (np.median(np.abs(surface_distance(pts, sq, resolution=None))) for sq in (cand, base))
+    return bool(cand_d <= ratio * base_d + extra)
 
 
 def _refit(base, taper: bool, pts, evidence: Evidence, record: tuple, size_weight: float):
