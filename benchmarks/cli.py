@@ -575,6 +575,7 @@ def _plan_text(doc: dict, args, hand_name: str) -> str:
 def cmd_plan(args) -> tuple[dict, str]:
     from planner.grasping.plan import plan
     from planner.learning.demonstrations import TASKS
+    from planner.perception.perceive import perceive
     from sim.hands import load_hand
 
     if args.task not in TASKS:
@@ -595,11 +596,16 @@ def cmd_plan(args) -> tuple[dict, str]:
     hand = load_hand(args.hand)
     spec = hand.gripper_spec()
     source, cloud = source_cloud(args)
+    # perceived as ``geongrasp perceive`` does, so that the same cloud and seed show the same parts
+    model = perceive(cloud.points, rng=args.seed, origins=cloud.origins, support_z=cloud.support_z)
     result = plan(
         cloud.points, args.task, kb, spec, rng=args.seed, top_k=args.top, origins=cloud.origins,
-        support_z=cloud.support_z,
+        support_z=cloud.support_z, model=model,
     )  # fmt: skip
     doc = result.to_dict()
+    timings = doc["timings_ms"]
+    timings["perception"] = round(float(model.timings_ms["total"]), 3)
+    timings["total"] = round(timings["total"] + timings["perception"], 3)
     doc["hand"] = hand.name
     if args.png is not None:
         from benchmarks.figures import draw_plan, save_drawing

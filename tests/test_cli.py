@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+from benchmarks import OBJECT_SIM
 from benchmarks.cli import main
 
 
@@ -247,3 +248,18 @@ def test_perceive_and_plan_draw_what_they_found(tmp_path, capsys):
     assert code == 0 and json.loads(out)["grasps"], err
     image = matplotlib.image.imread(tmp_path / "q.png")
     assert _colour_fraction(image, (1.0, 0.0, 0.0), 0.25) > 1e-4  # the contacts
+
+
+@pytest.mark.parametrize("seed", ["0", "3"])
+def test_plan_plans_on_the_parts_perceive_shows_for_the_same_seed(capsys, seed):
+    """A user looks at ``perceive``'s parts and then plans: the same cloud and seed, the same parts
+    (a real mug's scan, whose segmentation draws differ between two seeded generators)."""
+    mesh = str(OBJECT_SIM / "mug" / "mug.stl")
+    code, out, err = run(["perceive", "--mesh", mesh, "--seed", seed, "--json"], capsys)
+    assert code == 0, err
+    parts = [(p["primitive"], p["n_points"]) for p in json.loads(out)["parts"]]
+    code, out, err = run(["plan", "--mesh", mesh, "--task", "pour", "--seed", seed, "--json"], capsys)
+    assert code == 0, err
+    doc = json.loads(out)
+    assert sorted((e["primitive"], e["n_points"]) for e in doc["posterior"]) == sorted(parts)
+    assert doc["timings_ms"]["perception"] > 0.0
