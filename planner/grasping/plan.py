@@ -614,7 +614,8 @@ def plan(
         knowledge: a ``planner.KnowledgeBase`` or the path of one (JSON).
         gripper: the hand (``planner.GripperSpec``).
         rng: seed or generator (perception, contact sampling and the robustness draws; None: seed 0,
-            :mod:`planner.seeding`).
+            :mod:`planner.seeding`). Perception draws from a generator spawned from it, so its parts
+            are not those of ``perceive(points, rng=rng)``: pass that model to plan on those.
         top_k: grasps returned.
         model: an already perceived model of these points (skips perception).
         support_z: height of the support plane, m (default: the lowest point of the cloud).
