@@ -280,3 +280,49 @@ def test_the_compiled_violations_are_the_numpy_ones(with_views, with_own):
     assert (hard > 0).mean() > 0.1 and ((soft > 0).mean() > 0.1 or with_views)  # both terms exercised
     np.testing.assert_allclose(hard, want_hard, rtol=0, atol=1e-12)
     np.testing.assert_allclose(soft, want_soft, rtol=0, atol=1e-12)
+
+
+def _arch(rng, n=600, big_r=0.035, tube=0.004, span=np.pi, origin=None):
+    """Points of a tube bent along a circle arc of ``span`` in the x-z plane over z = 0.09 (a kettle's
+    top handle), those facing ``origin`` where given (what one camera sees), 0.5 mm noise."""
+    phi = rng.uniform(0.5 * (np.pi - span), 0.5 * (np.pi + span), 8 * n)
+    psi = rng.uniform(-np.pi, np.pi, 8 * n)
+    axis = np.column_stack([big_r * np.cos(phi), np.zeros_like(phi), 0.09 + big_r * np.sin(phi)])
+    normal = np.column_stack([np.cos(psi) * np.cos(phi), np.sin(psi), np.cos(psi) * np.sin(phi)])
+    pts = axis + tube * normal
+    if origin is not None:
+        pts = pts[np.einsum("ij,ij->i", normal, origin - pts) > 0]
+    pts = pts[:n]
+    return pts + rng.normal(scale=0.0005, size=pts.shape)
+
+
+def test_points_along_an_arc_start_a_bent_tube_and_others_do_not():
+    from planner.perception.evidence import _arc_tube
+    from planner.perception.fitting import fit_error
+
+    rng = np.random.default_rng(0)
+    pts = _arch(rng)
+    tube = _arc_tube(pts)
+    assert tube is not None and tube.bend[0] == pytest.approx(1 / 0.035, rel=0.1)
+    assert fit_error(pts, tube) < 0.002
+    ring = _arch(rng, span=2 * np.pi)  # a whole ring: the ring grasps' business, not a bent tube
+    straight = np.column_stack([rng.normal(0, 0.004, (600, 2)), rng.uniform(0, 0.1, 600)])
+    plate = np.column_stack([rng.uniform(-0.04, 0.04, (600, 2)), rng.normal(0, 0.001, 600)])
+    assert _arc_tube(ring) is None and _arc_tube(straight) is None and _arc_tube(plate) is None
+
+
+def test_one_view_of_an_arched_handle_is_held_as_a_bent_tube_not_a_disc():
+    """Seen from one side, an arch's points lie along the rim of a disc; the camera saw through the
+    disc's faces, and the refit from the arc the points follow makes a bent tube of it."""
+    from planner.perception.fitting import fit_error
+
+    origin = np.array([0.05, -0.5, 0.3])
+    rng = np.random.default_rng(2)
+    pts = _arch(rng, origin=origin)
+    ev = Evidence(pts, np.broadcast_to(origin, pts.shape))
+    upright = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # its faces toward -y, +y
+    disc = Superquadric([0.039, 0.039, 0.006], [0.1, 1.0], upright, [0.0, 0.0, 0.09])
+    assert not ev.holds(disc) and fit_error(pts, disc) < 0.003
+    held = hold_to_evidence(disc, pts, ev, np.random.default_rng(0))
+    assert held.bend[0] > 10.0  # 1/m: curved like the arch (1/0.035 = 29)
+    assert ev.holds(held) and fit_error(pts, held) < 0.003

@@ -290,7 +290,8 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
 
     With views the refit always runs: a one-sided fit's unseen back is arbitrary. Refits, the best
     by cost kept: from ``sq``; from the table-aligned box of the points (with views, or when the
-    first does not hold); with the taper freed, where neither holds (a pyramid, a flaring bowl).
+    first does not hold); from a bent tube along the arc the points follow (:func:`_arc_tube`), where
+    none holds; with the taper freed, where none holds (a pyramid, a flaring bowl).
 
     The refit's residuals (a compiled Levenberg-Marquardt under the soft-L1 loss at 3 mm,
     ``_refit_kernels``): each of up to
@@ -325,6 +326,16 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
         cand, cost = refit(_aligned_box(part_points), taper=False)
         if cost < best_cost:
             best, best_cost = cand, cost
+    # from a bent tube along the circle the points follow, where they follow one: an arched handle's
+    # plain fits are a disc whose rim runs along the arch, over the arch's empty middle. Taken when
+    # it costs less, or when it holds where the best does not and explains the points about as well
+    # (the costs of refits from different starts weigh their surfaces differently)
+    if not evidence.holds(best):
+        arc = _arc_tube(part_points)
+        if arc is not None:
+            cand, cost = refit(arc, taper=False)
+            if cost < best_cost or (evidence.holds(cand) and _explains(cand, best, pts)):
+                best, best_cost = cand, cost
     # and where no plain superquadric holds, a tapered one (a pyramid, a bowl's flaring wall)
     if not evidence.holds(best) and not best.is_deformed:
         cand, _ = refit(best, taper=True)
@@ -393,6 +404,50 @@ def _refit_inputs(base, taper: bool, mesh=None):
         for a in (base.scale, np.clip(base.shape, *_SHAPE_BOUNDS), base.rotation, base.translation, deform)
     )
     return mode, ang, weight, state
+
+
+#: A part's points follow an arc (:func:`_arc_tube`) when at least this many of them lie about a
+#: circle of radius R in their best plane: within a tube of radius at most ``tube`` R (the median
+#: distance to the circle), their median distance to it in the plane at most ``spread`` R, around an
+#: arc of ``span`` radians (the circle less its largest gap between points; more is a ring).
+_ARC = {"points": 40, "tube": 0.35, "spread": 0.2, "span": (np.pi / 2, 5 * np.pi / 3)}
+
+
+def _arc_tube(points: np.ndarray):
+    """A bent cylinder along the circle arc ``points`` follow (:data:`_ARC`; a start for the refit),
+    or None where they follow none. The circle is the least-squares (Kasa) circle of the points in
+    their best plane; the tube's radius, their median distance to the circle."""
+    if len(points) < _ARC["points"]:
+        return None
+    c0 = points.mean(axis=0)
+    x = points - c0
+    axes = np.linalg.eigh(x.T @ x)[1]
+    n, e1 = axes[:, 0], axes[:, 2]
+    e2 = np.cross(n, e1)
+    u, t = x @ e1, x @ e2
+    sol = np.linalg.lstsq(np.column_stack([u, t, np.ones_like(u)]), u * u + t * t, rcond=None)[0]
+    cu, ct = 0.5 * sol[0], 0.5 * sol[1]
+    big_r = float(np.sqrt(max(sol[2] + cu * cu + ct * ct, 0.0)))
+    rho = np.hypot(u - cu, t - ct)
+    tube = float(np.median(np.hypot(rho - big_r, x @ n)))
+    phi = np.sort(np.arctan2(t - ct, u - cu))
+    gaps = np.diff(np.concatenate([phi, [phi[0] + 2.0 * np.pi]]))
+    g = int(np.argmax(gaps))
+    span = 2.0 * np.pi - float(gaps[g])
+    lo, hi = _ARC["span"]
+    if not (big_r > 0.0 and lo <= span <= hi and tube <= _ARC["tube"] * big_r):
+        return None
+    if np.median(np.abs(rho - big_r)) > _ARC["spread"] * big_r:
+        return None
+    mid = phi[(g + 1) % len(phi)] + 0.5 * span
+    out = np.cos(mid) * e1 + np.sin(mid) * e2  # from the circle's centre to the arc's middle
+    # canonical x toward the centre (the bend's plane), y across the arc's plane, z along the arc
+    rotation = np.column_stack([-out, n, np.cross(n, out)])
+    centre = c0 + cu * e1 + ct * e2 + big_r * out
+    return Superquadric(
+        scale=[tube, tube, 0.5 * span * big_r], shape=[0.3, 1.0], rotation=rotation, translation=centre,
+        bend=[1.0 / big_r, 0.0],
+    )  # fmt: skip
 
 
 def _aligned_box(points: np.ndarray):
