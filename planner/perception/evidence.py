@@ -38,7 +38,7 @@ from scipy.spatial import ConvexHull
 
 from planner.perception._neighbours import _point_grid, knn
 from planner.perception._refit_kernels import _UNSUPPORTED_WEIGHT, BEND, PLAIN, TAPER, refit_lm, violations
-from planner.perception.superquadric import Superquadric, _grid_faces, _triangle_areas, surface_distance
+from planner.perception.superquadric import Superquadric, _grid_faces, _triangle_areas, median_distance
 
 __all__ = ["Evidence", "hold_to_evidence", "TOLERANCE"]
 
@@ -352,8 +352,7 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
 def _explains(cand, base, pts: np.ndarray) -> bool:
     """Whether ``cand`` explains ``pts`` about as well as ``base`` does (:data:`_TAPER_MISFIT`)."""
     ratio, extra = _TAPER_MISFIT
-    cand_d, base_d = (np.median(np.abs(surface_distance(pts, sq, resolution=None))) for sq in (cand, base))
-    return bool(cand_d <= ratio * base_d + extra)
+    return median_distance(pts, cand) <= ratio * median_distance(pts, base) + extra
 
 
 def _refit(base, taper: bool, pts, evidence: Evidence, record: tuple, size_weight: float):

@@ -7,7 +7,7 @@ from functools import cached_property
 
 import numpy as np
 
-from planner.perception.superquadric import surface_distance
+from planner.perception.superquadric import median_distance
 
 __all__ = ["PartDescriptor", "Part", "ObjectModel"]
 
@@ -88,10 +88,7 @@ class Part:
     def fit_error(self) -> float:
         """Median Euclidean distance of the part's points to its superquadric's surface, metres (of
         at most 1,000 of them, evenly strided): how well the final superquadric explains them."""
-        pts = self.points[:: -(-len(self.points) // 1000)] if len(self.points) > 1000 else self.points
-        if len(pts) == 0:
-            return float("nan")
-        return float(np.median(np.abs(surface_distance(pts, self.superquadric, resolution=None))))
+        return median_distance(self.points, self.superquadric, 1000)
 
     @property
     def centroid(self) -> np.ndarray:

@@ -16,7 +16,7 @@ from planner.perception.occupancy import OccupancyGrid
 from planner.perception.points import as_points
 from planner.perception.primitives import classify_primitive, describe_parts
 from planner.perception.segmentation import DEFAULT_MODE, _segment
-from planner.perception.superquadric import surface_distance
+from planner.perception.superquadric import median_distance
 from planner.perception.support import supported_cut
 from planner.seeding import generator, own_generator
 
@@ -73,25 +73,17 @@ def _rounded(sq, points: np.ndarray, evidence: Evidence):
     if not near.any():
         return sq
     trials = [near] + ([np.array([True, False]), np.array([False, True])] if near.all() else [])
-    cost, reach = _median_distance(points, sq), _reach(points, sq)
+    cost, reach = median_distance(points, sq), _reach(points, sq)
     held = evidence.holds(sq)
     for which in trials:
         trial = replace(sq, shape=np.where(which, 1.0, sq.shape))
         if (
-            _median_distance(points, trial) <= ROUND_COST * cost
+            median_distance(points, trial) <= ROUND_COST * cost
             and (_reach(points, trial) <= reach + ROUND_REACH).all()
             and (not held or evidence.holds(trial))
         ):
             return trial
     return sq
-
-
-def _median_distance(points: np.ndarray, sq, most: int | None = None) -> float:
-    """The median distance (m) of ``points`` to ``sq``'s surface; of at most ``most`` of them, evenly
-    strided, where given."""
-    if most is not None and len(points) > most:
-        points = points[:: -(-len(points) // most)]
-    return float(np.median(np.abs(surface_distance(points, sq, resolution=None))))
 
 
 def _reach(points: np.ndarray, sq) -> np.ndarray:
@@ -261,11 +253,11 @@ def _explained_merged(pts: np.ndarray, labels: np.ndarray, part_indices: list, f
     if k < 2:
         return labels, part_indices, fits, errors
     # the larger parts' own medians (the smallest part explains none)
-    own = [_median_distance(pts[part_indices[j]], fits[j], MERGE_POINTS) for j in range(k - 1)]
+    own = [median_distance(pts[part_indices[j]], fits[j], MERGE_POINTS) for j in range(k - 1)]
     root = np.arange(k)
     for i in range(1, k):
         theirs = pts[part_indices[i]]
-        ratio = [_median_distance(theirs, fits[j], MERGE_POINTS) / max(own[j], 1e-6) for j in range(i)]
+        ratio = [median_distance(theirs, fits[j], MERGE_POINTS) / max(own[j], 1e-6) for j in range(i)]
         j = int(np.argmin(ratio))
         if ratio[j] <= EXPLAINED:
             root[i] = root[j]  # j < i was settled first: a chain ends at its largest part

@@ -26,7 +26,7 @@ from scipy.special import beta as beta_fn
 from planner.errors import InputError
 from planner.perception._sq_kernels import arc_lengths, surface_distance_radial
 
-__all__ = ["Superquadric", "surface_distance"]
+__all__ = ["Superquadric", "median_distance", "surface_distance"]
 
 #: Below this curvature (1/m; a radius of 10^9 m) bending is treated as absent.
 _BEND_EPS = 1e-9
@@ -498,6 +498,15 @@ def surface_distance(
     dist = _refined_distance(p, best, best_d, sq.normals, project, iterations)
     lf_p, _ = sq._log_f(sq.to_canonical(p), gradient=False)
     return np.where(lf_p > 0, dist, -dist)
+
+
+def median_distance(points: np.ndarray, sq: Superquadric, most: int | None = None) -> float:
+    """The median Euclidean distance (m) of ``points`` to ``sq``'s surface
+    (:func:`surface_distance` from the radial foot points); of at most ``most`` of them, evenly
+    strided, where given."""
+    if most is not None and len(points) > most:
+        points = points[:: -(-len(points) // most)]
+    return float(np.median(np.abs(surface_distance(points, sq, resolution=None))))
 
 
 def _refined_distance(p, best, best_d, normals, project, iterations: int) -> np.ndarray:
