@@ -78,7 +78,7 @@ def test_a_tapered_refit_that_leaves_the_points_is_not_taken(monkeypatch):
     monkeypatch.setattr(evidence, "_refit", lambda base, taper, *a: (shrunk if taper else plain, 0.0))
     assert hold_to_evidence(plain, pts, ev, np.random.default_rng(0)) is plain
     # the same refit taken once it explains the points: the rule, not the taper, turned it down
-    monkeypatch.setattr(evidence, "_TAPER_MISFIT", (1e3, 1.0))
+    monkeypatch.setattr(evidence, "_EXPLAINS", (1e3, 1.0))
     assert hold_to_evidence(plain, pts, ev, np.random.default_rng(0)) is shrunk
 
 

@@ -272,15 +272,15 @@ _MAX_EVALUATIONS = 40
 _TOLERANCE = 1e-4
 #: Shape exponents the refit may use: no pinched (> 1) shapes where the data contradicted a fit.
 _SHAPE_BOUNDS = (0.1, 1.0)
-#: A tapered refit replaces the plain one only while it explains the points about as well: its median
-#: Euclidean distance to them at most this multiple of the plain one's plus this much, m. The refit's
-#: cost can settle far from the points: its radial residual undercounts the distance to a taper at
-#: its limit (one view of an eyeglasses front: radial median 14 mm, Euclidean 33), and its soft-L1
-#: point term trades points for evidence (a one-view pan: a flat taper 15 mm off its points, which
-#: nothing contradicts). Over the real meshes and the built-in objects (laser, in-hand, one and two
-#: views, seeds 0 and 1: 98 tapered refits taken) the rule turns down four such refits (2.5-15x the
-#: plain refit's distance) and no other.
-_TAPER_MISFIT = (1.5, 0.001)
+#: A refit from another start (the taper freed, the arc's tube) replaces the best one only while it
+#: explains the points about as well: its median Euclidean distance to them at most this multiple of
+#: the best one's plus this much, m. A refit's cost can settle far from the points: its radial
+#: residual undercounts the distance to a taper at its limit (one view of an eyeglasses front: radial
+#: median 14 mm, Euclidean 33), and its soft-L1 point term trades points for evidence (a one-view pan:
+#: a flat taper 15 mm off its points, which nothing contradicts). Over the real meshes and the built-in
+#: objects (laser, in-hand, one and two views, seeds 0 and 1: 98 tapered refits taken) the rule turns
+#: down four such tapers (2.5-15x the plain refit's distance) and no other.
+_EXPLAINS = (1.5, 0.001)
 
 
 def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.random.Generator):
@@ -350,8 +350,8 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
 
 
 def _explains(cand, base, pts: np.ndarray) -> bool:
-    """Whether ``cand`` explains ``pts`` about as well as ``base`` does (:data:`_TAPER_MISFIT`)."""
-    ratio, extra = _TAPER_MISFIT
+    """Whether ``cand`` explains ``pts`` about as well as ``base`` does (:data:`_EXPLAINS`)."""
+    ratio, extra = _EXPLAINS
     return median_distance(pts, cand) <= ratio * median_distance(pts, base) + extra
 
 
