@@ -405,18 +405,19 @@ def _refit_inputs(base, taper: bool, mesh=None):
     return mode, ang, weight, state
 
 
-#: A part's points follow an arc (:func:`_arc_tube`) when at least this many of them lie about a
-#: circle of radius R in their best plane: within a tube of radius at most ``tube`` R (the median
-#: distance to the circle), their median distance to it in the plane at most ``spread`` R, around an
-#: arc of ``span`` radians (the circle less its largest gap between points; more is a ring).
-_ARC = {"points": 40, "tube": 0.35, "spread": 0.2, "span": (np.pi / 2, 5 * np.pi / 3)}
+#: A part's points follow an arc (:func:`_arc_tube`) when at least :data:`_ARC_POINTS` of them lie
+#: about a circle of radius R in their best plane: within a tube of radius at most ``_ARC_TUBE`` R (the
+#: median distance to the circle), their median distance to it in the plane at most ``_ARC_SPREAD``
+#: R, around an arc of ``_ARC_SPAN`` radians (the circle less its largest gap between points; more is
+#: a ring).
+_ARC_POINTS, _ARC_TUBE, _ARC_SPREAD, _ARC_SPAN = 40, 0.35, 0.2, (np.pi / 2, 5 * np.pi / 3)
 
 
 def _arc_tube(points: np.ndarray):
-    """A bent cylinder along the circle arc ``points`` follow (:data:`_ARC`; a start for the refit),
+    """A bent cylinder along the circle arc ``points`` follow (:data:`_ARC_POINTS`; a start for the refit),
     or None where they follow none. The circle is the least-squares (Kasa) circle of the points in
     their best plane; the tube's radius, their median distance to the circle."""
-    if len(points) < _ARC["points"]:
+    if len(points) < _ARC_POINTS:
         return None
     c0 = points.mean(axis=0)
     x = points - c0
@@ -433,10 +434,10 @@ def _arc_tube(points: np.ndarray):
     gaps = np.diff(np.concatenate([phi, [phi[0] + 2.0 * np.pi]]))
     g = int(np.argmax(gaps))
     span = 2.0 * np.pi - float(gaps[g])
-    lo, hi = _ARC["span"]
-    if not (big_r > 0.0 and lo <= span <= hi and tube <= _ARC["tube"] * big_r):
+    lo, hi = _ARC_SPAN
+    if not (big_r > 0.0 and lo <= span <= hi and tube <= _ARC_TUBE * big_r):
         return None
-    if np.median(np.abs(rho - big_r)) > _ARC["spread"] * big_r:
+    if np.median(np.abs(rho - big_r)) > _ARC_SPREAD * big_r:
         return None
     mid = phi[(g + 1) % len(phi)] + 0.5 * span
     out = np.cos(mid) * e1 + np.sin(mid) * e2  # from the circle's centre to the arc's middle
