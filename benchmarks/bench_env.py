@@ -6,9 +6,10 @@ MAP and learned policies' task-correct rates on unseen objects with a learning c
     MUJOCO_GL=egl python -m benchmarks.bench_env --pose 200     # the continuous GraspPose-v0, random
 
 Speed: a random policy for ``--speed-episodes`` episodes in one env (one core) and the same
-episodes in Gymnasium ``AsyncVectorEnv`` s of 2 envs, plain and with ``prefetch=True``
-(:func:`speed`), in :data:`ROUNDS` alternating blocks after :data:`WARMUP` untimed episodes each;
-the medians of each one's episodes/s and of the blocks' ratios to the one env's. Policies: the bandit
+episodes in Gymnasium ``AsyncVectorEnv`` s of 2 envs, plain and with ``prefetch=True``, and in two
+envs in two processes that never wait for each other (the machine's ceiling for a vector env), in
+:data:`ROUNDS` alternating blocks after :data:`WARMUP` untimed episodes each (:func:`speed`); the
+medians of each one's episodes/s and of the blocks' ratios to the one env's. Policies: the bandit
 (``benchmarks.policies.BanditPolicy``) learns on the built-in categories' variants 0 and 1 (the
 episodes' objects and tasks drawn by the env from the training seed) and is evaluated greedily, every
 ``--eval-every`` episodes, on the unseen variant 2 of every category x every task (fixed seeds, the
@@ -24,6 +25,7 @@ import argparse
 import json
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -71,7 +73,7 @@ def _test_cases(env_kwargs, n: int, seed: int):
 #: several episodes in.
 WARMUP = 5
 #: Alternating blocks of the speed measurement (one env, then the vector env, each round).
-ROUNDS = 3
+ROUNDS = 6
 
 
 def _pick(rng: np.random.Generator, mask) -> int:
@@ -89,8 +91,11 @@ def speed(episodes: int, seed: int, rounds: int = ROUNDS) -> dict:
     env runs the sequence of s and then that of s + 1 the same way (reset after each step, the last
     one's unused as in the vector env), and each sequence's random actions come from a generator of its
     own seed, so all do the same work (each episode's object, task and reward are checked equal). A
-    drift of the machine's speed moves them alike: the medians over the blocks, and the medians of the
-    blocks' ratios to the one env's."""
+    third kind of block runs the two sequences at once in two processes that never wait for each other
+    (:class:`_ApartPair`, ``speedup_apart``): what two cores give this workload now, the ceiling of a
+    vector env's speed-up (a lockstep vector env waits for its slower env each step). A drift of the
+    machine's speed moves them alike: the medians over the blocks, and the medians of the blocks'
+    ratios to the one env's."""
     import gymnasium
 
     import sim  # noqa: F401
@@ -103,32 +108,99 @@ def speed(episodes: int, seed: int, rounds: int = ROUNDS) -> dict:
         obs, info = env.reset(seed=seed + 100_000 + i)  # not among the timed episodes
         env.step(_pick(rng, info["action_mask"]))
     vecs = {"vec2": _vector_env(False, seed, rng), "vec2_prefetch": _vector_env(True, seed, rng)}
+    pair = _ApartPair(seed, WARMUP)
+    blocks = {**{name: partial(_vector_block, vec) for name, vec in vecs.items()}, "apart2": pair.block}
     per = max(1, episodes // (2 * rounds))  # episodes of each of a block's two sequences
-    rates: dict[str, list[float]] = {"1": [], **{k: [] for k in vecs}}
+    rates: dict[str, list[float]] = {"1": [], **{k: [] for k in blocks}}
     for r in range(rounds):
         s = seed + 1 + 2 * r
-        t0, one_episodes = time.perf_counter(), [[], []]
-        for k in (0, 1):
-            choose = np.random.default_rng(s + k)
-            obs, info = env.reset(seed=s + k)
-            for _ in range(per):  # each episode's step, then the next one's reset, as the vector env does
-                _, reward, _, _, done = env.step(_pick(choose, info["action_mask"]))
-                one_episodes[k].append((done["object"], done["task"], float(reward)))
-                obs, info = env.reset()
+        t0 = time.perf_counter()
+        one_episodes = [_sequence(env, s + k, per) for k in (0, 1)]
         rates["1"].append(2 * per / (time.perf_counter() - t0))
-        for name, vec in vecs.items():
-            rate, vec_episodes = _vector_block(vec, s, per)
+        for name, runner in blocks.items():
+            rate, their_episodes = runner(s, per)
             rates[name].append(rate)
-            if vec_episodes != one_episodes:
+            if their_episodes != one_episodes:
                 raise SimulationError(f"the {name} env's episodes differ from the single env's (same seeds)")
     env.close()
     for vec in vecs.values():
         vec.close()
+    pair.close()
     out = {f"episodes_per_s_{k}": round(float(np.median(v)), 3) for k, v in rates.items()}
-    for name in vecs:
+    for name, key in (
+        ("vec2", "speedup"),
+        ("vec2_prefetch", "speedup_prefetch"),
+        ("apart2", "speedup_apart"),
+    ):
         ratio = np.array(rates[name]) / np.array(rates["1"])
-        out["speedup" if name == "vec2" else "speedup_prefetch"] = round(float(np.median(ratio)), 3)
+        out[key] = round(float(np.median(ratio)), 3)
     return {**out, "rounds": rounds, "episodes_per_block": 2 * per}
+
+
+def _sequence(env, s: int, per: int) -> list[tuple[str, str, float]]:
+    """``per`` episodes of one env from reset(seed=s), random actions from a generator of seed s:
+    each episode's step, then the next one's reset, as a vector env's same-step autoreset does; each
+    episode's (object, task, reward)."""
+    choose = np.random.default_rng(s)
+    episodes = []
+    obs, info = env.reset(seed=s)
+    for _ in range(per):
+        _, reward, _, _, done = env.step(_pick(choose, info["action_mask"]))
+        episodes.append((done["object"], done["task"], float(reward)))
+        obs, info = env.reset()
+    return episodes
+
+
+class _ApartPair:
+    """Two envs in two processes of their own that run their sequences at once and never wait for
+    each other (what a vector env of 2 would reach without its lockstep, on this machine now): the
+    ceiling the vector envs' speed-up is read against."""
+
+    def __init__(self, seed: int, warmup: int) -> None:
+        import multiprocessing as mp
+
+        self._pipes, self._procs = [], []
+        for k in (0, 1):
+            here, there = mp.Pipe()
+            proc = mp.Process(
+                target=_apart_worker, args=(there, seed + 300_000 + 100 * k, warmup), daemon=True
+            )
+            proc.start()
+            self._pipes.append(here)
+            self._procs.append(proc)
+        for pipe in self._pipes:
+            pipe.recv()  # warmed up
+
+    def block(self, s: int, per: int) -> tuple[float, list]:
+        """Episodes/s of the two sequences of seeds s and s + 1 run at once, and their episodes."""
+        t0 = time.perf_counter()
+        for k, pipe in enumerate(self._pipes):
+            pipe.send((s + k, per))
+        episodes = [pipe.recv() for pipe in self._pipes]
+        return 2 * per / (time.perf_counter() - t0), episodes
+
+    def close(self) -> None:
+        for pipe in self._pipes:
+            pipe.send(None)
+        for proc in self._procs:
+            proc.join()
+
+
+def _apart_worker(pipe, seed: int, warmup: int) -> None:
+    import gymnasium
+
+    import sim  # noqa: F401
+    from sim.env import ENV_ID
+
+    env = gymnasium.make(ENV_ID)
+    rng = np.random.default_rng(seed)
+    for i in range(warmup):
+        obs, info = env.reset(seed=seed + i)
+        env.step(_pick(rng, info["action_mask"]))
+    pipe.send("ready")
+    while (job := pipe.recv()) is not None:
+        pipe.send(_sequence(env, *job))
+    env.close()
 
 
 def _vector_env(prefetch: bool, seed: int, rng: np.random.Generator):
@@ -229,10 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         doc["speed"] = speed(args.speed_episodes, args.seed)
         print(f"speed: {doc['speed']}", file=sys.stderr)
         if args.speed_only:
-            s = doc["speed"]
-            print(f"episodes/s: {s['episodes_per_s_1']:.2f} one env, {s['episodes_per_s_vec2']:.2f} async x2 "
-                  f"(x{s['speedup']:.2f}), {s['episodes_per_s_vec2_prefetch']:.2f} async x2 with prefetch "
-                  f"(x{s['speedup_prefetch']:.2f})")  # fmt: skip
+            print(_speed_line(doc["speed"]))
             return 0
     test_kw = dict(variants=(2,))
     cases = _test_cases(test_kw, 10_000, args.seed + 100_000)
@@ -278,14 +347,21 @@ def main(argv: list[str] | None = None) -> int:
     else:
         s = doc.get("speed")
         if s:
-            print(f"episodes/s: {s['episodes_per_s_1']:.2f} one env, {s['episodes_per_s_vec2']:.2f} async x2 "
-                  f"(x{s['speedup']:.2f}), {s['episodes_per_s_vec2_prefetch']:.2f} async x2 with prefetch "
-                  f"(x{s['speedup_prefetch']:.2f})")  # fmt: skip
+            print(_speed_line(s))
         print(f"task-correct on {len(cases)} unseen (object, task) episodes: random {rates['random']:.3f}, "
               f"MAP {rates['map']:.3f}, bandit after {args.train} {curve[-1][1]:.3f}")  # fmt: skip
         print(f"bandit better on: {', '.join(by.get('bandit_better', [])) or '-'}")
         print(f"MAP better on: {', '.join(by.get('map_better', [])) or '-'}")
     return 0
+
+
+def _speed_line(s: dict) -> str:
+    return (
+        f"episodes/s: {s['episodes_per_s_1']:.2f} one env, {s['episodes_per_s_vec2']:.2f} async x2 "
+        f"(x{s['speedup']:.2f}), {s['episodes_per_s_vec2_prefetch']:.2f} async x2 with prefetch "
+        f"(x{s['speedup_prefetch']:.2f}); {s['episodes_per_s_apart2']:.2f} two envs apart in two processes "
+        f"(x{s['speedup_apart']:.2f}: the machine's ceiling now)"
+    )
 
 
 def _plot(path: Path, curve, rates, n: int) -> None:

@@ -200,8 +200,9 @@ def test_a_depth_camera_env_perceives_with_its_views_and_table():
 
 
 def test_the_speed_benchmark_times_the_same_episodes_in_both_envs(monkeypatch):
-    """``bench_env.speed`` runs one env over the episodes its vector envs run (it raises if any
-    episode's object, task or reward differs) and reports the rates and their ratios."""
+    """``bench_env.speed`` runs one env over the episodes its vector envs and its two envs apart run
+    (it raises if any episode's object, task or reward differs) and reports the rates and their
+    ratios."""
     from benchmarks import bench_env
 
     monkeypatch.setattr(bench_env, "WARMUP", 1)
@@ -209,3 +210,4 @@ def test_the_speed_benchmark_times_the_same_episodes_in_both_envs(monkeypatch):
     assert res["episodes_per_block"] == 4 and res["rounds"] == 1
     assert res["episodes_per_s_1"] > 0 and res["episodes_per_s_vec2"] > 0 and res["speedup"] > 0
     assert res["episodes_per_s_vec2_prefetch"] > 0 and res["speedup_prefetch"] > 0
+    assert res["episodes_per_s_apart2"] > 0 and res["speedup_apart"] > 0  # two envs that never wait
