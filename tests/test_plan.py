@@ -501,3 +501,78 @@ def test_pads_pressing_on_another_part_are_told_apart():
     assert not pads_touch(cand, SPEC, cluster - [0.01, 0.0, 0.0], opts, 0.004)[0]  # between the contacts
     assert not pads_touch(cand, SPEC, cluster[:2], opts, 0.004)[0]  # no more than the outliers allowed
     assert not pads_touch(cand, SPEC, np.zeros((0, 3)), opts, 0.004)[0]
+
+
+def _mushroom():
+    """A mushroom: a stem 24 mm across under a cap 80 mm across, whose underside a camera above the
+    table does not see."""
+    import trimesh
+
+    stem = trimesh.creation.cylinder(radius=0.012, height=0.05)
+    stem.apply_translation([0.0, 0.0, 0.025])
+    profile = [(0.0, 0.045), (0.04, 0.045), (0.038, 0.055), (0.03, 0.065), (0.015, 0.071), (0.0, 0.072)]
+    cap = trimesh.creation.revolve(np.array(profile), sections=64)
+    return trimesh.boolean.union([stem, cap], engine="manifold")
+
+
+def test_the_unseen_surface_is_the_models_hidden_side_away_from_points_and_free_space():
+    """``unseen_surface``: the parts' superquadrics where one camera saw neither points nor through
+    them, labelled by part, the same for the same model; nothing without camera origins."""
+    from scipy.spatial import cKDTree
+
+    from benchmarks.cli import sense_cloud
+    from planner.grasping.plan import _evidence, unseen_surface
+
+    cloud = sense_cloud(_mushroom(), "depth", 5000, 0)
+    model = planner.perceive(cloud.points, rng=0, origins=cloud.origins, support_z=cloud.support_z)
+    voxel = 0.004
+    hidden, of_part = unseen_surface(model, voxel)
+    assert len(hidden) == len(of_part) > 100 and set(of_part) <= {p.index for p in model.parts}
+    assert cKDTree(model.points).query(hidden)[0].min() > voxel
+    np.testing.assert_array_equal(_evidence(model).violation(hidden), 0.0)
+    # the camera looks down from above the table: what it did not see lies mostly below what it saw
+    assert np.median(hidden[:, 2]) < np.median(model.points[:, 2])
+    again = planner.perceive(cloud.points, rng=0, origins=cloud.origins, support_z=cloud.support_z)
+    np.testing.assert_allclose(unseen_surface(again, voxel)[0], hidden, atol=1e-9)  # fixed draws
+    laser = planner.perceive(SENSORS["laser"](_mushroom(), 3000, rng=0).points, rng=0)
+    assert len(unseen_surface(laser, voxel)[0]) == 0
+
+
+def test_one_view_the_hand_keeps_clear_of_a_caps_hidden_underside():
+    """Seen from above, a mushroom's cap hides its underside: without the model's hidden side in the
+    collision test, the grasp on the stem puts the fingers up into the cap; with it (the default), no
+    grasp's hand holds more of the other parts' unseen surface than the points it tolerates, and the
+    grasp lifts the mushroom in MuJoCo."""
+    from benchmarks.cli import sense_cloud
+    from planner.grasping.candidates import Candidates, collision_free
+    from planner.grasping.plan import unseen_surface
+    from sim.executor import run_trial
+    from sim.hands import load_hand
+    from sim.scene import build_scene
+
+    mesh = _mushroom()
+    cloud = sense_cloud(mesh, "depth", 5000, 2)
+    kw = dict(rng=0, origins=cloud.origins, support_z=cloud.support_z, top_k=1)
+
+    def hidden_in_hand(p, opts):
+        g = p.grasps[0]
+        hidden, of_part = unseen_surface(p.model, opts.voxel)
+        rot = Rotation.from_quat(np.roll(g.pose[3:], -1)).as_matrix()
+        cand = Candidates(
+            origin=g.pose[None, :3], rotation=rot[None], pair=np.zeros(1, int), angle=np.zeros(1, int),
+            width=np.array([g.width]), slide=np.zeros(1), types=np.zeros((1, 3), bool),
+        )  # fmt: skip
+        return not collision_free(cand, SPEC, hidden[of_part != g.part], opts)[0]
+
+    off = planner.SynthesisOptions(unseen_surface=False)
+    blind = planner.plan(cloud.points, "lift", DEFAULT_KB, SPEC, options=off, **kw)
+    assert blind.grasps and hidden_in_hand(blind, off)
+    on = planner.SynthesisOptions()
+    p = planner.plan(cloud.points, "lift", DEFAULT_KB, SPEC, **kw)
+    assert p.grasps, p.reason
+    assert not hidden_in_hand(p, on)
+    g = p.grasps[0]
+    trial = run_trial(
+        None, None, g.pose, "lift", 0, scene=build_scene(mesh, load_hand("robotiq_2f85")), opening=g.opening
+    )  # fmt: skip
+    assert trial.lifted and trial.task_success, trial.to_dict()

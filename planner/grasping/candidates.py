@@ -13,7 +13,9 @@ perceived object's points (every part, not only the grasped one) inside the hand
 ``pregrasp_margin`` wider than the grasp, as the executor opens them) swept back along the approach by
 ``backoff`` (the executor's pre-grasp distance), or inside the pads' closing path short of the
 contacts (the pads would meet the object there first); or any of those boxes below the support plane.
-A few points are tolerated (outliers). Everything is vectorised over candidates.
+From camera views, the other parts' surface that no camera saw counts as points too
+(``SynthesisOptions.unseen_surface``). A few points are tolerated (outliers). Everything is
+vectorised over candidates.
 """
 
 from __future__ import annotations
@@ -105,6 +107,10 @@ class SynthesisOptions:
             exploration's 3 mm noise left 40 of 105 real-mesh trials with no grasp at a 3 mm
             clearance, 19 at 2.5 noise widths, 4 with the cloud smoothed (``bench_grasp --sensor
             inhand``).
+        unseen_surface: with sensor origins (depth cameras), the hand also keeps clear of the
+            surface the other parts' superquadrics put where the cameras saw neither points nor free
+            space (``planner.grasping.plan.unseen_surface``): a mushroom's cap seen from above hides
+            its underside, and fingers closing on the stem would rise into it.
         rings: where the object's points form a ring around a through-hole
             (:func:`planner.grasping.contacts.ring_frame`), pinches across its tube (one jaw in the
             hole) and, where it fits the opening, across the whole ring are tried before anything
@@ -132,6 +138,7 @@ class SynthesisOptions:
     rim_wall: float = 0.006
     rings: bool = True
     noise_clearance: float = 2.5
+    unseen_surface: bool = True
 
     def __post_init__(self) -> None:
         if self.n_samples < 1 or self.n_approaches < 1 or self.max_points_in_hand < 0:

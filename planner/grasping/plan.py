@@ -264,6 +264,39 @@ def _supported(model: ObjectModel, pairs, options) -> np.ndarray:
     return seen
 
 
+def unseen_surface(model: ObjectModel, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points on the parts' superquadrics where the cameras saw neither the object nor through it
+    (farther than ``voxel`` from every point, not seen through: ``Evidence.violation`` 0, above the
+    table), one per ``voxel`` cell of each part, and the index of the part each lies on: (M, 3), (M,).
+    What the model says of the object's hidden side. :func:`synthesize` keeps the hand clear of the
+    other parts' (``SynthesisOptions.unseen_surface``): a mushroom's cap seen from above hides its
+    underside, and fingers closing on the stem would rise into it. The grasped part's own is where
+    its contacts were planned, and a ring's parts (a disc over its hole) are not where a ring grasp
+    looks. Remembered for the last model (a plan asks once a part); empty without camera origins."""
+    if model.origins is None or not model.parts:
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+    if _UNSEEN_CACHE and _UNSEEN_CACHE[0] is model and _UNSEEN_CACHE[1] == voxel:
+        return _UNSEEN_CACHE[2]
+    gen = np.random.default_rng(0)  # a fixed draw: the model, not the plan's generator, decides it
+    tree, evidence = cKDTree(model.points), _evidence(model)
+    kept, of_part = [], []
+    for part in model.parts:
+        s = part.superquadric.sample_surface(_UNSEEN_SAMPLES, gen, resolution=32)  # a third of 64's cost
+        s = s[tree.query(s)[0] > voxel]
+        s = voxel_thin(s[evidence.violation(s) == 0.0], voxel, gen) if len(s) else s
+        kept.append(s)
+        of_part.append(np.full(len(s), part.index, dtype=np.int64))
+    out = (np.concatenate(kept), np.concatenate(of_part))
+    _UNSEEN_CACHE[:] = [model, voxel, out]
+    return out
+
+
+#: Samples drawn on each part's superquadric for :func:`unseen_surface`.
+_UNSEEN_SAMPLES = 2000
+#: The last model asked about, the voxel and its unseen surface with its parts (:func:`unseen_surface`).
+_UNSEEN_CACHE: list = []
+
+
 #: The last model asked about and its ring (:func:`_ring_of`): a plan asks once a part.
 _RING_CACHE: list = []
 
@@ -537,6 +570,9 @@ def _ranked(model, part_index, spec, pairs, type_probabilities, rng, frame, supp
     order = np.lexsort((np.abs(cand.slide), -proxy, ~preferred))
     order = order[weight[order] > 0.0]
     points = voxel_thin(model.points, options.voxel, rng)
+    if options.unseen_surface and model.origins is not None and surface != "ring":
+        hidden, of_part = unseen_surface(model, options.voxel)
+        points = np.concatenate([points, hidden[of_part != part_index]])
     sel, n_free = best_collision_free(cand, order, spec, points, options, rank.keep)
     if preferred[sel].any():
         sel = sel[preferred[sel]]
