@@ -503,6 +503,18 @@ def test_pads_pressing_on_another_part_are_told_apart():
     assert not pads_touch(cand, SPEC, np.zeros((0, 3)), opts, 0.004)[0]
 
 
+def test_voxel_thinning_keeps_one_point_a_cell_and_takes_none():
+    from planner.grasping.candidates import voxel_thin
+
+    gen = np.random.default_rng(0)
+    # 20 points within 1 mm of each of two spots 6 mm apart: two cells of the 4 mm grid
+    spots = np.array([[0.0, 0.0, 0.0], [0.006, 0.0, 0.0]])
+    pts = (spots[:, None] + gen.uniform(0.0, 0.001, (2, 20, 3))).reshape(-1, 3)
+    assert len(voxel_thin(pts, 0.004, gen)) == 2
+    assert len(voxel_thin(pts, 0.0, gen)) == len(pts)
+    assert voxel_thin(np.zeros((0, 3)), 0.004, gen).shape == (0, 3)  # an unseen surface may be empty
+
+
 def _mushroom():
     """A mushroom: a stem 24 mm across under a cap 80 mm across, whose underside a camera above the
     table does not see."""

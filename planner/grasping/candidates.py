@@ -336,7 +336,7 @@ def voxel_thin(points: np.ndarray, voxel: float, rng: np.random.Generator) -> np
     """One point per occupied cell of a ``voxel`` grid (all points when voxel is 0), in random order
     (the collision test stops at the first few points inside the hand: spread them). The grid is
     anchored at the cloud's lowest corner, so a moved cloud keeps the same cells."""
-    if voxel > 0:
+    if voxel > 0 and len(points):
         cells = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
         span = cells.max(axis=0) + 1
         keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]  # one integer a cell

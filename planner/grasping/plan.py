@@ -283,7 +283,7 @@ def unseen_surface(model: ObjectModel, voxel: float) -> tuple[np.ndarray, np.nda
     for part in model.parts:
         s = part.superquadric.sample_surface(_UNSEEN_SAMPLES, gen, resolution=32)  # a third of 64's cost
         s = s[tree.query(s)[0] > voxel]
-        s = voxel_thin(s[evidence.violation(s) == 0.0], voxel, gen) if len(s) else s
+        s = voxel_thin(s[evidence.violation(s) == 0.0], voxel, gen)
         kept.append(s)
         of_part.append(np.full(len(s), part.index, dtype=np.int64))
     out = (np.concatenate(kept), np.concatenate(of_part))
