@@ -205,6 +205,50 @@ def test_a_part_the_larger_part_s_surface_explains_joins_it():
     assert same[0] is two and same[2] == [sphere, knob_sq]
 
 
+def test_a_part_the_larger_part_nearly_explains_joins_it_where_one_fit_explains_both():
+    """``_explained_merged`` with ``union_fit``: a tapered cup's flared rim, cut off beside a body
+    fitted untapered (its points 3.9 mm off the body's fit, 1.9 times the body's own 2 mm), joins
+    the body when the union's fit explains both parts as well as the body's fit its own; then the
+    union's fit is the part's. Without ``union_fit``, or where the union's fit explains them no better,
+    the rim stays; a knob far off the body is never tried."""
+    from planner.perception.perceive import EXPLAINED, NEARLY_EXPLAINED, _explained_merged
+    from planner.perception.superquadric import Superquadric, median_distance
+
+    rng = np.random.default_rng(0)
+    cup = Superquadric([0.035, 0.035, 0.05], [0.1, 1.0], np.eye(3), [0.0, 0.0, 0.05], taper=[0.15, 0.15])
+    wall = cup.sample_surface(4000, rng)
+    wall = wall[wall[:, 2] > 0.002]  # no base
+    wall += rng.normal(0.0, 0.001, wall.shape)
+    rim = wall[:, 2] > 0.08
+    body = Superquadric([0.034, 0.034, 0.05], [0.1, 1.0], np.eye(3), [0.0, 0.0, 0.05])  # untapered
+    rim_sq = Superquadric([0.04, 0.04, 0.01], [0.1, 1.0], np.eye(3), [0.0, 0.0, 0.09])
+    knob_sq = Superquadric([0.01, 0.01, 0.01], [1.0, 1.0], np.eye(3), [0.09, 0.0, 0.05])
+    knob = knob_sq.sample_surface(300, rng)
+    pts = np.vstack([wall[~rim], wall[rim], knob])
+    labels = np.repeat([0, 1, 2], [int((~rim).sum()), int(rim.sum()), 300])
+    indices = [np.flatnonzero(labels == k) for k in range(3)]
+    own = median_distance(pts[indices[0]], body)
+    ratio = median_distance(pts[indices[1]], body) / own
+    assert EXPLAINED < ratio <= NEARLY_EXPLAINED, ratio  # the case the union's fit is for
+    asked = []
+
+    def union_fit(points):
+        asked.append(len(points))
+        return cup, 0.001
+
+    out, out_indices, fits, errors = _explained_merged(
+        pts, labels, indices, [body, rim_sq, knob_sq], [1, 2, 3], union_fit=union_fit
+    )
+    assert asked == [len(indices[0]) + len(indices[1])]  # the rim's union only: the knob is far off
+    assert len(fits) == 2 and fits[0] is cup and errors[0] == 0.001 and fits[1] is knob_sq
+    np.testing.assert_array_equal(out_indices[0], np.concatenate(indices[:2]))
+    # without the union's fit, or with one that explains them no better than the body's, the rim stays
+    assert len(_explained_merged(pts, labels, indices, [body, rim_sq, knob_sq], [1, 2, 3])[2]) == 3
+    same = _explained_merged(pts, labels, indices, [body, rim_sq, knob_sq], [1, 2, 3],
+                             union_fit=lambda p: (body, 0.002))  # fmt: skip
+    assert len(same[2]) == 3
+
+
 def test_the_grid_is_fused_on_first_use_and_the_model_pickles():
     """Nothing in perception reads the occupancy grid, so ``perceive`` defers it: the model's grid,
     when asked for, is the one built from the cloud then and there; a model pickles either way; bad

@@ -166,7 +166,8 @@ def perceive(
     evidence = Evidence(pts, origins, support_z=support_z)
     fits, fit_errors = _fit_parts(part_points, _body_fit(seg, ids), o.deform, fit_rng, evidence)
     cut = _cut_unsupported(pts, relabel, part_indices, fits, fit_errors, evidence, o, own_generator(fit_rng))
-    relabel, part_indices, fits, fit_errors = _explained_merged(pts, *cut)
+    union_fit = partial(_union_fit, o.deform, own_generator(fit_rng), evidence)
+    relabel, part_indices, fits, fit_errors = _explained_merged(pts, *cut, union_fit=union_fit)
     t3 = time.perf_counter()
     parts = _parts(pts, part_indices, fits, fit_errors)
     seconds = {"segmentation": t2 - t1, "fit": t3 - t2, "total": time.perf_counter() - t0}
@@ -241,17 +242,26 @@ MERGE_POINTS = 256
 #: within the sampling error of two medians of :data:`MERGE_POINTS` distances (each's relative standard
 #: error about 0.07 for Gaussian noise): the ratio of the medians at most this.
 EXPLAINED = 1.15
+#: A part that the larger part's superquadric nearly explains (the ratio of :data:`EXPLAINED` at most
+#: this) joins it where one fit of the two together explains both as well (a tapered cup's flared rim,
+#: or a denser patch of its wall, beside a body fitted untapered).
+NEARLY_EXPLAINED = 2.5
 
 
-def _explained_merged(pts: np.ndarray, labels: np.ndarray, part_indices: list, fits: list, errors: list):
+def _explained_merged(pts: np.ndarray, labels: np.ndarray, part_indices: list, fits: list, errors: list,
+                      union_fit=None):  # fmt: skip
     """Labels, part indices, fits and fit errors with each part whose points a larger part's
     superquadric explains (:data:`EXPLAINED`) joined to the part that explains them best, the larger
     part's fit kept, parts renumbered largest first. Such a part is a piece of the same surface the
     segmentation cut off (a denser stroke of an in-hand exploration over a sphere came out its own
-    part, and a grasp planned on it closed on the sphere's flank)."""
+    part, and a grasp planned on it closed on the sphere's flank). With ``union_fit`` (points ->
+    (superquadric, fit error)), a part the larger one nearly explains (:data:`NEARLY_EXPLAINED`) joins
+    it where the fit of the two together explains both parts' points as well as the larger part's own
+    fit explains its own; that fit is then the larger part's."""
     k = len(fits)
     if k < 2:
         return labels, part_indices, fits, errors
+    fits, errors = list(fits), list(errors)
     # the larger parts' own medians (the smallest part explains none)
     own = [median_distance(pts[part_indices[j]], fits[j], MERGE_POINTS) for j in range(k - 1)]
     root = np.arange(k)
@@ -261,12 +271,29 @@ def _explained_merged(pts: np.ndarray, labels: np.ndarray, part_indices: list, f
         j = int(np.argmin(ratio))
         if ratio[j] <= EXPLAINED:
             root[i] = root[j]  # j < i was settled first: a chain ends at its largest part
+        elif union_fit is not None and ratio[j] <= NEARLY_EXPLAINED and root[j] == j:
+            mine = pts[part_indices[j]]
+            sq, error = union_fit(np.concatenate([mine, theirs]))
+            bound = EXPLAINED * own[j]
+            if (
+                median_distance(mine, sq, MERGE_POINTS) <= bound
+                and median_distance(theirs, sq, MERGE_POINTS) <= bound
+            ):
+                root[i] = j
+                fits[j], errors[j] = sq, error
     if (root == np.arange(k)).all():
         return labels, part_indices, fits, errors
     merged, k = _compact(np.where(labels >= 0, root[np.maximum(labels, 0)], -1))
     first = [root[labels[np.argmax(merged == n)]] for n in range(k)]  # each new part's largest old one
     indices = [np.flatnonzero(merged == n) for n in range(k)]
     return merged, indices, [fits[j] for j in first], [errors[j] for j in first]
+
+
+def _union_fit(deform: str | None, gen: np.random.Generator, evidence: Evidence, points: np.ndarray):
+    """The final fit of the points of two parts together, as the largest part's is fitted
+    (:func:`_fit_parts`), and its fit error."""
+    fits, errors = _fit_parts([points], None, deform, own_generator(gen), evidence)
+    return fits[0], errors[0]
 
 
 def _body_fit(seg, ids: list[int]):
