@@ -588,3 +588,64 @@ def test_one_view_the_hand_keeps_clear_of_a_caps_hidden_underside():
         None, None, g.pose, "lift", 0, scene=build_scene(mesh, load_hand("robotiq_2f85")), opening=g.opening
     )  # fmt: skip
     assert trial.lifted and trial.task_success, trial.to_dict()
+
+
+def test_a_pair_off_the_points_whose_pad_would_sit_inside_the_part_is_dropped():
+    """``_jaws_outside`` on a cylinder 100 mm across and 90 mm tall, seen by a camera that saw through
+    a hole 50 mm across down its axis: a pinch across the body, and one across a thin wall whose far
+    pad sits past the wall, keep their pads outside; a pair that takes the lid's outside for an
+    underside (its normal down into the body) puts a pad 12 mm inside where nothing was seen through,
+    and is dropped, unless it is no wider than that depth (a thin piece's two faces); a pad inside the
+    fit where the camera saw through (a disc's fit over a ring's hole) is outside the object. Without
+    camera origins (a full scan), nothing is dropped."""
+    from types import SimpleNamespace
+
+    from planner.grasping.contacts import ContactPairs
+    from planner.grasping.plan import _jaws_outside
+    from planner.perception.superquadric import Superquadric
+
+    body = Superquadric(scale=[0.05, 0.05, 0.045], shape=[0.2, 1.0], translation=[0.0, 0.0, 0.045])
+    hole = SimpleNamespace(violation=lambda s: np.where(np.hypot(s[:, 0], s[:, 1]) < 0.025, 0.01, 0.0))
+    model = SimpleNamespace(parts=[SimpleNamespace(superquadric=body)], origins=np.array([0.0, 0.0, 1.0]),
+                            evidence=hole)  # fmt: skip
+    x, z = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    p = np.array([[0.05, 0, 0.05], [0.05, 0, 0.05], [0.04, 0, 0.09], [0.04, 0, 0.09], [0.05, 0, 0.05]])
+    q = np.array([[-0.05, 0, 0.05], [-0.047, 0, 0.05], [0.04, 0, 0.126], [0.04, 0, 0.098], [0.032, 0, 0.05]])
+    n_p = np.array([x, x, -z, -z, x])
+    n_q = np.array([-x, -x, z, z, -x])
+    pairs = ContactPairs(p, q, n_p, n_q)
+    np.testing.assert_array_equal(_jaws_outside(model, 0, pairs, 0.012), [True, True, False, True, True])
+    # the far contact on the wall's inner side, its normal into the body's inside: that pad is inside
+    wall = ContactPairs(p[:1], np.array([[-0.047, 0.0, 0.05]]), n_p[:1], np.array([x]))
+    assert not _jaws_outside(model, 0, wall, 0.012)[0]
+    full_scan = SimpleNamespace(parts=model.parts, origins=None)
+    assert _jaws_outside(full_scan, 0, pairs, 0.012).all()
+
+
+def test_one_view_of_a_kettle_pairs_no_lid_with_its_handle_top():
+    """A kettle (a body 100 mm across, a handle arching over its lid) from one camera: the body's
+    points give pairs that parity reads as material from the lid up to the handle's top (the cloud
+    does not close below the lid), with the lid's normal pointing down into the body. None of them
+    keeps its pads outside the body's fit."""
+    import trimesh
+
+    from benchmarks.cli import sense_cloud
+    from planner.grasping.contacts import cloud_pairs
+    from planner.grasping.plan import _jaws_outside
+
+    body = trimesh.creation.cylinder(radius=0.05, height=0.09)
+    body.apply_translation([0.0, 0.0, 0.045])
+    arch = trimesh.creation.torus(major_radius=0.035, minor_radius=0.006)
+    arch.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    arch.apply_translation([0.0, 0.0, 0.09])
+    mesh = trimesh.boolean.union([body, arch], engine="manifold")
+    flipped = 0
+    for seed in range(2):
+        cloud = sense_cloud(mesh, "depth", 5000, seed)
+        model = planner.perceive(cloud.points, rng=0, origins=cloud.origins, support_z=cloud.support_z)
+        part = max(model.parts, key=lambda p: len(p.points))
+        pairs = cloud_pairs(part.points, model.points, 400, np.random.default_rng(0), max_width=0.081, mu=0.5)
+        lid = (np.abs(pairs.p[:, 2] - 0.09) < 0.005) & (pairs.normal_p[:, 2] < -0.9) & (pairs.width > 0.012)
+        flipped += int(lid.sum())
+        assert not (_jaws_outside(model, part.index, pairs, 0.012) & lid).any()
+    assert flipped > 0  # the failure the check is for happens on these views

@@ -95,6 +95,11 @@ class SynthesisOptions:
             surface the superquadric claims and nothing showed (a fit reaching past the points): its
             pair is dropped; with sensor origins (depth cameras) only where a camera saw through it,
             since the back of a one-view object is unseen and a grasp's far contact lies there.
+        jaw_depth: with sensor origins, a pair read off the points wider than this is kept only
+            where, this far out along each contact's outward normal, a pad would be outside the part's
+            superquadric or where a camera saw through (the parity the pairs take their inward side
+            from fails where one view leaves the cloud open: ``planner.grasping.plan._jaws_outside``);
+            0: not checked.
         rim_wall: with sensor origins, where neither the superquadric nor the points give a grasp,
             pinches across the wall just below the object's top are tried, the wall assumed this thick
             behind the seen side (:func:`planner.grasping.contacts.rim_pairs`: one view of an open
@@ -135,6 +140,7 @@ class SynthesisOptions:
     voxel: float = 0.004
     contact_support: float = 0.008
     from_points: bool = True
+    jaw_depth: float = 0.012
     rim_wall: float = 0.006
     rings: bool = True
     noise_clearance: float = 2.5
@@ -144,7 +150,7 @@ class SynthesisOptions:
         if self.n_samples < 1 or self.n_approaches < 1 or self.max_points_in_hand < 0:
             raise InputError("n_samples and n_approaches must be >= 1, max_points_in_hand >= 0")
         lengths = ("width_margin", "clearance", "table_clearance", "backoff", "voxel", "contact_support",
-                   "noise_clearance")  # fmt: skip
+                   "noise_clearance", "jaw_depth")  # fmt: skip
         for name in (*lengths, "rim_wall"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):

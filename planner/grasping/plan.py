@@ -264,6 +264,28 @@ def _supported(model: ObjectModel, pairs, options) -> np.ndarray:
     return seen
 
 
+def _jaws_outside(model: ObjectModel, part_index: int, pairs, depth: float) -> np.ndarray:
+    """(P,) bool, with camera origins: the pair is at most ``depth`` (m) wide, or at ``depth`` out
+    along each contact's outward normal a pad would be outside the part's superquadric or where a
+    camera saw through. All True without origins.
+
+    Pairs read off the points take which way is inward from the parity of the crossings along the
+    closing line, and one view leaves the cloud open: a kettle's lid paired with its handle's top, as
+    if the lid were the handle's underside, puts a pad inside the body, where the camera saw nothing.
+    Across an open jug's thin wall the point out there is past the wall; in a ring's hole, which a
+    disc's fit may cover, the camera saw through. A pair that thin (a headband, a handle's tube) is
+    the two seen faces of one thin piece, whose part's fit, where the superquadric gave no grasp, is
+    seldom its material. A full scan closes the cloud around the object, and its parity holds."""
+    keep = np.ones(len(pairs), dtype=bool)
+    if model.origins is None or len(pairs) == 0:
+        return keep
+    sq, evidence = model.parts[part_index].superquadric, _evidence(model)
+    for x, n in ((pairs.p, pairs.normal_p), (pairs.q, pairs.normal_q)):
+        pad = x + depth * n
+        keep &= (sq.radial_distance(pad) > 0.0) | (evidence.violation(pad) > 0.0)
+    return keep | (pairs.width <= depth)
+
+
 def unseen_surface(model: ObjectModel, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """Points on the parts' superquadrics where the cameras saw neither the object nor through it
     (farther than ``voxel`` from every point, not seen through: ``Evidence.violation`` 0, above the
@@ -494,6 +516,8 @@ def synthesize(
         model.parts[part_index].points, model.points, options.n_samples, rng,
         max_width=max_width, min_width=max(spec.min_opening, 0.002), mu=frame.mu,
     )  # fmt: skip
+    if options.jaw_depth > 0.0:
+        cpairs = cpairs.select(_jaws_outside(model, part_index, cpairs, options.jaw_depth))
     why, counts = f"{attempt.reason}; from its points: no antipodal pair fits", attempt.counts()
     if len(cpairs):
         grasps, cattempt = _ranked(model, part_index, spec, cpairs, type_probabilities, rng, frame, table,
