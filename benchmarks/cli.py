@@ -382,7 +382,7 @@ def _rest_note(source) -> str | None:
 
     if not isinstance(source, trimesh.Trimesh):
         return None
-    rot = rest_rotation([source])
+    rot = rest_rotation([source], standing=True)
     if rot is None:
         return None
     tilt = float(np.degrees(np.arccos(np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0))))

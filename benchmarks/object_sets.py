@@ -71,7 +71,7 @@ def daily_objects(
 def mesh_folder(folder: str | Path) -> list[BenchObject]:
     """Every mesh of a folder (``NAME/NAME.ext`` or flat ``NAME.ext``), sorted by name, each tilted
     into the stable resting pose nearest to its file's when it would not rest as modelled
-    (``sim.objects.rest_rotation``; as the built-in objects are): the simulation drops it onto the
+    (``sim.objects.rest_rotation``, standing as modelled too): the simulation drops it onto the
     table, and one sensed in a pose it cannot hold tips over before the hand arrives. A mesh whose
     origin lies outside it (farther from its bounding box's centre than half its largest extent, a scan
     in its scanner's frame) is first moved so that the centre is the origin.
@@ -108,7 +108,7 @@ def mesh_folder(folder: str | Path) -> list[BenchObject]:
             centre = mesh.bounds.mean(axis=0)
             if np.linalg.norm(centre) > 0.5 * float(np.ptp(mesh.bounds, axis=0).max()):
                 mesh = transformed(mesh, translation=-centre)  # a scan in its scanner's frame
-            rot = rest_rotation([mesh])
+            rot = rest_rotation([mesh], standing=True)
         if rot is not None:
             mesh = transformed(mesh, rot)
         out.append(BenchObject(name, mesh, mesh))

@@ -560,6 +560,8 @@ def make_object(category: str, variant: int = 0) -> DailyObject:
 #: A modelled pose within this tilt (degrees) of its nearest stable resting pose is kept as modelled
 #: (a rounded bottom rocks a few degrees in the simulation, and its faceted hull rests a few degrees off).
 _REST_TILT_DEG = 10.0
+#: Height band (m) above a hull's lowest point whose vertices are what it stands on.
+_REST_SUPPORT_M = 0.001
 
 
 def _at_rest(parts: list[tuple[str, trimesh.Trimesh, list | None]]) -> list[tuple]:
@@ -604,14 +606,35 @@ def _coarse_hull(vertices: np.ndarray) -> trimesh.Trimesh:
     return hull
 
 
-def rest_rotation(meshes: Sequence[trimesh.Trimesh]) -> np.ndarray | None:
+def stands_as_modelled(hull: trimesh.Trimesh, com: np.ndarray, band: float = _REST_SUPPORT_M) -> bool:
+    """Whether a convex hull on a table in its modelled pose holds still: its centre of mass ``com``
+    (3,) lies over the polygon of the hull's vertices within ``band`` (m) of its lowest point (a sphere's
+    or a rounded bottom's small disc, a box's face). One point or an edge (a spoon on its bowl's
+    bottom, a banana on its belly) stands on nothing."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    v = np.asarray(hull.vertices)
+    low = v[v[:, 2] <= v[:, 2].min() + band, :2]
+    if len(low) < 3:
+        return False
+    try:
+        eq = ConvexHull(low).equations
+    except QhullError:  # collinear: an edge
+        return False
+    return bool((eq[:, :2] @ np.asarray(com)[:2] + eq[:, 2]).max() <= 0.0)
+
+
+def rest_rotation(meshes: Sequence[trimesh.Trimesh], *, standing: bool = False) -> np.ndarray | None:
     """The (3, 3) tilt that puts meshes (one object's parts) into the stable resting pose nearest to
-    their modelled one, or None when they rest as modelled (within :data:`_REST_TILT_DEG`).
+    their modelled one, or None when they rest as modelled (within :data:`_REST_TILT_DEG`, and with
+    ``standing`` also standing as modelled: :func:`stands_as_modelled`).
 
     The resting poses are those of the parts' convex hull about their volume-weighted centre of mass
     (trimesh's quasi-static stable poses; a mesh that does not close is weighed as its hull); the
     nearest is the one whose up direction is closest to +z, and the tilt onto it turns about a
-    horizontal axis (no yaw).
+    horizontal axis (no yaw). ``standing`` catches the few degrees the angle lets through that a long
+    object turns by at its far end: a spoon modelled flat, its handle's end 5 mm above the table,
+    tips 1.9 deg onto it in the simulation, and its handle drops 3 mm under the pads.
     """
     hull = _coarse_hull(np.vstack([m.vertices for m in meshes]))
     solid = [m if m.is_watertight else m.convex_hull for m in meshes]
@@ -621,7 +644,7 @@ def rest_rotation(meshes: Sequence[trimesh.Trimesh]) -> np.ndarray | None:
     ups = np.array([t[:3, :3].T @ [0.0, 0.0, 1.0] for t in transforms])  # modelled-frame up of each pose
     up = ups[np.argmax(ups[:, 2])]
     tilt = float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0))))
-    if tilt <= _REST_TILT_DEG:
+    if tilt <= _REST_TILT_DEG and (not standing or tilt < 1e-6 or stands_as_modelled(hull, com)):
         return None
     axis = np.cross(up, [0.0, 0.0, 1.0])
     return trimesh.transformations.rotation_matrix(np.radians(tilt), axis / np.linalg.norm(axis))[:3, :3]

@@ -351,6 +351,68 @@ def test_a_mesh_that_would_tip_over_is_rested_and_one_at_rest_is_kept(tmp_path):
     )
 
 
+def _spoon(tilt=None):
+    """A spoon modelled flat: a bowl (an ellipsoid 60 x 40 x 12 mm) whose bottom is the lowest point,
+    and a handle (a bar 120 x 12 x 5 mm) whose far end hangs 5 mm above the table; its two convex
+    pieces, tilted by ``tilt`` (3, 3) if given."""
+    from sim.part_meshes import transformed
+
+    bowl = trimesh.creation.icosphere(subdivisions=3)
+    bowl.apply_scale([0.03, 0.02, 0.006])
+    bowl.apply_translation([0.09, 0.0, 0.006])
+    handle = trimesh.creation.box(extents=[0.12, 0.012, 0.005])
+    handle.apply_translation([0.0, 0.0, 0.0075])
+    pieces = [bowl, handle] if tilt is None else [transformed(m, tilt) for m in (bowl, handle)]
+    return trimesh.util.concatenate(pieces), pieces
+
+
+def test_a_long_mesh_that_stands_on_nothing_is_rested_though_its_tilt_is_small():
+    """A spoon modelled flat rests on its bowl's lowest point, its centre of mass 30 mm toward the
+    handle: within ``_REST_TILT_DEG`` of its resting pose, so the angle alone keeps it as modelled;
+    ``standing`` (what mesh folders ask) tilts it onto the handle's end. Dropped in MuJoCo as modelled,
+    it turns and its handle's end falls 5 mm; rested, it stays within 1 mm. A box on a face and a
+    sphere stand as modelled; a box tilted 5 degrees stands on an edge."""
+    import mujoco
+
+    from sim.hands import load_hand
+    from sim.objects import rest_rotation, stands_as_modelled
+    from sim.part_meshes import transformed
+    from sim.scene import build_scene
+
+    spoon, pieces = _spoon()
+    assert rest_rotation([spoon]) is None
+    rot = rest_rotation([spoon], standing=True)
+    assert rot is not None and 1.0 < np.degrees(np.arccos((np.trace(rot) - 1) / 2)) < 3.0
+    rested, rested_pieces = _spoon(rot)
+    end = rested.vertices[:, 0] < rested.vertices[:, 0].min() + 0.002
+    assert rested.vertices[end, 2].min() - rested.vertices[:, 2].min() < 0.0005  # on the handle's end
+
+    def fall(mesh, hulls):
+        scene = build_scene(mesh, load_hand("robotiq_2f85"), hulls=hulls)
+        scene.reset()
+        z0 = scene.pose_object.copy()
+        for _ in range(int(1.0 / scene.model.opt.timestep)):
+            mujoco.mj_step(scene.model, scene.data)
+        q0, q1 = np.zeros(9), np.zeros(9)
+        mujoco.mju_quat2Mat(q0, z0[3:])
+        mujoco.mju_quat2Mat(q1, scene.pose_object[3:])
+        v = np.asarray(mesh.vertices)
+        moved = (v @ q1.reshape(3, 3).T + scene.pose_object[:3]) - (v @ q0.reshape(3, 3).T + z0[:3])
+        return float(np.linalg.norm(moved, axis=1).max())
+
+    assert fall(spoon, pieces) > 0.003
+    assert fall(rested, rested_pieces) < 0.001
+    box = trimesh.creation.box(extents=[0.08, 0.05, 0.03])
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.04)
+    for mesh in (box, sphere):
+        assert stands_as_modelled(mesh.convex_hull, mesh.center_mass)
+        assert rest_rotation([mesh], standing=True) is None
+    small = trimesh.transformations.rotation_matrix(np.radians(5.0), [1.0, 0.0, 0.0])[:3, :3]
+    leaning = transformed(box, small)
+    assert not stands_as_modelled(leaning.convex_hull, leaning.center_mass)
+    assert rest_rotation([leaning], standing=True) is not None
+
+
 def test_a_dense_smooth_mesh_is_rested_through_a_coarser_hull():
     """A scan dense enough that every vertex is on its hull (an 82,000-face ellipsoid) is rested
     through a hull of at most ``_REST_HULL_FACES`` faces (trimesh's stable poses take time quadratic in
