@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from planner.errors import InputError
 
@@ -40,6 +41,9 @@ class BenchObject:
         category: the built-in category, or None for a mesh.
         part_names: semantic part names (None when unknown).
         label_points: ``f(points (N, 3)) -> (N,)`` part index of surface points (None when unknown).
+        file_pose: (7,) x y z qw qx qy qz, this object's frame in the frame of the mesh file it came
+            from, where :func:`mesh_folder` moved or rested the mesh (``sim.poses.mul_pose(file_pose,
+            pose)`` takes a grasp pose into the file's frame); None: the two are one.
     """
 
     name: str
@@ -48,6 +52,7 @@ class BenchObject:
     category: str | None = None
     part_names: tuple[str, ...] | None = None
     label_points: Callable[[np.ndarray], np.ndarray] | None = None
+    file_pose: np.ndarray | None = None
 
     @property
     def parts_known(self) -> bool:
@@ -106,12 +111,17 @@ def mesh_folder(folder: str | Path) -> list[BenchObject]:
             warnings.simplefilter("ignore")  # repairs are reported by `geongrasp perceive --mesh`
             mesh = load_mesh(f)
             centre = mesh.bounds.mean(axis=0)
-            if np.linalg.norm(centre) > 0.5 * float(np.ptp(mesh.bounds, axis=0).max()):
+            moved = np.linalg.norm(centre) > 0.5 * float(np.ptp(mesh.bounds, axis=0).max())
+            if moved:
                 mesh = transformed(mesh, translation=-centre)  # a scan in its scanner's frame
             rot = rest_rotation([mesh], standing=True)
         if rot is not None:
             mesh = transformed(mesh, rot)
-        out.append(BenchObject(name, mesh, mesh))
+        file_pose = None
+        if moved or rot is not None:  # x_here = rot (x_file - centre)
+            back = Rotation.from_matrix(np.eye(3) if rot is None else rot.T).as_quat()  # x y z w
+            file_pose = np.concatenate([centre if moved else np.zeros(3), np.roll(back, 1)])
+        out.append(BenchObject(name, mesh, mesh, file_pose=file_pose))
     return out
 
 

@@ -175,8 +175,11 @@ def run_trial_row(
     obj: BenchObject, task: str, planner: str, seed: int, ctx: RunContext, on_plan=None
 ) -> dict:
     """One trial, as the row of ``trials.jsonl`` (DESIGN.md's fields and the trial's own); ``on_plan``,
-    when given, is called with the planner's ``PlannerOutput`` and the cloud before the execution."""
+    when given, is called with the planner's ``PlannerOutput`` and the cloud before the execution.
+    ``pose`` is in the object's frame as the set gives it; ``pose_file``, for a mesh the set moved or
+    rested (``BenchObject.file_pose``), in its file's frame."""
     from sim.executor import run_trial
+    from sim.poses import mul_pose
 
     row = {
         "object": obj.name, "task": task, "hand": ctx.hand.name, "planner": planner, "seed": int(seed),
@@ -218,4 +221,6 @@ def run_trial_row(
             "sim_ms": sim_ms, "no_grasp": False,
         }
     )  # fmt: skip
+    if obj.file_pose is not None:  # a mesh the set moved or rested: the pose in its file's frame too
+        row["pose_file"] = [float(v) for v in mul_pose(obj.file_pose, g.pose)]
     return row

@@ -349,6 +349,16 @@ def test_a_mesh_that_would_tip_over_is_rested_and_one_at_rest_is_kept(tmp_path):
     np.testing.assert_allclose(
         np.sort(obj.mesh.bounds[1] - obj.mesh.bounds[0]), [0.03, 0.05, 0.08], atol=1e-6
     )
+    # its file pose takes the rested mesh back onto the file's: a point, and a pose's axes
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    from sim.poses import mul_pose
+
+    back = [mul_pose(obj.file_pose, np.concatenate([v, [1.0, 0.0, 0.0, 0.0]]))[:3] for v in obj.mesh.vertices]
+    assert cKDTree(tipped.vertices).query(np.array(back))[0].max() < 1e-6  # (an STL keeps no vertex order)
+    up_file = Rotation.from_quat(np.roll(obj.file_pose[3:], -1)).apply([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(up_file, rot.T @ [0.0, 0.0, 1.0], atol=1e-9)
 
 
 def _spoon(tilt=None):
@@ -448,3 +458,5 @@ def test_a_mesh_folder_moves_a_mesh_far_from_its_origin_to_it(tmp_path):
     objs = {o.name: o for o in mesh_folder(tmp_path)}
     np.testing.assert_allclose(objs["far"].mesh.bounds.mean(axis=0), 0.0, atol=1e-9)
     np.testing.assert_allclose(objs["near"].mesh.bounds, near.bounds, atol=1e-9)
+    np.testing.assert_allclose(objs["far"].file_pose, [5.0, 3.0, 2.0, 1.0, 0.0, 0.0, 0.0], atol=1e-9)
+    assert objs["near"].file_pose is None
