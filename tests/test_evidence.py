@@ -118,12 +118,12 @@ def test_origins_of_the_wrong_shape_are_refused():
         perceive(pts, origins=[np.nan, 0.0, 0.0])
 
 
-def _kernel_residuals(pts, ev, own, state, mode, ang, weight, size_weight=3.0):
+def _kernel_residuals(pts, ev, own, state, mode, ang, weight, round_section=0.0):
     from planner.perception._refit_kernels import _residuals
 
     m = len(pts) + ang.shape[1] + 1
     r, jac = np.empty(m), np.empty((m, 13))
-    _residuals(pts, ang, weight, ev.record(own), state, mode, size_weight, r, jac)
+    _residuals(pts, ang, weight, ev.record(own), state, mode, (3.0, round_section), r, jac)
     return r, jac
 
 
@@ -164,39 +164,46 @@ def _refit_case(with_views, taper, bend):
     return pts[::10].copy(), ev, own, base, mode, ang, weight, state
 
 
+@pytest.mark.parametrize("round_section", [0.0, 1.0])
 @pytest.mark.parametrize("with_views, taper, bend", BASES)
-def test_the_compiled_refit_residuals_are_the_evidence_held_against_the_surface(with_views, taper, bend):
+def test_the_compiled_refit_residuals_are_the_evidence_held_against_the_surface(
+    with_views, taper, bend, round_section
+):
     """The kernel's residuals, stated again in numpy: the points' radial distances, each mesh
-    vertex's :meth:`Evidence.violation` times its weight, the size term."""
+    vertex's :meth:`Evidence.violation` times its weight, the size term (a round section's: the
+    profile's semi-axis and twice the section's larger one)."""
     from planner.perception.evidence import _MESH, _UNSUPPORTED_WEIGHT
     from tests.oracles import evidence_violations
 
     pts, ev, own, base, mode, ang, weight, state = _refit_case(with_views, taper, bend)
-    r, _ = _kernel_residuals(pts, ev, own, state, mode, ang, weight)
+    r, _ = _kernel_residuals(pts, ev, own, state, mode, ang, weight, round_section)
     eta, omega = base._mesh_angles(*_MESH)
     hard, soft = evidence_violations(ev, base.surface_points(eta, omega), own)
     v = hard + _UNSUPPORTED_WEIGHT * soft
-    expected = np.concatenate([base.radial_distance(pts), weight * v, [3.0 * base.scale.sum()]])
+    a = np.asarray(base.scale)
+    size = 2.0 * max(a[0], a[1]) + a[2] if round_section else a.sum()
+    expected = np.concatenate([base.radial_distance(pts), weight * v, [3.0 * size]])
     assert v.max() > 0.01  # the base reaches where the data contradict it: the term is exercised
     np.testing.assert_allclose(r, expected, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("round_section", [0.0, 1.0])
 @pytest.mark.parametrize("with_views, taper, bend", BASES)
-def test_the_compiled_refit_jacobian_matches_finite_differences(with_views, taper, bend):
+def test_the_compiled_refit_jacobian_matches_finite_differences(with_views, taper, bend, round_section):
     pts, ev, own, base, mode, ang, weight, state = _refit_case(with_views, taper, bend)
     rng = np.random.default_rng(1)
     x = 0.01 * rng.normal(size=13)
     x[11:] = 0.0 if mode == 0 else x[11:]
     at = _posed(state, x)
-    _, analytic = _kernel_residuals(pts, ev, own, at, mode, ang, weight)
+    _, analytic = _kernel_residuals(pts, ev, own, at, mode, ang, weight, round_section)
     n = 11 if mode == 0 else 13
     numeric = np.empty((len(analytic), n))
     h = 1e-6
     for j in range(n):
         step = np.zeros(13)
         step[j] = h
-        plus = _kernel_residuals(pts, ev, own, _posed(at, step), mode, ang, weight)[0]
-        minus = _kernel_residuals(pts, ev, own, _posed(at, -step), mode, ang, weight)[0]
+        plus = _kernel_residuals(pts, ev, own, _posed(at, step), mode, ang, weight, round_section)[0]
+        minus = _kernel_residuals(pts, ev, own, _posed(at, -step), mode, ang, weight, round_section)[0]
         numeric[:, j] = (plus - minus) / (2 * h)
     analytic = analytic[:, :n]
     # row by row: the violation is piecewise (nearest point, hull facet, the tolerance's max(., 0)),
@@ -326,3 +333,24 @@ def test_one_view_of_an_arched_handle_is_held_as_a_bent_tube_not_a_disc():
     held = hold_to_evidence(disc, pts, ev, np.random.default_rng(0))
     assert held.bend[0] > 10.0  # 1/m: curved like the arch (1/0.035 = 29)
     assert ev.holds(held) and fit_error(pts, held) < 0.003
+
+
+def test_one_view_of_a_ball_keeps_its_unseen_back():
+    """A 60 mm ball seen from one camera: its points reach only part-way back (the camera sees the
+    front and the top), and the fit keeps the ball's depth along the view all the same (a fit cut to
+    its points' reach, or held small by a size term that shrinks a round section, came out flattened
+    toward the camera, and a grasp across it started its far pad inside the ball)."""
+    rng = np.random.default_rng(3)
+    radius = 0.03
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    ball.apply_translation([0.0, 0.0, radius])
+    origin = np.array([0.0, -0.5, 0.35])
+    pts, faces = trimesh.sample.sample_surface(ball, 12000, seed=3)
+    facing = np.einsum("ij,ij->i", ball.face_normals[faces], origin - pts) > 0
+    pts = pts[facing][:2000] + rng.normal(scale=0.0008, size=(2000, 3))
+    assert pts[:, 1].max() < 0.6 * radius  # the points stop short of the ball's back
+    model = perceive(pts, rng=0, origins=origin, support_z=0.0)
+    ball_fit = model.parts[0].superquadric
+    s = ball_fit.sample_surface(4000, np.random.default_rng(0))
+    assert s[:, 1].max() > 0.85 * radius, s[:, 1].max()  # its back, within 4.5 mm of the true one
+    np.testing.assert_allclose(ball_fit.scale, radius, atol=0.004)

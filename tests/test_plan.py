@@ -563,7 +563,10 @@ def test_one_view_the_hand_keeps_clear_of_a_caps_hidden_underside():
     from sim.scene import build_scene
 
     mesh = _mushroom()
-    cloud = sense_cloud(mesh, "depth", 5000, 2)
+    # a view whose blind grasp still rises into the cap: since a one-view fit keeps its unseen back
+    # (``perceive._within_reach``), the stem is fitted its true width and most views' blind grasps
+    # (6 of 8) keep clear of the cap on their own
+    cloud = sense_cloud(mesh, "depth", 5000, 1)
     kw = dict(rng=0, origins=cloud.origins, support_z=cloud.support_z, top_k=1)
 
     def hidden_in_hand(p, opts):

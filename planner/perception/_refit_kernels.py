@@ -8,7 +8,9 @@ deformation (2): the taper (kx, ky) or the bend (k, alpha)]:
   being allowed (:func:`_violation_parts`: seen through by a camera, below the table, outside a full scan's
   hull, unsupported), by its gradient carried through the surface's parametrisation
   (:func:`_surface_point`);
-* a size term (the sum of the semi-axes).
+* a size term: the sum of the semi-axes, or, for a round cross-section (``round_section``), the
+  profile's semi-axis and twice the section's larger one (the section's smaller semi-axis, the depth
+  no camera saw, is then free up to the seen width: a one-view sphere is not flattened).
 
 ``tests/oracles.py`` states the residuals and their Jacobian in numpy (``RefitOracle``).
 """
@@ -221,10 +223,10 @@ def violations(evidence, s, hard, soft):
 
 
 @njit(cache=True, nogil=True)
-def _residuals(pts, ang, weight, evidence, state, mode, size_weight, r, jac):
+def _residuals(pts, ang, weight, evidence, state, mode, size, r, jac):
     """Residuals r (P + V + 1,) and their Jacobian jac (P + V + 1, 13) at ``state`` (scale, shape,
     rotation, centre, deformation): the points' radial distances, the vertices' weighted violations,
-    the size term."""
+    the size term (``size``: its weight, and 1.0 for a round section's, :func:`_size_term`)."""
     scale, shape, rot, centre, deform = state
     n = pts.shape[0]
     consts = _consts(scale, shape)
@@ -247,10 +249,24 @@ def _residuals(pts, ang, weight, evidence, state, mode, size_weight, r, jac):
         for j in range(_N):
             jac[row, j] = weight[v] * (g[0] * ds[0, j] + g[1] * ds[1, j] + g[2] * ds[2, j])
     last = n + ang.shape[1]
-    r[last] = size_weight * (scale[0] + scale[1] + scale[2])
     jac[last, :] = 0.0
-    for i in range(3):
-        jac[last, i] = size_weight * scale[i]
+    r[last] = _size_term(scale, size[0], size[1] > 0.0, jac[last])
+
+
+@njit(cache=True, nogil=True)
+def _size_term(scale, weight, round_section, row):
+    """The size residual and its derivatives by the log semi-axes into ``row[:3]``: ``weight`` times
+    the sum of the semi-axes, or, with ``round_section``, times a3 + 2 max(a1, a2): the section's
+    smaller semi-axis costs nothing up to the larger one's length."""
+    if not round_section:
+        for i in range(3):
+            row[i] = weight * scale[i]
+        return weight * (scale[0] + scale[1] + scale[2])
+    big = 0 if scale[0] >= scale[1] else 1
+    row[big] = 2.0 * weight * scale[big]
+    row[1 - big] = 0.0
+    row[2] = weight * scale[2]
+    return weight * (2.0 * scale[big] + scale[2])
 
 
 @njit(cache=True, nogil=True)
@@ -268,17 +284,19 @@ def _robust_cost(r, f_scale):
 def refit_lm(pts, ang, weight, evidence, state, mode, run):
     """The refit's Levenberg-Marquardt from ``state`` (scale (3,), shape (2,), rotation (3, 3), centre
     (3,), deformation (2,); updated in place) in ``mode`` (:data:`PLAIN`, :data:`TAPER`, :data:`BEND`).
-    ``run``: (size_weight, f_scale, shape_lo, shape_hi, max_evaluations, tol). The loss is scipy's
+    ``run``: (size_weight, round_section (1.0 or 0.0, :func:`_size_term`), f_scale, shape_lo,
+    shape_hi, max_evaluations, tol). The loss is scipy's
     soft-L1 at f_scale, minimised by reweighted Gauss-Newton steps (weights 1 / sqrt(1 + (r / f)^2));
     the shape is kept in bounds, a taper in [-1, 1]. Returns the soft-L1 cost without the size term."""
-    size_weight, f_scale, shape_lo, shape_hi, max_evaluations, tol = run
+    size_weight, round_section, f_scale, shape_lo, shape_hi, max_evaluations, tol = run
+    size = (size_weight, round_section)
     scale, shape, rot, centre, deform = state
     n_points = pts.shape[0]
     m = n_points + ang.shape[1] + 1
     n_free = 11 if mode == PLAIN else _N
     r, jac = np.empty(m), np.empty((m, _N))
     r_t, jac_t = np.empty(m), np.empty((m, _N))
-    _residuals(pts, ang, weight, evidence, state, mode, size_weight, r, jac)
+    _residuals(pts, ang, weight, evidence, state, mode, size, r, jac)
     _, cost = _robust_cost(r, f_scale)
     t_scale, t_shape, t_rot = np.empty(3), np.empty(2), np.empty((3, 3))
     t_centre, t_deform = np.empty(3), np.empty(2)
@@ -316,7 +334,7 @@ def refit_lm(pts, ang, weight, evidence, state, mode, run):
         else:
             t_deform[:] = deform
         _rotation_one(rot, -delta[5], -delta[6], -delta[7], t_rot)
-        _residuals(pts, ang, weight, evidence, trial, mode, size_weight, r_t, jac_t)
+        _residuals(pts, ang, weight, evidence, trial, mode, size, r_t, jac_t)
         evaluations += 1
         _, cost_t = _robust_cost(r_t, f_scale)
         fresh = cost_t < cost

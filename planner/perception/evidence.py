@@ -15,8 +15,9 @@ Otherwise it is *contradicted*:
   the background), or ``s`` is below the support plane (objects rest on a table at their lowest
   point). Surface that no camera saw through (behind what they saw) is not contradicted: partial
   views leave the back open, and the fit may close it (a size term keeps it from growing into the
-  unseen side for nothing). This is the free space of the paper's probabilistic map (the cells each
-  ray crossed before its reading), read off each camera's own points;
+  unseen side for nothing; a round section's depth may grow to its seen width for free). This is
+  the free space of the paper's probabilistic map (the cells each ray crossed before its reading),
+  read off each camera's own points;
 * without origins (a laser or in-hand scan, all around): when ``s`` is more than ``tolerance``
   outside the convex hull of the object's points (a fit may not leave the object); surface farther
   than ``tolerance`` from every point is *unsupported*, allowed up to :data:`MAX_UNSUPPORTED` of a
@@ -262,6 +263,11 @@ _DATA_SCALE = 0.003
 #: side no camera saw, where a fit otherwise grows to whatever the evidence allows; too strong, it
 #: shrinks a one-view sphere. Chosen on ``bench_support`` and ``bench_grasp`` (BENCHMARKS.md).
 _SIZE_WEIGHT = 8.0
+#: A base whose section exponent (eps2) is at least this is refitted with a round section's size term
+#: (``_refit_kernels._size_term``): its depth along the view, which no camera saw, may grow to its seen
+#: width for free. Only the sum of the semi-axes, a one-view sphere came out an ellipsoid flattened
+#: toward the camera, and the far pad of a grasp across it started inside the unseen back.
+_ROUND_SECTION = 0.7
 #: A refit that does not hold must bring the worse share down to this fraction of the fit's.
 _MIN_GAIN = 0.75
 #: Mesh of the refit's surface term (rows in latitude, longitude).
@@ -365,7 +371,8 @@ def _refit(base, taper: bool, pts, evidence: Evidence, record: tuple, size_weigh
     if inputs is None:
         return base, np.inf
     mode, ang, weight, state = inputs
-    run = (size_weight, _DATA_SCALE, *_SHAPE_BOUNDS, _MAX_EVALUATIONS, _TOLERANCE)
+    round_section = float(state[1][1] >= _ROUND_SECTION)
+    run = (size_weight, round_section, _DATA_SCALE, *_SHAPE_BOUNDS, _MAX_EVALUATIONS, _TOLERANCE)
     pts = np.ascontiguousarray(pts, dtype=float)
     cost = refit_lm(pts, ang, weight, record, state, mode, run)
     scale, shape, rotation, centre, deform = state

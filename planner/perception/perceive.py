@@ -33,24 +33,45 @@ MIN_PART_POINTS = 12
 REACH_MARGIN = 0.004
 
 
-def _within_reach(sq, points: np.ndarray):
+def _within_reach(sq, points: np.ndarray, cameras: np.ndarray | None = None):
     """The superquadric cut to its points' reach: along each of its axes, where the surface reaches
     more than :data:`REACH_MARGIN` past the part's points on either side, the semi-axis becomes half
     the points' span (plus the margin) and the centre moves to the span's middle. A fit may not claim
     surface past its points (an off-centre box over a handle's points reached 130 mm beyond them).
-    Undeformed superquadrics only: a bend or a taper ties the axes together."""
+    With ``cameras`` (K, 3), a side facing away from every camera (its axis within 60 degrees of
+    each line of sight) is kept, and only the other side brought in to the points (plus the
+    margin): the unseen back lies past the points (a one-view ball cut to them came out 12 mm deep
+    where it is 60), and the refit holds it to what the cameras saw empty and to the size term
+    (``evidence.hold_to_evidence``). Undeformed superquadrics only: a bend or a taper ties the axes
+    together."""
     if sq.is_deformed:
         return sq
     q = sq.to_canonical(points)
     lo, hi = q.min(axis=0), q.max(axis=0)
     scale = np.asarray(sq.scale, dtype=float)
     over = (scale - hi > REACH_MARGIN) | (-scale - lo < -REACH_MARGIN)
+    rot, centre = np.asarray(sq.rotation, dtype=float), np.asarray(sq.translation, dtype=float)
+    back_hi = back_lo = np.zeros(3, dtype=bool)
+    if cameras is not None and len(cameras):
+        sight = centre - np.asarray(cameras, dtype=float)  # (K, 3) from each camera
+        sight /= np.maximum(np.linalg.norm(sight, axis=1, keepdims=True), 1e-12)
+        along = sight @ rot  # (K, 3): each axis's + side against each line of sight
+        back_hi, back_lo = (along > BACK_COS).all(axis=0), (-along > BACK_COS).all(axis=0)
     if not over.any():
         return sq
-    mid = np.where(over, 0.5 * (lo + hi), 0.0)
-    new_scale = np.where(over, np.minimum(scale, 0.5 * (hi - lo) + REACH_MARGIN), scale)
-    rot = np.asarray(sq.rotation, dtype=float)
-    return replace(sq, scale=new_scale, translation=np.asarray(sq.translation, dtype=float) + rot @ mid)
+    # both sides seen: the points' span plus the margin, centred on it; one side unseen: that side
+    # kept, the other brought in to the points where the surface reaches past them
+    top = np.where(over, np.minimum(scale, 0.5 * (hi - lo) + REACH_MARGIN) + 0.5 * (lo + hi), scale)
+    bottom = np.where(over, 0.5 * (lo + hi) - np.minimum(scale, 0.5 * (hi - lo) + REACH_MARGIN), -scale)
+    top = np.where(back_hi, scale, np.where(back_lo, np.minimum(scale, hi + REACH_MARGIN), top))
+    bottom = np.where(back_lo, -scale, np.where(back_hi, np.maximum(-scale, lo - REACH_MARGIN), bottom))
+    new_scale, mid = 0.5 * (top - bottom), 0.5 * (top + bottom)
+    return replace(sq, scale=new_scale, translation=centre + rot @ mid)
+
+
+#: A side of a fit whose axis is within 60 degrees of every camera's line of sight (the cosine) faces
+#: away from them all: no camera saw there (:func:`_within_reach`).
+BACK_COS = 0.5
 
 
 #: A shape exponent from which a section is tried round (1 is round, 2 a diamond, whose antipodal
@@ -342,7 +363,8 @@ def _fit_parts(part_points: list, body, deform: str | None, gen: np.random.Gener
         deform=[part_deformation(new, deform) for new in range(len(part_points))],
         validated=True,
     )
-    fits = [_within_reach(res.superquadric, p) for res, p in zip(results, fit_points, strict=True)]
+    cameras = np.array([v.origin for v in evidence.views]) if evidence.views else None
+    fits = [_within_reach(res.superquadric, p, cameras) for res, p in zip(results, fit_points, strict=True)]
     fits = [
         _rounded(hold_to_evidence(sq, p, evidence, r), p, evidence)
         for sq, p, r in zip(fits, fit_points, gen.spawn(len(fits)), strict=True)
