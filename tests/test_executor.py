@@ -287,7 +287,8 @@ def test_umi_top_grasp_of_the_box_does_every_task_with_both_fingers(task):
 @pytest.mark.skipif(not OBJECT_SIM.is_dir(), reason="real meshes (../shared/objects/object_sim) absent")
 def test_the_umi_lifts_the_real_knife_on_its_fingertips():
     """The knife lies 20 mm high: the UMI's plan pinches it with the contacts near the fingertips
-    (``SynthesisOptions.tip_margin``; without them it has no grasp at all), and the grasp lifts it."""
+    (``SynthesisOptions.tip_margin``; without them, and without ``table_tip``, it has no grasp at
+    all), and the grasp lifts it."""
     import planner
     from benchmarks.bench_trial import real_mesh
     from benchmarks.cli import DEFAULT_KB
@@ -303,9 +304,8 @@ def test_the_umi_lifts_the_real_knife_on_its_fingertips():
     frame = quat_to_mat(g.pose[3:])
     z = ((np.asarray(g.contacts) - g.pose[:3]) @ frame)[:, 2]
     assert np.all(z > spec.pad_center_z(g.width) + 0.45 * spec.pad_size[2])  # past the 0.4 slide
-    without = planner.plan(
-        points, "lift", DEFAULT_KB, spec, rng=0, top_k=1, options=planner.SynthesisOptions(tip_margin=None)
-    )
+    bare = planner.SynthesisOptions(tip_margin=None, table_tip=0.0)
+    without = planner.plan(points, "lift", DEFAULT_KB, spec, rng=0, top_k=1, options=bare)
     assert not without.grasps and "through the table" in without.reason
     sc = scene_for("knife", hand="umi_gripper")
     results = [run_trial(None, None, g.pose, "lift", seed, scene=sc, opening=g.opening) for seed in range(2)]

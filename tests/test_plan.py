@@ -475,7 +475,7 @@ def test_the_umi_plans_a_low_bar_on_its_fingertips_and_finds_nothing_without_the
         assert np.all(z > UMI.pad_center_z(g.width) + 0.45 * UMI.pad_size[2])
     none = planner.plan(
         points, "lift", DEFAULT_KB, UMI, rng=0, top_k=3, support_z=0.0,
-        options=planner.SynthesisOptions(tip_margin=None),
+        options=planner.SynthesisOptions(tip_margin=None, table_tip=0.0),
     )  # fmt: skip
     assert not none.grasps and "table" in none.reason
 
@@ -652,3 +652,34 @@ def test_one_view_of_a_kettle_pairs_no_lid_with_its_handle_top():
         flipped += int(lid.sum())
         assert not (_jaws_outside(model, part.index, pairs, 0.012) & lid).any()
     assert flipped > 0  # the failure the check is for happens on these views
+
+
+def test_a_flat_bar_is_pinched_with_the_fingertips_on_the_table():
+    """Pairs across a 20 mm bar 2 mm above the table (a 4 mm flat thing seen by a depth camera, whose
+    table is the true one): every pad placement would put a fingertip through the table, so with
+    ``table_tip`` off there is no candidate; with it, candidates from above whose hand's lowest box
+    rests on the table and whose contacts lie at least ``table_tip`` from the pads' tips."""
+    from dataclasses import replace
+
+    from planner.grasping.candidates import SynthesisOptions, _hand_box_sets, approach_candidates
+    from planner.grasping.contacts import ContactPairs
+
+    xs = np.linspace(-0.05, 0.05, 6)
+    p = np.column_stack([xs, np.full(6, -0.01), np.full(6, 0.002)])
+    q = p + [0.0, 0.02, 0.0]
+    pairs = ContactPairs(p, q, np.tile([0.0, -1.0, 0.0], (6, 1)), np.tile([0.0, 1.0, 0.0], (6, 1)))
+    off = SynthesisOptions(table_tip=0.0)
+    kw = {"handle_like": False, "part_diameter": 0.02}
+    assert len(approach_candidates(pairs, SPEC, 0.0, opts=off, **kw)) == 0
+    on = replace(off, table_tip=0.0015)
+    cand = approach_candidates(pairs, SPEC, 0.0, opts=on, **kw)
+    assert len(cand) >= 6
+    approach = cand.rotation[:, :, 2]
+    assert np.all(approach[:, 2] < 0.0)  # from above
+    boxes = _hand_box_sets(SPEC, cand.width, on)  # (G, M, 2, 3), grasp frame
+    corners = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(-1, 3)
+    pts = np.where(corners == 0, boxes[:, :, None, 0, :], boxes[:, :, None, 1, :])  # (G, M, 8, 3)
+    heights = cand.origin[:, None, None, 2] + np.einsum("gj,gmkj->gmk", cand.rotation[:, 2, :], pts)
+    np.testing.assert_allclose(heights.min(axis=(1, 2)), 0.0, atol=1e-6)  # resting on the table
+    from_tip = (0.5 - cand.slide) * SPEC.pad_size[2]  # the contacts' distance from the pads' tips
+    assert np.all(from_tip >= 0.0015 - 1e-9) and np.all(from_tip < on.tip_margin)

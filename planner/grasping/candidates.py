@@ -87,6 +87,13 @@ class SynthesisOptions:
             the contacts and its tip is also tried with the contacts this far from the tip (a long
             finger's tip grasp: the UMI's 156 mm pads, whose 0.4 is 16 mm short of the tip; the
             2F-85's 37.5 mm pads, 3.75 mm, are not); None: ``pad_slides`` alone. See :func:`pad_slides`.
+        table_tip: where every candidate on a part would put the hand through the table (a flat
+            thing: a 6 mm wrench, whose contacts lie closer to the table than ``tip_margin``), each
+            (pair, approach) from above is also tried with its pads slid so that the hand's lowest
+            box rests on the table (at ``table_clearance``), where that leaves at least this much
+            (m) between the contacts and the pads' tips: the fingertips pinch it off the table; 0:
+            off. One depth view's table is the true one (a laser cloud's lowest point lies 2-3 mm
+            below it), and its flat parts came out with no grasp.
         handle_width_ratio: a grasp on a handle-like part is a handle grasp when its width is at most this
             times the part's middle diameter (it closes across the thin section, not along the part).
         voxel: the object's points are thinned to one per cell of this size for the collision test.
@@ -136,6 +143,7 @@ class SynthesisOptions:
     below_deg: float = 30.0
     pad_slides: tuple[float, ...] = (0.0, 0.15, -0.15, 0.3, -0.3, 0.4)
     tip_margin: float | None = 0.004
+    table_tip: float = 0.0015
     handle_width_ratio: float = 1.2
     voxel: float = 0.004
     contact_support: float = 0.008
@@ -150,7 +158,7 @@ class SynthesisOptions:
         if self.n_samples < 1 or self.n_approaches < 1 or self.max_points_in_hand < 0:
             raise InputError("n_samples and n_approaches must be >= 1, max_points_in_hand >= 0")
         lengths = ("width_margin", "clearance", "table_clearance", "backoff", "voxel", "contact_support",
-                   "noise_clearance", "jaw_depth")  # fmt: skip
+                   "noise_clearance", "jaw_depth", "table_tip")  # fmt: skip
         for name in (*lengths, "rim_wall"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -293,8 +301,32 @@ def approach_candidates(
         .sum(axis=3)
         .min(axis=2)
     )  # (n, A)
-    above = cand.origin[:, 2] + low[cand.pair, cand.angle] >= support_z + opts.table_clearance
-    return cand.select(above)
+    floor = support_z + opts.table_clearance
+    above = cand.origin[:, 2] + low[cand.pair, cand.angle] >= floor
+    if above.any() or opts.table_tip <= 0.0:
+        return cand.select(above)
+    return _on_table(pairs, spec, opts, rot, pad_z, low, floor, handle_like, part_diameter)
+
+
+def _on_table(pairs, spec, opts, rot, pad_z, low, floor, handle_like, part_diameter) -> Candidates:
+    """One candidate per (pair, approach) from above whose pads slide so that the hand's lowest box
+    rests on the table (``floor``), where the contacts stay ``opts.table_tip`` from the tips
+    (:attr:`SynthesisOptions.table_tip`); ``rot``, ``pad_z``, ``low``: (n, A) of
+    :func:`approach_candidates`, at no slide."""
+    z = rot[:, :, :, 2]  # (n, A, 3) approaches
+    rise = -z[..., 2] * spec.pad_size[2]  # how much a unit of slide raises the hand
+    at_zero = pairs.center[:, None, 2] - pad_z * z[..., 2]  # the origin's height at no slide
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slide = (floor - low - at_zero) / rise
+    most = 0.5 - opts.table_tip / spec.pad_size[2]
+    ok = (rise > 0.0) & (slide <= most) & (slide >= 0.0)
+    ok &= np.degrees(np.arcsin(np.clip(-z[..., 2], -1.0, 1.0))) >= -opts.below_deg
+    i, j = np.nonzero(ok)
+    s = slide[i, j] + 1e-9  # on the table, not a rounding below it
+    origin = pairs.center[i] - (pad_z[i, j] + s * spec.pad_size[2])[:, None] * z[i, j]
+    width = pairs.width[i]
+    types = grasp_types_of(z[i, j], width, handle_like, part_diameter, opts)
+    return Candidates(origin, rot[i, j], i, j, width, s, types)
 
 
 def pad_slides(spec: GripperSpec, opts: SynthesisOptions) -> np.ndarray:
