@@ -40,10 +40,10 @@ def _within_reach(sq, points: np.ndarray, cameras: np.ndarray | None = None):
     surface past its points (an off-centre box over a handle's points reached 130 mm beyond them).
     With ``cameras`` (K, 3), a side facing away from every camera (its axis within 60 degrees of
     each line of sight) is kept, and only the other side brought in to the points (plus the
-    margin): the unseen back lies past the points (a one-view ball cut to them came out 12 mm deep
-    where it is 60), and the refit holds it to what the cameras saw empty and to the size term
-    (``evidence.hold_to_evidence``). Undeformed superquadrics only: a bend or a taper ties the axes
-    together."""
+    margin): the unseen back lies past the points (a one-view ball 60 mm across, cut to them, ended
+    11.5 mm behind its centre, where its back is 30 mm behind), and the refit holds it to what the
+    cameras saw empty and to the size term (``evidence.hold_to_evidence``). Undeformed
+    superquadrics only: a bend or a taper ties the axes together."""
     if sq.is_deformed:
         return sq
     q = sq.to_canonical(points)
