@@ -265,8 +265,8 @@ _DATA_SCALE = 0.003
 _SIZE_WEIGHT = 8.0
 #: A base whose section exponent (eps2) is at least this is refitted with a round section's size term
 #: (``_refit_kernels._size_term``): its depth along the view, which no camera saw, may grow to its seen
-#: width for free. Only the sum of the semi-axes, a one-view sphere came out an ellipsoid flattened
-#: toward the camera, and the far pad of a grasp across it started inside the unseen back.
+#: width for free. With the sum of the semi-axes alone, the real meshes from one depth view lifted
+#: 0.876 / 0.857 against 0.914 / 0.895 (``bench_grasp --sensor depth``, BENCHMARKS.md).
 _ROUND_SECTION = 0.7
 #: A refit that does not hold must bring the worse share down to this fraction of the fit's.
 _MIN_GAIN = 0.75

@@ -50,6 +50,8 @@ def _within_reach(sq, points: np.ndarray, cameras: np.ndarray | None = None):
     lo, hi = q.min(axis=0), q.max(axis=0)
     scale = np.asarray(sq.scale, dtype=float)
     over = (scale - hi > REACH_MARGIN) | (-scale - lo < -REACH_MARGIN)
+    if not over.any():
+        return sq
     rot, centre = np.asarray(sq.rotation, dtype=float), np.asarray(sq.translation, dtype=float)
     back_hi = back_lo = np.zeros(3, dtype=bool)
     if cameras is not None and len(cameras):
@@ -57,12 +59,10 @@ def _within_reach(sq, points: np.ndarray, cameras: np.ndarray | None = None):
         sight /= np.maximum(np.linalg.norm(sight, axis=1, keepdims=True), 1e-12)
         along = sight @ rot  # (K, 3): each axis's + side against each line of sight
         back_hi, back_lo = (along > BACK_COS).all(axis=0), (-along > BACK_COS).all(axis=0)
-    if not over.any():
-        return sq
     # both sides seen: the points' span plus the margin, centred on it; one side unseen: that side
     # kept, the other brought in to the points where the surface reaches past them
-    top = np.where(over, np.minimum(scale, 0.5 * (hi - lo) + REACH_MARGIN) + 0.5 * (lo + hi), scale)
-    bottom = np.where(over, 0.5 * (lo + hi) - np.minimum(scale, 0.5 * (hi - lo) + REACH_MARGIN), -scale)
+    half, mid = np.minimum(scale, 0.5 * (hi - lo) + REACH_MARGIN), 0.5 * (lo + hi)
+    top, bottom = np.where(over, mid + half, scale), np.where(over, mid - half, -scale)
     top = np.where(back_hi, scale, np.where(back_lo, np.minimum(scale, hi + REACH_MARGIN), top))
     bottom = np.where(back_lo, -scale, np.where(back_hi, np.maximum(-scale, lo - REACH_MARGIN), bottom))
     new_scale, mid = 0.5 * (top - bottom), 0.5 * (top + bottom)
