@@ -625,6 +625,58 @@ def test_a_pair_off_the_points_whose_pad_would_sit_inside_the_part_is_dropped():
     assert _jaws_outside(full_scan, 0, pairs, 0.012).all()
 
 
+def test_a_pair_needs_a_contact_on_the_points_or_both_on_them_without_cameras():
+    """``_supported`` over a cloud on the plane x = 0 (y, z in 0..50 mm): a pair with both contacts on
+    the points is kept; with camera origins, one with a contact 30 mm off them where no camera saw
+    through (the unseen back) is kept, and one with both contacts there is dropped (a one-view fit's
+    back grown deep: nothing the hand would close on was seen); where a camera saw through a contact,
+    or without origins (a full scan), a contact off the points drops its pair."""
+    from types import SimpleNamespace
+
+    from planner.grasping.candidates import SynthesisOptions
+    from planner.grasping.contacts import ContactPairs
+    from planner.grasping.plan import _supported
+
+    grid = np.linspace(0.0, 0.05, 26)
+    points = np.array([[0.0, y, z] for y in grid for z in grid])
+    nothing_seen_through = SimpleNamespace(violation=lambda s: np.zeros(len(s)))
+    model = SimpleNamespace(points=points, origins=np.array([0.5, 0.0, 0.0]), evidence=nothing_seen_through)
+    x = np.array([1.0, 0.0, 0.0])
+    p = np.array([[0.0, 0.01, 0.02], [0.0, 0.01, 0.02], [-0.03, 0.01, 0.02]])
+    q = np.array([[0.0, 0.04, 0.02], [-0.03, 0.04, 0.02], [-0.03, 0.04, 0.02]])
+    pairs = ContactPairs(p, q, np.array([x, x, x]), np.array([-x, -x, -x]))
+    opts = SynthesisOptions()
+    np.testing.assert_array_equal(_supported(model, pairs, opts), [True, True, False])
+    seen_through = SimpleNamespace(violation=lambda s: np.where(s[:, 0] < -0.01, 0.01, 0.0))
+    with_hole = SimpleNamespace(points=points, origins=model.origins, evidence=seen_through)
+    np.testing.assert_array_equal(_supported(with_hole, pairs, opts), [True, False, False])
+    full_scan = SimpleNamespace(points=points, origins=None)
+    np.testing.assert_array_equal(_supported(full_scan, pairs, opts), [True, False, False])
+
+
+def test_a_pair_off_the_points_across_a_cavity_the_camera_looked_into_is_told():
+    """``_spans_free_space``: a camera saw through a pitcher's cavity (x in -40..40 mm; its walls
+    beyond); a pair from the near wall's outer face to the far wall's inner face closes across the
+    cavity; one across solid, and one no wider than the depth given, do not; nothing without
+    origins."""
+    from types import SimpleNamespace
+
+    from planner.grasping.contacts import ContactPairs
+    from planner.grasping.plan import _spans_free_space
+
+    cavity = SimpleNamespace(violation=lambda s: np.where(np.abs(s[:, 0]) < 0.04, 0.005, 0.0))
+    model = SimpleNamespace(origins=np.array([0.0, 0.0, 1.0]), evidence=cavity)
+    x = np.array([1.0, 0.0, 0.0])
+    p = np.array([[-0.045, 0.0, 0.05], [0.041, 0.0, 0.05], [0.0, 0.0, 0.05]])
+    q = np.array([[0.041, 0.0, 0.05], [0.09, 0.0, 0.05], [0.01, 0.0, 0.05]])
+    pairs = ContactPairs(p, q, np.array([-x, -x, -x]), np.array([x, x, x]))
+    # the third: 10 mm wide, in the cavity, but no wider than the depth given
+    np.testing.assert_array_equal(_spans_free_space(model, pairs, 0.012), [True, False, False])
+    np.testing.assert_array_equal(_spans_free_space(model, pairs, 0.005), [True, False, True])
+    full_scan = SimpleNamespace(origins=None)
+    assert not _spans_free_space(full_scan, pairs, 0.012).any()
+
+
 def test_one_view_of_a_kettle_pairs_no_lid_with_its_handle_top():
     """A kettle (a body 100 mm across, a handle arching over its lid) from one camera: the body's
     points give pairs that parity reads as material from the lid up to the handle's top (the cloud

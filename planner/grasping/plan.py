@@ -254,13 +254,17 @@ def _evidence(model: ObjectModel):
 
 def _supported(model: ObjectModel, pairs, options) -> np.ndarray:
     """(P,) bool: both contacts within ``options.contact_support`` of the points or, with camera
-    origins, where no camera saw through them: cameras leave the back of an object unseen, and a
-    contact there is where a model closes the shape (``planner.perception.evidence``)."""
+    origins, one of them there and neither where a camera saw through: cameras leave the back of an
+    object unseen, and a contact there is where a model closes the shape
+    (``planner.perception.evidence``). A pair with both contacts off the points lies on the fit's
+    unseen back alone (a one-view thermos fitted 171 mm deep: the pads closed on nothing)."""
     tree = cKDTree(model.points)
-    seen = np.max([tree.query(pairs.p)[0], tree.query(pairs.q)[0]], axis=0) <= options.contact_support
+    near = np.stack([tree.query(pairs.p)[0], tree.query(pairs.q)[0]]) <= options.contact_support
+    seen = near.all(axis=0)
     if model.origins is not None:
         evidence = _evidence(model)
-        seen |= (evidence.violation(pairs.p) == 0.0) & (evidence.violation(pairs.q) == 0.0)
+        unseen = (evidence.violation(pairs.p) == 0.0) & (evidence.violation(pairs.q) == 0.0)
+        seen |= unseen & near.any(axis=0)
     return seen
 
 
@@ -284,6 +288,24 @@ def _jaws_outside(model: ObjectModel, part_index: int, pairs, depth: float) -> n
         pad = x + depth * n
         keep &= (sq.radial_distance(pad) > 0.0) | (evidence.violation(pad) > 0.0)
     return keep | (pairs.width <= depth)
+
+
+def _spans_free_space(model: ObjectModel, pairs, depth: float) -> np.ndarray:
+    """(P,) bool, with camera origins: the pair is wider than ``depth`` (m) and a camera saw through
+    its closing line somewhere between a tenth and nine tenths of the way between the contacts
+    (sampled every twentieth). All False without origins.
+
+    A pinch closes on the solid between its contacts. Pairs read off one view's points may span a
+    cavity the camera looked into: an open pitcher 90 mm across, too wide for the gripper, gave a
+    pair from its near wall's outer face to its far wall's inner face, and the far pad closed on
+    nothing."""
+    spans = np.zeros(len(pairs), dtype=bool)
+    if model.origins is None or len(pairs) == 0:
+        return spans
+    evidence = _evidence(model)
+    for f in np.arange(2, 19) / 20.0:
+        spans |= evidence.violation(pairs.p + f * (pairs.q - pairs.p)) > 0.0
+    return spans & (pairs.width > depth)
 
 
 def unseen_surface(model: ObjectModel, voxel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -446,10 +468,13 @@ def _superquadric_pairs(model: ObjectModel, part_index: int, spec: GripperSpec, 
         return None, "every antipodal pair on this part has a contact inside another part of the object"
     pairs = pairs.select(_supported(model, pairs, options))
     if len(pairs) == 0:
+        far = f"more than {1e3 * options.contact_support:.0f} mm from the points"
+        if model.origins is None:
+            why = f"a contact {far} (the fitted surface reaches where nothing was seen)"
+            return None, f"every antipodal pair on this part has {why}"
         return None, (
-            "every antipodal pair on this part has a contact more than "
-            f"{1e3 * options.contact_support:.0f} mm from the points (the fitted surface reaches where "
-            "nothing was seen)" + (" or where a camera saw through it" if model.origins is not None else "")
+            f"every antipodal pair on this part has both contacts {far} (on the fit's unseen back) or one "
+            "there where a camera saw through it"
         )
     return pairs, None
 
@@ -518,6 +543,7 @@ def synthesize(
     )  # fmt: skip
     if options.jaw_depth > 0.0:
         cpairs = cpairs.select(_jaws_outside(model, part_index, cpairs, options.jaw_depth))
+        cpairs = cpairs.select(~_spans_free_space(model, cpairs, options.jaw_depth))
     why, counts = f"{attempt.reason}; from its points: no antipodal pair fits", attempt.counts()
     if len(cpairs):
         grasps, cattempt = _ranked(model, part_index, spec, cpairs, type_probabilities, rng, frame, table,
