@@ -354,3 +354,51 @@ def test_one_view_of_a_ball_keeps_its_unseen_back():
     s = ball_fit.sample_surface(4000, np.random.default_rng(0))
     assert s[:, 1].max() > 0.85 * radius, s[:, 1].max()  # its back, within 4.5 mm of the true one
     np.testing.assert_allclose(ball_fit.scale, radius, atol=0.004)
+
+
+def _seen_upright_cylinder(origin, radius, height, rng, n=3000):
+    tube = trimesh.creation.cylinder(radius=radius, height=height, sections=96)
+    tube.apply_translation([0.0, 0.0, height / 2])
+    pts, faces = trimesh.sample.sample_surface(tube, 30000, seed=int(rng.integers(1 << 31)))
+    facing = np.einsum("ij,ij->i", tube.face_normals[faces], origin - pts) > 0
+    return pts[facing][:n] + rng.normal(scale=0.0008, size=(n, 3))
+
+
+def test_an_upright_round_start_follows_a_seen_arc_and_no_corner_or_wall():
+    from planner.perception.evidence import _upright_round
+
+    rng = np.random.default_rng(1)
+    origin = np.array([0.4, -0.3, 0.35])
+    arc = _seen_upright_cylinder(origin, 0.035, 0.2, rng)
+    start = _upright_round(arc)
+    assert start is not None
+    np.testing.assert_allclose(start.scale[:2], 0.035, atol=0.002)
+    np.testing.assert_allclose(start.translation[:2], 0.0, atol=0.002)
+    corner = _seen_cube(rng)  # two vertical faces of a cube meeting at a corner, and its top
+    wall = np.column_stack(
+        [rng.uniform(-0.05, 0.05, 800), rng.normal(0.0, 0.0008, 800), rng.uniform(0, 0.1, 800)]
+    )
+    assert _upright_round(corner) is None and _upright_round(wall) is None
+
+
+def test_one_view_of_a_capped_upright_cylinder_keeps_its_round_section():
+    """A thermos (a 70 mm cylinder 200 mm tall under a 78 mm cap), one simulated depth view each from
+    16 cameras: the lowest part's fit stays round about the true axis. A one-sided fit can come out
+    deep along the view (camera 15's was 94 x 210 mm across, centred 13 mm off the axis; in a
+    benchmark trial, a grasp planned across such a fit's back closed on nothing); the refit from the
+    upright circle that the points' footprint follows (``evidence._upright_round``) holds it."""
+    from benchmarks.cli import sense_cloud
+
+    body = trimesh.creation.cylinder(radius=0.035, height=0.2, sections=64)
+    body.apply_translation([0.0, 0.0, 0.1])
+    cap = trimesh.creation.cylinder(radius=0.039, height=0.06, sections=64)
+    cap.apply_translation([0.0, 0.0, 0.225])
+    thermos = trimesh.boolean.union([body, cap], engine="manifold")
+    for seed in range(16):
+        cloud = sense_cloud(thermos, "depth", 5000, seed, 1)
+        model = perceive(cloud.points, rng=0, origins=cloud.origins, support_z=cloud.support_z)
+        fit = min(model.parts, key=lambda p: p.superquadric.translation[2]).superquadric
+        s = fit.sample_surface(3000, np.random.default_rng(0))
+        reach = np.quantile(np.hypot(s[:, 0], s[:, 1]), 0.95)
+        assert reach < 0.041, (seed, reach)  # within 2 mm of the cap's radius (the fit may hold both)
+        assert np.hypot(*fit.translation[:2]) < 0.004, (seed, fit.translation)

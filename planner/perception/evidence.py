@@ -296,8 +296,11 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
 
     With views the refit always runs: a one-sided fit's unseen back is arbitrary. Refits, the best
     by cost kept: from ``sq``; from the table-aligned box of the points (with views, or when the
-    first does not hold); from a bent tube along the arc the points follow (:func:`_arc_tube`), where
-    none holds; with the taper freed, where none holds (a pyramid, a flaring bowl).
+    first does not hold); with views, from the upright round cylinder whose circle the points'
+    footprint follows (:func:`_upright_round`), kept also where it costs at most :data:`_ROUND_COST`
+    times as much and the data contradict it less; from a bent tube along the arc the points follow
+    (:func:`_arc_tube`), where none holds; with the taper freed, where none holds (a pyramid, a
+    flaring bowl).
 
     The refit's residuals (a compiled Levenberg-Marquardt under the soft-L1 loss at 3 mm,
     ``_refit_kernels``): each of up to
@@ -331,6 +334,17 @@ def hold_to_evidence(sq, part_points: np.ndarray, evidence: Evidence, rng: np.ra
     if evidence.views or not evidence.holds(best):
         cand, cost = refit(_aligned_box(part_points), taper=False)
         if cost < best_cost:
+            best, best_cost = cand, cost
+    # with views, from the upright cylinder round the arc of the footprint: a one-view thermos's fit
+    # grew 171 mm deep along the view, 72 mm across, and cost 0.81 of its true section's refit
+    # while 3.4 % of it was contradicted, against none of the round one (costs of refits from
+    # different starts weigh their surfaces differently)
+    round_start = _upright_round(part_points) if evidence.views else None
+    if round_start is not None:
+        cand, cost = refit(round_start, taper=False)
+        if cost < best_cost or (
+            cost < _ROUND_COST * best_cost and evidence._badness(cand) < evidence._badness(best)
+        ):
             best, best_cost = cand, cost
     # from a bent tube along the circle the points follow, where they follow one: an arched handle's
     # plain fits are a disc whose rim runs along the arch, over the arch's empty middle. Taken when
@@ -475,3 +489,40 @@ def _aligned_box(points: np.ndarray):
     mid[2] = 0.5 * (zlo + zhi)
     half = np.maximum([0.5 * (qhi - qlo)[0], 0.5 * (qhi - qlo)[1], 0.5 * (zhi - zlo)], 0.002)
     return Superquadric(scale=half, shape=[0.3, 0.3], rotation=rot, translation=mid)
+
+
+#: :func:`_upright_round`: the points' median distance to their footprint's circle, at most this many
+#: radii (a cube's two seen faces and their corner leave 0.12).
+_ROUND_FIT = 0.05
+#: :func:`hold_to_evidence` keeps the upright round refit where it costs at most this many times the
+#: best and the data contradict it less (the thermos above: 1.24 times).
+_ROUND_COST = 1.5
+
+
+def _upright_round(points: np.ndarray):
+    """An upright round cylinder over ``points`` whose footprint follows a circle's arc (a start), or
+    None. The circle is fitted to the points of the middle 80 % of their height (a top face or a base
+    would pull it in); it must be no wider than the points, their median distance to it at most
+    :data:`_ROUND_FIT` of its radius, around at least a quarter turn."""
+    from planner.perception.deformation import circle_fit
+
+    zlo, zhi = float(points[:, 2].min()), float(points[:, 2].max())
+    side = np.abs(points[:, 2] - 0.5 * (zlo + zhi)) < 0.4 * (zhi - zlo)  # not its top face or base
+    x, y = (points[side] if side.sum() >= 20 else points)[:, :2].T
+    cx, cy, radius = circle_fit(x, y)
+    if not np.isfinite(radius) or radius <= 0.0:
+        return None
+    rho = np.abs(np.hypot(x - cx, y - cy) - radius)
+    width = float(np.max(np.ptp(points[:, :2], axis=0)))
+    if np.median(rho) > _ROUND_FIT * radius or radius > width:
+        return None
+    angle = np.sort(np.arctan2(y - cy, x - cx))
+    gap = max(float(np.max(np.diff(angle), initial=0.0)), float(2 * np.pi - angle[-1] + angle[0]))
+    if 2 * np.pi - gap < 0.5 * np.pi:
+        return None
+    return Superquadric(
+        scale=[radius, radius, max(0.5 * (zhi - zlo), 0.002)],
+        shape=[0.2, 1.0],
+        rotation=np.eye(3),
+        translation=[cx, cy, 0.5 * (zlo + zhi)],
+    )
