@@ -498,7 +498,14 @@ def cmd_learn(args) -> tuple[dict, str]:
     from benchmarks.learning_pipeline import learn
 
     output_file(args.out, "--out")
-    kb, models = learn(args.demos, args.out, seed=args.seed, sensor=args.sensor, progress=progress)
+    kb, models = learn(
+        args.demos,
+        args.out,
+        seed=args.seed,
+        sensor=args.sensor,
+        progress=progress,
+        thresholds=args.thresholds,
+    )
     doc = {
         "out": str(args.out),
         "objects": [
@@ -511,11 +518,20 @@ def cmd_learn(args) -> tuple[dict, str]:
 
 def _add_learn(sub) -> None:
     p = sub.add_parser("learn", help="learn a knowledge base from demonstrations")
-    p.add_argument("demos", type=Path, help="demonstrations (JSON Lines, geongrasp.demo/1)")
+    p.add_argument(
+        "demos",
+        type=Path,
+        help="demonstrations (JSON Lines, geongrasp.demo/1; or the rig's CSV export, .csv)",
+    )
     p.add_argument("--out", type=Path, required=True, help="knowledge base JSON to write")
     p.add_argument(
         "--sensor", default="laser", choices=["laser", "inhand"], help="how the learner sees objects"
     )
+    p.add_argument(
+        "--thresholds", type=Path, default=None,
+        help="knowledge base whose grasp-type thresholds classify the demonstrations (default: learned "
+        "from the demonstrations' grasp-type labels; where none has one, the shipped knowledge base's)",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_learn)

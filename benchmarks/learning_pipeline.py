@@ -9,14 +9,15 @@ is reproducible), a mesh file is loaded and scanned, a points file is read; the 
 
 from __future__ import annotations
 
+import warnings
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from planner.errors import DemonstrationError, InputError
-from planner.learning.demonstrations import ObjectRef, read_demonstrations, write_demonstrations
+from planner.errors import DemonstrationError, InputError, KnowledgeBaseError
+from planner.learning.demonstrations import ObjectRef, read_demonstrations, read_rig_csv, write_demonstrations
 from planner.learning.inference import part_posterior
 from planner.learning.knowledge import KnowledgeBase, learn_knowledge
 from planner.perception.model import ObjectModel
@@ -133,14 +134,45 @@ def learn(
     alpha: float = 1.0,
     sensor: str = LEARN_SENSOR,
     progress=None,
+    thresholds: str | Path | None = None,
 ):
-    """Learn a knowledge base from a demonstrations file and write it (if ``out_kb_path``);
-    ``progress(message)``, when given, hears of each object perceived.
+    """Learn a knowledge base from a demonstrations file (``geongrasp.demo/1`` JSON Lines, or the rig's
+    CSV export: ``.csv``) and write it (if ``out_kb_path``); ``progress(message)``, when given, hears
+    of each object perceived.
+
+    Grasp-type thresholds (§4.1) are learned from the demonstrations that carry a grasp-type label.
+    Where none does (a rig's recordings, nobody told which grasp each was), or where ``thresholds``
+    names a knowledge base, the thresholds of that knowledge base (default the shipped one,
+    ``benchmarks.cli.DEFAULT_KB``) classify every demonstration instead, with a warning when it was
+    not asked for.
 
     Returns:
         (KnowledgeBase, {object key: ObjectModel}) — the models are what the learner perceived.
+
+    Raises:
+        KnowledgeBaseError: the thresholds' knowledge base holds no grasp-type classifier.
     """
-    demos = read_demonstrations(demos_path)
+    demos = (
+        read_rig_csv(demos_path)
+        if Path(demos_path).suffix.lower() == ".csv"
+        else read_demonstrations(demos_path)
+    )
+    classifier = None
+    if thresholds is not None or all(d.grasp_type is None for d in demos):
+        from benchmarks.cli import DEFAULT_KB
+
+        source = DEFAULT_KB if thresholds is None else Path(thresholds)
+        classifier = KnowledgeBase.load(source).classifier
+        if classifier is None:
+            raise KnowledgeBaseError(
+                f"{source} holds no grasp-type thresholds to classify demonstrations with"
+            )
+        if thresholds is None:
+            warnings.warn(
+                f"no demonstration carries a grasp-type label: grasp types classified with the "
+                f"thresholds of {source} (--thresholds KB to choose them)",
+                stacklevel=2,
+            )
     keys = list(dict.fromkeys(d.object for d in demos))
     if progress:
         progress(f"read {len(demos)} demonstrations of {len(keys)} object(s); perceiving them")
@@ -151,7 +183,7 @@ def learn(
             progress(f"  [{i + 1}/{len(keys)}] {ref.key}: {models[ref.key].k} part(s)")
     if progress:
         progress("learning the tables")
-    kb = learn_knowledge(demos, models, alpha=alpha)
+    kb = learn_knowledge(demos, models, alpha=alpha, classifier=classifier)
     if out_kb_path is not None:
         kb.save(out_kb_path)
     return kb, models

@@ -1,6 +1,7 @@
 """End to end through the command line: demonstrate, learn, plan; and the main job."""
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +54,56 @@ def test_plan_picks_the_handle_of_unseen_mugs_to_pour(kb_path, tmp_path, capsys)
     # People pour from a mug by its handle (the default protocol); one miss in four is allowed for a
     # segmentation that splits a handle badly.
     assert sum(hits) >= 3, hits
+
+
+def test_demonstrations_without_grasp_type_labels_learn_with_the_shipped_thresholds(
+    kb_path, tmp_path, capsys
+):
+    """A rig's recordings carry no grasp-type label (``labels`` is optional in the format): ``learn``
+    classifies them with the shipped knowledge base's thresholds and says so on stderr. The grasp
+    types it counts differ from the labels the demonstrations were generated with on at most 15 % of
+    them (measured: 12 %, sides taken for top grasps: the shipped thresholds are fitted over every
+    built-in object at once, and their top class is broad; learned from these demonstrations' own
+    labels, under 1 %). ``--thresholds`` names another knowledge base; a missing one is refused. The
+    rig's CSV export, which has no labels, learns as the JSON Lines do."""
+    from planner.learning.knowledge import KnowledgeBase
+
+    rows = [json.loads(line) for line in (kb_path.parent / "demos.jsonl").read_text().splitlines()]
+    unlabelled = tmp_path / "unlabelled.jsonl"
+    unlabelled.write_text(
+        "".join(json.dumps({k: v for k, v in r.items() if k != "labels"}) + "\n" for r in rows)
+    )
+    kb_out = tmp_path / "kb.json"
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        code, _, err = run(["learn", str(unlabelled), "--out", str(kb_out), "--json"], capsys)
+    assert code == 0, err
+    assert "warning: no demonstration carries a grasp-type label" in err
+    kb = KnowledgeBase.load(kb_out)
+    counted = sum(o.counts.sum(axis=(0, 1)) for o in kb.objects)  # (top, side, handle) over everything
+    labelled = np.array(
+        [sum(r["labels"]["grasp_type"] == t for r in rows) for t in ("top", "side", "handle")]
+    )
+    assert counted.sum() >= 0.9 * len(rows)  # demonstrations whose contacts fell on a part
+    assert np.abs(counted - labelled).sum() / 2 <= 0.15 * len(rows), (counted, labelled)
+    code, _, err = run(["learn", str(unlabelled), "--out", str(kb_out), "--thresholds", str(kb_path)], capsys)
+    assert code == 0 and "warning: no demonstration" not in err
+    # the rig's CSV export, which carries no labels, learns the same tables
+    from planner.learning.demonstrations import read_demonstrations, write_rig_csv
+
+    write_rig_csv(tmp_path / "rig.csv", read_demonstrations(unlabelled))
+    with warnings.catch_warnings():  # the command is one process; here the same warning comes twice
+        warnings.simplefilter("always")
+        code, _, err = run(
+            ["learn", str(tmp_path / "rig.csv"), "--out", str(tmp_path / "kb_csv.json")], capsys
+        )
+    assert code == 0 and "warning: no demonstration carries a grasp-type label" in err
+    from_csv = KnowledgeBase.load(tmp_path / "kb_csv.json")
+    assert sum(o.counts.sum() for o in from_csv.objects) == sum(o.counts.sum() for o in kb.objects)
+    code, _, err = run(
+        ["learn", str(unlabelled), "--out", str(kb_out), "--thresholds", str(tmp_path / "none.json")], capsys
+    )
+    assert code == 2 and err.count("\n") == 1 and "no such knowledge base" in err
 
 
 def test_learning_commands_refuse_bad_files(tmp_path, capsys):
