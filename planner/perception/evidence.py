@@ -39,6 +39,7 @@ from scipy.spatial import ConvexHull
 
 from planner.perception._neighbours import _point_grid, knn
 from planner.perception._refit_kernels import _UNSUPPORTED_WEIGHT, BEND, PLAIN, TAPER, refit_lm, violations
+from planner.perception.deformation import circle_fit
 from planner.perception.superquadric import Superquadric, _grid_faces, _triangle_areas, median_distance
 
 __all__ = ["Evidence", "hold_to_evidence", "TOLERANCE"]
@@ -504,8 +505,6 @@ def _upright_round(points: np.ndarray):
     None. The circle is fitted to the points of the middle 80 % of their height (a top face or a base
     would pull it in); it must be no wider than the points, their median distance to it at most
     :data:`_ROUND_FIT` of its radius, around at least a quarter turn."""
-    from planner.perception.deformation import circle_fit
-
     zlo, zhi = float(points[:, 2].min()), float(points[:, 2].max())
     side = np.abs(points[:, 2] - 0.5 * (zlo + zhi)) < 0.4 * (zhi - zlo)  # not its top face or base
     x, y = (points[side] if side.sum() >= 20 else points)[:, :2].T
