@@ -170,7 +170,8 @@ def learn(
         if thresholds is None:
             warnings.warn(
                 f"no demonstration carries a grasp-type label: grasp types classified with the "
-                f"thresholds of {source} (--thresholds KB to choose them)",
+                f"thresholds of {source}, fitted over other objects (--thresholds KB to choose them; "
+                "label a few demonstrations of each object for thresholds of its own)",
                 stacklevel=2,
             )
     keys = list(dict.fromkeys(d.object for d in demos))

@@ -60,11 +60,11 @@ def test_demonstrations_without_grasp_type_labels_learn_with_the_shipped_thresho
     kb_path, tmp_path, capsys
 ):
     """A rig's recordings carry no grasp-type label (``labels`` is optional in the format): ``learn``
-    classifies them with the shipped knowledge base's thresholds and says so on stderr. The grasp
-    types it counts differ from the labels the demonstrations were generated with on at most 15 % of
-    them (measured: 12 %, sides taken for top grasps: the shipped thresholds are fitted over every
-    built-in object at once, and their top class is broad; learned from these demonstrations' own
-    labels, under 1 %). ``--thresholds`` names another knowledge base; a missing one is refused. The
+    classifies them with the shipped knowledge base's thresholds and says so on stderr. The counts
+    of each grasp type it learns are within 15 % of the demonstrations of the labels' counts
+    (measured: 12 %; one by one, 22 % of the demonstrations get another type than their label: the
+    shipped thresholds are fitted over every built-in object at once; from these demonstrations' own
+    labels, 0.4 %). ``--thresholds`` names another knowledge base; a missing one is refused. The
     rig's CSV export, which has no labels, learns as the JSON Lines do."""
     from planner.learning.knowledge import KnowledgeBase
 
