@@ -506,14 +506,20 @@ def cmd_learn(args) -> tuple[dict, str]:
         progress=progress,
         thresholds=args.thresholds,
     )
+    from planner.learning.demonstrations import GRASP_TYPES
+
+    per_type = sum(o.counts.sum(axis=(0, 1)) for o in kb.objects)  # (type,) over tasks and parts
+    grasp_types = {t: int(n) for t, n in zip(GRASP_TYPES, per_type, strict=True)}
     doc = {
         "out": str(args.out),
         "objects": [
             {"object": key, "k": m.k, "primitives": [p.primitive for p in m.parts]}
             for key, m in models.items()
         ],
+        "grasp_types": grasp_types,
     }
-    return doc, f"learned {len(models)} object(s) into {args.out}"
+    counted = ", ".join(f"{t} {n}" for t, n in grasp_types.items())
+    return doc, f"learned {len(models)} object(s) into {args.out}; grasps counted by type: {counted}"
 
 
 def _add_learn(sub) -> None:

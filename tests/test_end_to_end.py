@@ -76,7 +76,7 @@ def test_demonstrations_without_grasp_type_labels_learn_with_the_shipped_thresho
     kb_out = tmp_path / "kb.json"
     with warnings.catch_warnings():
         warnings.simplefilter("always")
-        code, _, err = run(["learn", str(unlabelled), "--out", str(kb_out), "--json"], capsys)
+        code, out, err = run(["learn", str(unlabelled), "--out", str(kb_out), "--json"], capsys)
     assert code == 0, err
     assert "warning: no demonstration carries a grasp-type label" in err
     kb = KnowledgeBase.load(kb_out)
@@ -86,6 +86,9 @@ def test_demonstrations_without_grasp_type_labels_learn_with_the_shipped_thresho
     )
     assert counted.sum() >= 0.9 * len(rows)  # demonstrations whose contacts fell on a part
     assert np.abs(counted - labelled).sum() / 2 <= 0.15 * len(rows), (counted, labelled)
+    assert json.loads(out)["grasp_types"] == dict(
+        zip(("top", "side", "handle"), counted.tolist(), strict=True)
+    )
     code, _, err = run(["learn", str(unlabelled), "--out", str(kb_out), "--thresholds", str(kb_path)], capsys)
     assert code == 0 and "warning: no demonstration" not in err
     # the rig's CSV export, which carries no labels, learns the same tables
