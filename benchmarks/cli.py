@@ -496,6 +496,7 @@ def _add_demos(sub) -> None:
 
 def cmd_learn(args) -> tuple[dict, str]:
     from benchmarks.learning_pipeline import learn
+    from planner.learning.demonstrations import GRASP_TYPES
 
     output_file(args.out, "--out")
     kb, models = learn(
@@ -506,8 +507,6 @@ def cmd_learn(args) -> tuple[dict, str]:
         progress=progress,
         thresholds=args.thresholds,
     )
-    from planner.learning.demonstrations import GRASP_TYPES
-
     per_type = sum(o.counts.sum(axis=(0, 1)) for o in kb.objects)  # (type,) over tasks and parts
     grasp_types = {t: int(n) for t, n in zip(GRASP_TYPES, per_type, strict=True)}
     doc = {
