@@ -299,13 +299,12 @@ def _spans_free_space(model: ObjectModel, pairs, depth: float) -> np.ndarray:
     cavity the camera looked into: an open pitcher 90 mm across, too wide for the gripper, gave a
     pair from its near wall's outer face to its far wall's inner face, and the far pad closed on
     nothing."""
-    spans = np.zeros(len(pairs), dtype=bool)
     if model.origins is None or len(pairs) == 0:
-        return spans
-    evidence = _evidence(model)
-    for f in np.arange(2, 19) / 20.0:
-        spans |= evidence.violation(pairs.p + f * (pairs.q - pairs.p)) > 0.0
-    return spans & (pairs.width > depth)
+        return np.zeros(len(pairs), dtype=bool)
+    f = (np.arange(2, 19) / 20.0)[:, None, None]
+    line = (pairs.p[None] + f * (pairs.q - pairs.p)[None]).reshape(-1, 3)  # (17 P, 3), one query
+    seen_through = (_evidence(model).violation(line) > 0.0).reshape(len(f), len(pairs)).any(axis=0)
+    return seen_through & (pairs.width > depth)
 
 
 def unseen_surface(model: ObjectModel, voxel: float) -> tuple[np.ndarray, np.ndarray]:
